@@ -1,0 +1,1 @@
+"""Object classes: metadata registry, procedural die and animal toys, mesh importer."""

@@ -1,0 +1,155 @@
+"""The `synthgen` command line: assets, pose sampling pictures, the demo.
+
+Errors a user can cause (bad scene, bad mesh, unknown class) end with a one-line
+message naming the file and field, and exit status 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _cmd_assets_list(args: argparse.Namespace) -> int:
+    from synthgen.assets.registry import load_registry
+
+    registry = load_registry(args.asset_dir)
+    header = f"{'id':>4}  {'name':<18} {'display name':<18} {'diameter':>10}  {'size (mm)':<18} {'symmetry':<10} source"
+    print(header)
+    print("-" * len(header))
+    for info in registry:
+        size = " x ".join(f"{1000 * s:.1f}" for s in info.bbox_size)
+        sym = "discrete" if info.symmetries_discrete else "continuous" if info.symmetries_continuous else "none"
+        print(
+            f"{info.class_id:>4}  {info.name:<18} {info.display_name:<18} {1000 * info.diameter:>7.1f} mm  "
+            f"{size:<18} {sym:<10} {info.builder or info.mesh_path}"
+        )
+    print(f"{len(registry)} classes")
+    return 0
+
+
+def _resolve_names(registry, names: list[str]) -> list[str]:
+    groups = {
+        "all": registry.names(),
+        "toys": [n for n in registry.names() if (registry.get(n).builder or "").startswith("animal:")],
+    }
+    out: list[str] = []
+    for n in names:
+        out += groups.get(n, [n])
+    for n in out:
+        registry.get(n)
+    return out
+
+
+def _cmd_assets_show(args: argparse.Namespace) -> int:
+    from synthgen.assets.registry import load_registry
+    from synthgen.assets.sheet import turntable_sheet
+
+    registry = load_registry(args.asset_dir)
+    names = _resolve_names(registry, args.names)
+    meshes = [(f"{registry.get(n).display_name} [{n}]", registry.mesh(n)) for n in names]
+    is_die = all(registry.get(n).builder == "die" for n in names)
+    out = turntable_sheet(meshes, args.out, views=args.views, top_and_bottom=is_die or args.top_and_bottom)
+    print(f"wrote {out} ({len(names)} asset(s), {args.views} views each)")
+    return 0
+
+
+def _cmd_assets_import(args: argparse.Namespace) -> int:
+    from synthgen.assets.importer import import_mesh
+
+    meta = import_mesh(
+        Path(args.mesh), args.name, units=args.units, into=Path(args.into), decimate=args.decimate,
+        points=args.points, clean=not args.no_clean,
+    )  # fmt: skip
+    print(f"imported {args.mesh} as {args.name!r}: {meta}")
+    return 0
+
+
+def _cmd_assets_build(args: argparse.Namespace) -> int:
+    from synthgen.assets.build import build_builtin_assets
+
+    for line in build_builtin_assets(update_meta=args.update_meta):
+        print(line)
+    return 0
+
+
+def _cmd_poses(args: argparse.Namespace) -> int:
+    from synthgen.pose_preview import write_pose_preview
+
+    out = write_pose_preview(args.scene, args.out, n_images=args.n, seed=args.seed)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from synthgen.demo import run_demo
+
+    run_demo(Path(args.out))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `synthgen` (exposed for tests and docs)."""
+    parser = argparse.ArgumentParser(prog="synthgen", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    assets = sub.add_parser("assets", help="object classes: list, show, import, build")
+    asub = assets.add_subparsers(dest="assets_command", required=True)
+    p = asub.add_parser("list", help="print the class table")
+    p.add_argument("--asset-dir", action="append", default=[], help="extra metadata folder (imported assets)")
+    p.set_defaults(func=_cmd_assets_list)
+    p = asub.add_parser("show", help="draw a turntable sheet of one or more assets")
+    p.add_argument("names", nargs="+", help="class names, or 'all', or 'toys'")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--views", type=int, default=6, help="turntable views per asset (default 6)")
+    p.add_argument("--top-and-bottom", action="store_true", help="add views from above and below")
+    p.add_argument("--asset-dir", action="append", default=[], help="extra metadata folder (imported assets)")
+    p.set_defaults(func=_cmd_assets_show)
+    p = asub.add_parser("import", help="import a mesh (OBJ, PLY, GLB/glTF, USD/USDZ) as a new class")
+    p.add_argument("mesh", help="mesh file")
+    p.add_argument("--name", required=True, help="class name (lower case, digits, underscores)")
+    p.add_argument("--units", default="m", choices=["mm", "cm", "m"], help="units of the file (default m)")
+    p.add_argument("--into", default="assets_user", help="folder for metadata and mesh (default assets_user)")
+    p.add_argument("--decimate", type=int, default=None, help="target face count (pymeshlab quadric collapse)")
+    p.add_argument("--points", type=int, default=10_000, help="model points to sample (default 10000)")
+    p.add_argument("--no-clean", action="store_true", help="skip pymeshlab cleaning")
+    p.set_defaults(func=_cmd_assets_import)
+    p = asub.add_parser("build", help="build the procedural assets into the cache, check and measure them")
+    p.add_argument("--update-meta", action="store_true", help="rewrite diameter and bbox in assets_meta/")
+    p.set_defaults(func=_cmd_assets_build)
+
+    p = sub.add_parser("poses", help="sample in-view poses for a scene and draw them")
+    p.add_argument("scene", help="scene YAML")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--n", type=int, default=8, help="images to sample (default 8)")
+    p.add_argument("--seed", type=int, default=None, help="override the scene's seed")
+    p.set_defaults(func=_cmd_poses)
+
+    p = sub.add_parser("demo", help="run the main job on embedded defaults")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `synthgen` console script."""
+    from synthgen.config import ConfigError
+    from synthgen.poses import PoseSamplingError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, PoseSamplingError, ValueError, KeyError, FileNotFoundError) as exc:
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"synthgen: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("synthgen: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,545 @@
+"""Scene YAML -> frozen dataclasses, validated once at the boundary.
+
+Every error a user can cause names the file, the field path, the bad value and the
+expected form, e.g. ``scenes/dice.yaml: pose.z: [0.9, 0.3] (expected [min, max] with
+0 < min <= max, metres)``. Unknown keys are errors. Defaults live here and nowhere else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+__all__ = [
+    "CAMERA_PRESETS",
+    "AugmentationConfig",
+    "BackgroundConfig",
+    "CameraConfig",
+    "ConfigError",
+    "LightingConfig",
+    "MaterialsConfig",
+    "ObjectsConfig",
+    "OutputConfig",
+    "PoseConfig",
+    "RenderConfig",
+    "SceneConfig",
+    "load_scene_config",
+    "parse_scene_config",
+]
+
+
+class ConfigError(ValueError):
+    """A scene file that cannot be used; the message says where and how to fix it."""
+
+
+# Nominal intrinsics. Kinect v2 colour: the iai_kinect2 factory defaults (calibrate your
+# own sensor for real use); the crop keeps the 640x480 centre of the 1920x1080 image.
+# PrimeSense: the LINEMOD / BOP lm camera.
+CAMERA_PRESETS: dict[str, tuple[int, int, tuple[float, float, float, float]]] = {
+    "kinect_v2_color": (1920, 1080, (1081.3720703125, 1081.3720703125, 959.5, 539.5)),
+    "kinect_v2_color_crop": (640, 480, (1081.3720703125, 1081.3720703125, 319.5, 239.5)),
+    "kinect_v2_color_half": (960, 540, (540.68603515625, 540.68603515625, 479.25, 269.25)),
+    "primesense_lm": (640, 480, (572.4114, 573.57043, 325.2611, 242.04899)),
+}
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera. K is 3x3 (pixels); jitter: relative focal, absolute principal (px)."""
+
+    width: int
+    height: int
+    K: tuple[tuple[float, float, float], ...]
+    preset: str | None = None
+    focal_jitter: float = 0.0
+    principal_jitter_px: float = 0.0
+
+    @property
+    def K_array(self) -> np.ndarray:
+        """K as a (3, 3) float64 array."""
+        return np.array(self.K, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class ObjectsConfig:
+    """Which classes appear and how many instances per image (count inclusive)."""
+
+    classes: tuple[str, ...]
+    count: tuple[int, int] = (1, 1)
+    asset_dirs: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Eq. 3.12 sampling. z/x/y in metres; z None means derived from geometry ("auto")."""
+
+    mode: str = "frustum"
+    z: tuple[float, float] | None = None
+    x: tuple[float, float] | None = None
+    y: tuple[float, float] | None = None
+    min_in_view: float = 0.8
+    min_diameter_px: float = 32.0
+    rotation: str = "uniform"
+    max_attempts: int = 200
+    collision: str = "mesh"
+
+
+@dataclass(frozen=True)
+class LightingConfig:
+    """Lights on a hemisphere around the objects' centroid (degrees, metres, watts, kelvin)."""
+
+    count: tuple[int, int] = (1, 3)
+    intensity_w: tuple[float, float] = (20.0, 120.0)
+    color_temperature_k: tuple[float, float] = (3000.0, 7500.0)
+    elevation_deg: tuple[float, float] = (15.0, 85.0)
+    distance_m: tuple[float, float] = (0.5, 2.0)
+    ambient: tuple[float, float] = (0.05, 0.4)
+
+
+@dataclass(frozen=True)
+class MaterialsConfig:
+    """Texture jitter (HSV, additive hue in turns, multiplicative s and v) and BSDF ranges."""
+
+    hue_jitter: float = 0.02
+    saturation_jitter: float = 0.15
+    value_jitter: float = 0.15
+    roughness: tuple[float, float] = (0.3, 0.9)
+    specular: tuple[float, float] = (0.1, 0.5)
+
+
+@dataclass(frozen=True)
+class BackgroundConfig:
+    """Where backgrounds come from: 'builtin' or a folder (VOC layout or plain images)."""
+
+    source: str = "builtin"
+    image_set: str | None = None
+    procedural_fraction: float = 0.25
+
+
+@dataclass(frozen=True)
+class AugmentationConfig:
+    """Pose-consistent 2D augmentation ranges (pixels, degrees, factors, stops)."""
+
+    shift_px: float = 0.0
+    rotate_deg: float = 0.0
+    contrast: tuple[float, float] = (1.0, 1.0)
+    saturation: tuple[float, float] = (1.0, 1.0)
+    hue: float = 0.0
+    exposure_stops: tuple[float, float] = (0.0, 0.0)
+    noise_std: float = 0.0
+    blur_sigma_px: tuple[float, float] = (0.0, 0.0)
+    flip: bool = False
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """What a render run writes. splits: name -> fraction, fractions summing to 1."""
+
+    images: int = 100
+    shard_size: int = 100
+    image_format: str = "jpg"
+    jpeg_quality: int = 95
+    depth: bool = True
+    splits: tuple[tuple[str, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Renderer and quality preset; samples None means the preset's own."""
+
+    renderer: str = "blender"
+    preset: str = "fast"
+    samples: int | None = None
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """One validated scene file."""
+
+    name: str
+    source: str
+    camera: CameraConfig
+    objects: ObjectsConfig
+    seed: int = 0
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    lighting: LightingConfig = field(default_factory=LightingConfig)
+    materials: MaterialsConfig = field(default_factory=MaterialsConfig)
+    background: BackgroundConfig = field(default_factory=BackgroundConfig)
+    augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+
+class _Section:
+    """Reads one mapping of the YAML, tracking which keys were used."""
+
+    def __init__(self, source: str, path: str, data: Any):
+        self.source, self.path = source, path
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            self.fail(data, "a mapping of fields", where=path)
+        self.data = data
+        self.used: set[str] = set()
+
+    def where(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def fail(self, value: Any, expected: str, where: str | None = None, problem: str = "") -> None:
+        what = f"{value!r}" + (f": {problem}" if problem else "")
+        raise ConfigError(f"{self.source}: {where}: {what} (expected {expected})")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = None) -> Any:
+        self.used.add(key)
+        return self.data.get(key, default)
+
+    def section(self, key: str) -> _Section:
+        return _Section(self.source, self.where(key), self.raw(key))
+
+    def number(self, key: str, default: float, lo: float | None = None, hi: float | None = None,
+               integer: bool = False) -> Any:  # fmt: skip
+        value = self.raw(key, default)
+        kind = "an integer" if integer else "a number"
+        rng = _range_text(lo, hi)
+        ok_type = isinstance(value, int) if integer else isinstance(value, int | float)
+        if isinstance(value, bool) or not ok_type:
+            self.fail(value, kind + rng, self.where(key))
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            self.fail(value, kind + rng, self.where(key))
+        return int(value) if integer else float(value)
+
+    def interval(self, key: str, default: tuple | None, lo: float | None = None, hi: float | None = None,
+                 integer: bool = False, unit: str = "") -> Any:  # fmt: skip
+        value = self.raw(key, default)
+        if value is None:
+            return None
+        kind = "integers" if integer else "numbers"
+        expected = f"[min, max], {kind}{_range_text(lo, hi)} with min <= max" + (f", {unit}" if unit else "")
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            value = [value, value]
+        if not isinstance(value, list | tuple) or len(value) != 2:
+            self.fail(value, expected, self.where(key))
+        for v in value:
+            bad_type = not isinstance(v, int) if integer else not isinstance(v, int | float)
+            if isinstance(v, bool) or bad_type:
+                self.fail(value, expected, self.where(key))
+            if (lo is not None and v < lo) or (hi is not None and v > hi):
+                self.fail(value, expected, self.where(key))
+        if value[0] > value[1]:
+            self.fail(list(value), expected, self.where(key), problem=f"min {value[0]} > max {value[1]}")
+        cast = int if integer else float
+        return (cast(value[0]), cast(value[1]))
+
+    def choice(self, key: str, default: str, options: tuple[str, ...]) -> str:
+        value = self.raw(key, default)
+        if value not in options:
+            self.fail(value, "one of " + ", ".join(options), self.where(key))
+        return value
+
+    def string(self, key: str, default: str | None) -> str | None:
+        value = self.raw(key, default)
+        if value is not None and not isinstance(value, str):
+            self.fail(value, "a string", self.where(key))
+        return value
+
+    def boolean(self, key: str, default: bool) -> bool:
+        value = self.raw(key, default)
+        if not isinstance(value, bool):
+            self.fail(value, "true or false", self.where(key))
+        return value
+
+    def finish(self, allowed_hint: str = "") -> None:
+        unknown = [k for k in self.data if k not in self.used]
+        if unknown:
+            known = ", ".join(sorted(self.used))
+            raise ConfigError(
+                f"{self.source}: {self.where(str(unknown[0]))}: unknown key "
+                f"(expected one of: {known}){allowed_hint}"
+            )
+
+
+def _range_text(lo: float | None, hi: float | None) -> str:
+    if lo is not None and hi is not None:
+        return f" in [{lo}, {hi}]"
+    if lo is not None:
+        return f" >= {lo}"
+    if hi is not None:
+        return f" <= {hi}"
+    return ""
+
+
+def _camera(sec: _Section) -> CameraConfig:
+    preset = sec.string("preset", None)
+    if preset is not None and preset not in CAMERA_PRESETS:
+        sec.fail(preset, "one of " + ", ".join(CAMERA_PRESETS), sec.where("preset"))
+    if preset is None and not (sec.has("K") and sec.has("width") and sec.has("height")):
+        missing = [k for k in ("width", "height", "K") if not sec.has(k)]
+        raise ConfigError(
+            f"{sec.source}: {sec.path}: missing {', '.join(missing)} "
+            f"(expected width, height and K, or a preset: {', '.join(CAMERA_PRESETS)})"
+        )
+    width0, height0, (fx, fy, cx, cy) = CAMERA_PRESETS[preset] if preset else (0, 0, (0, 0, 0, 0))
+    width = sec.number("width", width0, lo=16, hi=8192, integer=True)
+    height = sec.number("height", height0, lo=16, hi=8192, integer=True)
+    K = sec.raw("K", None)
+    expected_K = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] or [fx, fy, cx, cy] with fx, fy > 0 (pixels)"
+    if K is not None:
+        flat = np.asarray(K, dtype=object).reshape(-1) if isinstance(K, list) else None
+        if flat is None or flat.size not in (4, 9) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in flat
+        ):
+            sec.fail(K, expected_K, sec.where("K"))
+        flat = flat.astype(np.float64)
+        if flat.size == 4:
+            fx, fy, cx, cy = flat
+        else:
+            m = flat.reshape(3, 3)
+            if m[1, 0] != 0 or m[0, 1] != 0 or not np.array_equal(m[2], [0, 0, 1]):
+                sec.fail(K, expected_K, sec.where("K"), problem="not a zero-skew pinhole matrix")
+            fx, fy, cx, cy = m[0, 0], m[1, 1], m[0, 2], m[1, 2]
+        if fx <= 0 or fy <= 0:
+            sec.fail(K, expected_K, sec.where("K"))
+    elif width != width0 or height != height0:
+        # A preset resized: keep the field of view, scale K with the image.
+        sx, sy = width / width0, height / height0
+        fx, fy, cx, cy = fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5
+    if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+        sec.fail([cx, cy], f"a principal point inside the {width}x{height} image", sec.where("K"))
+    jitter = sec.section("intrinsics_jitter")
+    focal = jitter.number("focal", 0.0, lo=0.0, hi=0.5)
+    principal = jitter.number("principal_px", 0.0, lo=0.0, hi=min(width, height) / 4)
+    jitter.finish()
+    sec.finish()
+    K3 = ((float(fx), 0.0, float(cx)), (0.0, float(fy), float(cy)), (0.0, 0.0, 1.0))
+    return CameraConfig(width, height, K3, preset, focal, principal)
+
+
+def _objects(sec: _Section, known_classes: list[str] | None) -> ObjectsConfig:
+    classes = sec.raw("classes", None)
+    if not isinstance(classes, list) or not classes or not all(isinstance(c, str) for c in classes):
+        sec.fail(classes, "a non-empty list of class names, e.g. [die]", sec.where("classes"))
+    if len(set(classes)) != len(classes):
+        sec.fail(classes, "each class listed once", sec.where("classes"))
+    count = sec.interval("count", (1, 1), lo=1, hi=50, integer=True)
+    dirs = sec.raw("asset_dirs", [])
+    if not isinstance(dirs, list) or not all(isinstance(d, str) for d in dirs):
+        sec.fail(dirs, "a list of folder paths holding imported assets' metadata", sec.where("asset_dirs"))
+    sec.finish()
+    base = Path(sec.source).parent
+    dirs = [str((base / d).resolve()) if not Path(d).is_absolute() else d for d in dirs]
+    if known_classes is not None:
+        from synthgen.assets.registry import load_registry
+
+        known = known_classes + [n for n in load_registry(dirs).names() if n not in known_classes] if dirs else known_classes
+        for c in classes:
+            if c not in known:
+                sec.fail(c, "a known class: " + ", ".join(known) + " (or import it: synthgen assets import)",
+                         sec.where("classes"))  # fmt: skip
+    return ObjectsConfig(tuple(classes), count, tuple(dirs))
+
+
+def _pose(sec: _Section) -> PoseConfig:
+    mode = sec.choice("mode", "frustum", ("frustum", "box"))
+    z_raw = sec.raw("z", "auto")
+    z = None
+    if z_raw != "auto":
+        sec.used.discard("z")
+        z = sec.interval("z", None, lo=1e-3, hi=100.0, unit="metres, or auto")
+        if z[0] <= 0:
+            sec.fail(list(z), "[min, max] with 0 < min <= max, metres", sec.where("z"))
+    x = sec.interval("x", None, lo=-100.0, hi=100.0, unit="metres")
+    y = sec.interval("y", None, lo=-100.0, hi=100.0, unit="metres")
+    if mode == "box":
+        for key, val in (("z", z), ("x", x), ("y", y)):
+            if val is None:
+                raise ConfigError(
+                    f"{sec.source}: {sec.where(key)}: missing (box mode takes literal bounds: "
+                    f"give {key}: [min, max] in metres, or use mode: frustum)"
+                )
+    elif x is not None or y is not None:
+        key = "x" if x is not None else "y"
+        sec.fail(list(x or y), "no x/y in frustum mode (lateral bounds follow the camera; use mode: box)",
+                 sec.where(key))  # fmt: skip
+    cfg = PoseConfig(
+        mode=mode,
+        z=z,
+        x=x,
+        y=y,
+        min_in_view=sec.number("min_in_view", 0.8, lo=0.0, hi=1.0),
+        min_diameter_px=sec.number("min_diameter_px", 32.0, lo=1.0),
+        rotation=sec.choice("rotation", "uniform", ("uniform", "identity")),
+        max_attempts=sec.number("max_attempts", 200, lo=1, hi=100000, integer=True),
+        collision=sec.choice("collision", "mesh", ("mesh", "sphere")),
+    )
+    sec.finish()
+    return cfg
+
+
+def _lighting(sec: _Section) -> LightingConfig:
+    cfg = LightingConfig(
+        count=sec.interval("count", (1, 3), lo=0, hi=16, integer=True),
+        intensity_w=sec.interval("intensity_w", (20.0, 120.0), lo=0.0, unit="watts"),
+        color_temperature_k=sec.interval("color_temperature_k", (3000.0, 7500.0), lo=1000.0, hi=40000.0,
+                                         unit="kelvin"),  # fmt: skip
+        elevation_deg=sec.interval("elevation_deg", (15.0, 85.0), lo=-90.0, hi=90.0, unit="degrees"),
+        distance_m=sec.interval("distance_m", (0.5, 2.0), lo=0.01, unit="metres"),
+        ambient=sec.interval("ambient", (0.05, 0.4), lo=0.0, hi=10.0),
+    )
+    sec.finish()
+    return cfg
+
+
+def _materials(sec: _Section) -> MaterialsConfig:
+    cfg = MaterialsConfig(
+        hue_jitter=sec.number("hue_jitter", 0.02, lo=0.0, hi=0.5),
+        saturation_jitter=sec.number("saturation_jitter", 0.15, lo=0.0, hi=1.0),
+        value_jitter=sec.number("value_jitter", 0.15, lo=0.0, hi=1.0),
+        roughness=sec.interval("roughness", (0.3, 0.9), lo=0.0, hi=1.0),
+        specular=sec.interval("specular", (0.1, 0.5), lo=0.0, hi=1.0),
+    )
+    sec.finish()
+    return cfg
+
+
+def _background(sec: _Section) -> BackgroundConfig:
+    source = sec.string("source", "builtin")
+    if source != "builtin":
+        path = Path(source) if Path(source).is_absolute() else (Path(sec.source).parent / source)
+        if not path.is_dir():
+            sec.fail(source, "'builtin' or an existing folder of images (VOC layout or plain)", sec.where("source"))
+        source = str(path.resolve())
+    cfg = BackgroundConfig(
+        source=source,
+        image_set=sec.string("image_set", None),
+        procedural_fraction=sec.number("procedural_fraction", 0.25, lo=0.0, hi=1.0),
+    )
+    sec.finish()
+    return cfg
+
+
+def _augmentation(sec: _Section) -> AugmentationConfig:
+    cfg = AugmentationConfig(
+        shift_px=sec.number("shift_px", 0.0, lo=0.0, hi=1000.0),
+        rotate_deg=sec.number("rotate_deg", 0.0, lo=0.0, hi=180.0),
+        contrast=sec.interval("contrast", (1.0, 1.0), lo=0.0, hi=4.0),
+        saturation=sec.interval("saturation", (1.0, 1.0), lo=0.0, hi=4.0),
+        hue=sec.number("hue", 0.0, lo=0.0, hi=0.5),
+        exposure_stops=sec.interval("exposure_stops", (0.0, 0.0), lo=-8.0, hi=8.0),
+        noise_std=sec.number("noise_std", 0.0, lo=0.0, hi=0.5),
+        blur_sigma_px=sec.interval("blur_sigma_px", (0.0, 0.0), lo=0.0, hi=20.0),
+        flip=sec.boolean("flip", False),
+    )
+    sec.finish()
+    return cfg
+
+
+def _output(sec: _Section) -> OutputConfig:
+    splits_raw = sec.raw("splits", None)
+    splits: tuple[tuple[str, float], ...] = ()
+    expected = "a mapping split name -> fraction, fractions > 0 summing to 1, e.g. {train: 0.9, val: 0.1}"
+    if splits_raw is not None:
+        if not isinstance(splits_raw, dict) or not splits_raw:
+            sec.fail(splits_raw, expected, sec.where("splits"))
+        for name, frac in splits_raw.items():
+            if not isinstance(name, str) or not name.isidentifier():
+                sec.fail(name, "split names that are plain words (train, val, test)", sec.where("splits"))
+            if isinstance(frac, bool) or not isinstance(frac, int | float) or frac <= 0:
+                sec.fail(splits_raw, expected, sec.where("splits"))
+        if abs(sum(splits_raw.values()) - 1.0) > 1e-6:
+            sec.fail(splits_raw, expected, sec.where("splits"), problem=f"fractions sum to {sum(splits_raw.values())}")
+        splits = tuple((str(k), float(v)) for k, v in splits_raw.items())
+    cfg = OutputConfig(
+        images=sec.number("images", 100, lo=1, integer=True),
+        shard_size=sec.number("shard_size", 100, lo=1, integer=True),
+        image_format=sec.choice("image_format", "jpg", ("jpg", "png")),
+        jpeg_quality=sec.number("jpeg_quality", 95, lo=1, hi=100, integer=True),
+        depth=sec.boolean("depth", True),
+        splits=splits,
+    )
+    sec.finish()
+    return cfg
+
+
+def _render(sec: _Section) -> RenderConfig:
+    samples = sec.raw("samples", None)
+    if samples is not None:
+        sec.used.discard("samples")
+        samples = sec.number("samples", 0, lo=1, hi=65536, integer=True)
+    cfg = RenderConfig(
+        renderer=sec.choice("renderer", "blender", ("blender", "mitsuba")),
+        preset=sec.choice("preset", "fast", ("fast", "quality")),
+        samples=samples,
+    )
+    sec.finish()
+    return cfg
+
+
+def parse_scene_config(data: Any, source: str = "<scene>", known_classes: list[str] | None = None) -> SceneConfig:
+    """Validate a parsed YAML mapping into a SceneConfig.
+
+    Args:
+        data: the YAML document (a mapping).
+        source: file name quoted in errors.
+        known_classes: class names to check `objects.classes` against; None skips the
+            check (the registry is then consulted by whoever samples).
+
+    Raises:
+        ConfigError: naming source, field, value and the expected form.
+    """
+    top = _Section(source, "", data)
+    top.path = ""
+    top.where = lambda key: key  # type: ignore[method-assign]
+    name = top.string("name", Path(source).stem)
+    seed = top.number("seed", 0, lo=0, hi=2**63 - 1, integer=True)
+    if not top.has("camera"):
+        raise ConfigError(f"{source}: camera: missing (expected a camera section with a preset or width, height, K)")
+    if not top.has("objects"):
+        raise ConfigError(f"{source}: objects: missing (expected objects: {{classes: [die], count: [1, 5]}})")
+    cfg = SceneConfig(
+        name=name,
+        source=source,
+        seed=seed,
+        camera=_camera(top.section("camera")),
+        objects=_objects(top.section("objects"), known_classes),
+        pose=_pose(top.section("pose")),
+        lighting=_lighting(top.section("lighting")),
+        materials=_materials(top.section("materials")),
+        background=_background(top.section("background")),
+        augmentation=_augmentation(top.section("augmentation")),
+        output=_output(top.section("output")),
+        render=_render(top.section("render")),
+    )
+    top.finish()
+    return cfg
+
+
+def load_scene_config(path: str | Path, check_classes: bool = True) -> SceneConfig:
+    """Read and validate a scene YAML file.
+
+    Args:
+        path: the scene file.
+        check_classes: verify `objects.classes` against the asset registry.
+
+    Raises:
+        ConfigError: for a missing file, invalid YAML or any invalid field.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such scene file (expected a YAML file such as scenes/dice.yaml)")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+    known = None
+    if check_classes:
+        from synthgen.assets.registry import load_registry
+
+        known = load_registry().names()
+    return parse_scene_config(data, str(path), known)

@@ -1,0 +1,35 @@
+"""The main job on embedded defaults: what `make demo` runs.
+
+Today (foundation): build and check the built-in assets, draw their turntable sheets,
+sample Eq. 3.12 poses for the dice and animal-toy scenes and draw them.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+__all__ = ["run_demo"]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_demo(out: Path) -> None:
+    """Run every stage that exists on the built-in assets and scenes, writing into `out`."""
+    from synthgen.assets.build import build_builtin_assets
+    from synthgen.cli import main as cli
+
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    print("== building and checking the built-in assets")
+    for line in build_builtin_assets():
+        print("  " + line)
+    print("== class table")
+    cli(["assets", "list"])
+    print("== turntable sheets")
+    cli(["assets", "show", "die", "--out", str(out / "die_sheet.png")])
+    cli(["assets", "show", "toys", "--out", str(out / "toys_sheet.png"), "--views", "5"])
+    print("== Eq. 3.12 in-view poses")
+    for scene in ("dice", "animal_toys"):
+        cli(["poses", str(REPO / "scenes" / f"{scene}.yaml"), "--out", str(out / f"poses_{scene}.png"), "--n", "8"])
+    print(f"== done in {time.time() - start:.1f} s; pictures in {out}/")

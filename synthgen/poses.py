@@ -1,0 +1,347 @@
+"""Eq. 3.12 in-view pose sampling, verified on the silhouette, and collision-free placement.
+
+Eq. 3.12 bounds the translation t = (x, y, z) of p = [R|t]:
+    d_zmin <= z <= d_zmax,  -d_x <= x <= d_x,  -d_y <= y <= d_y,  R unrestricted.
+`box` mode takes those bounds literally from the scene. `frustum` mode (the default)
+derives them from K, the image size and the object: z from d_zmin (the nearest depth at
+which the object, centred, is fully in view whatever its rotation) to d_zmax (the
+depth at which its diameter still spans `min_diameter_px` pixels) unless z is given,
+and lateral bounds that grow with z: the model origin projects inside the image. In
+both modes the bounds only propose; a pose is accepted when its rasterised silhouette
+has in_view_fract >= min_in_view (DESIGN.md, "Eq. 3.12: in-view poses").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from synthgen.config import CameraConfig, ConfigError, PoseConfig
+from synthgen.geometry import random_rotations
+from synthgen.silhouette import NEAR_PLANE, silhouette
+
+__all__ = [
+    "ObjectGeometry",
+    "PlacedObject",
+    "PoseSamplingError",
+    "TranslationBounds",
+    "object_geometry",
+    "objects_interpenetrate",
+    "sample_in_view_pose",
+    "sample_rng",
+    "sample_scene_poses",
+    "translation_bounds",
+]
+
+_PROBE_ROTATIONS = 24
+
+
+class PoseSamplingError(RuntimeError):
+    """No acceptable pose was found within the attempt budget."""
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectGeometry:
+    """What the sampler needs of a class: welded mesh (metres) and its bounding radius.
+
+    Attributes:
+        radius: max distance of a vertex from the model origin (the bbox centre), metres.
+        closed: watertight with outward normals (enables back-face culling).
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    radius: float
+    diameter: float
+    closed: bool
+
+    def manifold(self):
+        """The mesh as a manifold3d.Manifold (for exact intersection tests), cached."""
+        cached = self.__dict__.get("_manifold")
+        if cached is None:
+            import manifold3d
+
+            mesh = manifold3d.Mesh(
+                vert_properties=np.ascontiguousarray(self.vertices, dtype=np.float32),
+                tri_verts=np.ascontiguousarray(self.faces, dtype=np.uint32),
+            )
+            cached = manifold3d.Manifold(mesh)
+            self.__dict__["_manifold"] = cached
+        return cached
+
+
+def object_geometry(registry, name: str) -> ObjectGeometry:
+    """ObjectGeometry of a registry class (mesh built or loaded on first use)."""
+    import trimesh
+
+    info = registry.get(name)
+    vertices, faces = registry.mesh(name).welded()
+    closed = bool(trimesh.Trimesh(vertices, faces, process=False).is_watertight)
+    radius = float(np.linalg.norm(vertices, axis=1).max())
+    return ObjectGeometry(name, vertices, faces, radius, info.diameter, closed)
+
+
+@dataclass(frozen=True)
+class PlacedObject:
+    """One accepted pose: x_cam = R x_model + t (metres), with its silhouette counts."""
+
+    name: str
+    R: np.ndarray
+    t: np.ndarray
+    in_view_fract: float
+    px_count_all: int
+    attempts: int
+
+
+def _half_fov_tangents(K: np.ndarray, width: int, height: int) -> tuple[float, float, float, float]:
+    """tan of the angles from the optical axis to the image's left, right, top and bottom edges."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    return ((cx + 0.5) / fx, (width - 0.5 - cx) / fx, (cy + 0.5) / fy, (height - 0.5 - cy) / fy)
+
+
+@dataclass(frozen=True)
+class TranslationBounds:
+    """Eq. 3.12 bounds for one class in one camera; metres.
+
+    In box mode x and y are the literal bounds; in frustum mode they are None and the
+    lateral bounds at depth z come from `lateral(z)`.
+    """
+
+    mode: str
+    z: tuple[float, float]
+    x: tuple[float, float] | None
+    y: tuple[float, float] | None
+    K: tuple[tuple[float, ...], ...]
+    image_size: tuple[int, int]
+
+    def lateral(self, z: float) -> tuple[tuple[float, float], tuple[float, float]]:
+        """(x_lo, x_hi), (y_lo, y_hi) at depth z."""
+        if self.mode == "box":
+            return self.x, self.y  # type: ignore[return-value]
+        K = np.asarray(self.K)
+        left, right, top, bottom = _half_fov_tangents(K, *self.image_size)
+        return (-left * z, right * z), (-top * z, bottom * z)
+
+    def contains(self, t: np.ndarray, tol: float = 1e-9) -> bool:
+        """Whether translation t lies within these bounds."""
+        x, y, z = (float(v) for v in t)
+        if not (self.z[0] - tol <= z <= self.z[1] + tol):
+            return False
+        (xl, xh), (yl, yh) = self.lateral(z)
+        return xl - tol <= x <= xh + tol and yl - tol <= y <= yh + tol
+
+
+def _d_zmin(geom: ObjectGeometry, K: np.ndarray, width: int, height: int) -> float:
+    """Nearest depth at which the centred object is fully in view for any rotation.
+
+    The bounding sphere of radius r centred on the optical axis is inside the view cone
+    of half-angle theta when r <= z sin(theta); theta is the narrowest edge angle.
+    """
+    theta = min(np.arctan(t) for t in _half_fov_tangents(K, width, height))
+    return max(geom.radius / np.sin(theta), geom.radius + NEAR_PLANE)
+
+
+def _probe_in_view(geom: ObjectGeometry, t: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> float:
+    """Best in_view_fract over a fixed set of rotations at translation t."""
+    rotations = random_rotations(np.random.default_rng(0), _PROBE_ROTATIONS)
+    best = 0.0
+    for R in rotations:
+        try:
+            best = max(best, silhouette(geom.vertices, geom.faces, R, t, K, size, geom.closed).in_view_fract)
+        except ValueError:
+            continue
+    return best
+
+
+def _feasible_z_from(geom: ObjectGeometry, K: np.ndarray, size: tuple[int, int], min_in_view: float) -> float:
+    """Smallest centred depth at which some probe rotation meets min_in_view (bisection)."""
+    hi = _d_zmin(geom, K, *size)
+    lo = geom.radius + NEAR_PLANE
+    if _probe_in_view(geom, np.array([0, 0, lo]), K, size) >= min_in_view:
+        return lo
+    for _ in range(14):
+        mid = 0.5 * (lo + hi)
+        if _probe_in_view(geom, np.array([0, 0, mid]), K, size) >= min_in_view:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def translation_bounds(
+    pose: PoseConfig, camera: CameraConfig, geom: ObjectGeometry, source: str = "<scene>"
+) -> TranslationBounds:
+    """Eq. 3.12 bounds of one class, checked for feasibility before any work.
+
+    Raises:
+        ConfigError: when no pose in the bounds can meet min_in_view; the message gives
+            the feasible range.
+    """
+    K = camera.K_array
+    size = (camera.width, camera.height)
+    fx = 0.5 * (K[0, 0] + K[1, 1])
+    d_zmin = _d_zmin(geom, K, *size)
+    if pose.z is None:
+        d_zmax = fx * geom.diameter / pose.min_diameter_px
+        if d_zmax < d_zmin:
+            raise ConfigError(
+                f"{source}: pose.min_diameter_px: {pose.min_diameter_px} leaves no depth for {geom.name!r}: "
+                f"fully in view from z >= {d_zmin:.4f} m, where its diameter spans only "
+                f"{fx * geom.diameter / d_zmin:.1f} px (expected min_diameter_px <= "
+                f"{fx * geom.diameter / d_zmin:.1f}, or give pose.z)"
+            )
+        z = (d_zmin, d_zmax)
+    else:
+        z = pose.z
+    bounds = TranslationBounds(pose.mode, z, pose.x, pose.y, camera.K, size)
+    # Feasibility: the most favourable point of the bounds must admit some in-view pose.
+    z_probe = z[1]
+    (xl, xh), (yl, yh) = bounds.lateral(z_probe)
+    t_probe = np.array([np.clip(0.0, xl, xh), np.clip(0.0, yl, yh), z_probe])
+    if _probe_in_view(geom, t_probe, K, size) >= pose.min_in_view:
+        return bounds
+    if pose.mode == "box" and (t_probe[0] != 0 or t_probe[1] != 0):
+        left, right, top, bottom = _half_fov_tangents(K, *size)
+        raise ConfigError(
+            f"{source}: pose.x/pose.y: [{xl}, {xh}] x [{yl}, {yh}] keeps {geom.name!r} out of view "
+            f"(at z = {z_probe} m the image spans x in [{-left * z_probe:.4f}, {right * z_probe:.4f}] and "
+            f"y in [{-top * z_probe:.4f}, {bottom * z_probe:.4f}] m; expected bounds that include points of that range)"
+        )
+    z_from = _feasible_z_from(geom, K, size, pose.min_in_view)
+    raise ConfigError(
+        f"{source}: pose.z: [{z[0]}, {z[1]}] is too near for {geom.name!r} (diameter {geom.diameter:.4f} m): "
+        f"min_in_view {pose.min_in_view} can be met only from z >= {z_from:.4f} m and the object is fully "
+        f"in view from z >= {d_zmin:.4f} m (expected a z range reaching beyond {z_from:.4f} m)"
+    )
+
+
+def sample_rng(seed: int, shard: int, index: int) -> np.random.Generator:
+    """The generator of one sample, from (dataset seed, shard index, sample index)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(shard, index)))
+
+
+def _propose_translation(rng: np.random.Generator, bounds: TranslationBounds) -> np.ndarray:
+    z = rng.uniform(*bounds.z)
+    (xl, xh), (yl, yh) = bounds.lateral(z)
+    return np.array([rng.uniform(xl, xh), rng.uniform(yl, yh), z])
+
+
+def sample_in_view_pose(
+    rng: np.random.Generator,
+    geom: ObjectGeometry,
+    bounds: TranslationBounds,
+    min_in_view: float,
+    rotation: str = "uniform",
+    max_attempts: int = 200,
+    accept=None,
+) -> PlacedObject:
+    """Draw poses inside the bounds until one meets min_in_view on its silhouette.
+
+    Args:
+        accept: optional predicate (R, t) -> bool applied before the silhouette test
+            (used for collision checks against objects already placed).
+
+    Raises:
+        PoseSamplingError: after max_attempts rejected proposals.
+    """
+    K = np.asarray(bounds.K)
+    for attempt in range(1, max_attempts + 1):
+        t = _propose_translation(rng, bounds)
+        R = random_rotations(rng) if rotation == "uniform" else np.eye(3)
+        if accept is not None and not accept(R, t):
+            continue
+        try:
+            sil = silhouette(geom.vertices, geom.faces, R, t, K, bounds.image_size, geom.closed)
+        except ValueError:
+            continue
+        if sil.px_count_all > 0 and sil.in_view_fract >= min_in_view:
+            return PlacedObject(geom.name, R, t, sil.in_view_fract, sil.px_count_all, attempt)
+    raise PoseSamplingError(
+        f"no pose of {geom.name!r} met min_in_view {min_in_view} (and no collision) in {max_attempts} attempts "
+        f"within z in [{bounds.z[0]:.4f}, {bounds.z[1]:.4f}] m; widen pose.z, lower the object count "
+        f"or raise pose.max_attempts"
+    )
+
+
+def objects_interpenetrate(
+    a: ObjectGeometry, Ra: np.ndarray, ta: np.ndarray, b: ObjectGeometry, Rb: np.ndarray, tb: np.ndarray,
+    exact: bool = True,
+) -> bool:  # fmt: skip
+    """Whether two posed objects overlap in volume.
+
+    Bounding spheres that do not meet settle it at once; otherwise the exact answer is
+    the volume of the meshes' boolean intersection (manifold3d), above 1e-12 m^3
+    (a thousandth of a cubic millimetre: touching is allowed). With exact=False the
+    bounding-sphere test alone decides (conservative).
+    """
+    if np.linalg.norm(np.asarray(ta) - np.asarray(tb)) >= a.radius + b.radius:
+        return False
+    if not exact or not (a.closed and b.closed):
+        return True
+    ma = a.manifold().transform(np.hstack([Ra, np.reshape(ta, (3, 1))]))
+    mb = b.manifold().transform(np.hstack([Rb, np.reshape(tb, (3, 1))]))
+    return (ma ^ mb).volume() > 1e-12
+
+
+def sample_scene_poses(
+    rng: np.random.Generator,
+    geometries: dict[str, ObjectGeometry],
+    bounds: dict[str, TranslationBounds],
+    classes: tuple[str, ...],
+    count: tuple[int, int],
+    pose: PoseConfig,
+) -> list[PlacedObject]:
+    """Poses of all objects of one image: count drawn in [min, max], classes chosen
+    without replacement while there are enough of them (one of each toy), with
+    replacement beyond (identical dice), each placed in view and collision-free.
+    """
+    n = int(rng.integers(count[0], count[1] + 1))
+    if n <= len(classes):
+        chosen = [classes[i] for i in rng.permutation(len(classes))[:n]]
+    else:
+        chosen = [classes[i] for i in rng.integers(0, len(classes), n)]
+    placed: list[PlacedObject] = []
+    for name in chosen:
+        geom = geometries[name]
+
+        def free(R, t, geom=geom):
+            return not any(
+                objects_interpenetrate(geom, R, t, geometries[p.name], p.R, p.t, pose.collision == "mesh")
+                for p in placed
+            )
+
+        placed.append(
+            sample_in_view_pose(rng, geom, bounds[name], pose.min_in_view, pose.rotation, pose.max_attempts, free)
+        )
+    return placed
+
+
+
+
+
+class ScenePoseSampler:
+    """Eq. 3.12 object poses for the images of one scene, seeded per (seed, shard, index).
+
+    Builds each class's geometry and bounds once (and checks feasibility then, before
+    any work); `sample(shard, index)` is then a pure function of its arguments.
+    """
+
+    def __init__(self, config, registry=None):
+        from synthgen.assets.registry import load_registry
+
+        self.config = config
+        self.registry = registry if registry is not None else load_registry(config.objects.asset_dirs)
+        self.geometries = {n: object_geometry(self.registry, n) for n in config.objects.classes}
+        self.bounds = {
+            n: translation_bounds(config.pose, config.camera, g, config.source) for n, g in self.geometries.items()
+        }
+
+    def sample(self, shard: int, index: int, seed: int | None = None) -> list[PlacedObject]:
+        """Poses of all objects of sample `index` of `shard`."""
+        rng = sample_rng(self.config.seed if seed is None else seed, shard, index)
+        return sample_scene_poses(
+            rng, self.geometries, self.bounds, self.config.objects.classes, self.config.objects.count,
+            self.config.pose,
+        )  # fmt: skip

@@ -1,0 +1,123 @@
+"""An object's silhouette under a pose, on a canvas as large as the silhouette itself.
+
+BOP's px_count_all counts the object's full silhouette, including the part that falls
+outside the image (bop_toolkit calc_gt_info renders on an enlarged canvas). Here the
+canvas is the silhouette's own pixel bounding box on the unbounded image plane, so
+nothing is cut off, and in_view_fract = pixels inside the image / all pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from synthgen.geometry import project_points, transform_points
+from synthgen.raster import coverage_mask
+
+__all__ = ["MAX_CANVAS_PIXELS", "NEAR_PLANE", "Silhouette", "in_view_fraction", "silhouette"]
+
+NEAR_PLANE = 1e-3  # metres; a vertex closer than this to the camera plane has no projection
+MAX_CANVAS_PIXELS = 50_000_000
+
+
+@dataclass(frozen=True)
+class Silhouette:
+    """Full silhouette of one object.
+
+    Attributes:
+        mask: (h, w) bool, the silhouette on its own canvas.
+        origin: (u0, v0), image-plane pixel coordinate of mask[0, 0].
+        image_size: (width, height) of the camera image.
+    """
+
+    mask: np.ndarray
+    origin: tuple[int, int]
+    image_size: tuple[int, int]
+
+    @property
+    def px_count_all(self) -> int:
+        """Pixels of the whole silhouette on the unbounded image plane."""
+        return int(self.mask.sum())
+
+    def image_mask(self) -> np.ndarray:
+        """(height, width) bool: the silhouette clipped to the image."""
+        width, height = self.image_size
+        out = np.zeros((height, width), dtype=bool)
+        u0, v0 = self.origin
+        h, w = self.mask.shape
+        iu0, iv0 = max(u0, 0), max(v0, 0)
+        iu1, iv1 = min(u0 + w, width), min(v0 + h, height)
+        if iu1 > iu0 and iv1 > iv0:
+            out[iv0:iv1, iu0:iu1] = self.mask[iv0 - v0 : iv1 - v0, iu0 - u0 : iu1 - u0]
+        return out
+
+    @property
+    def px_count_in_image(self) -> int:
+        """Silhouette pixels inside the image."""
+        return int(self.image_mask().sum())
+
+    @property
+    def in_view_fract(self) -> float:
+        """Truncation alone: px_count_in_image / px_count_all (0 for an empty silhouette)."""
+        total = self.px_count_all
+        return self.px_count_in_image / total if total else 0.0
+
+    def bbox(self) -> tuple[int, int, int, int]:
+        """BOP bbox_obj (x, y, w, h) of the full silhouette, not clipped; (-1,)*4 if empty."""
+        rows, cols = np.nonzero(self.mask)
+        if rows.size == 0:
+            return (-1, -1, -1, -1)
+        u0, v0 = self.origin
+        x, y = int(cols.min()) + u0, int(rows.min()) + v0
+        return (x, y, int(cols.max()) + u0 - x + 1, int(rows.max()) + v0 - y + 1)
+
+
+def silhouette(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    closed: bool = False,
+) -> Silhouette:
+    """Rasterise the posed mesh on its own unbounded canvas.
+
+    Args:
+        vertices: (n, 3) model points, metres. faces: (m, 3) int.
+        R, t: pose, x_cam = R x + t (metres). K: (3, 3) intrinsics.
+        image_size: (width, height) of the image, for the clipped counts.
+        closed: the mesh is watertight with outward normals; then only camera-facing
+            triangles are drawn (every covered ray enters through one), about half the work.
+
+    Raises:
+        ValueError: when a vertex lies behind the near plane (z < NEAR_PLANE), or the
+            silhouette's canvas would exceed MAX_CANVAS_PIXELS (object at the lens).
+    """
+    cam = transform_points(vertices, R, t)
+    if cam[:, 2].min() < NEAR_PLANE:
+        raise ValueError(f"object crosses the camera plane (min z {cam[:, 2].min():.4f} m < {NEAR_PLANE} m)")
+    uv = project_points(cam, K)
+    u0, v0 = np.floor(uv.min(axis=0)).astype(np.int64)
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(np.int64)
+    w, h = int(u1 - u0 + 1), int(v1 - v0 + 1)
+    if w * h > MAX_CANVAS_PIXELS:
+        raise ValueError(f"silhouette canvas {w}x{h} px exceeds {MAX_CANVAS_PIXELS} px (object too close)")
+    if closed:
+        corners = cam[faces]
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        faces = faces[np.einsum("ij,ij->i", normals, corners[:, 0]) < 0]
+    tri = (uv - [u0, v0])[faces]
+    return Silhouette(coverage_mask(tri, (h, w)), (int(u0), int(v0)), tuple(image_size))
+
+
+def in_view_fraction(
+    vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+    image_size: tuple[int, int], closed: bool = False,
+) -> float:  # fmt: skip
+    """in_view_fract of the posed mesh; 0.0 when it crosses the camera plane."""
+    try:
+        return silhouette(vertices, faces, R, t, K, image_size, closed).in_view_fract
+    except ValueError:
+        return 0.0
