@@ -3,16 +3,10 @@ display_name: Wooden die
 class_id: 1
 builder: die
 units: m
-diameter: 0.0
+diameter: 0.025370251
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.008, -0.008, -0.008]
+  size: [0.016000001, 0.016000001, 0.016000001]
 symmetry:
   discrete: []
   continuous: []

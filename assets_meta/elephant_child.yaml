@@ -3,16 +3,10 @@ display_name: Child elephant
 class_id: 9
 builder: animal:elephant_child
 units: m
-diameter: 0.0
+diameter: 0.080763455
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.038371924, -0.026955344, -0.028000001]
+  size: [0.076743849, 0.053910688, 0.056000002]
 symmetry:
   discrete: []
   continuous: []

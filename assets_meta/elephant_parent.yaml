@@ -3,16 +3,10 @@ display_name: Parent elephant
 class_id: 8
 builder: animal:elephant_parent
 units: m
-diameter: 0.0
+diameter: 0.114646963
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.053009313, -0.031199891, -0.0425]
+  size: [0.106018625, 0.062399782, 0.085000001]
 symmetry:
   discrete: []
   continuous: []

@@ -3,16 +3,10 @@ display_name: Child giraffe
 class_id: 3
 builder: animal:giraffe_child
 units: m
-diameter: 0.0
+diameter: 0.077576627
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.026834834, -0.008102146, -0.034000002]
+  size: [0.053669669, 0.016204292, 0.068000004]
 symmetry:
   discrete: []
   continuous: []

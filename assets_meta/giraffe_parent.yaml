@@ -3,16 +3,10 @@ display_name: Parent giraffe
 class_id: 2
 builder: animal:giraffe_parent
 units: m
-diameter: 0.0
+diameter: 0.131627787
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.038928591, -0.011607164, -0.059]
+  size: [0.077857181, 0.023214327, 0.118000001]
 symmetry:
   discrete: []
   continuous: []

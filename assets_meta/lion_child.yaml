@@ -3,16 +3,10 @@ display_name: Child lion
 class_id: 7
 builder: animal:lion_child
 units: m
-diameter: 0.0
+diameter: 0.107094392
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.051209792, -0.014243807, -0.028999999]
+  size: [0.102419585, 0.028487613, 0.057999998]
 symmetry:
   discrete: []
   continuous: []

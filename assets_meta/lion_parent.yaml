@@ -3,16 +3,10 @@ display_name: Parent lion
 class_id: 6
 builder: animal:lion_parent
 units: m
-diameter: 0.0
+diameter: 0.146694431
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.069057785, -0.023246355, -0.047499999]
+  size: [0.13811557, 0.046492711, 0.094999999]
 symmetry:
   discrete: []
   continuous: []

@@ -3,16 +3,10 @@ display_name: Child rhino
 class_id: 13
 builder: animal:rhino_child
 units: m
-diameter: 0.0
+diameter: 0.100426296
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.049355194, -0.019240713, -0.025]
+  size: [0.098710388, 0.038481425, 0.050000001]
 symmetry:
   discrete: []
   continuous: []

@@ -3,16 +3,10 @@ display_name: Parent rhino
 class_id: 12
 builder: animal:rhino_parent
 units: m
-diameter: 0.0
+diameter: 0.146837637
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.069650374, -0.028338715, -0.037999999]
+  size: [0.139300749, 0.056677431, 0.075999998]
 symmetry:
   discrete: []
   continuous: []

@@ -3,16 +3,10 @@ display_name: Child tiger
 class_id: 11
 builder: animal:tiger_child
 units: m
-diameter: 0.0
+diameter: 0.110479346
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.053130802, -0.013492762, -0.0275]
+  size: [0.106261604, 0.026985524, 0.055]
 symmetry:
   discrete: []
   continuous: []

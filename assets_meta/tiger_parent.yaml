@@ -3,16 +3,10 @@ display_name: Parent tiger
 class_id: 10
 builder: animal:tiger_parent
 units: m
-diameter: 0.0
+diameter: 0.167611155
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.07966359, -0.021143511, -0.044]
+  size: [0.159327179, 0.042287022, 0.088]
 symmetry:
   discrete: []
   continuous: []

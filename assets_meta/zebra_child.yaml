@@ -3,16 +3,10 @@ display_name: Child zebra
 class_id: 5
 builder: animal:zebra_child
 units: m
-diameter: 0.0
+diameter: 0.080499365
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.035643354, -0.012141163, -0.030999999]
+  size: [0.071286708, 0.024282325, 0.061999999]
 symmetry:
   discrete: []
   continuous: []

@@ -3,16 +3,10 @@ display_name: Parent zebra
 class_id: 4
 builder: animal:zebra_parent
 units: m
-diameter: 0.0
+diameter: 0.126405793
 bbox:
-  min:
-  - 0.0
-  - 0.0
-  - 0.0
-  size:
-  - 0.0
-  - 0.0
-  - 0.0
+  min: [-0.051812764, -0.018096598, -0.050000001]
+  size: [0.103625529, 0.036193196, 0.100000001]
 symmetry:
   discrete: []
   continuous: []

@@ -42,7 +42,7 @@ class ConfigError(ValueError):
 CAMERA_PRESETS: dict[str, tuple[int, int, tuple[float, float, float, float]]] = {
     "kinect_v2_color": (1920, 1080, (1081.3720703125, 1081.3720703125, 959.5, 539.5)),
     "kinect_v2_color_crop": (640, 480, (1081.3720703125, 1081.3720703125, 319.5, 239.5)),
-    "kinect_v2_color_half": (960, 540, (540.68603515625, 540.68603515625, 479.25, 269.25)),
+    "kinect_v2_color_half": (960, 540, (540.68603515625, 540.68603515625, 479.5, 269.5)),
     "primesense_lm": (640, 480, (572.4114, 573.57043, 325.2611, 242.04899)),
 }
 
@@ -260,8 +260,7 @@ class _Section:
         if unknown:
             known = ", ".join(sorted(self.used))
             raise ConfigError(
-                f"{self.source}: {self.where(str(unknown[0]))}: unknown key "
-                f"(expected one of: {known}){allowed_hint}"
+                f"{self.source}: {self.where(str(unknown[0]))}: unknown key (expected one of: {known}){allowed_hint}"
             )
 
 
@@ -291,12 +290,18 @@ def _camera(sec: _Section) -> CameraConfig:
     K = sec.raw("K", None)
     expected_K = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] or [fx, fy, cx, cy] with fx, fy > 0 (pixels)"
     if K is not None:
-        flat = np.asarray(K, dtype=object).reshape(-1) if isinstance(K, list) else None
-        if flat is None or flat.size not in (4, 9) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in flat
+        is_num = lambda v: isinstance(v, int | float) and not isinstance(v, bool)
+        flat = None
+        if isinstance(K, list) and len(K) == 4 and all(is_num(v) for v in K):
+            flat = np.array(K, dtype=np.float64)
+        elif (
+            isinstance(K, list)
+            and len(K) == 3
+            and all(isinstance(r, list) and len(r) == 3 and all(is_num(v) for v in r) for r in K)
         ):
+            flat = np.array(K, dtype=np.float64).reshape(-1)
+        if flat is None:
             sec.fail(K, expected_K, sec.where("K"))
-        flat = flat.astype(np.float64)
         if flat.size == 4:
             fx, fy, cx, cy = flat
         else:
@@ -337,7 +342,11 @@ def _objects(sec: _Section, known_classes: list[str] | None) -> ObjectsConfig:
     if known_classes is not None:
         from synthgen.assets.registry import load_registry
 
-        known = known_classes + [n for n in load_registry(dirs).names() if n not in known_classes] if dirs else known_classes
+        known = (
+            known_classes + [n for n in load_registry(dirs).names() if n not in known_classes]
+            if dirs
+            else known_classes
+        )
         for c in classes:
             if c not in known:
                 sec.fail(c, "a known class: " + ", ".join(known) + " (or import it: synthgen assets import)",
@@ -386,8 +395,7 @@ def _lighting(sec: _Section) -> LightingConfig:
     cfg = LightingConfig(
         count=sec.interval("count", (1, 3), lo=0, hi=16, integer=True),
         intensity_w=sec.interval("intensity_w", (20.0, 120.0), lo=0.0, unit="watts"),
-        color_temperature_k=sec.interval("color_temperature_k", (3000.0, 7500.0), lo=1000.0, hi=40000.0,
-                                         unit="kelvin"),  # fmt: skip
+        color_temperature_k=sec.interval("color_temperature_k", (3000.0, 7500.0), lo=1000.0, hi=40000.0, unit="kelvin"),
         elevation_deg=sec.interval("elevation_deg", (15.0, 85.0), lo=-90.0, hi=90.0, unit="degrees"),
         distance_m=sec.interval("distance_m", (0.5, 2.0), lo=0.01, unit="metres"),
         ambient=sec.interval("ambient", (0.05, 0.4), lo=0.0, hi=10.0),

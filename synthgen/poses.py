@@ -80,7 +80,10 @@ def object_geometry(registry, name: str) -> ObjectGeometry:
     vertices, faces = registry.mesh(name).welded()
     closed = bool(trimesh.Trimesh(vertices, faces, process=False).is_watertight)
     radius = float(np.linalg.norm(vertices, axis=1).max())
-    return ObjectGeometry(name, vertices, faces, radius, info.diameter, closed)
+    from synthgen.assets.measure import mesh_diameter
+
+    del info  # the metadata diameter is checked against the mesh by `synthgen assets build`
+    return ObjectGeometry(name, vertices, faces, radius, mesh_diameter(vertices), closed)
 
 
 @dataclass(frozen=True)
@@ -144,8 +147,21 @@ def _d_zmin(geom: ObjectGeometry, K: np.ndarray, width: int, height: int) -> flo
 
 
 def _probe_in_view(geom: ObjectGeometry, t: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> float:
-    """Best in_view_fract over a fixed set of rotations at translation t."""
+    """Best in_view_fract over a fixed set of rotations at translation t.
+
+    A feasibility probe only: when the object would span more than 256 px, camera and
+    image are scaled down together (in_view_fract is a ratio, nearly scale-free), so
+    probing a depth near the lens costs no more than any other.
+    """
     rotations = random_rotations(np.random.default_rng(0), _PROBE_ROTATIONS)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    extent_px = f * 2 * geom.radius / max(t[2] - geom.radius, NEAR_PLANE)
+    scale = min(1.0, 256.0 / extent_px, 256.0 / max(size))
+    if scale < 1.0:
+        K = K.copy()
+        K[:2, :2] *= scale
+        K[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5
+        size = (max(1, round(size[0] * scale)), max(1, round(size[1] * scale)))
     best = 0.0
     for R in rotations:
         try:
@@ -316,9 +332,6 @@ def sample_scene_poses(
             sample_in_view_pose(rng, geom, bounds[name], pose.min_in_view, pose.rotation, pose.max_attempts, free)
         )
     return placed
-
-
-
 
 
 class ScenePoseSampler:

@@ -73,9 +73,7 @@ def coverage_mask(tri_uv: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return mask
 
 
-def zbuffer(
-    tri_uv: np.ndarray, tri_depth: np.ndarray, shape: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray]:
+def zbuffer(tri_uv: np.ndarray, tri_depth: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Nearest triangle per pixel.
 
     Args:

@@ -13,8 +13,16 @@ from synthgen.assets.mesh import AssetMesh
 __all__ = ["bounding_box", "check_watertight", "mesh_diameter", "sample_model_points"]
 
 
+_PDIST_MAX_HULL = 5000  # hull vertices whose pairwise distances fit in memory (~100 MB)
+
+
 def mesh_diameter(vertices: np.ndarray) -> float:
-    """Largest vertex-to-vertex distance, metres, measured by trimesh on the convex hull.
+    """Largest vertex-to-vertex distance, metres (BOP's diameter), exact.
+
+    The farthest pair of a point set lies on its convex hull (trimesh). Small hulls are
+    searched with pdist; large ones (a dense smooth scan can have 1e5 hull vertices)
+    blockwise, sorted by distance from the box centre and pruned with
+    |p - q| <= |p - c| + |q - c|, so memory stays bounded.
 
     Args:
         vertices: (n, 3) float, metres.
@@ -22,8 +30,28 @@ def mesh_diameter(vertices: np.ndarray) -> float:
     import trimesh
     from scipy.spatial.distance import pdist
 
-    hull = trimesh.PointCloud(np.asarray(vertices, dtype=np.float64)).convex_hull
-    return float(pdist(hull.vertices).max())
+    hull = np.asarray(trimesh.PointCloud(np.asarray(vertices, dtype=np.float64)).convex_hull.vertices)
+    if len(hull) <= _PDIST_MAX_HULL:
+        return float(pdist(hull).max())
+    centre = (hull.min(axis=0) + hull.max(axis=0)) / 2.0
+    radius = np.linalg.norm(hull - centre, axis=1)
+    order = np.argsort(-radius)
+    hull, radius = hull[order], radius[order]
+    best, probe = 0.0, hull[0]
+    for _ in range(3):  # farthest-point walk: a good lower bound to prune with
+        dist = np.linalg.norm(hull - probe, axis=1)
+        far = int(np.argmax(dist))
+        best, probe = max(best, float(dist[far])), hull[far]
+    sq = np.einsum("ij,ij->i", hull, hull)
+    step = max(1, 4_000_000 // len(hull))  # ~32 MB of distances per block
+    for start in range(0, len(hull), step):
+        if 2.0 * radius[start] <= best:  # every later pair is at most 2 * radius[start] apart
+            break
+        block, rest = hull[start : start + step], hull[start:]
+        d2 = sq[start : start + step, None] + sq[None, start:] - 2.0 * (block @ rest.T)
+        i, j = np.unravel_index(int(np.argmax(d2)), d2.shape)
+        best = max(best, float(np.linalg.norm(block[i] - rest[j])))  # exact, not the expanded form
+    return best
 
 
 def bounding_box(vertices: np.ndarray) -> tuple[list[float], list[float]]:

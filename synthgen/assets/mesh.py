@@ -7,6 +7,7 @@ bounding-box centre (DESIGN.md, "Assets").
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -107,7 +108,8 @@ _PLY_DTYPES = {
 def write_ply(path: str | Path, mesh: AssetMesh, texture_name: str | None = None) -> None:
     """Write a binary little-endian PLY that Blender, Mitsuba and trimesh all read.
 
-    Vertex properties: x y z (float32, metres), then u v when the mesh has UVs, then
+    Vertex properties: x y z (float32, metres), then s t when the mesh has UVs (the
+    names Blender's importer reads), then
     red green blue (uchar) when it has vertex colours. `texture_name` is recorded as a
     `comment TextureFile` line, the convention Blender's and MeshLab's readers follow.
     """
@@ -115,13 +117,13 @@ def write_ply(path: str | Path, mesh: AssetMesh, texture_name: str | None = None
     n, m = len(mesh.vertices), len(mesh.faces)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if mesh.uv is not None:
-        fields += [("u", "<f4"), ("v", "<f4")]
+        fields += [("s", "<f4"), ("t", "<f4")]
     if mesh.vertex_colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     vert = np.empty(n, dtype=fields)
     vert["x"], vert["y"], vert["z"] = mesh.vertices.T
     if mesh.uv is not None:
-        vert["u"], vert["v"] = mesh.uv.T
+        vert["s"], vert["t"] = mesh.uv.T
     if mesh.vertex_colors is not None:
         vert["red"], vert["green"], vert["blue"] = mesh.vertex_colors.T
     face = np.empty(m, dtype=[("n", "u1"), ("idx", "<i4", (3,))])
@@ -134,7 +136,7 @@ def write_ply(path: str | Path, mesh: AssetMesh, texture_name: str | None = None
     header.append(f"element vertex {n}")
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
     header += [f"element face {m}", "property list uchar int vertex_indices", "end_header"]
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(vert.tobytes())
@@ -221,7 +223,7 @@ def save_asset_mesh(folder: str | Path, mesh: AssetMesh) -> Path:
     texture_name = None
     if mesh.texture is not None:
         texture_name = "texture.png"
-        tmp = folder / "texture.png.tmp"
+        tmp = folder / f"texture.png.{os.getpid()}.tmp"
         Image.fromarray(mesh.texture).save(tmp, format="PNG")
         tmp.replace(folder / texture_name)
     ply = folder / "mesh.ply"

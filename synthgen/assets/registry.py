@@ -135,7 +135,9 @@ def parse_metadata(path: Path) -> AssetInfo:
     continuous = []
     for i, c in enumerate(sym.get("continuous") or []):
         if not isinstance(c, dict) or "axis" not in c:
-            raise ValueError(f"{path}: symmetry.continuous[{i}]: {c!r} (expected {{axis: [x, y, z], offset: [x, y, z]}})")
+            raise ValueError(
+                f"{path}: symmetry.continuous[{i}]: {c!r} (expected {{axis: [x, y, z], offset: [x, y, z]}})"
+            )
         continuous.append((_vec3(c["axis"], path, "axis"), _vec3(c.get("offset", [0, 0, 0]), path, "offset")))
     return AssetInfo(
         name=name,
@@ -180,11 +182,14 @@ def _build_procedural(builder: str) -> AssetMesh:
 
 
 def _builder_version(builder: str) -> str:
-    if builder == "die":
-        from synthgen.assets.die import BUILDER_VERSION
-    else:
-        from synthgen.assets.animals import BUILDER_VERSION
-    return str(BUILDER_VERSION)
+    """Cache key of a builder: its BUILDER_VERSION and a hash of its source, so an edited
+    builder never serves a stale cached mesh."""
+    import hashlib
+    import importlib
+
+    module = importlib.import_module("synthgen.assets.die" if builder == "die" else "synthgen.assets.animals")
+    digest = hashlib.sha256(Path(module.__file__).read_bytes()).hexdigest()[:12]
+    return f"{module.BUILDER_VERSION}-{digest}"
 
 
 class AssetRegistry:
@@ -195,9 +200,13 @@ class AssetRegistry:
         ids: dict[int, str] = {}
         for info in infos:
             if info.name in self._by_name:
-                raise ValueError(f"{info.meta_path}: class name {info.name!r} already defined in {self._by_name[info.name].meta_path}")
+                first = self._by_name[info.name].meta_path
+                raise ValueError(f"{info.meta_path}: class name {info.name!r} already defined in {first}")
             if info.class_id in ids:
-                raise ValueError(f"{info.meta_path}: class_id {info.class_id} already used by {ids[info.class_id]!r} (expected a unique id)")
+                raise ValueError(
+                    f"{info.meta_path}: class_id {info.class_id} already used by {ids[info.class_id]!r} "
+                    "(expected a unique id)"
+                )
             self._by_name[info.name] = info
             ids[info.class_id] = info.name
         self._meshes: dict[str, AssetMesh] = {}
@@ -225,7 +234,9 @@ class AssetRegistry:
         """Folder holding mesh.ply (and texture.png) of a class, built first if procedural."""
         if info.mesh_path is not None:
             if not info.mesh_path.exists():
-                raise FileNotFoundError(f"{info.meta_path}: mesh: {info.mesh_path} does not exist (re-run `synthgen assets import`)")
+                raise FileNotFoundError(
+                    f"{info.meta_path}: mesh: {info.mesh_path} does not exist (re-run `synthgen assets import`)"
+                )
             return info.mesh_path.parent
         folder = cache_dir() / "assets" / f"{info.name}-v{_builder_version(info.builder)}"
         if not (folder / "mesh.ply").exists():
@@ -251,7 +262,7 @@ class AssetRegistry:
         if path.exists():
             return np.load(path)
         points = sample_model_points(self.mesh(name), count)
-        tmp = folder / f".{path.name}.tmp.npy"
+        tmp = folder / f".{path.stem}.{os.getpid()}.tmp.npy"
         np.save(tmp, points)
         tmp.replace(path)
         return points

@@ -18,7 +18,9 @@ from synthgen.raster import zbuffer
 __all__ = ["draw_mesh", "draw_scene", "look_at", "turntable_sheet"]
 
 
-def look_at(position: np.ndarray, target: np.ndarray | None = None, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+def look_at(
+    position: np.ndarray, target: np.ndarray | None = None, up=(0.0, 0.0, 1.0)
+) -> tuple[np.ndarray, np.ndarray]:
     """Pose (R, t) of a camera at `position` looking at `target`, OpenCV axes, world up `up`."""
     target = np.zeros(3) if target is None else np.asarray(target, dtype=np.float64)
     position = np.asarray(position, dtype=np.float64)
