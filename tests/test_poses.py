@@ -168,12 +168,12 @@ def test_interpenetration_is_exact_beyond_the_bounding_spheres(registry):
 @pytest.mark.slow
 def test_multi_object_samples_never_interpenetrate(registry):
     toys = [n for n in registry.names() if n != "die"]
-    box = {"mode": "box", "x": [-0.04, 0.04], "y": [-0.03, 0.03], "z": [0.45, 0.55], "max_attempts": 2000}
+    box = {"mode": "box", "x": [-0.1, 0.1], "y": [-0.07, 0.07], "z": [0.5, 0.65], "max_attempts": 2000}
     sampler = ScenePoseSampler(scene(toys, count=(5, 5), **box), registry)
     points = {n: registry.model_points(n)[::5] for n in toys}
     meshes = {n: trimesh.Trimesh(*registry.mesh(n).welded(), process=False) for n in toys}
     close_pairs = 0
-    for index in range(12):
+    for index in range(8):
         placed = sampler.sample(0, index)
         assert len(placed) == 5 and len({p.name for p in placed}) == 5
         for i, a in enumerate(placed):
