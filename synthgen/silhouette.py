@@ -15,7 +15,7 @@ import numpy as np
 from synthgen.geometry import project_points, transform_points
 from synthgen.raster import coverage_mask
 
-__all__ = ["MAX_CANVAS_PIXELS", "NEAR_PLANE", "Silhouette", "in_view_fraction", "silhouette"]
+__all__ = ["MAX_CANVAS_PIXELS", "NEAR_PLANE", "Silhouette", "in_view_fraction", "mask_bbox", "silhouette"]
 
 NEAR_PLANE = 1e-3  # metres; a vertex closer than this to the camera plane has no projection
 MAX_CANVAS_PIXELS = 50_000_000
@@ -65,12 +65,17 @@ class Silhouette:
 
     def bbox(self) -> tuple[int, int, int, int]:
         """BOP bbox_obj (x, y, w, h) of the full silhouette, not clipped; (-1,)*4 if empty."""
-        rows, cols = np.nonzero(self.mask)
-        if rows.size == 0:
-            return (-1, -1, -1, -1)
-        u0, v0 = self.origin
-        x, y = int(cols.min()) + u0, int(rows.min()) + v0
-        return (x, y, int(cols.max()) + u0 - x + 1, int(rows.max()) + v0 - y + 1)
+        return mask_bbox(self.mask, self.origin)
+
+
+def mask_bbox(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple[int, int, int, int]:
+    """BOP (x, y, w, h) of a boolean mask's True pixels, offset by origin; (-1,)*4 if empty."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return (-1, -1, -1, -1)
+    cols = np.flatnonzero(mask.any(axis=0))
+    x, y = int(cols[0]) + origin[0], int(rows[0]) + origin[1]
+    return (x, y, int(cols[-1] - cols[0]) + 1, int(rows[-1] - rows[0]) + 1)
 
 
 def silhouette(

@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import trimesh
@@ -79,3 +82,15 @@ def test_mitsuba_loads_uvs_and_vertex_colours(tmp_path):
     mesh = mi.load_dict({"type": "ply", "filename": str(save_asset_mesh(tmp_path / "ball", ball))})
     colors = np.array(mesh.attribute_buffer("vertex_color")).reshape(-1, 3)
     assert np.array_equal(colors, ball.vertex_colors)  # raw 0..255: the backend normalises
+
+
+def test_bpy_imports_after_pymeshlab_in_one_process():
+    # Both wheels bundle libembree4; synthgen's pymeshlab import preloads bpy's newer copy.
+    code = (
+        "from synthgen.assets.meshlab import import_pymeshlab\n"
+        "import_pymeshlab().MeshSet()\n"
+        "import bpy\n"
+        "print(bpy.app.version_string)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr

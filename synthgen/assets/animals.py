@@ -872,7 +872,9 @@ def _mesh_figure(name: str, fig: _Figure, h: float) -> tuple[np.ndarray, np.ndar
 
 
 def _decimate(verts: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    import pymeshlab
+    from synthgen.assets.meshlab import import_pymeshlab
+
+    pymeshlab = import_pymeshlab()
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=verts, face_matrix=faces.astype(np.int32)))

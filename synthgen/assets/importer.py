@@ -679,7 +679,9 @@ def read_mesh_file(path: Path | str, units: str = "m") -> AssetMesh:
 
 def _to_pymeshlab(mesh: AssetMesh) -> Any:
     """AssetMesh -> a pymeshlab.MeshSet holding it (vertex colours, vertex tex coords)."""
-    import pymeshlab
+    from synthgen.assets.meshlab import import_pymeshlab
+
+    pymeshlab = import_pymeshlab()
 
     kw: dict[str, Any] = {}
     if mesh.vertex_colors is not None:
@@ -737,7 +739,9 @@ def _close_holes(mesh: AssetMesh, path: Path, max_hole_edges: int = 30) -> Asset
     The patch faces are mapped back onto one existing vertex per welded position, so no
     vertex, UV or colour is invented; a patch's colour comes from its rim.
     """
-    import pymeshlab
+    from synthgen.assets.meshlab import import_pymeshlab
+
+    pymeshlab = import_pymeshlab()
 
     key = np.round(mesh.vertices / 1e-9).astype(np.int64)  # the rule of AssetMesh.welded
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
