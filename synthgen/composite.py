@@ -1,0 +1,387 @@
+"""Background compositing and pose-exact 2D augmentation of a RenderResult.
+
+Order of operations for one sample (DESIGN.md: renderers work in linear light, the
+conversion to sRGB happens once):
+
+    result, K_new, Rz = warp_render(result, K, aug)        # geometry: rgb, alpha, ids, depth
+    objects = warp_objects(objects, Rz, aug.flip, planes)  # poses: R' = Rz F R S, t' = Rz F t
+    linear = composite(result.rgb, result.alpha, background_srgb)
+    image = augment_colour(linear, aug)                    # -> sRGB uint8, the one conversion
+
+Geometry (OpenCV camera, pixel centres at integer coordinates, x_cam = R x + t):
+
+- Flip (aug.flip): the image is mirrored left-right, u' = W - 1 - u. It equals the
+  camera seeing the mirrored scene F X, F = diag(-1, 1, 1), through K_f = Fl K F
+  (cx' = W - 1 - cx). A mirrored object is again a rigid object only if the object is
+  mirror-symmetric: with S its symmetry plane's reflection in the model frame (S m lies
+  on the model whenever m does; e.g. the x-z plane, S = diag(1, -1, 1)),
+  F (R m + t) = (F R S)(S m) + F t, so the pose becomes R' = F R S (det +1), t' = F t.
+- In-plane rotation (aug.rotate_deg = a, degrees): camera coordinates become
+  X' = Rz(a) X with Rz(a) = [[cos a, -sin a, 0], [sin a, cos a, 0], [0, 0, 1]]
+  (the camera rolls by -a about its optical axis), so R' = Rz R, t' = Rz t, K is
+  unchanged and pixels move by H = K Rz K^-1 (exact for any K, fx != fy included;
+  affine, as Rz keeps the optical axis). Sign: with fx = fy, a point at (cx + r, cy)
+  moves to (cx + r cos a, cy + r sin a): for a > 0 the content turns from +u towards +v,
+  i.e. CLOCKWISE as an image is displayed (v down). Depth z is unchanged.
+- Shift (aug.shift_px = (dx, dy), integers): content moves by (dx, dy) pixels and
+  cx += dx, cy += dy; poses and depth unchanged.
+
+Applied in that order (flip, rotate about the flipped principal point, shift), the image
+map is T H Fl and the camera-frame map Rz F; the rgb/alpha are resampled once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import cv2
+import numpy as np
+
+from synthgen.spec import AugmentSpec, ObjectSpec, RenderResult
+
+__all__ = [
+    "MIRROR_F",
+    "MIRROR_XZ",
+    "augment_colour",
+    "composite",
+    "flip_pose",
+    "linear_to_srgb",
+    "linear_to_srgb_u8",
+    "rotate_poses",
+    "rotation_about_optical_axis",
+    "srgb_to_linear",
+    "warp_matrix",
+    "warp_objects",
+    "warp_pose",
+    "warp_render",
+]
+
+MIRROR_F = np.diag([-1.0, 1.0, 1.0])  # the image flip u -> -u seen in the camera frame
+MIRROR_XZ = np.diag([1.0, -1.0, 1.0])  # reflection in the model's x-z plane (y -> -y)
+
+# Rec. 709 / sRGB luma weights, used for the grey of contrast and saturation.
+_LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+
+
+# --------------------------------------------------------------------------- sRGB <-> linear
+
+
+def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values -> linear light (IEC 61966-2-1), float32.
+
+    Args:
+        srgb: uint8 (0..255) or float in [0, 1], any shape.
+
+    Returns:
+        float32 array of the same shape, linear light in [0, 1].
+    """
+    srgb = np.asarray(srgb)
+    if srgb.dtype == np.uint8:
+        return _SRGB_U8_TO_LINEAR[srgb]
+    s = srgb.astype(np.float32)
+    return np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+_SRGB_U8_TO_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)
+
+
+def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
+    """Linear light -> sRGB-encoded float32 in [0, 1] (clipped first; no quantisation)."""
+    x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+def linear_to_srgb_u8(linear: np.ndarray) -> np.ndarray:
+    """Linear light -> sRGB uint8: clip to [0, 1], encode, round to nearest."""
+    return _quantise(linear_to_srgb(linear))
+
+
+def _quantise(srgb: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(srgb * 255.0), 0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- compositing
+
+
+def composite(rgb: np.ndarray, alpha: np.ndarray, background_srgb: np.ndarray) -> np.ndarray:
+    """Put premultiplied linear rgb over an sRGB background: out = rgb + (1 - alpha) * linear(bg).
+
+    Args:
+        rgb: (H, W, 3) float32 linear light, premultiplied by alpha.
+        alpha: (H, W) float32 coverage in [0, 1].
+        background_srgb: (H, W, 3) uint8 sRGB.
+
+    Returns:
+        (H, W, 3) float32 linear light (a half-covered pixel is the average of object and
+        background, in linear light).
+    """
+    rgb = np.asarray(rgb, dtype=np.float32)
+    alpha = np.asarray(alpha, dtype=np.float32)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3), got {rgb.shape}")
+    if alpha.shape != rgb.shape[:2]:
+        raise ValueError(f"alpha must be {rgb.shape[:2]}, got {alpha.shape}")
+    if background_srgb.shape != rgb.shape or background_srgb.dtype != np.uint8:
+        raise ValueError(f"background must be uint8 {rgb.shape}, got {background_srgb.dtype} {background_srgb.shape}")
+    return rgb + (1.0 - np.clip(alpha, 0.0, 1.0))[..., None] * srgb_to_linear(background_srgb)
+
+
+# --------------------------------------------------------------------------- poses
+
+
+def rotation_about_optical_axis(angle_deg: float) -> np.ndarray:
+    """Rz(a) = [[cos a, -sin a, 0], [sin a, cos a, 0], [0, 0, 1]], (3, 3) float64 (a in degrees)."""
+    a = np.deg2rad(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotate_poses(Rz: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses after the camera-frame rotation Rz: R' = Rz R, t' = Rz t.
+
+    Args:
+        Rz: (3, 3). R: (3, 3) or (n, 3, 3). t: (3,) or (n, 3), metres.
+    """
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    return Rz @ R, t @ Rz.T
+
+
+def flip_pose(R: np.ndarray, t: np.ndarray, S: np.ndarray = MIRROR_XZ) -> tuple[np.ndarray, np.ndarray]:
+    """Pose of a mirror-symmetric object in the left-right flipped image: R' = F R S, t' = F t.
+
+    Args:
+        R: (3, 3) or (n, 3, 3). t: (3,) or (n, 3), metres.
+        S: (3, 3) the object's symmetry-plane reflection in the model frame (det -1).
+
+    Raises:
+        ValueError: when S is not a reflection (orthogonal with det -1).
+    """
+    S = np.asarray(S, dtype=np.float64)
+    if S.shape != (3, 3) or not np.allclose(S @ S.T, np.eye(3), atol=1e-9) or np.linalg.det(S) > 0:
+        raise ValueError(f"mirror plane S must be a 3x3 reflection (orthogonal, det -1), got {S.tolist()}")
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    return MIRROR_F @ R @ S, t @ MIRROR_F
+
+
+def warp_pose(
+    R: np.ndarray, t: np.ndarray, Rz: np.ndarray, flip: bool = False, S: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """A pose after warp_render's geometry: R' = Rz F R S, t' = Rz F t (flip), else Rz R, Rz t.
+
+    Raises:
+        ValueError: flip without the object's mirror plane S.
+    """
+    if flip:
+        if S is None:
+            raise ValueError("flip needs the object's mirror-symmetry plane S (the class is not mirror-symmetric?)")
+        R, t = flip_pose(R, t, S)
+    return rotate_poses(Rz, R, t)
+
+
+def warp_objects(
+    objects: Sequence[ObjectSpec],
+    Rz: np.ndarray,
+    flip: bool = False,
+    mirror_planes: Mapping[str, np.ndarray] | None = None,
+) -> tuple[ObjectSpec, ...]:
+    """ObjectSpecs with their poses updated by warp_pose (to annotate the warped image).
+
+    Args:
+        objects: the scene's objects.
+        Rz: the rotation returned by warp_render.
+        flip: whether the image was flipped (aug.flip).
+        mirror_planes: class_name -> S for mirror-symmetric classes; needed for every
+            class present when flip is True.
+
+    Raises:
+        ValueError: flip with an object whose class has no mirror plane.
+    """
+    planes = mirror_planes or {}
+    out = []
+    for obj in objects:
+        if flip and obj.class_name not in planes:
+            raise ValueError(
+                f"image flip with instance {obj.instance_id} of class {obj.class_name!r}, which is not "
+                "mirror-symmetric (no mirror plane given): flips are only for mirror-symmetric classes"
+            )
+        R, t = warp_pose(obj.R_array, obj.t_array, Rz, flip, planes.get(obj.class_name))
+        out.append(dataclasses.replace(obj, R=tuple(float(v) for v in R.reshape(-1)), t=tuple(float(v) for v in t)))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- image warp
+
+
+def _integer_shift(aug: AugmentSpec) -> tuple[int, int]:
+    dx, dy = aug.shift_px
+    if float(dx) != int(dx) or float(dy) != int(dy):
+        raise ValueError(f"shift_px must be integers (exact, no resampling), got {aug.shift_px}")
+    return int(dx), int(dy)
+
+
+def warp_matrix(K: np.ndarray, size: tuple[int, int], aug: AugmentSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The geometry of an AugmentSpec, without touching pixels.
+
+    Args:
+        K: (3, 3) intrinsics. size: (width, height). aug: flip, rotate_deg, shift_px.
+
+    Returns:
+        M: (3, 3) pixel map of image content, p_new ~ M p_old (M = T K_f Rz K_f^-1 Fl).
+        K_new: (3, 3) intrinsics of the warped image (K_new = T K_f).
+        Rz: (3, 3) camera-frame rotation (identity when rotate_deg is 0).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be 3x3, got {K.shape}")
+    width, _ = size
+    dx, dy = _integer_shift(aug)
+    Fl = np.array([[-1.0, 0.0, width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) if aug.flip else np.eye(3)
+    K_f = Fl @ K @ MIRROR_F if aug.flip else K.copy()
+    Rz = rotation_about_optical_axis(aug.rotate_deg) if aug.rotate_deg else np.eye(3)
+    T = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
+    M = T @ K_f @ Rz @ np.linalg.inv(K_f) @ Fl
+    return M, T @ K_f, Rz
+
+
+def _shift_array(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """Content moved by (dx, dy) pixels; uncovered pixels are 0. Exact (slicing)."""
+    out = np.zeros_like(a)
+    h, w = a.shape[:2]
+    if abs(dx) >= w or abs(dy) >= h:
+        return out
+    out[max(dy, 0) : h + min(dy, 0), max(dx, 0) : w + min(dx, 0)] = a[
+        max(-dy, 0) : h - max(dy, 0), max(-dx, 0) : w - max(dx, 0)
+    ]
+    return out
+
+
+def _remap_nearest(a: np.ndarray, near_x: np.ndarray, near_y: np.ndarray) -> np.ndarray:
+    """a at the integer source pixels (near_x, near_y) (float32, integer-valued); 0 outside."""
+    if a.dtype in (np.uint8, np.uint16, np.int16, np.float32, np.float64):
+        return cv2.remap(a, near_x, near_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    h, w = a.shape[:2]  # dtypes OpenCV's remap does not take (e.g. int32 ids)
+    ix, iy = near_x.astype(np.int64), near_y.astype(np.int64)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    out = a[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)]
+    out[~inside] = 0
+    return out
+
+
+def warp_render(
+    result: RenderResult, K: np.ndarray, aug: AugmentSpec, mirror_symmetric: bool = False
+) -> tuple[RenderResult, np.ndarray, np.ndarray]:
+    """Apply the flip, in-plane rotation and shift of `aug` to a render, pose-exactly.
+
+    See the module docstring for the conventions (content turns clockwise on screen for
+    rotate_deg > 0; flip, then rotation, then shift). rgb and alpha are resampled
+    bilinearly (premultiplied, so edges stay correct); instance ids and depth take the
+    source pixel nearest each output pixel centre, so ids are never blended and depth
+    values are kept (z is unchanged by all three operations). Output pixels whose sample
+    falls outside the source image get rgb 0, alpha 0, id 0, depth 0. Without rotation
+    nothing is resampled: the flip and the integer shift are exact array moves.
+
+    Args:
+        result: the render (rgb (H, W, 3) float32 premultiplied linear, alpha (H, W),
+            instance_ids (H, W) uint16, depth (H, W) float32 metres).
+        K: (3, 3) intrinsics the render was made with.
+        aug: shift_px, rotate_deg and flip are used; colour fields are ignored here.
+        mirror_symmetric: the caller's word that every object in the image is
+            mirror-symmetric; required for aug.flip.
+
+    Returns:
+        (warped, K_new, Rz): the warped RenderResult, the (3, 3) intrinsics of the warped
+        image, and the camera-frame rotation; update poses with warp_pose / warp_objects
+        (R' = Rz R, t' = Rz t, with the flip first when aug.flip).
+
+    Raises:
+        ValueError: aug.flip without mirror_symmetric; a non-integer shift; bad shapes.
+    """
+    if aug.flip and not mirror_symmetric:
+        raise ValueError("aug.flip on an image whose objects are not all mirror-symmetric (pass mirror_symmetric=True)")
+    h, w = result.alpha.shape
+    if result.rgb.shape != (h, w, 3) or result.instance_ids.shape != (h, w) or result.depth.shape != (h, w):
+        raise ValueError(
+            f"render arrays disagree: rgb {result.rgb.shape}, alpha {result.alpha.shape}, "
+            f"instance_ids {result.instance_ids.shape}, depth {result.depth.shape}"
+        )
+    M, K_new, Rz = warp_matrix(K, (w, h), aug)
+    arrays = (result.rgb, result.alpha, result.instance_ids, result.depth)
+    if not aug.rotate_deg:
+        dx, dy = _integer_shift(aug)
+        if aug.flip:
+            arrays = tuple(a[:, ::-1] for a in arrays)
+        rgb, alpha, ids, depth = (np.ascontiguousarray(_shift_array(a, dx, dy)) for a in arrays)
+    else:
+        # Source position of every output pixel centre, p_old = M^-1 p_new; M is affine
+        # (Rz keeps the optical axis, so the last row of K Rz K^-1 is [0, 0, 1]).
+        inv = np.linalg.inv(M)
+        u, v = np.arange(w, dtype=np.float64)[None, :], np.arange(h, dtype=np.float64)[:, None]
+        map_x = inv[0, 0] * u + (inv[0, 1] * v + inv[0, 2])
+        map_y = inv[1, 0] * u + (inv[1, 1] * v + inv[1, 2])
+        rgba = np.dstack([result.rgb, result.alpha]).astype(np.float32)
+        rgba = cv2.warpAffine(
+            rgba, M[:2], (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0,) * 4
+        )  # samples src at M^-1 p, the same points as map_x, map_y
+        rgb, alpha = rgba[..., :3], np.clip(rgba[..., 3], 0.0, 1.0)
+        # Nearest source pixel, rounded here (exact integer-valued maps), so OpenCV's own
+        # rounding never matters; samples outside the source read the constant 0.
+        near_x, near_y = np.floor(map_x + 0.5).astype(np.float32), np.floor(map_y + 0.5).astype(np.float32)
+        ids, depth = (_remap_nearest(a, near_x, near_y) for a in (result.instance_ids, result.depth))
+    warped = RenderResult(
+        rgb=np.ascontiguousarray(rgb, dtype=np.float32),
+        alpha=np.ascontiguousarray(alpha, dtype=np.float32),
+        instance_ids=ids,
+        depth=depth,
+        renderer=result.renderer,
+        info=dict(result.info),
+    )
+    return warped, K_new, Rz
+
+
+# --------------------------------------------------------------------------- colour
+
+
+def augment_colour(linear_rgb: np.ndarray, aug: AugmentSpec) -> np.ndarray:
+    """Photometric augmentation of a composited linear image, ending in the one sRGB encode.
+
+    Steps, each skipped at its identity value:
+      1. exposure (linear): x * 2**exposure_stops;
+      2. blur (linear, as optics blur light): Gaussian, sigma blur_sigma_px, reflected borders;
+      3. encode to sRGB floats (clipped to [0, 1], as a sensor saturates);
+      4. contrast (sRGB, as torchvision's): g + c (x - g), g the image's mean luma;
+      5. saturation (sRGB): y + s (x - y), y the pixel's luma (Rec. 709 weights);
+      6. hue (sRGB, via HSV): hue += aug.hue turns;
+      7. noise (sRGB): + N(0, noise_std^2) per pixel and channel, drawn from noise_seed;
+      8. quantise to uint8 (clip, round).
+    With an identity AugmentSpec the output equals linear_to_srgb_u8(linear_rgb) exactly.
+
+    Args:
+        linear_rgb: (H, W, 3) float linear light.
+        aug: exposure_stops, blur_sigma_px, contrast, saturation, hue, noise_std, noise_seed.
+
+    Returns:
+        (H, W, 3) uint8 sRGB.
+    """
+    x = np.asarray(linear_rgb, dtype=np.float32)
+    if x.ndim != 3 or x.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3), got {x.shape}")
+    if aug.exposure_stops:
+        x = x * np.float32(2.0**aug.exposure_stops)
+    if aug.blur_sigma_px > 0:
+        x = cv2.GaussianBlur(x, (0, 0), sigmaX=float(aug.blur_sigma_px), borderType=cv2.BORDER_REFLECT_101)
+    s = linear_to_srgb(x)
+    if aug.contrast != 1.0:
+        grey = np.float32((s @ _LUMA).mean())
+        s = np.clip(grey + np.float32(aug.contrast) * (s - grey), 0.0, 1.0)
+    if aug.saturation != 1.0:
+        luma = (s @ _LUMA)[..., None]
+        s = np.clip(luma + np.float32(aug.saturation) * (s - luma), 0.0, 1.0)
+    if aug.hue % 1.0:
+        hsv = cv2.cvtColor(np.ascontiguousarray(s, dtype=np.float32), cv2.COLOR_RGB2HSV)  # H in degrees
+        hsv[..., 0] = (hsv[..., 0] + np.float32(360.0 * (aug.hue % 1.0))) % np.float32(360.0)
+        s = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0.0, 1.0)
+    if aug.noise_std > 0:
+        rng = np.random.default_rng(aug.noise_seed)
+        s = s + np.float32(aug.noise_std) * rng.standard_normal(s.shape, dtype=np.float32)
+    return _quantise(s)

@@ -1,0 +1,93 @@
+"""One sample from a SceneSpec: render -> pose-exact 2D warp -> annotate -> composite -> colour.
+
+Annotations are computed after the geometric augmentation, from the updated K, R, t
+and the warped instance map, so they describe the final image exactly. The colour
+part of the augmentation runs last and never touches annotations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from synthgen.annotate import InstanceAnnotation, annotate_instances
+from synthgen.sampler import augmented_camera_and_poses
+from synthgen.spec import RenderResult, SceneSpec
+
+__all__ = ["PosedInstance", "Sample", "produce_sample"]
+
+
+@dataclass(frozen=True)
+class PosedInstance:
+    """An object of the final image: x_cam = R x_model + t (metres), in the final camera."""
+
+    instance_id: int
+    class_name: str
+    class_id: int
+    R: np.ndarray
+    t: np.ndarray
+
+
+@dataclass
+class Sample:
+    """Everything a shard stores about one image (metres in memory; bop_io converts)."""
+
+    image: np.ndarray  # (H, W, 3) uint8 sRGB
+    depth: np.ndarray  # (H, W) float32 metres, 0 = no object
+    instance_ids: np.ndarray  # (H, W) uint16
+    K: np.ndarray  # (3, 3) final intrinsics
+    objects: list[PosedInstance]
+    annotations: list[InstanceAnnotation]
+    spec: SceneSpec
+    render_info: dict[str, Any] = field(default_factory=dict)
+    background_skipped: bool = False
+
+
+def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> Sample:
+    """Render and finish one sample.
+
+    Args:
+        spec: the drawn scene.
+        renderer: a synthgen.render.base.Renderer.
+        backgrounds: a synthgen.backgrounds.BackgroundLibrary.
+        geometries: class name -> synthgen.poses.ObjectGeometry (welded meshes).
+    """
+    from synthgen.composite import augment_colour, composite, warp_render
+
+    result: RenderResult = renderer.render(spec)
+    K = spec.camera.K_array
+    warped, K_new, _ = warp_render(result, K, spec.augmentation)
+    K_check, poses = augmented_camera_and_poses(K, [(o.R_array, o.t_array) for o in spec.objects], spec.augmentation)
+    if not np.allclose(K_check, K_new):
+        raise RuntimeError(f"warp_render and the sampler disagree on the augmented K: {K_new} vs {K_check}")
+    objects = [
+        PosedInstance(o.instance_id, o.class_name, o.class_id, R, t)
+        for o, (R, t) in zip(spec.objects, poses, strict=True)
+    ]
+    annotations = annotate_instances(
+        warped.instance_ids,
+        warped.depth,
+        [
+            (o.instance_id, geometries[o.class_name].vertices, geometries[o.class_name].faces,
+             geometries[o.class_name].closed, o.R, o.t)
+            for o in objects
+        ],
+        K_new,
+    )  # fmt: skip
+    width, height = spec.camera.width, spec.camera.height
+    background, skipped = backgrounds.load_or_fallback(spec.background, width, height)
+    linear = composite(warped.rgb, warped.alpha, background)
+    image = augment_colour(linear, spec.augmentation)
+    return Sample(
+        image=image,
+        depth=warped.depth.astype(np.float32),
+        instance_ids=warped.instance_ids,
+        K=K_new,
+        objects=objects,
+        annotations=annotations,
+        spec=spec,
+        render_info=dict(result.info),
+        background_skipped=bool(skipped),
+    )

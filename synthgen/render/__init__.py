@@ -1,0 +1,1 @@
+"""Renderer backends behind one interface (base.Renderer); each loads its engine lazily."""

@@ -1,0 +1,328 @@
+"""Compositing, pose-exact 2D augmentation and colour augmentation (synthgen.composite)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import trimesh
+
+from synthgen.assets.die import build_die
+from synthgen.composite import (
+    MIRROR_XZ,
+    augment_colour,
+    composite,
+    flip_pose,
+    linear_to_srgb_u8,
+    rotation_about_optical_axis,
+    srgb_to_linear,
+    warp_objects,
+    warp_pose,
+    warp_render,
+)
+from synthgen.geometry import project_points, random_rotations
+from synthgen.silhouette import silhouette
+from synthgen.spec import AugmentSpec, ObjectSpec, RenderResult
+
+W, H = 320, 240
+K_SQUARE = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
+K_ANISO = np.array([[520.0, 0.0, 142.3], [0.0, 410.0, 131.7], [0.0, 0.0, 1.0]])  # fx != fy, off-centre
+
+
+@pytest.fixture(scope="module")
+def die_mesh():
+    v, f = build_die().welded()
+    return v * 2.0, f  # a 32 mm cube: ~100 px across at z = 0.15 m
+
+
+@pytest.fixture(scope="module")
+def offset_box():
+    """A box symmetric under y -> -y (the model's x-z plane) but not under x -> -x."""
+    box = trimesh.creation.box(extents=(0.03, 0.02, 0.015))
+    return np.asarray(box.vertices) + [0.012, 0.0, 0.0], np.asarray(box.faces)
+
+
+def mask_of(mesh, R, t, K):
+    v, f = mesh
+    return silhouette(v, f, R, t, K, (W, H), closed=True).image_mask()
+
+
+def render_from_mask(mask: np.ndarray, depth_value: float = 0.15) -> RenderResult:
+    """A fake render of one object: ids 1, alpha 1, a colour and a varying depth on the mask."""
+    rng = np.random.default_rng(0)
+    depth = np.where(mask, depth_value + rng.uniform(0, 0.01, mask.shape), 0.0).astype(np.float32)
+    rgb = np.where(mask[..., None], np.float32([0.6, 0.3, 0.1]), 0.0).astype(np.float32)
+    return RenderResult(rgb, mask.astype(np.float32), mask.astype(np.uint16), depth, "test")
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def backproject(u: float, v: float, z: float, K: np.ndarray) -> np.ndarray:
+    return z * np.linalg.solve(K, [u, v, 1.0])
+
+
+# --------------------------------------------------------------------------- compositing
+
+
+def test_half_alpha_pixel_is_the_average_of_object_and_background_in_linear_light():
+    colour = np.float32([0.8, 0.2, 0.05])
+    rgb = np.broadcast_to(0.5 * colour, (2, 2, 3)).astype(np.float32)  # premultiplied
+    alpha = np.full((2, 2), 0.5, np.float32)
+    bg = np.full((2, 2, 3), [200, 100, 30], np.uint8)
+    out = composite(rgb, alpha, bg)
+    np.testing.assert_allclose(out, 0.5 * colour + 0.5 * srgb_to_linear(bg), atol=1e-7)
+
+
+def test_zero_alpha_gives_back_the_background_and_full_alpha_the_object():
+    bg = np.random.default_rng(1).integers(0, 256, (4, 5, 3), dtype=np.uint8)
+    zero = composite(np.zeros((4, 5, 3), np.float32), np.zeros((4, 5), np.float32), bg)
+    assert np.array_equal(linear_to_srgb_u8(zero), bg)
+    obj = np.full((4, 5, 3), 0.25, np.float32)
+    np.testing.assert_array_equal(composite(obj, np.ones((4, 5), np.float32), bg), obj)
+
+
+def test_srgb_round_trip_is_exact_for_every_8_bit_value():
+    values = np.arange(256, dtype=np.uint8)
+    assert np.array_equal(linear_to_srgb_u8(srgb_to_linear(values)), values)
+    np.testing.assert_allclose(srgb_to_linear(values), srgb_to_linear(values / 255.0), atol=1e-6)
+
+
+# --------------------------------------------------------------------------- shift
+
+
+def test_shift_moves_content_and_principal_point_by_exactly_dx_dy(die_mesh):
+    R, t = random_rotations(np.random.default_rng(2)), np.array([0.0, 0.0, 0.15])
+    mask = mask_of(die_mesh, R, t, K_SQUARE)
+    result = render_from_mask(mask)
+    u, v = 150, 110  # a marker pixel with an exact 3D point behind it
+    result.instance_ids[v, u] = 7
+    X = backproject(u, v, 0.15, K_SQUARE)
+    dx, dy = 9, -6
+    warped, K_new, Rz = warp_render(result, K_SQUARE, AugmentSpec(shift_px=(dx, dy)))
+
+    assert np.array_equal(Rz, np.eye(3))
+    assert (K_new[0, 2], K_new[1, 2]) == (K_SQUARE[0, 2] + dx, K_SQUARE[1, 2] + dy)
+    np.testing.assert_allclose(project_points(X[None], K_new)[0], [u + dx, v + dy], atol=1e-9)
+    assert warped.instance_ids[v + dy, u + dx] == 7
+    assert np.array_equal(warped.instance_ids[: H + dy, dx:], result.instance_ids[-dy:, : W - dx])
+    assert np.array_equal(warped.depth[: H + dy, dx:], result.depth[-dy:, : W - dx])
+    assert not warped.instance_ids[:, :dx].any() and not warped.alpha[H + dy :].any()
+    assert iou(warped.instance_ids > 0, mask_of(die_mesh, R, t, K_new)) > 0.999
+
+
+def test_non_integer_shift_is_refused():
+    result = render_from_mask(np.zeros((H, W), bool))
+    with pytest.raises(ValueError, match="integers"):
+        warp_render(result, K_SQUARE, AugmentSpec(shift_px=(1.5, 0)))
+
+
+# --------------------------------------------------------------------------- rotation
+
+
+def test_positive_rotation_turns_content_from_plus_u_towards_plus_v():
+    """Rz(+90 deg), fx = fy: a point right of the principal point moves below it (clockwise on screen)."""
+    cx, cy = int(K_SQUARE[0, 2]), int(K_SQUARE[1, 2])
+    blob = np.zeros((H, W), bool)
+    blob[cy - 2 : cy + 3, cx + 40 - 2 : cx + 40 + 3] = True
+    warped, K_new, Rz = warp_render(render_from_mask(blob), K_SQUARE, AugmentSpec(rotate_deg=90.0))
+    vs, us = np.nonzero(warped.instance_ids)
+    assert (us.mean(), vs.mean()) == pytest.approx((cx, cy + 40), abs=1e-9)
+    X = backproject(cx + 40, cy, 0.2, K_SQUARE)
+    np.testing.assert_allclose(project_points((Rz @ X)[None], K_new)[0], [cx, cy + 40], atol=1e-9)
+    np.testing.assert_allclose(Rz, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+
+
+@pytest.mark.parametrize("angle", [33.0, -71.0])
+def test_rotated_blob_lands_where_the_rotated_3d_point_projects(angle):
+    u, v, z = 190.0, 90.0, 0.3
+    blob = np.hypot(*np.meshgrid(np.arange(W) - u, np.arange(H) - v)) <= 4
+    warped, K_new, Rz = warp_render(render_from_mask(blob), K_ANISO, AugmentSpec(rotate_deg=angle))
+    vs, us = np.nonzero(warped.instance_ids)
+    target = project_points((Rz @ backproject(u, v, z, K_ANISO))[None], K_new)[0]
+    assert np.hypot(us.mean() - target[0], vs.mean() - target[1]) < 0.3
+
+
+@pytest.mark.parametrize("K", [K_SQUARE, K_ANISO], ids=["fx=fy", "fx!=fy,off-centre"])
+@pytest.mark.parametrize("angle", [8.0, 30.0, -120.0])
+def test_rotated_id_mask_matches_object_rasterised_with_rotated_pose(die_mesh, K, angle):
+    R, t = random_rotations(np.random.default_rng(3)), np.array([0.008, -0.006, 0.18])
+    warped, K_new, Rz = warp_render(render_from_mask(mask_of(die_mesh, R, t, K)), K, AugmentSpec(rotate_deg=angle))
+    R2, t2 = warp_pose(R, t, Rz)
+    np.testing.assert_allclose(R2, Rz @ R)
+    np.testing.assert_allclose(t2, Rz @ t)
+    assert np.array_equal(K_new, K)  # a rotation about the optical axis keeps the intrinsics
+    assert iou(warped.instance_ids > 0, mask_of(die_mesh, R2, t2, K_new)) >= 0.97
+    # The opposite sign puts the object somewhere else: the test would catch a sign slip.
+    R3, t3 = warp_pose(R, t, Rz.T)
+    assert iou(warped.instance_ids > 0, mask_of(die_mesh, R3, t3, K_new)) < 0.9
+
+
+def test_pixels_from_outside_the_source_get_alpha_id_and_depth_zero():
+    full = np.ones((H, W), bool)
+    warped, _, _ = warp_render(render_from_mask(full), K_SQUARE, AugmentSpec(rotate_deg=30.0))
+    for corner in [(0, 0), (0, W - 1), (H - 1, 0), (H - 1, W - 1)]:
+        assert warped.alpha[corner] == 0 and warped.instance_ids[corner] == 0 and warped.depth[corner] == 0
+        assert not warped.rgb[corner].any()
+    assert warped.alpha[H // 2, W // 2] == pytest.approx(1.0) and warped.instance_ids[H // 2, W // 2] == 1
+
+
+def test_rotation_never_blends_ids_and_keeps_depth_values():
+    rng = np.random.default_rng(4)
+    ids = np.zeros((H, W), np.uint16)
+    ids[40:200, 60:160], ids[40:200, 160:260] = 1, 2
+    depth = np.where(ids > 0, rng.uniform(0.2, 0.9, (H, W)), 0).astype(np.float32)
+    result = RenderResult(np.zeros((H, W, 3), np.float32), (ids > 0).astype(np.float32), ids, depth, "test")
+    warped, _, _ = warp_render(result, K_ANISO, AugmentSpec(rotate_deg=17.0, shift_px=(3, -2)))
+    assert set(np.unique(warped.instance_ids)) == {0, 1, 2}
+    assert np.isin(warped.depth, depth).all()
+    assert warped.instance_ids.dtype == np.uint16 and warped.depth.dtype == np.float32
+    alpha_edge = warped.alpha[(warped.alpha > 0) & (warped.alpha < 1)]
+    assert alpha_edge.size > 0  # rgb/alpha are interpolated (anti-aliased edges), ids are not
+
+
+# --------------------------------------------------------------------------- flip
+
+
+def test_flip_mirrors_the_image_and_the_principal_point_exactly(offset_box):
+    R, t = random_rotations(np.random.default_rng(5)), np.array([0.01, 0.004, 0.2])
+    result = render_from_mask(mask_of(offset_box, R, t, K_ANISO))
+    warped, K_new, Rz = warp_render(result, K_ANISO, AugmentSpec(flip=True), mirror_symmetric=True)
+    assert np.array_equal(warped.instance_ids, result.instance_ids[:, ::-1])
+    assert np.array_equal(warped.depth, result.depth[:, ::-1])
+    assert K_new[0, 2] == W - 1 - K_ANISO[0, 2] and K_new[1, 2] == K_ANISO[1, 2]
+    assert (K_new[0, 0], K_new[1, 1]) == (K_ANISO[0, 0], K_ANISO[1, 1])
+    R2, t2 = warp_pose(R, t, Rz, flip=True, S=MIRROR_XZ)
+    assert np.linalg.det(R2) == pytest.approx(1.0)
+    assert iou(warped.instance_ids > 0, mask_of(offset_box, R2, t2, K_new)) >= 0.97
+    # Without the model-side reflection S the pose is not a rotation; with the wrong plane it is wrong.
+    R3, t3 = flip_pose(R, t, np.diag([-1.0, 1.0, 1.0]))
+    assert iou(warped.instance_ids > 0, mask_of(offset_box, R3, t3, K_new)) < 0.9
+
+
+def test_flip_rotation_and_shift_together_stay_pose_exact(offset_box):
+    R, t = random_rotations(np.random.default_rng(6)), np.array([-0.006, 0.005, 0.2])
+    aug = AugmentSpec(flip=True, rotate_deg=-25.0, shift_px=(-7, 5))
+    result = render_from_mask(mask_of(offset_box, R, t, K_ANISO))
+    warped, K_new, Rz = warp_render(result, K_ANISO, aug, mirror_symmetric=True)
+    obj = ObjectSpec(1, "box", 1, "", tuple(R.reshape(-1)), tuple(t))
+    (moved,) = warp_objects([obj], Rz, flip=True, mirror_planes={"box": MIRROR_XZ})
+    assert iou(warped.instance_ids > 0, mask_of(offset_box, moved.R_array, moved.t_array, K_new)) >= 0.97
+    assert moved.instance_id == 1 and moved.class_name == "box"
+
+
+def test_flip_is_refused_unless_the_caller_says_the_objects_are_mirror_symmetric():
+    result = render_from_mask(np.zeros((H, W), bool))
+    with pytest.raises(ValueError, match="mirror-symmetric"):
+        warp_render(result, K_SQUARE, AugmentSpec(flip=True))
+    obj = ObjectSpec(1, "die", 1, "", tuple(np.eye(3).reshape(-1)), (0.0, 0.0, 0.2))
+    with pytest.raises(ValueError, match="'die'"):
+        warp_objects([obj], np.eye(3), flip=True, mirror_planes={"box": MIRROR_XZ})
+
+
+# --------------------------------------------------------------------------- identity
+
+
+def test_identity_augmentation_changes_nothing():
+    rng = np.random.default_rng(7)
+    alpha = rng.uniform(0, 1, (H, W)).astype(np.float32)
+    result = RenderResult(
+        (rng.uniform(0, 1, (H, W, 3)) * alpha[..., None]).astype(np.float32),
+        alpha,
+        rng.integers(0, 4, (H, W)).astype(np.uint16),
+        rng.uniform(0, 2, (H, W)).astype(np.float32),
+        "test",
+        {"samples": 8},
+    )
+    warped, K_new, Rz = warp_render(result, K_ANISO, AugmentSpec())
+    for name in ("rgb", "alpha", "instance_ids", "depth"):
+        a, b = getattr(warped, name), getattr(result, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+    assert np.array_equal(K_new, K_ANISO) and np.array_equal(Rz, np.eye(3))
+    assert warped.info == result.info and warped.renderer == "test"
+    linear = rng.uniform(0, 1.2, (H, W, 3)).astype(np.float32)
+    assert np.array_equal(augment_colour(linear, AugmentSpec()), linear_to_srgb_u8(linear))
+
+
+def test_rotation_by_a_full_turn_keeps_the_image_near_exact():
+    rng = np.random.default_rng(8)
+    mask = np.zeros((H, W), bool)
+    mask[60:180, 80:240] = True
+    result = render_from_mask(mask)
+    result.rgb[mask] = rng.uniform(0, 1, (mask.sum(), 3)).astype(np.float32)
+    warped, _, Rz = warp_render(result, K_ANISO, AugmentSpec(rotate_deg=360.0))
+    np.testing.assert_allclose(Rz, np.eye(3), atol=1e-12)
+    assert np.array_equal(warped.instance_ids, result.instance_ids)
+    np.testing.assert_allclose(warped.rgb, result.rgb, atol=1e-3)
+
+
+# --------------------------------------------------------------------------- colour
+
+
+def linear_image(seed: int = 9) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(0.0, 0.45, (48, 64, 3)).astype(np.float32)
+
+
+def test_exposure_of_one_stop_doubles_linear_values():
+    linear = linear_image()
+    out = augment_colour(linear, AugmentSpec(exposure_stops=1.0))
+    assert np.array_equal(out, linear_to_srgb_u8(2.0 * linear))
+    darker = augment_colour(linear, AugmentSpec(exposure_stops=-2.0))
+    assert np.array_equal(darker, linear_to_srgb_u8(linear / 4.0))
+
+
+def test_seeded_noise_is_reproducible_and_has_the_requested_std():
+    linear = np.full((200, 200, 3), 0.2, np.float32)
+    aug = AugmentSpec(noise_std=0.02, noise_seed=11)
+    a, b = augment_colour(linear, aug), augment_colour(linear, aug)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, augment_colour(linear, dataclasses.replace(aug, noise_seed=12)))
+    clean = augment_colour(linear, AugmentSpec()).astype(np.float64)
+    assert np.std(a - clean) / 255.0 == pytest.approx(0.02, rel=0.05)
+
+
+def test_zero_saturation_gives_grey_and_zero_contrast_a_flat_image():
+    linear = linear_image()
+    grey = augment_colour(linear, AugmentSpec(saturation=0.0)).astype(int)
+    assert np.abs(grey[..., 0] - grey[..., 1]).max() <= 1 and np.abs(grey[..., 1] - grey[..., 2]).max() <= 1
+    flat = augment_colour(linear, AugmentSpec(contrast=0.0))
+    assert flat.max() - flat.min() <= 1
+    more = augment_colour(linear, AugmentSpec(contrast=1.5)).astype(float)
+    assert more.std() > augment_colour(linear, AugmentSpec()).astype(float).std()
+
+
+def test_hue_shift_of_a_third_turn_maps_red_to_green():
+    red = np.zeros((4, 4, 3), np.float32)
+    red[..., 0] = 0.5
+    out = augment_colour(red, AugmentSpec(hue=1 / 3)).astype(int)
+    expected = linear_to_srgb_u8(np.float32([0.0, 0.5, 0.0])).astype(int)
+    assert np.abs(out - expected).max() <= 1
+
+
+def test_blur_smooths_noise_and_keeps_the_mean():
+    linear = linear_image()
+    blurred = augment_colour(linear, AugmentSpec(blur_sigma_px=2.0)).astype(float)
+    sharp = augment_colour(linear, AugmentSpec()).astype(float)
+    assert blurred.std() < 0.5 * sharp.std()
+    assert srgb_to_linear(blurred / 255).mean() == pytest.approx(linear.mean(), rel=0.03)
+
+
+def test_rotation_about_the_optical_axis_is_a_proper_rotation():
+    Rz = rotation_about_optical_axis(40.0)
+    np.testing.assert_allclose(Rz @ Rz.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(Rz) == pytest.approx(1.0)
+    np.testing.assert_allclose(Rz @ [0, 0, 1.0], [0, 0, 1.0])
+
+
+def test_int32_ids_are_warped_like_uint16_ids():
+    ids = np.zeros((H, W), np.uint16)
+    ids[50:150, 70:200] = 3
+    ids[80:120, 100:150] = 70
+    result = RenderResult(np.zeros((H, W, 3), np.float32), (ids > 0).astype(np.float32), ids, ids / 100.0, "test")
+    result.depth = result.depth.astype(np.float32)
+    aug = AugmentSpec(rotate_deg=-41.0, shift_px=(4, 2))
+    a, _, _ = warp_render(result, K_ANISO, aug)
+    b, _, _ = warp_render(dataclasses.replace(result, instance_ids=ids.astype(np.int32)), K_ANISO, aug)
+    assert b.instance_ids.dtype == np.int32 and np.array_equal(a.instance_ids, b.instance_ids)
