@@ -1,0 +1,573 @@
+"""Mitsuba 3 backend: a SceneSpec rendered with the path tracer, plus an exact id/depth pass.
+
+Two renders per image:
+
+- RGB: the `path` integrator, `RenderSettings.samples` samples per pixel, the film's
+  default (Gaussian) reconstruction filter, an RGBA film. Directly seen emitters are
+  hidden, so the background is black with alpha 0: rgb comes out premultiplied and
+  alpha is the anti-aliased coverage.
+- ids and depth: the `aov` integrator, one ray per pixel through the pixel centre
+  (`stratified` sampler without jitter, `box` filter, so nothing is filtered). In JIT
+  variants it runs on the same scene and `shape_index` (the shape's registry id) names
+  the object; in scalar variants, where that AOV holds pointer bits, it runs on one mesh
+  merging every object and `prim_index` (a global triangle index) names it. `position`
+  gives the hit point, whose z is the depth. (Mitsuba's own `depth` AOV is the ray length
+  measured from the near-clip plane: neither z nor the distance to the eye.)
+
+Frames: Mitsuba's world is the OpenCV camera frame (x right, y down, z forward, metres),
+except that for fx != fy the world is stretched along y by fy / fx (Mitsuba's pinhole
+has square pixels); `camera_geometry` is the one place that knows this.
+
+RenderResult.info: renderer, mitsuba_version, variant, samples, render_seconds (time in
+both mi.render calls, JIT evaluation included) and total_seconds (the whole render()).
+Mitsuba is imported inside functions only, never when this module is imported.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from synthgen.assets.mesh import load_asset_mesh
+from synthgen.render.base import RenderError
+from synthgen.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
+
+__all__ = [
+    "AUTO_VARIANTS",
+    "VARIANT_ENV",
+    "CameraGeometry",
+    "MitsubaRenderer",
+    "camera_geometry",
+    "choose_variant",
+    "jitter_hsv",
+    "srgb_to_linear",
+]
+
+VARIANT_ENV = "SYNTHGEN_MITSUBA_VARIANT"
+AUTO_VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")  # tried in this order
+NEAR_CLIP = 1e-3  # metres, as synthgen.silhouette.NEAR_PLANE
+MAX_DEPTH = 6  # path length; deeper bounces add little to small objects in open space
+_PROBE_TIMEOUT_S = 180
+# A JIT variant that cannot start (no GPU, an LLVM that crashes drjit) may kill the
+# process, so each is first tried in a child process; the verdict is kept per process.
+_PROBE_CODE = (
+    "import mitsuba as mi; mi.set_variant({variant!r}); "
+    "s = mi.load_dict({{'type': 'scene', 'integrator': {{'type': 'path'}}, 'shape': {{'type': 'sphere'}}, "
+    "'sensor': {{'type': 'perspective', 'film': {{'type': 'hdrfilm', 'width': 4, 'height': 4}}}}}}); "
+    "mi.render(s, spp=1).numpy(); print('variant-ok')"
+)
+_probe_results: dict[str, tuple[bool, str]] = {}
+
+
+def _probe_variant(variant: str) -> tuple[bool, str]:
+    """Whether `variant` renders in a child process, and why not; cached per process."""
+    if variant not in _probe_results:
+        cmd = [sys.executable, "-c", _PROBE_CODE.format(variant=variant)]
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=_PROBE_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            _probe_results[variant] = (False, f"probe timed out after {_PROBE_TIMEOUT_S} s")
+        else:
+            ok = proc.returncode == 0 and "variant-ok" in proc.stdout
+            tail = (proc.stderr.strip().splitlines() or [""])[-1]
+            _probe_results[variant] = (ok, "" if ok else f"probe exited with status {proc.returncode}: {tail}")
+    return _probe_results[variant]
+
+
+def choose_variant(requested: str | None = None) -> str:
+    """The Mitsuba variant to use: `requested`, else $SYNTHGEN_MITSUBA_VARIANT, else the
+    first of AUTO_VARIANTS that renders (a GPU, then LLVM, then scalar).
+
+    Raises:
+        RenderError: when a variant asked for is not compiled into this Mitsuba or fails
+            its probe.
+    """
+    import mitsuba as mi
+
+    available = mi.variants()
+    source = "argument" if requested else f"${VARIANT_ENV}"
+    name = requested or os.environ.get(VARIANT_ENV) or None
+    if name:
+        if name not in available:
+            raise RenderError(f"mitsuba: variant {name!r} ({source}) is not available (expected one of {available})")
+        if not name.startswith("scalar_"):
+            ok, why = _probe_variant(name)
+            if not ok:
+                raise RenderError(f"mitsuba: variant {name!r} ({source}) does not work here: {why}")
+        return name
+    for variant in AUTO_VARIANTS:
+        if variant in available and (variant.startswith("scalar_") or _probe_variant(variant)[0]):
+            return variant
+    raise RenderError(f"mitsuba: none of {AUTO_VARIANTS} works here (available: {available})")
+
+
+@dataclass(frozen=True)
+class CameraGeometry:
+    """An OpenCV pinhole as Mitsuba's `perspective` sensor.
+
+    Attributes:
+        fov_x_deg: horizontal field of view (fov_axis "x"), degrees.
+        principal_point_offset: (x, y) for principal_point_offset_x / _y, fractions of
+            the film's width and height.
+        sensor_to_world: (4, 4) Mitsuba camera frame (looks along +z, +x left, +y up in
+            the image) -> world.
+        world_from_opencv: (3, 3) OpenCV camera frame -> Mitsuba world (diag(1, fy/fx, 1)).
+    """
+
+    fov_x_deg: float
+    principal_point_offset: tuple[float, float]
+    sensor_to_world: np.ndarray
+    world_from_opencv: np.ndarray
+
+
+def camera_geometry(camera: CameraSpec) -> CameraGeometry:
+    """The one conversion between the OpenCV camera and Mitsuba's camera and world.
+
+    Checked by rendering (tests/test_render_mitsuba.py): a ray through film position
+    (i + 0.5, j + 0.5) is OpenCV pixel (u, v) = (i, j); a positive principal_point_offset
+    moves the principal point left / up by that fraction of the film; Mitsuba's camera
+    frame is OpenCV's turned 180 degrees about z. Mitsuba's pixels are square, so for
+    fx != fy the world is OpenCV's stretched along y by fy / fx: projections (ids, masks)
+    and z are exact, shading is that of the stretched scene (negligible for fx ~ fy).
+
+    Raises:
+        ValueError: when K is not a pinhole without skew.
+    """
+    K = camera.K_array
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    if fx <= 0 or fy <= 0 or skew != 0 or K[1, 0] != 0 or np.any(K[2] != [0, 0, 1]):
+        raise ValueError(f"camera.K: {K.tolist()} (expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], fx, fy > 0)")
+    w, h = camera.width, camera.height
+    fov_x = math.degrees(2.0 * math.atan(w / (2.0 * fx)))
+    offset = ((w / 2 - 0.5 - cx) / w, (h / 2 - 0.5 - cy) / h)
+    to_world = np.diag([-1.0, -1.0, 1.0, 1.0])
+    return CameraGeometry(fov_x, offset, to_world, np.diag([1.0, fy / fx, 1.0]))
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] -> linear light (IEC 61966-2-1), float32."""
+    c = np.asarray(c, dtype=np.float32)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def jitter_hsv(rgb: np.ndarray, hue_shift: float, saturation_scale: float, value_scale: float) -> np.ndarray:
+    """Shift hue (turns) and scale saturation and value of (..., 3) colours in [0, 1].
+
+    Applied to the colours as stored (sRGB-encoded), as MaterialSpec describes; results
+    are clipped to [0, 1].
+    """
+    rgb = np.asarray(rgb, dtype=np.float32)
+    maxc, minc = rgb.max(axis=-1), rgb.min(axis=-1)
+    delta = maxc - minc
+    safe = np.where(delta > 0, delta, 1.0)
+    r, g, b = np.moveaxis(rgb, -1, 0)
+    hue = np.where(maxc == r, (g - b) / safe, np.where(maxc == g, 2.0 + (b - r) / safe, 4.0 + (r - g) / safe))
+    hue = np.where(delta > 0, hue / 6.0, 0.0) + hue_shift
+    sat = np.clip(np.where(maxc > 0, delta / np.where(maxc > 0, maxc, 1.0), 0.0) * saturation_scale, 0.0, 1.0)
+    val = np.clip(maxc * value_scale, 0.0, 1.0)
+    # HSV -> RGB, the branch-free form: channel n takes v - v s max(0, min(k, 4 - k, 1)).
+    out = []
+    for n in (5.0, 3.0, 1.0):
+        k = np.mod(n + hue * 6.0, 6.0)
+        out.append(val - val * sat * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0))
+    return np.stack(out, axis=-1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class _MeshData:
+    """A mesh folder read once: geometry, smooth normals and a colour palette, model frame.
+
+    The colour source (texture texels, else vertex colours) is stored as a palette of its
+    distinct sRGB colours and an index into it, so that a material's HSV jitter touches
+    each distinct colour once (the die's 768x512 texture has about 700).
+    """
+
+    path: Path
+    vertices: np.ndarray  # (n, 3) float64, metres
+    normals: np.ndarray  # (n, 3) float64, unit, area-weighted over welded positions
+    faces: np.ndarray  # (m, 3) uint32
+    texcoords: np.ndarray | None  # (n, 2) float32, Mitsuba's convention (v = 0 at the texture's top row)
+    textured: bool  # colour from a texture (else from vertex colours)
+    color_shape: tuple[int, ...]  # (H, W, 3) texture or (n, 3) vertex colours
+    palette: np.ndarray  # (k, 3) uint8 sRGB, distinct colours
+    palette_index: np.ndarray  # (H * W,) or (n,) int64 into palette
+    color_linear: np.ndarray  # color_shape float32, linear, un-jittered
+
+
+_mesh_cache: dict[Path, _MeshData] = {}
+_GREY_SRGB = 180  # colour of a mesh with neither texture nor vertex colours (AssetMesh.vertex_rgb)
+
+
+def _smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals; vertices split along UV seams share one normal."""
+    key = np.round(vertices / 1e-9).astype(np.int64)
+    _, inverse = np.unique(key, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    corners = vertices[faces]
+    face_n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    acc = np.zeros((inverse.max() + 1, 3))
+    for i in range(3):
+        np.add.at(acc, inverse[faces[:, i]], face_n)
+    acc /= np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-30)
+    return acc[inverse]
+
+
+def _load_mesh(folder: str, where: str) -> _MeshData:
+    """The mesh of `folder`, read once per process.
+
+    Raises:
+        FileNotFoundError: naming the object (`where`) and the missing file.
+    """
+    path = (Path(folder) / "mesh.ply").resolve()
+    if path not in _mesh_cache:
+        if not path.is_file():
+            raise FileNotFoundError(f"mitsuba: {where}: mesh file {path} does not exist")
+        try:
+            mesh = load_asset_mesh(path)
+        except FileNotFoundError as exc:
+            raise FileNotFoundError(f"mitsuba: {where}: {exc}") from exc
+        texcoords = None
+        if mesh.uv is not None:
+            texcoords = np.stack([mesh.uv[:, 0], 1.0 - mesh.uv[:, 1]], axis=1).astype(np.float32)
+        textured = mesh.texture is not None and texcoords is not None
+        if textured:
+            colors = mesh.texture
+        elif mesh.vertex_colors is not None:
+            colors = mesh.vertex_colors
+        else:
+            colors = np.full((len(mesh.vertices), 3), _GREY_SRGB, dtype=np.uint8)
+        palette, index = np.unique(colors.reshape(-1, 3), axis=0, return_inverse=True)
+        index = index.reshape(-1)
+        _mesh_cache[path] = _MeshData(
+            path=path,
+            vertices=mesh.vertices,
+            normals=_smooth_normals(mesh.vertices, mesh.faces),
+            faces=mesh.faces.astype(np.uint32),
+            texcoords=texcoords,
+            textured=textured,
+            color_shape=colors.shape,
+            palette=palette,
+            palette_index=index,
+            color_linear=srgb_to_linear(palette / 255.0)[index].reshape(colors.shape),
+        )
+    return _mesh_cache[path]
+
+
+def _base_color_linear(data: _MeshData, m: MaterialSpec) -> np.ndarray:
+    """Linear RGB texture (H, W, 3) or vertex colours (n, 3) after the material's HSV jitter."""
+    if m.hue_shift % 1.0 == 0.0 and m.saturation_scale == 1.0 and m.value_scale == 1.0:
+        return data.color_linear
+    jittered = jitter_hsv(data.palette / 255.0, m.hue_shift, m.saturation_scale, m.value_scale)
+    return srgb_to_linear(jittered)[data.palette_index].reshape(data.color_shape)
+
+
+def _sphere_may_be_seen(center: np.ndarray, radius: float, camera: CameraSpec) -> bool:
+    """False when a sphere (OpenCV frame) lies wholly outside the image's view frustum."""
+    K = camera.K_array
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    w, h = camera.width, camera.height
+    # Inward normals of the frustum's planes through the eye (image edges at -0.5 and
+    # size - 0.5 px), and of the plane z = 0.
+    planes = np.array(
+        [[fx, 0, cx + 0.5], [-fx, 0, w - 0.5 - cx], [0, fy, cy + 0.5], [0, -fy, h - 0.5 - cy], [0, 0, 1.0]]
+    )
+    planes /= np.linalg.norm(planes, axis=1, keepdims=True)
+    return bool(np.all(planes @ center >= -radius))
+
+
+class MitsubaRenderer:
+    """Render SceneSpecs with Mitsuba 3 (see the module docstring for what comes out).
+
+    One per process: Mitsuba's variant is process-wide, and meshes are cached per process.
+    The scene is rebuilt from a dict for every image (a few tens of ms at five objects,
+    mostly Mitsuba's BVH build); sensors and integrators are built once per camera.
+    """
+
+    name = "mitsuba"
+
+    def __init__(self, variant: str | None = None):
+        """Pick the variant (`variant`, $SYNTHGEN_MITSUBA_VARIANT, or the fastest that works).
+
+        Raises:
+            RenderError: when the variant asked for is not available or does not work.
+        """
+        import mitsuba as mi
+
+        self.variant = choose_variant(variant)
+        try:
+            mi.set_variant(self.variant)
+        except Exception as exc:  # any failure here is the backend's
+            raise RenderError(f"mitsuba: cannot set variant {self.variant!r}: {exc}") from exc
+        self._mi = mi
+        # JIT variants name the shape hit by its registry id (shape_index AOV); scalar ones
+        # by pointer bits, useless as a float, so there the id pass uses one merged mesh.
+        self._jit = not self.variant.startswith("scalar_")
+        self._sensors: dict[tuple[Any, ...], tuple[Any, Any]] = {}  # camera -> (RGB, exact) sensors
+        self._integrators: tuple[Any, Any] | None = None  # (path, aov)
+
+    def close(self) -> None:
+        """Drop this renderer's Mitsuba objects (the numpy mesh cache is per process)."""
+        self._sensors.clear()
+        self._integrators = None
+
+    # ---------------------------------------------------------------- scene parts
+
+    def _new_mesh(
+        self, name: str, arrays: dict[str, Any], bsdf: Any = None, vertex_color: np.ndarray | None = None
+    ) -> Any:
+        """A Mitsuba mesh from flat numpy buffers: vertex_positions, faces, optional
+        vertex_normals and vertex_texcoords; `vertex_color` (n, 3) linear RGB becomes the
+        "vertex_color" attribute."""
+        mi = self._mi
+        props = mi.Properties()
+        if bsdf is not None:
+            props["bsdf"] = bsdf
+        n_vertices = len(arrays["vertex_positions"]) // 3
+        n_faces = len(arrays["faces"]) // 3
+        mesh = mi.Mesh(
+            name,
+            n_vertices,
+            n_faces,
+            props=props,
+            has_vertex_normals="vertex_normals" in arrays,
+            has_vertex_texcoords="vertex_texcoords" in arrays,
+        )
+        params = mi.traverse(mesh)
+        # The buffer types differ per variant (drjit.llvm.ad.Float, drjit.scalar.ArrayXf, ...).
+        floats, uints = type(params["vertex_positions"]), type(params["faces"])
+        for key, value in arrays.items():
+            params[key] = (uints if key == "faces" else floats)(value)
+        params.update()
+        if vertex_color is not None:
+            mesh.add_attribute("vertex_color", 3, floats(vertex_color.astype(np.float32).ravel()))
+        return mesh
+
+    def _object_mesh(self, k: int, obj: ObjectSpec, data: _MeshData, world: np.ndarray, positions: np.ndarray) -> Any:
+        """Object k's mesh with its principled BSDF, posed: `positions` (n, 3) are
+        world @ (R x_model + t), `world` the diagonal CameraGeometry.world_from_opencv.
+
+        Posed in numpy rather than as a shapegroup instance: Mitsuba 3.9.1 reads garbage
+        vertex-colour attributes on instanced meshes (llvm_ad_rgb) and segfaults
+        path-tracing instances (scalar_rgb); instancing also bought no speed here.
+        """
+        mi = self._mi
+        color = _base_color_linear(data, obj.material)
+        if data.textured:
+            base = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(color)), "raw": True}
+        else:
+            base = {"type": "mesh_attribute", "name": "vertex_color"}
+        bsdf = mi.load_dict(
+            {
+                "type": "principled",
+                "base_color": base,
+                "roughness": float(obj.material.roughness),
+                "specular": float(obj.material.specular),
+            }
+        )
+        # Normals take the inverse transpose of A = world R; (A^-1)^T on row vectors is
+        # n @ A^-1 = n @ R^T world^-1, and world is diagonal.
+        normals = (data.normals @ obj.R_array.T) / np.diag(world)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+        arrays = {
+            "vertex_positions": positions.astype(np.float32).ravel(),
+            "faces": data.faces.ravel(),
+            "vertex_normals": normals.astype(np.float32).ravel(),
+        }
+        if data.texcoords is not None:
+            arrays["vertex_texcoords"] = data.texcoords.ravel()
+        return self._new_mesh(f"object_{k}", arrays, bsdf, vertex_color=None if data.textured else color)
+
+    def _light(self, light: LightSpec, camera: CameraSpec, world: np.ndarray) -> dict[str, Any]:
+        """A point light, or a sphere emitter when the sphere cannot be seen by the camera
+        (a seen emitter would enter the image and its alpha; Blender's lights are unseen)."""
+        center = np.asarray(light.position, dtype=np.float64)
+        color = np.asarray(light.color, dtype=np.float64)
+        intensity = light.power_w / (4.0 * math.pi) * color  # W/sr
+        position = (world @ center).tolist()
+        r = float(light.radius_m)
+        if r > 0 and not _sphere_may_be_seen(center, r, camera):
+            radiance = intensity / (math.pi * r * r)  # same power: P = L * pi * 4 pi r^2
+            return {
+                "type": "sphere",
+                "center": position,
+                "radius": r,
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": radiance.tolist()}},
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
+            }
+        return {"type": "point", "position": position, "intensity": {"type": "rgb", "value": intensity.tolist()}}
+
+    def _sensor_pair(self, cam: CameraSpec, geo: CameraGeometry) -> tuple[Any, Any]:
+        """(RGB sensor, exact sensor) for a camera, built once: the RGB one samples pixels
+        uniformly and filters (Gaussian); the exact one shoots one ray through each pixel
+        centre into a box-filtered film."""
+        key = (cam.width, cam.height, tuple(cam.K))
+        if key not in self._sensors:
+            mi = self._mi
+            if len(self._sensors) > 16:
+                self._sensors.clear()
+            pair = []
+            for exact in (False, True):
+                film: dict[str, Any] = {
+                    "type": "hdrfilm",
+                    "width": cam.width,
+                    "height": cam.height,
+                    "pixel_format": "rgba",
+                    "component_format": "float32",
+                }
+                if exact:
+                    film["rfilter"] = {"type": "box"}
+                    sampler = {"type": "stratified", "sample_count": 1, "jitter": False}
+                else:
+                    sampler = {"type": "independent", "sample_count": 1}
+                sensor = {
+                    "type": "perspective",
+                    "fov": geo.fov_x_deg,
+                    "fov_axis": "x",
+                    "principal_point_offset_x": geo.principal_point_offset[0],
+                    "principal_point_offset_y": geo.principal_point_offset[1],
+                    "near_clip": NEAR_CLIP,
+                    "to_world": mi.ScalarTransform4f(geo.sensor_to_world.tolist()),
+                    "film": film,
+                    "sampler": sampler,
+                }
+                pair.append(mi.load_dict(sensor))
+            self._sensors[key] = (pair[0], pair[1])
+        return self._sensors[key]
+
+    def _integrator_pair(self) -> tuple[Any, Any]:
+        if self._integrators is None:
+            mi = self._mi
+            ids = "s:shape_index" if self._jit else "i:prim_index"
+            self._integrators = (
+                mi.load_dict({"type": "path", "max_depth": MAX_DEPTH, "hide_emitters": True}),
+                mi.load_dict({"type": "aov", "aovs": f"p:position,{ids}"}),
+            )
+        return self._integrators
+
+    # ---------------------------------------------------------------------- render
+
+    def render(self, spec: SceneSpec) -> RenderResult:
+        """Render one SceneSpec.
+
+        Raises:
+            FileNotFoundError: a mesh folder has no mesh.ply, or its texture is missing.
+            ValueError: a malformed camera, samples < 1, or instance ids not 1..n in order.
+            RenderError: Mitsuba failed (the message names the variant and the cause).
+        """
+        start = time.perf_counter()
+        mi = self._mi
+        cam = spec.camera
+        geo = camera_geometry(cam)
+        datas = []
+        for k, obj in enumerate(spec.objects):
+            if obj.instance_id != k + 1:
+                raise ValueError(f"objects[{k}].instance_id: {obj.instance_id} (expected {k + 1}, 1..n in order)")
+            datas.append(_load_mesh(obj.mesh_folder, f"objects[{k}] ({obj.class_name!r})"))
+        spp = int(spec.render.samples)
+        if spp < 1:
+            raise ValueError(f"render.samples: {spp} (expected >= 1)")
+        try:
+            if mi.variant() != self.variant:
+                mi.set_variant(self.variant)
+            rgba, ids, depth, render_s = self._render_passes(spec, datas, geo, spp)
+        except Exception as exc:  # Mitsuba raises plain RuntimeError, TypeError, ...
+            raise RenderError(f"mitsuba ({self.variant}): render failed: {type(exc).__name__}: {exc}") from exc
+        h, w = cam.height, cam.width
+        if rgba.shape != (h, w, 4) or not np.isfinite(rgba).all():
+            raise RenderError(f"mitsuba ({self.variant}): RGB pass gave shape {rgba.shape} or non-finite values")
+        alpha = np.clip(rgba[..., 3], 0.0, 1.0)
+        if ids.any() and not alpha.any():
+            raise RenderError(f"mitsuba ({self.variant}): RGB pass is empty where the id pass sees objects")
+        return RenderResult(
+            rgb=np.ascontiguousarray(rgba[..., :3]),
+            alpha=np.ascontiguousarray(alpha),
+            instance_ids=ids,
+            depth=depth,
+            renderer=self.name,
+            info={
+                "renderer": self.name,
+                "mitsuba_version": mi.__version__,
+                "variant": self.variant,
+                "samples": spp,
+                "render_seconds": render_s,
+                "total_seconds": time.perf_counter() - start,
+            },
+        )
+
+    def _render_passes(
+        self, spec: SceneSpec, datas: list[_MeshData], geo: CameraGeometry, spp: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(H, W, 4) float32 RGBA, (H, W) uint16 ids, (H, W) float32 depth, seconds in mi.render."""
+        mi = self._mi
+        cam = spec.camera
+        world = geo.world_from_opencv
+        rgb_sensor, exact_sensor = self._sensor_pair(cam, geo)
+        path, aov = self._integrator_pair()
+        scene: dict[str, Any] = {"type": "scene"}
+        if spec.ambient > 0:
+            scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(spec.ambient)}}
+        for i, light in enumerate(spec.lights):
+            scene[f"light_{i}"] = self._light(light, cam, world)
+        meshes, positions = [], []
+        for k, (obj, data) in enumerate(zip(spec.objects, datas, strict=True)):
+            positions.append(data.vertices @ (world @ obj.R_array).T + world @ obj.t_array)
+            meshes.append(self._object_mesh(k + 1, obj, data, world, positions[-1]))
+            scene[f"object_{k}"] = meshes[-1]
+        rgb_scene = mi.load_dict(scene)
+        seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
+        t0 = time.perf_counter()
+        rgba = np.array(mi.render(rgb_scene, sensor=rgb_sensor, integrator=path, spp=spp, seed=seed), np.float32)
+        render_s = time.perf_counter() - t0
+        h, w = cam.height, cam.width
+        ids = np.zeros((h, w), dtype=np.uint16)
+        depth = np.zeros((h, w), dtype=np.float32)
+        if not datas:
+            return rgba, ids, depth, render_s
+        if self._jit:
+            id_scene = rgb_scene
+            shape_ids = [self._registry_id(m) for m in meshes]
+            face_to_instance = None
+        else:
+            # One merged world-frame mesh: prim_index is then a global triangle index.
+            starts = np.cumsum([0] + [len(d.vertices) for d in datas[:-1]], dtype=np.uint32)
+            faces = [d.faces + start for d, start in zip(datas, starts, strict=True)]
+            merged = self._new_mesh(
+                "all_objects",
+                {"vertex_positions": np.concatenate(positions).astype(np.float32).ravel(),
+                 "faces": np.concatenate(faces).ravel()},
+            )  # fmt: skip
+            id_scene = mi.load_dict({"type": "scene", "objects": merged})
+            counts = [len(d.faces) for d in datas]
+            face_to_instance = np.repeat(np.arange(1, len(datas) + 1, dtype=np.uint16), counts)
+        t0 = time.perf_counter()
+        out = np.array(mi.render(id_scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
+        render_s += time.perf_counter() - t0
+        if out.shape != (h, w, 4):
+            raise RuntimeError(f"id pass gave shape {out.shape}, expected ({h}, {w}, 4)")
+        z, index = out[..., 2], np.rint(out[..., 3]).astype(np.int64)
+        hit = z > 0  # a miss reads as position 0; every hit lies beyond the near clip
+        if face_to_instance is None:
+            for k, shape_id in enumerate(shape_ids):
+                ids[hit & (index == shape_id)] = k + 1
+        else:
+            ids[hit] = face_to_instance[np.clip(index[hit], 0, len(face_to_instance) - 1)]
+        seen = ids > 0
+        depth[seen] = z[seen]
+        return rgba, ids, depth, render_s
+
+    def _registry_id(self, mesh: Any) -> int:
+        """A shape's id in Mitsuba's JIT registry: what the shape_index AOV reports."""
+        import drjit as dr
+
+        shape_id = int(dr.reinterpret_array(self._mi.UInt32, self._mi.ShapePtr(mesh))[0])
+        if shape_id >= 2**24:  # the AOV carries it as a float32
+            raise RuntimeError(f"shape registry id {shape_id} is not exact in float32")
+        return shape_id
