@@ -48,6 +48,7 @@ class MaterialSpec:
     Attributes:
         hue_shift: added to the texture's hue, in turns (1.0 = full circle).
         saturation_scale, value_scale: multiply the texture's HSV saturation and value.
+            All three act on the sRGB-encoded texture / vertex colours, before decoding.
         roughness, specular: Principled BSDF parameters in [0, 1].
     """
 

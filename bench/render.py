@@ -1,0 +1,154 @@
+"""Render benchmark: seconds per image per backend and preset at 640x480 with 1, 3, 5
+objects, the share of wall time outside the renderer's own render call, and a naive
+Blender baseline measured in the same run.
+
+    .venv/bin/python bench/render.py [--images 4] [--out BENCHMARKS.md]
+
+Each backend runs in its own process (one renderer per process, as the pipeline's
+workers do). Per image the timed work is the whole sample: render, pose-exact warp,
+annotation (full silhouettes, visible masks, gt_info), background compositing and
+colour augmentation. The naive baseline is bench/naive_blender.py: reset the scene,
+import meshes, make materials and lights for every image, and get the masks from a
+second render, as hand-written scripts and BlenderProc's segmentation pass do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+TOYS = ["giraffe_parent", "zebra_parent", "lion_parent", "elephant_parent", "tiger_parent", "rhino_parent"]
+
+
+def scene_config(count: int, preset: str, renderer: str):
+    from synthgen.config import parse_scene_config
+
+    return parse_scene_config(
+        {
+            "seed": 11,
+            "camera": {"preset": "kinect_v2_color_crop"},
+            "objects": {"classes": ["die", *TOYS], "count": [count, count]},
+            "pose": {"z": [0.25, 1.2]},
+            "augmentation": {"shift_px": 16, "rotate_deg": 10, "contrast": [0.9, 1.1]},
+            "render": {"renderer": renderer, "preset": preset},
+        },
+        "bench.yaml",
+    )
+
+
+def measure_backend(renderer_name: str, presets: list[str], counts: list[int], images: int) -> list[dict]:
+    from synthgen.produce import produce_sample
+    from synthgen.render.base import make_renderer
+    from synthgen.sampler import SceneSampler
+
+    renderer = make_renderer(renderer_name)
+    rows = []
+    try:
+        for preset in presets:
+            for count in counts:
+                sampler = SceneSampler(scene_config(count, preset, renderer_name))
+                specs = [sampler.sample(0, i) for i in range(images + 1)]
+                produce_sample(specs[0], renderer, sampler.backgrounds, sampler.poses.geometries)  # warm-up
+                wall = render = 0.0
+                info = {}
+                for spec in specs[1:]:
+                    start = time.perf_counter()
+                    sample = produce_sample(spec, renderer, sampler.backgrounds, sampler.poses.geometries)
+                    wall += time.perf_counter() - start
+                    render += sample.render_info["render_seconds"]
+                    info = sample.render_info
+                rows.append(
+                    {
+                        "backend": renderer_name,
+                        "preset": preset,
+                        "objects": count,
+                        "s_per_image": wall / images,
+                        "outside_share": 1 - render / wall,
+                        "variant": info.get("variant", info.get("device", "")),
+                        "samples": info.get("samples"),
+                    }
+                )
+                print(rows[-1], flush=True)
+    finally:
+        renderer.close()
+    return rows
+
+
+def measure_naive(counts: list[int], images: int) -> list[dict]:
+    from bench.naive_blender import naive_render
+    from synthgen.sampler import SceneSampler
+
+    rows = []
+    for count in counts:
+        sampler = SceneSampler(scene_config(count, "fast", "blender"))
+        specs = [sampler.sample(0, i) for i in range(images + 1)]
+        naive_render(specs[0])  # warm-up, as for the persistent renderer
+        start = time.perf_counter()
+        for spec in specs[1:]:
+            naive_render(spec)
+        rows.append({"backend": "naive blender", "preset": "fast", "objects": count,
+                     "s_per_image": (time.perf_counter() - start) / images})  # fmt: skip
+        print(rows[-1], flush=True)
+    return rows
+
+
+def in_own_process(fn, *args):
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=int, default=4, help="timed images per configuration (default 4)")
+    parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"), help="markdown file to update")
+    args = parser.parse_args()
+    counts = [1, 3, 5]
+    rows = []
+    rows += in_own_process(measure_backend, "blender", ["fast", "quality"], counts, args.images)
+    rows += in_own_process(measure_backend, "mitsuba", ["fast", "quality"], counts, args.images)
+    rows += in_own_process(measure_naive, counts, args.images)
+    fast = {r["objects"]: r["s_per_image"] for r in rows if r["backend"] == "blender" and r["preset"] == "fast"}
+    naive = {r["objects"]: r["s_per_image"] for r in rows if r["backend"] == "naive blender"}
+    lines = [
+        "## Rendering (bench/render.py)",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, no GPU; "
+        f"{time.strftime('%Y-%m-%d')}; `{' '.join([Path(sys.executable).name, *sys.argv])}`. 640x480, "
+        f"{args.images} timed images per row after one warm-up; per image: render, warp, annotate, "
+        "composite, colour augmentation.",
+        "",
+        "| backend | preset | objects | s / image | outside render call | variant / device | samples |",
+        "| --- | --- | ---: | ---: | ---: | --- | ---: |",
+    ]
+    for r in rows:
+        outside = f"{100 * r['outside_share']:.1f}%" if "outside_share" in r else "-"
+        lines.append(
+            f"| {r['backend']} | {r['preset']} | {r['objects']} | {r['s_per_image']:.3f} | {outside} | "
+            f"{r.get('variant', '')} | {r.get('samples', '') or ''} |"
+        )
+    lines += ["", "Naive baseline / persistent Blender (fast), same specs, same run:", ""]
+    lines += [f"- {n} objects: {naive[n] / fast[n]:.2f}x ({naive[n]:.3f} s vs {fast[n]:.3f} s)" for n in counts]
+    section = "\n".join(lines) + "\n"
+    out = Path(args.out)
+    text = out.read_text() if out.exists() else "# Benchmarks\n\n"
+    start = text.find("## Rendering (bench/render.py)")
+    if start >= 0:
+        end = text.find("\n## ", start + 1)
+        text = text[:start] + section + (text[end + 1 :] if end >= 0 else "")
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    out.write_text(text)
+    print(section)
+
+
+if __name__ == "__main__":
+    main()
