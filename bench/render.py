@@ -56,7 +56,9 @@ def measure_backend(renderer_name: str, presets: list[str], counts: list[int], i
         for preset in presets:
             for count in counts:
                 sampler = SceneSampler(scene_config(count, preset, renderer_name))
+                start = time.perf_counter()
                 specs = [sampler.sample(0, i) for i in range(images + 1)]
+                sampling = (time.perf_counter() - start) / (images + 1)
                 produce_sample(specs[0], renderer, sampler.backgrounds, sampler.poses.geometries)  # warm-up
                 wall = render = 0.0
                 info = {}
@@ -73,6 +75,8 @@ def measure_backend(renderer_name: str, presets: list[str], counts: list[int], i
                         "objects": count,
                         "s_per_image": wall / images,
                         "outside_share": 1 - render / wall,
+                        "sampling_s": sampling,
+                        "outside_share_with_sampling": 1 - render / (wall + sampling * images),
                         "variant": info.get("variant", info.get("device", "")),
                         "samples": info.get("samples"),
                     }
@@ -126,14 +130,17 @@ def main() -> None:
         f"{args.images} timed images per row after one warm-up; per image: render, warp, annotate, "
         "composite, colour augmentation.",
         "",
-        "| backend | preset | objects | s / image | outside render call | variant / device | samples |",
-        "| --- | --- | ---: | ---: | ---: | --- | ---: |",
+        "| backend | preset | objects | s / image | outside render call | SceneSpec draw s | outside, draw included "
+        "| variant / device | samples |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
     ]
     for r in rows:
         outside = f"{100 * r['outside_share']:.1f}%" if "outside_share" in r else "-"
+        draw = f"{r['sampling_s']:.3f}" if "sampling_s" in r else "-"
+        with_draw = f"{100 * r['outside_share_with_sampling']:.1f}%" if "sampling_s" in r else "-"
         lines.append(
-            f"| {r['backend']} | {r['preset']} | {r['objects']} | {r['s_per_image']:.3f} | {outside} | "
-            f"{r.get('variant', '')} | {r.get('samples', '') or ''} |"
+            f"| {r['backend']} | {r['preset']} | {r['objects']} | {r['s_per_image']:.3f} | {outside} | {draw} | "
+            f"{with_draw} | {r.get('variant', '')} | {r.get('samples', '') or ''} |"
         )
     lines += ["", "Naive baseline / persistent Blender (fast), same specs, same run:", ""]
     lines += [f"- {n} objects: {naive[n] / fast[n]:.2f}x ({naive[n]:.3f} s vs {fast[n]:.3f} s)" for n in counts]

@@ -27,6 +27,8 @@ from PIL import Image, ImageOps
 
 from synthgen.spec import BackgroundSpec
 
+_DECODED_CACHE_SIZE = 32  # decoded photos kept per library (first in, first out)
+
 __all__ = [
     "BUILTIN_PHOTOS",
     "IMAGE_SUFFIXES",
@@ -431,6 +433,7 @@ class BackgroundLibrary:
         """
         if max_zoom < 1.0:
             raise ValueError(f"max_zoom {max_zoom} (expected >= 1)")
+        self._decoded: dict[str, np.ndarray] = {}
         self.max_zoom = float(max_zoom)
         self.image_set = image_set
         self.skipped: list[str] = []
@@ -513,7 +516,12 @@ class BackgroundLibrary:
             raise ValueError(f"background kind {spec.kind!r} (expected 'photo', 'procedural' or 'none')")
         if not spec.path:
             raise ValueError(f"background spec {spec} has kind 'photo' but no path")
-        image = read_rgb(spec.path)
+        image = self._decoded.get(spec.path)
+        if image is None:
+            image = read_rgb(spec.path)
+            if len(self._decoded) >= _DECODED_CACHE_SIZE:
+                self._decoded.pop(next(iter(self._decoded)))
+            self._decoded[spec.path] = image
         return cover_crop(image, width, height, np.random.default_rng(spec.seed), self.max_zoom)
 
     def load_or_fallback(self, spec: BackgroundSpec, width: int, height: int) -> tuple[np.ndarray, bool]:

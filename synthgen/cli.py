@@ -84,6 +84,14 @@ def _cmd_poses(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render_preview(args: argparse.Namespace) -> int:
+    from synthgen.render_preview import write_render_preview
+
+    out = write_render_preview(args.scene, args.out, n_images=args.n, renderer=args.renderer)
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from synthgen.demo import run_demo
 
@@ -128,6 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="override the scene's seed")
     p.set_defaults(func=_cmd_poses)
 
+    p = sub.add_parser("render-preview", help="render a few samples of a scene and show them with their masks")
+    p.add_argument("scene", help="scene YAML")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--n", type=int, default=4, help="images to render (default 4)")
+    p.add_argument("--renderer", choices=["blender", "mitsuba"], default=None, help="override the scene's renderer")
+    p.set_defaults(func=_cmd_render_preview)
+
     p = sub.add_parser("demo", help="run the main job on embedded defaults")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.set_defaults(func=_cmd_demo)
@@ -138,11 +153,12 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the `synthgen` console script."""
     from synthgen.config import ConfigError
     from synthgen.poses import PoseSamplingError
+    from synthgen.render.base import RenderError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, PoseSamplingError, ValueError, KeyError, FileNotFoundError) as exc:
+    except (ConfigError, PoseSamplingError, RenderError, ValueError, KeyError, FileNotFoundError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"synthgen: error: {message}", file=sys.stderr)
         return 2

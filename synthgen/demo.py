@@ -1,7 +1,8 @@
 """The main job on embedded defaults: what `make demo` runs.
 
-Today (foundation): build and check the built-in assets, draw their turntable sheets,
-sample Eq. 3.12 poses for the dice and animal-toy scenes and draw them.
+Today: build and check the built-in assets, draw their turntable sheets, sample
+Eq. 3.12 poses for the dice and animal-toy scenes and draw them, and render a few dice
+samples with each backend (masks drawn beside each image).
 """
 
 from __future__ import annotations
@@ -12,6 +13,16 @@ from pathlib import Path
 __all__ = ["run_demo"]
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def _in_own_process(fn, args: list[str]) -> None:
+    """One renderer per process: run a CLI call in a fresh spawned interpreter."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        if pool.submit(fn, args).result() != 0:
+            raise RuntimeError(f"synthgen {' '.join(args)} failed")
 
 
 def run_demo(out: Path) -> None:
@@ -32,4 +43,8 @@ def run_demo(out: Path) -> None:
     print("== Eq. 3.12 in-view poses")
     for scene in ("dice", "animal_toys"):
         cli(["poses", str(REPO / "scenes" / f"{scene}.yaml"), "--out", str(out / f"poses_{scene}.png"), "--n", "8"])
+    print("== rendered samples (Blender and Mitsuba, each in its own process)")
+    for renderer in ("blender", "mitsuba"):
+        _in_own_process(cli, ["render-preview", str(REPO / "scenes" / "dice.yaml"), "--renderer", renderer,
+                              "--out", str(out / f"render_{renderer}.png"), "--n", "3"])  # fmt: skip
     print(f"== done in {time.time() - start:.1f} s; pictures in {out}/")

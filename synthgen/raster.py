@@ -66,11 +66,44 @@ def covered_pixels(
 
 
 def coverage_mask(tri_uv: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(height, width) bool mask of pixels covered by any triangle (see `covered_pixels`)."""
-    mask = np.zeros(shape, dtype=bool)
-    for _, u, v, _ in covered_pixels(tri_uv, shape):
-        mask[v, u] = True
-    return mask
+    """(height, width) bool mask of pixels covered by any triangle (see `covered_pixels`).
+
+    Same rule as `covered_pixels`, without barycentrics: each edge function is gathered
+    and evaluated as a flat array (about twice as fast; silhouettes are the hot path of
+    pose sampling and annotation).
+    """
+    h, w = shape
+    mask = np.zeros(h * w, dtype=bool)
+    a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    lo = np.maximum(np.ceil(tri_uv.min(axis=1)).astype(np.int64), 0)
+    hi = np.minimum(np.floor(tri_uv.max(axis=1)).astype(np.int64), [w - 1, h - 1])
+    size = hi - lo + 1
+    keep = np.flatnonzero((size[:, 0] > 0) & (size[:, 1] > 0) & (np.abs(area) > 1e-12))
+    if keep.size == 0:
+        return mask.reshape(h, w)
+    sign = np.sign(area[keep])
+    edges = []
+    for p, q in ((b, c), (c, a), (a, b)):
+        p, q = p[keep], q[keep]
+        coef_a = -(q[:, 1] - p[:, 1]) * sign
+        coef_b = (q[:, 0] - p[:, 0]) * sign
+        edges.append((coef_a, coef_b, -(coef_a * p[:, 0] + coef_b * p[:, 1])))
+    lo, size = lo[keep], size[keep]
+    counts = size[:, 0] * size[:, 1]
+    parts = np.array_split(np.arange(keep.size), max(1, int(counts.sum() // _CHUNK_PAIRS) + 1))
+    for part in parts:
+        n_k = counts[part]
+        local = np.repeat(part, n_k)
+        offset = np.arange(local.size) - np.repeat(np.cumsum(n_k) - n_k, n_k)
+        bw = size[local, 0]
+        u = lo[local, 0] + offset % bw
+        v = lo[local, 1] + offset // bw
+        inside = np.ones(local.size, dtype=bool)
+        for coef_a, coef_b, coef_c in edges:
+            inside &= coef_a[local] * u + coef_b[local] * v + coef_c[local] >= 0
+        mask[v[inside] * w + u[inside]] = True
+    return mask.reshape(h, w)
 
 
 def zbuffer(tri_uv: np.ndarray, tri_depth: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

@@ -9,6 +9,7 @@ nothing is cut off, and in_view_fract = pixels inside the image / all pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -35,13 +36,17 @@ class Silhouette:
     origin: tuple[int, int]
     image_size: tuple[int, int]
 
-    @property
+    @cached_property
     def px_count_all(self) -> int:
         """Pixels of the whole silhouette on the unbounded image plane."""
         return int(self.mask.sum())
 
     def image_mask(self) -> np.ndarray:
-        """(height, width) bool: the silhouette clipped to the image."""
+        """(height, width) bool: the silhouette clipped to the image (a new array each call)."""
+        return self._image_mask.copy()
+
+    @cached_property
+    def _image_mask(self) -> np.ndarray:
         width, height = self.image_size
         out = np.zeros((height, width), dtype=bool)
         u0, v0 = self.origin
@@ -52,10 +57,10 @@ class Silhouette:
             out[iv0:iv1, iu0:iu1] = self.mask[iv0 - v0 : iv1 - v0, iu0 - u0 : iu1 - u0]
         return out
 
-    @property
+    @cached_property
     def px_count_in_image(self) -> int:
         """Silhouette pixels inside the image."""
-        return int(self.image_mask().sum())
+        return int(self._image_mask.sum())
 
     @property
     def in_view_fract(self) -> float:

@@ -604,7 +604,7 @@ class BlenderRenderer:
         if np.abs(raw_ids - ids).max(initial=0.0) > _ID_TOLERANCE:
             raise RenderError("blender: Object Index pass holds non-integer (blended) values")
         allowed = np.array([0, *(o.instance_id for o in spec.objects)])
-        present = np.unique(ids)
+        present = np.flatnonzero(np.bincount(ids.astype(np.int64).reshape(-1), minlength=1))  # faster than unique
         if not np.isin(present, allowed).all():
             raise RenderError(
                 f"blender: Object Index pass holds ids {present.tolist()}, expected only {allowed.tolist()}"
