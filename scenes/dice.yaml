@@ -14,7 +14,7 @@ pose:
   rotation: uniform
 lighting:
   count: [1, 3]
-  intensity_w: [20, 120]
+  intensity_w: [10, 60]
   color_temperature_k: [3000, 7500]
   elevation_deg: [15, 85]
   distance_m: [0.5, 2.0]
