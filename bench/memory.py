@@ -23,6 +23,7 @@ def rss_mb() -> float:
 
 
 def main() -> None:
+    from bench.report import update_section
     from synthgen.config import parse_scene_config
     from synthgen.render.base import make_renderer
     from synthgen.sampler import SceneSampler
@@ -57,16 +58,7 @@ def main() -> None:
         f"RSS after 100 images {first:.1f} MB, after {args.images} {last:.1f} MB "
         f"(growth {last - first:+.1f} MB).\n\n" + " ".join(f"{n}: {mb:.0f}" for n, mb in readings) + " (images: MB)\n"
     )
-    out = Path(args.out)
-    text = out.read_text() if out.exists() else "# Benchmarks\n\n"
-    marker = f"## Memory over {args.images} renders ({args.renderer}"
-    begin = text.find(marker)
-    if begin >= 0:
-        end = text.find("\n## ", begin + 1)
-        text = text[:begin] + section + (text[end + 1 :] if end >= 0 else "")
-    else:
-        text = text.rstrip("\n") + "\n\n" + section
-    out.write_text(text)
+    update_section(args.out, f"## Memory over {args.images} renders ({args.renderer}", section)
     print(section)
 
 

@@ -111,6 +111,8 @@ def in_own_process(fn, *args):
 
 
 def main() -> None:
+    from bench.report import update_section
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=4, help="timed images per configuration (default 4)")
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"), help="markdown file to update")
@@ -145,15 +147,7 @@ def main() -> None:
     lines += ["", "Naive baseline / persistent Blender (fast), same specs, same run:", ""]
     lines += [f"- {n} objects: {naive[n] / fast[n]:.2f}x ({naive[n]:.3f} s vs {fast[n]:.3f} s)" for n in counts]
     section = "\n".join(lines) + "\n"
-    out = Path(args.out)
-    text = out.read_text() if out.exists() else "# Benchmarks\n\n"
-    start = text.find("## Rendering (bench/render.py)")
-    if start >= 0:
-        end = text.find("\n## ", start + 1)
-        text = text[:start] + section + (text[end + 1 :] if end >= 0 else "")
-    else:
-        text = text.rstrip("\n") + "\n\n" + section
-    out.write_text(text)
+    update_section(args.out, "## Rendering (bench/render.py)", section)
     print(section)
 
 

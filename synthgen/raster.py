@@ -17,6 +17,20 @@ __all__ = ["coverage_mask", "covered_pixels", "zbuffer"]
 _CHUNK_PAIRS = 2_000_000
 
 
+def _pixel_boxes(tri_uv: np.ndarray, shape: tuple[int, int]):
+    """Signed doubled areas, and the box of pixel centres each triangle may cover, clipped
+    to the canvas: (area (m,), lo (m, 2), size (m, 2), keep: indices with a non-empty box
+    and a non-degenerate triangle)."""
+    h, w = shape
+    a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    lo = np.maximum(np.ceil(tri_uv.min(axis=1)).astype(np.int64), 0)
+    hi = np.minimum(np.floor(tri_uv.max(axis=1)).astype(np.int64), [w - 1, h - 1])
+    size = hi - lo + 1
+    keep = np.flatnonzero((size[:, 0] > 0) & (size[:, 1] > 0) & (np.abs(area) > 1e-12))
+    return area, lo, size, keep
+
+
 def covered_pixels(
     tri_uv: np.ndarray, shape: tuple[int, int]
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
@@ -30,13 +44,8 @@ def covered_pixels(
         (face, u, v, bary): (k,) int64 triangle indices, (k,) int64 u and v, and
         (k, 3) float64 barycentric weights of the pixel centre in that triangle.
     """
-    h, w = shape
     a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    lo = np.maximum(np.ceil(tri_uv.min(axis=1)).astype(np.int64), 0)
-    hi = np.minimum(np.floor(tri_uv.max(axis=1)).astype(np.int64), [w - 1, h - 1])
-    size = hi - lo + 1
-    keep = np.flatnonzero((size[:, 0] > 0) & (size[:, 1] > 0) & (np.abs(area) > 1e-12))
+    area, lo, size, keep = _pixel_boxes(tri_uv, shape)
     if keep.size == 0:
         return
     # Edge function of the edge opposite corner i, as w_i(u, v) = A u + B v + C, scaled by
@@ -75,11 +84,7 @@ def coverage_mask(tri_uv: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     h, w = shape
     mask = np.zeros(h * w, dtype=bool)
     a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    lo = np.maximum(np.ceil(tri_uv.min(axis=1)).astype(np.int64), 0)
-    hi = np.minimum(np.floor(tri_uv.max(axis=1)).astype(np.int64), [w - 1, h - 1])
-    size = hi - lo + 1
-    keep = np.flatnonzero((size[:, 0] > 0) & (size[:, 1] > 0) & (np.abs(area) > 1e-12))
+    area, lo, size, keep = _pixel_boxes(tri_uv, shape)
     if keep.size == 0:
         return mask.reshape(h, w)
     sign = np.sign(area[keep])

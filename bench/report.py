@@ -1,0 +1,20 @@
+"""Writing benchmark results into BENCHMARKS.md: one section per benchmark, replaced in place."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["update_section"]
+
+
+def update_section(path: str | Path, heading: str, section: str) -> None:
+    """Replace the section that starts with `heading` (or append it) in the markdown file."""
+    out = Path(path)
+    text = out.read_text() if out.exists() else "# Benchmarks\n\n"
+    start = text.find(heading)
+    if start >= 0:
+        end = text.find("\n## ", start + 1)
+        text = text[:start] + section + (text[end + 1 :] if end >= 0 else "")
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    out.write_text(text)
