@@ -89,7 +89,16 @@ _SRGB_U8_TO_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)
 def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
     """Linear light -> sRGB-encoded float32 in [0, 1] (clipped first; no quantisation)."""
     x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
+    if x.ndim == 0:
+        x = x.reshape(1)
+    flat = np.ascontiguousarray(x).reshape(-1, 1)
+    # cv2.pow is SIMD: twice as fast as numpy's pow on a 640x480 image, same to 4e-7.
+    out = cv2.pow(flat, 1 / 2.4)
+    out *= np.float32(1.055)
+    out -= np.float32(0.055)
+    low = flat <= 0.0031308
+    out[low] = flat[low] * np.float32(12.92)
+    return out.reshape(np.shape(linear)).astype(np.float32, copy=False)
 
 
 def linear_to_srgb_u8(linear: np.ndarray) -> np.ndarray:
