@@ -84,6 +84,31 @@ def _cmd_poses(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from synthgen.config import load_scene_config
+    from synthgen.pipeline import run_render
+
+    config = load_scene_config(args.scene)
+    output = replace(
+        config.output,
+        images=args.images if args.images is not None else config.output.images,
+        shard_size=args.shard_size if args.shard_size is not None else config.output.shard_size,
+    )
+    if output.images < 1 or output.shard_size < 1:
+        raise ValueError(f"--images {output.images} / --shard-size {output.shard_size} (expected positive integers)")
+    render = replace(config.render, renderer=args.renderer or config.render.renderer)
+    config = replace(config, output=output, render=render, seed=config.seed if args.seed is None else args.seed)
+    try:
+        summary = run_render(config, args.out, workers=args.workers, ray_address=args.ray)
+    except RuntimeError as exc:
+        print(f"synthgen: error: {exc}", file=sys.stderr)
+        return 1
+    print(summary.line())
+    return 0
+
+
 def _cmd_render_preview(args: argparse.Namespace) -> int:
     from synthgen.render_preview import write_render_preview
 
@@ -136,6 +161,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="override the scene's seed")
     p.set_defaults(func=_cmd_poses)
 
+    p = sub.add_parser("render", help="render a scene into bop-webdataset shards (resumes an interrupted run)")
+    p.add_argument("scene", help="scene YAML")
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--images", type=int, default=None, help="override output.images")
+    p.add_argument("--shard-size", type=int, default=None, help="override output.shard_size")
+    p.add_argument("--renderer", choices=["blender", "mitsuba"], default=None, help="override render.renderer")
+    p.add_argument("--workers", type=int, default=1, help="renderer processes (default 1)")
+    p.add_argument("--seed", type=int, default=None, help="override the scene's seed")
+    p.add_argument(
+        "--ray", default=None, metavar="ADDRESS",
+        help="run shard tasks on a Ray cluster: auto, ray://host:port, or local (start one here)",
+    )  # fmt: skip
+    p.set_defaults(func=_cmd_render)
+
     p = sub.add_parser("render-preview", help="render a few samples of a scene and show them with their masks")
     p.add_argument("scene", help="scene YAML")
     p.add_argument("--out", required=True, help="PNG file to write")
@@ -164,8 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except BrokenPipeError:  # output piped into `head` and the like
         return 0
-    except KeyboardInterrupt:
-        print("synthgen: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(f"synthgen: interrupted{': ' + str(exc) if str(exc) else ''}", file=sys.stderr)
         return 130
 
 

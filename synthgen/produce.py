@@ -7,6 +7,7 @@ part of the augmentation runs last and never touches annotations.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -43,6 +44,7 @@ class Sample:
     spec: SceneSpec
     render_info: dict[str, Any] = field(default_factory=dict)
     background_skipped: bool = False
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage (render, warp, annotate, finish)
 
 
 def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> Sample:
@@ -56,7 +58,14 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
     """
     from synthgen.composite import augment_colour, composite, warp_render
 
+    clock = [time.perf_counter()]
+
+    def lap() -> float:
+        clock.append(time.perf_counter())
+        return clock[-1] - clock[-2]
+
     result: RenderResult = renderer.render(spec)
+    timings = {"render": lap()}
     K = spec.camera.K_array
     warped, K_new, _ = warp_render(result, K, spec.augmentation)
     K_check, poses = augmented_camera_and_poses(K, [(o.R_array, o.t_array) for o in spec.objects], spec.augmentation)
@@ -66,6 +75,7 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         PosedInstance(o.instance_id, o.class_name, o.class_id, R, t)
         for o, (R, t) in zip(spec.objects, poses, strict=True)
     ]
+    timings["warp"] = lap()
     annotations = annotate_instances(
         warped.instance_ids,
         warped.depth,
@@ -76,10 +86,12 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         ],
         K_new,
     )  # fmt: skip
+    timings["annotate"] = lap()
     width, height = spec.camera.width, spec.camera.height
     background, skipped = backgrounds.load_or_fallback(spec.background, width, height)
     linear = composite(warped.rgb, warped.alpha, background)
     image = augment_colour(linear, spec.augmentation)
+    timings["finish"] = lap()
     return Sample(
         image=image,
         depth=warped.depth.astype(np.float32),
@@ -90,4 +102,5 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         spec=spec,
         render_info=dict(result.info),
         background_skipped=bool(skipped),
+        timings=timings,
     )

@@ -1,0 +1,376 @@
+"""`synthgen render`: shard tasks, a pool of renderer processes, atomic shards, resume.
+
+Images are numbered 0..N-1 and cut into shards of `shard_size`; shard s holds images
+s*K .. s*K+K-1, and sample j of shard s is drawn from (seed, s, j), so a shard is an
+independent unit of work whose content does not depend on which worker renders it or
+how many workers there are. Splits take whole shards (the first ones go to the first
+split). Each worker process owns one renderer (Blender's Python is not thread-safe).
+
+A shard is written under a temporary name and renamed when complete; the manifest
+(dataset.json) records it with its sha256 only after that. A killed run leaves at most
+temporary files, which the next identical command removes before it renders the
+missing shards. A lock file refuses a second concurrent run into the same folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from synthgen.config import SceneConfig
+
+__all__ = ["RenderSummary", "ShardTask", "plan_shards", "run_render"]
+
+FORMAT = "synthgen-bop-webdataset"
+FORMAT_VERSION = 1
+MAX_TRIES = 3
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One shard to render: global index (seeds), split and file name, sample count."""
+
+    shard: int
+    split: str
+    name: str
+    samples: int
+    first_image: int
+
+
+@dataclass
+class RenderSummary:
+    """What a run did; printed at the end and returned to callers."""
+
+    images: int = 0
+    shards: int = 0
+    skipped_shards: int = 0
+    seconds: float = 0.0
+    skipped_backgrounds: int = 0
+    retries: int = 0
+    failed: list[str] = dataclasses.field(default_factory=list)
+
+    def line(self) -> str:
+        rate = self.images / self.seconds if self.seconds else 0.0
+        return (
+            f"{self.images} images in {self.shards} shards ({self.skipped_shards} already done), "
+            f"{self.seconds:.1f} s, {rate:.2f} images/s, {self.skipped_backgrounds} skipped backgrounds, "
+            f"{self.retries} retries" + (f", FAILED: {', '.join(self.failed)}" if self.failed else "")
+        )
+
+
+def plan_shards(images: int, shard_size: int, splits: tuple[tuple[str, float], ...]) -> list[ShardTask]:
+    """Cut N images into shards and assign whole shards to splits (in order of the splits)."""
+    n_shards = math.ceil(images / shard_size)
+    if not splits:
+        assignment = [("", s) for s in range(n_shards)]
+    else:
+        assignment, start = [], 0
+        for i, (name, fraction) in enumerate(splits):
+            count = n_shards - start if i == len(splits) - 1 else round(fraction * n_shards)
+            assignment += [(name, s) for s in range(start, start + count)]
+            start += count
+    tasks, local = [], {}
+    for split, shard in assignment:
+        k = local.get(split, 0)
+        local[split] = k + 1
+        first = shard * shard_size
+        tasks.append(ShardTask(shard, split, f"shard-{k:06d}.tar", min(shard_size, images - first), first))
+    return tasks
+
+
+def config_hash(config: SceneConfig) -> str:
+    """sha256 of the resolved config: what decides every pixel and annotation."""
+    return hashlib.sha256(json.dumps(dataclasses.asdict(config), sort_keys=True).encode()).hexdigest()
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    tmp.replace(path)
+
+
+# ----------------------------------------------------------------------------- workers
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(config: SceneConfig) -> None:
+    """Build this process's sampler and its one renderer (kept for every later shard)."""
+    from synthgen.render.base import make_renderer
+    from synthgen.sampler import SceneSampler
+
+    digest = config_hash(config)
+    if _WORKER.get("config_hash") == digest:
+        return
+    if "renderer" in _WORKER:
+        _WORKER.pop("renderer").close()
+    _WORKER["sampler"] = SceneSampler(config)
+    _WORKER["renderer"] = make_renderer(config.render.renderer)
+    _WORKER["output"] = config.output
+    _WORKER["config_hash"] = digest
+
+
+def _render_shard_in(config: SceneConfig, task: ShardTask, out_dir: str):
+    """A shard task for Ray: the worker process keeps its renderer between tasks."""
+    _worker_init(config)
+    return _render_shard(task, out_dir)
+
+
+def _render_shard(task: ShardTask, out_dir: str) -> tuple[ShardTask, Any, list[str], int, dict]:
+    from synthgen.produce import produce_sample
+    from synthgen.shards import ShardWriter, sample_members
+
+    sampler, renderer, output = _WORKER["sampler"], _WORKER["renderer"], _WORKER["output"]
+    folder = Path(out_dir) / task.split if task.split else Path(out_dir)
+    keys, skipped, info = [], 0, {}
+    with ShardWriter(folder / task.name) as writer:
+        for j in range(task.samples):
+            spec = sampler.sample(task.shard, j)
+            sample = produce_sample(spec, renderer, sampler.backgrounds, sampler.poses.geometries)
+            key = f"{task.shard:06d}_{j:06d}"
+            writer.add(key, sample_members(key, sample, output.image_format, output.jpeg_quality, output.depth))
+            keys.append(key)
+            skipped += int(sample.background_skipped)
+            info = sample.render_info
+        record = writer.close()
+    return task, record, keys, skipped, info
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def _ray_results(address: str, config: SceneConfig, tasks: list[ShardTask], out_dir: str, workers: int):
+    """Run shard tasks on a Ray cluster; yield (task, result or exception) as they finish.
+
+    Every node must see `out_dir` at the same path (a shared filesystem) and have
+    synthgen installed. Ray retries a task whose worker process died (max_retries=2).
+    """
+    import ray
+
+    ray.init(address=None if address == "local" else address, ignore_reinit_error=True, log_to_driver=False)
+    remote = ray.remote(num_cpus=1, max_retries=2)(_render_shard_in)
+    limit = workers if workers > 0 else max(1, int(ray.cluster_resources().get("CPU", 1)))
+    queue, running = list(tasks), {}
+    while queue or running:
+        while queue and len(running) < limit:
+            task = queue.pop(0)
+            running[remote.remote(config, task, out_dir)] = task
+        ready, _ = ray.wait(list(running), num_returns=1)
+        task = running.pop(ready[0])
+        try:
+            yield task, ray.get(ready[0])
+        except Exception as exc:
+            yield task, exc
+
+
+class _Lock:
+    """An exclusive lock on DIR/.synthgen.lock, refused (not waited for) when held."""
+
+    def __init__(self, out_dir: Path):
+        self.path = out_dir / ".synthgen.lock"
+
+    def __enter__(self) -> _Lock:
+        self.fh = open(self.path, "a+")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.fh.seek(0)
+            holder = self.fh.read().strip() or "another process"
+            self.fh.close()
+            raise RuntimeError(
+                f"{self.path.parent}: another synthgen render is writing here ({holder}); "
+                "wait for it to finish or choose another --out"
+            ) from None
+        self.fh.seek(0)
+        self.fh.truncate()
+        self.fh.write(f"pid {os.getpid()}")
+        self.fh.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        fcntl.flock(self.fh, fcntl.LOCK_UN)
+        self.fh.close()
+
+
+def _versions(renderer: str) -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    import synthgen
+
+    out = {"synthgen": synthgen.__version__}
+    for package in ("bpy", "mitsuba", "numpy"):
+        try:
+            out[package] = version(package)
+        except PackageNotFoundError:
+            out[package] = "not installed"
+    out["renderer"] = renderer
+    return out
+
+
+def run_render(
+    config: SceneConfig, out_dir: str | Path, workers: int = 1, progress: bool = True, ray_address: str | None = None
+) -> RenderSummary:
+    """Render the dataset of `config` into `out_dir`, resuming whatever is already complete.
+
+    Args:
+        workers: renderer processes (local), or concurrent tasks on Ray (0 = all CPUs).
+        ray_address: run the shard tasks on this Ray cluster ("auto", "ray://host:port",
+            or "local" to start one on this machine) instead of local processes.
+
+    Raises:
+        RuntimeError: another run holds the folder, or the folder holds a dataset of a
+            different config, or shards failed after MAX_TRIES attempts.
+    """
+    from synthgen.bop_io import write_models_folder
+    from synthgen.shards import sha256_file
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = RenderSummary()
+    start = time.time()
+    with _Lock(out):
+        manifest_path = out / "dataset.json"
+        digest = config_hash(config)
+        tasks = plan_shards(config.output.images, config.output.shard_size, config.output.splits)
+        if manifest_path.exists():
+            manifest = json.loads(manifest_path.read_text())
+            if manifest.get("config_hash") != digest:
+                theirs = str(manifest.get("config_hash", "?"))[:12]
+                raise RuntimeError(
+                    f"{manifest_path}: holds a dataset of another config (hash {theirs}, this one {digest[:12]}); "
+                    "render into a new --out or delete the folder"
+                )
+        else:
+            manifest = {
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "config": dataclasses.asdict(config),
+                "config_hash": digest,
+                "seed": config.seed,
+                "versions": _versions(config.render.renderer),
+                "classes": list(config.objects.classes),
+                "images": config.output.images,
+                "shards": {},
+                "state": "running",
+            }
+        for stale in out.rglob(".shard-*.tmp-*"):
+            stale.unlink()
+        done = manifest["shards"]
+        todo = []
+        for task in tasks:
+            rel = f"{task.split}/{task.name}" if task.split else task.name
+            record = done.get(rel)
+            if record and (out / rel).exists() and sha256_file(out / rel) == record["sha256"]:
+                summary.skipped_shards += 1
+                continue
+            done.pop(rel, None)
+            todo.append(task)
+        for split in {t.split for t in tasks}:
+            (out / split).mkdir(parents=True, exist_ok=True)
+        if not (out / "models" / "models_info.json").exists():
+            from synthgen.assets.registry import load_registry
+
+            write_models_folder(out, load_registry(config.objects.asset_dirs), list(config.objects.classes))
+        manifest["state"] = "running"
+        _write_json(manifest_path, manifest)
+        tries: dict[int, int] = {}
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=sum(t.samples for t in tasks), initial=sum(t.samples for t in tasks) - sum(
+                t.samples for t in todo), unit="img", desc=f"render {out.name}", dynamic_ncols=True)  # fmt: skip
+        interrupted = False
+
+        def record_result(task: ShardTask, result: Any) -> bool:
+            """Book one finished task; False when it failed and should run again."""
+            if isinstance(result, BaseException):
+                tries[task.shard] = tries.get(task.shard, 0) + 1
+                if tries[task.shard] < MAX_TRIES:
+                    summary.retries += 1
+                    return False
+                summary.failed.append(f"{task.name}: {type(result).__name__}: {result}")
+                return True
+            task, record, keys, skipped, info = result
+            rel = f"{task.split}/{task.name}" if task.split else task.name
+            done[rel] = {**dataclasses.asdict(record), "shard_index": task.shard, "split": task.split, "keys": keys}
+            manifest["render_info"] = info
+            _write_json(manifest_path, manifest)
+            summary.images += task.samples
+            summary.shards += 1
+            summary.skipped_backgrounds += skipped
+            if bar is not None:
+                bar.update(task.samples)
+            return True
+
+        pool_restarts = 0
+        try:
+            pending = list(todo)
+            while pending:
+                if ray_address:
+                    retry = [t for t, r in _ray_results(ray_address, config, pending, str(out), workers)
+                             if not record_result(t, r)]  # fmt: skip
+                    pending = retry
+                    continue
+                with ProcessPoolExecutor(
+                    max(1, min(workers, len(pending))),
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_worker_init,
+                    initargs=(config,),
+                ) as pool:
+                    futures = {pool.submit(_render_shard, t, str(out)): t for t in pending}
+                    pending = []
+                    while futures:
+                        finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                        for future in finished:
+                            task = futures.pop(future)
+                            try:
+                                result = future.result()
+                            except BrokenProcessPool as exc:  # a worker died: new pool, same shards
+                                pending += [task, *futures.values()]
+                                futures = {}
+                                summary.retries += 1
+                                pool_restarts += 1
+                                if pool_restarts > MAX_TRIES * len(tasks):
+                                    raise RuntimeError(f"renderer processes keep dying: {exc}") from exc
+                                break
+                            except Exception as exc:  # the shard's render raised
+                                result = exc
+                            if not record_result(task, result):
+                                futures[pool.submit(_render_shard, task, str(out))] = task
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            if bar is not None:
+                bar.close()
+        for split in {t.split for t in tasks}:
+            key_to_shard = {}
+            for rel, record in sorted(done.items()):
+                if record["split"] == split:
+                    index = int(rel.rsplit("-", 1)[1].split(".")[0])
+                    key_to_shard.update({k: index for k in record["keys"]})
+            _write_json(out / split / "key_to_shard.json", key_to_shard)
+        complete = len(done) == len(tasks)
+        manifest["state"] = "complete" if complete else "incomplete"
+        _write_json(manifest_path, manifest)
+    summary.seconds = time.time() - start
+    if interrupted:
+        raise KeyboardInterrupt(
+            f"stopped: {len(done)} of {len(tasks)} shards complete; rerun the same command to resume"
+        )
+    if summary.failed:
+        raise RuntimeError(
+            f"{len(summary.failed)} shard(s) failed after {MAX_TRIES} tries: " + "; ".join(summary.failed)
+        )
+    return summary

@@ -1,0 +1,133 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from synthgen.config import load_scene_config
+from synthgen.pipeline import _Lock, plan_shards, run_render
+
+pytestmark = pytest.mark.slow
+
+SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
+
+
+def smoke_config(images=8, shard_size=4, renderer="mitsuba", splits=()):
+    cfg = load_scene_config(SMOKE)
+    return replace(
+        cfg,
+        output=replace(cfg.output, images=images, shard_size=shard_size, splits=splits),
+        render=replace(cfg.render, renderer=renderer),
+    )
+
+
+def members_by_key(folder: Path) -> dict[str, dict[str, bytes]]:
+    out: dict[str, dict[str, bytes]] = {}
+    for shard in sorted(folder.glob("shard-*.tar")):
+        with tarfile.open(shard) as tar:
+            for m in tar.getmembers():
+                key, ext = m.name.split(".", 1)
+                out.setdefault(key, {})[ext] = tar.extractfile(m).read()
+    return out
+
+
+def test_plan_assigns_whole_shards_to_splits():
+    tasks = plan_shards(10, 3, (("train", 0.5), ("val", 0.5)))
+    assert [t.samples for t in tasks] == [3, 3, 3, 1]
+    assert [t.split for t in tasks] == ["train", "train", "val", "val"]
+    assert [t.name for t in tasks] == ["shard-000000.tar", "shard-000001.tar"] * 2
+    assert [t.shard for t in tasks] == [0, 1, 2, 3]
+
+
+def test_two_workers_write_the_expected_shards(tmp_path):
+    summary = run_render(smoke_config(), tmp_path, workers=2, progress=False)
+    assert summary.images == 8 and summary.shards == 2
+    manifest = json.loads((tmp_path / "dataset.json").read_text())
+    assert manifest["state"] == "complete" and len(manifest["shards"]) == 2
+    key_to_shard = json.loads((tmp_path / "key_to_shard.json").read_text())
+    assert len(key_to_shard) == 8 and set(key_to_shard.values()) == {0, 1}
+    samples = members_by_key(tmp_path)
+    assert set(samples) == set(key_to_shard)
+    for members in samples.values():
+        assert {"rgb.png", "depth.png", "camera.json", "gt.json", "gt_info.json", "mask.json", "mask_visib.json",
+                "synthgen.json"} <= set(members)  # fmt: skip
+    assert (tmp_path / "models" / "models_info.json").exists()
+    assert not list(tmp_path.rglob("*.tmp*"))
+
+
+def test_annotations_do_not_depend_on_the_worker_count(tmp_path):
+    run_render(smoke_config(), tmp_path / "one", workers=1, progress=False)
+    run_render(smoke_config(), tmp_path / "two", workers=2, progress=False)
+    one, two = members_by_key(tmp_path / "one"), members_by_key(tmp_path / "two")
+    assert set(one) == set(two)
+    for key in one:
+        for ext in ("gt.json", "gt_info.json", "mask.json", "mask_visib.json", "camera.json"):
+            assert one[key][ext] == two[key][ext], (key, ext)
+
+
+def test_killed_render_resumes_without_duplicate_samples(tmp_path):
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(out), "--images", "12",
+           "--shard-size", "2", "--renderer", "mitsuba"]  # fmt: skip
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        manifest = out / "dataset.json"
+        if manifest.exists() and len(json.loads(manifest.read_text())["shards"]) >= 1:
+            break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = json.loads((out / "dataset.json").read_text())
+    assert 1 <= len(partial["shards"]) < 6 and partial["state"] == "running"
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert "already done" in result.stdout
+    keys = Counter()
+    for shard in sorted(out.glob("shard-*.tar")):
+        with tarfile.open(shard) as tar:
+            keys.update(m.name.split(".", 1)[0] for m in tar.getmembers() if m.name.endswith(".gt.json"))
+    assert len(keys) == 12 and set(keys.values()) == {1}
+    assert json.loads((out / "dataset.json").read_text())["state"] == "complete"
+    assert not list(out.rglob("*.tmp*"))
+
+
+def test_a_second_run_into_the_same_folder_is_refused(tmp_path):
+    with _Lock(tmp_path):
+        result = subprocess.run(
+            [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(tmp_path), "--images", "2"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    assert result.returncode == 1
+    assert "another synthgen render is writing here" in result.stderr
+
+
+def test_a_folder_of_another_config_is_refused(tmp_path):
+    run_render(smoke_config(images=2, shard_size=2), tmp_path, progress=False)
+    with pytest.raises(RuntimeError, match="holds a dataset of another config"):
+        run_render(smoke_config(images=4, shard_size=2), tmp_path, progress=False)
+
+
+def test_local_ray_cluster_gives_the_same_annotations_as_local_workers(tmp_path):
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        run_render(smoke_config(), tmp_path / "ray", workers=2, progress=False, ray_address="auto")
+    finally:
+        ray.shutdown()
+    run_render(smoke_config(), tmp_path / "local", workers=1, progress=False)
+    via_ray, local = members_by_key(tmp_path / "ray"), members_by_key(tmp_path / "local")
+    assert set(via_ray) == set(local) and len(local) == 8
+    for key in local:
+        for ext in ("gt.json", "gt_info.json", "mask.json", "mask_visib.json"):
+            assert via_ray[key][ext] == local[key][ext], (key, ext)
