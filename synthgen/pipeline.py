@@ -95,7 +95,7 @@ def config_hash(config: SceneConfig) -> str:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
     tmp.replace(path)
 
@@ -264,7 +264,7 @@ def run_render(
                 "shards": {},
                 "state": "running",
             }
-        for stale in out.rglob(".shard-*.tmp-*"):
+        for stale in out.rglob(".*.tmp-*"):  # we hold the lock: any temporary file is a dead run's
             stale.unlink()
         done = manifest["shards"]
         todo = []
