@@ -21,6 +21,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -113,6 +114,8 @@ def _worker_init(config: SceneConfig) -> None:
     digest = config_hash(config)
     if _WORKER.get("config_hash") == digest:
         return
+    if multiprocessing.parent_process() is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
     if "renderer" in _WORKER:
         _WORKER.pop("renderer").close()
     _WORKER["sampler"] = SceneSampler(config)
@@ -331,24 +334,32 @@ def run_render(
                 ) as pool:
                     futures = {pool.submit(_render_shard, t, str(out)): t for t in pending}
                     pending = []
-                    while futures:
-                        finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                        for future in finished:
-                            task = futures.pop(future)
-                            try:
-                                result = future.result()
-                            except BrokenProcessPool as exc:  # a worker died: new pool, same shards
-                                pending += [task, *futures.values()]
-                                futures = {}
-                                summary.retries += 1
-                                pool_restarts += 1
-                                if pool_restarts > MAX_TRIES * len(tasks):
-                                    raise RuntimeError(f"renderer processes keep dying: {exc}") from exc
-                                break
-                            except Exception as exc:  # the shard's render raised
-                                result = exc
-                            if not record_result(task, result):
-                                futures[pool.submit(_render_shard, task, str(out))] = task
+                    try:
+                        while futures:
+                            finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                            for future in finished:
+                                task = futures.pop(future)
+                                try:
+                                    result = future.result()
+                                except BrokenProcessPool as exc:  # a worker died: new pool, same shards
+                                    pending += [task, *futures.values()]
+                                    futures = {}
+                                    summary.retries += 1
+                                    pool_restarts += 1
+                                    if pool_restarts > MAX_TRIES * len(tasks):
+                                        raise RuntimeError(f"renderer processes keep dying: {exc}") from exc
+                                    break
+                                except Exception as exc:  # the shard's render raised
+                                    result = exc
+                                if not record_result(task, result):
+                                    futures[pool.submit(_render_shard, task, str(out))] = task
+                    except KeyboardInterrupt:
+                        # Ctrl-C: workers ignore SIGINT, so stop them here; their unfinished
+                        # shards are only temporary files, removed by the next run.
+                        for process in list(getattr(pool, "_processes", {}).values()):
+                            process.terminate()
+                        pool.shutdown(wait=False, cancel_futures=True)
+                        raise
         except KeyboardInterrupt:
             interrupted = True
         finally:

@@ -131,3 +131,26 @@ def test_local_ray_cluster_gives_the_same_annotations_as_local_workers(tmp_path)
     for key in local:
         for ext in ("gt.json", "gt_info.json", "mask.json", "mask_visib.json"):
             assert via_ray[key][ext] == local[key][ext], (key, ext)
+
+
+def test_ctrl_c_stops_cleanly_keeping_the_complete_shards(tmp_path):
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(out), "--images", "300",
+           "--shard-size", "10", "--renderer", "mitsuba", "--workers", "2"]  # fmt: skip
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        manifest = out / "dataset.json"
+        if manifest.exists() and len(json.loads(manifest.read_text())["shards"]) >= 1:
+            break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends: the whole process group
+    try:
+        _, stderr = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise AssertionError("render did not stop within 60 s of Ctrl-C") from None
+    assert proc.returncode == 130
+    assert "rerun the same command to resume" in stderr and "Traceback" not in stderr
+    manifest = json.loads((out / "dataset.json").read_text())
+    assert manifest["state"] == "incomplete" and 1 <= len(manifest["shards"]) < 30
