@@ -109,6 +109,45 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    import json
+
+    from synthgen.qa import check_dataset
+
+    report = check_dataset(args.dir, max_samples=args.max_samples)
+    print(json.dumps(report.to_dict(), indent=1) if args.json else report.text())
+    return 0 if report.ok else 1
+
+
+def _cmd_preview(args: argparse.Namespace) -> int:
+    from synthgen.preview import write_preview
+
+    print(f"wrote {write_preview(args.dir, args.out, n=args.n, split=args.split)}")
+    return 0
+
+
+def _cmd_stats(args: argparse.Namespace) -> int:
+    from synthgen.stats import write_stats
+
+    print(f"wrote {write_stats(args.dir, args.out)}")
+    return 0
+
+
+def _cmd_import_bop(args: argparse.Namespace) -> int:
+    from synthgen.bop_convert import import_bop
+
+    out = import_bop(args.split_dir, args.models, args.out, shard_size=args.shard_size, split=args.split)
+    print(f"imported {args.split_dir} into {out}")
+    return 0
+
+
+def _cmd_export_bop(args: argparse.Namespace) -> int:
+    from synthgen.bop_convert import export_bop
+
+    print(f"exported {args.dir} to {export_bop(args.dir, args.out)} (bop-scenewise)")
+    return 0
+
+
 def _cmd_render_preview(args: argparse.Namespace) -> int:
     from synthgen.render_preview import write_render_preview
 
@@ -174,6 +213,37 @@ def build_parser() -> argparse.ArgumentParser:
         help="run shard tasks on a Ray cluster: auto, ray://host:port, or local (start one here)",
     )  # fmt: skip
     p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("check", help="check a dataset: bounds, in-view, masks, gt_info, checksums (exit 1 on failure)")
+    p.add_argument("dir", help="dataset folder")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--max-samples", type=int, default=None, help="check at most this many samples")
+    p.set_defaults(func=_cmd_check)
+
+    p = sub.add_parser("preview", help="contact sheet of samples with projected 3D boxes and axes")
+    p.add_argument("dir", help="dataset folder")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--n", type=int, default=16, help="samples to show (default 16)")
+    p.add_argument("--split", default=None, help="split to show (default: the first)")
+    p.set_defaults(func=_cmd_preview)
+
+    p = sub.add_parser("stats", help="histograms of depth, offsets, rotations, visibility, counts")
+    p.add_argument("dir", help="dataset folder")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.set_defaults(func=_cmd_stats)
+
+    p = sub.add_parser("import-bop", help="read a BOP scenewise split into synthgen shards")
+    p.add_argument("split_dir", help="BOP split folder (scene folders with scene_gt.json, rgb/, ...)")
+    p.add_argument("--models", required=True, help="BOP models folder (models_info.json, obj_*.ply)")
+    p.add_argument("--out", required=True, help="dataset folder to write")
+    p.add_argument("--shard-size", type=int, default=100, help="images per shard (default 100)")
+    p.add_argument("--split", default="", help="write the shards into OUT/SPLIT/")
+    p.set_defaults(func=_cmd_import_bop)
+
+    p = sub.add_parser("export-bop", help="write a synthgen dataset as a BOP scenewise split")
+    p.add_argument("dir", help="dataset folder")
+    p.add_argument("--out", required=True, help="BOP folder to write (new or empty)")
+    p.set_defaults(func=_cmd_export_bop)
 
     p = sub.add_parser("render-preview", help="render a few samples of a scene and show them with their masks")
     p.add_argument("scene", help="scene YAML")

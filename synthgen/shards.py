@@ -456,7 +456,9 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
         {"key", "image": (H, W, 3) uint8, "depth": (H, W) float32 metres or None,
          "K": (3, 3) float64, "depth_scale": float (mm per PNG unit),
          "obj_ids": [int], "poses": [(R (3, 3), t (3,) metres)], "gt_info": [dict],
-         "masks", "masks_visib": (N, H, W) bool, "synthgen": dict or None}
+         "masks", "masks_visib": (N, H, W) bool, "synthgen": dict or None}; gt_info, masks and
+        masks_visib are None when the sample has no such member (e.g. imported BOP data). A
+        mask member may be a list (ours) or a dict keyed "0", "1", ... (bop_toolkit's writer).
 
     Raises:
         ShardError: naming the sample and the member that is missing or corrupt, or
@@ -473,7 +475,7 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
     def fail(member: str, why: str) -> ShardError:
         return ShardError(f"{source}: {member}: {why}")
 
-    def load_json(member: str, expected: type, required: bool = True) -> Any:
+    def load_json(member: str, expected: type | tuple[type, ...], required: bool = True) -> Any:
         if member not in members:
             if required:
                 raise fail(member, "missing member (the shard is incomplete or not bop-webdataset)")
@@ -483,7 +485,9 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
         except (ValueError, UnicodeDecodeError) as exc:
             raise fail(member, f"not valid JSON ({exc})") from exc
         if not isinstance(value, expected):
-            raise fail(member, f"expected a JSON {expected.__name__}, got {type(value).__name__}")
+            kinds = expected if isinstance(expected, tuple) else (expected,)
+            names = " or ".join(k.__name__ for k in kinds)
+            raise fail(member, f"expected a JSON {names}, got {type(value).__name__}")
         return value
 
     rgb = "rgb.jpg" if "rgb.jpg" in members else "rgb.png"
@@ -518,10 +522,17 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
             poses.append(bop_io.pose_from_bop(record["cam_R_m2c"], record["cam_t_m2c"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise fail("gt.json", f"instance {i}: {exc!r}") from exc
-    gt_info = load_json("gt_info.json", list)
+    gt_info = load_json("gt_info.json", list, required=False)
 
-    def load_masks(member: str) -> np.ndarray:
-        rles = load_json(member, list)
+    def load_masks(member: str) -> np.ndarray | None:
+        rles = load_json(member, (list, dict), required=False)
+        if rles is None:
+            return None
+        if isinstance(rles, dict):  # bop_toolkit's writer keys the instances "0", "1", ...
+            try:
+                rles = [rles[k] for k in sorted(rles, key=int)]
+            except ValueError as exc:
+                raise fail(member, f"instance keys must be integers, got {sorted(rles)}") from exc
         masks = []
         for i, rle in enumerate(rles):
             try:
@@ -533,10 +544,11 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
             masks.append(mask)
         return np.stack(masks) if masks else np.zeros((0, height, width), dtype=bool)
 
+    # gt_info and masks are optional (BOP test splits without masks, imports that lack them): None then.
     masks, masks_visib = load_masks("mask.json"), load_masks("mask_visib.json")
-    for member, n in (("gt_info.json", len(gt_info)), ("mask.json", len(masks)), ("mask_visib.json", len(masks_visib))):
-        if n != len(gt):
-            raise fail(member, f"has {n} instances, gt.json has {len(gt)}")
+    for member, part in (("gt_info.json", gt_info), ("mask.json", masks), ("mask_visib.json", masks_visib)):
+        if part is not None and len(part) != len(gt):
+            raise fail(member, f"has {len(part)} instances, gt.json has {len(gt)}")
     return {
         "key": key,
         "image": image,

@@ -318,3 +318,15 @@ def test_missing_or_corrupt_members_are_named_in_the_error(shards):
     with pytest.raises(ShardError, match=r"shard-000000.tar:000000_000000: mask.json: has 1 instances"):
         one = json.dumps(json.loads(fields["mask.json"])[:1]).encode()
         decode_sample({**fields, "mask.json": one}, source=source)
+
+
+def test_bop_toolkit_dict_masks_and_absent_annotations_decode(shards):
+    paths, _ = shards
+    key, members = next(iter_shard(paths[0]))
+    ours = decode_sample(members, key=key)
+    as_dict = {f"{i}": rle for i, rle in enumerate(json.loads(members["mask.json"]))}
+    theirs = {k: v for k, v in members.items() if k not in ("mask_visib.json", "gt_info.json")}
+    theirs["mask.json"] = json.dumps(as_dict).encode()
+    decoded = decode_sample(theirs, key=key)
+    assert np.array_equal(decoded["masks"], ours["masks"])
+    assert decoded["masks_visib"] is None and decoded["gt_info"] is None

@@ -1,0 +1,521 @@
+"""Convert between the BOP benchmark's scenewise folders and synthgen's shards.
+
+bop-scenewise (bop_toolkit docs/bop_datasets_format.md; bop_toolkit_lib/dataset/
+bop_scenewise.py) is how BOP datasets are downloaded:
+
+    SPLIT/NNNNNN/scene_gt.json        {"im_id": [{"obj_id", "cam_R_m2c", "cam_t_m2c"}, ...]}
+    SPLIT/NNNNNN/scene_camera.json    {"im_id": {"cam_K", "depth_scale", ...}}
+    SPLIT/NNNNNN/scene_gt_info.json   {"im_id": [{"bbox_obj", "bbox_visib", ...}, ...]} (optional)
+    SPLIT/NNNNNN/rgb/IIIIII.png|jpg
+    SPLIT/NNNNNN/depth/IIIIII.png     uint16, mm / depth_scale (optional)
+    SPLIT/NNNNNN/mask/IIIIII_GGGGGG.png, mask_visib/IIIIII_GGGGGG.png
+                                      0/255 per instance GGGGGG of scene_gt (optional)
+    MODELS/models_info.json, obj_XXXXXX.ply
+
+synthgen's layout is DESIGN.md "Shards" (members KEY.rgb.png, KEY.gt.json, ...; the
+manifest dataset.json; key_to_shard.json; models/). Both sides are in BOP units, so
+poses, cameras, gt_info and depth PNGs are copied value for value and image bytes are
+never re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.bop_io).
+
+`import_bop` keys sample (scene, image) as f"{scene_id:06d}_{im_id:06d}" (the BOP
+toolkit's webdataset key) and records both ids in KEY.synthgen.json as
+{"source": "bop", "scene_id", "im_id", "omitted": [members the split could not supply]}.
+
+`export_bop` scene-id rule: a sample imported from BOP goes back to its own scene_id
+and im_id (so import then export restores the original folders); any other sample
+(rendered by synthgen) goes to scene = the global index of its shard (the manifest's
+shard_index, which is also the first number of a rendered key) and im_id = its position
+in the shard: one scene folder per shard. Each split of the dataset becomes a folder
+of scenes: OUT/<split>/NNNNNN/ (an unsplit dataset: OUT/NNNNNN/), models in OUT/models/.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from synthgen import bop_io
+from synthgen.shards import ShardWriter, _json_bytes, iter_shard, sha256_file
+
+__all__ = ["BopFormatError", "export_bop", "import_bop"]
+
+_SCENE_RE = re.compile(r"^\d+$")
+_MASK_RE = re.compile(r"^(\d+)_(\d+)\.png$")
+_RGB_EXTS = (".png", ".jpg", ".jpeg")
+
+
+class BopFormatError(ValueError):
+    """A BOP folder or a synthgen dataset cannot be converted (the message names the file and why)."""
+
+
+# ----------------------------------------------------------------------------- small helpers
+
+
+def _load_json(path: Path, expected: type) -> Any:
+    if not path.is_file():
+        raise BopFormatError(f"{path}: missing")
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise BopFormatError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(value, expected):
+        raise BopFormatError(f"{path}: expected a JSON {expected.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _by_image_id(path: Path, table: dict[str, Any]) -> dict[int, Any]:
+    """{"3": v} -> {3: v}, refusing keys that are not non-negative integers."""
+    out: dict[int, Any] = {}
+    for key, value in table.items():
+        if not (isinstance(key, str) and key.isdigit()):
+            raise BopFormatError(f"{path}: key {key!r} is not an image id (expected a non-negative integer)")
+        out[int(key)] = value
+    return out
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    tmp.replace(path)
+
+
+def _bop_scene_json(table: dict[int, Any]) -> bytes:
+    """BOP's own layout (inout.save_json): one image per line, ids in numeric order."""
+    lines = [f'  "{im_id}": {json.dumps(table[im_id], sort_keys=True)}' for im_id in sorted(table)]
+    return ("{\n" + ",\n".join(lines) + "\n}").encode("utf-8")
+
+
+def _image_size(path: Path, what: str) -> tuple[tuple[int, int], str]:
+    """((H, W), PIL mode) of an image file, reading only its header."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return (im.height, im.width), im.mode
+    except (OSError, UnidentifiedImageError) as exc:
+        raise BopFormatError(f"{path}: not a readable {what} ({exc})") from exc
+
+
+def _read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            mask = np.asarray(im.convert("L")) > 0
+    except (OSError, UnidentifiedImageError) as exc:
+        raise BopFormatError(f"{path}: not a readable mask PNG ({exc})") from exc
+    if mask.shape != shape:
+        raise BopFormatError(f"{path}: mask is {mask.shape[1]}x{mask.shape[0]}, the image is {shape[1]}x{shape[0]}")
+    return mask
+
+
+def _mask_png(mask: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.where(mask, 255, 0).astype(np.uint8), mode="L").save(buf, format="PNG")
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- import
+
+
+def _models_classes(models_dir: Path) -> list[int]:
+    """Object ids of a BOP models folder, checked against its PLY files."""
+    info_path = models_dir / "models_info.json"
+    info = _by_image_id(info_path, _load_json(info_path, dict))
+    for obj_id in sorted(info):
+        if not (models_dir / f"obj_{obj_id:06d}.ply").is_file():
+            raise BopFormatError(
+                f"{models_dir / f'obj_{obj_id:06d}.ply'}: missing (models_info.json lists object {obj_id})"
+            )
+    if not info:
+        raise BopFormatError(f"{info_path}: lists no objects")
+    return sorted(info)
+
+
+def _scene_images(scene_dir: Path, obj_ids: set[int]) -> list[tuple[int, dict[str, Any]]]:
+    """Check one scene folder; return [(im_id, {"gt", "camera", "gt_info", "rgb", ...}), ...]."""
+    gt_path, cam_path, info_path = (scene_dir / n for n in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"))
+    scene_gt = _by_image_id(gt_path, _load_json(gt_path, dict))
+    scene_camera = _by_image_id(cam_path, _load_json(cam_path, dict))
+    scene_gt_info = _by_image_id(info_path, _load_json(info_path, dict)) if info_path.exists() else None
+    extra = sorted(set(scene_camera) - set(scene_gt))
+    if extra:
+        raise BopFormatError(f"{cam_path}: images {extra[:5]} have no entry in {gt_path.name} (expected the same ids)")
+    rgb_dir = scene_dir / "rgb"
+    if not rgb_dir.is_dir():
+        hint = " (gray/ images are not supported)" if (scene_dir / "gray").is_dir() else ""
+        raise BopFormatError(f"{rgb_dir}: missing{hint}")
+    has_depth = (scene_dir / "depth").is_dir()
+    mask_files: dict[str, dict[int, list[int]]] = {}
+    for kind in ("mask", "mask_visib"):
+        if (scene_dir / kind).is_dir():
+            found: dict[int, list[int]] = {}
+            for p in (scene_dir / kind).iterdir():
+                m = _MASK_RE.match(p.name)
+                if m:
+                    found.setdefault(int(m.group(1)), []).append(int(m.group(2)))
+            mask_files[kind] = found
+
+    images = []
+    for im_id in sorted(scene_gt):
+        gt = scene_gt[im_id]
+        where = f"{gt_path}: image {im_id}"
+        if not isinstance(gt, list):
+            raise BopFormatError(f"{where}: expected a list of instances, got {type(gt).__name__}")
+        records = []
+        for i, rec in enumerate(gt):
+            try:
+                bop_io.pose_from_bop(rec["cam_R_m2c"], rec["cam_t_m2c"])  # shapes only; values copied as is
+                obj_id = int(rec["obj_id"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise BopFormatError(f"{where}: instance {i}: {exc!r} (expected obj_id, cam_R_m2c, cam_t_m2c)") from exc
+            if obj_id not in obj_ids:
+                raise BopFormatError(f"{where}: instance {i}: obj_id {obj_id} is not in models_info.json")
+            records.append({"obj_id": obj_id, "cam_R_m2c": rec["cam_R_m2c"], "cam_t_m2c": rec["cam_t_m2c"]})
+            records[-1].update({k: v for k, v in rec.items() if k not in records[-1]})
+        if im_id not in scene_camera:
+            raise BopFormatError(f"{cam_path}: no camera for image {im_id} (listed in {gt_path.name})")
+        camera = scene_camera[im_id]
+        try:
+            bop_io.camera_from_bop(camera)
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise BopFormatError(f"{cam_path}: image {im_id}: {exc}") from exc
+        item: dict[str, Any] = {"gt": records, "camera": camera, "omitted": []}
+        if scene_gt_info is not None:
+            if im_id not in scene_gt_info:
+                raise BopFormatError(f"{info_path}: no entry for image {im_id} (listed in {gt_path.name})")
+            gt_info = scene_gt_info[im_id]
+            if not isinstance(gt_info, list) or len(gt_info) != len(gt):
+                n = len(gt_info) if isinstance(gt_info, list) else type(gt_info).__name__
+                raise BopFormatError(f"{info_path}: image {im_id} has {n} instances, {gt_path.name} has {len(gt)}")
+            item["gt_info"] = gt_info
+        else:
+            item["omitted"].append("gt_info.json")
+        rgb = [rgb_dir / f"{im_id:06d}{ext}" for ext in _RGB_EXTS if (rgb_dir / f"{im_id:06d}{ext}").is_file()]
+        if not rgb:
+            raise BopFormatError(f"{rgb_dir / f'{im_id:06d}.png'}: missing (image {im_id} is in {gt_path.name})")
+        if len(rgb) > 1:
+            raise BopFormatError(f"{rgb_dir}: image {im_id} is there twice ({', '.join(p.name for p in rgb)})")
+        item["rgb"] = rgb[0]
+        item["shape"], _ = _image_size(rgb[0], "rgb image")
+        if has_depth:
+            depth = scene_dir / "depth" / f"{im_id:06d}.png"
+            if not depth.is_file():
+                raise BopFormatError(f"{depth}: missing (depth/ exists and image {im_id} is in {gt_path.name})")
+            shape, mode = _image_size(depth, "depth PNG")
+            if mode not in ("I;16", "I;16B", "I;16L", "I"):
+                raise BopFormatError(f"{depth}: expected a single-channel 16-bit PNG, got PIL mode {mode}")
+            if shape != item["shape"]:
+                height, width = item["shape"]
+                raise BopFormatError(f"{depth}: depth is {shape[1]}x{shape[0]}, the rgb image is {width}x{height}")
+            if "depth_scale" not in camera:
+                raise BopFormatError(f"{cam_path}: image {im_id} has a depth PNG but no depth_scale (mm per unit)")
+            item["depth"] = depth
+        for kind in ("mask", "mask_visib"):
+            if kind not in mask_files:
+                item["omitted"].append(f"{kind}.json")
+                continue
+            found = sorted(mask_files[kind].get(im_id, []))
+            if found != list(range(len(gt))):
+                raise BopFormatError(
+                    f"{scene_dir / kind}: image {im_id} has masks for instances {found}, {gt_path.name} has "
+                    f"{len(gt)} instances (expected {im_id:06d}_000000.png .. {im_id:06d}_{len(gt) - 1:06d}.png)"
+                )
+            item[kind] = [scene_dir / kind / f"{im_id:06d}_{i:06d}.png" for i in range(len(gt))]
+        images.append((im_id, item))
+    return images
+
+
+def _import_members(key: str, scene_id: int, im_id: int, item: dict[str, Any]) -> dict[str, bytes]:
+    """The tar members of one BOP image, in synthgen's member names and JSON layout."""
+    rgb: Path = item["rgb"]
+    ext = "png" if rgb.suffix == ".png" else "jpg"
+    members = {f"{key}.rgb.{ext}": rgb.read_bytes()}
+    if "depth" in item:
+        members[f"{key}.depth.png"] = item["depth"].read_bytes()
+    members[f"{key}.camera.json"] = _json_bytes(item["camera"], f"{key}.camera.json")
+    members[f"{key}.gt.json"] = _json_bytes(item["gt"], f"{key}.gt.json")
+    if "gt_info" in item:
+        members[f"{key}.gt_info.json"] = _json_bytes(item["gt_info"], f"{key}.gt_info.json")
+    for kind in ("mask", "mask_visib"):
+        if kind in item:
+            rles = [bop_io.mask_to_rle(_read_mask(p, item["shape"])) for p in item[kind]]
+            members[f"{key}.{kind}.json"] = _json_bytes(rles, f"{key}.{kind}.json")
+    ours = {"source": "bop", "scene_id": scene_id, "im_id": im_id, "omitted": item["omitted"]}
+    members[f"{key}.synthgen.json"] = _json_bytes(ours, f"{key}.synthgen.json")
+    return members
+
+
+def import_bop(
+    split_dir: str | Path,
+    models_dir: str | Path,
+    out_dir: str | Path,
+    shard_size: int = 100,
+    split: str = "",
+) -> Path:
+    """Import a BOP scenewise split (e.g. ycbv/train_pbr) as a synthgen dataset.
+
+    Every scene folder (a name of digits) and every image of its scene_gt.json becomes
+    one sample keyed f"{scene_id:06d}_{im_id:06d}", in (scene, image) order, cut into
+    shards of `shard_size` (OUT[/split]/shard-NNNNNN.tar, each written atomically).
+    Values stay in BOP units and image / depth bytes are copied unchanged; mask PNGs
+    become COCO RLE. Members the split lacks (scene_gt_info.json, mask/, mask_visib/)
+    are left out and listed in KEY.synthgen.json "omitted". dataset.json is written
+    last (source "import-bop", config null, classes "obj_XXXXXX", state "complete"), so
+    a folder without it is not a dataset; models_dir is copied to OUT/models/.
+
+    Args:
+        split_dir: the BOP split folder holding scene folders NNNNNN/.
+        models_dir: the BOP models folder (models_info.json, obj_XXXXXX.ply, textures).
+        out_dir: the dataset folder to create (must not hold a dataset.json yet).
+        shard_size: samples per shard (>= 1).
+        split: put the shards in OUT/<split>/ (a split of the dataset) instead of OUT/.
+
+    Returns:
+        out_dir as a Path.
+
+    Raises:
+        BopFormatError: naming the file and the problem: a missing scene_gt.json /
+            scene_camera.json / models_info.json, an image referenced but missing, an
+            obj_id without a model, instance counts of scene_gt, scene_gt_info and the
+            masks that disagree, sizes that disagree, an out_dir that holds a dataset.
+    """
+    from synthgen import __version__
+    from synthgen.pipeline import FORMAT, FORMAT_VERSION
+
+    split_dir, models_dir, out = Path(split_dir), Path(models_dir), Path(out_dir)
+    if not isinstance(shard_size, int) or shard_size < 1:
+        raise BopFormatError(f"shard_size: {shard_size!r} (expected an integer >= 1)")
+    if split and not re.match(r"^[A-Za-z0-9_\-]+$", split):
+        raise BopFormatError(f"split: {split!r} (expected letters, digits, '_' or '-')")
+    if not split_dir.is_dir():
+        raise BopFormatError(f"{split_dir}: not a folder (expected a BOP split with scene folders NNNNNN/)")
+    if (out / "dataset.json").exists():
+        raise BopFormatError(f"{out / 'dataset.json'}: {out} already holds a dataset; import into a new folder")
+    obj_ids = _models_classes(models_dir)
+    scene_dirs = [p for p in split_dir.iterdir() if p.is_dir() and _SCENE_RE.match(p.name)]
+    scene_dirs.sort(key=lambda p: int(p.name))
+    if not scene_dirs:
+        raise BopFormatError(f"{split_dir}: no scene folders (expected NNNNNN/ with scene_gt.json, ...)")
+    # check every scene before writing anything, so a bad split leaves no shards behind
+    samples = [(int(d.name), im_id, item) for d in scene_dirs for im_id, item in _scene_images(d, set(obj_ids))]
+    keys = [f"{scene_id:06d}_{im_id:06d}" for scene_id, im_id, _ in samples]
+    if len(set(keys)) != len(keys):
+        raise BopFormatError(f"{split_dir}: two scene folders have the same scene id (e.g. 1/ and 000001/)")
+
+    folder = out / split if split else out
+    folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob(".shard-*.tmp-*"):
+        stale.unlink()
+    shards: dict[str, dict[str, Any]] = {}
+    key_to_shard: dict[str, int] = {}
+    for index, start in enumerate(range(0, len(samples), shard_size)):
+        name = f"shard-{index:06d}.tar"
+        chunk, chunk_keys = samples[start : start + shard_size], keys[start : start + shard_size]
+        with ShardWriter(folder / name) as writer:
+            for (scene_id, im_id, item), key in zip(chunk, chunk_keys, strict=True):
+                writer.add(key, _import_members(key, scene_id, im_id, item))
+            record = writer.close()
+        rel = f"{split}/{name}" if split else name
+        shards[rel] = {**dataclasses.asdict(record), "shard_index": index, "split": split, "keys": chunk_keys}
+        key_to_shard.update(dict.fromkeys(chunk_keys, index))
+    _write_json_atomic(folder / "key_to_shard.json", key_to_shard)
+
+    models_out = out / "models"
+    tmp_models = out / f".models.tmp-{os.getpid()}"
+    if tmp_models.exists():
+        shutil.rmtree(tmp_models)
+    shutil.copytree(models_dir, tmp_models)
+    if models_out.exists():
+        shutil.rmtree(models_out)
+    tmp_models.replace(models_out)
+
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": None,
+        "config_hash": None,
+        "source": "import-bop",
+        "source_dir": str(split_dir.resolve()),
+        "models_dir": str(models_dir.resolve()),
+        "seed": None,
+        "versions": {"synthgen": __version__},
+        "classes": [f"obj_{obj_id:06d}" for obj_id in obj_ids],
+        "images": len(samples),
+        "shards": shards,
+        "state": "complete",
+    }
+    _write_json_atomic(out / "dataset.json", manifest)
+    return out
+
+
+# ----------------------------------------------------------------------------- export
+
+
+class _Scene:
+    """What export collects for one output scene folder."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.gt: dict[int, Any] = {}
+        self.camera: dict[int, Any] = {}
+        self.gt_info: dict[int, Any] = {}
+        self.keys: dict[int, str] = {}
+
+
+def _sample_json(fields: dict[str, bytes], member: str, source: str, expected: type) -> Any:
+    try:
+        value = json.loads(fields[member])
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise BopFormatError(f"{source}: {member}: not valid JSON ({exc})") from exc
+    if not isinstance(value, expected):
+        raise BopFormatError(f"{source}: {member}: expected a JSON {expected.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _export_sample(
+    scenes: dict[tuple[str, int], _Scene],
+    split_out: Path,
+    split: str,
+    key: str,
+    fields: dict[str, bytes],
+    source: str,
+    default_ids: tuple[int, int],
+) -> None:
+    for member in ("camera.json", "gt.json"):
+        if member not in fields:
+            raise BopFormatError(f"{source}: {member}: missing member")
+    rgb = "rgb.jpg" if "rgb.jpg" in fields else "rgb.png"
+    if rgb not in fields:
+        raise BopFormatError(f"{source}: rgb.jpg: missing member (neither rgb.jpg nor rgb.png)")
+    ours = _sample_json(fields, "synthgen.json", source, dict) if "synthgen.json" in fields else {}
+    if ours.get("source") == "bop":
+        try:
+            scene_id, im_id = int(ours["scene_id"]), int(ours["im_id"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BopFormatError(f"{source}: synthgen.json: source 'bop' without integer scene_id / im_id") from exc
+    else:
+        scene_id, im_id = default_ids
+    scene = scenes.get((split, scene_id))
+    if scene is None:
+        scene = scenes[(split, scene_id)] = _Scene(split_out / f"{scene_id:06d}")
+    if im_id in scene.keys:
+        raise BopFormatError(
+            f"{source}: goes to scene {scene_id} image {im_id}, which sample {scene.keys[im_id]} already took"
+        )
+    scene.keys[im_id] = key
+    camera = _sample_json(fields, "camera.json", source, dict)
+    gt = _sample_json(fields, "gt.json", source, list)
+    scene.camera[im_id], scene.gt[im_id] = camera, gt
+    if "gt_info.json" in fields:
+        gt_info = _sample_json(fields, "gt_info.json", source, list)
+        if len(gt_info) != len(gt):
+            raise BopFormatError(f"{source}: gt_info.json has {len(gt_info)} instances, gt.json has {len(gt)}")
+        scene.gt_info[im_id] = gt_info
+    _write_bytes(scene.folder / "rgb" / f"{im_id:06d}.{rgb.split('.')[1]}", fields[rgb])
+    if "depth.png" in fields:
+        _write_bytes(scene.folder / "depth" / f"{im_id:06d}.png", fields["depth.png"])
+    for kind in ("mask", "mask_visib"):
+        member = f"{kind}.json"
+        if member not in fields:
+            continue
+        rles = _sample_json(fields, member, source, list)
+        if len(rles) != len(gt):
+            raise BopFormatError(f"{source}: {member} has {len(rles)} instances, gt.json has {len(gt)}")
+        for i, rle in enumerate(rles):
+            try:
+                mask = bop_io.rle_to_mask(rle)
+            except (TypeError, ValueError) as exc:
+                raise BopFormatError(f"{source}: {member}: instance {i}: {exc}") from exc
+            _write_bytes(scene.folder / kind / f"{im_id:06d}_{i:06d}.png", _mask_png(mask))
+
+
+def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
+    """Write a synthgen dataset as BOP scenewise folders.
+
+    Layout: OUT/models/ (a copy of DIR/models/), and per split of the dataset a folder
+    of scenes OUT/<split>/NNNNNN/ (an unsplit dataset: OUT/NNNNNN/) with rgb/ (the
+    stored bytes, never re-encoded), depth/ (the stored PNGs), mask/ and mask_visib/
+    (0/255 uint8 PNGs IIIIII_GGGGGG.png from the RLEs), scene_gt.json,
+    scene_camera.json (the stored camera.json: cam_K, depth_scale and whatever else
+    an import brought) and scene_gt_info.json, in BOP's JSON layout. Scene ids: a
+    sample imported from BOP goes back to its own scene_id / im_id; any other sample
+    goes to scene = its shard's global shard_index, im_id = its position in the shard.
+    Everything is written in a temporary sibling folder renamed to out_dir at the end.
+
+    Args:
+        dataset_dir: a complete synthgen dataset (dataset.json state "complete").
+        out_dir: where to write; must not exist or be empty.
+
+    Returns:
+        out_dir as a Path.
+
+    Raises:
+        BopFormatError: naming the file: no or incomplete dataset.json, a shard whose
+            sha256 differs from the manifest, a sample missing rgb / camera / gt, instance
+            counts of gt, gt_info and masks that disagree, two samples for one image,
+            or a non-empty out_dir.
+        ShardError: a corrupt or truncated shard.
+    """
+    dataset, out = Path(dataset_dir), Path(out_dir)
+    manifest_path = dataset / "dataset.json"
+    manifest = _load_json(manifest_path, dict)
+    if manifest.get("state") != "complete":
+        raise BopFormatError(
+            f"{manifest_path}: state is {manifest.get('state')!r}, not 'complete'; finish (resume) the render first"
+        )
+    shards = manifest.get("shards")
+    if not isinstance(shards, dict) or not shards:
+        raise BopFormatError(f"{manifest_path}: 'shards' lists no shards")
+    models = dataset / "models"
+    if not (models / "models_info.json").is_file():
+        raise BopFormatError(f"{models / 'models_info.json'}: missing (export needs the dataset's models)")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise BopFormatError(f"{out}: exists and is not empty; export into a new folder")
+
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        scenes: dict[tuple[str, int], _Scene] = {}
+        ordered = sorted(shards.items(), key=lambda kv: (str(kv[1].get("split", "")), int(kv[1]["shard_index"])))
+        for rel, record in ordered:
+            path = dataset / rel
+            if not path.is_file():
+                raise BopFormatError(f"{path}: missing (listed in {manifest_path})")
+            if sha256_file(path) != record.get("sha256"):
+                raise BopFormatError(f"{path}: sha256 differs from {manifest_path}; the shard is damaged, re-render it")
+            split = str(record.get("split", ""))
+            split_out = tmp / split if split else tmp
+            for position, (key, fields) in enumerate(iter_shard(path)):
+                default_ids = (int(record["shard_index"]), position)
+                _export_sample(scenes, split_out, split, key, fields, f"{path}:{key}", default_ids)
+        for scene in scenes.values():
+            _write_bytes(scene.folder / "scene_gt.json", _bop_scene_json(scene.gt))
+            _write_bytes(scene.folder / "scene_camera.json", _bop_scene_json(scene.camera))
+            if scene.gt_info:
+                _write_bytes(scene.folder / "scene_gt_info.json", _bop_scene_json(scene.gt_info))
+        shutil.copytree(models, tmp / "models")
+        if out.exists():
+            out.rmdir()
+        tmp.replace(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
