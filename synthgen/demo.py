@@ -2,7 +2,8 @@
 
 Today: build and check the built-in assets, draw their turntable sheets, sample
 Eq. 3.12 poses for the dice and animal-toy scenes and draw them, and render a few dice
-samples with each backend (masks drawn beside each image).
+samples with each backend (masks drawn beside each image), and render a small dice
+dataset into shards, check it, and draw its preview and statistics.
 """
 
 from __future__ import annotations
@@ -43,6 +44,15 @@ def run_demo(out: Path) -> None:
     print("== Eq. 3.12 in-view poses")
     for scene in ("dice", "animal_toys"):
         cli(["poses", str(REPO / "scenes" / f"{scene}.yaml"), "--out", str(out / f"poses_{scene}.png"), "--n", "8"])
+    print("== a small dice dataset: render, check, preview, stats")
+    data = out / "dice_dataset"
+    dice = str(REPO / "scenes" / "dice.yaml")
+    if cli(["render", dice, "--out", str(data), "--images", "48", "--shard-size", "12", "--workers", "2"]) != 0:
+        raise RuntimeError("synthgen render failed")
+    if cli(["check", str(data)]) != 0:
+        raise RuntimeError(f"synthgen check found problems in {data}")
+    cli(["preview", str(data), "--split", "train", "--out", str(out / "dataset_preview.png")])
+    cli(["stats", str(data), "--out", str(out / "dataset_stats.png")])
     print("== rendered samples (Blender and Mitsuba, each in its own process)")
     for renderer in ("blender", "mitsuba"):
         _in_own_process(cli, ["render-preview", str(REPO / "scenes" / "dice.yaml"), "--renderer", renderer,

@@ -1,0 +1,408 @@
+"""A contact sheet of rendered samples with their pose annotations drawn on top.
+
+Each tile is one sample's image with, per instance: the model's 3D bounding box
+(models/models_info.json, mm -> m) moved by the stored pose [R|t] and projected with the
+stored K (12 edges, one colour per instance), the object's axes from the model origin
+(x red, y green, z blue, half a diameter long) and a label "class visib_fract". If the
+box sits on the object in every tile, poses, intrinsics, units and models agree.
+
+Geometry is clipped, not dropped: box and axis segments are cut at a near plane in
+front of the camera (a point behind the camera has no projection) and then at the tile's
+borders, so boxes of truncated objects are drawn up to the image edge.
+
+This module also holds the small dataset-reading helpers that synthgen.stats uses:
+which shards a dataset has (from dataset.json, or by globbing a foreign BOP dataset),
+its models_info and its class names.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from synthgen import bop_io
+
+__all__ = [
+    "AXIS_COLOURS",
+    "BOX_EDGES",
+    "CAPTION_HEIGHT",
+    "GAP",
+    "HEADER_HEIGHT",
+    "INSTANCE_COLOURS",
+    "ShardEntry",
+    "box_corners_model",
+    "dataset_shards",
+    "draw_tile",
+    "load_font",
+    "load_models_info",
+    "project_box",
+    "sheet_size",
+    "write_preview",
+]
+
+# Box colours: bright, and none of them the pure red/green/blue of the axes.
+INSTANCE_COLOURS: tuple[tuple[int, int, int], ...] = (
+    (255, 215, 0),
+    (0, 229, 255),
+    (255, 64, 255),
+    (255, 140, 0),
+    (170, 255, 60),
+    (255, 120, 180),
+    (160, 130, 255),
+    (255, 255, 255),
+)
+AXIS_COLOURS: tuple[tuple[int, int, int], ...] = ((235, 30, 30), (30, 210, 30), (40, 100, 255))
+# Corner i of the box has x = max if bit 0 is set, y = max if bit 1, z = max if bit 2;
+# the 12 edges join corners that differ in exactly one bit.
+BOX_EDGES: tuple[tuple[int, int], ...] = tuple(
+    (i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1
+)
+NEAR_M = 1e-3  # segments are cut at z = 1 mm in front of the camera
+HEADER_HEIGHT = 24  # sheet title
+CAPTION_HEIGHT = 16  # per tile: key, split, instance count
+GAP = 4  # white border between tiles
+
+
+# ----------------------------------------------------------------------------- dataset reading
+
+
+@dataclass(frozen=True)
+class ShardEntry:
+    """One shard of a dataset: its file, split ("" for none), global index, sample keys (None: unknown)."""
+
+    path: Path
+    split: str
+    index: int
+    keys: tuple[str, ...] | None
+
+
+def dataset_shards(dataset_dir: str | Path, split: str | None = None) -> list[ShardEntry]:
+    """The shards of a dataset in shard order (global shard index), optionally of one split.
+
+    Reads DIR/dataset.json (written by `synthgen render`); a folder without one (a BOP
+    dataset from elsewhere) is globbed for shard-*.tar, its subfolders taken as splits.
+
+    Raises:
+        FileNotFoundError: the folder has neither a manifest nor shards.
+        ValueError: `split` is not one of the dataset's splits (the message lists them).
+    """
+    root = Path(dataset_dir)
+    manifest_path = root / "dataset.json"
+    if manifest_path.exists():
+        manifest = json.loads(manifest_path.read_text())
+        entries = [
+            ShardEntry(root / rel, str(rec.get("split", "")), int(rec.get("shard_index", i)), tuple(rec["keys"]))
+            for i, (rel, rec) in enumerate(manifest.get("shards", {}).items())
+        ]
+    else:
+        paths = sorted(root.glob("shard-*.tar")) + sorted(root.glob("*/shard-*.tar"))
+        if not paths:
+            raise FileNotFoundError(
+                f"{root}: no dataset.json and no shard-*.tar; point at a folder written by `synthgen render`"
+            )
+        entries = [ShardEntry(p, "" if p.parent == root else p.parent.name, i, None) for i, p in enumerate(paths)]
+    entries.sort(key=lambda e: e.index)
+    if split is not None:
+        splits = sorted({e.split for e in entries})
+        if split not in splits:
+            raise ValueError(f"{root}: split {split!r} not found (the dataset has {splits or 'no shards'})")
+        entries = [e for e in entries if e.split == split]
+    return entries
+
+
+def load_manifest(dataset_dir: str | Path) -> dict[str, Any]:
+    """DIR/dataset.json as a dict, or {} for a dataset without one."""
+    path = Path(dataset_dir) / "dataset.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def load_models_info(dataset_dir: str | Path) -> dict[int, dict[str, Any]]:
+    """DIR/models/models_info.json keyed by int obj_id, values as on disk (BOP, millimetres).
+
+    Raises:
+        FileNotFoundError: naming the file, when the dataset has no models folder.
+    """
+    path = Path(dataset_dir) / "models" / "models_info.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: missing; the dataset needs its BOP models folder to draw 3D boxes")
+    return {int(k): v for k, v in json.loads(path.read_text()).items()}
+
+
+def instance_class_names(obj_ids: Sequence[int], synthgen_json: dict[str, Any] | None) -> list[str]:
+    """Class name per instance: from KEY.synthgen.json, else BOP's "obj_000001" style."""
+    names = (synthgen_json or {}).get("class_names")
+    if isinstance(names, list) and len(names) == len(obj_ids):
+        return [str(n) for n in names]
+    return [f"obj_{int(i):06d}" for i in obj_ids]
+
+
+def load_font(size: int):
+    """Pillow's built-in scalable font at `size` px (no system font needed); bitmap font without FreeType."""
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, ImportError, OSError):  # Pillow < 10.1 or no FreeType
+        return ImageFont.load_default()
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def box_corners_model(info: dict[str, Any]) -> np.ndarray:
+    """(8, 3) float64 corners of a models_info entry's bounding box, model frame, metres.
+
+    Corner i takes max x if bit 0 of i is set, max y if bit 1, max z if bit 2 (see BOX_EDGES).
+    """
+    lo = np.array([info["min_x"], info["min_y"], info["min_z"]], dtype=np.float64) / bop_io.MM_PER_M
+    size = np.array([info["size_x"], info["size_y"], info["size_z"]], dtype=np.float64) / bop_io.MM_PER_M
+    bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
+    return lo + bits * size
+
+
+def project_box(K: np.ndarray, R: np.ndarray, t: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    """The box corners of a models_info entry under pose [R|t], projected with K.
+
+    Args:
+        K: (3, 3) pinhole intrinsics (pixels). R: (3, 3), t: (3,) metres, x_cam = R x + t.
+        info: a models_info.json entry (mm).
+
+    Returns:
+        (8, 2) float64 pixel coordinates (u, v) of the corners (order of `box_corners_model`);
+        rows of corners not in front of the camera (z <= 1 mm) are NaN.
+    """
+    cam = box_corners_model(info) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
+    uv = np.full((8, 2), np.nan)
+    front = cam[:, 2] > NEAR_M
+    if front.any():
+        uvw = cam[front] @ np.asarray(K, dtype=np.float64).T
+        uv[front] = uvw[:, :2] / uvw[:, 2:3]
+    return uv
+
+
+def _clip_near(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The part of 3D segment pq with z >= NEAR_M (camera frame), or None."""
+    if p[2] < NEAR_M and q[2] < NEAR_M:
+        return None
+    if p[2] < NEAR_M:
+        p = p + (q - p) * (NEAR_M - p[2]) / (q[2] - p[2])
+    elif q[2] < NEAR_M:
+        q = q + (p - q) * (NEAR_M - q[2]) / (p[2] - q[2])
+    return p, q
+
+
+def _clip_rect(a: np.ndarray, b: np.ndarray, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Liang-Barsky: the part of 2D segment ab inside [0, width] x [0, height], or None."""
+    d = b - a
+    t0, t1 = 0.0, 1.0
+    for p, q in ((-d[0], a[0]), (d[0], width - a[0]), (-d[1], a[1]), (d[1], height - a[1])):
+        if p == 0:
+            if q < 0:
+                return None
+            continue
+        r = q / p
+        if p < 0:
+            t0 = max(t0, r)
+        else:
+            t1 = min(t1, r)
+        if t0 > t1:
+            return None
+    return a + t0 * d, a + t1 * d
+
+
+# ----------------------------------------------------------------------------- drawing
+
+
+def _segments_2d(points_cam: np.ndarray, pairs: Sequence[tuple[int, int]], K: np.ndarray, scale: float,
+                 size: tuple[int, int]) -> list[tuple[tuple[float, float], tuple[float, float]] | None]:  # fmt: skip
+    """Camera-frame segments -> tile-pixel segments, clipped at the near plane and the tile; None if hidden.
+
+    A pixel centre (u, v) of the image lands on (u + 0.5) * scale - 0.5 in the tile.
+    """
+    out = []
+    for i, j in pairs:
+        cut = _clip_near(points_cam[i], points_cam[j])
+        if cut is None:
+            out.append(None)
+            continue
+        uv = np.stack(cut) @ K.T
+        uv = (uv[:, :2] / uv[:, 2:3] + 0.5) * scale - 0.5
+        seg = _clip_rect(uv[0], uv[1], size[0] - 1, size[1] - 1)
+        out.append(None if seg is None else (tuple(seg[0]), tuple(seg[1])))
+    return out
+
+
+def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], tile_width: int = 320):
+    """One sample's image scaled to `tile_width`, with boxes, axes and labels drawn on it.
+
+    Args:
+        sample: a decoded sample (synthgen.shards.decode_sample).
+        models_info: `load_models_info` of the dataset (obj_id -> entry, mm).
+
+    Returns:
+        A PIL RGB image of (tile_width, round(H * tile_width / W)). Instance k's box is drawn in
+        INSTANCE_COLOURS[k % len(INSTANCE_COLOURS)]; an obj_id missing from models_info gets
+        no box and a label saying so.
+    """
+    from PIL import Image, ImageDraw
+
+    image = sample["image"]
+    height, width = image.shape[:2]
+    scale = tile_width / width
+    size = (tile_width, max(1, round(height * scale)))
+    tile = Image.fromarray(image).resize(size, Image.Resampling.BILINEAR)
+    draw = ImageDraw.Draw(tile)
+    line = max(1, round(tile_width / 200))
+    font = load_font(max(9, min(13, tile_width // 28)))
+    K = np.asarray(sample["K"], dtype=np.float64)
+    names = instance_class_names(sample["obj_ids"], sample.get("synthgen"))
+    labels = []
+    for k, (obj_id, (R, t)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
+        colour = INSTANCE_COLOURS[k % len(INSTANCE_COLOURS)]
+        visib = sample["gt_info"][k].get("visib_fract") if k < len(sample["gt_info"]) else None
+        text = f"{names[k]} {visib:.2f}" if isinstance(visib, int | float) else names[k]
+        info = models_info.get(int(obj_id))
+        if info is None:  # still say which instance it is, at its projected origin
+            origin = _segments_2d(np.vstack([t, t]), [(0, 1)], K, scale, size)[0]
+            labels.append((f"{text} (no model {obj_id})", colour, origin[0] if origin else None))
+            continue
+        corners = box_corners_model(info) @ R.T + t
+        placed = [s for s in _segments_2d(corners, BOX_EDGES, K, scale, size) if s is not None]
+        for a, b in placed:
+            draw.line([a, b], fill=colour, width=line)
+        length = 0.5 * float(info["diameter"]) / bop_io.MM_PER_M
+        axes = np.vstack([t, t + length * R.T[0], t + length * R.T[1], t + length * R.T[2]])
+        for axis, seg in enumerate(_segments_2d(axes, [(0, 1), (0, 2), (0, 3)], K, scale, size)):
+            if seg is not None:
+                draw.line(list(seg), fill=AXIS_COLOURS[axis], width=line)
+        anchor = None
+        if placed:
+            pts = np.array([p for seg in placed for p in seg])
+            anchor = (float(pts[:, 0].min()), float(pts[:, 1].min()))
+        labels.append((text, colour, anchor))
+    # labels last, so no box is drawn over one; each above its box's top-left, kept inside the
+    # tile, and moved down past labels already placed so that none hides another
+    taken: list[tuple[float, float, float, float]] = []
+    for text, colour, anchor in labels:
+        if anchor is None:
+            continue
+        x0, y0, x1, y1 = draw.textbbox((0, 0), text, font=font)
+        w, h = x1 - x0 + 4, y1 - y0 + 3
+        x = min(max(0.0, anchor[0]), size[0] - w)
+        y = anchor[1] - h - 1 if anchor[1] - h - 1 >= 0 else anchor[1] + 1
+        for _ in range(len(taken) + 1):
+            y = min(max(0.0, y), size[1] - h)
+            hit = [r for r in taken if x < r[2] and r[0] < x + w and y < r[3] and r[1] < y + h]
+            if not hit:
+                break
+            y = max(r[3] for r in hit) + 1
+        taken.append((x, y, x + w, y + h))
+        draw.rectangle([x, y, x + w - 1, y + h - 1], fill=(0, 0, 0))
+        draw.text((x + 2 - x0, y + 1 - y0), text, fill=colour, font=font)
+    return tile
+
+
+def sheet_size(n: int, image_size: tuple[int, int], tile_width: int = 320, columns: int = 4) -> tuple[int, int]:
+    """(width, height) px of a contact sheet of n tiles of images of image_size (W, H).
+
+    width = c * tile_width + (c + 1) * GAP with c = min(columns, n);
+    height = HEADER_HEIGHT + r * (CAPTION_HEIGHT + tile_height + GAP) with r = ceil(n / c),
+    tile_height = round(H * tile_width / W).
+    """
+    cols = max(1, min(columns, n))
+    rows = max(1, math.ceil(n / cols))
+    tile_height = max(1, round(image_size[1] * tile_width / image_size[0]))
+    return cols * tile_width + (cols + 1) * GAP, HEADER_HEIGHT + rows * (CAPTION_HEIGHT + tile_height + GAP)
+
+
+def _chosen_samples(shards: list[ShardEntry], n: int, pick: str) -> Iterator[tuple[ShardEntry, dict[str, Any]]]:
+    """Decode the n samples to show: the first n, or n spread evenly over the dataset's keys."""
+    from synthgen.shards import decode_sample, iter_shard
+
+    if pick not in ("spread", "first"):
+        raise ValueError(f"pick: {pick!r} (expected 'spread' or 'first')")
+    wanted: set[tuple[int, str]] | None = None
+    if pick == "spread" and all(e.keys is not None for e in shards):
+        flat = [(s, key) for s, e in enumerate(shards) for key in e.keys]
+        if len(flat) > n:
+            wanted = {flat[i] for i in np.unique(np.round(np.linspace(0, len(flat) - 1, n)).astype(int))}
+    shown = 0
+    for s, entry in enumerate(shards):
+        if wanted is not None and not any(w[0] == s for w in wanted):
+            continue
+        for key, members in iter_shard(entry.path):
+            if wanted is not None and (s, key) not in wanted:
+                continue
+            yield entry, decode_sample(members, source=f"{entry.path}:{key}", key=key)
+            shown += 1
+            if shown >= n:
+                return
+
+
+def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, split: str | None = None,
+                  tile_width: int = 320, columns: int = 4, pick: str = "spread") -> Path:  # fmt: skip
+    """Write a contact sheet of n samples of a dataset with their 3D boxes, axes and labels.
+
+    Args:
+        dataset_dir: a folder written by `synthgen render` (or any bop-webdataset folder
+            with shard-*.tar and models/models_info.json).
+        out_png: the PNG to write (parent folders are created).
+        n: samples to show (fewer if the dataset has fewer).
+        split: only this split (default: all, in shard order).
+        tile_width: width of each tile in px; heights keep the image aspect.
+        columns: tiles per row.
+        pick: "spread" (n keys evenly spread over the dataset, first and last included)
+            or "first" (the first n in shard order).
+
+    Returns:
+        The PNG path; its size is `sheet_size(shown, (W, H), tile_width, columns)`.
+
+    Raises:
+        FileNotFoundError: no shards or no models folder. ValueError: unknown split,
+            n < 1, or an empty dataset. synthgen.shards.ShardError: a corrupt shard.
+    """
+    from PIL import Image, ImageDraw
+
+    if n < 1:
+        raise ValueError(f"n: {n} (expected at least 1 sample)")
+    root = Path(dataset_dir)
+    models_info = load_models_info(root)
+    shards = dataset_shards(root, split)
+    tiles = [(entry, sample, draw_tile(sample, models_info, tile_width)) for entry, sample in
+             _chosen_samples(shards, n, pick)]  # fmt: skip
+    if not tiles:
+        raise ValueError(f"{root}: no samples" + (f" in split {split!r}" if split else ""))
+    image_h, image_w = tiles[0][1]["image"].shape[:2]
+    width, height = sheet_size(len(tiles), (image_w, image_h), tile_width, columns)
+    cols = max(1, min(columns, len(tiles)))
+    tile_h = max(1, round(image_h * tile_width / image_w))
+    sheet = Image.new("RGB", (width, height), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    total = sum(len(e.keys) for e in shards) if all(e.keys is not None for e in shards) else None
+    title = f"{root.name}: {len(tiles)} of {total if total is not None else '?'} samples"
+    title += f", split {split}" if split else ""
+    legend = "   box: models_info bbox under the stored pose; axes x red, y green, z blue; label: class visib_fract"
+    title_font = load_font(13)
+    if draw.textlength(title + legend, font=title_font) <= width - 2 * GAP:
+        title += legend
+    draw.text((GAP, 5), title, fill=(0, 0, 0), font=title_font)
+    caption_font = load_font(11)
+    for i, (entry, sample, tile) in enumerate(tiles):
+        x = GAP + (i % cols) * (tile_width + GAP)
+        y = HEADER_HEIGHT + (i // cols) * (CAPTION_HEIGHT + tile_h + GAP)
+        caption = f"{sample['key']}" + (f" ({entry.split})" if entry.split else "")
+        caption += f"  {len(sample['obj_ids'])} obj"
+        draw.text((x + 1, y + 2), caption, fill=(40, 40, 40), font=caption_font)
+        if tile.size != (tile_width, tile_h):  # a sample of another size than the first: fit it in
+            tile = tile.resize((tile_width, tile_h), Image.Resampling.BILINEAR)
+        sheet.paste(tile, (x, y + CAPTION_HEIGHT))
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(out)
+    return out
