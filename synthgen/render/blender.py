@@ -196,6 +196,27 @@ class _MeshClass:
     instances: list[_Instance] = field(default_factory=list)
 
 
+def _import_bpy():
+    """Import the bpy wheel, also in a process spawned by one that had already imported it.
+
+    Importing bpy puts Blender's script folders (.../bpy/5.0/scripts/modules, which hold
+    a pure-Python `bpy` package) on sys.path; multiprocessing's spawn hands that sys.path
+    to its children, where that package then shadows the wheel ("No module named
+    '_bpy'"). Those folders are dropped and the import retried; bpy adds them back itself.
+    """
+    import sys
+
+    try:
+        import bpy
+    except ModuleNotFoundError as exc:
+        if exc.name != "_bpy":
+            raise
+        sys.modules.pop("bpy", None)
+        sys.path[:] = [p for p in sys.path if "/bpy/" not in p.replace("\\", "/")]
+        import bpy
+    return bpy
+
+
 class BlenderRenderer:
     """Render SceneSpecs with Blender Cycles in one persistent scene.
 
@@ -213,7 +234,7 @@ class BlenderRenderer:
 
     def __init__(self, device: str = "auto", quiet: bool = True):
         try:
-            import bpy
+            bpy = _import_bpy()
         except ImportError as exc:
             raise RenderError(f"blender: cannot import bpy ({exc}); install the bpy wheel") from exc
         self._bpy = bpy
