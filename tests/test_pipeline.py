@@ -30,6 +30,21 @@ def smoke_config(images=8, shard_size=4, renderer="mitsuba", splits=()):
     )
 
 
+def processes() -> list[tuple[int, int, str]]:
+    """(pid, parent pid, command line) of every process, from /proc."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, IndexError, ValueError):
+            continue
+        out.append((int(entry.name), ppid, cmdline))
+    return out
+
+
 def members_by_key(folder: Path) -> dict[str, dict[str, bytes]]:
     out: dict[str, dict[str, bytes]] = {}
     for shard in sorted(folder.glob("shard-*.tar")):
@@ -154,3 +169,27 @@ def test_ctrl_c_stops_cleanly_keeping_the_complete_shards(tmp_path):
     assert "rerun the same command to resume" in stderr and "Traceback" not in stderr
     manifest = json.loads((out / "dataset.json").read_text())
     assert manifest["state"] == "incomplete" and 1 <= len(manifest["shards"]) < 30
+
+
+def test_a_crashed_worker_is_replaced_and_its_shard_retried(tmp_path):
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(out), "--images", "60",
+           "--shard-size", "5", "--renderer", "mitsuba", "--workers", "2"]  # fmt: skip
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        manifest = out / "dataset.json"
+        if manifest.exists() and len(json.loads(manifest.read_text())["shards"]) >= 1:
+            break
+        time.sleep(0.2)
+    victims = [pid for pid, ppid, cmdline in processes() if ppid == proc.pid and "spawn_main" in cmdline]
+    assert victims, "no renderer worker process found"
+    os.kill(victims[0], signal.SIGKILL)  # a renderer process dies mid-shard (as a segfault would end it)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    assert "0 retries" not in stdout and "retries" in stdout
+    keys = Counter()
+    for shard in sorted(out.glob("shard-*.tar")):
+        with tarfile.open(shard) as tar:
+            keys.update(m.name.split(".", 1)[0] for m in tar.getmembers() if m.name.endswith(".gt.json"))
+    assert len(keys) == 60 and set(keys.values()) == {1}
