@@ -296,28 +296,14 @@ def _bop_ply_bytes(
     uv: np.ndarray | None,
     texture_name: str | None,
 ) -> bytes:
-    """A binary little-endian PLY with BOP's property names (inout.save_ply order):
-    x y z (float, mm), red green blue (uchar), texture_u texture_v (float) when textured."""
-    n, m = len(vertices_mm), len(faces)
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    if uv is not None:
-        fields += [("texture_u", "<f4"), ("texture_v", "<f4")]
-    vert = np.empty(n, dtype=fields)
-    vert["x"], vert["y"], vert["z"] = np.asarray(vertices_mm, dtype=np.float64).T
-    vert["red"], vert["green"], vert["blue"] = np.asarray(colors, dtype=np.uint8).T
-    if uv is not None:
-        vert["texture_u"], vert["texture_v"] = uv.T
-    face = np.empty(m, dtype=[("n", "u1"), ("idx", "<i4", (3,))])
-    face["n"] = 3
-    face["idx"] = faces
-    ply_type = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", "comment synthgen BOP model, millimetres"]
-    if texture_name:
-        header.append(f"comment TextureFile {texture_name}")
-    header.append(f"element vertex {n}")
-    header += [f"property {ply_type[t]} {name}" for name, t in fields]
-    header += [f"element face {m}", "property list uchar int vertex_indices", "end_header"]
-    return ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
+    """A binary PLY with BOP's property names: x y z (mm), texture_u texture_v when
+    textured, red green blue."""
+    from synthgen.assets.mesh import ply_bytes
+
+    return ply_bytes(
+        vertices_mm, faces, uv, colors, uv_names=("texture_u", "texture_v"),
+        comment="synthgen BOP model, millimetres", texture_name=texture_name,
+    )  # fmt: skip
 
 
 def write_models_folder(out_dir: str | Path, registry, class_names: Iterable[str]) -> Path:

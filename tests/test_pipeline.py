@@ -45,6 +45,26 @@ def processes() -> list[tuple[int, int, str]]:
     return out
 
 
+def wait_for_a_complete_shard(out: Path, timeout: float = 240) -> None:
+    """Block until the manifest of a running render books its first shard."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        manifest = out / "dataset.json"
+        if manifest.exists() and len(json.loads(manifest.read_text())["shards"]) >= 1:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"no shard completed in {out} within {timeout} s")
+
+
+def keys_in_shards(folder: Path) -> Counter:
+    """How often each sample key occurs across the folder's shards (plain tarfile)."""
+    keys: Counter = Counter()
+    for shard in sorted(folder.glob("shard-*.tar")):
+        with tarfile.open(shard) as tar:
+            keys.update(m.name.split(".", 1)[0] for m in tar.getmembers() if m.name.endswith(".gt.json"))
+    return keys
+
+
 def members_by_key(folder: Path) -> dict[str, dict[str, bytes]]:
     out: dict[str, dict[str, bytes]] = {}
     for shard in sorted(folder.glob("shard-*.tar")):
@@ -94,12 +114,7 @@ def test_killed_render_resumes_without_duplicate_samples(tmp_path):
     cmd = [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(out), "--images", "12",
            "--shard-size", "2", "--renderer", "mitsuba"]  # fmt: skip
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 240
-    while time.time() < deadline:
-        manifest = out / "dataset.json"
-        if manifest.exists() and len(json.loads(manifest.read_text())["shards"]) >= 1:
-            break
-        time.sleep(0.2)
+    wait_for_a_complete_shard(out)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     partial = json.loads((out / "dataset.json").read_text())
@@ -107,10 +122,7 @@ def test_killed_render_resumes_without_duplicate_samples(tmp_path):
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     assert "already done" in result.stdout
-    keys = Counter()
-    for shard in sorted(out.glob("shard-*.tar")):
-        with tarfile.open(shard) as tar:
-            keys.update(m.name.split(".", 1)[0] for m in tar.getmembers() if m.name.endswith(".gt.json"))
+    keys = keys_in_shards(out)
     assert len(keys) == 12 and set(keys.values()) == {1}
     assert json.loads((out / "dataset.json").read_text())["state"] == "complete"
     assert not list(out.rglob("*.tmp*"))
@@ -153,12 +165,7 @@ def test_ctrl_c_stops_cleanly_keeping_the_complete_shards(tmp_path):
     cmd = [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(out), "--images", "300",
            "--shard-size", "10", "--renderer", "mitsuba", "--workers", "2"]  # fmt: skip
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while time.time() < deadline:
-        manifest = out / "dataset.json"
-        if manifest.exists() and len(json.loads(manifest.read_text())["shards"]) >= 1:
-            break
-        time.sleep(0.2)
+    wait_for_a_complete_shard(out)
     os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends: the whole process group
     try:
         _, stderr = proc.communicate(timeout=60)
@@ -176,20 +183,12 @@ def test_a_crashed_worker_is_replaced_and_its_shard_retried(tmp_path):
     cmd = [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(out), "--images", "60",
            "--shard-size", "5", "--renderer", "mitsuba", "--workers", "2"]  # fmt: skip
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while time.time() < deadline:
-        manifest = out / "dataset.json"
-        if manifest.exists() and len(json.loads(manifest.read_text())["shards"]) >= 1:
-            break
-        time.sleep(0.2)
+    wait_for_a_complete_shard(out)
     victims = [pid for pid, ppid, cmdline in processes() if ppid == proc.pid and "spawn_main" in cmdline]
     assert victims, "no renderer worker process found"
     os.kill(victims[0], signal.SIGKILL)  # a renderer process dies mid-shard (as a segfault would end it)
     stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr
     assert "0 retries" not in stdout and "retries" in stdout
-    keys = Counter()
-    for shard in sorted(out.glob("shard-*.tar")):
-        with tarfile.open(shard) as tar:
-            keys.update(m.name.split(".", 1)[0] for m in tar.getmembers() if m.name.endswith(".gt.json"))
+    keys = keys_in_shards(out)
     assert len(keys) == 60 and set(keys.values()) == {1}

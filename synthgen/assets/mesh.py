@@ -105,42 +105,53 @@ _PLY_DTYPES = {
 }  # fmt: skip
 
 
-def write_ply(path: str | Path, mesh: AssetMesh, texture_name: str | None = None) -> None:
-    """Write a binary little-endian PLY that Blender, Mitsuba and trimesh all read.
-
-    Vertex properties: x y z (float32, metres), then s t when the mesh has UVs (the
-    names Blender's importer reads), then
-    red green blue (uchar) when it has vertex colours. `texture_name` is recorded as a
-    `comment TextureFile` line, the convention Blender's and MeshLab's readers follow.
-    """
-    path = Path(path)
-    n, m = len(mesh.vertices), len(mesh.faces)
+def ply_bytes(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    uv: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+    uv_names: tuple[str, str] = ("s", "t"),
+    comment: str = "synthgen asset, metres",
+    texture_name: str | None = None,
+) -> bytes:
+    """A binary little-endian triangle PLY: x y z (float32), then the UVs (float32) under
+    `uv_names` when given, then red green blue (uchar) when given. `texture_name` becomes a
+    `comment TextureFile` line, the convention Blender's and MeshLab's readers follow."""
+    n, m = len(vertices), len(faces)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if mesh.uv is not None:
-        fields += [("s", "<f4"), ("t", "<f4")]
-    if mesh.vertex_colors is not None:
+    if uv is not None:
+        fields += [(uv_names[0], "<f4"), (uv_names[1], "<f4")]
+    if colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     vert = np.empty(n, dtype=fields)
-    vert["x"], vert["y"], vert["z"] = mesh.vertices.T
-    if mesh.uv is not None:
-        vert["s"], vert["t"] = mesh.uv.T
-    if mesh.vertex_colors is not None:
-        vert["red"], vert["green"], vert["blue"] = mesh.vertex_colors.T
+    vert["x"], vert["y"], vert["z"] = np.asarray(vertices, dtype=np.float64).T
+    if uv is not None:
+        vert[uv_names[0]], vert[uv_names[1]] = np.asarray(uv).T
+    if colors is not None:
+        vert["red"], vert["green"], vert["blue"] = np.asarray(colors, dtype=np.uint8).T
     face = np.empty(m, dtype=[("n", "u1"), ("idx", "<i4", (3,))])
     face["n"] = 3
-    face["idx"] = mesh.faces
+    face["idx"] = faces
     ply_type = {"<f4": "float", "u1": "uchar"}
-    header = ["ply", "format binary_little_endian 1.0", "comment synthgen asset, metres"]
+    header = ["ply", "format binary_little_endian 1.0", f"comment {comment}"]
     if texture_name:
         header.append(f"comment TextureFile {texture_name}")
     header.append(f"element vertex {n}")
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
     header += [f"element face {m}", "property list uchar int vertex_indices", "end_header"]
+    return ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
+
+
+def write_ply(path: str | Path, mesh: AssetMesh, texture_name: str | None = None) -> None:
+    """Write the mesh as a PLY that Blender, Mitsuba and trimesh all read (atomically).
+
+    Vertex properties: x y z (metres), s t when the mesh has UVs (the names Blender's
+    importer reads), red green blue when it has vertex colours.
+    """
+    path = Path(path)
+    data = ply_bytes(mesh.vertices, mesh.faces, mesh.uv, mesh.vertex_colors, texture_name=texture_name)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(("\n".join(header) + "\n").encode("ascii"))
-        fh.write(vert.tobytes())
-        fh.write(face.tobytes())
+    tmp.write_bytes(data)
     tmp.replace(path)
 
 
