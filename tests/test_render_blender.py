@@ -114,7 +114,6 @@ def _rss_mb() -> float:
 
 @pytest.fixture(scope="module")
 def renderer():
-    pytest.importorskip("bpy")
     from synthgen.render.blender import BlenderRenderer
 
     r = BlenderRenderer()

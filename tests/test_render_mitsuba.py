@@ -180,10 +180,8 @@ def test_variant_is_reported_and_is_llvm_when_libllvm19_is_installed(renderer, s
     assert 0 < info["render_seconds"] <= info["total_seconds"]
     assert info["mitsuba_version"].startswith("3.")
     if _libllvm19_installed():
+        # cuda_ad_rgb is rightly preferred where a GPU works; otherwise LLVM must be used
         assert info["variant"] in ("llvm_ad_rgb", "cuda_ad_rgb")
-        if info["variant"] == "cuda_ad_rgb":
-            pytest.skip("a GPU works here, so cuda_ad_rgb is rightly preferred")
-        assert info["variant"] == "llvm_ad_rgb"
 
 
 @pytest.mark.slow
