@@ -1,0 +1,305 @@
+"""Stream bop-webdataset shards into PyTorch: fixed-size per-sample tensors and a DataLoader.
+
+`ShardStream` is an IterableDataset over the shards of a dataset (a local folder written
+by `synthgen render`, a list of shard files, or WebDataset URLs and brace patterns). Each
+epoch the shard list is put in an order drawn from (seed, epoch) only, so every rank and
+worker agrees on it, and then dealt out round-robin to the global workers
+(rank * num_workers + worker_id): every sample is read exactly once per epoch over all
+ranks and workers. Splitting is by shard, so ranks and workers get whole shards (a worker
+with no shard yields nothing; ranks may get different sample counts).
+
+A sample becomes a dict of tensors with the instances padded to `max_objects`
+(DESIGN.md, "Shards"; units converted by synthgen.bop_io on decode):
+
+    image        (3, H, W) float32 in [0, 1], sRGB as stored
+    K            (3, 3) float32 pixels
+    obj_ids      (M,) int64, 0 for padding (BOP object ids start at 1)
+    R            (M, 3, 3) float32, model -> camera; identity for padding
+    t            (M, 3) float32 metres, model -> camera; 0 for padding
+    visib_fract  (M,) float32 (BOP gt_info); 0 for padding, NaN when a sample has no gt_info
+    bbox_visib   (M, 4) float32 (x, y, w, h) pixels (BOP gt_info); -1 for padding, NaN when no gt_info
+    valid        (M,) bool, True for the sample's real instances
+    masks        (M, H, W) bool full silhouettes, only with decode_masks (False for padding)
+    masks_visib  (M, H, W) bool visible pixels, only with decode_masks
+    key          str, the sample key
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from synthgen.preview import dataset_shards
+from synthgen.shards import decode_sample, iter_shard
+
+__all__ = ["ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
+
+
+def sample_to_tensors(
+    decoded: dict[str, Any], max_objects: int = 8, decode_masks: bool = False, source: str | None = None
+) -> dict[str, Any]:
+    """One `synthgen.shards.decode_sample` result as fixed-size tensors (module docstring lists them).
+
+    Args:
+        decoded: the dict `decode_sample` returns.
+        max_objects: M, the number of instance slots; the sample's instances come first.
+        decode_masks: also return "masks" and "masks_visib", (M, H, W) bool.
+        source: how errors name the sample (default: its key).
+
+    Raises:
+        ValueError: the sample has more instances than max_objects, or has no masks
+            while decode_masks is set; the message names the sample.
+    """
+    source = source or str(decoded["key"])
+    n = len(decoded["obj_ids"])
+    if n > max_objects:
+        raise ValueError(f"{source}: {n} objects but max_objects={max_objects}; raise max_objects to at least {n}")
+    image = np.ascontiguousarray(decoded["image"].transpose(2, 0, 1))
+    height, width = image.shape[1:]
+    obj_ids = np.zeros(max_objects, np.int64)
+    R = np.tile(np.eye(3, dtype=np.float32), (max_objects, 1, 1))
+    t = np.zeros((max_objects, 3), np.float32)
+    visib_fract = np.zeros(max_objects, np.float32)
+    bbox_visib = np.full((max_objects, 4), -1.0, np.float32)
+    valid = np.zeros(max_objects, bool)
+    obj_ids[:n] = decoded["obj_ids"]
+    valid[:n] = True
+    for i, (R_i, t_i) in enumerate(decoded["poses"]):
+        R[i], t[i] = R_i, t_i
+    gt_info = decoded["gt_info"]
+    if gt_info is None:  # e.g. an imported BOP split without gt_info: unknown, not "invisible"
+        visib_fract[:n], bbox_visib[:n] = np.nan, np.nan
+    else:
+        for i, info in enumerate(gt_info):
+            visib_fract[i] = info["visib_fract"]
+            bbox_visib[i] = info["bbox_visib"]
+    out = {
+        "image": torch.from_numpy(image).float().div_(255.0),
+        "K": torch.from_numpy(np.asarray(decoded["K"], np.float32)),
+        "obj_ids": torch.from_numpy(obj_ids),
+        "R": torch.from_numpy(R),
+        "t": torch.from_numpy(t),
+        "visib_fract": torch.from_numpy(visib_fract),
+        "bbox_visib": torch.from_numpy(bbox_visib),
+        "valid": torch.from_numpy(valid),
+        "key": str(decoded["key"]),
+    }
+    if decode_masks:
+        for name in ("masks", "masks_visib"):
+            if decoded[name] is None:
+                raise ValueError(
+                    f"{source}: no {name.replace('masks', 'mask')}.json member; this dataset has no masks, "
+                    "so leave decode_masks off"
+                )
+            masks = np.zeros((max_objects, height, width), bool)
+            masks[:n] = decoded[name]
+            out[name] = torch.from_numpy(masks)
+    return out
+
+
+def _is_local(shard: str) -> bool:
+    """A plain path to an existing file (no URL scheme): read with tarfile, not WebDataset."""
+    return urlparse(shard).scheme == "" and Path(shard).is_file()
+
+
+def _resolve_shards(source: str | Path | Sequence[str | Path], split: str | None) -> list[str]:
+    if isinstance(source, str | Path) and Path(source).is_dir():
+        return [str(entry.path) for entry in dataset_shards(source, split)]
+    if split is not None:
+        raise ValueError(f"split={split!r} needs a dataset folder as source, got {source!r}")
+    if isinstance(source, Path):
+        items: Iterable[str] = [str(source)]
+    elif isinstance(source, str):
+        from webdataset.shardlists import expand_urls  # braces and "::"-joined lists
+
+        items = expand_urls(source)
+    else:
+        items = [str(s) for s in source]
+    shards = list(items)
+    if not shards:
+        raise ValueError(f"no shards in source {source!r}")
+    return shards
+
+
+class ShardStream(IterableDataset):
+    """The samples of a bop-webdataset, once per epoch over all ranks and DataLoader workers.
+
+    Args:
+        source: a dataset folder (DIR/dataset.json, or a folder of shard-*.tar), a list of
+            shard files, or WebDataset URLs: a string (brace pattern, "::"-joined) or a
+            list ("http://...", "pipe:curl -s ...", "file:..."). Plain existing files are
+            read with tarfile (synthgen.shards.iter_shard), anything else with WebDataset.
+        split: the dataset's split ("train", "val", "" for none); folders only; None: all.
+        shuffle_shards: put the shards in an order drawn from (seed, epoch) each epoch.
+        shuffle_buffer: shuffle samples through an in-memory buffer of this many samples
+            per worker (seeded by seed, epoch and the worker); 0: file order.
+        seed: the seed of both shuffles.
+        epoch: the first epoch; change it with `set_epoch`, also with persistent workers.
+        decode_masks: also yield "masks" and "masks_visib", (max_objects, H, W) bool.
+        max_objects: M, the instance slots per sample.
+        rank, world_size: this process's place among distributed ranks; default: from
+            torch.distributed when it is initialised, else 0 and 1.
+
+    Raises:
+        ValueError: no shards, a split with a non-folder source, or a bad argument.
+    """
+
+    def __init__(
+        self,
+        source: str | Path | Sequence[str | Path],
+        split: str | None = None,
+        shuffle_shards: bool = True,
+        shuffle_buffer: int = 0,
+        seed: int = 0,
+        epoch: int = 0,
+        decode_masks: bool = False,
+        max_objects: int = 8,
+        rank: int | None = None,
+        world_size: int | None = None,
+    ):
+        super().__init__()
+        if max_objects < 1:
+            raise ValueError(f"max_objects must be >= 1, got {max_objects}")
+        if shuffle_buffer < 0:
+            raise ValueError(f"shuffle_buffer must be >= 0, got {shuffle_buffer}")
+        if (rank is None) != (world_size is None):
+            raise ValueError(f"give both rank and world_size or neither, got rank={rank}, world_size={world_size}")
+        if world_size is not None and not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        self.shards = _resolve_shards(source, split)
+        self.shuffle_shards = shuffle_shards
+        self.shuffle_buffer = int(shuffle_buffer)
+        self.seed = int(seed)
+        self.decode_masks = decode_masks
+        self.max_objects = int(max_objects)
+        self._explicit_rank = None if rank is None else (int(rank), int(world_size))
+        self._rank_world = self._explicit_rank or _distributed_rank_world() or (0, 1)
+        # Shared memory, so set_epoch in the main process reaches persistent workers too.
+        self._epoch = multiprocessing.RawValue("q", int(epoch))
+
+    @property
+    def epoch(self) -> int:
+        """The epoch the next iteration reads."""
+        return int(self._epoch.value)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the epoch (the shard and sample order) for the next iteration, before `iter(loader)`."""
+        self._epoch.value = int(epoch)
+
+    def shard_order(self, epoch: int | None = None) -> list[str]:
+        """All shards in the order of `epoch` (default: the current one), before splitting."""
+        epoch = self.epoch if epoch is None else epoch
+        if not self.shuffle_shards:
+            return list(self.shards)
+        order = np.random.default_rng([self.seed, epoch]).permutation(len(self.shards))
+        return [self.shards[i] for i in order]
+
+    def _worker_shards(self, epoch: int) -> tuple[list[str], int]:
+        info = get_worker_info()
+        worker_id, num_workers = (0, 1) if info is None else (info.id, info.num_workers)
+        rank, world = self._explicit_rank or _distributed_rank_world() or self._rank_world
+        global_worker, total = rank * num_workers + worker_id, world * num_workers
+        return self.shard_order(epoch)[global_worker::total], global_worker
+
+    def _decoded(self, shards: list[str]) -> Iterator[dict[str, Any]]:
+        for shard in shards:
+            if _is_local(shard):
+                for key, fields in iter_shard(shard):
+                    source = f"{shard}:{key}"
+                    yield sample_to_tensors(decode_sample(fields, source=source, key=key), **self._convert(source))
+            else:
+                import webdataset as wds
+
+                # One URL at a time, splitting done above: WebDataset must not split again.
+                stream = wds.WebDataset([shard], shardshuffle=False, nodesplitter=None, workersplitter=None)
+                for fields in stream:
+                    source = f"{shard}:{fields['__key__']}"
+                    yield sample_to_tensors(decode_sample(fields, source=source), **self._convert(source))
+
+    def _convert(self, source: str) -> dict[str, Any]:
+        return {"max_objects": self.max_objects, "decode_masks": self.decode_masks, "source": source}
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        epoch = self.epoch
+        shards, global_worker = self._worker_shards(epoch)
+        samples = self._decoded(shards)
+        if self.shuffle_buffer <= 1:
+            yield from samples
+            return
+        rng = np.random.default_rng([self.seed, epoch, global_worker, 1])
+        buffer: list[dict[str, Any]] = []
+        for sample in samples:
+            if len(buffer) < self.shuffle_buffer:
+                buffer.append(sample)
+                continue
+            i = int(rng.integers(len(buffer)))
+            buffer[i], sample = sample, buffer[i]
+            yield sample
+        for i in rng.permutation(len(buffer)):
+            yield buffer[i]
+
+
+def _distributed_rank_world() -> tuple[int, int] | None:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return None
+
+
+def collate_samples(batch: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack the tensors of `sample_to_tensors` dicts along a new dim 0; "key" becomes a list.
+
+    Raises:
+        ValueError: samples with different fields or shapes (e.g. two image sizes); names the keys.
+    """
+    if not batch:
+        raise ValueError("cannot collate an empty batch")
+    keys = [sample["key"] for sample in batch]
+    fields = set(batch[0])
+    out: dict[str, Any] = {"key": keys}
+    for sample in batch:
+        if set(sample) != fields:
+            raise ValueError(f"samples {keys[0]} and {sample['key']} have different fields: {fields ^ set(sample)}")
+    for name in sorted(fields - {"key"}):
+        shapes = {tuple(sample[name].shape) for sample in batch}
+        if len(shapes) > 1:
+            by_key = {sample["key"]: tuple(sample[name].shape) for sample in batch}
+            raise ValueError(f"cannot batch {name!r} of different shapes: {by_key}")
+        out[name] = torch.stack([sample[name] for sample in batch])
+    return out
+
+
+def make_loader(
+    source: str | Path | Sequence[str | Path],
+    batch_size: int,
+    num_workers: int,
+    *,
+    pin_memory: bool | None = None,
+    prefetch_factor: int = 4,
+    drop_last: bool = False,
+    **kw: Any,
+) -> DataLoader:
+    """A DataLoader over `ShardStream(source, **kw)` batched with `collate_samples`.
+
+    Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before
+    each `iter(loader)`); each prefetches `prefetch_factor` batches. pin_memory defaults to
+    whether CUDA is available.
+    """
+    dataset = ShardStream(source, **kw)
+    workers = num_workers > 0
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        num_workers=num_workers,
+        collate_fn=collate_samples,
+        pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
+        drop_last=drop_last,
+        persistent_workers=workers,
+        prefetch_factor=prefetch_factor if workers else None,
+    )
