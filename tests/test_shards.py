@@ -9,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from sample_factory import sample_from_masks
 
-from synthgen.annotate import InstanceAnnotation
-from synthgen.geometry import random_rotations
-from synthgen.produce import PosedInstance, Sample
+from synthgen.produce import Sample
 from synthgen.shards import (
     MEMBER_ORDER,
     ShardError,
@@ -23,8 +22,6 @@ from synthgen.shards import (
     sample_members,
     sha256_file,
 )
-from synthgen.silhouette import mask_bbox
-from synthgen.spec import CameraSpec, LightSpec, ObjectSpec, SceneSpec
 
 H, W = 24, 32
 K = np.array([[40.0, 0.0, 15.5], [0.0, 40.0, 11.5], [0.0, 0.0, 1.0]])
@@ -43,43 +40,10 @@ def make_sample(seed: int) -> Sample:
     ids[full_1] = 1
     ids[full_2] = 2
     depth = np.where(ids == 1, 1.25, 0.0) + np.where(ids == 2, rng.uniform(0.3, 0.9, (H, W)), 0.0)
-    objects, specs, annotations = [], [], []
-    for instance_id, (name, class_id), full in ((1, ("die", 1), full_1), (2, ("lion_parent", 9), full_2)):
-        R, t = random_rotations(rng), rng.uniform([-0.1, -0.1, 0.3], [0.1, 0.1, 1.5])
-        objects.append(PosedInstance(instance_id, name, class_id, R, t))
-        specs.append(ObjectSpec(instance_id, name, class_id, f"/cache/{name}", tuple(R.ravel()), tuple(t)))
-        visible = ids == instance_id
-        annotations.append(
-            InstanceAnnotation(
-                instance_id=instance_id,
-                px_count_all=np.int64(full.sum()),  # numpy scalars, as real annotations may carry
-                px_count_valid=int((full & (depth > 0)).sum()),
-                px_count_visib=int(visible.sum()),
-                visib_fract=np.float64(visible.sum() / full.sum()),
-                in_view_fract=np.float32(1.0),
-                bbox_obj=mask_bbox(full),
-                bbox_visib=mask_bbox(visible),
-                mask=full,
-                mask_visib=visible,
-            )
-        )
-    spec = SceneSpec(
-        camera=CameraSpec(W, H, tuple(K.ravel())),
-        objects=tuple(specs),
-        lights=(LightSpec((0.0, -1.0, 0.0), 100.0),),
-        seed_path=(7, 0, seed),
-    )
-    return Sample(
-        image=rng.integers(0, 256, (H, W, 3), dtype=np.uint8),
-        depth=depth.astype(np.float32),
-        instance_ids=ids,
-        K=K,
-        objects=objects,
-        annotations=annotations,
-        spec=spec,
-        render_info={"renderer": "test", "samples": np.int32(4)},
-        background_skipped=seed == 1,
-    )
+    return sample_from_masks(
+        rng, [full_1, full_2], [("die", 1), ("lion_parent", 9)], ids, depth, K, seed, numpy_scalars=True,
+        render_info={"renderer": "test", "samples": np.int32(4)}, background_skipped=seed == 1,
+    )  # fmt: skip
 
 
 def key_of(shard: int, index: int) -> str:

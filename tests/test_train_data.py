@@ -8,13 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from sample_factory import sample_from_masks
 
-from synthgen.annotate import InstanceAnnotation
-from synthgen.geometry import random_rotations
-from synthgen.produce import PosedInstance, Sample
+from synthgen.produce import Sample
 from synthgen.shards import ShardWriter, read_shard, sample_members
-from synthgen.silhouette import mask_bbox
-from synthgen.spec import CameraSpec, LightSpec, ObjectSpec, SceneSpec
 from train.data import ShardStream, collate_samples, make_loader
 
 H, W = 12, 16
@@ -34,44 +31,8 @@ def make_sample(seed: int, n_objects: int) -> Sample:
         ids[full] = i + 1
         fulls.append(full)
     depth = np.where(ids > 0, 0.8, 0.0).astype(np.float32)
-    objects, specs, annotations = [], [], []
-    for i, full in enumerate(fulls):
-        instance_id, class_id = i + 1, int(rng.integers(1, 5))
-        R, t = random_rotations(rng), rng.uniform([-0.1, -0.1, 0.3], [0.1, 0.1, 1.5])
-        objects.append(PosedInstance(instance_id, f"obj{class_id}", class_id, R, t))
-        specs.append(ObjectSpec(instance_id, f"obj{class_id}", class_id, "/cache/x", tuple(R.ravel()), tuple(t)))
-        visible = ids == instance_id
-        annotations.append(
-            InstanceAnnotation(
-                instance_id=instance_id,
-                px_count_all=int(full.sum()),
-                px_count_valid=int(full.sum()),
-                px_count_visib=int(visible.sum()),
-                visib_fract=float(visible.sum() / full.sum()),
-                in_view_fract=1.0,
-                bbox_obj=mask_bbox(full),
-                bbox_visib=mask_bbox(visible),
-                mask=full,
-                mask_visib=visible,
-            )
-        )
-    spec = SceneSpec(
-        camera=CameraSpec(W, H, tuple(K.ravel())),
-        objects=tuple(specs),
-        lights=(LightSpec((0.0, -1.0, 0.0), 100.0),),
-        seed_path=(7, 0, seed),
-    )
-    return Sample(
-        image=rng.integers(0, 256, (H, W, 3), dtype=np.uint8),
-        depth=depth,
-        instance_ids=ids,
-        K=K,
-        objects=objects,
-        annotations=annotations,
-        spec=spec,
-        render_info={"renderer": "test"},
-        background_skipped=False,
-    )
+    classes = [(f"obj{c}", int(c)) for c in rng.integers(1, 5, n_objects)]
+    return sample_from_masks(rng, fulls, classes, ids, depth, K, seed, render_info={"renderer": "test"})
 
 
 def write_dataset(folder: Path, objects_of=lambda i: 1 + i % 3) -> list[Path]:

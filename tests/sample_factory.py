@@ -1,0 +1,66 @@
+"""Hand-made Samples for shard and loader tests: boxes with exact masks, no renderer."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from synthgen.annotate import InstanceAnnotation
+from synthgen.geometry import random_rotations
+from synthgen.produce import PosedInstance, Sample
+from synthgen.silhouette import mask_bbox
+from synthgen.spec import CameraSpec, LightSpec, ObjectSpec, SceneSpec
+
+
+def sample_from_masks(
+    rng: np.random.Generator,
+    fulls: list[np.ndarray],
+    classes: list[tuple[str, int]],
+    ids: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    seed: int,
+    numpy_scalars: bool = False,
+    **sample_fields,
+) -> Sample:
+    """A Sample whose instance k+1 has full mask fulls[k] and class classes[k]; visibility
+    from the id map. numpy_scalars: counts as numpy scalars, as real annotations may carry."""
+    height, width = ids.shape
+    objects, specs, annotations = [], [], []
+    for i, (full, (name, class_id)) in enumerate(zip(fulls, classes, strict=True)):
+        instance_id = i + 1
+        R, t = random_rotations(rng), rng.uniform([-0.1, -0.1, 0.3], [0.1, 0.1, 1.5])
+        objects.append(PosedInstance(instance_id, name, class_id, R, t))
+        specs.append(ObjectSpec(instance_id, name, class_id, f"/cache/{name}", tuple(R.ravel()), tuple(t)))
+        visible = ids == instance_id
+        count = np.int64 if numpy_scalars else int
+        fraction = np.float64 if numpy_scalars else float
+        annotations.append(
+            InstanceAnnotation(
+                instance_id=instance_id,
+                px_count_all=count(full.sum()),
+                px_count_valid=int((full & (depth > 0)).sum()),
+                px_count_visib=int(visible.sum()),
+                visib_fract=fraction(visible.sum() / full.sum()),
+                in_view_fract=np.float32(1.0) if numpy_scalars else 1.0,
+                bbox_obj=mask_bbox(full),
+                bbox_visib=mask_bbox(visible),
+                mask=full,
+                mask_visib=visible,
+            )
+        )
+    spec = SceneSpec(
+        camera=CameraSpec(width, height, tuple(K.ravel())),
+        objects=tuple(specs),
+        lights=(LightSpec((0.0, -1.0, 0.0), 100.0),),
+        seed_path=(7, 0, seed),
+    )
+    return Sample(
+        image=rng.integers(0, 256, (height, width, 3), dtype=np.uint8),
+        depth=depth.astype(np.float32),
+        instance_ids=ids,
+        K=K,
+        objects=objects,
+        annotations=annotations,
+        spec=spec,
+        **sample_fields,
+    )
