@@ -44,8 +44,9 @@ def color_temperature_to_rgb(kelvin: float) -> tuple[float, float, float]:
     r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
     g = 99.4708025861 * np.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
     b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * np.log(t - 10) - 305.0447927307)
-    srgb = np.clip(np.array([r, g, b]) / 255.0, 0, 1)
-    linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
+    from synthgen.composite import srgb_to_linear
+
+    linear = srgb_to_linear(np.clip(np.array([r, g, b]) / 255.0, 0, 1)).astype(np.float64)
     return tuple(float(c) for c in linear / linear.max())  # type: ignore[return-value]
 
 

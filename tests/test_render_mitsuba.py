@@ -15,6 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from synthgen.assets.mesh import sample_texture
+from synthgen.composite import srgb_to_linear
 from synthgen.geometry import project_points, transform_points
 from synthgen.raster import zbuffer
 from synthgen.render.base import RenderError, make_renderer
@@ -25,7 +26,6 @@ from synthgen.render.mitsuba import (
     camera_geometry,
     choose_variant,
     jitter_hsv,
-    srgb_to_linear,
 )
 from synthgen.silhouette import silhouette
 from synthgen.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec

@@ -57,6 +57,7 @@ import numpy as np
 from synthgen.assets.measure import bounding_box, mesh_diameter, sample_model_points
 from synthgen.assets.mesh import AssetMesh
 from synthgen.assets.registry import UNITS_TO_METRES, builtin_meta_dir, write_metadata
+from synthgen.composite import linear_to_srgb_u8, srgb_to_linear
 
 __all__ = [
     "SUPPORTED_SUFFIXES",
@@ -98,19 +99,6 @@ class _SourceUnits:
 # ----------------------------------------------------------------------------- colour
 
 
-def _linear_to_srgb_u8(linear: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] floats -> sRGB uint8 (IEC 61966-2-1)."""
-    c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    s = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
-    return np.round(s * 255.0).astype(np.uint8)
-
-
-def _srgb_u8_to_linear(srgb: np.ndarray) -> np.ndarray:
-    """sRGB uint8 -> linear [0, 1] floats."""
-    s = np.asarray(srgb, dtype=np.float64) / 255.0
-    return np.where(s <= 0.04045, s / 12.92, np.power((s + 0.055) / 1.055, 2.4))
-
-
 def _image_rgb(image: Any) -> np.ndarray:
     """A PIL image (any mode) -> (H, W, 3) uint8, alpha dropped."""
     return np.asarray(image.convert("RGB"), dtype=np.uint8)
@@ -140,7 +128,7 @@ def _sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def _multiply_linear(texture: np.ndarray, factor_rgb: np.ndarray) -> np.ndarray:
     """sRGB texture times a linear RGB factor (glTF baseColorFactor), back to sRGB uint8."""
-    return _linear_to_srgb_u8(_srgb_u8_to_linear(texture) * np.asarray(factor_rgb, dtype=np.float64))
+    return linear_to_srgb_u8(srgb_to_linear(texture) * np.asarray(factor_rgb, dtype=np.float64))
 
 
 # ----------------------------------------------------------------------- vertex splits
@@ -219,7 +207,7 @@ def _trimesh_part(geom: Any, transform: np.ndarray, linear_colors: bool) -> _Par
     kind = visual.kind
     if kind in ("vertex", "face"):
         rgb = np.asarray(visual.vertex_colors)[:, :3]
-        part.colors = _linear_to_srgb_u8(rgb / 255.0) if linear_colors else rgb.astype(np.uint8)
+        part.colors = linear_to_srgb_u8(rgb / 255.0) if linear_colors else rgb.astype(np.uint8)
         return part
     if kind != "texture":
         return part
@@ -234,7 +222,7 @@ def _trimesh_part(geom: Any, transform: np.ndarray, linear_colors: bool) -> _Par
                 texture = _multiply_linear(texture, factor)
             part.uv, part.texture = uv, texture
         elif factor is not None:
-            part.colors = np.broadcast_to(_linear_to_srgb_u8(factor), (len(vertices), 3)).copy()
+            part.colors = np.broadcast_to(linear_to_srgb_u8(factor), (len(vertices), 3)).copy()
         return part
     # OBJ (SimpleMaterial): map_Kd wins; Kd (taken as sRGB) when there is no image.
     image = getattr(material, "image", None)
@@ -570,7 +558,7 @@ def _usd_mesh_parts(prim: Any, xform_cache: Any, time: Any, path: Path) -> list[
         if texture is not None:
             part.uv, part.texture = np.asarray(uv_c[used][first], dtype=np.float64), texture
         elif col_c is not None:
-            part.colors = _linear_to_srgb_u8(col_c[used][first])
+            part.colors = linear_to_srgb_u8(col_c[used][first])
         parts.append(part)
     return parts
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from synthgen.assets.mesh import AssetMesh, sample_texture
+from synthgen.composite import linear_to_srgb_u8, srgb_to_linear
 from synthgen.geometry import project_points, transform_points
 from synthgen.raster import zbuffer
 
@@ -35,16 +36,6 @@ def look_at(
     return R, -R @ position
 
 
-def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    c = c / 255.0
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def _linear_to_srgb(c: np.ndarray) -> np.ndarray:
-    c = np.clip(c, 0, 1)
-    return np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055) * 255.0
-
-
 def _shade_mesh(
     mesh: AssetMesh, R: np.ndarray, t: np.ndarray, K: np.ndarray, size: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -63,9 +54,9 @@ def _shade_mesh(
     corners = mesh.faces[f]
     if mesh.texture is not None and mesh.uv is not None:
         tex_uv = np.einsum("kj,kjc->kc", w, mesh.uv[corners])
-        albedo = _srgb_to_linear(sample_texture(mesh.texture, tex_uv).astype(np.float64))
+        albedo = srgb_to_linear(sample_texture(mesh.texture, tex_uv))
     else:
-        colors = _srgb_to_linear(mesh.vertex_rgb().astype(np.float64))
+        colors = srgb_to_linear(mesh.vertex_rgb())
         albedo = np.einsum("kj,kjc->kc", w, colors[corners])
     tri = cam[corners]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -89,14 +80,14 @@ def draw_scene(
     """
     width, height = size
     bg = np.asarray(background, dtype=np.float64)
-    image = np.broadcast_to(_srgb_to_linear(bg), (height, width, 3)).copy()
+    image = np.broadcast_to(srgb_to_linear(bg.astype(np.uint8)), (height, width, 3)).copy()
     nearest = np.full((height, width), np.inf)
     for mesh, R, t in objects:
         color, depth = _shade_mesh(mesh, R, t, K, size)
         closer = depth < nearest
         image[closer] = color[closer]
         nearest[closer] = depth[closer]
-    return _linear_to_srgb(image).astype(np.uint8)
+    return linear_to_srgb_u8(image)
 
 
 def draw_mesh(

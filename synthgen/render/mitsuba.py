@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from synthgen.assets.mesh import load_asset_mesh
+from synthgen.composite import srgb_to_linear
 from synthgen.render.base import RenderError
 from synthgen.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
 
@@ -48,7 +49,6 @@ __all__ = [
     "camera_geometry",
     "choose_variant",
     "jitter_hsv",
-    "srgb_to_linear",
 ]
 
 VARIANT_ENV = "SYNTHGEN_MITSUBA_VARIANT"
@@ -150,12 +150,6 @@ def camera_geometry(camera: CameraSpec) -> CameraGeometry:
     offset = ((w / 2 - 0.5 - cx) / w, (h / 2 - 0.5 - cy) / h)
     to_world = np.diag([-1.0, -1.0, 1.0, 1.0])
     return CameraGeometry(fov_x, offset, to_world, np.diag([1.0, fy / fx, 1.0]))
-
-
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    """sRGB-encoded values in [0, 1] -> linear light (IEC 61966-2-1), float32."""
-    c = np.asarray(c, dtype=np.float32)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
 def jitter_hsv(rgb: np.ndarray, hue_shift: float, saturation_scale: float, value_scale: float) -> np.ndarray:
