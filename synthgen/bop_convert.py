@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from synthgen import bop_io
-from synthgen.shards import ShardWriter, _json_bytes, iter_shard, sha256_file
+from synthgen.shards import ShardWriter, _json_bytes, iter_shard, sha256_file, write_json_atomic
 
 __all__ = ["BopFormatError", "export_bop", "import_bop"]
 
@@ -84,12 +84,6 @@ def _by_image_id(path: Path, table: dict[str, Any]) -> dict[int, Any]:
 def _write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(data)
-
-
-def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-    tmp.replace(path)
 
 
 def _bop_scene_json(table: dict[int, Any]) -> bytes:
@@ -334,7 +328,7 @@ def import_bop(
         rel = f"{split}/{name}" if split else name
         shards[rel] = {**dataclasses.asdict(record), "shard_index": index, "split": split, "keys": chunk_keys}
         key_to_shard.update(dict.fromkeys(chunk_keys, index))
-    _write_json_atomic(folder / "key_to_shard.json", key_to_shard)
+    write_json_atomic(folder / "key_to_shard.json", key_to_shard)
 
     models_out = out / "models"
     tmp_models = out / f".models.tmp-{os.getpid()}"
@@ -360,7 +354,7 @@ def import_bop(
         "shards": shards,
         "state": "complete",
     }
-    _write_json_atomic(out / "dataset.json", manifest)
+    write_json_atomic(out / "dataset.json", manifest)
     return out
 
 

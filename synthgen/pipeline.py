@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from synthgen.config import SceneConfig
+from synthgen.shards import write_json_atomic
 
 __all__ = ["RenderSummary", "ShardTask", "plan_shards", "run_render"]
 
@@ -93,12 +94,6 @@ def plan_shards(images: int, shard_size: int, splits: tuple[tuple[str, float], .
 def config_hash(config: SceneConfig) -> str:
     """sha256 of the resolved config: what decides every pixel and annotation."""
     return hashlib.sha256(json.dumps(dataclasses.asdict(config), sort_keys=True).encode()).hexdigest()
-
-
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-    tmp.replace(path)
 
 
 # ----------------------------------------------------------------------------- workers
@@ -286,7 +281,7 @@ def run_render(
 
             write_models_folder(out, load_registry(config.objects.asset_dirs), list(config.objects.classes))
         manifest["state"] = "running"
-        _write_json(manifest_path, manifest)
+        write_json_atomic(manifest_path, manifest)
         tries: dict[int, int] = {}
         bar = None
         if progress:
@@ -309,7 +304,7 @@ def run_render(
             rel = f"{task.split}/{task.name}" if task.split else task.name
             done[rel] = {**dataclasses.asdict(record), "shard_index": task.shard, "split": task.split, "keys": keys}
             manifest["render_info"] = info
-            _write_json(manifest_path, manifest)
+            write_json_atomic(manifest_path, manifest)
             summary.images += task.samples
             summary.shards += 1
             summary.skipped_backgrounds += skipped
@@ -371,10 +366,10 @@ def run_render(
                 if record["split"] == split:
                     index = int(rel.rsplit("-", 1)[1].split(".")[0])
                     key_to_shard.update({k: index for k in record["keys"]})
-            _write_json(out / split / "key_to_shard.json", key_to_shard)
+            write_json_atomic(out / split / "key_to_shard.json", key_to_shard)
         complete = len(done) == len(tasks)
         manifest["state"] = "complete" if complete else "incomplete"
-        _write_json(manifest_path, manifest)
+        write_json_atomic(manifest_path, manifest)
     summary.seconds = time.time() - start
     if interrupted:
         raise KeyboardInterrupt(

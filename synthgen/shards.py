@@ -47,6 +47,7 @@ __all__ = [
     "read_shard",
     "sample_members",
     "sha256_file",
+    "write_json_atomic",
 ]
 
 MEMBER_ORDER = (
@@ -333,6 +334,15 @@ def _fsync_dir(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write JSON (indented, sorted keys) to PATH through PATH's .NAME.tmp-PID sibling, so a
+    reader sees the old file or the new one, never half of one (manifests, key_to_shard)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    tmp.replace(path)
 
 
 def sha256_file(path: str | Path, chunk_size: int = 1 << 20) -> str:
