@@ -15,12 +15,10 @@ second render, as hand-written scripts and BlenderProc's segmentation pass do.
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -105,13 +103,9 @@ def measure_naive(counts: list[int], images: int) -> list[dict]:
     return rows
 
 
-def in_own_process(fn, *args):
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return pool.submit(fn, *args).result()
-
-
 def main() -> None:
     from bench.report import update_section
+    from synthgen.render.base import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=4, help="timed images per configuration (default 4)")
@@ -119,9 +113,9 @@ def main() -> None:
     args = parser.parse_args()
     counts = [1, 3, 5]
     rows = []
-    rows += in_own_process(measure_backend, "blender", ["fast", "quality"], counts, args.images)
-    rows += in_own_process(measure_backend, "mitsuba", ["fast", "quality"], counts, args.images)
-    rows += in_own_process(measure_naive, counts, args.images)
+    rows += run_in_fresh_process(measure_backend, "blender", ["fast", "quality"], counts, args.images)
+    rows += run_in_fresh_process(measure_backend, "mitsuba", ["fast", "quality"], counts, args.images)
+    rows += run_in_fresh_process(measure_naive, counts, args.images)
     fast = {r["objects"]: r["s_per_image"] for r in rows if r["backend"] == "blender" and r["preset"] == "fast"}
     naive = {r["objects"]: r["s_per_image"] for r in rows if r["backend"] == "naive blender"}
     lines = [

@@ -16,20 +16,11 @@ __all__ = ["run_demo"]
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _in_own_process(fn, args: list[str]) -> None:
-    """One renderer per process: run a CLI call in a fresh spawned interpreter."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        if pool.submit(fn, args).result() != 0:
-            raise RuntimeError(f"synthgen {' '.join(args)} failed")
-
-
 def run_demo(out: Path) -> None:
     """Run every stage that exists on the built-in assets and scenes, writing into `out`."""
     from synthgen.assets.build import build_builtin_assets
     from synthgen.cli import main as cli
+    from synthgen.render.base import run_in_fresh_process
 
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
@@ -55,6 +46,8 @@ def run_demo(out: Path) -> None:
     cli(["stats", str(data), "--out", str(out / "dataset_stats.png")])
     print("== rendered samples (Blender and Mitsuba, each in its own process)")
     for renderer in ("blender", "mitsuba"):
-        _in_own_process(cli, ["render-preview", str(REPO / "scenes" / "dice.yaml"), "--renderer", renderer,
-                              "--out", str(out / f"render_{renderer}.png"), "--n", "3"])  # fmt: skip
+        args = ["render-preview", str(REPO / "scenes" / "dice.yaml"), "--renderer", renderer,
+                "--out", str(out / f"render_{renderer}.png"), "--n", "3"]  # fmt: skip
+        if run_in_fresh_process(cli, args) != 0:
+            raise RuntimeError(f"synthgen {' '.join(args)} failed")
     print(f"== done in {time.time() - start:.1f} s; pictures in {out}/")

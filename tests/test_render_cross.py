@@ -5,13 +5,11 @@ pipeline's workers do (one renderer per process)."""
 
 from __future__ import annotations
 
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
-
 import numpy as np
 import pytest
 
 from synthgen.raster import zbuffer
+from synthgen.render.base import run_in_fresh_process
 from synthgen.silhouette import silhouette
 from synthgen.spec import AugmentSpec, CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
 
@@ -32,8 +30,7 @@ def _render(name: str, specs: list[SceneSpec]):
 
 
 def render_in_own_process(name: str, specs: list[SceneSpec]):
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return pool.submit(_render, name, specs).result(timeout=600)
+    return run_in_fresh_process(_render, name, specs, timeout=600)
 
 
 def rotation(axis, deg):
@@ -168,8 +165,7 @@ def _produce_smoke(name: str, count: int):
 
 @pytest.mark.parametrize("name", ["blender", "mitsuba"])
 def test_smoke_scene_renders_for_real_with_exact_annotations(name):
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        samples = pool.submit(_produce_smoke, name, 3).result(timeout=600)
+    samples = run_in_fresh_process(_produce_smoke, name, 3, timeout=600)
     for sample in samples:
         assert sample.image.shape == (120, 160, 3) and sample.image.std() > 5
         assert sample.render_info["renderer"] == name

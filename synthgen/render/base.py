@@ -10,7 +10,7 @@ from typing import Protocol
 
 from synthgen.spec import RenderResult, SceneSpec
 
-__all__ = ["PRESETS", "RenderError", "Renderer", "make_renderer"]
+__all__ = ["PRESETS", "RenderError", "Renderer", "make_renderer", "run_in_fresh_process"]
 
 # samples per pixel and denoiser per preset; a scene's render.samples overrides samples.
 PRESETS: dict[str, dict[str, object]] = {
@@ -48,3 +48,17 @@ def make_renderer(name: str) -> Renderer:
 
         return MitsubaRenderer()
     raise ValueError(f"unknown renderer {name!r} (expected blender or mitsuba)")
+
+
+def run_in_fresh_process(fn, *args, timeout: float | None = None):
+    """fn(*args) in a newly spawned interpreter, returning its result (exceptions re-raised).
+
+    One renderer per process: a caller that wants a renderer without holding bpy or
+    mitsuba itself (the demo, benchmarks, tests comparing backends) runs it this way.
+    `fn` must be importable (a module-level function).
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result(timeout=timeout)
