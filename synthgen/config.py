@@ -502,8 +502,6 @@ def parse_scene_config(data: Any, source: str = "<scene>", known_classes: list[s
         ConfigError: naming source, field, value and the expected form.
     """
     top = _Section(source, "", data)
-    top.path = ""
-    top.where = lambda key: key  # type: ignore[method-assign]
     name = top.string("name", Path(source).stem)
     seed = top.number("seed", 0, lo=0, hi=2**63 - 1, integer=True)
     if not top.has("camera"):
