@@ -1,0 +1,241 @@
+"""The Pose Proposal Network (method chapter 3, section 3.1 and 3.4.3 "PPN").
+
+A Darknet-19 encoder (train.models.darknet) turns a square RGB image into an S x S grid
+of d-dimensional features (S = input_size / 32); three parallel decoders (Fig. 3.2 B)
+regress, per grid cell and object class, a rotation (block A), a translation (block B)
+and a confidence (block C). The network returns raw outputs; turning them into poses
+(sigmoid offsets, Eq. 3.1, quaternion normalisation) is the loss's and decoder's job.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from train.models.darknet import ConvBNLeaky, Darknet19Encoder, load_darknet_weights, scale_channels
+
+__all__ = ["PPN", "PPN_CONFIGS", "PPNConfig", "count_parameters", "ppn_config"]
+
+# Initial confidence logit: sigmoid(-4) ~ 0.018, a low prior so that the many empty
+# cells do not swamp the first steps with false positives (cf. 3.4.3, lambda = 5 / 0.5).
+CONF_INIT_BIAS = -4.0
+FINAL_INIT_STD = 1e-3
+
+# (out_channels at decoder_width 1, kernel) of the ConvBNLeaky layers before each
+# decoder's final 1x1 conv: 7 + 1 = 8 layers for rotation and translation, 6 + 1 = 7 for confidence.
+_POSE_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1), (128, 3))
+_CONF_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1))
+
+
+@dataclass(frozen=True)
+class PPNConfig:
+    """The PPN architecture.
+
+    Attributes:
+        name: a label ("full", "tiny", ...) used in messages.
+        input_size: the square input side in pixels, a multiple of 32.
+        width: the encoder's channel multiplier (1.0 = Darknet-19).
+        embed_dim: d, the channels of the encoder's feature grid.
+        decoder_width: the decoders' channel multiplier (1.0 = 1024 down to 128).
+        num_classes: C, the number of object classes (BOP obj_ids 1..C).
+    """
+
+    name: str
+    input_size: int
+    width: float
+    embed_dim: int
+    decoder_width: float
+    num_classes: int = 1
+
+    def __post_init__(self) -> None:
+        where = f"PPNConfig {self.name!r}"
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"PPNConfig: name must be a non-empty string, got {self.name!r}")
+        if not _is_int(self.input_size) or self.input_size < 32 or self.input_size % 32:
+            raise ValueError(
+                f"{where}: input_size must be a positive multiple of 32 (e.g. 416), got {self.input_size!r}"
+            )
+        for field in ("width", "decoder_width"):
+            value = getattr(self, field)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"{where}: {field} must be a positive number (1.0 = full width), got {value!r}")
+        if not _is_int(self.embed_dim) or self.embed_dim < 1:
+            raise ValueError(
+                f"{where}: embed_dim must be a positive int (the paper's d = 1024), got {self.embed_dim!r}"
+            )
+        if not _is_int(self.num_classes) or self.num_classes < 1:
+            raise ValueError(f"{where}: num_classes must be an int >= 1, got {self.num_classes!r}")
+
+    @property
+    def grid(self) -> int:
+        """S, the side of the output grid (input_size / 32)."""
+        return self.input_size // 32
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+PPN_CONFIGS: dict[str, PPNConfig] = {
+    # The paper's network (3.4.3): 416x416 input, S = 13, d = 1024.
+    "full": PPNConfig("full", 416, 1.0, 1024, 1.0),
+    # A narrow one for CPU runs and tests: S = 10, d = 256, about 1/16 of the parameters.
+    "tiny": PPNConfig("tiny", 320, 0.25, 256, 0.25),
+}
+
+
+def ppn_config(name: str, num_classes: int) -> PPNConfig:
+    """The named architecture from PPN_CONFIGS for `num_classes` classes.
+
+    Raises:
+        ValueError: unknown name (the message lists the known ones) or bad num_classes.
+    """
+    if name not in PPN_CONFIGS:
+        raise ValueError(f"unknown PPN config {name!r}; expected one of {sorted(PPN_CONFIGS)}")
+    return replace(PPN_CONFIGS[name], num_classes=num_classes)
+
+
+def _decoder(in_ch: int, layers: tuple[tuple[int, int], ...], width: float, out_ch: int) -> nn.Sequential:
+    """ConvBNLeaky layers with scaled channels, then a plain 1x1 conv (with bias) to out_ch."""
+    modules: list[nn.Module] = []
+    for channels, kernel in layers:
+        modules.append(ConvBNLeaky(in_ch, scale_channels(channels, width), kernel))
+        in_ch = scale_channels(channels, width)
+    final = nn.Conv2d(in_ch, out_ch, 1)
+    nn.init.normal_(final.weight, std=FINAL_INIT_STD)
+    nn.init.zeros_(final.bias)
+    modules.append(final)
+    return nn.Sequential(*modules)
+
+
+class PPN(nn.Module):
+    """Pose Proposal Network: Darknet-19 encoder + rotation, translation and confidence decoders.
+
+    Args:
+        config: the architecture (PPN_CONFIGS or ppn_config).
+
+    Attributes:
+        encoder: Darknet19Encoder(config.width, config.embed_dim).
+        rotation: block A, 8 conv layers to C * 4 channels.
+        translation: block B, 8 conv layers to C * 3 channels.
+        confidence: block C, 7 conv layers to C channels.
+    """
+
+    def __init__(self, config: PPNConfig) -> None:
+        super().__init__()
+        self.config = config
+        c, d, w = config.num_classes, config.embed_dim, config.decoder_width
+        self.encoder = Darknet19Encoder(config.width, config.embed_dim)
+        self.rotation = _decoder(d, _POSE_DECODER, w, 4 * c)
+        self.translation = _decoder(d, _POSE_DECODER, w, 3 * c)
+        self.confidence = _decoder(d, _CONF_DECODER, w, c)
+        with torch.no_grad():
+            # Identity rotation (w, x, y, z) = (1, 0, 0, 0) per class; translation 0; low confidence.
+            self.rotation[-1].bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(c))
+            self.confidence[-1].bias.fill_(CONF_INIT_BIAS)
+
+    def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Raw per-cell, per-class outputs for a batch of images.
+
+        Args:
+            images: (B, 3, N, N) float RGB in [0, 1], N = config.input_size.
+
+        Returns:
+            A dict with, for C classes and S = config.grid:
+                "quat": (B, C, 4, S, S) quaternion (w, x, y, z), not normalised.
+                "offset": (B, C, 2, S, S) centre-offset logits (x then y); the centre in
+                    grid cells is sigmoid(offset) + (column, row) of the cell (Eq. 3.1's c).
+                "depth": (B, C, S, S) the raw depth (t_z) output.
+                "conf": (B, C, S, S) confidence logits (sigmoid gives the probability that
+                    the class's object centre lies in the cell).
+
+        Raises:
+            ValueError: images is not (B, 3, N, N) with N = config.input_size.
+        """
+        n = self.config.input_size
+        if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] != n or images.shape[3] != n:
+            raise ValueError(
+                f"PPN config {self.config.name!r} expects images (B, 3, {n}, {n}), got shape {tuple(images.shape)}; "
+                f"resize the images to {n}x{n} or pick the --config made for this size"
+            )
+        features = self.encoder(images)
+        b, c, s = images.shape[0], self.config.num_classes, self.config.grid
+        translation = self.translation(features).view(b, c, 3, s, s)
+        return {
+            "quat": self.rotation(features).view(b, c, 4, s, s),
+            "offset": translation[:, :, :2],
+            "depth": translation[:, :, 2],
+            "conf": self.confidence(features).view(b, c, s, s),
+        }
+
+    def load_weights(self, path: str | Path) -> str:
+        """Load a local weight file; nothing is ever downloaded.
+
+        A `.weights` file is Darknet's format and fills the encoder only (load_darknet_weights);
+        anything else is a PyTorch file (torch.load, weights_only) holding a state dict of the
+        whole PPN, bare or under a "model" key, loaded strictly.
+
+        Args:
+            path: the weight file.
+
+        Returns:
+            A one-line description of what was loaded, for the log.
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: the file is not a weight file, or its tensors do not match this
+                architecture (the message lists missing/unexpected keys and names --config).
+        """
+        path = Path(path)
+        if path.suffix.lower() == ".weights":
+            count = load_darknet_weights(self.encoder, path)
+            return f"loaded {count} Darknet conv layers into the encoder from {path}"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such weight file")
+        try:
+            loaded = torch.load(path, map_location="cpu", weights_only=True)
+        except OSError:
+            raise
+        except Exception as err:  # a non-checkpoint file fails in many ways inside the unpickler
+            raise ValueError(
+                f"{path}: not a PyTorch weight file ({err.__class__.__name__}: {str(err).splitlines()[0]}); "
+                "give a state dict saved with torch.save, or a Darknet file named *.weights"
+            ) from err
+        if isinstance(loaded, Mapping) and "model" in loaded:
+            loaded = loaded["model"]
+        if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
+            raise ValueError(
+                f"{path}: expected a state dict (name -> tensor) or a dict with a 'model' state dict, "
+                f"got {type(loaded).__name__}"
+            )
+        own = self.state_dict()
+        missing = [k for k in own if k not in loaded]
+        unexpected = [k for k in loaded if k not in own]
+        wrong_shape = [
+            f"{k} {tuple(loaded[k].shape)} vs {tuple(v.shape)}"
+            for k, v in own.items()
+            if k in loaded and loaded[k].shape != v.shape
+        ]
+        if missing or unexpected or wrong_shape:
+            problems = []
+            for label, keys in (("missing keys", missing), ("unexpected keys", unexpected), ("shapes", wrong_shape)):
+                if keys:
+                    more = f" and {len(keys) - 5} more" if len(keys) > 5 else ""
+                    problems.append(f"{label} ({len(keys)}): {', '.join(keys[:5])}{more}")
+            raise ValueError(
+                f"{path}: the checkpoint does not match PPN config {self.config.name!r} "
+                f"(num_classes={self.config.num_classes}): {'; '.join(problems)}. "
+                "It was probably trained with a different --config or number of classes; pass the same ones"
+            )
+        self.load_state_dict(loaded, strict=True)
+        return f"loaded {len(loaded)} tensors into PPN {self.config.name!r} from {path}"
+
+
+def count_parameters(model: nn.Module) -> int:
+    """The number of parameter values (not buffers) in the model."""
+    return sum(p.numel() for p in model.parameters())
