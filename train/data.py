@@ -22,12 +22,13 @@ A sample becomes a dict of tensors with the instances padded to `max_objects`
     masks        (M, H, W) bool full silhouettes, only with decode_masks (False for padding)
     masks_visib  (M, H, W) bool visible pixels, only with decode_masks
     key          str, the sample key
+    K_source     (3, 3) float32, only after a train.transforms resize: K of the image as stored
 """
 
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -91,6 +92,8 @@ def sample_to_tensors(
         "valid": torch.from_numpy(valid),
         "key": str(decoded["key"]),
     }
+    if "K_source" in decoded:  # the intrinsics of the image as stored, before train.transforms resized it
+        out["K_source"] = torch.from_numpy(np.asarray(decoded["K_source"], np.float32))
     if decode_masks:
         for name in ("masks", "masks_visib"):
             if decoded[name] is None:
@@ -146,6 +149,10 @@ class ShardStream(IterableDataset):
         max_objects: M, the instance slots per sample.
         rank, world_size: this process's place among distributed ranks; default: from
             torch.distributed when it is initialised, else 0 and 1.
+        transform: optional ``f(decoded, rng) -> decoded`` applied to each decode_sample dict
+            before it becomes tensors (e.g. train.transforms.OnlineAugment or a resize); rng is
+            a numpy Generator seeded by (seed, epoch, global worker), so a given epoch and
+            worker layout always augment the same way (exact resume).
 
     Raises:
         ValueError: no shards, a split with a non-folder source, or a bad argument.
@@ -163,6 +170,7 @@ class ShardStream(IterableDataset):
         max_objects: int = 8,
         rank: int | None = None,
         world_size: int | None = None,
+        transform: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
     ):
         super().__init__()
         if max_objects < 1:
@@ -179,6 +187,7 @@ class ShardStream(IterableDataset):
         self.seed = int(seed)
         self.decode_masks = decode_masks
         self.max_objects = int(max_objects)
+        self.transform = transform
         self._explicit_rank = None if rank is None else (int(rank), int(world_size))
         self._rank_world = self._explicit_rank or _distributed_rank_world() or (0, 1)
         # Shared memory, so set_epoch in the main process reaches persistent workers too.
@@ -208,12 +217,12 @@ class ShardStream(IterableDataset):
         global_worker, total = rank * num_workers + worker_id, world * num_workers
         return self.shard_order(epoch)[global_worker::total], global_worker
 
-    def _decoded(self, shards: list[str]) -> Iterator[dict[str, Any]]:
+    def _decoded(self, shards: list[str], rng: np.random.Generator) -> Iterator[dict[str, Any]]:
         for shard in shards:
             if _is_local(shard):
                 for key, fields in iter_shard(shard):
                     source = f"{shard}:{key}"
-                    yield sample_to_tensors(decode_sample(fields, source=source, key=key), **self._convert(source))
+                    yield self._tensors(decode_sample(fields, source=source, key=key), source, rng)
             else:
                 import webdataset as wds
 
@@ -221,7 +230,12 @@ class ShardStream(IterableDataset):
                 stream = wds.WebDataset([shard], shardshuffle=False, nodesplitter=None, workersplitter=None)
                 for fields in stream:
                     source = f"{shard}:{fields['__key__']}"
-                    yield sample_to_tensors(decode_sample(fields, source=source), **self._convert(source))
+                    yield self._tensors(decode_sample(fields, source=source), source, rng)
+
+    def _tensors(self, decoded: dict[str, Any], source: str, rng: np.random.Generator) -> dict[str, Any]:
+        if self.transform is not None:
+            decoded = self.transform(decoded, rng)
+        return sample_to_tensors(decoded, **self._convert(source))
 
     def _convert(self, source: str) -> dict[str, Any]:
         return {"max_objects": self.max_objects, "decode_masks": self.decode_masks, "source": source}
@@ -229,7 +243,7 @@ class ShardStream(IterableDataset):
     def __iter__(self) -> Iterator[dict[str, Any]]:
         epoch = self.epoch
         shards, global_worker = self._worker_shards(epoch)
-        samples = self._decoded(shards)
+        samples = self._decoded(shards, np.random.default_rng([self.seed, epoch, global_worker, 2]))
         if self.shuffle_buffer <= 1:
             yield from samples
             return

@@ -1,0 +1,99 @@
+"""Real training of the tiny PPN on a small rendered dataset: loss falls, checkpoints, exact resume, eval, CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from synthgen.config import load_scene_config
+from synthgen.pipeline import run_render
+from train.__main__ import main
+from train.loop import RunError, TrainSettings, train_ppn
+
+pytestmark = pytest.mark.slow
+
+SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
+FAST = TrainSettings(batch_size=4, num_workers=0, val_every=0, checkpoint_every=1000, log_every=3,
+                     max_val_images=None, eval_points=2000, loss_points=300, augment=False)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    """16 rendered smoke images (Mitsuba): 12 train, 4 val."""
+    cfg = load_scene_config(SMOKE)
+    cfg = replace(
+        cfg,
+        output=replace(cfg.output, images=16, shard_size=4, splits=(("train", 0.75), ("val", 0.25))),
+        render=replace(cfg.render, renderer="mitsuba"),
+    )
+    out = tmp_path_factory.mktemp("smoke_dataset")
+    run_render(cfg, out, workers=1, progress=False)
+    return out
+
+
+def log_rows(run: Path, kind: str = "train") -> list[dict[str, str]]:
+    with (run / "log.csv").open(newline="") as f:
+        return [r for r in csv.DictReader(f) if r["kind"] == kind]
+
+
+def test_tiny_ppn_loss_falls_and_the_run_is_evaluated(dataset, tmp_path):
+    run = tmp_path / "run"
+    result = train_ppn(str(dataset), str(dataset), run, replace(FAST, epochs=12), progress=False, log=lambda s: None)
+    rows = log_rows(run)
+    first, last = float(rows[0]["loss"]), float(rows[-1]["loss"])
+    first_pose, last_pose = float(rows[0]["pose_mm"]), float(rows[-1]["pose_mm"])
+    assert int(rows[-1]["step"]) == 36
+    assert last < 0.6 * first, (first, last)
+    assert last_pose < 0.6 * first_pose, (first_pose, last_pose)
+    assert (run / "checkpoints" / "last.pt").exists()
+    assert (run / "learning_curve.png").stat().st_size > 1000
+    for name in ("report.json", "report.csv", "baseline.json", "baseline.csv"):
+        assert (run / "eval" / name).exists()
+    report = json.loads((run / "eval" / "report.json").read_text())
+    assert report["per_class"][0]["class_name"] == "die"
+    assert report["per_class"][0]["n"] == result["report"]["overall"]["pooled"]["n"] > 0
+
+
+def test_a_stopped_run_resumes_to_exactly_the_weights_of_an_uninterrupted_one(dataset, tmp_path):
+    settings = replace(FAST, epochs=3, shuffle_buffer=4, augment=True)  # 9 steps, augmentation and shuffling on
+    train_ppn(str(dataset), None, tmp_path / "straight", settings, progress=False, log=lambda s: None)
+    stopped = train_ppn(str(dataset), None, tmp_path / "resumed", settings, progress=False, stop_after_steps=4,
+                        log=lambda s: None)  # fmt: skip
+    assert stopped == {"step": 4, "stopped": True}
+    messages: list[str] = []
+    train_ppn(str(dataset), None, tmp_path / "resumed", settings, progress=False, log=messages.append)
+    assert any("resuming" in m and "step 4" in m for m in messages)
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "resumed" / "checkpoints" / "last.pt", weights_only=False)
+    assert a["state"]["step"] == b["state"]["step"] == 9
+    for name, value in a["model"].items():
+        assert torch.equal(value, b["model"][name]), name
+    assert [r["loss"] for r in log_rows(tmp_path / "straight")] == [r["loss"] for r in log_rows(tmp_path / "resumed")]
+
+
+def test_resuming_with_other_settings_is_an_error_naming_the_setting(dataset, tmp_path):
+    train_ppn(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1), progress=False, log=lambda s: None)
+    with pytest.raises(RunError, match=r"lr: 0.001 -> 0.01.*new --out"):
+        train_ppn(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1, lr=0.01), progress=False)
+
+
+def test_cli_trains_and_evaluates_writing_the_json_report(dataset, tmp_path, capsys):
+    run = tmp_path / "cli_run"
+    args = ["ppn", "--data", str(dataset), "--val", str(dataset), "--out", str(run), "--epochs", "1",
+            "--batch-size", "4", "--workers", "0", "--no-progress", "--device", "cpu"]  # fmt: skip
+    assert main(args) == 0
+    out_json = tmp_path / "eval.json"
+    assert main(["eval", "--run", str(run), "--data", str(dataset), "--json", str(out_json), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "Per class" in printed and "mean-pose baseline" in printed
+    assert json.loads(out_json.read_text())["overall"]["pooled"]["n"] > 0
+
+
+def test_cli_names_a_missing_run_folder(tmp_path, capsys):
+    assert main(["eval", "--run", str(tmp_path / "nope"), "--data", str(tmp_path)]) == 2
+    assert "run.json: missing" in capsys.readouterr().err

@@ -1,0 +1,96 @@
+"""`python -m train`: train a PPN on synthgen shards, or evaluate a run.
+
+python -m train ppn --data DIR|URL --val DIR --out RUN [--config tiny|full] [--epochs E]
+                    [--max-minutes M] [--device cpu|cuda] [--weights FILE] [--models DIR] ...
+python -m train eval --run RUN --data DIR|URL [--json FILE] [--split S] [--device cpu|cuda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    from train.loop import TrainSettings
+
+    defaults = TrainSettings()
+    p = argparse.ArgumentParser(prog="python -m train", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("ppn", help="train (or resume) a Pose Proposal Network")
+    t.add_argument("--data", required=True, help="training shards: a dataset folder (its train split) or URLs")
+    t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
+    t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
+    t.add_argument("--config", choices=("tiny", "full"), default=defaults.config, help="PPN size (default tiny)")
+    t.add_argument("--epochs", type=int, default=defaults.epochs)
+    t.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget; the schedule is fitted to it")
+    t.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
+    t.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    t.add_argument("--lr", type=float, default=defaults.lr)
+    t.add_argument("--seed", type=int, default=defaults.seed)
+    t.add_argument("--workers", type=int, default=defaults.num_workers, help="DataLoader workers")
+    t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
+    t.add_argument("--models", help="BOP models folder (default: DATA/models)")
+    t.add_argument("--no-augment", action="store_true", help="no online augmentation")
+    t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
+    t.add_argument("--val-every", type=int, default=defaults.val_every, help="epochs (0: only at the end)")
+    t.add_argument("--no-progress", action="store_true")
+    e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
+    e.add_argument("--run", required=True, help="a folder written by `python -m train ppn`")
+    e.add_argument("--data", required=True, help="a dataset folder (its val split when it has one) or URLs")
+    e.add_argument("--split", help="the dataset split to evaluate (default: val if present, else all)")
+    e.add_argument("--json", help="also write the model's report as JSON here (and CSV beside it)")
+    e.add_argument("--checkpoint", choices=("best", "last"), default="best")
+    e.add_argument("--max-images", type=int)
+    e.add_argument("--device", default="cuda" if _cuda() else "cpu")
+    e.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from train.loop import RunError, TrainSettings, train_ppn
+
+    try:
+        if args.command == "ppn":
+            settings = dataclasses.replace(
+                TrainSettings(),
+                config=args.config,
+                epochs=args.epochs,
+                max_minutes=args.max_minutes,
+                batch_size=args.batch_size,
+                lr=args.lr,
+                seed=args.seed,
+                num_workers=args.workers,
+                weights=args.weights,
+                augment=not args.no_augment,
+                checkpoint_every=args.checkpoint_every,
+                val_every=args.val_every,
+            )
+            train_ppn(args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress)
+        else:
+            from train.evaluate import evaluate_run
+
+            evaluate_run(
+                args.run, args.data, args.split, json_path=args.json, device=args.device,
+                checkpoint=args.checkpoint, max_images=args.max_images, progress=not args.no_progress,
+            )  # fmt: skip
+    except KeyboardInterrupt:
+        return 130
+    except (RunError, FileNotFoundError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

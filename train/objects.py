@@ -1,0 +1,202 @@
+"""The object classes a network is trained on: BOP models folder -> model points, diameters, symmetries.
+
+A dataset written by ``synthgen render`` carries its models (DIR/models: obj_XXXXXX.ply in
+millimetres and models_info.json, BOP layout); a plain BOP models folder works the same. Every
+quantity here is in metres (DESIGN.md, "Conventions"); the mm -> m step is synthgen.bop_io's.
+
+The network's class index k (0..C-1) is the position of the BOP obj_id in ``ObjectSet.obj_ids``
+(sorted), so a run stores its obj_ids and evaluation maps them back the same way.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from synthgen import bop_io
+
+__all__ = ["ObjectClass", "ObjectSet", "load_object_set", "sample_surface_points", "symmetry_transforms"]
+
+CONTINUOUS_SYMMETRY_STEPS = 36  # discretisation of a continuous symmetry (10 degrees) for 2D-Proj
+
+
+@dataclass(frozen=True)
+class ObjectClass:
+    """One class: BOP id, name, and model-frame geometry in metres.
+
+    Attributes:
+        obj_id: BOP object id (>= 1).
+        name: class name (registry name when known, else "obj_000001").
+        diameter: metres (models_info "diameter" / 1000).
+        symmetric: True when models_info lists any symmetry: ADD-S and the symmetric loss apply.
+        points: (M, 3) float32 points sampled uniformly on the surface, metres.
+        box_corners: (8, 3) float32 corners of the model's bounding box, metres.
+        symmetries: (S, 4, 4) float64 model-frame symmetry transforms (translation in metres),
+            not including the identity; continuous ones discretised.
+    """
+
+    obj_id: int
+    name: str
+    diameter: float
+    symmetric: bool
+    points: np.ndarray
+    box_corners: np.ndarray
+    symmetries: np.ndarray
+
+
+@dataclass(frozen=True)
+class ObjectSet:
+    """The classes of a run, ordered by obj_id; index k is the network's class k."""
+
+    classes: tuple[ObjectClass, ...]
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return [c.obj_id for c in self.classes]
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.classes]
+
+    def __len__(self) -> int:
+        return len(self.classes)
+
+    def index_of(self, obj_id: int) -> int:
+        """Class index of a BOP obj_id.
+
+        Raises:
+            KeyError: an id the run was not built for, naming the known ids.
+        """
+        for k, c in enumerate(self.classes):
+            if c.obj_id == obj_id:
+                return k
+        raise KeyError(f"obj_id {obj_id} is not one of this run's classes {self.obj_ids}")
+
+    def lookup_table(self) -> np.ndarray:
+        """(max_id + 1,) int64 obj_id -> class index, -1 for unknown ids (0 is padding)."""
+        table = np.full(max(self.obj_ids) + 1, -1, np.int64)
+        for k, c in enumerate(self.classes):
+            table[c.obj_id] = k
+        return table
+
+
+def sample_surface_points(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """`count` points uniform on a triangle mesh's surface (area-weighted), same units as vertices.
+
+    Args:
+        vertices: (V, 3) float. faces: (F, 3) int.
+        count: number of points. seed: the generator's seed (deterministic).
+
+    Returns:
+        (count, 3) float64.
+    """
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not np.isfinite(area).all() or area.sum() <= 0:
+        raise ValueError("mesh has no surface area; cannot sample points")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(tri), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)  # uniform barycentrics: (1 - s, s (1 - r2), s r2)
+    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
+    return (1 - s)[:, None] * a + (s * (1 - r2))[:, None] * b + (s * r2)[:, None] * c
+
+
+def symmetry_transforms(info: dict, steps: int = CONTINUOUS_SYMMETRY_STEPS) -> np.ndarray:
+    """(S, 4, 4) model-frame symmetries of a models_info entry (BOP, mm) with translations in metres.
+
+    Discrete ones as listed; each continuous one (axis, offset) as `steps` - 1 rotations about
+    the axis through the offset. The identity is not included.
+    """
+    out = []
+    for flat in info.get("symmetries_discrete", []) or []:
+        T = np.asarray(flat, np.float64).reshape(4, 4).copy()
+        T[:3, 3] /= bop_io.MM_PER_M
+        out.append(T)
+    for sym in info.get("symmetries_continuous", []) or []:
+        axis = np.asarray(sym["axis"], np.float64)
+        axis = axis / np.linalg.norm(axis)
+        offset = np.asarray(sym.get("offset", [0, 0, 0]), np.float64) / bop_io.MM_PER_M
+        K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        for i in range(1, steps):
+            angle = 2 * np.pi * i / steps
+            R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = offset - R @ offset
+            out.append(T)
+    return np.stack(out) if out else np.zeros((0, 4, 4))
+
+
+def _class_name(obj_id: int) -> str:
+    try:
+        from synthgen.assets.registry import load_registry
+
+        for info in load_registry():
+            if info.class_id == obj_id:
+                return info.name
+    except Exception:
+        pass
+    return f"obj_{obj_id:06d}"
+
+
+def load_object_set(
+    models_dir: str | Path, obj_ids: Sequence[int] | None = None, n_points: int = 10_000, seed: int = 0
+) -> ObjectSet:
+    """The classes of a BOP models folder (or of a dataset folder holding models/).
+
+    Args:
+        models_dir: DIR/models, or a dataset DIR that contains models/.
+        obj_ids: the classes to load (default: all in models_info.json), in any order; the
+            set is ordered by obj_id.
+        n_points: model points per class (the method uses M = 10,000).
+        seed: seed of the surface sampling.
+
+    Raises:
+        FileNotFoundError: no models_info.json or a missing PLY, naming the path.
+        KeyError: an obj_id not in models_info.json, naming the file.
+    """
+    from synthgen.assets.mesh import read_ply
+
+    models_dir = Path(models_dir)
+    if (models_dir / "models" / "models_info.json").exists():
+        models_dir = models_dir / "models"
+    info_path = models_dir / "models_info.json"
+    if not info_path.exists():
+        raise FileNotFoundError(
+            f"{info_path}: missing; give a dataset folder written by `synthgen render` or a BOP models folder"
+        )
+    infos = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
+    ids = sorted(infos) if obj_ids is None else sorted({int(i) for i in obj_ids})
+    classes = []
+    for obj_id in ids:
+        if obj_id not in infos:
+            raise KeyError(f"{info_path}: no entry for obj_id {obj_id} (has {sorted(infos)})")
+        info = infos[obj_id]
+        ply = models_dir / f"obj_{obj_id:06d}.ply"
+        if not ply.exists():
+            raise FileNotFoundError(f"{ply}: missing model for obj_id {obj_id} listed in {info_path}")
+        mesh = read_ply(ply)
+        points = sample_surface_points(mesh.vertices / bop_io.MM_PER_M, mesh.faces, n_points, seed + obj_id)
+        lo = np.array([info["min_x"], info["min_y"], info["min_z"]], np.float64) / bop_io.MM_PER_M
+        size = np.array([info["size_x"], info["size_y"], info["size_z"]], np.float64) / bop_io.MM_PER_M
+        bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
+        symmetries = symmetry_transforms(info)
+        classes.append(
+            ObjectClass(
+                obj_id=obj_id,
+                name=_class_name(obj_id),
+                diameter=float(info["diameter"]) / bop_io.MM_PER_M,
+                symmetric=len(symmetries) > 0,
+                points=points.astype(np.float32),
+                box_corners=(lo + bits * size).astype(np.float32),
+                symmetries=symmetries,
+            )
+        )
+    if not classes:
+        raise ValueError(f"{info_path}: no object classes")
+    return ObjectSet(tuple(classes))

@@ -1,0 +1,99 @@
+"""The learning-curve picture of a run (RUN/learning_curve.png) from its log.csv, drawn with Pillow.
+
+Two panels sharing the step axis: training losses (total, alpha-free L_pose in mm and L_conf,
+each on a log scale normalised to its first value) and validation metrics in percent.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+__all__ = ["plot_learning_curve"]
+
+LOSS_SERIES = (("loss", "total loss", (31, 119, 180)), ("pose_mm", "L_pose (mm)", (214, 39, 40)),
+               ("conf", "L_conf", (44, 160, 44)))  # fmt: skip
+VAL_SERIES = (("add_s_10pct", "ADD(-S) <10% d", (148, 103, 189)), ("add_s_auc", "ADD(-S) AUC", (255, 127, 14)),
+              ("proj2d_5px", "2D-Proj <5 px", (23, 190, 207)))  # fmt: skip
+
+
+def _floats(rows: list[dict[str, str]], key: str) -> list[tuple[float, float]]:
+    out = []
+    for r in rows:
+        try:
+            out.append((float(r["step"]), float(r[key])))
+        except (ValueError, KeyError, TypeError):
+            continue
+    return out
+
+
+def plot_learning_curve(log_csv: str | Path, out_png: str | Path, size: tuple[int, int] = (900, 620)) -> Path:
+    """Draw the curves of `log_csv` (train.loop's log) into `out_png`; returns the path."""
+    from PIL import Image, ImageDraw
+
+    from synthgen.preview import load_font
+
+    with Path(log_csv).open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    train = [r for r in rows if r.get("kind") == "train"]
+    val = [r for r in rows if r.get("kind") == "val"]
+    W, H = size
+    img = Image.new("RGB", size, "white")
+    draw = ImageDraw.Draw(img)
+    font = load_font(13)
+    steps = [float(r["step"]) for r in rows] or [0.0, 1.0]
+    x_lo, x_hi = 0.0, max(max(steps), 1.0)
+    left, right = 70, W - 20
+    panels = [(30, H // 2 - 30), (H // 2 + 20, H - 40)]
+
+    def x_of(step: float) -> float:
+        return left + (right - left) * (step - x_lo) / (x_hi - x_lo)
+
+    def frame(top: int, bottom: int, title: str) -> None:
+        draw.rectangle([left, top, right, bottom], outline=(120, 120, 120))
+        draw.text((left, top - 18), title, fill="black", font=font)
+
+    # Losses: log10 of value / first value, so the three share an axis.
+    top, bottom = panels[0]
+    frame(top, bottom, "training losses (log scale, relative to the first logged value)")
+    series = [(name, label, colour, _floats(train, name)) for name, label, colour in LOSS_SERIES]
+    logs = [math.log10(v / pts[0][1]) for _, _, _, pts in series if pts and pts[0][1] > 0 for _, v in pts if v > 0]
+    y_lo, y_hi = (min(logs + [0.0]), max(logs + [0.0])) if logs else (-1.0, 0.0)
+    if y_hi - y_lo < 1e-6:
+        y_lo -= 1
+    for i, (_, label, colour, pts) in enumerate(series):
+        if not pts or pts[0][1] <= 0:
+            continue
+        xy = [(x_of(s), bottom - (bottom - top) * (math.log10(v / pts[0][1]) - y_lo) / (y_hi - y_lo))
+              for s, v in pts if v > 0]  # fmt: skip
+        if len(xy) > 1:
+            draw.line(xy, fill=colour, width=2)
+        draw.text(
+            (right - 220, top + 8 + 16 * i), f"{label}: {pts[0][1]:.3g} -> {pts[-1][1]:.3g}", fill=colour, font=font
+        )
+    for frac in (0.0, 0.5, 1.0):
+        y = bottom - (bottom - top) * frac
+        draw.text((8, y - 7), f"x{10 ** (y_lo + frac * (y_hi - y_lo)):.2g}", fill=(90, 90, 90), font=font)
+
+    # Validation metrics, percent.
+    top, bottom = panels[1]
+    frame(top, bottom, "validation (percent)")
+    for i, (name, label, colour) in enumerate(VAL_SERIES):
+        pts = _floats(val, name)
+        xy = [(x_of(s), bottom - (bottom - top) * v / 100.0) for s, v in pts]
+        if len(xy) > 1:
+            draw.line(xy, fill=colour, width=2)
+        for x, y in xy:
+            draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=colour)
+        last = f"{pts[-1][1]:.1f}" if pts else "-"
+        draw.text((left + 8, top + 8 + 16 * i), f"{label}: {last}", fill=colour, font=font)
+    for frac in (0.0, 0.5, 1.0):
+        draw.text((30, bottom - (bottom - top) * frac - 7), f"{100 * frac:.0f}", fill=(90, 90, 90), font=font)
+    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+        s = x_lo + frac * (x_hi - x_lo)
+        draw.text((x_of(s) - 10, H - 32), f"{s:.0f}", fill=(90, 90, 90), font=font)
+    draw.text(((left + right) // 2 - 20, H - 18), "step", fill="black", font=font)
+    out_png = Path(out_png)
+    img.save(out_png)
+    return out_png
