@@ -159,7 +159,7 @@ def _cmd_render_preview(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from synthgen.demo import run_demo
 
-    run_demo(Path(args.out))
+    run_demo(Path(args.out), args.train_minutes)
     return 0
 
 
@@ -254,6 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run the main job on embedded defaults")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--train-minutes", type=float, default=3.0, help="tiny PPN training budget (default 3)")
     p.set_defaults(func=_cmd_demo)
     return parser
 

@@ -2,8 +2,9 @@
 
 Today: build and check the built-in assets, draw their turntable sheets, sample
 Eq. 3.12 poses for the dice and animal-toy scenes and draw them, and render a few dice
-samples with each backend (masks drawn beside each image), and render a small dice
-dataset into shards, check it, and draw its preview and statistics.
+samples with each backend (masks drawn beside each image), render a small dice
+dataset into shards, check it, and draw its preview and statistics, then train the tiny
+PPN on it for a few minutes and print its evaluation tables (and the mean-pose baseline's).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ __all__ = ["run_demo"]
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run_demo(out: Path) -> None:
+def run_demo(out: Path, train_minutes: float = 3.0) -> None:
     """Run every stage that exists on the built-in assets and scenes, writing into `out`."""
     from synthgen.assets.build import build_builtin_assets
     from synthgen.cli import main as cli
@@ -50,4 +51,13 @@ def run_demo(out: Path) -> None:
                 "--out", str(out / f"render_{renderer}.png"), "--n", "3"]  # fmt: skip
         if run_in_fresh_process(cli, args) != 0:
             raise RuntimeError(f"synthgen {' '.join(args)} failed")
+    print(f"== the tiny PPN trained for {train_minutes:g} minutes on the dataset, then evaluated on its val split")
+    from train.__main__ import main as train_cli
+
+    run = out / "ppn_tiny_run"
+    args = ["ppn", "--data", str(data), "--val", str(data), "--out", str(run), "--config", "tiny", "--epochs", "400",
+            "--max-minutes", str(train_minutes), "--batch-size", "8", "--val-every", "0"]  # fmt: skip
+    if train_cli(args) != 0:
+        raise RuntimeError(f"python -m train {' '.join(args)} failed")
+    print(f"   run folder {run}/: log.csv, learning_curve.png, predictions.png, eval/ (JSON + CSV tables)")
     print(f"== done in {time.time() - start:.1f} s; pictures in {out}/")

@@ -47,6 +47,13 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--max-images", type=int)
     e.add_argument("--device", default="cuda" if _cuda() else "cpu")
     e.add_argument("--no-progress", action="store_true")
+    s = sub.add_parser("show", help="draw a run's predictions (cyan) and the ground truth (red) on dataset images")
+    s.add_argument("--run", required=True)
+    s.add_argument("--data", required=True)
+    s.add_argument("--out", required=True, help="PNG to write")
+    s.add_argument("--n", type=int, default=8)
+    s.add_argument("--split")
+    s.add_argument("--device", default="cpu")
     return p
 
 
@@ -77,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
                 val_every=args.val_every,
             )
             train_ppn(args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress)
+        elif args.command == "show":
+            from train.visualize import draw_predictions
+
+            print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device))
         else:
             from train.evaluate import evaluate_run
 

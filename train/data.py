@@ -222,7 +222,7 @@ class ShardStream(IterableDataset):
             if _is_local(shard):
                 for key, fields in iter_shard(shard):
                     source = f"{shard}:{key}"
-                    yield self._tensors(decode_sample(fields, source=source, key=key), source, rng)
+                    yield self._tensors(decode_sample(self._needed(fields), source=source, key=key), source, rng)
             else:
                 import webdataset as wds
 
@@ -230,7 +230,13 @@ class ShardStream(IterableDataset):
                 stream = wds.WebDataset([shard], shardshuffle=False, nodesplitter=None, workersplitter=None)
                 for fields in stream:
                     source = f"{shard}:{fields['__key__']}"
-                    yield self._tensors(decode_sample(fields, source=source), source, rng)
+                    yield self._tensors(decode_sample(self._needed(fields), source=source), source, rng)
+
+    def _needed(self, fields: dict[str, Any]) -> dict[str, Any]:
+        """The members this stream uses: depth is never returned, masks only with decode_masks (decoding
+        them is most of the cost of a sample otherwise)."""
+        unused = ("depth.png",) if self.decode_masks else ("depth.png", "mask.json", "mask_visib.json")
+        return {k: v for k, v in fields.items() if k not in unused}
 
     def _tensors(self, decoded: dict[str, Any], source: str, rng: np.random.Generator) -> dict[str, Any]:
         if self.transform is not None:

@@ -7,6 +7,7 @@ A run is a folder:
     RUN/checkpoints/best.pt the model with the best validation ADD(-S) AUC so far
     RUN/log.csv             one row per logged training window and per validation
     RUN/learning_curve.png  losses and validation metrics against the step
+    RUN/predictions.png     validation images with ground-truth (red) and predicted (cyan) 3D boxes
     RUN/eval/               the final evaluation tables (JSON, CSV) of the model and of the mean-pose baseline
 
 Resume is exact: everything the next step depends on is a function of (seed, epoch, batch
@@ -478,6 +479,9 @@ def train_ppn(
     report = {"step": state.step, "stopped": False}
     if val_loader is not None:
         report.update(final_evaluation(out, val, val_split, dev, progress=progress, log=log))
+        from train.visualize import draw_predictions
+
+        log(f"predictions drawn in {draw_predictions(out, val, out / 'predictions.png', split=val_split, device=dev)}")
     return report
 
 

@@ -1,0 +1,203 @@
+"""Trainer speed: PPN forward / forward+backward per image, loader vs training step, ADD-S vs brute force.
+
+    .venv/bin/python bench/train.py --data DATASET_DIR [--device cpu|cuda] [--out BENCHMARKS.md]
+
+1. PPN tiny and full: seconds per image of a forward pass (eval, no grad) and of a training
+   step (forward, PPN loss, backward, Adam), after one warm-up batch.
+2. The data loader (ShardStream + online augmentation + resize, collated) in samples/s with 0, 1
+   and 2 workers, against the samples/s the tiny PPN's training step consumes: the loader must
+   keep ahead.
+3. ADD-S at M = 10,000 model points: train.metrics.adds (KD-tree) against a brute-force
+   all-pairs minimum (chunked numpy, the baseline) on the same random poses; the two must agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, float]:
+    import torch
+
+    from train.decode import decode_poses
+    from train.losses import ppn_loss
+    from train.models.ppn import PPN, ppn_config
+    from train.targets import build_ppn_targets
+
+    cfg = ppn_config(name, 1)
+    model = PPN(cfg).to(device)
+    images = torch.rand(batch, 3, cfg.input_size, cfg.input_size, device=device)
+    c = cfg.input_size / 2 - 0.5
+    K = torch.tensor([[cfg.input_size * 1.7, 0, c], [0, cfg.input_size * 2.2, c], [0, 0, 1.0]]).expand(batch, 3, 3)
+    gt = {
+        "K": K,
+        "obj_ids": torch.ones(batch, 1, dtype=torch.long),
+        "R": torch.eye(3).expand(batch, 1, 3, 3),
+        "t": torch.tensor([[[0.01, 0.0, 0.3]]]).expand(batch, 1, 3),
+        "valid": torch.ones(batch, 1, dtype=torch.bool),
+    }
+    targets = build_ppn_targets(gt, torch.tensor([-1, 0]), 1, cfg.input_size, cfg.grid)
+    points = torch.rand(1, 500, 3, device=device) * 0.016 - 0.008
+    sym = torch.tensor([False], device=device)
+    opt = torch.optim.Adam(model.parameters(), 1e-4)
+
+    def sync() -> None:
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    model.eval()
+    with torch.no_grad():
+        model(images)
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            model(images)
+        sync()
+        fwd = (time.perf_counter() - t0) / (iters * batch)
+    model.train()
+
+    def step() -> None:
+        poses = decode_poses(model(images), K.to(device), cfg.input_size, 0.3)
+        loss = ppn_loss(poses, targets, points, sym)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        step()
+    sync()
+    return fwd, (time.perf_counter() - t0) / (iters * batch)
+
+
+def _loader_rate(data: str, workers: int, batches: int, batch: int) -> float:
+    import dataclasses
+
+    from train.loop import TrainSettings, _loader, resolve_split
+    from train.models.ppn import ppn_config
+
+    settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
+    loader = _loader(data, resolve_split(data, "train"), ppn_config("tiny", 1).input_size, settings, True, 8)
+    it = iter(loader)
+    next(it)  # worker start-up and the first batch are not the steady state
+    t0 = time.perf_counter()
+    n = 0
+    for _ in range(batches):
+        n += len(next(it)["key"])
+    return n / (time.perf_counter() - t0)
+
+
+def _adds_timing(n_points: int, poses: int) -> tuple[float, float, float]:
+    import numpy as np
+
+    from synthgen.geometry import random_rotations
+    from train.metrics import adds
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.05, 0.05, (n_points, 3))
+
+    def brute(R_e, t_e, R_g, t_g) -> float:
+        gt = pts @ R_g.T + t_g
+        est = pts @ R_e.T + t_e
+        best = np.empty(len(gt))
+        for i in range(0, len(gt), 500):  # chunks keep the (500, M) distance matrix small
+            d = ((gt[i : i + 500, None, :] - est[None, :, :]) ** 2).sum(-1)
+            best[i : i + 500] = np.sqrt(d.min(axis=1))
+        return float(best.mean())
+
+    cases = [(random_rotations(rng), rng.normal(0, 0.01, 3) + [0, 0, 0.5], random_rotations(rng), np.array([0, 0, 0.5]))
+             for _ in range(poses)]  # fmt: skip
+    t0 = time.perf_counter()
+    fast = [adds(*c, pts) for c in cases]
+    t_fast = (time.perf_counter() - t0) / poses
+    t0 = time.perf_counter()
+    slow = [brute(*c) for c in cases]
+    t_slow = (time.perf_counter() - t0) / poses
+    return t_fast, t_slow, float(np.max(np.abs(np.array(fast) - np.array(slow))))
+
+
+def main() -> None:
+    import torch
+
+    from bench.report import update_section
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True, help="a rendered dataset folder (e.g. scenes/dice.yaml output)")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--iters", type=int, default=3)
+    parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
+    args = parser.parse_args()
+
+    rows = []
+    for name, batch in (("tiny", 16), ("full", 4)):
+        fwd, step = _ppn_timing(name, batch, args.iters, args.device)
+        rows.append((name, batch, fwd, step))
+        print(f"PPN {name}: forward {fwd * 1e3:.1f} ms/img, train step {step * 1e3:.1f} ms/img (batch {batch})")
+    tiny_step = rows[0][3]
+    consumption = 1.0 / tiny_step
+    loader_rows = []
+    for workers in (0, 1, 2):
+        rate = _loader_rate(args.data, workers, batches=8, batch=16)
+        loader_rows.append((workers, rate))
+        print(f"loader, {workers} workers: {rate:.1f} samples/s (tiny step consumes {consumption:.1f})")
+    t_fast, t_slow, diff = _adds_timing(10_000, 5)
+    print(
+        f"ADD-S at 10,000 points: KD-tree {t_fast * 1e3:.1f} ms, brute force {t_slow * 1e3:.1f} ms, "
+        f"max diff {diff:.2e} m"
+    )
+
+    device = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else f"CPU ({os.cpu_count()} cores)"
+    lines = [
+        "## Trainer (bench/train.py)",
+        "",
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, device {device}; torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads; {time.strftime('%Y-%m-%d')}; `python bench/train.py --data {args.data}`.",
+        "",
+        "| PPN | input | batch | forward ms / image | train step ms / image (fwd + loss + bwd + Adam) |",
+        "| --- | --- | ---: | ---: | ---: |",
+    ]
+    from train.models.ppn import ppn_config
+
+    for name, batch, fwd, step in rows:
+        size = ppn_config(name, 1).input_size
+        lines.append(f"| {name} | {size}x{size} | {batch} | {fwd * 1e3:.1f} | {step * 1e3:.1f} |")
+    lines += [
+        "",
+        f"Data loader (ShardStream, online augmentation, resize to 320, batches of 16) against the {consumption:.1f} "
+        "samples/s the tiny PPN's training step consumes on this device:",
+        "",
+        "| loader workers | samples / s | headroom over the training step |",
+        "| ---: | ---: | ---: |",
+    ]
+    for workers, rate in loader_rows:
+        lines.append(f"| {workers} | {rate:.1f} | {rate / consumption:.1f}x |")
+    lines += [
+        "",
+        "With 0 workers the main process decodes between steps, so the step waits for it; with 1 or more the "
+        "loader runs beside the step, and is never the bottleneck while its rate exceeds the step's consumption.",
+        "",
+        "| ADD-S, 10,000 model points | ms / pose |",
+        "| --- | ---: |",
+        f"| brute force (all pairs, numpy, the baseline) | {t_slow * 1e3:.1f} |",
+        f"| train.metrics.adds (KD-tree) | {t_fast * 1e3:.1f} |",
+        "",
+        f"Speed-up {t_slow / t_fast:.0f}x; largest difference between the two {diff:.1e} m (the same nearest "
+        "neighbours).",
+        "",
+    ]
+    update_section(args.out, "## Trainer (bench/train.py)", "\n".join(lines))
+    print(f"wrote the section to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+"""A contact sheet of PPN predictions: ground-truth 3D boxes in red, predicted ones in cyan (as in the
+method's Figures 3.5-3.11), each matched instance labelled with its ADD(-S) error in mm.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["draw_predictions"]
+
+GT_COLOUR = (230, 40, 40)
+PRED_COLOUR = (0, 230, 230)
+
+
+@torch.no_grad()
+def draw_predictions(
+    run_dir: str | Path,
+    data: str,
+    out_png: str | Path,
+    n: int = 8,
+    split: str | None = None,
+    device: str = "cpu",
+    tile_width: int = 320,
+    columns: int = 4,
+) -> Path:
+    """Draw the first `n` samples of `data` with a run's predictions (module docstring).
+
+    Args:
+        run_dir: a folder written by `python -m train ppn`. data: a dataset folder or shard URLs.
+        split: dataset split (default: "val" when the folder has one).
+        out_png: where the sheet goes.
+
+    Returns:
+        The PNG's path.
+    """
+    from PIL import Image, ImageDraw
+
+    from synthgen.preview import BOX_EDGES, _segments_2d, load_font
+    from train.data import ShardStream
+    from train.decode import decode_poses, detect
+    from train.evaluate import PoseStatistics, match_detections
+    from train.loop import load_run, resolve_split
+    from train.metrics import add, adds
+    from train.objects import load_object_set
+    from train.transforms import resize_to_input
+
+    model, meta = load_run(run_dir, device)
+    cfg = model.config
+    split = split if split is not None else resolve_split(data, "val")
+    models_dir = Path(data) if Path(data).is_dir() else Path(meta["data"])
+    objects = load_object_set(models_dir, meta["obj_ids"], 2000, meta["settings"]["seed"])
+    stats = PoseStatistics.from_json(meta["pose_statistics"])
+    corners = torch.stack([torch.from_numpy(c.box_corners) for c in objects.classes])
+    keep_original: dict[str, dict] = {}
+
+    def transform(decoded, rng):
+        keep_original[str(decoded["key"])] = decoded
+        return resize_to_input(decoded, cfg.input_size)
+
+    stream = ShardStream(data, split=split, shuffle_shards=False, max_objects=int(meta["max_objects"]),
+                         transform=transform)  # fmt: skip
+    font = load_font(12)
+    tiles = []
+    for sample in stream:
+        if len(tiles) >= n:
+            break
+        original = keep_original.pop(sample["key"])
+        poses = decode_poses(model(sample["image"][None].to(device)), sample["K"][None].to(device),
+                             cfg.input_size, stats.depth_ref)  # fmt: skip
+        poses = type(poses)(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
+        dets = detect(poses, sample["K"][None], corners, meta["settings"]["conf_threshold"])[0]
+        image = original["image"]
+        K = np.asarray(original["K"], np.float64)
+        scale = tile_width / image.shape[1]
+        size = (tile_width, round(image.shape[0] * scale))
+        tile = Image.fromarray(image).resize(size, Image.Resampling.BILINEAR)
+        draw = ImageDraw.Draw(tile)
+        gt_classes = [objects.index_of(int(i)) for i in original["obj_ids"]]
+        match = match_detections(gt_classes, [t for _, t in original["poses"]], dets, sample["K"].double().numpy())
+        for k, (R, t) in enumerate(original["poses"]):
+            obj = objects.classes[gt_classes[k]]
+            for a, b in (s for s in _segments_2d(obj.box_corners @ R.T + t, BOX_EDGES, K, scale, size) if s):
+                draw.line([a, b], fill=GT_COLOUR, width=2)
+            j = match[k]
+            if j is None:
+                continue
+            R_e, t_e = dets[j].R.double().numpy(), dets[j].t.double().numpy()
+            for a, b in (s for s in _segments_2d(obj.box_corners @ R_e.T + t_e, BOX_EDGES, K, scale, size) if s):
+                draw.line([a, b], fill=PRED_COLOUR, width=1)
+            err = (adds if obj.symmetric else add)(R_e, t_e, R, t, obj.points.astype(np.float64))
+            uv = K @ t
+            x, y = uv[0] / uv[2] * scale, uv[1] / uv[2] * scale
+            draw.text((x + 6, y - 6), f"{err * 1000:.0f} mm", fill=(255, 255, 0), font=font)
+        draw.text((4, 2), f"{sample['key']}  {len(dets)} det / {len(original['poses'])} gt", fill="white", font=font)
+        tiles.append(tile)
+    if not tiles:
+        raise ValueError(f"{data}: no samples to draw")
+    rows = (len(tiles) + columns - 1) // columns
+    tw, th = tiles[0].size
+    sheet = Image.new("RGB", (tw * min(columns, len(tiles)), th * rows + 20), (20, 20, 20))
+    for i, tile in enumerate(tiles):
+        sheet.paste(tile, ((i % columns) * tw, (i // columns) * th + 20))
+    ImageDraw.Draw(sheet).text(
+        (4, 3), f"PPN {cfg.name}: red = ground truth, cyan = prediction; ADD(-S) per instance", fill="white", font=font
+    )
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(out_png)
+    return out_png
