@@ -35,6 +35,7 @@ __all__ = [
     "instance_records",
     "match_detections",
     "pose_statistics",
+    "write_records",
 ]
 
 
@@ -66,6 +67,11 @@ def _errors(
 ) -> dict[str, float]:
     pts = obj.points.astype(np.float64)
     out = {"add_m": metrics.add(R_est, t_est, R_gt, t_gt, pts)}
+    # Diagnostics beside the field's metrics: where the error comes from.
+    out["t_err_m"] = float(np.linalg.norm(t_est - t_gt))
+    out["z_err_m"] = float(abs(t_est[2] - t_gt[2]))
+    cos = (np.trace(R_est @ R_gt.T) - 1.0) / 2.0
+    out["rot_err_deg"] = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
     out["adds_m"] = metrics.adds(R_est, t_est, R_gt, t_gt, pts) if obj.symmetric else None
     try:
         out["proj2d_px"] = metrics.proj2d(R_est, t_est, R_gt, t_gt, pts, K, list(obj.symmetries))
@@ -104,7 +110,7 @@ def instance_records(
         }
         est = estimates[i]
         if est is None:
-            rec.update(add_m=None, adds_m=None, proj2d_px=None)
+            rec.update(add_m=None, adds_m=None, proj2d_px=None, t_err_m=None, z_err_m=None, rot_err_deg=None)
         else:
             rec.update(
                 _errors(np.asarray(est[0], np.float64), np.asarray(est[1], np.float64), R_gt, t_gt, obj, K_source)
@@ -332,6 +338,8 @@ def evaluate_run(
     out.mkdir(parents=True, exist_ok=True)
     write_report(report, out / "report.json", out / "report.csv")
     write_report(baseline, out / "baseline.json", out / "baseline.csv")
+    write_records(records, out / "records.csv")
+    write_records(base_records, out / "baseline_records.csv")
     if json_path is not None:
         write_report(report, json_path, Path(json_path).with_suffix(".csv"))
     log(f"PPN ({cfg.name}) on {data}{f' [{split}]' if split else ''}, {len(records)} instances:")
@@ -339,6 +347,24 @@ def evaluate_run(
     log("Constant mean-pose baseline (each class's mean training pose):")
     log(format_report(baseline))
     return {"report": report, "baseline": baseline}
+
+
+RECORD_FIELDS = ("key", "class_name", "symmetric", "diameter", "add_m", "adds_m", "proj2d_px", "t_err_m", "z_err_m",
+                 "rot_err_deg", "class_correct")  # fmt: skip
+
+
+def write_records(records: Sequence[dict[str, Any]], path: str | Path) -> None:
+    """Per-instance records as CSV (errors in metres, pixels, degrees; empty = not detected)."""
+    import csv
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=RECORD_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        for rec in records:
+            writer.writerow({k: "" if rec.get(k) is None else rec.get(k) for k in RECORD_FIELDS})
+    tmp.replace(path)
 
 
 def final_evaluation(run_dir, val, split, device, progress=True, log=print) -> dict[str, Any]:
