@@ -97,6 +97,42 @@ def _loader_rate(data: str, workers: int, batches: int, batch: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _loader_wait(data: str, workers: int, steps: int, batch: int) -> tuple[float, float]:
+    """Real tiny-PPN training steps fed by the loader: (seconds waiting for batches, seconds in steps)."""
+    import dataclasses
+
+    import torch
+
+    from train.decode import decode_poses
+    from train.loop import TrainSettings, _loader, resolve_split
+    from train.losses import ppn_loss
+    from train.models.ppn import PPN, ppn_config
+    from train.targets import build_ppn_targets
+
+    cfg = ppn_config("tiny", 1)
+    settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
+    loader = _loader(data, resolve_split(data, "train"), cfg.input_size, settings, True, 8)
+    model = PPN(cfg)
+    opt = torch.optim.Adam(model.parameters(), 1e-4)
+    points = torch.rand(1, 500, 3) * 0.016 - 0.008
+    table = torch.tensor([-1, 0])
+    it = iter(loader)
+    next(it)
+    wait = work = 0.0
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        b = next(it)
+        t1 = time.perf_counter()
+        targets = build_ppn_targets(b, table, 1, cfg.input_size, cfg.grid)
+        loss = ppn_loss(decode_poses(model(b["image"]), b["K"], cfg.input_size, 0.3), targets, points,
+                        torch.tensor([False]))["total"]  # fmt: skip
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        wait, work = wait + (t1 - t0), work + (time.perf_counter() - t1)
+    return wait, work
+
+
 def _adds_timing(n_points: int, poses: int) -> tuple[float, float, float]:
     import numpy as np
 
@@ -135,6 +171,7 @@ def main() -> None:
     parser.add_argument("--data", required=True, help="a rendered dataset folder (e.g. scenes/dice.yaml output)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--iters", type=int, default=3)
+    parser.add_argument("--loader-batches", type=int, default=30)
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
     args = parser.parse_args()
 
@@ -147,9 +184,11 @@ def main() -> None:
     consumption = 1.0 / tiny_step
     loader_rows = []
     for workers in (0, 1, 2):
-        rate = _loader_rate(args.data, workers, batches=8, batch=16)
+        rate = _loader_rate(args.data, workers, batches=args.loader_batches, batch=16)
         loader_rows.append((workers, rate))
         print(f"loader, {workers} workers: {rate:.1f} samples/s (tiny step consumes {consumption:.1f})")
+    wait, work = _loader_wait(args.data, 1, steps=args.loader_batches, batch=16)
+    print(f"training with 1 loader worker: {wait:.2f} s waiting for data, {work:.2f} s in steps")
     t_fast, t_slow, diff = _adds_timing(10_000, 5)
     print(
         f"ADD-S at 10,000 points: KD-tree {t_fast * 1e3:.1f} ms, brute force {t_slow * 1e3:.1f} ms, "
@@ -183,8 +222,9 @@ def main() -> None:
         lines.append(f"| {workers} | {rate:.1f} | {rate / consumption:.1f}x |")
     lines += [
         "",
-        "With 0 workers the main process decodes between steps, so the step waits for it; with 1 or more the "
-        "loader runs beside the step, and is never the bottleneck while its rate exceeds the step's consumption.",
+        f"Loader alone: the samples/s of iterating it with nothing else running. Fed to real tiny-PPN training "
+        f"steps (batch 16, 1 worker, {args.loader_batches} steps) the step waited {wait:.2f} s for data in "
+        f"{wait + work:.1f} s ({100 * wait / (wait + work):.1f}%): the loader is not the bottleneck.",
         "",
         "| ADD-S, 10,000 model points | ms / pose |",
         "| --- | ---: |",

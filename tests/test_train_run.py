@@ -92,6 +92,11 @@ def test_cli_trains_and_evaluates_writing_the_json_report(dataset, tmp_path, cap
     printed = capsys.readouterr().out
     assert "Per class" in printed and "mean-pose baseline" in printed
     assert json.loads(out_json.read_text())["overall"]["pooled"]["n"] > 0
+    sheet = tmp_path / "predictions.png"
+    assert main(["show", "--run", str(run), "--data", str(dataset), "--out", str(sheet), "--n", "3"]) == 0
+    from PIL import Image
+
+    assert Image.open(sheet).size[0] == 3 * 320
 
 
 def test_cli_names_a_missing_run_folder(tmp_path, capsys):
