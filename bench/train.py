@@ -83,11 +83,11 @@ def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, 
 def _loader_rate(data: str, workers: int, batches: int, batch: int) -> float:
     import dataclasses
 
-    from train.loop import TrainSettings, _loader, resolve_split
+    from train.loop import TrainSettings, ppn_loader, resolve_split
     from train.models.ppn import ppn_config
 
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
-    loader = _loader(data, resolve_split(data, "train"), ppn_config("tiny", 1).input_size, settings, True, 8)
+    loader = ppn_loader(data, resolve_split(data, "train"), ppn_config("tiny", 1).input_size, settings, True, 8)
     it = iter(loader)
     next(it)  # worker start-up and the first batch are not the steady state
     t0 = time.perf_counter()
@@ -104,14 +104,14 @@ def _loader_wait(data: str, workers: int, steps: int, batch: int) -> tuple[float
     import torch
 
     from train.decode import decode_poses
-    from train.loop import TrainSettings, _loader, resolve_split
+    from train.loop import TrainSettings, ppn_loader, resolve_split
     from train.losses import ppn_loss
     from train.models.ppn import PPN, ppn_config
     from train.targets import build_ppn_targets
 
     cfg = ppn_config("tiny", 1)
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
-    loader = _loader(data, resolve_split(data, "train"), cfg.input_size, settings, True, 8)
+    loader = ppn_loader(data, resolve_split(data, "train"), cfg.input_size, settings, True, 8)
     model = PPN(cfg)
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     points = torch.rand(1, 500, 3) * 0.016 - 0.008

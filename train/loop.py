@@ -43,7 +43,7 @@ from train.objects import ObjectSet, load_object_set
 from train.targets import build_ppn_targets
 from train.transforms import OnlineAugment, resize_to_input
 
-__all__ = ["RunError", "TrainSettings", "load_run", "resolve_split", "train_ppn"]
+__all__ = ["RunError", "TrainSettings", "load_run", "ppn_loader", "resolve_split", "train_ppn"]
 
 LOG_FIELDS = (
     "kind", "step", "epoch", "elapsed_s", "images", "loss", "pose_mm", "conf", "lr", "late",
@@ -151,9 +151,14 @@ def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.
     return instances, samples, most
 
 
-def _loader(
+def ppn_loader(
     source: str, split: str | None, size: int, settings: TrainSettings, train: bool, max_objects: int
 ) -> torch.utils.data.DataLoader:
+    """The DataLoader a run reads: resized to `size` (K updated), augmented online when training.
+
+    Training loaders shuffle shards and samples (seeded by settings.seed and the epoch) and drop
+    the last incomplete batch; evaluation loaders read in file order.
+    """
     augment = OnlineAugment(size) if (train and settings.augment) else None
 
     def transform(decoded: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
@@ -338,12 +343,9 @@ def train_ppn(
     table = torch.from_numpy(objects.lookup_table())
     points, symmetric = _class_tensors(objects, settings.loss_points, settings.seed, dev)
     weights = PPNLossWeights()
-    loader = _loader(data, train_split, cfg.input_size, settings, train=True, max_objects=max_objects)
-    val_loader = (
-        _loader(val, val_split, cfg.input_size, dataclasses.replace(settings, num_workers=min(1, settings.num_workers)),
-                train=False, max_objects=max_objects)
-        if val else None
-    )  # fmt: skip
+    loader = ppn_loader(data, train_split, cfg.input_size, settings, train=True, max_objects=max_objects)
+    val_settings = dataclasses.replace(settings, num_workers=min(1, settings.num_workers))
+    val_loader = ppn_loader(val, val_split, cfg.input_size, val_settings, False, max_objects) if val else None
     budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
     planned_fixed = "planned_fixed_by_time" in meta
     start = time.monotonic() - state.elapsed_s
