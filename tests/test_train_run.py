@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -102,3 +106,26 @@ def test_cli_trains_and_evaluates_writing_the_json_report(dataset, tmp_path, cap
 def test_cli_names_a_missing_run_folder(tmp_path, capsys):
     assert main(["eval", "--run", str(tmp_path / "nope"), "--data", str(tmp_path)]) == 2
     assert "run.json: missing" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signalled_training_run_saves_a_checkpoint_and_the_same_command_resumes(dataset, tmp_path, sig):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "train", "ppn", "--data", str(dataset), "--out", str(run), "--epochs", "50",
+           "--batch-size", "4", "--workers", "0", "--no-progress", "--checkpoint-every", "100000"]  # fmt: skip
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.time() + 120
+    while time.time() < deadline and not ((run / "log.csv").exists() and log_rows(run)):
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out.decode()
+    step = torch.load(run / "checkpoints" / "last.pt", weights_only=False)["state"]["step"]
+    assert step >= 10  # the first log row is written at step 10
+    assert b"checkpoint saved" in out
+    messages: list[str] = []
+    settings = replace(TrainSettings(), epochs=50, batch_size=4, num_workers=0, checkpoint_every=100000)
+    again = train_ppn(str(dataset), None, run, settings, progress=False, stop_after_steps=step + 1, log=messages.append)
+    assert again == {"step": step + 1, "stopped": True}
+    assert any(f"resuming {run} at step {step}" in m for m in messages)

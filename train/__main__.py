@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import signal
 import sys
+import threading
 
 __all__ = ["main"]
 
@@ -63,8 +65,14 @@ def _cuda() -> bool:
     return torch.cuda.is_available()
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt  # SIGTERM (a scheduler stopping the job) saves a checkpoint like Ctrl-C
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "ppn" and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
     from train.loop import RunError, TrainSettings, train_ppn
 
     try:
