@@ -265,3 +265,53 @@ def test_online_augmentation_keeps_every_object_centre_in_view_and_is_reproducib
     b = augment(sample, np.random.default_rng(3))
     np.testing.assert_array_equal(a["image"], b["image"])
     np.testing.assert_array_equal(a["K"], b["K"])
+
+
+def test_the_same_appearance_under_twice_the_focal_length_decodes_twice_as_far():
+    outputs = {"quat": torch.zeros(1, 1, 4, GRID, GRID), "offset": torch.zeros(1, 1, 2, GRID, GRID),
+               "depth": torch.full((1, 1, GRID, GRID), 0.2), "conf": torch.zeros(1, 1, GRID, GRID)}  # fmt: skip
+    outputs["quat"][:, :, 0] = 1
+    K2 = K_IN.clone()
+    K2[:2, :2] *= 2
+    f = float((K_IN[0, 0] * K_IN[1, 1]).sqrt())
+    near = decode_poses(outputs, K_IN[None], SIZE, 0.3, focal_ref=f).t[..., 2]
+    far = decode_poses(outputs, K2[None], SIZE, 0.3, focal_ref=f).t[..., 2]
+    torch.testing.assert_close(near, torch.full_like(near, 0.3 * math.exp(0.2)))
+    torch.testing.assert_close(far, 2 * near)
+
+
+def _loss_of(R_pred, t_pred, R_gt, t_gt, mode: str, pts: torch.Tensor) -> torch.Tensor:
+    from train.decode import PPNPoses
+    from train.targets import PPNTargets
+
+    shape = (1, 1, 1, 1)
+    conf = torch.ones(shape)
+    poses = PPNPoses(conf=conf, R=R_pred.view(*shape, 3, 3), t=t_pred.view(*shape, 3), centre=torch.zeros(*shape, 2))
+    targets = PPNTargets(conf=conf, R=R_gt.view(*shape, 3, 3), t=t_gt.view(*shape, 3),
+                         offset=torch.zeros(*shape, 2), dropped=0)  # fmt: skip
+    return ppn_loss(poses, targets, pts[None], torch.tensor([False]), mode=mode)["pose"]
+
+
+def test_disentangled_pose_loss_is_the_translation_error_plus_the_rotation_only_distance():
+    pts = torch.as_tensor(sample_surface_points(CUBE, _cube_faces(), 1000, seed=0), dtype=torch.float32)
+    t = torch.tensor([0.0, 0.0, 0.3])
+    Rz = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    shift = torch.tensor([0.03, 0.0, 0.0])
+    assert float(_loss_of(torch.eye(3), t + shift, torch.eye(3), t, "disentangled", pts)) == pytest.approx(
+        30.0, rel=1e-4
+    )
+    rot_only = float(_loss_of(Rz, t, torch.eye(3), t, "coupled", pts))
+    assert float(_loss_of(Rz, t, torch.eye(3), t, "disentangled", pts)) == pytest.approx(rot_only, rel=1e-5)
+    both = float(_loss_of(Rz, t + shift, torch.eye(3), t, "disentangled", pts))
+    assert both == pytest.approx(30.0 + rot_only, rel=1e-4)
+
+
+def test_with_a_large_translation_error_only_the_disentangled_loss_keeps_a_rotation_gradient():
+    pts = torch.as_tensor(sample_surface_points(CUBE, _cube_faces(), 2000, seed=0), dtype=torch.float32)
+    t = torch.tensor([0.0, 0.0, 0.3])
+    grads = {}
+    for mode in ("coupled", "disentangled"):
+        q = torch.tensor([0.97, 0.2, 0.1, 0.05], requires_grad=True)  # about 28 degrees off
+        _loss_of(quaternion_to_matrix(q), t + torch.tensor([0.05, 0.0, 0.03]), torch.eye(3), t, mode, pts).backward()
+        grads[mode] = float(q.grad.norm())
+    assert grads["disentangled"] > 5 * grads["coupled"], grads

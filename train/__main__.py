@@ -37,6 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
     t.add_argument("--models", help="BOP models folder (default: DATA/models)")
     t.add_argument("--no-augment", action="store_true", help="no online augmentation")
+    t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=defaults.pose_loss,
+                   help="L_pose: rotation and translation parts apart (default) or Eq. 3.8 as written")  # fmt: skip
     t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
     t.add_argument("--val-every", type=int, default=defaults.val_every, help="epochs (0: only at the end)")
     t.add_argument("--no-progress", action="store_true")
@@ -88,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                 num_workers=args.workers,
                 weights=args.weights,
                 augment=not args.no_augment,
+                pose_loss=args.pose_loss,
                 checkpoint_every=args.checkpoint_every,
                 val_every=args.val_every,
             )

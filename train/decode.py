@@ -4,13 +4,20 @@ Per cell (g_x, g_y) and class k the network gives a quaternion, two centre-offse
 value and a confidence logit (train.models.ppn). They become a pose as in section 3.1:
 
     c_x = (sigmoid(o_x) + g_x) * cell - 0.5,   c_y likewise         (pixels, pixel-centre convention)
-    t_z = depth_ref * exp(d)                                        (metres; d clamped to +-4)
+    t_z = depth_ref * exp(d) * f / focal_ref                        (metres; d clamped to +-4)
     t_x = (c_x - p_x) t_z / f_x,  t_y = (c_y - p_y) t_z / f_y       (Eq. 3.1, general K with skew 0)
     R   = R(q / |q|)
 
-The exponential depth keeps t_z positive and makes the network's output scale-free around a
-typical depth of the dataset (`depth_ref`, stored with the run), an improvement over a raw
-linear t_z for training from scratch.
+with f = sqrt(f_x f_y) of the input's K. Two changes to the method's plain t_z regression, both ours:
+
+- The exponential keeps t_z positive and makes the output scale-free around a typical depth of
+  the dataset (`depth_ref`, stored with the run).
+- The network predicts a *virtual* depth, the depth the object would have under a camera of
+  focal length `focal_ref` (also stored with the run): apparent size fixes t_z / f, not t_z. A
+  network that never sees K cannot otherwise tell a zoomed image (crop-zoom augmentation, or
+  another camera) from a nearer object; with it, the same appearance decodes to the right depth
+  under any intrinsics. (A first learning run without it had a median depth error of 33 mm at
+  step 1000, the zoom augmentation contradicting the depth targets.)
 
 Inference (`detect`): cells whose class confidence passes a threshold become candidates; per
 class, candidates are sorted by confidence and one is removed when the 2D box of its projected
@@ -67,13 +74,21 @@ class PPNPoses:
     centre: torch.Tensor
 
 
-def decode_poses(outputs: dict[str, torch.Tensor], K: torch.Tensor, input_size: int, depth_ref: float) -> PPNPoses:
+def decode_poses(
+    outputs: dict[str, torch.Tensor],
+    K: torch.Tensor,
+    input_size: int,
+    depth_ref: float,
+    focal_ref: float | None = None,
+) -> PPNPoses:
     """Poses of every cell from raw PPN outputs (module docstring); differentiable.
 
     Args:
         outputs: "quat" (B, C, 4, S, S), "offset" (B, C, 2, S, S), "depth" (B, C, S, S), "conf" (B, C, S, S).
         K: (B, 3, 3) intrinsics of the network input, pixels.
         input_size: input side in pixels. depth_ref: metres.
+        focal_ref: pixels, the focal length the virtual depth refers to; None: the depth output is
+            metric (no focal normalisation).
     """
     quat, offset = outputs["quat"], outputs["offset"]
     B, _, _, S, _ = quat.shape
@@ -84,6 +99,8 @@ def decode_poses(outputs: dict[str, torch.Tensor], K: torch.Tensor, input_size: 
     tz = depth_ref * outputs["depth"].clamp(-DEPTH_LOG_CLAMP, DEPTH_LOG_CLAMP).exp()
     Kb = K.to(quat.dtype).view(B, 1, 1, 1, 3, 3)
     fx, fy, px, py, skew = Kb[..., 0, 0], Kb[..., 1, 1], Kb[..., 0, 2], Kb[..., 1, 2], Kb[..., 0, 1]
+    if focal_ref is not None:
+        tz = tz * (fx * fy).sqrt() / focal_ref
     ty = (centre[..., 1] - py) * tz / fy
     tx = (centre[..., 0] - px - skew * ty / tz) * tz / fx
     t = torch.stack([tx, ty, tz], dim=-1)

@@ -124,12 +124,17 @@ def instance_records(
 
 @dataclass(frozen=True)
 class PoseStatistics:
-    """Training-set pose statistics per class: mean translation (metres), mean rotation, count; depth_ref."""
+    """Training-set pose statistics per class: mean translation (metres), mean rotation, count.
+
+    depth_ref (metres) and focal_ref (pixels, of the network input) are the reference depth and
+    focal length of the PPN's depth output (train.decode).
+    """
 
     mean_t: dict[int, list[float]]
     mean_R: dict[int, list[list[float]]]
     counts: dict[int, int]
     depth_ref: float
+    focal_ref: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -137,6 +142,7 @@ class PoseStatistics:
             "mean_R": {str(k): v for k, v in self.mean_R.items()},
             "counts": {str(k): v for k, v in self.counts.items()},
             "depth_ref": self.depth_ref,
+            "focal_ref": self.focal_ref,
         }
 
     @classmethod
@@ -146,6 +152,7 @@ class PoseStatistics:
             mean_R={int(k): v for k, v in data["mean_R"].items()},
             counts={int(k): int(v) for k, v in data["counts"].items()},
             depth_ref=float(data["depth_ref"]),
+            focal_ref=None if data.get("focal_ref") is None else float(data["focal_ref"]),
         )
 
 
@@ -155,7 +162,9 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
-def pose_statistics(instances: Iterable[tuple[int, np.ndarray, np.ndarray]]) -> PoseStatistics:
+def pose_statistics(
+    instances: Iterable[tuple[int, np.ndarray, np.ndarray]], focal_ref: float | None = None
+) -> PoseStatistics:
     """Mean pose per class and the geometric-mean depth over (obj_id, R, t) instances.
 
     The mean rotation is the rotation nearest (Frobenius) the mean rotation matrix (chordal L2 mean).
@@ -180,6 +189,7 @@ def pose_statistics(instances: Iterable[tuple[int, np.ndarray, np.ndarray]]) -> 
         mean_R={k: _nearest_rotation(sums_R[k] / n).tolist() for k, n in counts.items()},
         counts=counts,
         depth_ref=float(math.exp(np.mean(log_z))),
+        focal_ref=focal_ref,
     )
 
 
@@ -255,7 +265,7 @@ def evaluate_model(
     bar = tqdm(desc="evaluate", unit="img", disable=not progress, total=max_images)
     for batch in loader:
         out = model(batch["image"].to(device))
-        poses = decode_poses(out, batch["K"].to(device), ppn_cfg.input_size, stats.depth_ref)
+        poses = decode_poses(out, batch["K"].to(device), ppn_cfg.input_size, stats.depth_ref, stats.focal_ref)
         poses = type(poses)(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
         dets = detect(poses, batch["K"], corners, conf_threshold)
         K_source = batch.get("K_source", batch["K"])

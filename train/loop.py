@@ -74,6 +74,7 @@ class TrainSettings:
         eval_points: model points per class for the metrics (M = 10,000 in the method).
         conf_threshold: detection threshold at evaluation.
         augment: online augmentation (train.transforms.OnlineAugment) on training images.
+        pose_loss: "disentangled" (default) or "coupled" (the method's Eq. 3.8), see train.losses.
         weights: optional local weight file (.weights: Darknet encoder; .pt: a PPN state dict).
     """
 
@@ -96,6 +97,7 @@ class TrainSettings:
     eval_points: int = 10_000
     conf_threshold: float = 0.1
     augment: bool = True
+    pose_loss: str = "disentangled"
     weights: str | None = None
 
     # Settings that may change between a run and its resume without changing its result so far.
@@ -149,6 +151,13 @@ def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.
                     instances.append((int(sample["obj_ids"][i]), R, t))
                 samples, most = samples + 1, max(most, len(real))
     return instances, samples, most
+
+
+def _input_focal(source: str, split: str | None, size: int) -> float:
+    """sqrt(f_x f_y) of the first training sample's K after the resize to the network input (pixels)."""
+    stream = ShardStream(source, split=split, shuffle_shards=False, transform=lambda d, rng: resize_to_input(d, size))
+    K = next(iter(stream))["K"]
+    return float((K[0, 0] * K[1, 1]).sqrt())
 
 
 def ppn_loader(
@@ -304,7 +313,7 @@ def train_ppn(
         instances, n_train, most = _scan_instances(data, train_split)
         if n_train < settings.batch_size:
             raise RunError(f"--data {data}: {n_train} training samples, fewer than one batch of {settings.batch_size}")
-        stats = pose_statistics(instances)
+        stats = pose_statistics(instances, _input_focal(data, train_split, ppn_config(settings.config, 1).input_size))
         objects = load_object_set(models_dir, sorted(stats.counts), settings.eval_points, settings.seed)
         cfg = ppn_config(settings.config, len(objects))
         meta = {
@@ -408,8 +417,10 @@ def train_ppn(
                 late = state.step >= settings.late_conf_fraction * state.planned_steps
                 images = batch["image"].to(dev, non_blocking=True)
                 targets = build_ppn_targets(batch, table, len(objects), cfg.input_size, cfg.grid)
-                poses = decode_poses(model(images), batch["K"].to(dev), cfg.input_size, stats.depth_ref)
-                losses = ppn_loss(poses, targets, points, symmetric, weights, late=late)
+                poses = decode_poses(
+                    model(images), batch["K"].to(dev), cfg.input_size, stats.depth_ref, stats.focal_ref
+                )
+                losses = ppn_loss(poses, targets, points, symmetric, weights, late=late, mode=settings.pose_loss)
                 optimiser.zero_grad(set_to_none=True)
                 losses["total"].backward()
                 optimiser.step()

@@ -12,6 +12,14 @@
   (section 3.5.3), summed over cells and classes and averaged over images.
 
 alpha, beta = 0.1, 0.05 (section 3.4.3, DESIGN.md).
+
+`mode="disentangled"` (the default; ours) splits L_pose into a rotation part, the model-point
+distance of (R^, t) against (R, t), and a translation part, that of (R, t^), i.e. ||t^ - t||.
+At the optimum it is the same loss, but in the coupled Eq. 3.8 a translation error larger than
+the object drowns the rotation gradient (all point offsets point along the translation error, and
+their rotational parts cancel over the centred model points): a first learning run with it still
+had random rotations after 1000 steps. This is the loss disentangling of Simonelli et al.
+(MonoDIS, ICCV 2019) applied to the method's ADD-style loss. `mode="coupled"` is Eq. 3.8 as written.
 """
 
 from __future__ import annotations
@@ -74,6 +82,7 @@ def ppn_loss(
     class_symmetric: torch.Tensor,
     weights: PPNLossWeights = PPNLossWeights(),
     late: bool = False,
+    mode: str = "disentangled",
 ) -> dict[str, torch.Tensor]:
     """The PPN loss of a batch (module docstring).
 
@@ -84,6 +93,7 @@ def ppn_loss(
         class_symmetric: (C,) bool.
         weights: alpha, beta, lambdas.
         late: use the late confidence weighting (lambda = 1 everywhere).
+        mode: "disentangled" or "coupled" (module docstring).
 
     Returns:
         {"total", "pose" (mm), "conf"} scalar tensors; "pose" is 0 when the batch has no object.
@@ -91,15 +101,18 @@ def ppn_loss(
     device = poses.conf.device
     obj = targets.object_cells.to(device)
     b, k, y, x = obj.nonzero(as_tuple=True)
+    if mode not in ("disentangled", "coupled"):
+        raise ValueError(f"pose loss mode must be 'disentangled' or 'coupled', got {mode!r}")
     if len(b):
-        dist = model_point_distance(
-            poses.R[b, k, y, x],
-            poses.t[b, k, y, x],
-            targets.R.to(device)[b, k, y, x],
-            targets.t.to(device)[b, k, y, x],
-            class_points[k],
-            class_symmetric[k],
-        )
+        R_pred, t_pred = poses.R[b, k, y, x], poses.t[b, k, y, x]
+        R_gt, t_gt = targets.R.to(device)[b, k, y, x], targets.t.to(device)[b, k, y, x]
+        pts, sym = class_points[k], class_symmetric[k]
+        if mode == "coupled":
+            dist = model_point_distance(R_pred, t_pred, R_gt, t_gt, pts, sym)
+        else:
+            dist = model_point_distance(R_pred, t_gt, R_gt, t_gt, pts, sym) + model_point_distance(
+                R_gt, t_pred, R_gt, t_gt, pts, sym
+            )
         l_pose = dist.mean() * MM_PER_M
     else:
         l_pose = poses.conf.sum() * 0.0

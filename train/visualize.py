@@ -69,7 +69,7 @@ def draw_predictions(
             break
         original = keep_original.pop(sample["key"])
         poses = decode_poses(model(sample["image"][None].to(device)), sample["K"][None].to(device),
-                             cfg.input_size, stats.depth_ref)  # fmt: skip
+                             cfg.input_size, stats.depth_ref, stats.focal_ref)  # fmt: skip
         poses = type(poses)(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
         dets = detect(poses, sample["K"][None], corners, meta["settings"]["conf_threshold"])[0]
         image = original["image"]
