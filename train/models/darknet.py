@@ -109,6 +109,18 @@ def darknet_reorg(x: torch.Tensor, stride: int = 2) -> torch.Tensor:
     return y.reshape(b, c, h, w).reshape(b, c * s * s, h // s, w // s)
 
 
+def _conv_stack(specs: list, in_ch: int, ch) -> tuple[nn.Sequential, int]:
+    """ConvBNLeaky layers for (out_channels, kernel) specs and 2x2 max-pools for "M"; (stack, out channels)."""
+    layers: list[nn.Module] = []
+    for spec in specs:
+        if spec == "M":
+            layers.append(nn.MaxPool2d(2, 2))
+        else:
+            layers.append(ConvBNLeaky(in_ch, ch(spec[0]), spec[1]))
+            in_ch = ch(spec[0])
+    return nn.Sequential(*layers), in_ch
+
+
 class Darknet19Encoder(nn.Module):
     """YOLOv2's Darknet-19 backbone with the passthrough layer (module docstring lists the layers).
 
@@ -143,25 +155,8 @@ class Darknet19Encoder(nn.Module):
         to_stride16 += [(512, 3), (256, 1), (512, 3), (256, 1), (512, 3)]
         to_stride32 = ["M", (1024, 3), (512, 1), (1024, 3), (512, 1), (1024, 3), (1024, 3), (1024, 3)]
 
-        in_ch = 3
-        layers: list[nn.Module] = []
-        for spec in to_stride16:
-            if spec == "M":
-                layers.append(nn.MaxPool2d(2, 2))
-            else:
-                layers.append(ConvBNLeaky(in_ch, ch(spec[0]), spec[1]))
-                in_ch = ch(spec[0])
-        self.stride16 = nn.Sequential(*layers)
-        passthrough_in = in_ch
-
-        layers = []
-        for spec in to_stride32:
-            if spec == "M":
-                layers.append(nn.MaxPool2d(2, 2))
-            else:
-                layers.append(ConvBNLeaky(in_ch, ch(spec[0]), spec[1]))
-                in_ch = ch(spec[0])
-        self.stride32 = nn.Sequential(*layers)
+        self.stride16, passthrough_in = _conv_stack(to_stride16, 3, ch)
+        self.stride32, in_ch = _conv_stack(to_stride32, passthrough_in, ch)
 
         self.passthrough = ConvBNLeaky(passthrough_in, ch(64), 1)
         # route 27 24: the reorganised passthrough comes first, then the main branch.
