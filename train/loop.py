@@ -115,7 +115,8 @@ def resolve_split(source: str, preferred: str) -> str | None:
     return preferred if preferred in splits else None
 
 
-def _device(name: str) -> torch.device:
+def _device(name: str | torch.device) -> torch.device:
+    name = str(name)
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise RunError(f"--device {name}: CUDA is not available on this machine (torch {torch.__version__}); use cpu")
     return torch.device(name)
