@@ -53,6 +53,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True)
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
+    parser.add_argument("--notes", help="a markdown file whose text is added below the tables (the reading of them)")
     args = parser.parse_args()
     run = Path(args.run)
     meta = json.loads((run / "run.json").read_text())
@@ -61,7 +62,10 @@ def main() -> None:
     with (run / "log.csv").open(newline="") as f:
         log = list(csv.DictReader(f))
     train_rows = [r for r in log if r["kind"] == "train"]
-    last = train_rows[-1]
+    last = dict(train_rows[-1])
+    import torch
+
+    last["step"] = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)["state"]["step"]
     s = meta["settings"]
     lines = [
         "## Learning run: tiny PPN on rendered dice (bench/learning_run.py)",
@@ -102,6 +106,8 @@ def main() -> None:
         "Pictures: RUN/learning_curve.png, RUN/predictions.png.",
         "",
     ]
+    if args.notes:
+        lines += [Path(args.notes).read_text().strip(), ""]
     update_section(args.out, "## Learning run: tiny PPN on rendered dice", "\n".join(lines))
     print("\n".join(lines))
 
