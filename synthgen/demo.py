@@ -51,7 +51,7 @@ def run_demo(out: Path, train_minutes: float = 3.0) -> None:
                 "--out", str(out / f"render_{renderer}.png"), "--n", "3"]  # fmt: skip
         if run_in_fresh_process(cli, args) != 0:
             raise RuntimeError(f"synthgen {' '.join(args)} failed")
-    print(f"== the tiny PPN trained for {train_minutes:g} minutes on the dataset, then evaluated on its val split")
+    print(f"== the tiny PPN trained (at most {train_minutes:g} minutes) on the dataset, evaluated on its val split")
     from train.__main__ import main as train_cli
 
     run = out / "ppn_tiny_run"
