@@ -42,6 +42,7 @@ __all__ = [
     "load_font",
     "load_models_info",
     "project_box",
+    "segments_2d",
     "sheet_size",
     "write_preview",
 ]
@@ -219,7 +220,7 @@ def _clip_rect(a: np.ndarray, b: np.ndarray, width: float, height: float) -> tup
 # ----------------------------------------------------------------------------- drawing
 
 
-def _segments_2d(points_cam: np.ndarray, pairs: Sequence[tuple[int, int]], K: np.ndarray, scale: float,
+def segments_2d(points_cam: np.ndarray, pairs: Sequence[tuple[int, int]], K: np.ndarray, scale: float,
                  size: tuple[int, int]) -> list[tuple[tuple[float, float], tuple[float, float]] | None]:  # fmt: skip
     """Camera-frame segments -> tile-pixel segments, clipped at the near plane and the tile; None if hidden.
 
@@ -269,16 +270,16 @@ def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], ti
         text = f"{names[k]} {visib:.2f}" if isinstance(visib, int | float) else names[k]
         info = models_info.get(int(obj_id))
         if info is None:  # still say which instance it is, at its projected origin
-            origin = _segments_2d(np.vstack([t, t]), [(0, 1)], K, scale, size)[0]
+            origin = segments_2d(np.vstack([t, t]), [(0, 1)], K, scale, size)[0]
             labels.append((f"{text} (no model {obj_id})", colour, origin[0] if origin else None))
             continue
         corners = box_corners_model(info) @ R.T + t
-        placed = [s for s in _segments_2d(corners, BOX_EDGES, K, scale, size) if s is not None]
+        placed = [s for s in segments_2d(corners, BOX_EDGES, K, scale, size) if s is not None]
         for a, b in placed:
             draw.line([a, b], fill=colour, width=line)
         length = 0.5 * float(info["diameter"]) / bop_io.MM_PER_M
         axes = np.vstack([t, t + length * R.T[0], t + length * R.T[1], t + length * R.T[2]])
-        for axis, seg in enumerate(_segments_2d(axes, [(0, 1), (0, 2), (0, 3)], K, scale, size)):
+        for axis, seg in enumerate(segments_2d(axes, [(0, 1), (0, 2), (0, 3)], K, scale, size)):
             if seg is not None:
                 draw.line(list(seg), fill=AXIS_COLOURS[axis], width=line)
         anchor = None

@@ -38,7 +38,7 @@ def draw_predictions(
     """
     from PIL import Image, ImageDraw
 
-    from synthgen.preview import BOX_EDGES, _segments_2d, load_font
+    from synthgen.preview import BOX_EDGES, load_font, segments_2d
     from train.data import ShardStream
     from train.decode import decode_poses, detect
     from train.evaluate import PoseStatistics, match_detections
@@ -82,13 +82,13 @@ def draw_predictions(
         match = match_detections(gt_classes, [t for _, t in original["poses"]], dets, sample["K"].double().numpy())
         for k, (R, t) in enumerate(original["poses"]):
             obj = objects.classes[gt_classes[k]]
-            for a, b in (s for s in _segments_2d(obj.box_corners @ R.T + t, BOX_EDGES, K, scale, size) if s):
+            for a, b in (s for s in segments_2d(obj.box_corners @ R.T + t, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=GT_COLOUR, width=2)
             j = match[k]
             if j is None:
                 continue
             R_e, t_e = dets[j].R.double().numpy(), dets[j].t.double().numpy()
-            for a, b in (s for s in _segments_2d(obj.box_corners @ R_e.T + t_e, BOX_EDGES, K, scale, size) if s):
+            for a, b in (s for s in segments_2d(obj.box_corners @ R_e.T + t_e, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=PRED_COLOUR, width=1)
             err = (adds if obj.symmetric else add)(R_e, t_e, R, t, obj.points.astype(np.float64))
             uv = K @ t
