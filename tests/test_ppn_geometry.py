@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+from synthgen.assets.measure import sample_model_points
+from synthgen.assets.mesh import AssetMesh
 from synthgen.geometry import random_rotations, rotation_matrix_to_quaternion
 from train.decode import Detection, box_iou, decode_poses, detect, projected_boxes, quaternion_to_matrix
 from train.evaluate import MeanPoseBaseline, match_detections, pose_statistics
 from train.losses import PPNLossWeights, model_point_distance, ppn_loss
-from train.objects import sample_surface_points, symmetry_transforms
+from train.objects import symmetry_transforms
 from train.targets import build_ppn_targets
 from train.transforms import OnlineAugment, crop_and_resize, object_centres_px, resize_to_input
 
@@ -104,7 +106,7 @@ def test_quaternion_to_matrix_matches_synthgen_geometry():
 
 
 def test_model_point_distance_of_an_x_shift_is_the_shift():
-    pts = torch.as_tensor(sample_surface_points(CUBE * 2, _cube_faces(), 500, seed=0), dtype=torch.float32)
+    pts = cube_points(500, scale=2)
     R = torch.eye(3)[None]
     d = model_point_distance(R, torch.tensor([[0.013, 0, 0.3]]), R, torch.tensor([[0.0, 0, 0.3]]), pts[None],
                              torch.tensor([False]))  # fmt: skip
@@ -112,7 +114,7 @@ def test_model_point_distance_of_an_x_shift_is_the_shift():
 
 
 def test_symmetric_distance_of_a_quarter_turn_of_a_cube_is_near_zero_and_plain_distance_is_not():
-    pts = torch.as_tensor(sample_surface_points(CUBE, _cube_faces(), 2000, seed=0), dtype=torch.float32)
+    pts = cube_points(2000)
     Rz = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])[None]
     t = torch.tensor([[0.0, 0, 0.3]])
     args = (Rz, t, torch.eye(3)[None], t, pts[None])
@@ -120,6 +122,13 @@ def test_symmetric_distance_of_a_quarter_turn_of_a_cube_is_near_zero_and_plain_d
     sym = float(model_point_distance(*args, torch.tensor([True])))
     assert plain > 0.005
     assert sym < 0.0008
+
+
+def cube_points(count: int, scale: float = 1.0) -> torch.Tensor:
+    """(count, 3) float32 surface points of the 16 mm cube (times `scale`), the project's model-point sampler."""
+    return torch.as_tensor(
+        sample_model_points(AssetMesh(CUBE * scale, _cube_faces()), count, seed=0), dtype=torch.float32
+    )
 
 
 def _cube_faces() -> np.ndarray:
@@ -293,7 +302,7 @@ def _loss_of(R_pred, t_pred, R_gt, t_gt, mode: str, pts: torch.Tensor) -> torch.
 
 
 def test_disentangled_pose_loss_is_the_translation_error_plus_the_rotation_only_distance():
-    pts = torch.as_tensor(sample_surface_points(CUBE, _cube_faces(), 1000, seed=0), dtype=torch.float32)
+    pts = cube_points(1000)
     t = torch.tensor([0.0, 0.0, 0.3])
     Rz = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
     shift = torch.tensor([0.03, 0.0, 0.0])
@@ -307,7 +316,7 @@ def test_disentangled_pose_loss_is_the_translation_error_plus_the_rotation_only_
 
 
 def test_with_a_large_translation_error_only_the_disentangled_loss_keeps_a_rotation_gradient():
-    pts = torch.as_tensor(sample_surface_points(CUBE, _cube_faces(), 2000, seed=0), dtype=torch.float32)
+    pts = cube_points(2000)
     t = torch.tensor([0.0, 0.0, 0.3])
     grads = {}
     for mode in ("coupled", "disentangled"):

@@ -10,6 +10,7 @@ The network's class index k (0..C-1) is the position of the BOP obj_id in ``Obje
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ import numpy as np
 
 from synthgen import bop_io
 
-__all__ = ["ObjectClass", "ObjectSet", "load_object_set", "sample_surface_points", "symmetry_transforms"]
+__all__ = ["ObjectClass", "ObjectSet", "load_object_set", "symmetry_transforms"]
 
 CONTINUOUS_SYMMETRY_STEPS = 36  # discretisation of a continuous symmetry (10 degrees) for 2D-Proj
 
@@ -33,7 +34,7 @@ class ObjectClass:
         name: class name (registry name when known, else "obj_000001").
         diameter: metres (models_info "diameter" / 1000).
         symmetric: True when models_info lists any symmetry: ADD-S and the symmetric loss apply.
-        points: (M, 3) float32 points sampled uniformly on the surface, metres.
+        points: (M, 3) float32 Poisson-disk surface points, metres (synthgen.assets.measure.sample_model_points).
         box_corners: (8, 3) float32 corners of the model's bounding box, metres.
         symmetries: (S, 4, 4) float64 model-frame symmetry transforms (translation in metres),
             not including the identity; continuous ones discretised.
@@ -82,28 +83,6 @@ class ObjectSet:
         for k, c in enumerate(self.classes):
             table[c.obj_id] = k
         return table
-
-
-def sample_surface_points(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
-    """`count` points uniform on a triangle mesh's surface (area-weighted), same units as vertices.
-
-    Args:
-        vertices: (V, 3) float. faces: (F, 3) int.
-        count: number of points. seed: the generator's seed (deterministic).
-
-    Returns:
-        (count, 3) float64.
-    """
-    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]  # (F, 3, 3)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if not np.isfinite(area).all() or area.sum() <= 0:
-        raise ValueError("mesh has no surface area; cannot sample points")
-    rng = np.random.default_rng(seed)
-    face = rng.choice(len(tri), size=count, p=area / area.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)  # uniform barycentrics: (1 - s, s (1 - r2), s r2)
-    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
-    return (1 - s)[:, None] * a + (s * (1 - r2))[:, None] * b + (s * r2)[:, None] * c
 
 
 def symmetry_transforms(info: dict, steps: int = CONTINUOUS_SYMMETRY_STEPS) -> np.ndarray:
@@ -160,7 +139,9 @@ def load_object_set(
         FileNotFoundError: no models_info.json or a missing PLY, naming the path.
         KeyError: an obj_id not in models_info.json, naming the file.
     """
+    from synthgen.assets.measure import sample_model_points
     from synthgen.assets.mesh import read_ply
+    from synthgen.preview import box_corners_model
 
     models_dir = Path(models_dir)
     if (models_dir / "models" / "models_info.json").exists():
@@ -181,10 +162,8 @@ def load_object_set(
         if not ply.exists():
             raise FileNotFoundError(f"{ply}: missing model for obj_id {obj_id} listed in {info_path}")
         mesh = read_ply(ply)
-        points = sample_surface_points(mesh.vertices / bop_io.MM_PER_M, mesh.faces, n_points, seed + obj_id)
-        lo = np.array([info["min_x"], info["min_y"], info["min_z"]], np.float64) / bop_io.MM_PER_M
-        size = np.array([info["size_x"], info["size_y"], info["size_z"]], np.float64) / bop_io.MM_PER_M
-        bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
+        mesh = dataclasses.replace(mesh, vertices=mesh.vertices / bop_io.MM_PER_M)
+        points = sample_model_points(mesh, n_points, seed + obj_id)
         symmetries = symmetry_transforms(info)
         classes.append(
             ObjectClass(
@@ -193,7 +172,7 @@ def load_object_set(
                 diameter=float(info["diameter"]) / bop_io.MM_PER_M,
                 symmetric=len(symmetries) > 0,
                 points=points.astype(np.float32),
-                box_corners=(lo + bits * size).astype(np.float32),
+                box_corners=box_corners_model(info).astype(np.float32),
                 symmetries=symmetries,
             )
         )
