@@ -32,9 +32,14 @@ from train.objects import ObjectSet
 __all__ = [
     "MeanPoseBaseline",
     "PoseStatistics",
+    "box_corners",
+    "evaluate_model",
+    "evaluate_run",
     "instance_records",
     "match_detections",
+    "matched_estimates",
     "pose_statistics",
+    "predict",
     "write_records",
 ]
 
@@ -60,6 +65,14 @@ def match_detections(
         if match[i] is None and j not in used:
             match[i], used = j, used | {j}
     return match
+
+
+def matched_estimates(
+    gt_classes: Sequence[int], gt_t: Sequence[np.ndarray], detections: Sequence[Detection], K: np.ndarray
+) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Each instance's matched pose (R, t) as float64 numpy (`match_detections`), None when undetected."""
+    match = match_detections(gt_classes, gt_t, detections, K)
+    return [None if j is None else (detections[j].R.double().numpy(), detections[j].t.double().numpy()) for j in match]
 
 
 def _errors(
@@ -229,6 +242,35 @@ def predicted_classes_at_centres(conf: torch.Tensor, K: torch.Tensor, poses, inp
 
 
 @torch.no_grad()
+def predict(
+    model: torch.nn.Module,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    stats: PoseStatistics,
+    corners: torch.Tensor,
+    conf_threshold: float,
+    device: torch.device | str = "cpu",
+) -> tuple[Any, list[list[Detection]]]:
+    """One PPN pass: every cell's pose (train.decode.PPNPoses, float32 on the CPU) and each image's detections.
+
+    Args:
+        images: (B, 3, N, N) at the model's input size. K: (B, 3, 3) of the input.
+        stats: the run's pose statistics (depth_ref, focal_ref). corners: (C, 8, 3) box corners, metres.
+    """
+    from train.decode import PPNPoses, decode_poses, detect
+
+    size = images.shape[-1]
+    poses = decode_poses(model(images.to(device)), K.to(device), size, stats.depth_ref, stats.focal_ref)
+    poses = PPNPoses(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
+    return poses, detect(poses, K, corners, conf_threshold)
+
+
+def box_corners(objects: ObjectSet) -> torch.Tensor:
+    """(C, 8, 3) float32 bounding-box corners of the run's classes, metres."""
+    return torch.stack([torch.from_numpy(c.box_corners) for c in objects.classes])
+
+
+@torch.no_grad()
 def evaluate_model(
     model: torch.nn.Module,
     loader: Iterable[dict[str, Any]],
@@ -255,19 +297,14 @@ def evaluate_model(
     """
     from tqdm import tqdm
 
-    from train.decode import decode_poses, detect
-
-    corners = torch.stack([torch.from_numpy(c.box_corners) for c in objects.classes])
+    corners = box_corners(objects)
     base = MeanPoseBaseline(stats)
     records: list[dict[str, Any]] = []
     base_records: list[dict[str, Any]] = []
     seen = 0
     bar = tqdm(desc="evaluate", unit="img", disable=not progress, total=max_images)
     for batch in loader:
-        out = model(batch["image"].to(device))
-        poses = decode_poses(out, batch["K"].to(device), ppn_cfg.input_size, stats.depth_ref, stats.focal_ref)
-        poses = type(poses)(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
-        dets = detect(poses, batch["K"], corners, conf_threshold)
+        poses, dets = predict(model, batch["image"], batch["K"], stats, corners, conf_threshold, device)
         K_source = batch.get("K_source", batch["K"])
         for b, ids, gt in batch_instances(batch):
             if max_images is not None and seen >= max_images:
@@ -277,10 +314,7 @@ def evaluate_model(
             if not ids:
                 continue
             classes = [objects.index_of(i) for i in ids]
-            match = match_detections(classes, [t for _, t in gt], dets[b], batch["K"][b].double().numpy())
-            estimates = [
-                None if j is None else (dets[b][j].R.double().numpy(), dets[b][j].t.double().numpy()) for j in match
-            ]
+            estimates = matched_estimates(classes, [t for _, t in gt], dets[b], batch["K"][b].double().numpy())
             predicted = predicted_classes_at_centres(poses.conf[b], batch["K"][b], gt, ppn_cfg.input_size)
             Ks = K_source[b].double().numpy()
             key = batch["key"][b]
@@ -317,13 +351,9 @@ def evaluate_run(
     Returns:
         {"report": model report, "baseline": baseline report} (train.metrics.build_report dicts).
     """
-    from torch.utils.data import DataLoader
-
-    from train.data import ShardStream, collate_samples
-    from train.loop import load_run, resolve_split
+    from train.loop import TrainSettings, load_run, ppn_loader, resolve_split
     from train.metrics import build_report, format_report, write_report
     from train.objects import load_object_set
-    from train.transforms import resize_to_input
 
     model, meta = load_run(run_dir, str(device), checkpoint)
     cfg = model.config
@@ -332,14 +362,8 @@ def evaluate_run(
     models_dir = Path(data) if Path(data).is_dir() else Path(meta["data"])
     objects = load_object_set(models_dir, meta["obj_ids"], settings["eval_points"], settings["seed"])
     stats = PoseStatistics.from_json(meta["pose_statistics"])
-    dataset = ShardStream(
-        data,
-        split=split,
-        shuffle_shards=False,
-        max_objects=int(meta["max_objects"]),
-        transform=lambda d, rng: resize_to_input(d, cfg.input_size),
-    )
-    loader = DataLoader(dataset, batch_size=8, num_workers=1, collate_fn=collate_samples)
+    loader_settings = TrainSettings(**{**settings, "num_workers": min(1, settings["num_workers"])})
+    loader = ppn_loader(data, split, cfg.input_size, loader_settings, False, int(meta["max_objects"]))
     records, base_records = evaluate_model(
         model, loader, objects, stats, cfg, device, settings["conf_threshold"], max_images, progress
     )
@@ -375,8 +399,3 @@ def write_records(records: Sequence[dict[str, Any]], path: str | Path) -> None:
         for rec in records:
             writer.writerow({k: "" if rec.get(k) is None else rec.get(k) for k in RECORD_FIELDS})
     tmp.replace(path)
-
-
-def final_evaluation(run_dir, val, split, device, progress=True, log=print) -> dict[str, Any]:
-    """The end-of-training evaluation of a run on its validation data (RUN/eval)."""
-    return evaluate_run(run_dir, val, split, device=device, progress=progress, log=log)

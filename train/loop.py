@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from synthgen.shards import write_json_atomic
 from train.data import ShardStream, collate_samples
 from train.decode import decode_poses
 from train.evaluate import PoseStatistics, pose_statistics
@@ -208,12 +209,6 @@ def _save_atomic(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _write_json(path: Path, data: Any) -> None:
-    from synthgen.shards import write_json_atomic
-
-    write_json_atomic(path, data)
-
-
 @dataclass
 class _State:
     step: int = 0
@@ -280,7 +275,7 @@ def train_ppn(
     Raises:
         RunError: a run folder with other settings, no models, no CUDA; the message says what to do.
     """
-    from train.evaluate import evaluate_model, final_evaluation
+    from train.evaluate import evaluate_model, evaluate_run
 
     out = Path(out)
     dev = _device(device)
@@ -348,7 +343,7 @@ def train_ppn(
         if settings.weights:
             log(model.load_weights(settings.weights))
         state.planned_steps = settings.epochs * steps_per_epoch
-    _write_json(meta_path, meta)
+    write_json_atomic(meta_path, meta)
     _truncate_log(out / "log.csv", state.step)
     table = torch.from_numpy(objects.lookup_table())
     points, symmetric = _class_tensors(objects, settings.loss_points, settings.seed, dev)
@@ -451,7 +446,7 @@ def train_ppn(
                         planned = state.step + max(1, int(remaining / per_step))
                         state.planned_steps = min(state.planned_steps, planned)
                         meta["planned_fixed_by_time"] = state.planned_steps
-                        _write_json(meta_path, meta)
+                        write_json_atomic(meta_path, meta)
                         planned_fixed = True
                         bar.total = state.planned_steps
                         log(
@@ -476,7 +471,6 @@ def train_ppn(
         interrupted = True
     except KeyboardInterrupt:
         save()
-        bar.close()
         log(f"interrupted at step {state.step}; checkpoint saved, run the same command to resume")
         raise
     finally:
@@ -492,7 +486,7 @@ def train_ppn(
     plot_learning_curve(out / "log.csv", plot_path)
     report = {"step": state.step, "stopped": False}
     if val_loader is not None:
-        report.update(final_evaluation(out, val, val_split, dev, progress=progress, log=log))
+        report.update(evaluate_run(out, val, val_split, device=dev, progress=progress, log=log))
         from train.visualize import draw_predictions
 
         log(f"predictions drawn in {draw_predictions(out, val, out / 'predictions.png', split=val_split, device=dev)}")

@@ -40,10 +40,8 @@ def draw_predictions(
 
     from synthgen.preview import BOX_EDGES, load_font, segments_2d
     from train.data import ShardStream
-    from train.decode import decode_poses, detect
-    from train.evaluate import PoseStatistics, match_detections
+    from train.evaluate import PoseStatistics, box_corners, instance_records, matched_estimates, predict
     from train.loop import load_run, resolve_split
-    from train.metrics import add, adds
     from train.objects import load_object_set
     from train.transforms import resize_to_input
 
@@ -53,7 +51,7 @@ def draw_predictions(
     models_dir = Path(data) if Path(data).is_dir() else Path(meta["data"])
     objects = load_object_set(models_dir, meta["obj_ids"], 2000, meta["settings"]["seed"])
     stats = PoseStatistics.from_json(meta["pose_statistics"])
-    corners = torch.stack([torch.from_numpy(c.box_corners) for c in objects.classes])
+    corners = box_corners(objects)
     keep_original: dict[str, dict] = {}
 
     def transform(decoded, rng):
@@ -68,10 +66,8 @@ def draw_predictions(
         if len(tiles) >= n:
             break
         original = keep_original.pop(sample["key"])
-        poses = decode_poses(model(sample["image"][None].to(device)), sample["K"][None].to(device),
-                             cfg.input_size, stats.depth_ref, stats.focal_ref)  # fmt: skip
-        poses = type(poses)(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
-        dets = detect(poses, sample["K"][None], corners, meta["settings"]["conf_threshold"])[0]
+        _, (dets,) = predict(model, sample["image"][None], sample["K"][None], stats, corners,
+                             meta["settings"]["conf_threshold"], device)  # fmt: skip
         image = original["image"]
         K = np.asarray(original["K"], np.float64)
         scale = tile_width / image.shape[1]
@@ -79,18 +75,19 @@ def draw_predictions(
         tile = Image.fromarray(image).resize(size, Image.Resampling.BILINEAR)
         draw = ImageDraw.Draw(tile)
         gt_classes = [objects.index_of(int(i)) for i in original["obj_ids"]]
-        match = match_detections(gt_classes, [t for _, t in original["poses"]], dets, sample["K"].double().numpy())
+        gt_t = [t for _, t in original["poses"]]
+        estimates = matched_estimates(gt_classes, gt_t, dets, sample["K"].double().numpy())
+        records = instance_records(objects, K, original["obj_ids"], original["poses"], estimates)
         for k, (R, t) in enumerate(original["poses"]):
             obj = objects.classes[gt_classes[k]]
             for a, b in (s for s in segments_2d(obj.box_corners @ R.T + t, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=GT_COLOUR, width=2)
-            j = match[k]
-            if j is None:
+            if estimates[k] is None:
                 continue
-            R_e, t_e = dets[j].R.double().numpy(), dets[j].t.double().numpy()
+            R_e, t_e = estimates[k]
             for a, b in (s for s in segments_2d(obj.box_corners @ R_e.T + t_e, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=PRED_COLOUR, width=1)
-            err = (adds if obj.symmetric else add)(R_e, t_e, R, t, obj.points.astype(np.float64))
+            err = records[k]["adds_m"] if obj.symmetric else records[k]["add_m"]
             uv = K @ t
             x, y = uv[0] / uv[2] * scale, uv[1] / uv[2] * scale
             draw.text((x + 6, y - 6), f"{err * 1000:.0f} mm", fill=(255, 255, 0), font=font)
