@@ -74,6 +74,18 @@ def _reference(registry, obj: ObjectSpec, camera: CameraSpec) -> tuple[np.ndarra
     return mask, z, (face, bary)
 
 
+def _visible_barycentrics(result, mesh, obj: ObjectSpec, cam: CameraSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels of instance 1 fully covered in the render, with the reference z-buffer's face per pixel
+    and perspective-correct barycentric weights: (inside (H, W) bool, faces (n,), weights (n, 3))."""
+    pts = transform_points(mesh.vertices, obj.R_array, obj.t_array)
+    uvp = project_points(pts, cam.K_array)
+    face, bary = zbuffer(uvp[mesh.faces], pts[:, 2][mesh.faces], (cam.height, cam.width))
+    inside = (result.instance_ids == 1) & (face >= 0) & (result.alpha > 0.999)
+    fi, b = face[inside], bary[inside]
+    w = b / pts[:, 2][mesh.faces[fi]]
+    return inside, fi, w / w.sum(axis=1, keepdims=True)
+
+
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
@@ -263,13 +275,7 @@ def test_die_texture_is_upright_and_decoded_from_srgb(renderer, registry):
     obj = _object(registry, 1, "die", (0.0, 0.0, 0.08), (30, 40, 10), MaterialSpec(roughness=1.0, specular=0.0))
     result = renderer.render(_spec(cam, [obj], samples=16, ambient=1.0, lights=()))
     mesh = registry.mesh("die")  # unwelded: texture lookup needs the UVs of each face
-    pts = transform_points(mesh.vertices, obj.R_array, obj.t_array)
-    uvp = project_points(pts, cam.K_array)
-    face, bary = zbuffer(uvp[mesh.faces], pts[:, 2][mesh.faces], (H, W))
-    inside = (result.instance_ids == 1) & (face >= 0) & (result.alpha > 0.999)
-    fi, b = face[inside], bary[inside]
-    w = b / pts[:, 2][mesh.faces[fi]]
-    w /= w.sum(axis=1, keepdims=True)
+    inside, fi, w = _visible_barycentrics(result, mesh, obj, cam)
     uv = np.einsum("kj,kjc->kc", w, mesh.uv[mesh.faces[fi]])
     got = result.rgb[inside].mean(axis=1)
     expected = srgb_to_linear(sample_texture(mesh.texture, uv) / 255.0).mean(axis=1)
@@ -288,13 +294,7 @@ def test_vertex_colours_render_in_linear_light_with_dark_and_light_stripes(rende
     obj = _object(registry, 1, "zebra_parent", (0.0, 0.0, 0.3), (100, 20, 0), MaterialSpec(roughness=1.0, specular=0.0))
     result = renderer.render(_spec(cam, [obj], samples=16, ambient=1.0, lights=()))
     mesh = registry.mesh("zebra_parent")
-    pts = transform_points(mesh.vertices, obj.R_array, obj.t_array)
-    uvp = project_points(pts, cam.K_array)
-    face, bary = zbuffer(uvp[mesh.faces], pts[:, 2][mesh.faces], (H, W))
-    inside = (result.instance_ids == 1) & (face >= 0) & (result.alpha > 0.999)
-    fi, b = face[inside], bary[inside]
-    w = b / pts[:, 2][mesh.faces[fi]]
-    w /= w.sum(axis=1, keepdims=True)
+    inside, fi, w = _visible_barycentrics(result, mesh, obj, cam)
     linear = srgb_to_linear(mesh.vertex_colors / 255.0)
     expected = np.einsum("kj,kjc->kc", w, linear[mesh.faces[fi]]).mean(axis=1)
     got = result.rgb[inside].mean(axis=1)
