@@ -22,12 +22,12 @@ sys.path.insert(0, str(REPO))
 
 def main() -> None:
     from bench.report import update_section
-    from synthgen.config import load_scene_config
-    from synthgen.pipeline import run_render
-    from synthgen.produce import produce_sample
-    from synthgen.render.base import make_renderer
-    from synthgen.sampler import SceneSampler
-    from synthgen.shards import ShardWriter, sample_members
+    from synthgen.dataset.pipeline import run_render
+    from synthgen.dataset.shards import ShardWriter, sample_members
+    from synthgen.finish.produce import produce_sample
+    from synthgen.render.factory import make_renderer
+    from synthgen.scene.config import load_scene_config
+    from synthgen.scene.sampler import SceneSampler
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=24)

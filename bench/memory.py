@@ -24,9 +24,9 @@ def rss_mb() -> float:
 
 def main() -> None:
     from bench.report import update_section
-    from synthgen.config import parse_scene_config
-    from synthgen.render.base import make_renderer
-    from synthgen.sampler import SceneSampler
+    from synthgen.render.factory import make_renderer
+    from synthgen.scene.config import parse_scene_config
+    from synthgen.scene.sampler import SceneSampler
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--renderer", default="blender", choices=["blender", "mitsuba"])

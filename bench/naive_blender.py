@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synthgen.spec import SceneSpec
+from synthgen.scene.spec import SceneSpec
 
 __all__ = ["naive_render"]
 

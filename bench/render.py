@@ -28,7 +28,7 @@ TOYS = ["giraffe_parent", "zebra_parent", "lion_parent", "elephant_parent", "tig
 
 
 def scene_config(count: int, preset: str, renderer: str):
-    from synthgen.config import parse_scene_config
+    from synthgen.scene.config import parse_scene_config
 
     return parse_scene_config(
         {
@@ -44,9 +44,9 @@ def scene_config(count: int, preset: str, renderer: str):
 
 
 def measure_backend(renderer_name: str, presets: list[str], counts: list[int], images: int) -> list[dict]:
-    from synthgen.produce import produce_sample
-    from synthgen.render.base import make_renderer
-    from synthgen.sampler import SceneSampler
+    from synthgen.finish.produce import produce_sample
+    from synthgen.render.factory import make_renderer
+    from synthgen.scene.sampler import SceneSampler
 
     renderer = make_renderer(renderer_name)
     rows = []
@@ -87,7 +87,7 @@ def measure_backend(renderer_name: str, presets: list[str], counts: list[int], i
 
 def measure_naive(counts: list[int], images: int) -> list[dict]:
     from bench.naive_blender import naive_render
-    from synthgen.sampler import SceneSampler
+    from synthgen.scene.sampler import SceneSampler
 
     rows = []
     for count in counts:
@@ -105,7 +105,7 @@ def measure_naive(counts: list[int], images: int) -> list[dict]:
 
 def main() -> None:
     from bench.report import update_section
-    from synthgen.render.base import run_in_fresh_process
+    from synthgen.render.factory import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=4, help="timed images per configuration (default 4)")

@@ -136,7 +136,7 @@ def _loader_wait(data: str, workers: int, steps: int, batch: int) -> tuple[float
 def _adds_timing(n_points: int, poses: int) -> tuple[float, float, float]:
     import numpy as np
 
-    from synthgen.geometry import random_rotations
+    from synthgen.core.geometry import random_rotations
     from train.metrics import adds
 
     rng = np.random.default_rng(0)

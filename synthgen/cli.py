@@ -46,7 +46,7 @@ def _resolve_names(registry, names: list[str]) -> list[str]:
 
 def _cmd_assets_show(args: argparse.Namespace) -> int:
     from synthgen.assets.registry import load_registry
-    from synthgen.assets.sheet import turntable_sheet
+    from synthgen.inspect.asset_sheet import turntable_sheet
 
     registry = load_registry(args.asset_dir)
     names = _resolve_names(registry, args.names)
@@ -77,7 +77,7 @@ def _cmd_assets_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_poses(args: argparse.Namespace) -> int:
-    from synthgen.pose_preview import write_pose_preview
+    from synthgen.inspect.pose_preview import write_pose_preview
 
     out = write_pose_preview(args.scene, args.out, n_images=args.n, seed=args.seed)
     print(f"wrote {out}")
@@ -87,8 +87,8 @@ def _cmd_poses(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from synthgen.config import load_scene_config
-    from synthgen.pipeline import run_render
+    from synthgen.dataset.pipeline import run_render
+    from synthgen.scene.config import load_scene_config
 
     config = load_scene_config(args.scene)
     output = replace(
@@ -112,7 +112,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_check(args: argparse.Namespace) -> int:
     import json
 
-    from synthgen.qa import check_dataset
+    from synthgen.inspect.qa import check_dataset
 
     report = check_dataset(args.dir, max_samples=args.max_samples)
     print(json.dumps(report.to_dict(), indent=1) if args.json else report.text())
@@ -120,21 +120,21 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
-    from synthgen.preview import write_preview
+    from synthgen.inspect.preview import write_preview
 
     print(f"wrote {write_preview(args.dir, args.out, n=args.n, split=args.split)}")
     return 0
 
 
 def _cmd_stats(args: argparse.Namespace) -> int:
-    from synthgen.stats import write_stats
+    from synthgen.inspect.stats import write_stats
 
     print(f"wrote {write_stats(args.dir, args.out)}")
     return 0
 
 
 def _cmd_import_bop(args: argparse.Namespace) -> int:
-    from synthgen.bop_convert import import_bop
+    from synthgen.dataset.bop_convert import import_bop
 
     out = import_bop(args.split_dir, args.models, args.out, shard_size=args.shard_size, split=args.split)
     print(f"imported {args.split_dir} into {out}")
@@ -142,14 +142,14 @@ def _cmd_import_bop(args: argparse.Namespace) -> int:
 
 
 def _cmd_export_bop(args: argparse.Namespace) -> int:
-    from synthgen.bop_convert import export_bop
+    from synthgen.dataset.bop_convert import export_bop
 
     print(f"exported {args.dir} to {export_bop(args.dir, args.out)} (bop-scenewise)")
     return 0
 
 
 def _cmd_render_preview(args: argparse.Namespace) -> int:
-    from synthgen.render_preview import write_render_preview
+    from synthgen.inspect.render_preview import write_render_preview
 
     out = write_render_preview(args.scene, args.out, n_images=args.n, renderer=args.renderer)
     print(f"wrote {out}")
@@ -261,9 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `synthgen` console script."""
-    from synthgen.config import ConfigError
-    from synthgen.poses import PoseSamplingError
     from synthgen.render.base import RenderError
+    from synthgen.scene.config import ConfigError
+    from synthgen.scene.poses import PoseSamplingError
 
     args = build_parser().parse_args(argv)
     try:

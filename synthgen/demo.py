@@ -21,7 +21,7 @@ def run_demo(out: Path, train_minutes: float = 3.0) -> None:
     """Run every stage that exists on the built-in assets and scenes, writing into `out`."""
     from synthgen.assets.build import build_builtin_assets
     from synthgen.cli import main as cli
-    from synthgen.render.base import run_in_fresh_process
+    from synthgen.render.factory import run_in_fresh_process
 
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()

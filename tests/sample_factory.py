@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from synthgen.annotate import InstanceAnnotation
-from synthgen.geometry import random_rotations
-from synthgen.produce import PosedInstance, Sample
-from synthgen.silhouette import mask_bbox
-from synthgen.spec import CameraSpec, LightSpec, ObjectSpec, SceneSpec
+from synthgen.core.geometry import random_rotations
+from synthgen.core.silhouette import mask_bbox
+from synthgen.finish.annotate import InstanceAnnotation
+from synthgen.finish.produce import PosedInstance, Sample
+from synthgen.scene.spec import CameraSpec, LightSpec, ObjectSpec, SceneSpec
 
 
 def sample_from_masks(

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from synthgen.annotate import annotate_instances
+from synthgen.finish.annotate import annotate_instances
 
 K = np.array([[100.0, 0, 49.5], [0, 100.0, 39.5], [0, 0, 1]])
 SQUARE_V = np.array([[-0.1, -0.1, 0], [0.1, -0.1, 0], [0.1, 0.1, 0], [-0.1, 0.1, 0]])

@@ -1,4 +1,4 @@
-"""Background sources, photo loading and procedural textures (synthgen.backgrounds)."""
+"""Background sources, photo loading and procedural textures (synthgen.scene.backgrounds)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from synthgen.backgrounds import (
+from synthgen.scene.backgrounds import (
     PROCEDURAL_KINDS,
     BackgroundError,
     BackgroundLibrary,
@@ -16,8 +16,8 @@ from synthgen.backgrounds import (
     procedural_texture,
     read_rgb,
 )
-from synthgen.config import BackgroundConfig
-from synthgen.spec import BackgroundSpec
+from synthgen.scene.config import BackgroundConfig
+from synthgen.scene.spec import BackgroundSpec
 
 
 def write_photo(path: Path, size=(60, 40), mode="RGB", seed=0) -> Path:

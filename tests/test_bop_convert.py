@@ -11,9 +11,9 @@ import pytest
 import trimesh
 from PIL import Image
 
-from synthgen import bop_io
-from synthgen.bop_convert import BopFormatError, export_bop, import_bop
-from synthgen.shards import ShardWriter, decode_sample, iter_shard, sha256_file
+from synthgen.dataset import bop_io
+from synthgen.dataset.bop_convert import BopFormatError, export_bop, import_bop
+from synthgen.dataset.shards import ShardWriter, decode_sample, iter_shard, sha256_file
 
 H, W = 24, 32
 # scene id -> (image ids, rgb extension); non-contiguous ids check that ids are kept, not renumbered

@@ -7,9 +7,9 @@ import re
 import numpy as np
 import pytest
 
-from synthgen import bop_io
 from synthgen.assets.mesh import read_ply
-from synthgen.geometry import random_rotations
+from synthgen.core.geometry import random_rotations
+from synthgen.dataset import bop_io
 
 
 def pycocotools_rle_counts(mask: np.ndarray) -> list[int]:

@@ -1,4 +1,4 @@
-"""Compositing, pose-exact 2D augmentation and colour augmentation (synthgen.composite)."""
+"""Compositing, pose-exact 2D augmentation and colour augmentation (synthgen.finish.composite)."""
 
 from __future__ import annotations
 
@@ -9,21 +9,19 @@ import pytest
 import trimesh
 
 from synthgen.assets.die import build_die
-from synthgen.composite import (
+from synthgen.core.colour import linear_to_srgb_u8, srgb_to_linear
+from synthgen.core.geometry import project_points, random_rotations, rotation_about_optical_axis
+from synthgen.core.silhouette import silhouette
+from synthgen.finish.composite import (
     MIRROR_XZ,
     augment_colour,
     composite,
     flip_pose,
-    linear_to_srgb_u8,
-    rotation_about_optical_axis,
-    srgb_to_linear,
     warp_objects,
     warp_pose,
     warp_render,
 )
-from synthgen.geometry import project_points, random_rotations
-from synthgen.silhouette import silhouette
-from synthgen.spec import AugmentSpec, ObjectSpec, RenderResult
+from synthgen.scene.spec import AugmentSpec, ObjectSpec, RenderResult
 
 W, H = 320, 240
 K_SQUARE = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from synthgen.config import CAMERA_PRESETS, ConfigError, load_scene_config
+from synthgen.scene.config import CAMERA_PRESETS, ConfigError, load_scene_config
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import stats
 
-from synthgen.geometry import (
+from synthgen.core.geometry import (
     project_points,
     quaternion_to_rotation_matrix,
     random_rotations,

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from synthgen.config import load_scene_config
-from synthgen.pipeline import _Lock, plan_shards, run_render
+from synthgen.dataset.pipeline import _Lock, plan_shards, run_render
+from synthgen.scene.config import load_scene_config
 
 pytestmark = pytest.mark.slow
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from synthgen.config import ConfigError, parse_scene_config
-from synthgen.poses import (
+from synthgen.scene.config import ConfigError, parse_scene_config
+from synthgen.scene.poses import (
     ScenePoseSampler,
     object_geometry,
     objects_interpenetrate,
@@ -67,7 +67,7 @@ def test_oracle_agrees_with_opencv_polygon_fill(registry):
     cfg = scene(["die"])
     K = cfg.camera.K_array
     rng = np.random.default_rng(0)
-    from synthgen.geometry import random_rotations
+    from synthgen.core.geometry import random_rotations
 
     for _ in range(3):
         R = random_rotations(rng)
@@ -198,7 +198,7 @@ def test_scene_that_cannot_meet_min_in_view_fails_with_the_feasible_range(regist
 
 
 def test_sampler_reports_exhausted_attempts(registry):
-    from synthgen.poses import PoseSamplingError
+    from synthgen.scene.poses import PoseSamplingError
 
     cfg = scene(["die"], z=[0.3, 0.3])
     geom = object_geometry(registry, "die")

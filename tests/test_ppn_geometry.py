@@ -10,7 +10,7 @@ import torch
 
 from synthgen.assets.measure import sample_model_points
 from synthgen.assets.mesh import AssetMesh
-from synthgen.geometry import random_rotations, rotation_matrix_to_quaternion
+from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaternion
 from train.decode import Detection, box_iou, decode_poses, detect, projected_boxes, quaternion_to_matrix
 from train.evaluate import MeanPoseBaseline, match_detections, pose_statistics
 from train.losses import PPNLossWeights, model_point_distance, ppn_loss

@@ -1,4 +1,4 @@
-"""synthgen.preview and synthgen.stats on a tiny real dataset (6 smoke images, 2 shards, mitsuba)."""
+"""synthgen.inspect.preview and synthgen.inspect.stats on a tiny real dataset (6 smoke images, 2 shards, mitsuba)."""
 
 from __future__ import annotations
 
@@ -10,24 +10,22 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from synthgen.config import load_scene_config
-from synthgen.pipeline import run_render
-from synthgen.preview import (
+from synthgen.core.geometry import BOX_EDGES
+from synthgen.dataset.bop_io import box_corners_model
+from synthgen.dataset.manifest import dataset_shards, load_models_info
+from synthgen.dataset.pipeline import run_render
+from synthgen.dataset.shards import read_shard
+from synthgen.inspect.preview import (
     AXIS_COLOURS,
-    BOX_EDGES,
     CAPTION_HEIGHT,
     GAP,
     HEADER_HEIGHT,
     INSTANCE_COLOURS,
-    box_corners_model,
-    dataset_shards,
     draw_tile,
-    load_models_info,
     project_box,
     write_preview,
 )
-from synthgen.shards import read_shard
-from synthgen.stats import (
+from synthgen.inspect.stats import (
     COLUMNS,
     PANEL_SIZE,
     bar_panel,
@@ -37,7 +35,8 @@ from synthgen.stats import (
     rotation_angle_density,
     write_stats,
 )
-from synthgen.stats import HEADER_HEIGHT as STATS_HEADER
+from synthgen.inspect.stats import HEADER_HEIGHT as STATS_HEADER
+from synthgen.scene.config import load_scene_config
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
 IMAGES = 6

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synthgen import bop_io
-from synthgen.composite import rotation_about_optical_axis
-from synthgen.config import load_scene_config
-from synthgen.pipeline import config_hash, run_render
-from synthgen.poses import TranslationBounds
-from synthgen.qa import CHECKS, check_dataset, check_translation_bounds, config_from_manifest
-from synthgen.shards import ShardWriter, iter_shard
+from synthgen.core.geometry import rotation_about_optical_axis
+from synthgen.dataset import bop_io
+from synthgen.dataset.pipeline import config_hash, run_render
+from synthgen.dataset.shards import ShardWriter, iter_shard
+from synthgen.inspect.qa import CHECKS, check_dataset, check_translation_bounds, config_from_manifest
+from synthgen.scene.config import load_scene_config
+from synthgen.scene.poses import TranslationBounds
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
 K_SMOKE = ((200.0, 0.0, 79.5), (0.0, 200.0, 59.5), (0.0, 0.0, 1.0))

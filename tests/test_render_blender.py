@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synthgen.geometry import project_points, transform_points
-from synthgen.raster import zbuffer
+from synthgen.core.geometry import project_points, transform_points
+from synthgen.core.raster import zbuffer
+from synthgen.core.silhouette import silhouette
 from synthgen.render.base import RenderError
-from synthgen.silhouette import silhouette
-from synthgen.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
+from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
 
 W, H = 160, 120
 K = (200.0, 0.0, 79.5, 0.0, 200.0, 59.5, 0.0, 0.0, 1.0)

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from synthgen.raster import zbuffer
-from synthgen.render.base import run_in_fresh_process
-from synthgen.silhouette import silhouette
-from synthgen.spec import AugmentSpec, CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
+from synthgen.core.raster import zbuffer
+from synthgen.core.silhouette import silhouette
+from synthgen.render.factory import run_in_fresh_process
+from synthgen.scene.spec import AugmentSpec, CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
 
 pytestmark = pytest.mark.slow
 
@@ -20,7 +20,7 @@ K = (200.0, 0.0, 83.5, 0.0, 190.0, 57.0, 0.0, 0.0, 1.0)  # fx != fy, off-centre 
 
 
 def _render(name: str, specs: list[SceneSpec]):
-    from synthgen.render.base import make_renderer
+    from synthgen.render.factory import make_renderer
 
     renderer = make_renderer(name)
     try:
@@ -119,9 +119,9 @@ def test_depth_matches_the_mesh_within_a_millimetre(scene, renders):
 
 
 def test_augmented_sample_keeps_the_projection_on_the_object(scene, registry):
-    from synthgen.backgrounds import BackgroundLibrary
-    from synthgen.poses import object_geometry
-    from synthgen.produce import produce_sample
+    from synthgen.finish.produce import produce_sample
+    from synthgen.scene.backgrounds import BackgroundLibrary
+    from synthgen.scene.poses import object_geometry
 
     spec, _ = scene
     aug = AugmentSpec(shift_px=(9, -6), rotate_deg=12.0, contrast=1.1, exposure_stops=0.3)
@@ -146,10 +146,10 @@ def test_augmented_sample_keeps_the_projection_on_the_object(scene, registry):
 def _produce_smoke(name: str, count: int):
     from pathlib import Path
 
-    from synthgen.config import load_scene_config
-    from synthgen.produce import produce_sample
-    from synthgen.render.base import make_renderer
-    from synthgen.sampler import SceneSampler
+    from synthgen.finish.produce import produce_sample
+    from synthgen.render.factory import make_renderer
+    from synthgen.scene.config import load_scene_config
+    from synthgen.scene.sampler import SceneSampler
 
     config = load_scene_config(Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml")
     sampler = SceneSampler(config)

@@ -15,10 +15,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from synthgen.assets.mesh import sample_texture
-from synthgen.composite import srgb_to_linear
-from synthgen.geometry import project_points, transform_points
-from synthgen.raster import zbuffer
-from synthgen.render.base import RenderError, make_renderer
+from synthgen.core.colour import srgb_to_linear
+from synthgen.core.geometry import project_points, transform_points
+from synthgen.core.raster import zbuffer
+from synthgen.core.silhouette import silhouette
+from synthgen.render.base import RenderError
+from synthgen.render.factory import make_renderer
 from synthgen.render.mitsuba import (
     VARIANT_ENV,
     MitsubaRenderer,
@@ -27,8 +29,7 @@ from synthgen.render.mitsuba import (
     choose_variant,
     jitter_hsv,
 )
-from synthgen.silhouette import silhouette
-from synthgen.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
+from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
 
 W, H = 160, 120
 LIGHTS = (LightSpec((0.3, -0.5, 0.0), 30.0, radius_m=0.05), LightSpec((-0.2, -0.3, 0.1), 10.0, radius_m=0.0))

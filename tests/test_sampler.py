@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synthgen.config import load_scene_config, parse_scene_config
-from synthgen.sampler import SceneSampler, augmented_camera_and_poses, color_temperature_to_rgb
-from synthgen.silhouette import silhouette
+from synthgen.core.silhouette import silhouette
+from synthgen.scene.config import load_scene_config, parse_scene_config
+from synthgen.scene.sampler import SceneSampler, augmented_camera_and_poses, color_temperature_to_rgb
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -68,7 +68,7 @@ def test_augmented_poses_still_meet_min_in_view(dice_sampler):
 
 def test_in_plane_rotation_keeps_depth_and_moves_the_projection_by_the_homography():
     K = np.array([[500.0, 0, 300.0], [0, 450.0, 200.0], [0, 0, 1]])
-    from synthgen.spec import AugmentSpec
+    from synthgen.scene.spec import AugmentSpec
 
     R, t = np.eye(3), np.array([0.05, -0.02, 0.7])
     K2, [(_, t2)] = augmented_camera_and_poses(K, [(R, t)], AugmentSpec(rotate_deg=30.0, shift_px=(3, -2)))

@@ -11,8 +11,7 @@ import pytest
 from PIL import Image
 from sample_factory import sample_from_masks
 
-from synthgen.produce import Sample
-from synthgen.shards import (
+from synthgen.dataset.shards import (
     MEMBER_ORDER,
     ShardError,
     ShardWriter,
@@ -22,6 +21,7 @@ from synthgen.shards import (
     sample_members,
     sha256_file,
 )
+from synthgen.finish.produce import Sample
 
 H, W = 24, 32
 K = np.array([[40.0, 0.0, 15.5], [0.0, 40.0, 11.5], [0.0, 0.0, 1.0]])

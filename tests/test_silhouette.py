@@ -5,9 +5,9 @@ import numpy as np
 import trimesh
 
 from synthgen.assets.die import build_die
-from synthgen.geometry import random_rotations
-from synthgen.raster import coverage_mask
-from synthgen.silhouette import silhouette
+from synthgen.core.geometry import random_rotations
+from synthgen.core.raster import coverage_mask
+from synthgen.core.silhouette import silhouette
 
 
 def test_square_covers_exactly_the_pixel_centres_inside_it():

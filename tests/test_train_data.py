@@ -10,8 +10,8 @@ import pytest
 import torch
 from sample_factory import sample_from_masks
 
-from synthgen.produce import Sample
-from synthgen.shards import ShardWriter, read_shard, sample_members
+from synthgen.dataset.shards import ShardWriter, read_shard, sample_members
+from synthgen.finish.produce import Sample
 from train.data import ShardStream, collate_samples, make_loader
 
 H, W = 12, 16

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from synthgen.config import load_scene_config
-from synthgen.pipeline import run_render
+from synthgen.dataset.pipeline import run_render
+from synthgen.scene.config import load_scene_config
 from train.__main__ import main
 from train.loop import RunError, TrainSettings, train_ppn
 
@@ -158,7 +158,7 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
         B, S = targets.conf.shape[0], cfg.grid
         quat = torch.zeros(B, 1, 4, S, S)
         quat[:, :, 0] = 1
-        from synthgen.geometry import rotation_matrix_to_quaternion
+        from synthgen.core.geometry import rotation_matrix_to_quaternion
 
         for b, k, y, x in targets.object_cells.nonzero().tolist():
             quat[b, k, :, y, x] = torch.as_tensor(rotation_matrix_to_quaternion(targets.R[b, k, y, x].double().numpy()))

@@ -9,7 +9,7 @@ ranks and workers. Splitting is by shard, so ranks and workers get whole shards 
 with no shard yields nothing; ranks may get different sample counts).
 
 A sample becomes a dict of tensors with the instances padded to `max_objects`
-(DESIGN.md, "Shards"; units converted by synthgen.bop_io on decode):
+(DESIGN.md, "Shards"; units converted by synthgen.dataset.bop_io on decode):
 
     image        (3, H, W) float32 in [0, 1], sRGB as stored
     K            (3, 3) float32 pixels
@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from synthgen.preview import dataset_shards
-from synthgen.shards import decode_sample, iter_shard
+from synthgen.dataset.manifest import dataset_shards
+from synthgen.dataset.shards import decode_sample, iter_shard
 
 __all__ = ["ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
 
@@ -46,7 +46,7 @@ __all__ = ["ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
 def sample_to_tensors(
     decoded: dict[str, Any], max_objects: int = 8, decode_masks: bool = False, source: str | None = None
 ) -> dict[str, Any]:
-    """One `synthgen.shards.decode_sample` result as fixed-size tensors (module docstring lists them).
+    """One `synthgen.dataset.shards.decode_sample` result as fixed-size tensors (module docstring lists them).
 
     Args:
         decoded: the dict `decode_sample` returns.
@@ -138,7 +138,7 @@ class ShardStream(IterableDataset):
         source: a dataset folder (DIR/dataset.json, or a folder of shard-*.tar), a list of
             shard files, or WebDataset URLs: a string (brace pattern, "::"-joined) or a
             list ("http://...", "pipe:curl -s ...", "file:..."). Plain existing files are
-            read with tarfile (synthgen.shards.iter_shard), anything else with WebDataset.
+            read with tarfile (synthgen.dataset.shards.iter_shard), anything else with WebDataset.
         split: the dataset's split ("train", "val", "" for none); folders only; None: all.
         shuffle_shards: put the shards in an order drawn from (seed, epoch) each epoch.
         shuffle_buffer: shuffle samples through an in-memory buffer of this many samples

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from synthgen.shards import write_json_atomic
+from synthgen.dataset.shards import write_json_atomic
 from train.data import ShardStream, collate_samples
 from train.decode import decode_poses
 from train.evaluate import PoseStatistics, pose_statistics
@@ -110,7 +110,7 @@ def resolve_split(source: str, preferred: str) -> str | None:
     path = Path(source)
     if not path.is_dir():
         return None
-    from synthgen.preview import dataset_shards
+    from synthgen.dataset.manifest import dataset_shards
 
     splits = {e.split for e in dataset_shards(path)}
     return preferred if preferred in splits else None
@@ -128,8 +128,8 @@ def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.
 
     Local shards are read without decoding images (gt.json only).
     """
-    from synthgen import bop_io
-    from synthgen.shards import iter_shard
+    from synthgen.dataset import bop_io
+    from synthgen.dataset.shards import iter_shard
 
     instances: list[tuple[int, np.ndarray, np.ndarray]] = []
     samples = most = 0

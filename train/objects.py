@@ -2,7 +2,7 @@
 
 A dataset written by ``synthgen render`` carries its models (DIR/models: obj_XXXXXX.ply in
 millimetres and models_info.json, BOP layout); a plain BOP models folder works the same. Every
-quantity here is in metres (DESIGN.md, "Conventions"); the mm -> m step is synthgen.bop_io's.
+quantity here is in metres (DESIGN.md, "Conventions"); the mm -> m step is synthgen.dataset.bop_io's.
 
 The network's class index k (0..C-1) is the position of the BOP obj_id in ``ObjectSet.obj_ids``
 (sorted), so a run stores its obj_ids and evaluation maps them back the same way.
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from synthgen import bop_io
+from synthgen.dataset import bop_io
 
 __all__ = ["ObjectClass", "ObjectSet", "load_object_set", "symmetry_transforms"]
 
@@ -141,7 +141,7 @@ def load_object_set(
     """
     from synthgen.assets.measure import sample_model_points
     from synthgen.assets.mesh import read_ply
-    from synthgen.preview import box_corners_model
+    from synthgen.dataset.bop_io import box_corners_model
 
     models_dir = Path(models_dir)
     if (models_dir / "models" / "models_info.json").exists():

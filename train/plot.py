@@ -32,7 +32,7 @@ def plot_learning_curve(log_csv: str | Path, out_png: str | Path, size: tuple[in
     """Draw the curves of `log_csv` (train.loop's log) into `out_png`; returns the path."""
     from PIL import Image, ImageDraw
 
-    from synthgen.preview import load_font
+    from synthgen.core.fonts import load_font
 
     with Path(log_csv).open(newline="") as f:
         rows = list(csv.DictReader(f))

@@ -1,6 +1,6 @@
 """Per-sample image transforms for training: the network-input resize and online augmentation.
 
-Both act on a `synthgen.shards.decode_sample` dict (uint8 image, K, poses) before it becomes
+Both act on a `synthgen.dataset.shards.decode_sample` dict (uint8 image, K, poses) before it becomes
 tensors, and both are pose-exact: they change only the image and the intrinsics K, never a
 pose, so every annotation stays true.
 

@@ -38,7 +38,8 @@ def draw_predictions(
     """
     from PIL import Image, ImageDraw
 
-    from synthgen.preview import BOX_EDGES, load_font, segments_2d
+    from synthgen.core.fonts import load_font
+    from synthgen.core.geometry import BOX_EDGES, project_segments
     from train.data import ShardStream
     from train.evaluate import PoseStatistics, box_corners, instance_records, matched_estimates, predict
     from train.loop import load_run, resolve_split
@@ -80,12 +81,12 @@ def draw_predictions(
         records = instance_records(objects, K, original["obj_ids"], original["poses"], estimates)
         for k, (R, t) in enumerate(original["poses"]):
             obj = objects.classes[gt_classes[k]]
-            for a, b in (s for s in segments_2d(obj.box_corners @ R.T + t, BOX_EDGES, K, scale, size) if s):
+            for a, b in (s for s in project_segments(obj.box_corners @ R.T + t, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=GT_COLOUR, width=2)
             if estimates[k] is None:
                 continue
             R_e, t_e = estimates[k]
-            for a, b in (s for s in segments_2d(obj.box_corners @ R_e.T + t_e, BOX_EDGES, K, scale, size) if s):
+            for a, b in (s for s in project_segments(obj.box_corners @ R_e.T + t_e, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=PRED_COLOUR, width=1)
             err = records[k]["adds_m"] if obj.symmetric else records[k]["add_m"]
             uv = K @ t

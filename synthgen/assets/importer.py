@@ -57,7 +57,7 @@ import numpy as np
 from synthgen.assets.measure import bounding_box, mesh_diameter, sample_model_points
 from synthgen.assets.mesh import AssetMesh
 from synthgen.assets.registry import UNITS_TO_METRES, builtin_meta_dir, write_metadata
-from synthgen.composite import linear_to_srgb_u8, srgb_to_linear
+from synthgen.core.colour import linear_to_srgb_u8, srgb_to_linear
 
 __all__ = [
     "SUPPORTED_SUFFIXES",

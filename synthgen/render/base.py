@@ -1,4 +1,7 @@
-"""The backend protocol and the factory that picks one by name.
+"""The backend protocol and the error every backend raises.
+
+The factory that picks a backend by name is synthgen.render.factory, which imports the
+backends; they import this module, never the factory.
 
 A renderer is built once per worker process and reused for every image (Blender's
 Python is not thread-safe: one renderer per process, never shared across threads).
@@ -8,15 +11,9 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from synthgen.spec import RenderResult, SceneSpec
+from synthgen.scene.spec import RenderResult, SceneSpec
 
-__all__ = ["PRESETS", "RenderError", "Renderer", "make_renderer", "run_in_fresh_process"]
-
-# samples per pixel and denoiser per preset; a scene's render.samples overrides samples.
-PRESETS: dict[str, dict[str, object]] = {
-    "fast": {"samples": 8, "denoise": False},
-    "quality": {"samples": 64, "denoise": True},
-}
+__all__ = ["RenderError", "Renderer"]
 
 
 class RenderError(RuntimeError):
@@ -35,30 +32,3 @@ class Renderer(Protocol):
     def close(self) -> None:
         """Release the engine's resources."""
         ...
-
-
-def make_renderer(name: str) -> Renderer:
-    """A new renderer of the named backend ("blender" or "mitsuba")."""
-    if name == "blender":
-        from synthgen.render.blender import BlenderRenderer
-
-        return BlenderRenderer()
-    if name == "mitsuba":
-        from synthgen.render.mitsuba import MitsubaRenderer
-
-        return MitsubaRenderer()
-    raise ValueError(f"unknown renderer {name!r} (expected blender or mitsuba)")
-
-
-def run_in_fresh_process(fn, *args, timeout: float | None = None):
-    """fn(*args) in a newly spawned interpreter, returning its result (exceptions re-raised).
-
-    One renderer per process: a caller that wants a renderer without holding bpy or
-    mitsuba itself (the demo, benchmarks, tests comparing backends) runs it this way.
-    `fn` must be importable (a module-level function).
-    """
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return pool.submit(fn, *args).result(timeout=timeout)

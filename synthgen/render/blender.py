@@ -9,7 +9,7 @@ resolution, samples and the sampling seed change. Colour, Object Index and Depth
 of one render as three uncompressed EXRs written by the compositor into a private temp
 folder, read back with numpy (`read_exr`) and deleted.
 
-Pixel convention (verified against synthgen.silhouette / synthgen.raster in the tests):
+Pixel convention (verified against synthgen.core.silhouette / synthgen.core.raster in the tests):
 Cycles traces sample 0 of every pixel through the pixel centre and writes the data passes
 (Object Index, Depth) from that sample alone, so ids and depth are those of the surface
 seen at the OpenCV pixel centre (u, v), exact and never filtered; colour and alpha are
@@ -38,7 +38,7 @@ import numpy as np
 
 from synthgen.assets.mesh import read_ply
 from synthgen.render.base import RenderError
-from synthgen.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
+from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
 
 __all__ = [
     "BlenderRenderer",

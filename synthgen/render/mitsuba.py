@@ -37,9 +37,9 @@ from typing import Any
 import numpy as np
 
 from synthgen.assets.mesh import load_asset_mesh
-from synthgen.composite import srgb_to_linear
+from synthgen.core.colour import srgb_to_linear
 from synthgen.render.base import RenderError
-from synthgen.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
+from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
 
 __all__ = [
     "AUTO_VARIANTS",
@@ -53,7 +53,7 @@ __all__ = [
 
 VARIANT_ENV = "SYNTHGEN_MITSUBA_VARIANT"
 AUTO_VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")  # tried in this order
-NEAR_CLIP = 1e-3  # metres, as synthgen.silhouette.NEAR_PLANE
+NEAR_CLIP = 1e-3  # metres, as synthgen.core.silhouette.NEAR_PLANE
 MAX_DEPTH = 6  # path length; deeper bounces add little to small objects in open space
 _PROBE_TIMEOUT_S = 180
 # A JIT variant that cannot start (no GPU, an LLVM that crashes drjit) may kill the

@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from synthgen import bop_io
-from synthgen.preview import dataset_shards, instance_class_names, load_font, load_manifest
+from synthgen.core.fonts import load_font
+from synthgen.dataset import bop_io
+from synthgen.dataset.manifest import dataset_shards, instance_class_names, load_manifest
 
 __all__ = [
     "bar_panel",
@@ -62,7 +63,7 @@ def rotation_angle_density(angle_rad: np.ndarray) -> np.ndarray:
 
 def _json_member(members: dict[str, bytes], member: str, where: str, required: bool = True) -> Any:
     """One JSON member of a sample; errors name the sample and the member."""
-    from synthgen.shards import ShardError
+    from synthgen.dataset.shards import ShardError
 
     if member not in members:
         if required:
@@ -96,10 +97,10 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
             "count_range": the config's objects.count [min, max] instances per image, or None.
 
     Raises:
-        FileNotFoundError, ValueError: see synthgen.preview.dataset_shards.
-        synthgen.shards.ShardError: a corrupt shard or a sample missing a member.
+        FileNotFoundError, ValueError: see synthgen.dataset.manifest.dataset_shards.
+        synthgen.dataset.shards.ShardError: a corrupt shard or a sample missing a member.
     """
-    from synthgen.shards import ShardError, iter_shard
+    from synthgen.dataset.shards import ShardError, iter_shard
 
     shards = dataset_shards(dataset_dir, split)
     keys, per_image = [], []

@@ -13,8 +13,8 @@ from functools import cached_property
 
 import numpy as np
 
-from synthgen.geometry import project_points, transform_points
-from synthgen.raster import coverage_mask
+from synthgen.core.geometry import project_points, transform_points
+from synthgen.core.raster import coverage_mask
 
 __all__ = ["MAX_CANVAS_PIXELS", "NEAR_PLANE", "Silhouette", "in_view_fraction", "mask_bbox", "silhouette"]
 

@@ -38,7 +38,9 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
-from synthgen.spec import AugmentSpec, ObjectSpec, RenderResult
+from synthgen.core.colour import linear_to_srgb, quantise, srgb_to_linear
+from synthgen.core.geometry import rotate_poses, rotation_about_optical_axis
+from synthgen.scene.spec import AugmentSpec, ObjectSpec, RenderResult
 
 __all__ = [
     "MIRROR_F",
@@ -46,11 +48,6 @@ __all__ = [
     "augment_colour",
     "composite",
     "flip_pose",
-    "linear_to_srgb",
-    "linear_to_srgb_u8",
-    "rotate_poses",
-    "rotation_about_optical_axis",
-    "srgb_to_linear",
     "warp_matrix",
     "warp_objects",
     "warp_pose",
@@ -62,52 +59,6 @@ MIRROR_XZ = np.diag([1.0, -1.0, 1.0])  # reflection in the model's x-z plane (y 
 
 # Rec. 709 / sRGB luma weights, used for the grey of contrast and saturation.
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
-
-
-# --------------------------------------------------------------------------- sRGB <-> linear
-
-
-def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
-    """sRGB-encoded values -> linear light (IEC 61966-2-1), float32.
-
-    Args:
-        srgb: uint8 (0..255) or float in [0, 1], any shape.
-
-    Returns:
-        float32 array of the same shape, linear light in [0, 1].
-    """
-    srgb = np.asarray(srgb)
-    if srgb.dtype == np.uint8:
-        return _SRGB_U8_TO_LINEAR[srgb]
-    s = srgb.astype(np.float32)
-    return np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-_SRGB_U8_TO_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float32) / 255.0)
-
-
-def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
-    """Linear light -> sRGB-encoded float32 in [0, 1] (clipped first; no quantisation)."""
-    x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0)
-    if x.ndim == 0:
-        x = x.reshape(1)
-    flat = np.ascontiguousarray(x).reshape(-1, 1)
-    # cv2.pow is SIMD: twice as fast as numpy's pow on a 640x480 image, same to 4e-7.
-    out = cv2.pow(flat, 1 / 2.4)
-    out *= np.float32(1.055)
-    out -= np.float32(0.055)
-    low = flat <= 0.0031308
-    out[low] = flat[low] * np.float32(12.92)
-    return out.reshape(np.shape(linear)).astype(np.float32, copy=False)
-
-
-def linear_to_srgb_u8(linear: np.ndarray) -> np.ndarray:
-    """Linear light -> sRGB uint8: clip to [0, 1], encode, round to nearest."""
-    return _quantise(linear_to_srgb(linear))
-
-
-def _quantise(srgb: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(srgb * 255.0), 0, 255).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------- compositing
@@ -137,23 +88,6 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background_srgb: np.ndarray) -
 
 
 # --------------------------------------------------------------------------- poses
-
-
-def rotation_about_optical_axis(angle_deg: float) -> np.ndarray:
-    """Rz(a) = [[cos a, -sin a, 0], [sin a, cos a, 0], [0, 0, 1]], (3, 3) float64 (a in degrees)."""
-    a = np.deg2rad(angle_deg)
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotate_poses(Rz: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Poses after the camera-frame rotation Rz: R' = Rz R, t' = Rz t.
-
-    Args:
-        Rz: (3, 3). R: (3, 3) or (n, 3, 3). t: (3,) or (n, 3), metres.
-    """
-    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
-    return Rz @ R, t @ Rz.T
 
 
 def flip_pose(R: np.ndarray, t: np.ndarray, S: np.ndarray = MIRROR_XZ) -> tuple[np.ndarray, np.ndarray]:
@@ -393,4 +327,4 @@ def augment_colour(linear_rgb: np.ndarray, aug: AugmentSpec) -> np.ndarray:
     if aug.noise_std > 0:
         rng = np.random.default_rng(aug.noise_seed)
         s = s + np.float32(aug.noise_std) * rng.standard_normal(s.shape, dtype=np.float32)
-    return _quantise(s)
+    return quantise(s)

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from synthgen.config import SceneConfig
-from synthgen.shards import write_json_atomic
+from synthgen.dataset.shards import write_json_atomic
+from synthgen.scene.config import SceneConfig
 
 __all__ = ["RenderSummary", "ShardTask", "plan_shards", "run_render"]
 
@@ -103,8 +103,8 @@ _WORKER: dict[str, Any] = {}
 
 def _worker_init(config: SceneConfig) -> None:
     """Build this process's sampler and its one renderer (kept for every later shard)."""
-    from synthgen.render.base import make_renderer
-    from synthgen.sampler import SceneSampler
+    from synthgen.render.factory import make_renderer
+    from synthgen.scene.sampler import SceneSampler
 
     digest = config_hash(config)
     if _WORKER.get("config_hash") == digest:
@@ -126,8 +126,8 @@ def _render_shard_in(config: SceneConfig, task: ShardTask, out_dir: str):
 
 
 def _render_shard(task: ShardTask, out_dir: str) -> tuple[ShardTask, Any, list[str], int, dict]:
-    from synthgen.produce import produce_sample
-    from synthgen.shards import ShardWriter, sample_members
+    from synthgen.dataset.shards import ShardWriter, sample_members
+    from synthgen.finish.produce import produce_sample
 
     sampler, renderer, output = _WORKER["sampler"], _WORKER["renderer"], _WORKER["output"]
     folder = Path(out_dir) / task.split if task.split else Path(out_dir)
@@ -230,8 +230,8 @@ def run_render(
         RuntimeError: another run holds the folder, or the folder holds a dataset of a
             different config, or shards failed after MAX_TRIES attempts.
     """
-    from synthgen.bop_io import write_models_folder
-    from synthgen.shards import sha256_file
+    from synthgen.dataset.bop_io import write_models_folder
+    from synthgen.dataset.shards import sha256_file
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

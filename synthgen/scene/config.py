@@ -16,6 +16,7 @@ import yaml
 
 __all__ = [
     "CAMERA_PRESETS",
+    "RENDER_PRESETS",
     "AugmentationConfig",
     "BackgroundConfig",
     "CameraConfig",
@@ -39,6 +40,12 @@ class ConfigError(ValueError):
 # Nominal intrinsics. Kinect v2 colour: the iai_kinect2 factory defaults (calibrate your
 # own sensor for real use); the crop keeps the 640x480 centre of the 1920x1080 image.
 # PrimeSense: the LINEMOD / BOP lm camera.
+# samples per pixel and denoiser per preset; a scene's render.samples overrides samples.
+RENDER_PRESETS: dict[str, dict[str, object]] = {
+    "fast": {"samples": 8, "denoise": False},
+    "quality": {"samples": 64, "denoise": True},
+}
+
 CAMERA_PRESETS: dict[str, tuple[int, int, tuple[float, float, float, float]]] = {
     "kinect_v2_color": (1920, 1080, (1081.3720703125, 1081.3720703125, 959.5, 539.5)),
     "kinect_v2_color_crop": (640, 480, (1081.3720703125, 1081.3720703125, 319.5, 239.5)),
@@ -482,7 +489,7 @@ def _render(sec: _Section) -> RenderConfig:
         samples = sec.number("samples", 0, lo=1, hi=65536, integer=True)
     cfg = RenderConfig(
         renderer=sec.choice("renderer", "blender", ("blender", "mitsuba")),
-        preset=sec.choice("preset", "fast", ("fast", "quality")),
+        preset=sec.choice("preset", "fast", tuple(RENDER_PRESETS)),
         samples=samples,
     )
     sec.finish()

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synthgen.config import CameraConfig, ConfigError, PoseConfig
-from synthgen.geometry import random_rotations
-from synthgen.silhouette import NEAR_PLANE, silhouette
+from synthgen.core.geometry import random_rotations
+from synthgen.core.silhouette import NEAR_PLANE, silhouette
+from synthgen.scene.config import CameraConfig, ConfigError, PoseConfig
 
 __all__ = [
     "ObjectGeometry",

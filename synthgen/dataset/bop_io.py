@@ -28,9 +28,12 @@ from typing import Any
 
 import numpy as np
 
+from synthgen.core.geometry import box_corners
+
 __all__ = [
     "MM_PER_M",
     "UINT16_MAX",
+    "box_corners_model",
     "camera_from_bop",
     "camera_to_bop",
     "depth_from_png_u16",
@@ -255,6 +258,16 @@ def symmetries_to_bop(info) -> dict[str, list]:
         for axis, offset in info.symmetries_continuous
     ]
     return {"symmetries_discrete": discrete, "symmetries_continuous": continuous}
+
+
+def box_corners_model(info: dict[str, Any]) -> np.ndarray:
+    """(8, 3) float64 corners of a models_info entry's bounding box (mm on disk), model frame, metres.
+
+    Corner order as synthgen.core.geometry.box_corners (BOX_EDGES joins them).
+    """
+    lo = np.array([info["min_x"], info["min_y"], info["min_z"]], dtype=np.float64) / MM_PER_M
+    size = np.array([info["size_x"], info["size_y"], info["size_z"]], dtype=np.float64) / MM_PER_M
+    return box_corners(lo, size)
 
 
 def models_info_entry(info) -> dict[str, Any]:

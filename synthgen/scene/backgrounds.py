@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from synthgen.spec import BackgroundSpec
+from synthgen.scene.spec import BackgroundSpec
 
 _DECODED_CACHE_SIZE = 32  # decoded photos kept per library (first in, first out)
 
@@ -470,7 +470,7 @@ class BackgroundLibrary:
 
     @classmethod
     def from_config(cls, config) -> BackgroundLibrary:
-        """From a synthgen.config.BackgroundConfig (source, image_set)."""
+        """From a synthgen.scene.config.BackgroundConfig (source, image_set)."""
         return cls(config.source, config.image_set)
 
     def __len__(self) -> int:

@@ -26,10 +26,10 @@ def write_render_preview(scene: str | Path, out: str | Path, n_images: int = 4, 
     """Render `n_images` samples of a scene (shard 0) and write image | masks pairs as a PNG."""
     from PIL import Image, ImageDraw
 
-    from synthgen.config import load_scene_config
-    from synthgen.produce import produce_sample
-    from synthgen.render.base import make_renderer
-    from synthgen.sampler import SceneSampler
+    from synthgen.finish.produce import produce_sample
+    from synthgen.render.factory import make_renderer
+    from synthgen.scene.config import load_scene_config
+    from synthgen.scene.sampler import SceneSampler
 
     config = load_scene_config(scene)
     sampler = SceneSampler(config)

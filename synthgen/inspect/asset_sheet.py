@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from synthgen.assets.mesh import AssetMesh, sample_texture
-from synthgen.composite import linear_to_srgb_u8, srgb_to_linear
-from synthgen.geometry import project_points, transform_points
-from synthgen.raster import zbuffer
+from synthgen.core.colour import linear_to_srgb_u8, srgb_to_linear
+from synthgen.core.geometry import project_points, transform_points
+from synthgen.core.raster import zbuffer
 
 __all__ = ["draw_mesh", "draw_scene", "look_at", "turntable_sheet"]
 

@@ -14,10 +14,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from synthgen.config import SceneConfig
-from synthgen.poses import PlacedObject, ScenePoseSampler, sample_rng, sample_scene_poses
-from synthgen.silhouette import silhouette
-from synthgen.spec import (
+from synthgen.core.silhouette import silhouette
+from synthgen.scene.config import RENDER_PRESETS, SceneConfig
+from synthgen.scene.poses import PlacedObject, ScenePoseSampler, sample_rng, sample_scene_poses
+from synthgen.scene.spec import (
     AugmentSpec,
     BackgroundSpec,
     CameraSpec,
@@ -44,7 +44,7 @@ def color_temperature_to_rgb(kelvin: float) -> tuple[float, float, float]:
     r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
     g = 99.4708025861 * np.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
     b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * np.log(t - 10) - 305.0447927307)
-    from synthgen.composite import srgb_to_linear
+    from synthgen.core.colour import srgb_to_linear
 
     linear = srgb_to_linear(np.clip(np.array([r, g, b]) / 255.0, 0, 1)).astype(np.float64)
     return tuple(float(c) for c in linear / linear.max())  # type: ignore[return-value]
@@ -59,7 +59,7 @@ def augmented_camera_and_poses(
     (Rz R, Rz t) and the image by the homography K Rz K^-1; a shift by (dx, dy) pixels
     adds (dx, dy) to (cx, cy). Flips are not handled here (only for mirror-symmetric classes).
     """
-    from synthgen.composite import rotate_poses, rotation_about_optical_axis
+    from synthgen.core.geometry import rotate_poses, rotation_about_optical_axis
 
     Rz = rotation_about_optical_axis(aug.rotate_deg)
     K_new = np.array(K, dtype=np.float64, copy=True)
@@ -72,17 +72,15 @@ class SceneSampler:
     """Draws the SceneSpec of any (shard, index) of a scene; checks feasibility up front."""
 
     def __init__(self, config: SceneConfig, registry=None, backgrounds=None):
-        from synthgen.render.base import PRESETS
-
         self.config = config
         self.poses = ScenePoseSampler(config, registry)
         self.registry = self.poses.registry
         if backgrounds is None:
-            from synthgen.backgrounds import BackgroundLibrary
+            from synthgen.scene.backgrounds import BackgroundLibrary
 
             backgrounds = BackgroundLibrary(config.background.source, image_set=config.background.image_set)
         self.backgrounds = backgrounds
-        preset = PRESETS[config.render.preset]
+        preset = RENDER_PRESETS[config.render.preset]
         self.render_settings = RenderSettings(
             preset=config.render.preset,
             samples=int(config.render.samples or preset["samples"]),

@@ -15,7 +15,7 @@ bop_scenewise.py) is how BOP datasets are downloaded:
 synthgen's layout is DESIGN.md "Shards" (members KEY.rgb.png, KEY.gt.json, ...; the
 manifest dataset.json; key_to_shard.json; models/). Both sides are in BOP units, so
 poses, cameras, gt_info and depth PNGs are copied value for value and image bytes are
-never re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.bop_io).
+never re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.dataset.bop_io).
 
 `import_bop` keys sample (scene, image) as f"{scene_id:06d}_{im_id:06d}" (the BOP
 toolkit's webdataset key) and records both ids in KEY.synthgen.json as
@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from synthgen import bop_io
-from synthgen.shards import ShardWriter, _json_bytes, iter_shard, sha256_file, write_json_atomic
+from synthgen.dataset import bop_io
+from synthgen.dataset.shards import ShardWriter, _json_bytes, iter_shard, sha256_file, write_json_atomic
 
 __all__ = ["BopFormatError", "export_bop", "import_bop"]
 
@@ -290,7 +290,7 @@ def import_bop(
             masks that disagree, sizes that disagree, an out_dir that holds a dataset.
     """
     from synthgen import __version__
-    from synthgen.pipeline import FORMAT, FORMAT_VERSION
+    from synthgen.dataset.pipeline import FORMAT, FORMAT_VERSION
 
     split_dir, models_dir, out = Path(split_dir), Path(models_dir), Path(out_dir)
     if not isinstance(shard_size, int) or shard_size < 1:

@@ -17,7 +17,7 @@ The format is the BOP toolkit's (bop_toolkit_lib/dataset/bop_webdataset.py; DESI
 The per-instance lists are all in the order of Sample.objects. A key has no dots or
 slashes: WebDataset splits a member name at the first dot of its basename, so
 "000003_000012.rgb.jpg" is key "000003_000012", field "rgb.jpg". All unit conversion
-goes through synthgen.bop_io.
+goes through synthgen.dataset.bop_io.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from synthgen import bop_io
+from synthgen.dataset import bop_io
 
 __all__ = [
     "MEMBER_ORDER",
@@ -133,7 +133,7 @@ def sample_members(
 
     Args:
         key: the sample key (letters, digits, '_' and '-'; no dots).
-        sample: a synthgen.produce.Sample (metres; converted here via bop_io).
+        sample: a synthgen.finish.produce.Sample (metres; converted here via bop_io).
         image_format: "jpg" or "png".
         jpeg_quality: 1..100, for "jpg".
         depth: write KEY.depth.png.

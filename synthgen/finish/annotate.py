@@ -9,7 +9,7 @@ bop_toolkit scripts/calc_gt_info.py defines, per GT instance:
     bbox_obj        (x, y, w, h) of the full silhouette, not clipped to the image
     bbox_visib      (x, y, w, h) of the visible pixels
 and masks: mask/ = the full silhouette clipped to the image, mask_visib/ = visible pixels.
-Here the full silhouette comes from synthgen.silhouette on the silhouette's own
+Here the full silhouette comes from synthgen.core.silhouette on the silhouette's own
 unbounded canvas (nothing is cut off, whatever the size), and visibility comes from the
 renderer's exact instance-id map instead of BOP's depth-difference test (our renders
 carry ids; real-data BOP has only depth). The visible mask is kept inside the full one,
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synthgen.silhouette import mask_bbox, silhouette
+from synthgen.core.silhouette import mask_bbox, silhouette
 
 __all__ = ["InstanceAnnotation", "annotate_instances"]
 

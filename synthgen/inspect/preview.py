@@ -9,40 +9,30 @@ box sits on the object in every tile, poses, intrinsics, units and models agree.
 Geometry is clipped, not dropped: box and axis segments are cut at a near plane in
 front of the camera (a point behind the camera has no projection) and then at the tile's
 borders, so boxes of truncated objects are drawn up to the image edge.
-
-This module also holds the small dataset-reading helpers that synthgen.stats uses:
-which shards a dataset has (from dataset.json, or by globbing a foreign BOP dataset),
-its models_info and its class names.
 """
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from synthgen import bop_io
+from synthgen.core.fonts import load_font
+from synthgen.core.geometry import BOX_EDGES, NEAR_M, project_segments
+from synthgen.dataset.bop_io import MM_PER_M, box_corners_model
+from synthgen.dataset.manifest import ShardEntry, dataset_shards, instance_class_names, load_models_info
 
 __all__ = [
     "AXIS_COLOURS",
-    "BOX_EDGES",
     "CAPTION_HEIGHT",
     "GAP",
     "HEADER_HEIGHT",
     "INSTANCE_COLOURS",
-    "ShardEntry",
-    "box_corners_model",
-    "dataset_shards",
     "draw_tile",
-    "load_font",
-    "load_models_info",
     "project_box",
-    "segments_2d",
     "sheet_size",
     "write_preview",
 ]
@@ -59,112 +49,12 @@ INSTANCE_COLOURS: tuple[tuple[int, int, int], ...] = (
     (255, 255, 255),
 )
 AXIS_COLOURS: tuple[tuple[int, int, int], ...] = ((235, 30, 30), (30, 210, 30), (40, 100, 255))
-# Corner i of the box has x = max if bit 0 is set, y = max if bit 1, z = max if bit 2;
-# the 12 edges join corners that differ in exactly one bit.
-BOX_EDGES: tuple[tuple[int, int], ...] = tuple(
-    (i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1
-)
-NEAR_M = 1e-3  # segments are cut at z = 1 mm in front of the camera
 HEADER_HEIGHT = 24  # sheet title
 CAPTION_HEIGHT = 16  # per tile: key, split, instance count
 GAP = 4  # white border between tiles
 
 
-# ----------------------------------------------------------------------------- dataset reading
-
-
-@dataclass(frozen=True)
-class ShardEntry:
-    """One shard of a dataset: its file, split ("" for none), global index, sample keys (None: unknown)."""
-
-    path: Path
-    split: str
-    index: int
-    keys: tuple[str, ...] | None
-
-
-def dataset_shards(dataset_dir: str | Path, split: str | None = None) -> list[ShardEntry]:
-    """The shards of a dataset in shard order (global shard index), optionally of one split.
-
-    Reads DIR/dataset.json (written by `synthgen render`); a folder without one (a BOP
-    dataset from elsewhere) is globbed for shard-*.tar, its subfolders taken as splits.
-
-    Raises:
-        FileNotFoundError: the folder has neither a manifest nor shards.
-        ValueError: `split` is not one of the dataset's splits (the message lists them).
-    """
-    root = Path(dataset_dir)
-    manifest_path = root / "dataset.json"
-    if manifest_path.exists():
-        manifest = json.loads(manifest_path.read_text())
-        entries = [
-            ShardEntry(root / rel, str(rec.get("split", "")), int(rec.get("shard_index", i)), tuple(rec["keys"]))
-            for i, (rel, rec) in enumerate(manifest.get("shards", {}).items())
-        ]
-    else:
-        paths = sorted(root.glob("shard-*.tar")) + sorted(root.glob("*/shard-*.tar"))
-        if not paths:
-            raise FileNotFoundError(
-                f"{root}: no dataset.json and no shard-*.tar; point at a folder written by `synthgen render`"
-            )
-        entries = [ShardEntry(p, "" if p.parent == root else p.parent.name, i, None) for i, p in enumerate(paths)]
-    entries.sort(key=lambda e: e.index)
-    if split is not None:
-        splits = sorted({e.split for e in entries})
-        if split not in splits:
-            raise ValueError(f"{root}: split {split!r} not found (the dataset has {splits or 'no shards'})")
-        entries = [e for e in entries if e.split == split]
-    return entries
-
-
-def load_manifest(dataset_dir: str | Path) -> dict[str, Any]:
-    """DIR/dataset.json as a dict, or {} for a dataset without one."""
-    path = Path(dataset_dir) / "dataset.json"
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
-def load_models_info(dataset_dir: str | Path) -> dict[int, dict[str, Any]]:
-    """DIR/models/models_info.json keyed by int obj_id, values as on disk (BOP, millimetres).
-
-    Raises:
-        FileNotFoundError: naming the file, when the dataset has no models folder.
-    """
-    path = Path(dataset_dir) / "models" / "models_info.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: missing; the dataset needs its BOP models folder to draw 3D boxes")
-    return {int(k): v for k, v in json.loads(path.read_text()).items()}
-
-
-def instance_class_names(obj_ids: Sequence[int], synthgen_json: dict[str, Any] | None) -> list[str]:
-    """Class name per instance: from KEY.synthgen.json, else BOP's "obj_000001" style."""
-    names = (synthgen_json or {}).get("class_names")
-    if isinstance(names, list) and len(names) == len(obj_ids):
-        return [str(n) for n in names]
-    return [f"obj_{int(i):06d}" for i in obj_ids]
-
-
-def load_font(size: int):
-    """Pillow's built-in scalable font at `size` px (no system font needed); bitmap font without FreeType."""
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=size)
-    except (TypeError, ImportError, OSError):  # Pillow < 10.1 or no FreeType
-        return ImageFont.load_default()
-
-
 # ----------------------------------------------------------------------------- geometry
-
-
-def box_corners_model(info: dict[str, Any]) -> np.ndarray:
-    """(8, 3) float64 corners of a models_info entry's bounding box, model frame, metres.
-
-    Corner i takes max x if bit 0 of i is set, max y if bit 1, max z if bit 2 (see BOX_EDGES).
-    """
-    lo = np.array([info["min_x"], info["min_y"], info["min_z"]], dtype=np.float64) / bop_io.MM_PER_M
-    size = np.array([info["size_x"], info["size_y"], info["size_z"]], dtype=np.float64) / bop_io.MM_PER_M
-    bits = (np.arange(8)[:, None] >> np.arange(3)[None, :]) & 1
-    return lo + bits * size
 
 
 def project_box(K: np.ndarray, R: np.ndarray, t: np.ndarray, info: dict[str, Any]) -> np.ndarray:
@@ -187,63 +77,14 @@ def project_box(K: np.ndarray, R: np.ndarray, t: np.ndarray, info: dict[str, Any
     return uv
 
 
-def _clip_near(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The part of 3D segment pq with z >= NEAR_M (camera frame), or None."""
-    if p[2] < NEAR_M and q[2] < NEAR_M:
-        return None
-    if p[2] < NEAR_M:
-        p = p + (q - p) * (NEAR_M - p[2]) / (q[2] - p[2])
-    elif q[2] < NEAR_M:
-        q = q + (p - q) * (NEAR_M - q[2]) / (p[2] - q[2])
-    return p, q
-
-
-def _clip_rect(a: np.ndarray, b: np.ndarray, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Liang-Barsky: the part of 2D segment ab inside [0, width] x [0, height], or None."""
-    d = b - a
-    t0, t1 = 0.0, 1.0
-    for p, q in ((-d[0], a[0]), (d[0], width - a[0]), (-d[1], a[1]), (d[1], height - a[1])):
-        if p == 0:
-            if q < 0:
-                return None
-            continue
-        r = q / p
-        if p < 0:
-            t0 = max(t0, r)
-        else:
-            t1 = min(t1, r)
-        if t0 > t1:
-            return None
-    return a + t0 * d, a + t1 * d
-
-
 # ----------------------------------------------------------------------------- drawing
-
-
-def segments_2d(points_cam: np.ndarray, pairs: Sequence[tuple[int, int]], K: np.ndarray, scale: float,
-                 size: tuple[int, int]) -> list[tuple[tuple[float, float], tuple[float, float]] | None]:  # fmt: skip
-    """Camera-frame segments -> tile-pixel segments, clipped at the near plane and the tile; None if hidden.
-
-    A pixel centre (u, v) of the image lands on (u + 0.5) * scale - 0.5 in the tile.
-    """
-    out = []
-    for i, j in pairs:
-        cut = _clip_near(points_cam[i], points_cam[j])
-        if cut is None:
-            out.append(None)
-            continue
-        uv = np.stack(cut) @ K.T
-        uv = (uv[:, :2] / uv[:, 2:3] + 0.5) * scale - 0.5
-        seg = _clip_rect(uv[0], uv[1], size[0] - 1, size[1] - 1)
-        out.append(None if seg is None else (tuple(seg[0]), tuple(seg[1])))
-    return out
 
 
 def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], tile_width: int = 320):
     """One sample's image scaled to `tile_width`, with boxes, axes and labels drawn on it.
 
     Args:
-        sample: a decoded sample (synthgen.shards.decode_sample).
+        sample: a decoded sample (synthgen.dataset.shards.decode_sample).
         models_info: `load_models_info` of the dataset (obj_id -> entry, mm).
 
     Returns:
@@ -270,16 +111,16 @@ def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], ti
         text = f"{names[k]} {visib:.2f}" if isinstance(visib, int | float) else names[k]
         info = models_info.get(int(obj_id))
         if info is None:  # still say which instance it is, at its projected origin
-            origin = segments_2d(np.vstack([t, t]), [(0, 1)], K, scale, size)[0]
+            origin = project_segments(np.vstack([t, t]), [(0, 1)], K, scale, size)[0]
             labels.append((f"{text} (no model {obj_id})", colour, origin[0] if origin else None))
             continue
         corners = box_corners_model(info) @ R.T + t
-        placed = [s for s in segments_2d(corners, BOX_EDGES, K, scale, size) if s is not None]
+        placed = [s for s in project_segments(corners, BOX_EDGES, K, scale, size) if s is not None]
         for a, b in placed:
             draw.line([a, b], fill=colour, width=line)
-        length = 0.5 * float(info["diameter"]) / bop_io.MM_PER_M
+        length = 0.5 * float(info["diameter"]) / MM_PER_M
         axes = np.vstack([t, t + length * R.T[0], t + length * R.T[1], t + length * R.T[2]])
-        for axis, seg in enumerate(segments_2d(axes, [(0, 1), (0, 2), (0, 3)], K, scale, size)):
+        for axis, seg in enumerate(project_segments(axes, [(0, 1), (0, 2), (0, 3)], K, scale, size)):
             if seg is not None:
                 draw.line(list(seg), fill=AXIS_COLOURS[axis], width=line)
         anchor = None
@@ -324,7 +165,7 @@ def sheet_size(n: int, image_size: tuple[int, int], tile_width: int = 320, colum
 
 def _chosen_samples(shards: list[ShardEntry], n: int, pick: str) -> Iterator[tuple[ShardEntry, dict[str, Any]]]:
     """Decode the n samples to show: the first n, or n spread evenly over the dataset's keys."""
-    from synthgen.shards import decode_sample, iter_shard
+    from synthgen.dataset.shards import decode_sample, iter_shard
 
     if pick not in ("spread", "first"):
         raise ValueError(f"pick: {pick!r} (expected 'spread' or 'first')")
@@ -366,7 +207,7 @@ def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, spl
 
     Raises:
         FileNotFoundError: no shards or no models folder. ValueError: unknown split,
-            n < 1, or an empty dataset. synthgen.shards.ShardError: a corrupt shard.
+            n < 1, or an empty dataset. synthgen.dataset.shards.ShardError: a corrupt shard.
     """
     from PIL import Image, ImageDraw
 

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from synthgen.annotate import InstanceAnnotation, annotate_instances
-from synthgen.sampler import augmented_camera_and_poses
-from synthgen.spec import RenderResult, SceneSpec
+from synthgen.finish.annotate import InstanceAnnotation, annotate_instances
+from synthgen.scene.sampler import augmented_camera_and_poses
+from synthgen.scene.spec import RenderResult, SceneSpec
 
 __all__ = ["PosedInstance", "Sample", "produce_sample"]
 
@@ -53,10 +53,10 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
     Args:
         spec: the drawn scene.
         renderer: a synthgen.render.base.Renderer.
-        backgrounds: a synthgen.backgrounds.BackgroundLibrary.
-        geometries: class name -> synthgen.poses.ObjectGeometry (welded meshes).
+        backgrounds: a synthgen.scene.backgrounds.BackgroundLibrary.
+        geometries: class name -> synthgen.scene.poses.ObjectGeometry (welded meshes).
     """
-    from synthgen.composite import augment_colour, composite, warp_render
+    from synthgen.finish.composite import augment_colour, composite, warp_render
 
     clock = [time.perf_counter()]
 

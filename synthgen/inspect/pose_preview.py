@@ -15,9 +15,9 @@ def write_pose_preview(scene: str | Path, out: str | Path, n_images: int = 8, se
     """Sample `n_images` images' poses of a scene and draw them in a grid PNG."""
     from PIL import Image, ImageDraw
 
-    from synthgen.assets.sheet import draw_scene
-    from synthgen.config import load_scene_config
-    from synthgen.poses import ScenePoseSampler
+    from synthgen.inspect.asset_sheet import draw_scene
+    from synthgen.scene.config import load_scene_config
+    from synthgen.scene.poses import ScenePoseSampler
 
     config = load_scene_config(scene)
     sampler = ScenePoseSampler(config)

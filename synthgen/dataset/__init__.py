@@ -1,0 +1,1 @@
+"""Dataset: bop-webdataset shards, manifests, BOP units and conversion, the render pipeline."""

@@ -1,0 +1,1 @@
+"""Finish: a RenderResult becomes an annotated, composited, augmented sample."""

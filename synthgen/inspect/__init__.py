@@ -1,0 +1,1 @@
+"""Inspect: QA checks, previews, statistics and pictures of assets, poses and renders."""
