@@ -131,7 +131,9 @@ def naive_render(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, f
 
 
 def _material(bpy, obj_spec, folder: Path, texture: str | None):
-    """Principled BSDF fed by the texture (or the PLY's colours) through Hue/Saturation/Value."""
+    """Principled BSDF fed by the texture (or the PLY's colours) through Hue/Saturation/Value,
+    between the Gamma 1/2.2 and 2.2 nodes, as synthgen.render.blender applies the jitter
+    (its module docstring, "Material jitter")."""
     mat = bpy.data.materials.new(f"material{obj_spec.instance_id}")
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     bsdf = nodes["Principled BSDF"]
@@ -140,15 +142,19 @@ def _material(bpy, obj_spec, folder: Path, texture: str | None):
     hsv.inputs["Hue"].default_value = (0.5 + m.hue_shift) % 1.0
     hsv.inputs["Saturation"].default_value = m.saturation_scale
     hsv.inputs["Value"].default_value = m.value_scale
+    encode, decode = nodes.new("ShaderNodeGamma"), nodes.new("ShaderNodeGamma")
+    encode.inputs["Gamma"].default_value, decode.inputs["Gamma"].default_value = 1 / 2.2, 2.2
     if texture is not None:
         tex = nodes.new("ShaderNodeTexImage")
         tex.image = bpy.data.images.load(str(folder / texture))
-        links.new(tex.outputs["Color"], hsv.inputs["Color"])
+        links.new(tex.outputs["Color"], encode.inputs["Color"])
     else:
         col = nodes.new("ShaderNodeVertexColor")
         col.layer_name = "Col"
-        links.new(col.outputs["Color"], hsv.inputs["Color"])
-    links.new(hsv.outputs["Color"], bsdf.inputs["Base Color"])
+        links.new(col.outputs["Color"], encode.inputs["Color"])
+    links.new(encode.outputs["Color"], hsv.inputs["Color"])
+    links.new(hsv.outputs["Color"], decode.inputs["Color"])
+    links.new(decode.outputs["Color"], bsdf.inputs["Base Color"])
     bsdf.inputs["Roughness"].default_value = m.roughness
     bsdf.inputs["Specular IOR Level"].default_value = m.specular
     return mat

@@ -9,19 +9,18 @@ import pytest
 import trimesh
 
 from synthgen.assets.die import build_die
-from synthgen.core.colour import linear_to_srgb_u8, srgb_to_linear
-from synthgen.core.geometry import project_points, random_rotations, rotation_about_optical_axis
+from synthgen.core.colour import adjust_hsv, linear_to_srgb, linear_to_srgb_u8, quantise, srgb_to_linear
+from synthgen.core.geometry import project_points, random_rotations
 from synthgen.core.silhouette import silhouette
 from synthgen.finish.composite import (
     MIRROR_XZ,
     augment_colour,
     composite,
     flip_pose,
-    warp_objects,
     warp_pose,
     warp_render,
 )
-from synthgen.scene.spec import AugmentSpec, ObjectSpec, RenderResult
+from synthgen.scene.spec import AugmentSpec, RenderResult
 
 W, H = 320, 240
 K_SQUARE = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
@@ -205,19 +204,16 @@ def test_flip_rotation_and_shift_together_stay_pose_exact(offset_box):
     aug = AugmentSpec(flip=True, rotate_deg=-25.0, shift_px=(-7, 5))
     result = render_from_mask(mask_of(offset_box, R, t, K_ANISO))
     warped, K_new, Rz = warp_render(result, K_ANISO, aug, mirror_symmetric=True)
-    obj = ObjectSpec(1, "box", 1, "", tuple(R.reshape(-1)), tuple(t))
-    (moved,) = warp_objects([obj], Rz, flip=True, mirror_planes={"box": MIRROR_XZ})
-    assert iou(warped.instance_ids > 0, mask_of(offset_box, moved.R_array, moved.t_array, K_new)) >= 0.97
-    assert moved.instance_id == 1 and moved.class_name == "box"
+    R2, t2 = warp_pose(R, t, Rz, flip=True, S=MIRROR_XZ)
+    assert iou(warped.instance_ids > 0, mask_of(offset_box, R2, t2, K_new)) >= 0.97
 
 
 def test_flip_is_refused_unless_the_caller_says_the_objects_are_mirror_symmetric():
     result = render_from_mask(np.zeros((H, W), bool))
     with pytest.raises(ValueError, match="mirror-symmetric"):
         warp_render(result, K_SQUARE, AugmentSpec(flip=True))
-    obj = ObjectSpec(1, "die", 1, "", tuple(np.eye(3).reshape(-1)), (0.0, 0.0, 0.2))
-    with pytest.raises(ValueError, match="'die'"):
-        warp_objects([obj], np.eye(3), flip=True, mirror_planes={"box": MIRROR_XZ})
+    with pytest.raises(ValueError, match="mirror-symmetry plane"):
+        warp_pose(np.eye(3), np.array([0.0, 0.0, 0.2]), np.eye(3), flip=True)
 
 
 # --------------------------------------------------------------------------- identity
@@ -299,6 +295,19 @@ def test_hue_shift_of_a_third_turn_maps_red_to_green():
     assert np.abs(out - expected).max() <= 1
 
 
+def test_hue_augmentation_is_the_one_hsv_jitter_and_leaves_luma_blend_apart():
+    linear = linear_image(10)
+    s = linear_to_srgb(linear)
+    assert np.array_equal(augment_colour(linear, AugmentSpec(hue=0.13)), quantise(adjust_hsv(s, hue_shift=0.13)))
+    # The luma blend (aug.saturation) is not adjust_hsv's saturation scale: 0 gives each pixel's luma grey.
+    grey = augment_colour(linear, AugmentSpec(saturation=0.0)).astype(float)
+    luma = quantise(s @ np.float32([0.2126, 0.7152, 0.0722])).astype(float)
+    assert np.abs(grey - luma[..., None]).max() <= 1
+    hsv_grey = quantise(adjust_hsv(s, saturation_scale=0.0)).astype(float)  # the max channel, not the luma
+    assert np.abs(hsv_grey - quantise(s.max(axis=-1))[..., None]).max() <= 1
+    assert np.abs(hsv_grey - grey).max() > 20
+
+
 def test_blur_smooths_noise_and_keeps_the_mean():
     linear = linear_image()
     blurred = augment_colour(linear, AugmentSpec(blur_sigma_px=2.0)).astype(float)
@@ -307,11 +316,22 @@ def test_blur_smooths_noise_and_keeps_the_mean():
     assert srgb_to_linear(blurred / 255).mean() == pytest.approx(linear.mean(), rel=0.03)
 
 
-def test_rotation_about_the_optical_axis_is_a_proper_rotation():
-    Rz = rotation_about_optical_axis(40.0)
-    np.testing.assert_allclose(Rz @ Rz.T, np.eye(3), atol=1e-12)
-    assert np.linalg.det(Rz) == pytest.approx(1.0)
-    np.testing.assert_allclose(Rz @ [0, 0, 1.0], [0, 0, 1.0])
+@pytest.mark.parametrize("angle", [40.0, -65.0, 150.0])
+def test_a_point_right_of_the_principal_point_moves_by_r_cos_a_r_sin_a(angle):
+    """fx = fy: the image warp takes a disc at (cx + r, cy) to (cx + r cos a, cy + r sin a),
+    and the warped pose projects there too."""
+    cx, cy, r = K_SQUARE[0, 2], K_SQUARE[1, 2], 60.0
+    disc = np.hypot(*np.meshgrid(np.arange(W) - (cx + r), np.arange(H) - cy)) <= 5
+    warped, K_new, Rz = warp_render(render_from_mask(disc), K_SQUARE, AugmentSpec(rotate_deg=angle))
+    a = np.deg2rad(angle)
+    expected = (cx + r * np.cos(a), cy + r * np.sin(a))
+    vs, us = np.mgrid[:H, :W]
+    weight = warped.alpha.sum()
+    centroid = ((us * warped.alpha).sum() / weight, (vs * warped.alpha).sum() / weight)
+    assert centroid == pytest.approx(expected, abs=0.02)
+    _, t_new = warp_pose(np.eye(3), backproject(cx + r, cy, 0.25, K_SQUARE), Rz)
+    np.testing.assert_allclose(project_points(t_new, K_new), expected, atol=1e-9)
+    assert t_new[2] == pytest.approx(0.25)  # depth is unchanged
 
 
 def test_int32_ids_are_warped_like_uint16_ids():

@@ -115,3 +115,15 @@ def test_invalid_yaml_is_reported_with_the_file(tmp_path):
     path.write_text("camera: [unclosed\n")
     with pytest.raises(ConfigError, match=r"broken.yaml: not valid YAML"):
         load_scene_config(path)
+
+
+def test_augmentation_flip_true_is_refused_naming_file_and_field_and_false_still_loads(tmp_path):
+    path = write_scene(tmp_path, with_change("augmentation", "flip", True))
+    with pytest.raises(ConfigError) as err:
+        load_scene_config(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}: augmentation.flip: true is not supported (expected false")
+    assert "mirror plane" in message
+    load_scene_config(write_scene(tmp_path, with_change("augmentation", "flip", False)))  # false still loads
+    with pytest.raises(ConfigError, match=r"augmentation.flip: 'yes' \(expected true or false\)"):
+        load_scene_config(write_scene(tmp_path, with_change("augmentation", "flip", "yes")))

@@ -149,10 +149,28 @@ def test_same_seed_gives_bit_identical_poses_in_any_order(registry):
     assert a.sample(4, 0)[0].t.tobytes() != forward[0][0].t.tobytes()
 
 
-def test_seed_path_uses_seed_sequence_spawn_keys():
-    a = sample_rng(5, 1, 2).random(4)
-    b = np.random.default_rng(np.random.SeedSequence(5, spawn_key=(1, 2))).random(4)
-    assert np.array_equal(a, b)
+def test_each_seed_path_has_its_own_stream_and_the_same_path_the_same_stream():
+    def draws(seed, shard, index):
+        return sample_rng(seed, shard, index).random(8)
+
+    paths = [(5, 1, 2), (5, 2, 1), (5, 1, 3), (5, 12, 3), (5, 1, 23), (6, 1, 2), (5, 0, 0), (0, 5, 0)]
+    streams = [draws(*p) for p in paths]
+    for i in range(len(paths)):
+        for j in range(i + 1, len(paths)):
+            assert not np.intersect1d(streams[i], streams[j]).size, (paths[i], paths[j])
+    # The same path gives the same stream, whatever was drawn in between and in whichever order.
+    again = [draws(*p) for p in reversed(paths)][::-1]
+    for p, a, b in zip(paths, streams, again, strict=True):
+        assert np.array_equal(a, b), p
+
+
+def test_a_scene_sample_regenerated_alone_equals_the_one_drawn_in_sequence(registry):
+    cfg = scene(["die"], count=(2, 3))
+    in_sequence = ScenePoseSampler(cfg, registry)
+    drawn = [in_sequence.sample(7, i) for i in range(6)]
+    alone = ScenePoseSampler(cfg, registry).sample(7, 4)
+    assert [p.R.tobytes() + p.t.tobytes() for p in alone] == [p.R.tobytes() + p.t.tobytes() for p in drawn[4]]
+    assert len({tuple(p[0].t) for p in drawn}) == len(drawn)  # and the samples differ from each other
 
 
 def test_interpenetration_is_exact_beyond_the_bounding_spheres(registry):

@@ -294,6 +294,68 @@ def test_material_jitter_is_per_instance(renderer, registry):
     assert np.argmax(plain_rgb) == 0 and np.argmax(shifted_rgb) == 1  # warm wood turned green
 
 
+PATCH_COLOURS = np.array([[200, 60, 40], [40, 160, 90], [90, 110, 220], [230, 200, 80]], dtype=np.uint8)
+
+
+def _colour_patches(folder: Path) -> ObjectSpec:
+    """An object of flat squares side by side, one vertex colour each, 0.15 m in front of
+    the camera, facing it (PATCH_COLOURS, left to right)."""
+    from synthgen.assets.mesh import AssetMesh, save_asset_mesh
+
+    side, gap = 0.02, 0.006
+    vertices, faces = [], []
+    for k in range(len(PATCH_COLOURS)):
+        x0, base = k * (side + gap), 4 * k
+        vertices += [(x0, 0.0, 0.0), (x0 + side, 0.0, 0.0), (x0 + side, side, 0.0), (x0, side, 0.0)]
+        faces += [(base, base + 2, base + 1), (base, base + 3, base + 2)]
+    v = np.array(vertices)
+    v -= (v.min(axis=0) + v.max(axis=0)) / 2
+    save_asset_mesh(folder, AssetMesh(v, np.array(faces), vertex_colors=np.repeat(PATCH_COLOURS, 4, axis=0)))
+    return ObjectSpec(1, "colour_patches", 1, str(folder), tuple(np.eye(3).ravel()), (0.0, 0.0, 0.15))
+
+
+def _patch_means(result) -> np.ndarray:
+    """(patches, 3) mean linear rgb over each patch's interior, patches ordered by u."""
+    from scipy.ndimage import binary_erosion, label
+
+    labels, n = label(binary_erosion(result.instance_ids == 1, iterations=3))
+    assert n == len(PATCH_COLOURS)
+    order = np.argsort([np.nonzero(labels == i)[1].mean() for i in range(1, n + 1)])
+    return np.array([result.rgb[labels == i + 1].mean(axis=0) for i in order])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "hue_shift, saturation_scale, value_scale", [(0.1, 0.7, 0.8), (-0.3, 1.3, 1.1), (0.25, 1.0, 1.3)]
+)
+def test_blender_hsv_node_applies_the_documented_jitter_and_agrees_with_the_numpy_one(
+    renderer, tmp_path, hue_shift, saturation_scale, value_scale
+):
+    """Blender's base colour is (value_scale * adjust_hsv(linear(c) ** (1 / 2.2), hue_shift,
+    saturation_scale)) ** 2.2 (blender.py, "Material jitter": V' = V * Value, not clipped),
+    within 0.025 of the numpy jitter srgb_to_linear(adjust_hsv(c, ...)) where V' <= 1 and
+    brighter than it where V' > 1."""
+    from synthgen.core.colour import adjust_hsv, srgb_to_linear
+
+    patches = _colour_patches(tmp_path / "patches")
+    matte = MaterialSpec(roughness=1.0, specular=0.0)
+    jitter = dataclasses.replace(matte, hue_shift=hue_shift, saturation_scale=saturation_scale, value_scale=value_scale)
+    # Uniform ambient light only, purely diffuse, flat patches: radiance = ambient x albedo.
+    plain_spec = _spec([dataclasses.replace(patches, material=matte)], samples=32, lights=())
+    plain_spec = dataclasses.replace(plain_spec, ambient=0.5)
+    jitter_spec = dataclasses.replace(plain_spec, objects=(dataclasses.replace(patches, material=jitter),))
+    plain, jittered = _patch_means(renderer.render(plain_spec)), _patch_means(renderer.render(jitter_spec))
+    albedo = srgb_to_linear(PATCH_COLOURS).astype(np.float64)
+    np.testing.assert_allclose(plain / 0.5, albedo, rtol=2e-3, atol=5e-4)
+    encoded = albedo ** (1 / 2.2)
+    documented = (value_scale * adjust_hsv(encoded, hue_shift, saturation_scale)) ** 2.2
+    np.testing.assert_allclose(jittered / 0.5, documented, rtol=2e-3, atol=5e-4)
+    numpy_jitter = srgb_to_linear(adjust_hsv(PATCH_COLOURS / 255.0, hue_shift, saturation_scale, value_scale))
+    within = encoded.max(axis=1) * value_scale <= 1.0
+    np.testing.assert_allclose(jittered[within] / 0.5, numpy_jitter[within], atol=0.025)
+    assert np.all((jittered[~within] / 0.5).max(axis=1) > 1.01 * numpy_jitter[~within].max(axis=1))
+
+
 @pytest.mark.slow
 def test_denoiser_touches_colour_only(renderer, registry):
     objects = _three_objects(registry)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from synthgen.core.geometry import project_points
 from synthgen.core.raster import zbuffer
 from synthgen.core.silhouette import silhouette
 from synthgen.render.factory import run_in_fresh_process
@@ -76,8 +77,7 @@ def projected_masks_and_depth(spec, geometries):
         v, f = geometries[o.class_name]
         masks[o.instance_id] = silhouette(v, f, o.R_array, o.t_array, Km, (W, H), True).image_mask()
         cam = v @ o.R_array.T + o.t_array
-        uv = cam @ Km.T
-        tris.append((uv[:, :2] / uv[:, 2:])[f])
+        tris.append(project_points(cam, Km)[f])
         depths.append(cam[f][..., 2])
     face, bary = zbuffer(np.concatenate(tris), np.concatenate(depths), (H, W))
     all_depth = np.concatenate(depths)

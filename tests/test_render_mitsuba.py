@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from synthgen.assets.mesh import sample_texture
-from synthgen.core.colour import srgb_to_linear
+from synthgen.core.colour import adjust_hsv, srgb_to_linear
 from synthgen.core.geometry import project_points, transform_points
 from synthgen.core.raster import zbuffer
 from synthgen.core.silhouette import silhouette
@@ -27,7 +27,6 @@ from synthgen.render.mitsuba import (
     _sphere_may_be_seen,
     camera_geometry,
     choose_variant,
-    jitter_hsv,
 )
 from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
 
@@ -144,6 +143,7 @@ def test_camera_geometry_rejects_skew():
 
 
 def test_hsv_jitter_is_identity_at_defaults_and_rotates_hue():
+    jitter_hsv = adjust_hsv  # the one HSV jitter the backend applies to textures
     rgb = np.random.default_rng(0).random((50, 3)).astype(np.float32)
     assert np.allclose(jitter_hsv(rgb, 0.0, 1.0, 1.0), rgb, atol=1e-6)
     assert np.allclose(jitter_hsv(rgb, 1.0, 1.0, 1.0), rgb, atol=1e-5)

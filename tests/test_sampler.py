@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from synthgen.core.silhouette import silhouette
-from synthgen.scene.config import load_scene_config, parse_scene_config
+from synthgen.scene.config import ConfigError, load_scene_config, parse_scene_config
 from synthgen.scene.sampler import SceneSampler, augmented_camera_and_poses, color_temperature_to_rgb
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -80,6 +80,19 @@ def test_in_plane_rotation_keeps_depth_and_moves_the_projection_by_the_homograph
     expected = p[:2] / p[2] + [3, -2]
     q = K2 @ t2
     assert np.allclose(q[:2] / q[2], expected)
+
+
+def test_a_flip_in_a_config_built_in_code_is_refused_not_dropped(dice_sampler, registry):
+    import dataclasses
+
+    cfg = dice_sampler.config
+    flipped = dataclasses.replace(cfg, augmentation=dataclasses.replace(cfg.augmentation, flip=True))
+    with pytest.raises(ConfigError, match=r"dice.yaml: augmentation.flip: True \(expected False"):
+        SceneSampler(flipped, registry)
+    from synthgen.scene.spec import AugmentSpec
+
+    with pytest.raises(ValueError, match="flip"):
+        augmented_camera_and_poses(np.eye(3), [], AugmentSpec(flip=True))
 
 
 def test_colour_temperature_runs_from_warm_to_cool():

@@ -865,26 +865,20 @@ def _mesh_figure(name: str, fig: _Figure, h: float) -> tuple[np.ndarray, np.ndar
     if _signed_volume(verts, faces) < 0:
         faces = faces[:, ::-1].copy()
     if len(faces) > _MAX_FACES:
-        verts, faces = _decimate(verts, faces, _MAX_FACES)
+        verts, faces = _decimate(verts, faces)
         # Quadric placement drifts sole vertices by microns; put them back on the ground.
         verts[np.abs(verts[:, 2]) < 0.02 * h, 2] = 0.0
     return verts, faces
 
 
-def _decimate(verts: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    from synthgen.assets.meshlab import import_pymeshlab
+def _decimate(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The figure decimated to about _MAX_FACES faces (synthgen.assets.meshlab.decimate)."""
+    from synthgen.assets.meshlab import decimate, import_pymeshlab
 
     pymeshlab = import_pymeshlab()
-
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=verts, face_matrix=faces.astype(np.int32)))
-    ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=target,
-        preservetopology=True,
-        preserveboundary=True,
-        preservenormal=True,
-        qualitythr=0.5,
-    )
+    decimate(ms, _MAX_FACES)
     m = ms.current_mesh()
     return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(), dtype=np.int64)
 

@@ -2,7 +2,7 @@
 
 `read_mesh_file` turns any supported file into one `AssetMesh` in metres; `import_mesh`
 runs the whole pipeline (read, clean, decimate, recentre, check, measure, sample model
-points) and writes `INTO/NAME.yaml` + `INTO/NAME/` (DESIGN.md, "Assets").
+points) and writes `INTO/NAME.yaml` + `INTO/NAME/` (docs/architecture.md, "Assets").
 
 Colour rules, all formats:
     - Several parts (meshes, primitives, materials) are concatenated into one mesh, each
@@ -36,8 +36,9 @@ Cleaning never loses colour: vertices are merged only where position, UV and col
 agree (so UV and colour seams stay split), pymeshlab removes duplicate and zero-area
 faces and unreferenced vertices, and holes of up to 30 edges are closed on the welded
 geometry with patch faces that reuse existing vertices (a patch takes its rim's UVs or
-colours). Decimation welds colour seams (one side's colour wins); textured meshes keep
-their UV seams through pymeshlab's texture-aware quadric collapse.
+colours). Decimation (synthgen.assets.meshlab.decimate, the parameters the built-in
+animals use) welds colour seams (one side's colour wins); textured meshes keep their UV
+seams through pymeshlab's texture-aware quadric collapse.
 """
 
 from __future__ import annotations
@@ -47,7 +48,6 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,6 +58,7 @@ from synthgen.assets.measure import bounding_box, mesh_diameter, sample_model_po
 from synthgen.assets.mesh import AssetMesh
 from synthgen.assets.registry import UNITS_TO_METRES, builtin_meta_dir, write_metadata
 from synthgen.core.colour import linear_to_srgb_u8, srgb_to_linear
+from synthgen.core.files import atomic_open, fsync_dir, temp_path
 
 __all__ = [
     "SUPPORTED_SUFFIXES",
@@ -778,12 +779,14 @@ def _clean(mesh: AssetMesh, path: Path) -> AssetMesh:
 
 
 def _decimate(mesh: AssetMesh, target_faces: int, path: Path) -> AssetMesh:
-    """Quadric edge collapse to about `target_faces` faces (pymeshlab).
+    """Quadric edge collapse to about `target_faces` faces (synthgen.assets.meshlab.decimate).
 
     Textured meshes use the texture-aware variant on wedge tex coords (seams kept);
     others are welded first, vertex colours riding along (at a colour seam one side's
     colour wins: decimation is lossy anyway).
     """
+    from synthgen.assets.meshlab import decimate
+
     if target_faces >= len(mesh.faces):
         log.info("%s: %d faces already <= --decimate %d; not decimated", path, len(mesh.faces), target_faces)
         return mesh
@@ -791,20 +794,8 @@ def _decimate(mesh: AssetMesh, target_faces: int, path: Path) -> AssetMesh:
     textured = mesh.uv is not None and mesh.texture is not None
     if textured:
         ms.compute_texcoord_transfer_vertex_to_wedge()
-        ms.meshing_remove_duplicate_vertices()  # UVs now live on wedges: seams survive the weld
-        ms.meshing_decimation_quadric_edge_collapse_with_texture(
-            targetfacenum=int(target_faces), preserveboundary=True, optimalplacement=True, planarquadric=True
-        )
-    else:
-        ms.meshing_remove_duplicate_vertices()
-        ms.meshing_decimation_quadric_edge_collapse(
-            targetfacenum=int(target_faces),
-            preserveboundary=True,
-            preservenormal=True,
-            optimalplacement=True,
-            planarquadric=True,
-            autoclean=True,
-        )
+    ms.meshing_remove_duplicate_vertices()  # textured: UVs now live on wedges, so seams survive the weld
+    decimate(ms, target_faces, textured=textured)
     ms.meshing_remove_unreferenced_vertices()
     return _from_pymeshlab(ms, mesh, wedge_uv=textured)
 
@@ -998,23 +989,32 @@ def import_mesh(
 
 
 def _write_atomically(into: Path, name: str, mesh: AssetMesh, model_points: np.ndarray, fields: dict[str, Any]) -> Path:
-    """Build NAME/ and NAME.yaml in a temp folder inside INTO, then rename them in."""
+    """Build NAME/ and NAME.yaml in a temp folder inside INTO, then rename them in.
+
+    The temp folder is named by synthgen.core.files.temp_path (unique per process and
+    call); the files in it are written and fsynced by core.files before the renames, and
+    INTO is fsynced after each rename.
+    """
     from synthgen.assets.mesh import save_asset_mesh
 
     created_into = not into.exists()
     into.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".import-{name}-", dir=into))
+    tmp = temp_path(into / name)
+    tmp.mkdir()
     folder, meta = into / name, into / f"{name}.yaml"
     moved = False
     try:
         save_asset_mesh(tmp / name, mesh)
-        np.save(tmp / name / f"model_points_{len(model_points)}.npy", model_points)
+        with atomic_open(tmp / name / f"model_points_{len(model_points)}.npy", "wb") as fh:
+            np.save(fh, model_points)
         write_metadata(tmp / f"{name}.yaml", fields)
         os.rename(tmp / name, folder)  # fails rather than merging if NAME/ appeared meanwhile
         moved = True
+        fsync_dir(into)
         if meta.exists():
             raise FileExistsError(f"{meta}: appeared during the import (another import of {name!r}?)")
         os.replace(tmp / f"{name}.yaml", meta)
+        fsync_dir(into)
     except BaseException:
         if moved:
             shutil.rmtree(folder, ignore_errors=True)

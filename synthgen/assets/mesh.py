@@ -2,16 +2,18 @@
 
 One mesh type serves every class, built-in or imported, so both renderers and all
 geometry code read the same thing. Units are metres; the mesh is centred on its
-bounding-box centre (DESIGN.md, "Assets").
+bounding-box centre (docs/architecture.md, "Assets"). Files are written atomically
+(synthgen.core.files).
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+from synthgen.core.files import atomic_open, write_bytes_atomic
 
 __all__ = ["AssetMesh", "load_asset_mesh", "read_ply", "save_asset_mesh", "write_ply"]
 
@@ -148,11 +150,8 @@ def write_ply(path: str | Path, mesh: AssetMesh, texture_name: str | None = None
     Vertex properties: x y z (metres), s t when the mesh has UVs (the names Blender's
     importer reads), red green blue when it has vertex colours.
     """
-    path = Path(path)
     data = ply_bytes(mesh.vertices, mesh.faces, mesh.uv, mesh.vertex_colors, texture_name=texture_name)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    write_bytes_atomic(path, data)
 
 
 def read_ply(path: str | Path) -> AssetMesh:
@@ -226,7 +225,10 @@ def read_ply(path: str | Path) -> AssetMesh:
 
 
 def save_asset_mesh(folder: str | Path, mesh: AssetMesh) -> Path:
-    """Write `mesh.ply` (and `texture.png` when textured) into `folder`; return the PLY path."""
+    """Write `mesh.ply` (and `texture.png` when textured) into `folder`; return the PLY path.
+
+    The texture is written first, so a mesh.ply that exists has its texture beside it.
+    """
     from PIL import Image
 
     folder = Path(folder)
@@ -234,9 +236,8 @@ def save_asset_mesh(folder: str | Path, mesh: AssetMesh) -> Path:
     texture_name = None
     if mesh.texture is not None:
         texture_name = "texture.png"
-        tmp = folder / f"texture.png.{os.getpid()}.tmp"
-        Image.fromarray(mesh.texture).save(tmp, format="PNG")
-        tmp.replace(folder / texture_name)
+        with atomic_open(folder / texture_name, "wb") as fh:
+            Image.fromarray(mesh.texture).save(fh, format="PNG")
     ply = folder / "mesh.ply"
     write_ply(ply, mesh, texture_name)
     return ply

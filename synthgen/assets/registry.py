@@ -1,10 +1,11 @@
 """Asset registry: assets_meta/*.yaml -> AssetInfo, meshes built or loaded and cached.
 
-A metadata file describes one class (DESIGN.md, "Assets"). Built-in classes name a
-procedural `builder`; imported ones name a `mesh` file relative to the metadata file.
-Procedural meshes are built once and cached under $SYNTHGEN_CACHE (default
-~/.cache/synthgen), keyed by the builder's version, so every process reads the same
-bytes.
+A metadata file describes one class (docs/architecture.md, "Assets"). Built-in classes
+name a procedural `builder`; imported ones name a `mesh` file relative to the metadata
+file. Procedural meshes are built once and cached under $SYNTHGEN_CACHE (default
+~/.cache/synthgen), keyed by the builder's version and source, so every process reads
+the same bytes. Every file is written with synthgen.core.files (temporary sibling,
+fsync, rename).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 import yaml
 
 from synthgen.assets.mesh import AssetMesh, load_asset_mesh, save_asset_mesh
+from synthgen.core.files import atomic_open, write_text_atomic
 
 __all__ = [
     "METADATA_KEYS",
@@ -101,8 +103,13 @@ def parse_metadata(path: Path) -> AssetInfo:
     Raises:
         ValueError: naming the file, the field, the bad value and the expected form.
     """
+    return _parse_metadata_text(path.read_text(), path)
+
+
+def _parse_metadata_text(text: str, path: Path) -> AssetInfo:
+    """Validate the text of metadata file `path` (relative mesh paths resolve against its folder)."""
     try:
-        meta = yaml.safe_load(path.read_text())
+        meta = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ValueError(f"{path}: not valid YAML: {exc}") from exc
     if not isinstance(meta, dict):
@@ -159,13 +166,16 @@ def parse_metadata(path: Path) -> AssetInfo:
 
 
 def write_metadata(path: str | Path, fields: dict[str, Any]) -> Path:
-    """Write a metadata file atomically, in METADATA_KEYS order; validate it by reading back."""
+    """Write a metadata file atomically, in METADATA_KEYS order, after validating its text.
+
+    Raises:
+        ValueError: the fields do not make a valid metadata file (PATH is then unchanged).
+    """
     path = Path(path)
     ordered = {k: fields[k] for k in METADATA_KEYS if k in fields}
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(yaml.safe_dump(ordered, sort_keys=False, default_flow_style=None))
-    parse_metadata(tmp)
-    tmp.replace(path)
+    text = yaml.safe_dump(ordered, sort_keys=False, default_flow_style=None)
+    _parse_metadata_text(text, path)
+    write_text_atomic(path, text)
     return path
 
 
@@ -182,14 +192,16 @@ def _build_procedural(builder: str) -> AssetMesh:
 
 
 def _builder_version(builder: str) -> str:
-    """Cache key of a builder: its BUILDER_VERSION and a hash of its source, so an edited
+    """Cache key of a builder: its BUILDER_VERSION and a hash of its source (the animals'
+    with synthgen.assets.meshlab's, which holds their decimation parameters), so an edited
     builder never serves a stale cached mesh."""
     import hashlib
     import importlib
 
-    module = importlib.import_module("synthgen.assets.die" if builder == "die" else "synthgen.assets.animals")
-    digest = hashlib.sha256(Path(module.__file__).read_bytes()).hexdigest()[:12]
-    return f"{module.BUILDER_VERSION}-{digest}"
+    names = ["synthgen.assets.die"] if builder == "die" else ["synthgen.assets.animals", "synthgen.assets.meshlab"]
+    modules = [importlib.import_module(n) for n in names]
+    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in modules)).hexdigest()[:12]
+    return f"{modules[0].BUILDER_VERSION}-{digest}"
 
 
 class AssetRegistry:
@@ -262,9 +274,8 @@ class AssetRegistry:
         if path.exists():
             return np.load(path)
         points = sample_model_points(self.mesh(name), count)
-        tmp = folder / f".{path.stem}.{os.getpid()}.tmp.npy"
-        np.save(tmp, points)
-        tmp.replace(path)
+        with atomic_open(path, "wb") as fh:
+            np.save(fh, points)
         return points
 
 

@@ -1,6 +1,17 @@
-"""Colour: the one sRGB transfer function (IEC 61966-2-1), both ways.
+"""Colour: the one sRGB transfer function (IEC 61966-2-1), both ways, and the one HSV jitter.
 
 Renderers work in linear light; a sample is encoded to sRGB once, at the end.
+
+HSV (`adjust_hsv`, `hsv_to_rgb`) always acts on sRGB-encoded values in [0, 1] and its
+parameters mean one thing everywhere (material jitter, the 2D hue augmentation,
+procedural background colours):
+    hue shift:        added to the hue, in turns (1.0 = a full circle; wraps);
+    saturation scale: multiplies the HSV saturation S = (max - min) / max, clipped to [0, 1];
+    value scale:      multiplies the HSV value V = max, clipped to [0, 1].
+The 2D augmentation's `saturation` is a different operation (a blend towards the
+pixel's luma, synthgen.finish.composite.augment_colour) and is called a luma blend there.
+Blender applies the same jitter with its Hue/Saturation/Value node; how the parameters
+map onto that node, and where its math differs, is in synthgen.render.blender.
 """
 
 from __future__ import annotations
@@ -8,7 +19,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["linear_to_srgb", "linear_to_srgb_u8", "quantise", "srgb_to_linear"]
+__all__ = ["adjust_hsv", "hsv_to_rgb", "linear_to_srgb", "linear_to_srgb_u8", "quantise", "srgb_to_linear"]
 
 
 def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
@@ -51,4 +62,73 @@ def linear_to_srgb_u8(linear: np.ndarray) -> np.ndarray:
 
 
 def quantise(srgb: np.ndarray) -> np.ndarray:
+    """sRGB floats in [0, 1] -> uint8: scale by 255, round to nearest, clip."""
     return np.clip(np.rint(srgb * 255.0), 0, 255).astype(np.uint8)
+
+
+def _as_image(values: np.ndarray) -> np.ndarray:
+    """(..., 3) -> a contiguous float32 (rows, cols, 3) image OpenCV converts in one call."""
+    v = np.ascontiguousarray(values, dtype=np.float32)
+    return v.reshape(_image_shape(v.shape))
+
+
+def _image_shape(shape: tuple[int, ...]) -> tuple[int, int, int]:
+    """An (H, W, 3) shape as it is; any other (..., 3) as one row (1, n, 3)."""
+    if len(shape) == 3:
+        return shape  # type: ignore[return-value]
+    return (1, int(np.prod(shape[:-1], dtype=np.int64)), 3)
+
+
+def hsv_to_rgb(hsv: np.ndarray) -> np.ndarray:
+    """HSV -> sRGB-encoded RGB (OpenCV's float conversion).
+
+    Args:
+        hsv: (..., 3) float: hue in turns (any real; taken modulo 1), saturation and value
+            in [0, 1]. The hue is turned into degrees in the input's own precision, then
+            everything is converted to float32.
+
+    Returns:
+        (..., 3) float32 RGB in [0, 1].
+    """
+    hsv = np.asarray(hsv)
+    if hsv.shape[-1:] != (3,):
+        raise ValueError(f"hsv must have shape (..., 3), got {hsv.shape}")
+    degrees = np.stack([hsv[..., 0] % 1.0 * 360.0, hsv[..., 1], hsv[..., 2]], axis=-1).astype(np.float32)
+    out = cv2.cvtColor(degrees.reshape(_image_shape(degrees.shape)), cv2.COLOR_HSV2RGB)
+    return out.reshape(hsv.shape)
+
+
+def adjust_hsv(
+    rgb: np.ndarray, hue_shift: float = 0.0, saturation_scale: float = 1.0, value_scale: float = 1.0
+) -> np.ndarray:
+    """The one HSV jitter of sRGB-encoded colours (see the module docstring for the meanings).
+
+    Converts with OpenCV's float32 RGB <-> HSV (hue in degrees inside), shifts the hue by
+    360 * (hue_shift mod 1) degrees, scales S and V and clips them to [0, 1], converts
+    back and clips to [0, 1]. A parameter at its identity value (hue_shift an integer,
+    a scale of 1) is skipped; with all three at identity the input comes back (as
+    float32, clipped to [0, 1]) without a conversion.
+
+    Args:
+        rgb: (..., 3) sRGB-encoded colours in [0, 1] (float; uint8 is not accepted).
+        hue_shift: turns added to the hue.
+        saturation_scale: factor on the HSV saturation (0 = grey).
+        value_scale: factor on the HSV value (brightness of the largest channel).
+
+    Returns:
+        (..., 3) float32 in [0, 1].
+    """
+    rgb = np.asarray(rgb)
+    if rgb.shape[-1:] != (3,) or rgb.dtype == np.uint8:
+        raise ValueError(f"rgb must be float (..., 3) in [0, 1], got {rgb.dtype} {rgb.shape}")
+    shift = hue_shift % 1.0
+    if shift == 0.0 and saturation_scale == 1.0 and value_scale == 1.0:
+        return np.clip(rgb.astype(np.float32), 0.0, 1.0)
+    hsv = cv2.cvtColor(_as_image(rgb), cv2.COLOR_RGB2HSV)  # H in degrees [0, 360), S, V in [0, 1]
+    if shift:
+        hsv[..., 0] = (hsv[..., 0] + np.float32(360.0 * shift)) % np.float32(360.0)
+    if saturation_scale != 1.0:
+        hsv[..., 1] = np.clip(hsv[..., 1] * np.float32(saturation_scale), 0.0, 1.0)
+    if value_scale != 1.0:
+        hsv[..., 2] = np.clip(hsv[..., 2] * np.float32(value_scale), 0.0, 1.0)
+    return np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0.0, 1.0).reshape(rgb.shape)

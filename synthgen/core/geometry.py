@@ -1,4 +1,4 @@
-"""Rigid-body geometry in the OpenCV camera convention (DESIGN.md, "Conventions").
+"""Rigid-body geometry in the OpenCV camera convention (docs/architecture.md, "Conventions").
 
 x_cam = R x_model + t; pixel (u, v) is the integer coordinate of a pixel centre;
 quaternions are (w, x, y, z), unit, w >= 0. Lengths in metres.
@@ -12,7 +12,9 @@ import numpy as np
 
 __all__ = [
     "BOX_EDGES",
+    "MIRROR_F",
     "NEAR_M",
+    "augmented_camera",
     "box_corners",
     "check_intrinsics",
     "project_points",
@@ -31,6 +33,7 @@ BOX_EDGES: tuple[tuple[int, int], ...] = tuple(
     (i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1
 )
 NEAR_M = 1e-3  # segments are cut at z = 1 mm in front of the camera
+MIRROR_F = np.diag([-1.0, 1.0, 1.0])  # the image flip u -> -u seen in the camera frame
 
 
 def random_rotations(rng: np.random.Generator, count: int | None = None) -> np.ndarray:
@@ -84,10 +87,20 @@ def transform_points(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.nda
 
 
 def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(n, 3) camera points (z > 0) -> (n, 2) pixel coordinates (u, v) with the pinhole K."""
+    """Pinhole projection: (u, v) = (K x)[:2] / (K x)[2], the one place it is written.
+
+    Args:
+        points_cam: (..., 3) camera-frame points (z > 0), metres.
+        K: (3, 3) intrinsics.
+
+    Returns:
+        (..., 2) float64 pixel coordinates (u, v), pixel centres at integers. The float64
+        order of operations is fixed (x @ K.T, then one division), so every caller gets
+        bit-identical pixels for the same points.
+    """
     p = np.asarray(points_cam, dtype=np.float64)
     uvw = p @ np.asarray(K, dtype=np.float64).T
-    return uvw[:, :2] / uvw[:, 2:3]
+    return uvw[..., :2] / uvw[..., 2:3]
 
 
 def check_intrinsics(K: np.ndarray) -> np.ndarray:
@@ -105,6 +118,57 @@ def rotation_about_optical_axis(angle_deg: float) -> np.ndarray:
     a = np.deg2rad(angle_deg)
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def augmented_camera(
+    K: np.ndarray,
+    rotate_deg: float = 0.0,
+    shift_px: tuple[int, int] = (0, 0),
+    flip: bool = False,
+    width: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The geometry of the pose-exact 2D augmentation: flip, then in-plane rotation, then shift.
+
+    The one computation of the augmented camera: the sampler's min_in_view re-check
+    (synthgen.scene.sampler) and the image warp (synthgen.finish.composite) both call it.
+    Flip: u' = W - 1 - u, i.e. the camera sees F X (F = MIRROR_F) through K_f = Fl K F.
+    Rotation by a = rotate_deg: X' = Rz(a) X (rotation_about_optical_axis), K unchanged,
+    pixels move by K_f Rz K_f^-1. Shift (dx, dy): content and (cx, cy) move by (dx, dy).
+
+    Args:
+        K: (3, 3) intrinsics of the render.
+        rotate_deg: in-plane rotation, degrees (content turns clockwise on screen for a > 0).
+        shift_px: (dx, dy) integer pixels.
+        flip: mirror the image left-right (only for mirror-symmetric objects).
+        width: image width in pixels; needed only for the flip.
+
+    Returns:
+        M: (3, 3) pixel map of image content, p_new ~ M p_old (M = T K_f Rz K_f^-1 Fl).
+        K_new: (3, 3) intrinsics of the augmented image (T K_f).
+        Rz: (3, 3) camera-frame rotation; poses become R' = Rz R, t' = Rz t (after the
+            flip's R' = F R S, t' = F t when flip).
+
+    Raises:
+        ValueError: K not 3x3, a non-integer shift, or a flip without the width.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be 3x3, got {K.shape}")
+    dx, dy = shift_px
+    if float(dx) != int(dx) or float(dy) != int(dy):
+        raise ValueError(f"shift_px must be integers (exact, no resampling), got {tuple(shift_px)}")
+    dx, dy = int(dx), int(dy)
+    if flip:
+        if width is None:
+            raise ValueError("augmented_camera: flip needs the image width (u' = width - 1 - u)")
+        Fl = np.array([[-1.0, 0.0, width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        K_f = Fl @ K @ MIRROR_F
+    else:
+        Fl, K_f = np.eye(3), K.copy()
+    Rz = rotation_about_optical_axis(rotate_deg)
+    T = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
+    M = T @ K_f @ Rz @ np.linalg.inv(K_f) @ Fl
+    return M, T @ K_f, Rz
 
 
 def rotate_poses(Rz: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -168,8 +232,7 @@ def project_segments(points_cam: np.ndarray, pairs: Sequence[tuple[int, int]], K
         if cut is None:
             out.append(None)
             continue
-        uv = np.stack(cut) @ K.T
-        uv = (uv[:, :2] / uv[:, 2:3] + 0.5) * scale - 0.5
+        uv = (project_points(np.stack(cut), K) + 0.5) * scale - 0.5
         seg = _clip_rect(uv[0], uv[1], size[0] - 1, size[1] - 1)
         out.append(None if seg is None else (tuple(seg[0]), tuple(seg[1])))
     return out

@@ -1,12 +1,15 @@
 """Background compositing and pose-exact 2D augmentation of a RenderResult.
 
-Order of operations for one sample (DESIGN.md: renderers work in linear light, the
-conversion to sRGB happens once):
+Order of operations for one sample (docs/architecture.md, "Conventions": renderers work
+in linear light, the conversion to sRGB happens once):
 
     result, K_new, Rz = warp_render(result, K, aug)        # geometry: rgb, alpha, ids, depth
-    objects = warp_objects(objects, Rz, aug.flip, planes)  # poses: R' = Rz F R S, t' = Rz F t
+    R_new, t_new = warp_pose(R, t, Rz)                     # per object: R' = Rz R, t' = Rz t
     linear = composite(result.rgb, result.alpha, background_srgb)
     image = augment_colour(linear, aug)                    # -> sRGB uint8, the one conversion
+
+The augmented camera (M, K_new, Rz) is computed by synthgen.core.geometry.augmented_camera,
+the same function the sampler's min_in_view re-check calls, so the two never disagree.
 
 Geometry (OpenCV camera, pixel centres at integer coordinates, x_cam = R x + t):
 
@@ -16,6 +19,9 @@ Geometry (OpenCV camera, pixel centres at integer coordinates, x_cam = R x + t):
   mirror-symmetric: with S its symmetry plane's reflection in the model frame (S m lies
   on the model whenever m does; e.g. the x-z plane, S = diag(1, -1, 1)),
   F (R m + t) = (F R S)(S m) + F t, so the pose becomes R' = F R S (det +1), t' = F t.
+  Scene files refuse `augmentation.flip: true` (synthgen.scene.config): no class
+  declares its mirror plane, so the sampler never flips; warp_render and warp_pose
+  implement the flip for callers that know their objects' planes.
 - In-plane rotation (aug.rotate_deg = a, degrees): camera coordinates become
   X' = Rz(a) X with Rz(a) = [[cos a, -sin a, 0], [sin a, cos a, 0], [0, 0, 1]]
   (the camera rolls by -a about its optical axis), so R' = Rz R, t' = Rz t, K is
@@ -32,15 +38,12 @@ map is T H Fl and the camera-frame map Rz F; the rgb/alpha are resampled once.
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping, Sequence
-
 import cv2
 import numpy as np
 
-from synthgen.core.colour import linear_to_srgb, quantise, srgb_to_linear
-from synthgen.core.geometry import rotate_poses, rotation_about_optical_axis
-from synthgen.scene.spec import AugmentSpec, ObjectSpec, RenderResult
+from synthgen.core.colour import adjust_hsv, linear_to_srgb, quantise, srgb_to_linear
+from synthgen.core.geometry import MIRROR_F, augmented_camera, rotate_poses
+from synthgen.scene.spec import AugmentSpec, RenderResult
 
 __all__ = [
     "MIRROR_F",
@@ -49,15 +52,13 @@ __all__ = [
     "composite",
     "flip_pose",
     "warp_matrix",
-    "warp_objects",
     "warp_pose",
     "warp_render",
 ]
 
-MIRROR_F = np.diag([-1.0, 1.0, 1.0])  # the image flip u -> -u seen in the camera frame
 MIRROR_XZ = np.diag([1.0, -1.0, 1.0])  # reflection in the model's x-z plane (y -> -y)
 
-# Rec. 709 / sRGB luma weights, used for the grey of contrast and saturation.
+# Rec. 709 / sRGB luma weights, used for the grey of contrast and of the luma blend.
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 
 
@@ -112,6 +113,12 @@ def warp_pose(
 ) -> tuple[np.ndarray, np.ndarray]:
     """A pose after warp_render's geometry: R' = Rz F R S, t' = Rz F t (flip), else Rz R, Rz t.
 
+    Args:
+        R: (3, 3) or (n, 3, 3). t: (3,) or (n, 3), metres, x_cam = R x + t.
+        Rz: (3, 3) the camera-frame rotation returned by warp_render.
+        flip: whether the image was flipped (aug.flip).
+        S: (3, 3) the object's mirror-plane reflection (model frame); needed with flip.
+
     Raises:
         ValueError: flip without the object's mirror plane S.
     """
@@ -122,49 +129,11 @@ def warp_pose(
     return rotate_poses(Rz, R, t)
 
 
-def warp_objects(
-    objects: Sequence[ObjectSpec],
-    Rz: np.ndarray,
-    flip: bool = False,
-    mirror_planes: Mapping[str, np.ndarray] | None = None,
-) -> tuple[ObjectSpec, ...]:
-    """ObjectSpecs with their poses updated by warp_pose (to annotate the warped image).
-
-    Args:
-        objects: the scene's objects.
-        Rz: the rotation returned by warp_render.
-        flip: whether the image was flipped (aug.flip).
-        mirror_planes: class_name -> S for mirror-symmetric classes; needed for every
-            class present when flip is True.
-
-    Raises:
-        ValueError: flip with an object whose class has no mirror plane.
-    """
-    planes = mirror_planes or {}
-    out = []
-    for obj in objects:
-        if flip and obj.class_name not in planes:
-            raise ValueError(
-                f"image flip with instance {obj.instance_id} of class {obj.class_name!r}, which is not "
-                "mirror-symmetric (no mirror plane given): flips are only for mirror-symmetric classes"
-            )
-        R, t = warp_pose(obj.R_array, obj.t_array, Rz, flip, planes.get(obj.class_name))
-        out.append(dataclasses.replace(obj, R=tuple(float(v) for v in R.reshape(-1)), t=tuple(float(v) for v in t)))
-    return tuple(out)
-
-
 # --------------------------------------------------------------------------- image warp
 
 
-def _integer_shift(aug: AugmentSpec) -> tuple[int, int]:
-    dx, dy = aug.shift_px
-    if float(dx) != int(dx) or float(dy) != int(dy):
-        raise ValueError(f"shift_px must be integers (exact, no resampling), got {aug.shift_px}")
-    return int(dx), int(dy)
-
-
 def warp_matrix(K: np.ndarray, size: tuple[int, int], aug: AugmentSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The geometry of an AugmentSpec, without touching pixels.
+    """The geometry of an AugmentSpec, without touching pixels (core.geometry.augmented_camera).
 
     Args:
         K: (3, 3) intrinsics. size: (width, height). aug: flip, rotate_deg, shift_px.
@@ -172,19 +141,9 @@ def warp_matrix(K: np.ndarray, size: tuple[int, int], aug: AugmentSpec) -> tuple
     Returns:
         M: (3, 3) pixel map of image content, p_new ~ M p_old (M = T K_f Rz K_f^-1 Fl).
         K_new: (3, 3) intrinsics of the warped image (K_new = T K_f).
-        Rz: (3, 3) camera-frame rotation (identity when rotate_deg is 0).
+        Rz: (3, 3) camera-frame rotation (Rz(0) = identity when rotate_deg is 0).
     """
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be 3x3, got {K.shape}")
-    width, _ = size
-    dx, dy = _integer_shift(aug)
-    Fl = np.array([[-1.0, 0.0, width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) if aug.flip else np.eye(3)
-    K_f = Fl @ K @ MIRROR_F if aug.flip else K.copy()
-    Rz = rotation_about_optical_axis(aug.rotate_deg) if aug.rotate_deg else np.eye(3)
-    T = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
-    M = T @ K_f @ Rz @ np.linalg.inv(K_f) @ Fl
-    return M, T @ K_f, Rz
+    return augmented_camera(K, aug.rotate_deg, aug.shift_px, aug.flip, size[0])
 
 
 def _shift_array(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
@@ -234,7 +193,7 @@ def warp_render(
 
     Returns:
         (warped, K_new, Rz): the warped RenderResult, the (3, 3) intrinsics of the warped
-        image, and the camera-frame rotation; update poses with warp_pose / warp_objects
+        image, and the camera-frame rotation; update poses with warp_pose
         (R' = Rz R, t' = Rz t, with the flip first when aug.flip).
 
     Raises:
@@ -251,7 +210,7 @@ def warp_render(
     M, K_new, Rz = warp_matrix(K, (w, h), aug)
     arrays = (result.rgb, result.alpha, result.instance_ids, result.depth)
     if not aug.rotate_deg:
-        dx, dy = _integer_shift(aug)
+        dx, dy = int(aug.shift_px[0]), int(aug.shift_px[1])  # integers: checked by warp_matrix
         if aug.flip:
             arrays = tuple(a[:, ::-1] for a in arrays)
         rgb, alpha, ids, depth = (np.ascontiguousarray(_shift_array(a, dx, dy)) for a in arrays)
@@ -293,15 +252,19 @@ def augment_colour(linear_rgb: np.ndarray, aug: AugmentSpec) -> np.ndarray:
       2. blur (linear, as optics blur light): Gaussian, sigma blur_sigma_px, reflected borders;
       3. encode to sRGB floats (clipped to [0, 1], as a sensor saturates);
       4. contrast (sRGB, as torchvision's): g + c (x - g), g the image's mean luma;
-      5. saturation (sRGB): y + s (x - y), y the pixel's luma (Rec. 709 weights);
-      6. hue (sRGB, via HSV): hue += aug.hue turns;
+      5. luma blend (sRGB; the field aug.saturation, as torchvision's adjust_saturation):
+         y + s (x - y), y the pixel's luma (Rec. 709 weights). This is NOT the HSV
+         saturation scale of synthgen.core.colour.adjust_hsv (material jitter): s = 0
+         gives the pixel's luma grey, s > 1 pushes colours away from it;
+      6. hue (sRGB): adjust_hsv(x, hue_shift=aug.hue), the one HSV jitter (turns);
       7. noise (sRGB): + N(0, noise_std^2) per pixel and channel, drawn from noise_seed;
       8. quantise to uint8 (clip, round).
     With an identity AugmentSpec the output equals linear_to_srgb_u8(linear_rgb) exactly.
 
     Args:
         linear_rgb: (H, W, 3) float linear light.
-        aug: exposure_stops, blur_sigma_px, contrast, saturation, hue, noise_std, noise_seed.
+        aug: exposure_stops, blur_sigma_px, contrast, saturation (the luma-blend factor),
+            hue, noise_std, noise_seed.
 
     Returns:
         (H, W, 3) uint8 sRGB.
@@ -317,13 +280,11 @@ def augment_colour(linear_rgb: np.ndarray, aug: AugmentSpec) -> np.ndarray:
     if aug.contrast != 1.0:
         grey = np.float32((s @ _LUMA).mean())
         s = np.clip(grey + np.float32(aug.contrast) * (s - grey), 0.0, 1.0)
-    if aug.saturation != 1.0:
+    if aug.saturation != 1.0:  # luma blend
         luma = (s @ _LUMA)[..., None]
         s = np.clip(luma + np.float32(aug.saturation) * (s - luma), 0.0, 1.0)
     if aug.hue % 1.0:
-        hsv = cv2.cvtColor(np.ascontiguousarray(s, dtype=np.float32), cv2.COLOR_RGB2HSV)  # H in degrees
-        hsv[..., 0] = (hsv[..., 0] + np.float32(360.0 * (aug.hue % 1.0))) % np.float32(360.0)
-        s = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0.0, 1.0)
+        s = adjust_hsv(s, hue_shift=aug.hue)
     if aug.noise_std > 0:
         rng = np.random.default_rng(aug.noise_seed)
         s = s + np.float32(aug.noise_std) * rng.standard_normal(s.shape, dtype=np.float32)

@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 
 from synthgen.finish.annotate import InstanceAnnotation, annotate_instances
-from synthgen.scene.sampler import augmented_camera_and_poses
 from synthgen.scene.spec import RenderResult, SceneSpec
 
 __all__ = ["PosedInstance", "Sample", "produce_sample"]
@@ -56,7 +55,7 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         backgrounds: a synthgen.scene.backgrounds.BackgroundLibrary.
         geometries: class name -> synthgen.scene.poses.ObjectGeometry (welded meshes).
     """
-    from synthgen.finish.composite import augment_colour, composite, warp_render
+    from synthgen.finish.composite import augment_colour, composite, warp_pose, warp_render
 
     clock = [time.perf_counter()]
 
@@ -67,13 +66,12 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
     result: RenderResult = renderer.render(spec)
     timings = {"render": lap()}
     K = spec.camera.K_array
-    warped, K_new, _ = warp_render(result, K, spec.augmentation)
-    K_check, poses = augmented_camera_and_poses(K, [(o.R_array, o.t_array) for o in spec.objects], spec.augmentation)
-    if not np.allclose(K_check, K_new):
-        raise RuntimeError(f"warp_render and the sampler disagree on the augmented K: {K_new} vs {K_check}")
+    # K_new and Rz come from core.geometry.augmented_camera, as in the sampler's min_in_view
+    # re-check: the poses annotated here are the poses the sampler accepted.
+    warped, K_new, Rz = warp_render(result, K, spec.augmentation)
     objects = [
-        PosedInstance(o.instance_id, o.class_name, o.class_id, R, t)
-        for o, (R, t) in zip(spec.objects, poses, strict=True)
+        PosedInstance(o.instance_id, o.class_name, o.class_id, *warp_pose(o.R_array, o.t_array, Rz))
+        for o in spec.objects
     ]
     timings["warp"] = lap()
     annotations = annotate_instances(

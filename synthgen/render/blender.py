@@ -16,6 +16,25 @@ seen at the OpenCV pixel centre (u, v), exact and never filtered; colour and alp
 anti-aliased over all samples (Blackman-Harris, 1.5 px). Cycles' Depth pass is the planar
 z along the optical axis (not the ray length), in metres.
 
+Material jitter: MaterialSpec's HSV jitter goes through Blender's Hue/Saturation/Value
+node (Factor 1). The node (Cycles svm_node_hsv) turns its input colour c into (H, S, V)
+(the same HSV as synthgen.core.colour.adjust_hsv, hue in turns), then
+    H' = frac(H + Hue + 0.5),  S' = clamp(S * Saturation, 0, 1),  V' = V * Value,
+and back to RGB, clamped at 0 only. The inputs are set to
+    Hue = (0.5 + hue_shift) mod 1,  Saturation = saturation_scale,  Value = value_scale,
+which give adjust_hsv's hue shift and saturation scale exactly. Two things differ from
+the numpy jitter of the Mitsuba backend (srgb_to_linear(adjust_hsv(c, ...)) on the sRGB
+texture c):
+  - V' is not clipped to 1 (adjust_hsv clips): they differ where V * value_scale > 1;
+  - the node sees the linear colour re-encoded with a 2.2 power (Gamma nodes) and its
+    output is decoded with 2.2, instead of the sRGB curve (at most 0.034 apart in
+    encoded value): the base colour is adjust_hsv(linear(c) ** (1 / 2.2), ...) ** 2.2.
+With no jitter the two Gamma nodes cancel; with jitter in the default ranges the base
+colours agree with the numpy jitter to about 0.02 in linear light
+(tests/test_render_blender.py renders flat colour patches and checks both statements).
+The Gamma pair is kept so that renders stay byte-identical to earlier ones; an exact sRGB
+encode and decode would take per-channel math nodes.
+
 Blender's Python is not thread-safe and its data is global: one renderer per process.
 """
 
@@ -416,9 +435,10 @@ class BlenderRenderer:
         bsdf = nodes.new("ShaderNodeBsdfPrincipled")
         hsv = nodes.new("ShaderNodeHueSaturation")
         hsv.inputs["Factor"].default_value = 1.0
-        # MaterialSpec's HSV jitter acts on sRGB-encoded colour (as the Mitsuba backend
-        # applies it in numpy); Blender's colour nodes see linear values, so the jitter
-        # sits between an encode and a decode (gamma 2.2, close to the sRGB curve).
+        # MaterialSpec's HSV jitter acts on sRGB-encoded colour (synthgen.core.colour.adjust_hsv,
+        # as the Mitsuba backend applies it); Blender's colour nodes see linear values, so
+        # the jitter sits between an encode and a decode: gamma 2.2, not the sRGB curve
+        # ("Material jitter" in the module docstring: what that and the node's own math change).
         encode = nodes.new("ShaderNodeGamma")
         encode.inputs["Gamma"].default_value = 1 / 2.2
         decode = nodes.new("ShaderNodeGamma")
@@ -724,6 +744,7 @@ def _exr_format(fmt: Any, color_mode: str) -> None:
 
 
 def _set_material(inst: _Instance, material: MaterialSpec) -> None:
+    """Set an instance's material values ("Material jitter" in the module docstring); only changed sockets."""
     # Blender's Hue input is an offset around 0.5 (0.5 = unchanged) and wraps around.
     values = (
         (inst.hsv.inputs["Hue"], (0.5 + float(material.hue_shift)) % 1.0),

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from synthgen.assets.mesh import load_asset_mesh
-from synthgen.core.colour import srgb_to_linear
+from synthgen.core.colour import adjust_hsv, srgb_to_linear
 from synthgen.render.base import RenderError
 from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
 
@@ -48,7 +48,6 @@ __all__ = [
     "MitsubaRenderer",
     "camera_geometry",
     "choose_variant",
-    "jitter_hsv",
 ]
 
 VARIANT_ENV = "SYNTHGEN_MITSUBA_VARIANT"
@@ -152,29 +151,6 @@ def camera_geometry(camera: CameraSpec) -> CameraGeometry:
     return CameraGeometry(fov_x, offset, to_world, np.diag([1.0, fy / fx, 1.0]))
 
 
-def jitter_hsv(rgb: np.ndarray, hue_shift: float, saturation_scale: float, value_scale: float) -> np.ndarray:
-    """Shift hue (turns) and scale saturation and value of (..., 3) colours in [0, 1].
-
-    Applied to the colours as stored (sRGB-encoded), as MaterialSpec describes; results
-    are clipped to [0, 1].
-    """
-    rgb = np.asarray(rgb, dtype=np.float32)
-    maxc, minc = rgb.max(axis=-1), rgb.min(axis=-1)
-    delta = maxc - minc
-    safe = np.where(delta > 0, delta, 1.0)
-    r, g, b = np.moveaxis(rgb, -1, 0)
-    hue = np.where(maxc == r, (g - b) / safe, np.where(maxc == g, 2.0 + (b - r) / safe, 4.0 + (r - g) / safe))
-    hue = np.where(delta > 0, hue / 6.0, 0.0) + hue_shift
-    sat = np.clip(np.where(maxc > 0, delta / np.where(maxc > 0, maxc, 1.0), 0.0) * saturation_scale, 0.0, 1.0)
-    val = np.clip(maxc * value_scale, 0.0, 1.0)
-    # HSV -> RGB, the branch-free form: channel n takes v - v s max(0, min(k, 4 - k, 1)).
-    out = []
-    for n in (5.0, 3.0, 1.0):
-        k = np.mod(n + hue * 6.0, 6.0)
-        out.append(val - val * sat * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0))
-    return np.stack(out, axis=-1).astype(np.float32)
-
-
 @dataclass(frozen=True)
 class _MeshData:
     """A mesh folder read once: geometry, smooth normals and a colour palette, model frame.
@@ -256,10 +232,11 @@ def _load_mesh(folder: str, where: str) -> _MeshData:
 
 
 def _base_color_linear(data: _MeshData, m: MaterialSpec) -> np.ndarray:
-    """Linear RGB texture (H, W, 3) or vertex colours (n, 3) after the material's HSV jitter."""
+    """Linear RGB texture (H, W, 3) or vertex colours (n, 3) after the material's HSV jitter
+    (synthgen.core.colour.adjust_hsv on the sRGB-encoded palette, then decoded)."""
     if m.hue_shift % 1.0 == 0.0 and m.saturation_scale == 1.0 and m.value_scale == 1.0:
         return data.color_linear
-    jittered = jitter_hsv(data.palette / 255.0, m.hue_shift, m.saturation_scale, m.value_scale)
+    jittered = adjust_hsv(data.palette / 255.0, m.hue_shift, m.saturation_scale, m.value_scale)
     return srgb_to_linear(jittered)[data.palette_index].reshape(data.color_shape)
 
 

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
+from synthgen.core.colour import hsv_to_rgb
 from synthgen.scene.spec import BackgroundSpec
 
 _DECODED_CACHE_SIZE = 32  # decoded photos kept per library (first in, first out)
@@ -249,11 +250,9 @@ def _random_colours(
     val: tuple[float, float] = (0.15, 0.95),
     hue: tuple[float, float] = (0.0, 1.0),
 ) -> np.ndarray:
-    """(count, 3) float32 sRGB colours in [0, 1], drawn in HSV (hue in turns)."""
-    hsv = np.stack(
-        [rng.uniform(*hue, count) % 1.0 * 360.0, rng.uniform(*sat, count), rng.uniform(*val, count)], axis=1
-    ).astype(np.float32)
-    return cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
+    """(count, 3) float32 sRGB colours in [0, 1], drawn in HSV (hue in turns, core.colour.hsv_to_rgb)."""
+    h, s, v = rng.uniform(*hue, count), rng.uniform(*sat, count), rng.uniform(*val, count)
+    return hsv_to_rgb(np.stack([h, s, v], axis=1))
 
 
 def _fbm(rng: np.random.Generator, height: int, width: int, cells: float, octaves: int = 5) -> np.ndarray:

@@ -109,7 +109,12 @@ class LightingConfig:
 
 @dataclass(frozen=True)
 class MaterialsConfig:
-    """Texture jitter (HSV, additive hue in turns, multiplicative s and v) and BSDF ranges."""
+    """Texture jitter and BSDF ranges.
+
+    Each instance draws hue_shift in [-hue_jitter, hue_jitter] (turns),
+    saturation_scale in 1 +- saturation_jitter and value_scale in 1 +- value_jitter: the
+    parameters of synthgen.core.colour.adjust_hsv (HSV saturation and value scales).
+    """
 
     hue_jitter: float = 0.02
     saturation_jitter: float = 0.15
@@ -129,7 +134,14 @@ class BackgroundConfig:
 
 @dataclass(frozen=True)
 class AugmentationConfig:
-    """Pose-consistent 2D augmentation ranges (pixels, degrees, factors, stops)."""
+    """Pose-consistent 2D augmentation ranges (pixels, degrees, factors, stops).
+
+    `saturation` is the range of the luma-blend factor (y + s (x - y) towards the pixel's
+    luma, synthgen.finish.composite.augment_colour), not an HSV saturation scale; `hue`
+    bounds the hue shift in turns (synthgen.core.colour.adjust_hsv). `flip` is always
+    False: `flip: true` is refused when the file is read (see `_augmentation`); the field
+    stays so that recorded configs (manifests) and their config_hash keep their form.
+    """
 
     shift_px: float = 0.0
     rotate_deg: float = 0.0
@@ -440,6 +452,15 @@ def _background(sec: _Section) -> BackgroundConfig:
 
 
 def _augmentation(sec: _Section) -> AugmentationConfig:
+    """The augmentation section. `flip: true` is refused: a mirrored image is pose-exact
+    only for mirror-symmetric classes with a known mirror plane, and no class declares
+    one (every assets_meta/*.yaml has mirror_symmetric: false and no plane)."""
+    if sec.boolean("flip", False):
+        raise ConfigError(
+            f"{sec.source}: {sec.where('flip')}: true is not supported (expected false or no flip key: no object "
+            "class declares a mirror plane, so a flipped image would not match its poses; use rotate_deg and "
+            "shift_px for geometric augmentation)"
+        )
     cfg = AugmentationConfig(
         shift_px=sec.number("shift_px", 0.0, lo=0.0, hi=1000.0),
         rotate_deg=sec.number("rotate_deg", 0.0, lo=0.0, hi=180.0),
@@ -449,7 +470,6 @@ def _augmentation(sec: _Section) -> AugmentationConfig:
         exposure_stops=sec.interval("exposure_stops", (0.0, 0.0), lo=-8.0, hi=8.0),
         noise_std=sec.number("noise_std", 0.0, lo=0.0, hi=0.5),
         blur_sigma_px=sec.interval("blur_sigma_px", (0.0, 0.0), lo=0.0, hi=20.0),
-        flip=sec.boolean("flip", False),
     )
     sec.finish()
     return cfg

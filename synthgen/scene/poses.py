@@ -8,7 +8,7 @@ which the object, centred, is fully in view whatever its rotation) to d_zmax (th
 depth at which its diameter still spans `min_diameter_px` pixels) unless z is given,
 and lateral bounds that grow with z: the model origin projects inside the image. In
 both modes the bounds only propose; a pose is accepted when its rasterised silhouette
-has in_view_fract >= min_in_view (DESIGN.md, "Eq. 3.12: in-view poses").
+has in_view_fract >= min_in_view (docs/architecture.md, "Eq. 3.12").
 """
 
 from __future__ import annotations

@@ -14,8 +14,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from synthgen.core.geometry import augmented_camera, rotate_poses
 from synthgen.core.silhouette import silhouette
-from synthgen.scene.config import RENDER_PRESETS, SceneConfig
+from synthgen.scene.config import RENDER_PRESETS, ConfigError, SceneConfig
 from synthgen.scene.poses import PlacedObject, ScenePoseSampler, sample_rng, sample_scene_poses
 from synthgen.scene.spec import (
     AugmentSpec,
@@ -55,16 +56,21 @@ def augmented_camera_and_poses(
 ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """K and poses after the geometric part of an augmentation (shift, in-plane rotation).
 
-    A rotation of the camera by Rz(a) about its optical axis maps every pose to
-    (Rz R, Rz t) and the image by the homography K Rz K^-1; a shift by (dx, dy) pixels
-    adds (dx, dy) to (cx, cy). Flips are not handled here (only for mirror-symmetric classes).
-    """
-    from synthgen.core.geometry import rotate_poses, rotation_about_optical_axis
+    The camera comes from synthgen.core.geometry.augmented_camera, the function the image
+    warp (synthgen.finish.composite.warp_render) calls too: a rotation of the camera by
+    Rz(a) about its optical axis maps every pose to (Rz R, Rz t), a shift by (dx, dy)
+    pixels adds (dx, dy) to (cx, cy).
 
-    Rz = rotation_about_optical_axis(aug.rotate_deg)
-    K_new = np.array(K, dtype=np.float64, copy=True)
-    K_new[0, 2] += aug.shift_px[0]
-    K_new[1, 2] += aug.shift_px[1]
+    Args:
+        K: (3, 3) intrinsics of the render. objects: (R (3, 3), t (3,) metres) per object.
+        aug: the drawn augmentation.
+
+    Raises:
+        ValueError: aug.flip (scene files refuse flips: no class declares a mirror plane).
+    """
+    if aug.flip:
+        raise ValueError("augmented_camera_and_poses: flipped augmentations are not sampled (augmentation.flip)")
+    _, K_new, Rz = augmented_camera(K, aug.rotate_deg, aug.shift_px)
     return K_new, [rotate_poses(Rz, R, t) for R, t in objects]
 
 
@@ -72,6 +78,17 @@ class SceneSampler:
     """Draws the SceneSpec of any (shard, index) of a scene; checks feasibility up front."""
 
     def __init__(self, config: SceneConfig, registry=None, backgrounds=None):
+        """Build the pose sampler and backgrounds of a scene.
+
+        Raises:
+            ConfigError: config.augmentation.flip (a config built in code; scene files
+                refuse it when read), or an infeasible pose section (ScenePoseSampler).
+        """
+        if config.augmentation.flip:
+            raise ConfigError(
+                f"{config.source}: augmentation.flip: True (expected False: no object class declares a mirror "
+                "plane, so flipped images are not sampled)"
+            )
         self.config = config
         self.poses = ScenePoseSampler(config, registry)
         self.registry = self.poses.registry
@@ -144,11 +161,12 @@ class SceneSampler:
             noise_std=float(a.noise_std),
             noise_seed=int(rng.integers(0, 2**31 - 1)),
             blur_sigma_px=float(rng.uniform(*a.blur_sigma_px)),
-            flip=False,
+            flip=a.flip,  # False: refused in __init__ (and when the scene file is read)
         )
 
     def _augmentation_keeps_in_view(self, K: np.ndarray, placed: list[PlacedObject], aug: AugmentSpec) -> bool:
-        """Eq. 3.12 must hold in the final image: re-check min_in_view after shift and rotation."""
+        """Eq. 3.12 must hold in the final image: re-check min_in_view after shift and rotation,
+        with the augmented K and poses the annotations will use (augmented_camera_and_poses)."""
         cam = self.config.camera
         K_new, poses = augmented_camera_and_poses(K, [(p.R, p.t) for p in placed], aug)
         for p, (R, t) in zip(placed, poses, strict=True):

@@ -2,7 +2,7 @@
 
 The sampler draws a SceneSpec (everything random already decided); a backend renders
 it and returns a RenderResult; nothing downstream draws random numbers except from the
-parameters recorded here (DESIGN.md, "The data flows one way"). All frames are the
+parameters recorded here (docs/architecture.md, "Flow"). All frames are the
 OpenCV camera frame (x right, y down, z forward), lengths in metres. A backend never
 reads YAML; it sees only a SceneSpec.
 """
@@ -47,8 +47,10 @@ class MaterialSpec:
 
     Attributes:
         hue_shift: added to the texture's hue, in turns (1.0 = full circle).
-        saturation_scale, value_scale: multiply the texture's HSV saturation and value.
-            All three act on the sRGB-encoded texture / vertex colours, before decoding.
+        saturation_scale, value_scale: multiply the texture's HSV saturation and value
+            (each clipped to [0, 1]). All three act on the sRGB-encoded texture / vertex
+            colours, before decoding: synthgen.core.colour.adjust_hsv (Blender: its
+            Hue/Saturation/Value node, see synthgen.render.blender).
         roughness, specular: Principled BSDF parameters in [0, 1].
     """
 
@@ -129,10 +131,14 @@ class AugmentSpec:
     Attributes:
         shift_px: (dx, dy) integer translation of the image; cx, cy move by the same.
         rotate_deg: in-plane rotation about the principal point (R, t updated exactly).
-        contrast, saturation: factors; hue: shift in turns; exposure_stops: 2**stops gain.
+        contrast: factor about the image's mean luma.
+        saturation: luma-blend factor, y + s (x - y) towards each pixel's luma (as
+            torchvision's adjust_saturation); not the HSV saturation scale of MaterialSpec.
+        hue: shift in turns (synthgen.core.colour.adjust_hsv). exposure_stops: 2**stops gain.
         noise_std: Gaussian noise std (fraction of full scale), drawn from noise_seed.
         blur_sigma_px: Gaussian blur sigma (0 = none).
-        flip: horizontal flip (only ever True for mirror-symmetric classes).
+        flip: horizontal flip; never True in sampled specs (scene files refuse it), honoured
+            by synthgen.finish.composite.warp_render for mirror-symmetric objects.
     """
 
     shift_px: tuple[int, int] = (0, 0)
