@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from synthgen.core.files import write_text_atomic
+
 __all__ = ["update_section"]
 
 
 def update_section(path: str | Path, heading: str, section: str) -> None:
-    """Replace the section that starts with `heading` (or append it) in the markdown file."""
+    """Replace the section that starts with `heading` (or append it) in the markdown file (atomically)."""
     out = Path(path)
     text = out.read_text() if out.exists() else "# Benchmarks\n\n"
     start = text.find(heading)
@@ -17,4 +19,4 @@ def update_section(path: str | Path, heading: str, section: str) -> None:
         text = text[:start] + section + (text[end + 1 :] if end >= 0 else "")
     else:
         text = text.rstrip("\n") + "\n\n" + section
-    out.write_text(text)
+    write_text_atomic(out, text)

@@ -160,9 +160,18 @@ def test_local_ray_cluster_gives_the_same_annotations_as_local_workers(tmp_path)
             assert via_ray[key][ext] == local[key][ext], (key, ext)
 
 
+# `synthgen` run with Python's own SIGINT handler installed whatever disposition it inherits: a
+# process started with SIGINT ignored (a job of a non-interactive shell, `trap '' INT`) inherits
+# SIG_IGN, and Python then leaves SIGINT ignored, so Ctrl-C would never reach the driver.
+CLI_WITH_SIGINT = (
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "from synthgen.cli import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
 def test_ctrl_c_stops_cleanly_keeping_the_complete_shards(tmp_path):
     out = tmp_path / "data"
-    cmd = [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(out), "--images", "300",
+    cmd = [sys.executable, "-c", CLI_WITH_SIGINT, "render", str(SMOKE), "--out", str(out), "--images", "300",
            "--shard-size", "10", "--renderer", "mitsuba", "--workers", "2"]  # fmt: skip
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for_a_complete_shard(out)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -14,7 +15,7 @@ from synthgen.core.geometry import BOX_EDGES
 from synthgen.dataset.bop_io import box_corners_model
 from synthgen.dataset.manifest import dataset_shards, load_models_info
 from synthgen.dataset.pipeline import run_render
-from synthgen.dataset.shards import read_shard
+from synthgen.dataset.shards import ShardWriter, read_shard
 from synthgen.inspect.preview import (
     AXIS_COLOURS,
     CAPTION_HEIGHT,
@@ -100,6 +101,50 @@ def test_tile_of_an_object_straddling_the_camera_is_drawn_and_clipped():
 def test_rotation_angle_density_of_uniform_so3_integrates_to_one():
     a = np.linspace(0.0, math.pi, 100001)
     assert np.trapz(rotation_angle_density(a), a) == pytest.approx(1.0, abs=1e-6)
+
+
+# rotation angle (deg) and axis of each instance of the hand-made dataset below, one image per row
+# (none on a bin edge of the 10-degree histogram)
+KNOWN_ROTATIONS = [[(0.0, (0, 0, 1)), (15.0, (1, 0, 0))], [(45.0, (0, 1, 1))], [(95.0, (1, 2, 3)), (135.0, (0, 0, 1))],
+                   [(175.0, (-1, 1, 0)), (180.0, (0, 1, 0)), (179.0, (2, -1, 1))]]  # fmt: skip
+
+
+def known_pose_dataset(folder: Path) -> tuple[list[float], list[float]]:
+    """A folder of one shard holding only the JSON members stats reads, with rotations of known
+    angle and origins at a known distance from the principal point; returns (angles, offsets)."""
+    from scipy.spatial.transform import Rotation
+
+    K = [200.0, 0.0, 79.5, 0.0, 180.0, 59.5, 0.0, 0.0, 1.0]
+    angles, offsets = [], []
+    folder.mkdir(parents=True)
+    with ShardWriter(folder / "shard-000000.tar") as writer:
+        for image, rotations in enumerate(KNOWN_ROTATIONS):
+            key, gt = f"000000_{image:06d}", []
+            for k, (angle, axis) in enumerate(rotations):
+                rotvec = np.radians(angle) * np.asarray(axis, float) / np.linalg.norm(axis)
+                t_mm = [10.0 * (k + 1), -20.0 * image, 400.0 + 50 * k]
+                gt.append({"obj_id": 1, "cam_R_m2c": Rotation.from_rotvec(rotvec).as_matrix().ravel().tolist(),
+                           "cam_t_m2c": t_mm})  # fmt: skip
+                angles.append(angle)
+                offsets.append(float(np.hypot(200.0 * t_mm[0] / t_mm[2], 180.0 * t_mm[1] / t_mm[2])))
+            members = {
+                "camera.json": {"cam_K": K, "depth_scale": 0.1},
+                "gt.json": gt,
+                "gt_info.json": [{"visib_fract": 1.0}] * len(gt),
+            }
+            writer.add(key, {f"{key}.{ext}": json.dumps(v).encode() for ext, v in members.items()})
+    return angles, offsets
+
+
+def test_stats_give_the_angle_of_known_rotations_and_the_offset_of_known_origins(tmp_path):
+    angles, offsets = known_pose_dataset(tmp_path / "known")
+    stats = dataset_stats(tmp_path / "known")
+    assert stats["images"] == len(KNOWN_ROTATIONS) and stats["instances"] == len(angles)
+    np.testing.assert_allclose(stats["rotation_angle_deg"], angles, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(stats["centre_offset_px"], offsets, rtol=1e-12, atol=1e-9)
+    # and the histogram the stats sheet draws: 18 bins of 10 degrees, 180 in the last bin
+    counts, _ = np.histogram(stats["rotation_angle_deg"], bins=18, range=(0.0, 180.0))
+    assert counts[[0, 1, 4, 9, 13, 17]].tolist() == [1, 1, 1, 1, 1, 3] and counts.sum() == len(angles)
 
 
 def test_nice_ticks_are_round_and_cover_the_range():
@@ -201,8 +246,16 @@ def test_stats_values_lie_in_the_scene_ranges(smoke_dataset):
     assert ((stats["t_z"] >= 0.08 - 1e-6) & (stats["t_z"] <= 0.2 + 1e-6)).all()
     assert ((stats["visib_fract"] >= 0) & (stats["visib_fract"] <= 1)).all()
     assert (stats["in_view_fract"] >= 0.8).all()
-    assert ((stats["rotation_angle_deg"] >= 0) & (stats["rotation_angle_deg"] <= 180)).all()
     assert ((stats["objects_per_image"] >= 1) & (stats["objects_per_image"] <= 2)).all()
+
+
+@pytest.mark.slow
+def test_stats_rotation_angles_are_the_angles_of_the_stored_rotations(smoke_dataset, samples):
+    from scipy.spatial.transform import Rotation
+
+    stats = dataset_stats(smoke_dataset)
+    stored = [np.degrees(Rotation.from_matrix(R).magnitude()) for s in samples for R, _ in s["poses"]]
+    np.testing.assert_allclose(stats["rotation_angle_deg"], stored, rtol=0, atol=1e-5)
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ import io
 import json
 import os
 import tarfile
+from fnmatch import fnmatch
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 from PIL import Image
 from sample_factory import sample_from_masks
 
+from synthgen.core.files import TEMP_GLOB
 from synthgen.dataset.shards import (
     MEMBER_ORDER,
     ShardError,
@@ -217,7 +219,8 @@ def test_close_returns_a_record_of_the_final_file(tmp_path):
     writer = ShardWriter(path)
     for j in range(3):
         writer.add(key_of(4, j), sample_members(key_of(4, j), make_sample(j)))
-    assert writer.tmp_path.name == f".shard-000004.tar.tmp-{os.getpid()}"
+    assert writer.tmp_path.name.startswith(f".shard-000004.tar.tmp-{os.getpid()}-")  # core.files.temp_path
+    assert fnmatch(writer.tmp_path.name, TEMP_GLOB)  # removed as stale by a resumed render
     assert writer.tmp_path.exists() and not path.exists()  # nothing under the final name until complete
     record = writer.close()
     assert (record.name, record.samples, record.bytes) == ("shard-000004.tar", 3, path.stat().st_size)

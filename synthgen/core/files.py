@@ -26,6 +26,7 @@ __all__ = [
     "fsync_dir",
     "temp_path",
     "write_bytes_atomic",
+    "write_image_atomic",
     "write_json_atomic",
     "write_text_atomic",
 ]
@@ -99,3 +100,22 @@ def write_text_atomic(path: str | Path, text: str, fsync: bool = True) -> None:
 def write_json_atomic(path: str | Path, data: Any, fsync: bool = True) -> None:
     """Write `data` as JSON (indent 1, sorted keys) to PATH atomically (manifests, key_to_shard, run.json)."""
     write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True), fsync=fsync)
+
+
+def write_image_atomic(path: str | Path, image: Any, fsync: bool = False) -> None:
+    """Save a PIL image to PATH atomically, in the format PATH's extension names (as image.save(PATH)).
+
+    fsync is off by default: pictures (previews, contact sheets, stats) cost nothing to
+    lose on a power cut; a reader still never sees half of one.
+
+    Raises:
+        ValueError: naming PATH, when PIL has no writer for its extension.
+    """
+    from PIL import Image
+
+    path = Path(path)
+    image_format = Image.registered_extensions().get(path.suffix.lower())
+    if image_format is None:
+        raise ValueError(f"{path}: unknown image extension {path.suffix!r} (expected e.g. .png or .jpg)")
+    with atomic_open(path, "wb", fsync=fsync) as fh:
+        image.save(fh, format=image_format)

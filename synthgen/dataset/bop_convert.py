@@ -12,10 +12,11 @@ bop_scenewise.py) is how BOP datasets are downloaded:
                                       0/255 per instance GGGGGG of scene_gt (optional)
     MODELS/models_info.json, obj_XXXXXX.ply
 
-synthgen's layout is DESIGN.md "Shards" (members KEY.rgb.png, KEY.gt.json, ...; the
-manifest dataset.json; key_to_shard.json; models/). Both sides are in BOP units, so
-poses, cameras, gt_info and depth PNGs are copied value for value and image bytes are
-never re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.dataset.bop_io).
+synthgen's layout is docs/architecture.md, "Dataset on disk" (members KEY.rgb.png,
+KEY.gt.json, ...; the manifest dataset.json; key_to_shard.json; models/; names and
+files through synthgen.dataset.manifest). Both sides are in BOP units, so poses,
+cameras, gt_info and depth PNGs are copied value for value and image bytes are never
+re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.dataset.bop_io).
 
 `import_bop` keys sample (scene, image) as f"{scene_id:06d}_{im_id:06d}" (the BOP
 toolkit's webdataset key) and records both ids in KEY.synthgen.json as
@@ -31,10 +32,8 @@ of scenes: OUT/<split>/NNNNNN/ (an unsplit dataset: OUT/NNNNNN/), models in OUT/
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
-import os
 import re
 import shutil
 from pathlib import Path
@@ -42,8 +41,19 @@ from typing import Any
 
 import numpy as np
 
+from synthgen.core.files import TEMP_GLOB, temp_path, write_bytes_atomic
 from synthgen.dataset import bop_io
-from synthgen.dataset.shards import ShardWriter, _json_bytes, iter_shard, sha256_file, write_json_atomic
+from synthgen.dataset.manifest import (
+    manifest_path,
+    new_manifest,
+    read_manifest,
+    shard_name,
+    shard_record,
+    shard_relpath,
+    write_key_to_shard,
+    write_manifest,
+)
+from synthgen.dataset.shards import ShardWriter, _json_bytes, iter_shard, sha256_file
 
 __all__ = ["BopFormatError", "export_bop", "import_bop"]
 
@@ -81,9 +91,11 @@ def _by_image_id(path: Path, table: dict[str, Any]) -> dict[int, Any]:
     return out
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
+def _write_export_file(path: Path, data: bytes) -> None:
+    """A file inside export's temporary folder, which is renamed into place whole at the end
+    (so no fsync per file: a crash loses only the unfinished export)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(data)
+    write_bytes_atomic(path, data, fsync=False)
 
 
 def _bop_scene_json(table: dict[int, Any]) -> bytes:
@@ -290,7 +302,6 @@ def import_bop(
             masks that disagree, sizes that disagree, an out_dir that holds a dataset.
     """
     from synthgen import __version__
-    from synthgen.dataset.pipeline import FORMAT, FORMAT_VERSION
 
     split_dir, models_dir, out = Path(split_dir), Path(models_dir), Path(out_dir)
     if not isinstance(shard_size, int) or shard_size < 1:
@@ -299,8 +310,8 @@ def import_bop(
         raise BopFormatError(f"split: {split!r} (expected letters, digits, '_' or '-')")
     if not split_dir.is_dir():
         raise BopFormatError(f"{split_dir}: not a folder (expected a BOP split with scene folders NNNNNN/)")
-    if (out / "dataset.json").exists():
-        raise BopFormatError(f"{out / 'dataset.json'}: {out} already holds a dataset; import into a new folder")
+    if manifest_path(out).exists():
+        raise BopFormatError(f"{manifest_path(out)}: {out} already holds a dataset; import into a new folder")
     obj_ids = _models_classes(models_dir)
     scene_dirs = [p for p in split_dir.iterdir() if p.is_dir() and _SCENE_RE.match(p.name)]
     scene_dirs.sort(key=lambda p: int(p.name))
@@ -314,47 +325,49 @@ def import_bop(
 
     folder = out / split if split else out
     folder.mkdir(parents=True, exist_ok=True)
-    for stale in folder.glob(".shard-*.tmp-*"):
-        stale.unlink()
+    for stale in {*folder.glob(TEMP_GLOB), *out.glob(TEMP_GLOB)}:  # a killed import's shards, models folder
+        if stale.is_dir():
+            shutil.rmtree(stale)
+        else:
+            stale.unlink()
     shards: dict[str, dict[str, Any]] = {}
-    key_to_shard: dict[str, int] = {}
     for index, start in enumerate(range(0, len(samples), shard_size)):
-        name = f"shard-{index:06d}.tar"
+        name = shard_name(index)
         chunk, chunk_keys = samples[start : start + shard_size], keys[start : start + shard_size]
         with ShardWriter(folder / name) as writer:
             for (scene_id, im_id, item), key in zip(chunk, chunk_keys, strict=True):
                 writer.add(key, _import_members(key, scene_id, im_id, item))
             record = writer.close()
-        rel = f"{split}/{name}" if split else name
-        shards[rel] = {**dataclasses.asdict(record), "shard_index": index, "split": split, "keys": chunk_keys}
-        key_to_shard.update(dict.fromkeys(chunk_keys, index))
-    write_json_atomic(folder / "key_to_shard.json", key_to_shard)
+        shards[shard_relpath(split, name)] = shard_record(record, index, split, chunk_keys)
+    write_key_to_shard(out, split, shards)
 
     models_out = out / "models"
-    tmp_models = out / f".models.tmp-{os.getpid()}"
-    if tmp_models.exists():
-        shutil.rmtree(tmp_models)
-    shutil.copytree(models_dir, tmp_models)
-    if models_out.exists():
-        shutil.rmtree(models_out)
-    tmp_models.replace(models_out)
+    tmp_models = temp_path(models_out)
+    try:
+        shutil.copytree(models_dir, tmp_models)
+        if models_out.exists():
+            shutil.rmtree(models_out)
+        tmp_models.replace(models_out)
+    except BaseException:
+        shutil.rmtree(tmp_models, ignore_errors=True)
+        raise
 
-    manifest = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "config": None,
-        "config_hash": None,
-        "source": "import-bop",
-        "source_dir": str(split_dir.resolve()),
-        "models_dir": str(models_dir.resolve()),
-        "seed": None,
-        "versions": {"synthgen": __version__},
-        "classes": [f"obj_{obj_id:06d}" for obj_id in obj_ids],
-        "images": len(samples),
-        "shards": shards,
-        "state": "complete",
-    }
-    write_json_atomic(out / "dataset.json", manifest)
+    manifest = new_manifest(
+        {
+            "config": None,
+            "config_hash": None,
+            "source": "import-bop",
+            "source_dir": str(split_dir.resolve()),
+            "models_dir": str(models_dir.resolve()),
+            "seed": None,
+            "versions": {"synthgen": __version__},
+            "classes": [f"obj_{obj_id:06d}" for obj_id in obj_ids],
+            "images": len(samples),
+            "shards": shards,
+            "state": "complete",
+        }
+    )
+    write_manifest(out, manifest)
     return out
 
 
@@ -421,9 +434,9 @@ def _export_sample(
         if len(gt_info) != len(gt):
             raise BopFormatError(f"{source}: gt_info.json has {len(gt_info)} instances, gt.json has {len(gt)}")
         scene.gt_info[im_id] = gt_info
-    _write_bytes(scene.folder / "rgb" / f"{im_id:06d}.{rgb.split('.')[1]}", fields[rgb])
+    _write_export_file(scene.folder / "rgb" / f"{im_id:06d}.{rgb.split('.')[1]}", fields[rgb])
     if "depth.png" in fields:
-        _write_bytes(scene.folder / "depth" / f"{im_id:06d}.png", fields["depth.png"])
+        _write_export_file(scene.folder / "depth" / f"{im_id:06d}.png", fields["depth.png"])
     for kind in ("mask", "mask_visib"):
         member = f"{kind}.json"
         if member not in fields:
@@ -436,7 +449,7 @@ def _export_sample(
                 mask = bop_io.rle_to_mask(rle)
             except (TypeError, ValueError) as exc:
                 raise BopFormatError(f"{source}: {member}: instance {i}: {exc}") from exc
-            _write_bytes(scene.folder / kind / f"{im_id:06d}_{i:06d}.png", _mask_png(mask))
+            _write_export_file(scene.folder / kind / f"{im_id:06d}_{i:06d}.png", _mask_png(mask))
 
 
 def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
@@ -467,24 +480,25 @@ def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
         ShardError: a corrupt or truncated shard.
     """
     dataset, out = Path(dataset_dir), Path(out_dir)
-    manifest_path = dataset / "dataset.json"
-    manifest = _load_json(manifest_path, dict)
+    manifest_file = manifest_path(dataset)
+    try:
+        manifest = read_manifest(dataset)
+    except (FileNotFoundError, ValueError) as exc:
+        raise BopFormatError(str(exc)) from exc
     if manifest.get("state") != "complete":
         raise BopFormatError(
-            f"{manifest_path}: state is {manifest.get('state')!r}, not 'complete'; finish (resume) the render first"
+            f"{manifest_file}: state is {manifest.get('state')!r}, not 'complete'; finish (resume) the render first"
         )
     shards = manifest.get("shards")
     if not isinstance(shards, dict) or not shards:
-        raise BopFormatError(f"{manifest_path}: 'shards' lists no shards")
+        raise BopFormatError(f"{manifest_file}: 'shards' lists no shards")
     models = dataset / "models"
     if not (models / "models_info.json").is_file():
         raise BopFormatError(f"{models / 'models_info.json'}: missing (export needs the dataset's models)")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise BopFormatError(f"{out}: exists and is not empty; export into a new folder")
 
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    tmp = temp_path(out)
     tmp.mkdir(parents=True)
     try:
         scenes: dict[tuple[str, int], _Scene] = {}
@@ -492,19 +506,19 @@ def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
         for rel, record in ordered:
             path = dataset / rel
             if not path.is_file():
-                raise BopFormatError(f"{path}: missing (listed in {manifest_path})")
+                raise BopFormatError(f"{path}: missing (listed in {manifest_file})")
             if sha256_file(path) != record.get("sha256"):
-                raise BopFormatError(f"{path}: sha256 differs from {manifest_path}; the shard is damaged, re-render it")
+                raise BopFormatError(f"{path}: sha256 differs from {manifest_file}; the shard is damaged, re-render it")
             split = str(record.get("split", ""))
             split_out = tmp / split if split else tmp
             for position, (key, fields) in enumerate(iter_shard(path)):
                 default_ids = (int(record["shard_index"]), position)
                 _export_sample(scenes, split_out, split, key, fields, f"{path}:{key}", default_ids)
         for scene in scenes.values():
-            _write_bytes(scene.folder / "scene_gt.json", _bop_scene_json(scene.gt))
-            _write_bytes(scene.folder / "scene_camera.json", _bop_scene_json(scene.camera))
+            _write_export_file(scene.folder / "scene_gt.json", _bop_scene_json(scene.gt))
+            _write_export_file(scene.folder / "scene_camera.json", _bop_scene_json(scene.camera))
             if scene.gt_info:
-                _write_bytes(scene.folder / "scene_gt_info.json", _bop_scene_json(scene.gt_info))
+                _write_export_file(scene.folder / "scene_gt_info.json", _bop_scene_json(scene.gt_info))
         shutil.copytree(models, tmp / "models")
         if out.exists():
             out.rmdir()

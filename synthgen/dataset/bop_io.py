@@ -1,4 +1,4 @@
-"""The one place where metres become BOP units and back (DESIGN.md, "Shards").
+"""The one place where metres become BOP units and back (docs/architecture.md, "Dataset on disk").
 
 In memory synthgen works in metres; on disk it writes the BOP benchmark's units
 (bop_toolkit_lib/inout.py and dataset/bop_webdataset.py):
@@ -21,13 +21,13 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from synthgen.core.files import write_bytes_atomic, write_text_atomic
 from synthgen.core.geometry import box_corners
 
 __all__ = [
@@ -285,23 +285,6 @@ def models_info_entry(info) -> dict[str, Any]:
     return entry
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _bop_ply_bytes(
     vertices_mm: np.ndarray,
     faces: np.ndarray,
@@ -325,7 +308,7 @@ def write_models_folder(out_dir: str | Path, registry, class_names: Iterable[str
     Each PLY carries per-vertex colours (the asset's vertex colours, or its texture
     baked per vertex); textured assets also get texture_u/texture_v and their texture
     as obj_{class_id:06d}.png beside the PLY. models_info.json is keyed by str(class_id),
-    ordered by class id. Every file is written under a temporary name and renamed.
+    ordered by class id. Every file is written atomically (synthgen.core.files).
 
     Args:
         out_dir: the dataset folder (models/ is created inside it).
@@ -350,9 +333,9 @@ def write_models_folder(out_dir: str | Path, registry, class_names: Iterable[str
             texture_name, uv = f"{stem}.png", mesh.uv
             buf = io.BytesIO()
             Image.fromarray(mesh.texture).save(buf, format="PNG")
-            _write_bytes_atomic(models / texture_name, buf.getvalue())
+            write_bytes_atomic(models / texture_name, buf.getvalue())
         ply = _bop_ply_bytes(mesh.vertices * MM_PER_M, mesh.faces, mesh.vertex_rgb(), uv, texture_name)
-        _write_bytes_atomic(models / f"{stem}.ply", ply)
+        write_bytes_atomic(models / f"{stem}.ply", ply)
         models_info[str(class_id)] = models_info_entry(info)
-    _write_bytes_atomic(models / "models_info.json", (json.dumps(models_info, indent=2) + "\n").encode("utf-8"))
+    write_text_atomic(models / "models_info.json", json.dumps(models_info, indent=2) + "\n")
     return models

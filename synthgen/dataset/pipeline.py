@@ -29,13 +29,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from synthgen.dataset.shards import write_json_atomic
+from synthgen.core.files import TEMP_GLOB
+from synthgen.dataset.manifest import (
+    manifest_path,
+    new_manifest,
+    read_manifest,
+    shard_name,
+    shard_record,
+    shard_relpath,
+    write_key_to_shard,
+    write_manifest,
+)
 from synthgen.scene.config import SceneConfig
 
-__all__ = ["RenderSummary", "ShardTask", "plan_shards", "run_render"]
+__all__ = ["MAX_TRIES", "RenderSummary", "ShardTask", "config_hash", "plan_shards", "run_render"]
 
-FORMAT = "synthgen-bop-webdataset"
-FORMAT_VERSION = 1
 MAX_TRIES = 3
 
 
@@ -87,7 +95,7 @@ def plan_shards(images: int, shard_size: int, splits: tuple[tuple[str, float], .
         k = local.get(split, 0)
         local[split] = k + 1
         first = shard * shard_size
-        tasks.append(ShardTask(shard, split, f"shard-{k:06d}.tar", min(shard_size, images - first), first))
+        tasks.append(ShardTask(shard, split, shard_name(k), min(shard_size, images - first), first))
     return tasks
 
 
@@ -238,36 +246,35 @@ def run_render(
     summary = RenderSummary()
     start = time.time()
     with _Lock(out):
-        manifest_path = out / "dataset.json"
         digest = config_hash(config)
         tasks = plan_shards(config.output.images, config.output.shard_size, config.output.splits)
-        if manifest_path.exists():
-            manifest = json.loads(manifest_path.read_text())
+        if manifest_path(out).exists():
+            manifest = read_manifest(out)
             if manifest.get("config_hash") != digest:
                 theirs = str(manifest.get("config_hash", "?"))[:12]
                 raise RuntimeError(
-                    f"{manifest_path}: holds a dataset of another config (hash {theirs}, this one {digest[:12]}); "
-                    "render into a new --out or delete the folder"
+                    f"{manifest_path(out)}: holds a dataset of another config (hash {theirs}, this one "
+                    f"{digest[:12]}); render into a new --out or delete the folder"
                 )
         else:
-            manifest = {
-                "format": FORMAT,
-                "format_version": FORMAT_VERSION,
-                "config": dataclasses.asdict(config),
-                "config_hash": digest,
-                "seed": config.seed,
-                "versions": _versions(config.render.renderer),
-                "classes": list(config.objects.classes),
-                "images": config.output.images,
-                "shards": {},
-                "state": "running",
-            }
-        for stale in out.rglob(".*.tmp-*"):  # we hold the lock: any temporary file is a dead run's
+            manifest = new_manifest(
+                {
+                    "config": dataclasses.asdict(config),
+                    "config_hash": digest,
+                    "seed": config.seed,
+                    "versions": _versions(config.render.renderer),
+                    "classes": list(config.objects.classes),
+                    "images": config.output.images,
+                    "shards": {},
+                    "state": "running",
+                }
+            )
+        for stale in out.rglob(TEMP_GLOB):  # we hold the lock: any temporary file is a dead run's
             stale.unlink()
         done = manifest["shards"]
         todo = []
         for task in tasks:
-            rel = f"{task.split}/{task.name}" if task.split else task.name
+            rel = shard_relpath(task.split, task.name)
             record = done.get(rel)
             if record and (out / rel).exists() and sha256_file(out / rel) == record["sha256"]:
                 summary.skipped_shards += 1
@@ -281,7 +288,7 @@ def run_render(
 
             write_models_folder(out, load_registry(config.objects.asset_dirs), list(config.objects.classes))
         manifest["state"] = "running"
-        write_json_atomic(manifest_path, manifest)
+        write_manifest(out, manifest)
         tries: dict[int, int] = {}
         bar = None
         if progress:
@@ -301,10 +308,9 @@ def run_render(
                 summary.failed.append(f"{task.name}: {type(result).__name__}: {result}")
                 return True
             task, record, keys, skipped, info = result
-            rel = f"{task.split}/{task.name}" if task.split else task.name
-            done[rel] = {**dataclasses.asdict(record), "shard_index": task.shard, "split": task.split, "keys": keys}
+            done[shard_relpath(task.split, task.name)] = shard_record(record, task.shard, task.split, keys)
             manifest["render_info"] = info
-            write_json_atomic(manifest_path, manifest)
+            write_manifest(out, manifest)
             summary.images += task.samples
             summary.shards += 1
             summary.skipped_backgrounds += skipped
@@ -361,15 +367,10 @@ def run_render(
             if bar is not None:
                 bar.close()
         for split in {t.split for t in tasks}:
-            key_to_shard = {}
-            for rel, record in sorted(done.items()):
-                if record["split"] == split:
-                    index = int(rel.rsplit("-", 1)[1].split(".")[0])
-                    key_to_shard.update({k: index for k in record["keys"]})
-            write_json_atomic(out / split / "key_to_shard.json", key_to_shard)
+            write_key_to_shard(out, split, done)
         complete = len(done) == len(tasks)
         manifest["state"] = "complete" if complete else "incomplete"
-        write_json_atomic(manifest_path, manifest)
+        write_manifest(out, manifest)
     summary.seconds = time.time() - start
     if interrupted:
         raise KeyboardInterrupt(

@@ -1,7 +1,7 @@
 """bop-webdataset shards: one Sample -> tar members, an atomic shard writer, a reader.
 
-The format is the BOP toolkit's (bop_toolkit_lib/dataset/bop_webdataset.py; DESIGN.md,
-"Shards"). Members of sample KEY, in this order:
+The format is the BOP toolkit's (bop_toolkit_lib/dataset/bop_webdataset.py; docs/architecture.md,
+"Dataset on disk"). Members of sample KEY, in this order:
 
     KEY.rgb.jpg | KEY.rgb.png   uint8 sRGB image
     KEY.depth.png               uint16, depth_mm / depth_scale (optional)
@@ -17,7 +17,8 @@ The format is the BOP toolkit's (bop_toolkit_lib/dataset/bop_webdataset.py; DESI
 The per-instance lists are all in the order of Sample.objects. A key has no dots or
 slashes: WebDataset splits a member name at the first dot of its basename, so
 "000003_000012.rgb.jpg" is key "000003_000012", field "rgb.jpg". All unit conversion
-goes through synthgen.dataset.bop_io.
+goes through synthgen.dataset.bop_io; shard names, dataset.json and key_to_shard.json
+through synthgen.dataset.manifest.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from synthgen.core.files import fsync_dir, temp_path
 from synthgen.dataset import bop_io
 
 __all__ = [
@@ -47,7 +49,6 @@ __all__ = [
     "read_shard",
     "sample_members",
     "sha256_file",
-    "write_json_atomic",
 ]
 
 MEMBER_ORDER = (
@@ -224,8 +225,9 @@ def _member_sort_key(ext: str) -> tuple[int, str]:
 class ShardWriter:
     """Write one shard under a temporary name; rename it into place when complete.
 
-    The tar is written to FOLDER/.NAME.tmp-PID and becomes FINAL_PATH only in `close()`
-    (after fsync), so a killed run never leaves a half shard under the final name.
+    The tar is written to FOLDER/.NAME.tmp-PID-TOKEN (synthgen.core.files.temp_path, so it
+    matches TEMP_GLOB and two writers never share it) and becomes FINAL_PATH only in
+    `close()` (after fsync), so a killed run never leaves a half shard under the final name.
     Headers are deterministic (mtime 0, uid/gid 0, no user names, mode 0o644, USTAR)
     and each sample's members go in MEMBER_ORDER, so identical samples give
     byte-identical shards. As a context manager it closes on success and aborts
@@ -235,7 +237,7 @@ class ShardWriter:
 
     def __init__(self, final_path: str | Path):
         self.final_path = Path(final_path)
-        self.tmp_path = self.final_path.with_name(f".{self.final_path.name}.tmp-{os.getpid()}")
+        self.tmp_path = temp_path(self.final_path)
         self.record: ShardRecord | None = None
         self._keys: set[str] = set()
         self._fh = open(self.tmp_path, "wb")
@@ -295,7 +297,7 @@ class ShardWriter:
         except BaseException:
             self.abort()
             raise
-        _fsync_dir(self.final_path.parent)
+        fsync_dir(self.final_path.parent)
         self.record = ShardRecord(self.final_path.name, len(self._keys), self._out.size, self._out.digest.hexdigest())
         return self.record
 
@@ -321,28 +323,6 @@ class ShardWriter:
             self.abort()
         elif self.record is None:
             self.close()
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return  # e.g. Windows: directories cannot be opened; the rename is still atomic
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write JSON (indented, sorted keys) to PATH through PATH's .NAME.tmp-PID sibling, so a
-    reader sees the old file or the new one, never half of one (manifests, key_to_shard)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-    tmp.replace(path)
 
 
 def sha256_file(path: str | Path, chunk_size: int = 1 << 20) -> str:

@@ -13,6 +13,7 @@ import numpy as np
 
 from synthgen.assets.mesh import AssetMesh, sample_texture
 from synthgen.core.colour import linear_to_srgb_u8, srgb_to_linear
+from synthgen.core.files import write_image_atomic
 from synthgen.core.geometry import project_points, transform_points
 from synthgen.core.raster import zbuffer
 
@@ -141,5 +142,5 @@ def turntable_sheet(
             sheet.paste(tile, (col * cell, y0 + label_h))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out)
+    write_image_atomic(out, sheet)
     return out

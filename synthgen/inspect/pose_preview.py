@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from synthgen.core.files import write_image_atomic
+
 __all__ = ["write_pose_preview"]
 
 
@@ -48,5 +50,5 @@ def write_pose_preview(scene: str | Path, out: str | Path, n_images: int = 8, se
         ImageDraw.Draw(sheet).text((x0 + 4, y0 + 3), f"#{i}: {label}{more}", fill=(0, 0, 0))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out)
+    write_image_atomic(out, sheet)
     return out

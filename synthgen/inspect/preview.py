@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from synthgen.core.files import write_image_atomic
 from synthgen.core.fonts import load_font
-from synthgen.core.geometry import BOX_EDGES, NEAR_M, project_segments
+from synthgen.core.geometry import BOX_EDGES, NEAR_M, project_points, project_segments, transform_points
 from synthgen.dataset.bop_io import MM_PER_M, box_corners_model
 from synthgen.dataset.manifest import ShardEntry, dataset_shards, instance_class_names, load_models_info
 
@@ -68,12 +69,11 @@ def project_box(K: np.ndarray, R: np.ndarray, t: np.ndarray, info: dict[str, Any
         (8, 2) float64 pixel coordinates (u, v) of the corners (order of `box_corners_model`);
         rows of corners not in front of the camera (z <= 1 mm) are NaN.
     """
-    cam = box_corners_model(info) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
+    cam = transform_points(box_corners_model(info), R, np.asarray(t, dtype=np.float64))
     uv = np.full((8, 2), np.nan)
     front = cam[:, 2] > NEAR_M
     if front.any():
-        uvw = cam[front] @ np.asarray(K, dtype=np.float64).T
-        uv[front] = uvw[:, :2] / uvw[:, 2:3]
+        uv[front] = project_points(cam[front], K)
     return uv
 
 
@@ -114,7 +114,7 @@ def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], ti
             origin = project_segments(np.vstack([t, t]), [(0, 1)], K, scale, size)[0]
             labels.append((f"{text} (no model {obj_id})", colour, origin[0] if origin else None))
             continue
-        corners = box_corners_model(info) @ R.T + t
+        corners = transform_points(box_corners_model(info), R, t)
         placed = [s for s in project_segments(corners, BOX_EDGES, K, scale, size) if s is not None]
         for a, b in placed:
             draw.line([a, b], fill=colour, width=line)
@@ -246,5 +246,5 @@ def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, spl
         sheet.paste(tile, (x, y + CAPTION_HEIGHT))
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out)
+    write_image_atomic(out, sheet)
     return out

@@ -1,8 +1,10 @@
 """`synthgen check`: verify a rendered dataset against its manifest, its config and its meshes.
 
-Every check has a stable short name (`CHECKS`); a failure names the shard (its path
-relative to the dataset folder), the sample key and the instance (0-based index into the
-sample's gt.json list) where it applies.
+The public name is `synthgen.qa.check_dataset` (`from synthgen.qa import check_dataset`);
+this module holds the checks. Every check has a stable short name (`CHECKS`); a failure
+names the shard (its path relative to the dataset folder), the sample key and the
+instance (0-based index into the sample's gt.json list) where it applies. The manifest
+files are read through synthgen.dataset.manifest.
 
     manifest      DIR/dataset.json exists, parses, has the format fields, was written by
                   this format version, its config rebuilds into a SceneConfig whose hash is
@@ -46,7 +48,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,16 @@ from typing import Any
 
 import numpy as np
 
+from synthgen.dataset.manifest import (
+    FORMAT,
+    FORMAT_VERSION,
+    key_to_shard_path,
+    manifest_path,
+    read_key_to_shard,
+    read_manifest,
+    shard_index,
+    shard_relpath,
+)
 from synthgen.scene.config import (
     AugmentationConfig,
     BackgroundConfig,
@@ -81,7 +92,6 @@ CHECKS = ("manifest", "checksum", "key_to_shard", "decode", "spec", "bounds", "i
 MASK_MIN_IOU = 0.99
 _BOUNDS_TOL_M = 1e-7  # 0.1 micrometre: float noise of mm on disk and of undoing Rz, nothing more
 _SPEC_TOL = 1e-9
-_SHARD_RE = re.compile(r"^shard-(\d+)\.tar$")
 _SECTIONS: dict[str, type] = {
     "camera": CameraConfig,
     "objects": ObjectsConfig,
@@ -127,7 +137,7 @@ class Failure:
 
 @dataclass
 class CheckReport:
-    """What `check_dataset` found.
+    """What `check_dataset` (synthgen.qa.check_dataset) found.
 
     Attributes:
         path: the dataset folder.
@@ -554,20 +564,12 @@ def _check_sample(
 
 
 def _load_manifest(root: Path, report: CheckReport) -> dict[str, Any] | None:
-    from synthgen.dataset.pipeline import FORMAT, FORMAT_VERSION
-
-    path = root / "dataset.json"
-    if not path.is_file():
-        report.add("manifest", f"{path}: missing (expected a dataset folder written by synthgen render)")
-        return None
     try:
-        manifest = json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError, OSError) as exc:
-        report.add("manifest", f"{path}: not valid JSON ({exc}); rerun synthgen render into a new folder")
+        manifest = read_manifest(root)
+    except (FileNotFoundError, ValueError) as exc:  # missing, not JSON, not an object: the message names the file
+        report.add("manifest", str(exc))
         return None
-    if not isinstance(manifest, dict):
-        report.add("manifest", f"{path}: expected a JSON object, got {type(manifest).__name__}")
-        return None
+    path = manifest_path(root)
     missing = [k for k in ("format", "format_version", "config", "config_hash", "shards", "state") if k not in manifest]
     if missing:
         report.add("manifest", f"{path}: missing field(s) {missing}")
@@ -608,9 +610,7 @@ def _check_config(manifest: dict[str, Any], report: CheckReport) -> SceneConfig 
     elif config_hash(config) != raw:
         report.add("manifest", "the recorded config does not rebuild into the same SceneConfig (hash differs)")
     out = config.output
-    planned = [
-        f"{t.split}/{t.name}" if t.split else t.name for t in plan_shards(out.images, out.shard_size, out.splits)
-    ]
+    planned = [shard_relpath(t.split, t.name) for t in plan_shards(out.images, out.shard_size, out.splits)]
     unplanned = sorted(set(manifest["shards"]) - set(planned))
     if unplanned:
         report.add("manifest", f"shards {unplanned} are listed but not planned by the config ({len(planned)} shards)")
@@ -642,6 +642,8 @@ def _shard_samples(path: Path, rel: str, report: CheckReport) -> Iterator[tuple[
 
 def check_dataset(path: str | Path, max_samples: int | None = None) -> CheckReport:
     """Check a dataset folder written by `synthgen render` (see the module docstring for each check).
+
+    Public as `synthgen.qa.check_dataset`.
 
     Args:
         path: the dataset folder (holding dataset.json).
@@ -675,8 +677,7 @@ def check_dataset(path: str | Path, max_samples: int | None = None) -> CheckRepo
     for rel, record in sorted(manifest["shards"].items()):
         report.checked_shards += 1
         split, _, name = rel.rpartition("/")
-        match = _SHARD_RE.match(name)
-        index = int(match.group(1)) if match else None
+        index = shard_index(name)
         if index is None:
             report.add("key_to_shard", f"shard name {name!r} is not shard-NNNNNN.tar", rel)
         splits.setdefault(split, {})[index] = rel
@@ -749,9 +750,9 @@ def _check_key_to_shard(
     root: Path, split: str, shards: dict[int | None, str], locations, unreadable: set, report: CheckReport
 ) -> None:
     """DIR[/split]/key_to_shard.json against the keys actually found in the split's shards."""
-    path = root / split / "key_to_shard.json" if split else root / "key_to_shard.json"
+    path = key_to_shard_path(root, split)
     try:
-        mapping = json.loads(path.read_text())
+        mapping = read_key_to_shard(root, split)
     except FileNotFoundError:
         report.add("key_to_shard", f"{path}: missing")
         return

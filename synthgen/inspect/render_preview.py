@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from synthgen.core.files import write_image_atomic
+
 __all__ = ["write_render_preview"]
 
 _PALETTE = np.array(
@@ -63,5 +65,5 @@ def write_render_preview(scene: str | Path, out: str | Path, n_images: int = 4, 
         )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out)
+    write_image_atomic(out, sheet)
     return out

@@ -28,7 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from synthgen.core.files import write_image_atomic
 from synthgen.core.fonts import load_font
+from synthgen.core.geometry import project_points
 from synthgen.dataset import bop_io
 from synthgen.dataset.manifest import dataset_shards, instance_class_names, load_manifest
 
@@ -106,7 +108,7 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
     keys, per_image = [], []
     names: list[str] = []
     obj_ids: list[int] = []
-    t_all, R_all, K_all, visib, in_view = [], [], [], [], []
+    t_all, R_all, K_all, uv_all, visib, in_view = [], [], [], [], [], []
     for entry in shards:
         for key, members in iter_shard(entry.path):
             where = f"{entry.path}:{key}"
@@ -122,13 +124,17 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
             fractions = (ours or {}).get("in_view_fract")
             if not isinstance(fractions, list) or len(fractions) != len(gt):
                 fractions = [math.nan] * len(gt)
+            ts = []
             for g, info, fraction in zip(gt, gt_info, fractions, strict=True):
                 R, t = bop_io.pose_from_bop(g["cam_R_m2c"], g["cam_t_m2c"])
                 R_all.append(R)
-                t_all.append(t)
+                ts.append(t)
                 K_all.append(K)
                 visib.append(float(info.get("visib_fract", math.nan)))
                 in_view.append(float(fraction))
+            with np.errstate(divide="ignore", invalid="ignore"):  # an origin at z = 0 has no projection
+                uv_all.append(project_points(np.array(ts, dtype=np.float64).reshape(-1, 3), K))  # model origins
+            t_all += ts
             names += instance_class_names(ids, ours)
             obj_ids += ids
             keys.append(key)
@@ -138,9 +144,8 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
     t = np.array(t_all, dtype=np.float64).reshape(n, 3)
     R = np.array(R_all, dtype=np.float64).reshape(n, 3, 3)
     K = np.array(K_all, dtype=np.float64).reshape(n, 3, 3)
-    uvw = np.einsum("nij,nj->ni", K, t)
+    uv = np.concatenate(uv_all).reshape(n, 2) if uv_all else np.zeros((0, 2))
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = uvw[:, :2] / uvw[:, 2:3]
         view = -np.einsum("nji,nj->ni", R, t) / np.linalg.norm(t, axis=1, keepdims=True)
     cos_angle = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
 
@@ -584,5 +589,5 @@ def write_stats(dataset_dir: str | Path, out_png: str | Path, split: str | None 
         draw.line([(x, HEADER_HEIGHT), (x, sheet.size[1])], fill=(210, 210, 210))
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out)
+    write_image_atomic(out, sheet)
     return out
