@@ -83,11 +83,13 @@ def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, 
 def _loader_rate(data: str, workers: int, batches: int, batch: int) -> float:
     import dataclasses
 
-    from train.loop import TrainSettings, ppn_loader, resolve_split
+    from train.data import make_loader
     from train.models.ppn import ppn_config
+    from train.run_folder import TrainSettings, resolve_split
 
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
-    loader = ppn_loader(data, resolve_split(data, "train"), ppn_config("tiny", 1).input_size, settings, True, 8)
+    loader = make_loader(data, split=resolve_split(data, "train"), input_size=ppn_config("tiny", 1).input_size,
+                         max_objects=8, **settings.loader_kwargs(train=True))  # fmt: skip
     it = iter(loader)
     next(it)  # worker start-up and the first batch are not the steady state
     t0 = time.perf_counter()
@@ -103,15 +105,17 @@ def _loader_wait(data: str, workers: int, steps: int, batch: int) -> tuple[float
 
     import torch
 
+    from train.data import make_loader
     from train.decode import decode_poses
-    from train.loop import TrainSettings, ppn_loader, resolve_split
     from train.losses import ppn_loss
     from train.models.ppn import PPN, ppn_config
+    from train.run_folder import TrainSettings, resolve_split
     from train.targets import build_ppn_targets
 
     cfg = ppn_config("tiny", 1)
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
-    loader = ppn_loader(data, resolve_split(data, "train"), cfg.input_size, settings, True, 8)
+    loader = make_loader(data, split=resolve_split(data, "train"), input_size=cfg.input_size, max_objects=8,
+                         **settings.loader_kwargs(train=True))  # fmt: skip
     model = PPN(cfg)
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     points = torch.rand(1, 500, 3) * 0.016 - 0.008

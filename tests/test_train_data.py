@@ -196,3 +196,16 @@ def test_a_brace_pattern_with_workers_sees_every_sample_once(dataset):
     folder = dataset[0]
     pattern = f"file:{folder}/shard-{{000000..{SHARDS - 1:06d}}}.tar"
     assert sorted(loader_keys(make_loader(pattern, batch_size=5, num_workers=2))) == all_keys()
+
+
+def test_make_loader_resizes_to_the_input_size_and_keeps_the_stored_K(dataset, decoded):
+    loader = make_loader(dataset[1], batch_size=2, num_workers=1, shuffle_shards=False, input_size=32)
+    batch = next(iter(loader))
+    assert tuple(batch["image"].shape) == (2, 3, 32, 32)
+    d = decoded[batch["key"][0]]
+    np.testing.assert_allclose(batch["K_source"][0].numpy(), d["K"], rtol=0, atol=1e-6)
+    assert batch["K"][0, 0, 0].item() == pytest.approx(d["K"][0][0] * 32 / W, rel=1e-6)
+    augmented = next(iter(make_loader(dataset[1], batch_size=2, num_workers=0, input_size=32, augment=True)))
+    assert tuple(augmented["image"].shape) == (2, 3, 32, 32)
+    with pytest.raises(ValueError, match="needs input_size"):
+        make_loader(dataset[0], batch_size=2, num_workers=0, augment=True)

@@ -1,4 +1,8 @@
-"""Real training of the tiny PPN on a small rendered dataset: loss falls, checkpoints, exact resume, eval, CLI."""
+"""Real training of the tiny PPN on a small rendered dataset: loss falls, checkpoints, exact resume, eval, CLI.
+
+Also: a run whose train and val data are only shard URLs (models folder recorded in run.json), and
+a run.json of the older layout ("ppn_config") that still loads.
+"""
 
 from __future__ import annotations
 
@@ -14,10 +18,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.pipeline import run_render
 from synthgen.scene.config import load_scene_config
 from train.__main__ import main
-from train.loop import RunError, TrainSettings, train_ppn
+from train.loop import train_run
+from train.run_folder import RunError, TrainSettings
+from train.workflow import train_and_evaluate
 
 pytestmark = pytest.mark.slow
 
@@ -47,7 +54,9 @@ def log_rows(run: Path, kind: str = "train") -> list[dict[str, str]]:
 
 def test_tiny_ppn_loss_falls_and_the_run_is_evaluated(dataset, tmp_path):
     run = tmp_path / "run"
-    result = train_ppn(str(dataset), str(dataset), run, replace(FAST, epochs=12), progress=False, log=lambda s: None)
+    result = train_and_evaluate(
+        str(dataset), str(dataset), run, replace(FAST, epochs=12), progress=False, log=lambda s: None
+    )
     rows = log_rows(run)
     first, last = float(rows[0]["loss"]), float(rows[-1]["loss"])
     first_pose, last_pose = float(rows[0]["pose_mm"]), float(rows[-1]["pose_mm"])
@@ -65,12 +74,12 @@ def test_tiny_ppn_loss_falls_and_the_run_is_evaluated(dataset, tmp_path):
 
 def test_a_stopped_run_resumes_to_exactly_the_weights_of_an_uninterrupted_one(dataset, tmp_path):
     settings = replace(FAST, epochs=3, shuffle_buffer=4, augment=True)  # 9 steps, augmentation and shuffling on
-    train_ppn(str(dataset), None, tmp_path / "straight", settings, progress=False, log=lambda s: None)
-    stopped = train_ppn(str(dataset), None, tmp_path / "resumed", settings, progress=False, stop_after_steps=4,
+    train_run(str(dataset), None, tmp_path / "straight", settings, progress=False, log=lambda s: None)
+    stopped = train_run(str(dataset), None, tmp_path / "resumed", settings, progress=False, stop_after_steps=4,
                         log=lambda s: None)  # fmt: skip
     assert stopped == {"step": 4, "stopped": True}
     messages: list[str] = []
-    train_ppn(str(dataset), None, tmp_path / "resumed", settings, progress=False, log=messages.append)
+    train_run(str(dataset), None, tmp_path / "resumed", settings, progress=False, log=messages.append)
     assert any("resuming" in m and "step 4" in m for m in messages)
     a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=False)
     b = torch.load(tmp_path / "resumed" / "checkpoints" / "last.pt", weights_only=False)
@@ -81,9 +90,9 @@ def test_a_stopped_run_resumes_to_exactly_the_weights_of_an_uninterrupted_one(da
 
 
 def test_resuming_with_other_settings_is_an_error_naming_the_setting(dataset, tmp_path):
-    train_ppn(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1), progress=False, log=lambda s: None)
+    train_run(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1), progress=False, log=lambda s: None)
     with pytest.raises(RunError, match=r"lr: 0.001 -> 0.01.*new --out"):
-        train_ppn(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1, lr=0.01), progress=False)
+        train_run(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1, lr=0.01), progress=False)
 
 
 def test_cli_trains_and_evaluates_writing_the_json_report(dataset, tmp_path, capsys):
@@ -108,11 +117,20 @@ def test_cli_names_a_missing_run_folder(tmp_path, capsys):
     assert "run.json: missing" in capsys.readouterr().err
 
 
+# `python -m train` with SIGINT back to Python's default handler first: a child inherits the
+# disposition of its parent, and one started from a backgrounded shell has SIGINT ignored.
+TRAIN_CLI_WITH_SIGINT = (
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "from train.__main__ import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signalled_training_run_saves_a_checkpoint_and_the_same_command_resumes(dataset, tmp_path, sig):
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "train", "ppn", "--data", str(dataset), "--out", str(run), "--epochs", "50",
-           "--batch-size", "4", "--workers", "0", "--no-progress", "--checkpoint-every", "100000"]  # fmt: skip
+    cmd = [sys.executable, "-c", TRAIN_CLI_WITH_SIGINT, "ppn", "--data", str(dataset), "--out", str(run),
+           "--epochs", "50", "--batch-size", "4", "--workers", "0", "--no-progress",
+           "--checkpoint-every", "100000"]  # fmt: skip
     repo = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     deadline = time.time() + 120
@@ -126,7 +144,7 @@ def test_a_signalled_training_run_saves_a_checkpoint_and_the_same_command_resume
     assert b"checkpoint saved" in out
     messages: list[str] = []
     settings = replace(TrainSettings(), epochs=50, batch_size=4, num_workers=0, checkpoint_every=100000)
-    again = train_ppn(str(dataset), None, run, settings, progress=False, stop_after_steps=step + 1, log=messages.append)
+    again = train_run(str(dataset), None, run, settings, progress=False, stop_after_steps=step + 1, log=messages.append)
     assert again == {"step": step + 1, "stopped": True}
     assert any(f"resuming {run} at step {step}" in m for m in messages)
 
@@ -139,6 +157,8 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
 
     from train.data import ShardStream, collate_samples
     from train.evaluate import PoseStatistics, evaluate_model
+    from train.methods import MethodContext
+    from train.methods.ppn import PPNMethod
     from train.metrics import build_report
     from train.models.ppn import ppn_config
     from train.objects import load_object_set
@@ -176,8 +196,9 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
         def forward(self, images):
             return self.queue.pop(0)
 
-    objects = load_object_set(dataset, [1], n_points=2000)
-    records, _ = evaluate_model(Oracle(), batches, objects, stats, cfg, progress=False, baseline=False)
+    objects = load_object_set(dataset / "models", [1], n_points=2000)
+    method = PPNMethod(cfg, MethodContext(TrainSettings(), objects, stats, torch.device("cpu")), model=Oracle())
+    records, _ = evaluate_model(method, batches, objects, stats, progress=False, baseline=False)
     row = build_report(records)["overall"]["pooled"]
     assert row["n"] == sum(int(b["valid"].sum()) for b in batches) > 0
     for key in ("add_s_10pct", "add_s_2cm", "proj2d_5px"):
@@ -185,3 +206,59 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
     assert row["add_s_auc"] > 99.5
     assert max(r["add_m"] for r in records) < 1e-4
     assert not math.isnan(max(r["proj2d_px"] for r in records))
+
+
+def shard_urls(dataset: Path, split: str, scheme: str) -> str:
+    """The split's shards as "::"-joined WebDataset URLs: "pipe:cat PATH" or "file://PATH"."""
+    paths = [Path(entry.path).resolve() for entry in dataset_shards(dataset, split)]
+    assert paths, split
+    return "::".join(f"pipe:cat {p}" if scheme == "pipe" else f"file://{p}" for p in paths)
+
+
+def test_a_run_on_shard_urls_only_reaches_its_final_evaluation_and_eval_finds_the_models(dataset, tmp_path, capsys):
+    train_urls, val_urls = shard_urls(dataset, "train", "pipe"), shard_urls(dataset, "val", "file")
+    models = dataset / "models"
+    run = tmp_path / "url_run"
+    args = ["ppn", "--data", train_urls, "--val", val_urls, "--out", str(run), "--epochs", "1", "--batch-size", "4",
+            "--workers", "0", "--no-progress", "--device", "cpu"]  # fmt: skip
+    assert main(args) == 2  # URLs only: no models folder to find
+    assert "--models" in capsys.readouterr().err
+    assert main([*args, "--models", str(models)]) == 0
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["method"] == "ppn" and meta["method_config"]["name"] == "tiny"
+    assert meta["models"] == str(models.resolve())
+    for name in ("report.json", "report.csv", "baseline.json", "baseline.csv", "records.csv"):
+        assert (run / "eval" / name).exists(), name
+    assert (run / "predictions.png").exists()
+    capsys.readouterr()
+    out_json = tmp_path / "eval.json"
+    assert main(["eval", "--run", str(run), "--data", val_urls, "--json", str(out_json), "--no-progress"]) == 0
+    assert "Per class" in capsys.readouterr().out
+    assert json.loads(out_json.read_text())["overall"]["pooled"]["n"] > 0
+    sheet = tmp_path / "sheet.png"
+    assert main(["show", "--run", str(run), "--data", val_urls, "--out", str(sheet), "--n", "2",
+                 "--models", str(models)]) == 0  # fmt: skip
+    assert sheet.stat().st_size > 1000
+    assert main(["eval", "--run", str(run), "--data", val_urls, "--models", str(tmp_path)]) == 2
+    assert f"--models {tmp_path}: no models_info.json" in capsys.readouterr().err
+
+
+def test_a_run_json_of_the_older_layout_still_loads_evaluates_and_resumes(dataset, tmp_path, capsys):
+    run = tmp_path / "old_run"
+    train_run(str(dataset), None, run, replace(FAST, epochs=1), progress=False, log=lambda s: None)
+    meta = json.loads((run / "run.json").read_text())
+    meta["ppn_config"] = meta.pop("method_config")
+    del meta["method"], meta["models"]
+    (run / "run.json").write_text(json.dumps(meta))
+    assert main(["eval", "--run", str(run), "--data", str(dataset), "--no-progress", "--max-images", "2"]) == 0
+    # Shard URLs and no --models: the run's training data folder is the models folder, as before.
+    val_urls = shard_urls(dataset, "val", "file")
+    assert main(["eval", "--run", str(run), "--data", val_urls, "--no-progress", "--max-images", "2"]) == 0
+    assert "PPN tiny on" in capsys.readouterr().out
+    messages: list[str] = []
+    result = train_run(str(dataset), None, run, replace(FAST, epochs=2), progress=False, log=messages.append)
+    assert result == {"step": 6, "stopped": False}
+    assert any("resuming" in m and "step 3" in m for m in messages)
+    rewritten = json.loads((run / "run.json").read_text())
+    assert rewritten["method"] == "ppn" and rewritten["method_config"] == meta["ppn_config"]
+    assert "ppn_config" not in rewritten and rewritten["models"] == str((dataset / "models").resolve())

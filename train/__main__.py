@@ -1,50 +1,64 @@
-"""`python -m train`: train a PPN on synthgen shards, or evaluate a run.
+"""`python -m train`: train a network on synthgen shards (PPN today; further methods register in
+train/methods and get a command of their name), evaluate a run, or draw its predictions.
 
-python -m train ppn --data DIR|URL --val DIR --out RUN [--config tiny|full] [--epochs E]
+python -m train ppn --data DIR|URL --val DIR|URL --out RUN [--config tiny|full] [--epochs E]
                     [--max-minutes M] [--device cpu|cuda] [--weights FILE] [--models DIR] ...
-python -m train eval --run RUN --data DIR|URL [--json FILE] [--split S] [--device cpu|cuda]
+python -m train eval --run RUN --data DIR|URL [--models DIR] [--json FILE] [--split S] [--device cpu|cuda]
+python -m train show --run RUN --data DIR|URL --out PNG [--models DIR] [--n N] [--split S]
+
+A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png) when it has
+--val. The BOP models folder is DATA/models for a dataset folder; with shard URLs give --models
+once when training: it is recorded in RUN/run.json, so `eval` and `show` find it (their
+--models overrides it).
+
+Library entry points (for scripts): train.workflow.train_and_evaluate (what `python -m train ppn` does),
+train.evaluate.evaluate_run (what `eval` does), train.visualize.draw_predictions (`show`).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import signal
 import sys
-import threading
 
 __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    from train.loop import TrainSettings
+    from train.methods import METHODS
+    from train.run_folder import TrainSettings
 
     defaults = TrainSettings()
     p = argparse.ArgumentParser(prog="python -m train", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
-    t = sub.add_parser("ppn", help="train (or resume) a Pose Proposal Network")
-    t.add_argument("--data", required=True, help="training shards: a dataset folder (its train split) or URLs")
-    t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
-    t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
-    t.add_argument("--config", choices=("tiny", "full"), default=defaults.config, help="PPN size (default tiny)")
-    t.add_argument("--epochs", type=int, default=defaults.epochs)
-    t.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget; the schedule is fitted to it")
-    t.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
-    t.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    t.add_argument("--lr", type=float, default=defaults.lr)
-    t.add_argument("--seed", type=int, default=defaults.seed)
-    t.add_argument("--workers", type=int, default=defaults.num_workers, help="DataLoader workers")
-    t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
-    t.add_argument("--models", help="BOP models folder (default: DATA/models)")
-    t.add_argument("--no-augment", action="store_true", help="no online augmentation")
-    t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=defaults.pose_loss,
-                   help="L_pose: rotation and translation parts apart (default) or Eq. 3.8 as written")  # fmt: skip
-    t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
-    t.add_argument("--val-every", type=int, default=defaults.val_every, help="epochs (0: only at the end)")
-    t.add_argument("--no-progress", action="store_true")
+    for spec in METHODS.values():
+        t = sub.add_parser(spec.name, help=spec.summary)
+        t.add_argument("--data", required=True, help="training shards: a dataset folder (its train split) or URLs")
+        t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
+        t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
+        t.add_argument("--config", choices=spec.configs, default=defaults.config,
+                       help=f"network size (default {defaults.config})")  # fmt: skip
+        t.add_argument("--epochs", type=int, default=defaults.epochs)
+        t.add_argument("--max-minutes", type=float, default=None,
+                       help="wall-clock budget; the schedule is fitted to it")  # fmt: skip
+        t.add_argument("--device", default="cuda" if _cuda() else "cpu",
+                       help="cpu or cuda (default: cuda when present)")  # fmt: skip
+        t.add_argument("--batch-size", type=int, default=defaults.batch_size)
+        t.add_argument("--lr", type=float, default=defaults.lr)
+        t.add_argument("--seed", type=int, default=defaults.seed)
+        t.add_argument("--workers", type=int, default=defaults.num_workers, help="DataLoader workers")
+        t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
+        t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
+        t.add_argument("--no-augment", action="store_true", help="no online augmentation")
+        t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=defaults.pose_loss,
+                       help="L_pose: rotation and translation parts apart (default) or Eq. 3.8 as written")  # fmt: skip
+        t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
+        t.add_argument("--val-every", type=int, default=defaults.val_every, help="epochs (0: only at the end)")
+        t.add_argument("--no-progress", action="store_true")
     e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
     e.add_argument("--run", required=True, help="a folder written by `python -m train ppn`")
     e.add_argument("--data", required=True, help="a dataset folder (its val split when it has one) or URLs")
+    e.add_argument("--models", help="BOP models folder (default: DATA/models, else the run's recorded one)")
     e.add_argument("--split", help="the dataset split to evaluate (default: val if present, else all)")
     e.add_argument("--json", help="also write the model's report as JSON here (and CSV beside it)")
     e.add_argument("--checkpoint", choices=("best", "last"), default="best")
@@ -55,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--run", required=True)
     s.add_argument("--data", required=True)
     s.add_argument("--out", required=True, help="PNG to write")
+    s.add_argument("--models", help="BOP models folder (default: DATA/models, else the run's recorded one)")
     s.add_argument("--n", type=int, default=8)
     s.add_argument("--split")
     s.add_argument("--device", default="cpu")
@@ -67,18 +82,15 @@ def _cuda() -> bool:
     return torch.cuda.is_available()
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt  # SIGTERM (a scheduler stopping the job) saves a checkpoint like Ctrl-C
-
-
 def main(argv: list[str] | None = None) -> int:
+    """Run the CLI (module docstring); returns the exit status (0, 2 on a usage error, 130 when interrupted)."""
     args = _parser().parse_args(argv)
-    if args.command == "ppn" and threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _interrupt)
-    from train.loop import RunError, TrainSettings, train_ppn
+    from train.methods import METHODS
+    from train.run_folder import RunError, TrainSettings
+    from train.workflow import train_and_evaluate
 
     try:
-        if args.command == "ppn":
+        if args.command in METHODS:
             settings = dataclasses.replace(
                 TrainSettings(),
                 config=args.config,
@@ -94,17 +106,20 @@ def main(argv: list[str] | None = None) -> int:
                 checkpoint_every=args.checkpoint_every,
                 val_every=args.val_every,
             )
-            train_ppn(args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress)
+            train_and_evaluate(
+                    args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress,
+                    method=args.command,
+                )  # fmt: skip
         elif args.command == "show":
             from train.visualize import draw_predictions
 
-            print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device))
+            print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device, models=args.models))
         else:
             from train.evaluate import evaluate_run
 
             evaluate_run(
-                args.run, args.data, args.split, json_path=args.json, device=args.device,
-                checkpoint=args.checkpoint, max_images=args.max_images, progress=not args.no_progress,
+                args.run, args.data, args.split, json_path=args.json, device=args.device, checkpoint=args.checkpoint,
+                max_images=args.max_images, progress=not args.no_progress, models=args.models,
             )  # fmt: skip
     except KeyboardInterrupt:
         return 130

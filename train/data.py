@@ -9,7 +9,7 @@ ranks and workers. Splitting is by shard, so ranks and workers get whole shards 
 with no shard yields nothing; ranks may get different sample counts).
 
 A sample becomes a dict of tensors with the instances padded to `max_objects`
-(DESIGN.md, "Shards"; units converted by synthgen.dataset.bop_io on decode):
+(docs/architecture.md, "Dataset on disk"; units converted by synthgen.dataset.bop_io on decode):
 
     image        (3, H, W) float32 in [0, 1], sRGB as stored
     K            (3, 3) float32 pixels
@@ -23,6 +23,10 @@ A sample becomes a dict of tensors with the instances padded to `max_objects`
     masks_visib  (M, H, W) bool visible pixels, only with decode_masks
     key          str, the sample key
     K_source     (3, 3) float32, only after a train.transforms resize: K of the image as stored
+
+`make_loader` is the trainer's one DataLoader builder: training, validation, evaluation, the
+benchmarks and the tests all read through it (a run's settings give its arguments:
+train.run_folder.TrainSettings.loader_kwargs).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.shards import decode_sample, iter_shard
+from train.transforms import InputResize, OnlineAugment
 
 __all__ = ["ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
 
@@ -303,6 +308,8 @@ def make_loader(
     pin_memory: bool | None = None,
     prefetch_factor: int = 4,
     drop_last: bool = False,
+    input_size: int | None = None,
+    augment: bool = False,
     **kw: Any,
 ) -> DataLoader:
     """A DataLoader over `ShardStream(source, **kw)` batched with `collate_samples`.
@@ -310,7 +317,24 @@ def make_loader(
     Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before
     each `iter(loader)`); each prefetches `prefetch_factor` batches. pin_memory defaults to
     whether CUDA is available.
+
+    Args:
+        source, kw: as ShardStream (split, shuffle_shards, shuffle_buffer, seed, max_objects, ...).
+        batch_size, num_workers, drop_last: as torch's DataLoader.
+        input_size: resize every image to input_size x input_size with K updated
+            (train.transforms.InputResize), so each sample also has "K_source"; None: as stored.
+        augment: with input_size, train.transforms.OnlineAugment (crop-zoom and colour jitter,
+            then the resize) instead of the plain resize.
+
+    Raises:
+        ValueError: augment without input_size, or input_size together with a transform.
     """
+    if input_size is not None:
+        if kw.get("transform") is not None:
+            raise ValueError("make_loader: give input_size or transform, not both")
+        kw["transform"] = OnlineAugment(input_size) if augment else InputResize(input_size)
+    elif augment:
+        raise ValueError("make_loader: augment=True needs input_size (the network input the crop is resized to)")
     dataset = ShardStream(source, **kw)
     workers = num_workers > 0
     return DataLoader(

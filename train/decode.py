@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import torch
 
+from train.geometry import project
+
 __all__ = [
     "NMS_IOU",
     "Detection",
@@ -126,8 +128,7 @@ def projected_boxes(R: torch.Tensor, t: torch.Tensor, corners: torch.Tensor, K: 
         R: (N, 3, 3). t: (N, 3) metres. corners: (8, 3) metres. K: (3, 3).
     """
     cam = corners.unsqueeze(0) @ R.transpose(1, 2) + t.unsqueeze(1)  # (N, 8, 3)
-    uvw = cam @ K.T
-    uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(1e-6)
+    uv = project(cam, K, min_depth=1e-6)
     return torch.cat([uv.min(dim=1).values, uv.max(dim=1).values], dim=1)
 
 

@@ -6,8 +6,13 @@ increasing distance between the projected centres, each detection used once; an 
 without a detection is a failure in every metric (error = inf). Errors are measured in the image
 as stored (2D-Proj in its pixels, with its K), not at the network's input size.
 
-Classification accuracy (several classes only): the class with the highest confidence at the
-instance's centre cell is the predicted class.
+Classification accuracy (several classes only): the class the method predicts at the instance
+(train.methods.base.Method.predicted_classes; PPN: the class with the highest confidence at the
+instance's centre cell).
+
+Every prediction goes through the method interface (Method.predict: detections per image), so
+the evaluation serves any registered method (PPN today; further methods register in train/methods).
+`evaluate_run` reads a run folder through train.run_folder.load_run.
 
 The baseline, `MeanPoseBaseline`, predicts for every instance of a class that class's mean
 training pose (mean translation, and the rotation nearest the mean rotation matrix): the score a
@@ -16,37 +21,43 @@ network must beat to have learned anything from the image.
 
 from __future__ import annotations
 
+import csv
 import math
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from synthgen.core.files import atomic_open
+from synthgen.core.geometry import project_points
 from train import metrics
+from train.data import make_loader
 from train.decode import Detection
+from train.methods.base import Method
 from train.objects import ObjectSet
+from train.pose_stats import PoseStatistics, pose_statistics
+from train.run_folder import load_run, resolve_split
 
 __all__ = [
+    "RECORD_FIELDS",
     "MeanPoseBaseline",
     "PoseStatistics",
-    "box_corners",
+    "batch_instances",
     "evaluate_model",
     "evaluate_run",
     "instance_records",
     "match_detections",
     "matched_estimates",
     "pose_statistics",
-    "predict",
     "write_records",
 ]
 
 
-def _project(K: np.ndarray, t: np.ndarray) -> np.ndarray:
-    uvw = np.asarray(K, np.float64) @ np.asarray(t, np.float64)
-    return uvw[:2] / max(uvw[2], 1e-9)
+def _centre(K: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(2,) pixel projection of the model origin at t (metres)."""
+    return project_points(np.asarray(t, np.float64)[None], K)[0]
 
 
 def match_detections(
@@ -55,10 +66,10 @@ def match_detections(
     """For each ground-truth instance, the index of its detection in `detections` or None (module docstring)."""
     pairs = []
     for i, (k, t) in enumerate(zip(gt_classes, gt_t, strict=True)):
-        c = _project(K, t)
+        c = _centre(K, t)
         for j, det in enumerate(detections):
             if det.class_index == k:
-                pairs.append((float(np.linalg.norm(_project(K, det.t.double().cpu().numpy()) - c)), i, j))
+                pairs.append((float(np.linalg.norm(_centre(K, det.t.double().cpu().numpy()) - c)), i, j))
     match: list[int | None] = [None] * len(gt_classes)
     used: set[int] = set()
     for _, i, j in sorted(pairs):
@@ -135,77 +146,6 @@ def instance_records(
     return records
 
 
-@dataclass(frozen=True)
-class PoseStatistics:
-    """Training-set pose statistics per class: mean translation (metres), mean rotation, count.
-
-    depth_ref (metres) and focal_ref (pixels, of the network input) are the reference depth and
-    focal length of the PPN's depth output (train.decode).
-    """
-
-    mean_t: dict[int, list[float]]
-    mean_R: dict[int, list[list[float]]]
-    counts: dict[int, int]
-    depth_ref: float
-    focal_ref: float | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "mean_t": {str(k): v for k, v in self.mean_t.items()},
-            "mean_R": {str(k): v for k, v in self.mean_R.items()},
-            "counts": {str(k): v for k, v in self.counts.items()},
-            "depth_ref": self.depth_ref,
-            "focal_ref": self.focal_ref,
-        }
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any]) -> PoseStatistics:
-        return cls(
-            mean_t={int(k): v for k, v in data["mean_t"].items()},
-            mean_R={int(k): v for k, v in data["mean_R"].items()},
-            counts={int(k): int(v) for k, v in data["counts"].items()},
-            depth_ref=float(data["depth_ref"]),
-            focal_ref=None if data.get("focal_ref") is None else float(data["focal_ref"]),
-        )
-
-
-def _nearest_rotation(M: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
-def pose_statistics(
-    instances: Iterable[tuple[int, np.ndarray, np.ndarray]], focal_ref: float | None = None
-) -> PoseStatistics:
-    """Mean pose per class and the geometric-mean depth over (obj_id, R, t) instances.
-
-    The mean rotation is the rotation nearest (Frobenius) the mean rotation matrix (chordal L2 mean).
-
-    Raises:
-        ValueError: no instances.
-    """
-    sums_t: dict[int, np.ndarray] = {}
-    sums_R: dict[int, np.ndarray] = {}
-    counts: dict[int, int] = {}
-    log_z = []
-    for obj_id, R, t in instances:
-        obj_id = int(obj_id)
-        sums_t[obj_id] = sums_t.get(obj_id, np.zeros(3)) + np.asarray(t, np.float64)
-        sums_R[obj_id] = sums_R.get(obj_id, np.zeros((3, 3))) + np.asarray(R, np.float64)
-        counts[obj_id] = counts.get(obj_id, 0) + 1
-        log_z.append(math.log(max(float(t[2]), 1e-6)))
-    if not counts:
-        raise ValueError("pose_statistics: no instances in the training data")
-    return PoseStatistics(
-        mean_t={k: (sums_t[k] / n).tolist() for k, n in counts.items()},
-        mean_R={k: _nearest_rotation(sums_R[k] / n).tolist() for k, n in counts.items()},
-        counts=counts,
-        depth_ref=float(math.exp(np.mean(log_z))),
-        focal_ref=focal_ref,
-    )
-
-
 class MeanPoseBaseline:
     """Predicts each class's mean training pose for every instance of it (module docstring)."""
 
@@ -228,68 +168,24 @@ def batch_instances(batch: dict[str, Any]) -> Iterator[tuple[int, list[int], lis
         yield b, ids, poses
 
 
-def predicted_classes_at_centres(conf: torch.Tensor, K: torch.Tensor, poses, input_size: int) -> list[int]:
-    """Class index with the highest confidence at each instance's centre cell. conf: (C, S, S)."""
-    from train.targets import centre_cells
-
-    S = conf.shape[-1]
-    out = []
-    for _, t in poses:
-        cell, _ = centre_cells(K.double(), torch.as_tensor(t), input_size, S)
-        gx, gy = int(cell[0]), int(cell[1])
-        out.append(int(conf[:, gy, gx].argmax()))
-    return out
-
-
-@torch.no_grad()
-def predict(
-    model: torch.nn.Module,
-    images: torch.Tensor,
-    K: torch.Tensor,
-    stats: PoseStatistics,
-    corners: torch.Tensor,
-    conf_threshold: float,
-    device: torch.device | str = "cpu",
-) -> tuple[Any, list[list[Detection]]]:
-    """One PPN pass: every cell's pose (train.decode.PPNPoses, float32 on the CPU) and each image's detections.
-
-    Args:
-        images: (B, 3, N, N) at the model's input size. K: (B, 3, 3) of the input.
-        stats: the run's pose statistics (depth_ref, focal_ref). corners: (C, 8, 3) box corners, metres.
-    """
-    from train.decode import PPNPoses, decode_poses, detect
-
-    size = images.shape[-1]
-    poses = decode_poses(model(images.to(device)), K.to(device), size, stats.depth_ref, stats.focal_ref)
-    poses = PPNPoses(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
-    return poses, detect(poses, K, corners, conf_threshold)
-
-
-def box_corners(objects: ObjectSet) -> torch.Tensor:
-    """(C, 8, 3) float32 bounding-box corners of the run's classes, metres."""
-    return torch.stack([torch.from_numpy(c.box_corners) for c in objects.classes])
-
-
 @torch.no_grad()
 def evaluate_model(
-    model: torch.nn.Module,
+    method: Method,
     loader: Iterable[dict[str, Any]],
     objects: ObjectSet,
     stats: PoseStatistics,
-    ppn_cfg: Any,
-    device: torch.device | str = "cpu",
-    conf_threshold: float = 0.1,
     max_images: int | None = None,
     progress: bool = True,
     baseline: bool = True,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """Records of a PPN (and of the mean-pose baseline) over a loader of resized samples.
+    """Records of a method (and of the mean-pose baseline) over a loader of resized samples.
 
     Args:
-        model: a PPN in eval mode. loader: batches from train.data with train.transforms.resize_to_input
-            applied (so each has "K" of the input and "K_source" of the stored image).
-        objects: the run's classes. stats: its pose statistics (depth_ref, mean poses).
-        ppn_cfg: the model's PPNConfig. conf_threshold: detection threshold.
+        method: a train.methods.base.Method with its model in eval mode (its predict and
+            predicted_classes are used; its detection threshold is its own).
+        loader: batches from train.data.make_loader with input_size = method.input_size (so each
+            has "K" of the input and "K_source" of the stored image).
+        objects: the run's classes. stats: its pose statistics (the baseline's mean poses).
         max_images: stop after this many images. baseline: also score the mean-pose baseline.
 
     Returns:
@@ -297,14 +193,13 @@ def evaluate_model(
     """
     from tqdm import tqdm
 
-    corners = box_corners(objects)
     base = MeanPoseBaseline(stats)
     records: list[dict[str, Any]] = []
     base_records: list[dict[str, Any]] = []
     seen = 0
     bar = tqdm(desc="evaluate", unit="img", disable=not progress, total=max_images)
     for batch in loader:
-        poses, dets = predict(model, batch["image"], batch["K"], stats, corners, conf_threshold, device)
+        prediction = method.predict(batch["image"], batch["K"])
         K_source = batch.get("K_source", batch["K"])
         for b, ids, gt in batch_instances(batch):
             if max_images is not None and seen >= max_images:
@@ -314,8 +209,10 @@ def evaluate_model(
             if not ids:
                 continue
             classes = [objects.index_of(i) for i in ids]
-            estimates = matched_estimates(classes, [t for _, t in gt], dets[b], batch["K"][b].double().numpy())
-            predicted = predicted_classes_at_centres(poses.conf[b], batch["K"][b], gt, ppn_cfg.input_size)
+            translations = [t for _, t in gt]
+            K_input = batch["K"][b]
+            estimates = matched_estimates(classes, translations, prediction.detections[b], K_input.double().numpy())
+            predicted = method.predicted_classes(prediction, b, K_input, translations)
             Ks = K_source[b].double().numpy()
             key = batch["key"][b]
             records += instance_records(objects, Ks, ids, gt, estimates, predicted, key)
@@ -338,35 +235,36 @@ def evaluate_run(
     max_images: int | None = None,
     progress: bool = True,
     log: Any = print,
+    models: str | Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate a run's model (and the mean-pose baseline) on a dataset; print and write the tables.
 
     Args:
-        run_dir: a folder written by train.loop.train_ppn. data: a dataset folder or shard URLs.
+        run_dir: a folder written by `python -m train ppn` (train.loop.train_run).
+        data: a dataset folder or shard URLs.
         split: the dataset split (default: "val" when the folder has one, else all shards).
-        out_dir: where report.{json,csv} and baseline.{json,csv} go (default RUN/eval).
-        json_path: also write the model's report JSON here.
+        out_dir: where report.{json,csv}, baseline.{json,csv} and the per-instance records go (default RUN/eval).
+        json_path: also write the model's report JSON here (and CSV beside it).
         checkpoint: "best" (falls back to "last") or "last".
+        models: the BOP models folder (default: DATA/models for a dataset folder, else the one
+            recorded in the run's run.json; train.run_folder.models_folder).
 
     Returns:
         {"report": model report, "baseline": baseline report} (train.metrics.build_report dicts).
-    """
-    from train.loop import TrainSettings, load_run, ppn_loader, resolve_split
-    from train.metrics import build_report, format_report, write_report
-    from train.objects import load_object_set
 
-    model, meta = load_run(run_dir, str(device), checkpoint)
-    cfg = model.config
-    settings = meta["settings"]
+    Raises:
+        train.run_folder.RunError: no run, checkpoint or models folder, naming what is missing.
+    """
+    from train.metrics import build_report, format_report, write_report
+
+    run = load_run(run_dir, device, checkpoint, models=models, data=data)
+    method = run.method
     split = split if split is not None else resolve_split(data, "val")
-    models_dir = Path(data) if Path(data).is_dir() else Path(meta["data"])
-    objects = load_object_set(models_dir, meta["obj_ids"], settings["eval_points"], settings["seed"])
-    stats = PoseStatistics.from_json(meta["pose_statistics"])
-    loader_settings = TrainSettings(**{**settings, "num_workers": min(1, settings["num_workers"])})
-    loader = ppn_loader(data, split, cfg.input_size, loader_settings, False, int(meta["max_objects"]))
-    records, base_records = evaluate_model(
-        model, loader, objects, stats, cfg, device, settings["conf_threshold"], max_images, progress
-    )
+    loader = make_loader(
+        data, split=split, input_size=method.input_size, max_objects=int(run.meta["max_objects"]),
+        **run.settings.loader_kwargs(train=False),
+    )  # fmt: skip
+    records, base_records = evaluate_model(method, loader, run.objects, run.stats, max_images, progress)
     report, baseline = build_report(records), build_report(base_records)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
     out.mkdir(parents=True, exist_ok=True)
@@ -376,7 +274,7 @@ def evaluate_run(
     write_records(base_records, out / "baseline_records.csv")
     if json_path is not None:
         write_report(report, json_path, Path(json_path).with_suffix(".csv"))
-    log(f"PPN ({cfg.name}) on {data}{f' [{split}]' if split else ''}, {len(records)} instances:")
+    log(f"{method.label} on {data}{f' [{split}]' if split else ''}, {len(records)} instances:")
     log(format_report(report))
     log("Constant mean-pose baseline (each class's mean training pose):")
     log(format_report(baseline))
@@ -388,14 +286,9 @@ RECORD_FIELDS = ("key", "class_name", "symmetric", "diameter", "add_m", "adds_m"
 
 
 def write_records(records: Sequence[dict[str, Any]], path: str | Path) -> None:
-    """Per-instance records as CSV (errors in metres, pixels, degrees; empty = not detected)."""
-    import csv
-
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
+    """Per-instance records as CSV (errors in metres, pixels, degrees; empty = not detected), atomically."""
+    with atomic_open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=RECORD_FIELDS, extrasaction="ignore")
         writer.writeheader()
         for rec in records:
             writer.writerow({k: "" if rec.get(k) is None else rec.get(k) for k in RECORD_FIELDS})
-    tmp.replace(path)

@@ -11,7 +11,7 @@
   lambda = 5 on object cells and 0.5 on empty cells early in training, and 1 everywhere later
   (section 3.5.3), summed over cells and classes and averaged over images.
 
-alpha, beta = 0.1, 0.05 (section 3.4.3, DESIGN.md).
+alpha, beta = 0.1, 0.05 (section 3.4.3; docs/architecture.md, "Trainer").
 
 `mode="disentangled"` (the default; ours) splits L_pose into a rotation part, the model-point
 distance of (R^, t) against (R, t), and a translation part, that of (R, t^), i.e. ||t^ - t||.

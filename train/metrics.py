@@ -21,6 +21,9 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from synthgen.core.files import atomic_open, write_text_atomic
+from synthgen.core.geometry import project_points
+
 __all__ = [
     "ADD_FRACTION",
     "ADD_THRESHOLD_M",
@@ -231,8 +234,8 @@ def proj2d(
 
 
 def _project(cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    hom = cam @ K.T
-    return hom[..., :2] / hom[..., 2:3]
+    """(..., 3) camera points -> (..., 2) pixels (synthgen.core.geometry.project_points on any leading shape)."""
+    return project_points(cam.reshape(-1, 3), K).reshape(*cam.shape[:-1], 2)
 
 
 # --------------------------------------------------------------------------- thresholds
@@ -434,15 +437,16 @@ def format_report(report: Mapping[str, Any]) -> str:
 def write_report(report: Mapping[str, Any], json_path: str | Path, csv_path: str | Path) -> None:
     """Write a :func:`build_report` result as JSON (the whole dict) and CSV (one row per class, MEAN, ALL).
 
-    Missing values are JSON ``null`` and empty CSV cells. Parent folders are created.
+    Missing values are JSON ``null`` and empty CSV cells. Parent folders are created; both files are
+    written atomically (synthgen.core.files).
     """
     json_path, csv_path = Path(json_path), Path(csv_path)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    write_text_atomic(json_path, json.dumps(report, indent=2, allow_nan=False) + "\n")
     fields = ["class_name", "symmetric"] + [k for k, _ in REPORT_COLUMNS]
     rows = [*report["per_class"], report["overall"]["class_mean"], report["overall"]["pooled"]]
-    with csv_path.open("w", newline="", encoding="utf-8") as f:
+    with atomic_open(csv_path, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         for row in rows:

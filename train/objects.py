@@ -2,7 +2,7 @@
 
 A dataset written by ``synthgen render`` carries its models (DIR/models: obj_XXXXXX.ply in
 millimetres and models_info.json, BOP layout); a plain BOP models folder works the same. Every
-quantity here is in metres (DESIGN.md, "Conventions"); the mm -> m step is synthgen.dataset.bop_io's.
+quantity here is in metres (docs/architecture.md, "Conventions"); the mm -> m step is synthgen.dataset.bop_io's.
 
 The network's class index k (0..C-1) is the position of the BOP obj_id in ``ObjectSet.obj_ids``
 (sorted), so a run stores its obj_ids and evaluation maps them back the same way.
@@ -126,10 +126,11 @@ def _class_name(obj_id: int) -> str:
 def load_object_set(
     models_dir: str | Path, obj_ids: Sequence[int] | None = None, n_points: int = 10_000, seed: int = 0
 ) -> ObjectSet:
-    """The classes of a BOP models folder (or of a dataset folder holding models/).
+    """The classes of a BOP models folder.
 
     Args:
-        models_dir: DIR/models, or a dataset DIR that contains models/.
+        models_dir: the folder holding models_info.json and obj_XXXXXX.ply (millimetres); for a
+            dataset folder, DIR/models (train.run_folder.models_folder finds it).
         obj_ids: the classes to load (default: all in models_info.json), in any order; the
             set is ordered by obj_id.
         n_points: model points per class (the method uses M = 10,000).
@@ -144,12 +145,10 @@ def load_object_set(
     from synthgen.dataset.bop_io import box_corners_model
 
     models_dir = Path(models_dir)
-    if (models_dir / "models" / "models_info.json").exists():
-        models_dir = models_dir / "models"
     info_path = models_dir / "models_info.json"
     if not info_path.exists():
         raise FileNotFoundError(
-            f"{info_path}: missing; give a dataset folder written by `synthgen render` or a BOP models folder"
+            f"{info_path}: missing; give a BOP models folder (DIR/models of a dataset written by `synthgen render`)"
         )
     infos = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
     ids = sorted(infos) if obj_ids is None else sorted({int(i) for i in obj_ids})

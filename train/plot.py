@@ -32,6 +32,7 @@ def plot_learning_curve(log_csv: str | Path, out_png: str | Path, size: tuple[in
     """Draw the curves of `log_csv` (train.loop's log) into `out_png`; returns the path."""
     from PIL import Image, ImageDraw
 
+    from synthgen.core.files import write_image_atomic
     from synthgen.core.fonts import load_font
 
     with Path(log_csv).open(newline="") as f:
@@ -95,5 +96,5 @@ def plot_learning_curve(log_csv: str | Path, out_png: str | Path, size: tuple[in
         draw.text((x_of(s) - 10, H - 32), f"{s:.0f}", fill=(90, 90, 90), font=font)
     draw.text(((left + right) // 2 - 20, H - 18), "step", fill="black", font=font)
     out_png = Path(out_png)
-    img.save(out_png)
+    write_image_atomic(out_png, img)
     return out_png

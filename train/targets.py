@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
+from train.geometry import project
+
 __all__ = ["PPNTargets", "build_ppn_targets", "centre_cells"]
 
 
@@ -54,8 +56,7 @@ def centre_cells(K: torch.Tensor, t: torch.Tensor, input_size: int, grid: int) -
     Returns:
         cell (..., 2) int64 (g_x, g_y) clamped to the grid, offset (..., 2) float in [0, 1).
     """
-    uvw = (K @ t.unsqueeze(-1)).squeeze(-1)
-    uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(1e-9)
+    uv = project(t, K)
     cell_px = input_size / grid
     pos = (uv + 0.5) / cell_px  # continuous grid coordinates; pixel i spans [i - 0.5, i + 0.5)
     cell = pos.floor().clamp(0, grid - 1)

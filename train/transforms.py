@@ -5,7 +5,8 @@ tensors, and both are pose-exact: they change only the image and the intrinsics 
 pose, so every annotation stays true.
 
 - `resize_to_input`: the (anisotropic) resize to the network's square input (416x416 for the
-  full PPN, section 3.4.3), K updated for the pixel-centre convention of DESIGN.md.
+  full PPN, section 3.4.3), K updated for the pixel-centre convention (docs/architecture.md,
+  "Conventions"). `InputResize` is the same as a ShardStream transform.
 - `OnlineAugment`: draw, then apply (torchvision-v2 style): a random crop window (shift and
   zoom, taken as a change of K) and colour jitter (brightness, contrast, saturation, hue). A crop
   is only accepted when every object centre stays inside the window (the Eq. 3.12 in-view
@@ -22,16 +23,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["AugmentParams", "OnlineAugment", "crop_and_resize", "object_centres_px", "resize_to_input"]
+from synthgen.core.geometry import project_points
+
+__all__ = ["AugmentParams", "InputResize", "OnlineAugment", "crop_and_resize", "object_centres_px", "resize_to_input"]
 
 
 def object_centres_px(K: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """(N, 2) float64 projections (u, v) of the model origins (the PPN's object centres, Eq. 3.1)."""
     if not poses:
         return np.zeros((0, 2))
-    t = np.stack([np.asarray(p[1], np.float64) for p in poses])
-    uvw = t @ np.asarray(K, np.float64).T
-    return uvw[:, :2] / uvw[:, 2:3]
+    return project_points(np.stack([np.asarray(p[1], np.float64) for p in poses]), K)
 
 
 def crop_and_resize(
@@ -39,7 +40,7 @@ def crop_and_resize(
 ) -> dict[str, Any]:
     """Crop `window` = (x0, y0, w, h) pixels (may be fractional) out of the image and resize to `size`.
 
-    Pixel centres are integers (DESIGN.md), so the continuous image spans [-0.5, W - 0.5); the
+    Pixel centres are integers (docs/architecture.md, "Conventions"), so the continuous image spans [-0.5, W - 0.5); the
     window's left edge is at x0 - 0.5. The new intrinsics are exact:
     ``u' = (u + 0.5 - x0) * sx - 0.5`` with ``sx = out_w / w`` (and likewise in v).
 
@@ -92,6 +93,20 @@ def resize_to_input(decoded: dict[str, Any], size: int) -> dict[str, Any]:
     """The whole image resized to size x size (aspect ratio not kept, as in the method), K updated."""
     h, w = decoded["image"].shape[:2]
     return crop_and_resize(decoded, (0.0, 0.0, float(w), float(h)), (size, size))
+
+
+class InputResize:
+    """`resize_to_input` as a ShardStream transform ``f(decoded, rng)`` (picklable, for DataLoader workers).
+
+    Args:
+        size: the network input side in pixels (square).
+    """
+
+    def __init__(self, size: int):
+        self.size = int(size)
+
+    def __call__(self, decoded: dict[str, Any], rng: np.random.Generator | None = None) -> dict[str, Any]:
+        return resize_to_input(decoded, self.size)
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,8 @@
-"""A contact sheet of PPN predictions: ground-truth 3D boxes in red, predicted ones in cyan (as in the
-method's Figures 3.5-3.11), each matched instance labelled with its ADD(-S) error in mm.
+"""A contact sheet of a run's predictions: ground-truth 3D boxes in red, predicted ones in cyan (as in
+the method's Figures 3.5-3.11), each matched instance labelled with its ADD(-S) error in mm.
+
+The run is read through train.run_folder.load_run and predicts through its method's interface
+(train.methods.base.Method.predict), so any registered method draws the same way.
 """
 
 from __future__ import annotations
@@ -8,6 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from synthgen.core.files import write_image_atomic
+from synthgen.core.fonts import load_font
+from synthgen.core.geometry import BOX_EDGES, project_points, project_segments, transform_points
+from train.data import ShardStream
+from train.evaluate import instance_records, matched_estimates
+from train.run_folder import load_run, resolve_split
+from train.transforms import InputResize
 
 __all__ = ["draw_predictions"]
 
@@ -22,44 +33,40 @@ def draw_predictions(
     out_png: str | Path,
     n: int = 8,
     split: str | None = None,
-    device: str = "cpu",
+    device: str | torch.device = "cpu",
     tile_width: int = 320,
     columns: int = 4,
+    models: str | Path | None = None,
 ) -> Path:
     """Draw the first `n` samples of `data` with a run's predictions (module docstring).
 
     Args:
         run_dir: a folder written by `python -m train ppn`. data: a dataset folder or shard URLs.
-        split: dataset split (default: "val" when the folder has one).
         out_png: where the sheet goes.
+        n: samples to draw. split: dataset split (default: "val" when the folder has one).
+        device: where the network runs. tile_width, columns: the sheet's layout (pixels, tiles per row).
+        models: the BOP models folder (default: DATA/models for a dataset folder, else the run's
+            recorded one; train.run_folder.models_folder).
 
     Returns:
         The PNG's path.
+
+    Raises:
+        train.run_folder.RunError: no run, checkpoint or models folder. ValueError: no samples in `data`.
     """
     from PIL import Image, ImageDraw
 
-    from synthgen.core.fonts import load_font
-    from synthgen.core.geometry import BOX_EDGES, project_segments
-    from train.data import ShardStream
-    from train.evaluate import PoseStatistics, box_corners, instance_records, matched_estimates, predict
-    from train.loop import load_run, resolve_split
-    from train.objects import load_object_set
-    from train.transforms import resize_to_input
-
-    model, meta = load_run(run_dir, device)
-    cfg = model.config
+    run = load_run(run_dir, device, models=models, data=data, n_points=2000)
+    method, objects = run.method, run.objects
     split = split if split is not None else resolve_split(data, "val")
-    models_dir = Path(data) if Path(data).is_dir() else Path(meta["data"])
-    objects = load_object_set(models_dir, meta["obj_ids"], 2000, meta["settings"]["seed"])
-    stats = PoseStatistics.from_json(meta["pose_statistics"])
-    corners = box_corners(objects)
+    resize = InputResize(method.input_size)
     keep_original: dict[str, dict] = {}
 
     def transform(decoded, rng):
         keep_original[str(decoded["key"])] = decoded
-        return resize_to_input(decoded, cfg.input_size)
+        return resize(decoded, rng)
 
-    stream = ShardStream(data, split=split, shuffle_shards=False, max_objects=int(meta["max_objects"]),
+    stream = ShardStream(data, split=split, shuffle_shards=False, max_objects=int(run.meta["max_objects"]),
                          transform=transform)  # fmt: skip
     font = load_font(12)
     tiles = []
@@ -67,8 +74,7 @@ def draw_predictions(
         if len(tiles) >= n:
             break
         original = keep_original.pop(sample["key"])
-        _, (dets,) = predict(model, sample["image"][None], sample["K"][None], stats, corners,
-                             meta["settings"]["conf_threshold"], device)  # fmt: skip
+        (dets,) = method.predict(sample["image"][None], sample["K"][None]).detections
         image = original["image"]
         K = np.asarray(original["K"], np.float64)
         scale = tile_width / image.shape[1]
@@ -81,16 +87,18 @@ def draw_predictions(
         records = instance_records(objects, K, original["obj_ids"], original["poses"], estimates)
         for k, (R, t) in enumerate(original["poses"]):
             obj = objects.classes[gt_classes[k]]
-            for a, b in (s for s in project_segments(obj.box_corners @ R.T + t, BOX_EDGES, K, scale, size) if s):
+            cam = transform_points(obj.box_corners, R, t)
+            for a, b in (s for s in project_segments(cam, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=GT_COLOUR, width=2)
             if estimates[k] is None:
                 continue
             R_e, t_e = estimates[k]
-            for a, b in (s for s in project_segments(obj.box_corners @ R_e.T + t_e, BOX_EDGES, K, scale, size) if s):
+            cam = transform_points(obj.box_corners, R_e, t_e)
+            for a, b in (s for s in project_segments(cam, BOX_EDGES, K, scale, size) if s):
                 draw.line([a, b], fill=PRED_COLOUR, width=1)
             err = records[k]["adds_m"] if obj.symmetric else records[k]["add_m"]
-            uv = K @ t
-            x, y = uv[0] / uv[2] * scale, uv[1] / uv[2] * scale
+            u, v = project_points(np.asarray(t)[None], K)[0]
+            x, y = u * scale, v * scale
             draw.text((x + 6, y - 6), f"{err * 1000:.0f} mm", fill=(255, 255, 0), font=font)
         draw.text((4, 2), f"{sample['key']}  {len(dets)} det / {len(original['poses'])} gt", fill="white", font=font)
         tiles.append(tile)
@@ -102,9 +110,9 @@ def draw_predictions(
     for i, tile in enumerate(tiles):
         sheet.paste(tile, ((i % columns) * tw, (i // columns) * th + 20))
     ImageDraw.Draw(sheet).text(
-        (4, 3), f"PPN {cfg.name}: red = ground truth, cyan = prediction; ADD(-S) per instance", fill="white", font=font
+        (4, 3), f"{method.label}: red = ground truth, cyan = prediction; ADD(-S) per instance", fill="white", font=font
     )
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(out_png)
+    write_image_atomic(out_png, sheet)
     return out_png

@@ -24,7 +24,7 @@ weight files (darknet19_448.conv.23, yolov2.weights) load layer by layer:
         30         (YOLOv2's detection conv, not part of the encoder)
 
 No pretrained weights ship with synthgen and nothing is downloaded: a user who has a
-Darknet file passes it explicitly (DESIGN.md, "Trainer (train/)").
+Darknet file passes it explicitly (docs/architecture.md, "Trainer").
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+
+from synthgen.core.files import atomic_open
 
 __all__ = [
     "ConvBNLeaky",
@@ -288,12 +290,12 @@ def save_darknet_weights(encoder: Darknet19Encoder, path: str | Path, seen: int 
 
     Args:
         encoder: the encoder to export.
-        path: the file to write; its parent folder is created.
+        path: the file to write (atomically, synthgen.core.files); its parent folder is created.
         seen: the header's image counter.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("wb") as f:
+    with atomic_open(path, "wb") as f:
         f.write(np.array([0, 2, 0], "<i4").tobytes())
         f.write(np.array([seen], "<i8").tobytes())
         for layer in encoder.conv_layers():

@@ -1,0 +1,32 @@
+"""The trainer's methods by name: PPN today; further methods register here.
+
+A method is a `train.methods.base.MethodSpec` (how to configure and build it) and the `Method`
+it builds (targets, loss terms, log fields, predict, checkpoint state). To add one, write
+train/methods/NAME.py with a SPEC and add it to METHODS; train.loop, train.evaluate and
+`python -m train NAME` then use it without changes. RUN/run.json stores the method's name
+("method") and its config ("method_config").
+"""
+
+from __future__ import annotations
+
+from train.methods.base import Method, MethodContext, MethodSpec, Prediction, StepInfo
+from train.methods.ppn import SPEC as PPN_SPEC
+
+__all__ = ["METHODS", "Method", "MethodContext", "MethodSpec", "Prediction", "StepInfo", "get_method"]
+
+METHODS: dict[str, MethodSpec] = {PPN_SPEC.name: PPN_SPEC}
+
+
+def get_method(name: str) -> MethodSpec:
+    """The registered method called `name`.
+
+    Raises:
+        ValueError: an unknown name; the message lists the known ones.
+    """
+    try:
+        return METHODS[name]
+    except KeyError:
+        known = ", ".join(sorted(METHODS))
+        raise ValueError(
+            f"unknown training method {name!r}; known methods: {known} (a new one registers in train/methods)"
+        ) from None

@@ -1,0 +1,164 @@
+"""The method interface: what one network contributes to training and evaluation.
+
+The trainer's loop (train.loop) and evaluation (train.evaluate) are generic; everything that
+depends on the network goes through a `MethodSpec` (registered by name in train.methods.METHODS)
+and the `Method` it builds:
+
+    config      spec.new_config(settings, num_classes) -> method_config, a JSON dict stored in
+                RUN/run.json as {"method": spec.name, "method_config": {...}};
+                spec.input_size(method_config) -> the square network input side (pixels)
+    build       spec.build(method_config, MethodContext) -> Method (a fresh network)
+    targets     Method.targets(batch) -> whatever its loss reads
+    loss        Method.loss_terms(batch, targets, StepInfo) -> {"total": ..., other terms}
+    log         Method.log_fields, Method.log_values(mean terms) -> its RUN/log.csv columns
+    predict     Method.predict(images, K) -> Prediction: detections (class, confidence, pose) per image
+    classify    Method.predicted_classes(prediction, b, K, translations) -> a class per instance, or None
+    checkpoint  Method.state_dict() / load_state_dict(state); Method.load_weights(path)
+
+A batch is a collated dict of train.data at the method's input size (train.data.make_loader with
+input_size): "image" (B, 3, N, N) float in [0, 1], "K" (B, 3, 3) of the input, "K_source" of the
+stored image, and the instances "obj_ids", "R", "t" (metres), "valid" (docs/architecture.md,
+"Trainer"). PPN is the first method (train.methods.ppn); further methods register in
+train/methods.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from train.decode import Detection
+from train.objects import ObjectSet
+from train.pose_stats import PoseStatistics
+
+__all__ = ["Detection", "Method", "MethodContext", "MethodSpec", "Prediction", "StepInfo"]
+
+
+@dataclass(frozen=True)
+class MethodContext:
+    """What a method is built with.
+
+    Attributes:
+        settings: the run's train.run_folder.TrainSettings (a method reads the fields it needs,
+            e.g. pose_loss, loss_points, conf_threshold, seed).
+        objects: the run's classes (index k = the network's class k), metres.
+        stats: the run's training-set pose statistics (reference depth and focal length).
+        device: where the network runs.
+    """
+
+    settings: Any
+    objects: ObjectSet
+    stats: PoseStatistics
+    device: torch.device
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """Where a training step is in the schedule (train.loop); a method's loss may depend on it.
+
+    Attributes:
+        step: steps done before this one (0-based).
+        planned_steps: the steps the run plans in all (fixed by --epochs or --max-minutes).
+        late: the schedule's late phase (step >= settings.late_conf_fraction * planned_steps),
+            e.g. PPN's confidence weights switch to lambda = 1 there.
+    """
+
+    step: int
+    planned_steps: int
+    late: bool
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A method's output for a batch of B images.
+
+    Attributes:
+        detections: per image, its detections (train.decode.Detection: class index, confidence,
+            R (3, 3), t (3,) metres on the CPU), most confident first.
+        raw: the method's own per-image output for its other hooks (PPN: train.decode.PPNPoses).
+    """
+
+    detections: list[list[Detection]]
+    raw: Any = None
+
+
+class Method(Protocol):
+    """A network and everything training and evaluation need from it (module docstring).
+
+    Attributes:
+        name: the registry name ("ppn"), stored in run.json.
+        label: a short human name for logs and pictures ("PPN tiny").
+        config: the JSON method_config it was built from.
+        model: the torch module the optimiser trains and checkpoints hold.
+        input_size: the square network input side, pixels.
+        log_fields: the method's columns in RUN/log.csv, in order (after "loss").
+    """
+
+    name: str
+    label: str
+    config: dict[str, Any]
+    model: torch.nn.Module
+    input_size: int
+    log_fields: tuple[str, ...]
+
+    def targets(self, batch: Mapping[str, Any]) -> Any:
+        """Training targets of a collated batch (on the CPU is fine; the loss moves them)."""
+        ...
+
+    def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
+        """Forward pass and loss of a batch: scalar tensors, "total" (what is minimised) and named terms."""
+        ...
+
+    def log_values(self, terms: Mapping[str, float]) -> dict[str, float]:
+        """The log_fields' values from the loss terms averaged over a log window."""
+        ...
+
+    def predict(self, images: torch.Tensor, K: torch.Tensor) -> Prediction:
+        """Detections for (B, 3, N, N) input images with (B, 3, 3) input intrinsics (no grad, eval mode)."""
+        ...
+
+    def predicted_classes(
+        self, prediction: Prediction, index: int, K: torch.Tensor, translations: Sequence[np.ndarray]
+    ) -> list[int] | None:
+        """The class index the method predicts at each ground-truth instance of image `index` (for the
+        classification accuracy), given the input K (3, 3) and the instances' t (metres); None: no such output."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint stores of the method (its model's state dict)."""
+        ...
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore `state_dict()`."""
+        ...
+
+    def load_weights(self, path: str | Path) -> str:
+        """Initialise from a local weight file (--weights); returns a line for the log."""
+        ...
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A registry entry (train.methods.METHODS): how to configure and build one method.
+
+    Attributes:
+        name: the registry name, also the `python -m train NAME` command.
+        summary: one line for the CLI help.
+        configs: the named sizes `--config` offers (the first is not necessarily the default;
+            TrainSettings.config is).
+        new_config: (settings, num_classes) -> method_config (JSON) for a new run.
+        input_size: method_config -> the square network input side, pixels.
+        build: (method_config, MethodContext) -> a Method with a freshly initialised network.
+    """
+
+    name: str
+    summary: str
+    configs: tuple[str, ...]
+    new_config: Callable[[Any, int], dict[str, Any]]
+    input_size: Callable[[Mapping[str, Any]], int]
+    build: Callable[[Mapping[str, Any], MethodContext], Method]

@@ -1,0 +1,56 @@
+"""Train a run, then evaluate it and draw its predictions: what `python -m train ppn` does.
+
+The loop (train.loop) trains and checkpoints; it does not evaluate. This module is the
+caller that runs the final evaluation (train.evaluate.evaluate_run) and the prediction
+sheet (train.visualize.draw_predictions) once a run has finished, so scripts (the demo,
+benchmarks) and the CLI share one path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["train_and_evaluate"]
+
+
+def train_and_evaluate(
+    data: str,
+    val: str | None,
+    out: str | Path,
+    settings: Any = None,
+    device: str = "cpu",
+    models: str | Path | None = None,
+    progress: bool = True,
+    stop_after_steps: int | None = None,
+    log: Callable[[str], None] = print,
+    method: str = "ppn",
+) -> dict[str, Any]:
+    """Train (or resume) a run, then, when it finished and has validation data, its final evaluation.
+
+    Args:
+        data, val, out, device, models, progress, stop_after_steps, log, method: as train.loop.train_run.
+        settings: a train.run_folder.TrainSettings (default: TrainSettings()).
+
+    Returns:
+        train_run's {"step", "stopped"}; after a final evaluation also {"report", "baseline"}
+        (train.evaluate.evaluate_run), written to RUN/eval/, with the sheet RUN/predictions.png.
+
+    Raises:
+        train.run_folder.RunError, ValueError, KeyboardInterrupt: as train.loop.train_run.
+    """
+    from train.evaluate import evaluate_run
+    from train.loop import sigterm_as_interrupt, train_run
+    from train.run_folder import TrainSettings
+    from train.visualize import draw_predictions
+
+    settings = TrainSettings() if settings is None else settings
+    with sigterm_as_interrupt():  # a scheduler stopping the job (also while evaluating) exits like Ctrl-C
+        result = train_run(data, val, out, settings, device, models, progress, stop_after_steps, log, method)
+        if result["stopped"] or val is None:
+            return result
+        result.update(evaluate_run(out, val, device=device, progress=progress, log=log, models=models))
+        sheet = draw_predictions(out, val, Path(out) / "predictions.png", device=device, models=models)
+    log(f"predictions drawn in {sheet}")
+    return result
