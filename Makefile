@@ -27,7 +27,7 @@ $(VENV)/.installed: pyproject.toml
 setup: system-deps $(VENV)/.installed
 
 demo: setup
-	$(PY) -m synthgen.cli demo --out out/demo
+	$(PY) -m train.demo --out out/demo
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -1,4 +1,6 @@
-"""The `synthgen` command line: assets, pose sampling pictures, the demo.
+"""The `synthgen` command line: assets, poses, render, check, preview, stats, import-bop, export-bop, render-preview.
+
+The end-to-end demo (assets to a trained PPN) is `python -m train.demo`; synthgen never imports train.
 
 Errors a user can cause (bad scene, bad mesh, unknown class) end with a one-line
 message naming the file and field, and exit status 2; no traceback.
@@ -15,44 +17,24 @@ __all__ = ["main"]
 
 def _cmd_assets_list(args: argparse.Namespace) -> int:
     from synthgen.assets.registry import load_registry
+    from synthgen.assets.table import class_table
 
-    registry = load_registry(args.asset_dir)
-    header = f"{'id':>4}  {'name':<18} {'display name':<18} {'diameter':>10}  {'size (mm)':<18} {'symmetry':<10} source"
-    print(header)
-    print("-" * len(header))
-    for info in registry:
-        size = " x ".join(f"{1000 * s:.1f}" for s in info.bbox_size)
-        sym = "discrete" if info.symmetries_discrete else "continuous" if info.symmetries_continuous else "none"
-        print(
-            f"{info.class_id:>4}  {info.name:<18} {info.display_name:<18} {1000 * info.diameter:>7.1f} mm  "
-            f"{size:<18} {sym:<10} {info.builder or info.mesh_path}"
-        )
-    print(f"{len(registry)} classes")
+    for line in class_table(load_registry(args.asset_dir)):
+        print(line)
     return 0
-
-
-def _resolve_names(registry, names: list[str]) -> list[str]:
-    groups = {
-        "all": registry.names(),
-        "toys": [n for n in registry.names() if (registry.get(n).builder or "").startswith("animal:")],
-    }
-    out: list[str] = []
-    for n in names:
-        out += groups.get(n, [n])
-    for n in out:
-        registry.get(n)
-    return out
 
 
 def _cmd_assets_show(args: argparse.Namespace) -> int:
     from synthgen.assets.registry import load_registry
+    from synthgen.assets.table import labelled_meshes, resolve_names
     from synthgen.inspect.asset_sheet import turntable_sheet
 
     registry = load_registry(args.asset_dir)
-    names = _resolve_names(registry, args.names)
-    meshes = [(f"{registry.get(n).display_name} [{n}]", registry.mesh(n)) for n in names]
+    names = resolve_names(registry, args.names)
     is_die = all(registry.get(n).builder == "die" for n in names)
-    out = turntable_sheet(meshes, args.out, views=args.views, top_and_bottom=is_die or args.top_and_bottom)
+    out = turntable_sheet(
+        labelled_meshes(registry, names), args.out, views=args.views, top_and_bottom=is_die or args.top_and_bottom
+    )
     print(f"wrote {out} ({len(names)} asset(s), {args.views} views each)")
     return 0
 
@@ -85,21 +67,14 @@ def _cmd_poses(args: argparse.Namespace) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
     from synthgen.dataset.pipeline import run_render
     from synthgen.scene.config import load_scene_config
+    from synthgen.scene.overrides import with_overrides
 
-    config = load_scene_config(args.scene)
-    output = replace(
-        config.output,
-        images=args.images if args.images is not None else config.output.images,
-        shard_size=args.shard_size if args.shard_size is not None else config.output.shard_size,
-    )
-    if output.images < 1 or output.shard_size < 1:
-        raise ValueError(f"--images {output.images} / --shard-size {output.shard_size} (expected positive integers)")
-    render = replace(config.render, renderer=args.renderer or config.render.renderer)
-    config = replace(config, output=output, render=render, seed=config.seed if args.seed is None else args.seed)
+    config = with_overrides(
+        load_scene_config(args.scene), images=args.images, shard_size=args.shard_size, renderer=args.renderer,
+        seed=args.seed,
+    )  # fmt: skip
     try:
         summary = run_render(config, args.out, workers=args.workers, ray_address=args.ray)
     except RuntimeError as exc:
@@ -153,13 +128,6 @@ def _cmd_render_preview(args: argparse.Namespace) -> int:
 
     out = write_render_preview(args.scene, args.out, n_images=args.n, renderer=args.renderer)
     print(f"wrote {out}")
-    return 0
-
-
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from synthgen.demo import run_demo
-
-    run_demo(Path(args.out), args.train_minutes)
     return 0
 
 
@@ -252,10 +220,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--renderer", choices=["blender", "mitsuba"], default=None, help="override the scene's renderer")
     p.set_defaults(func=_cmd_render_preview)
 
-    p = sub.add_parser("demo", help="run the main job on embedded defaults")
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument("--train-minutes", type=float, default=3.0, help="tiny PPN training budget (default 3)")
-    p.set_defaults(func=_cmd_demo)
     return parser
 
 

@@ -1,14 +1,20 @@
 from __future__ import annotations
 
+import argparse
+import ast
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import trimesh
 import yaml
 from PIL import Image
 
-from synthgen.cli import main
+import synthgen.cli
+from synthgen.cli import build_parser, main
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -75,3 +81,48 @@ def test_bad_scene_gives_a_one_line_error_naming_the_field(tmp_path):
     assert result.returncode == 2
     assert f"{scene}: pose.z: [0.9, 0.3]: min 0.9 > max 0.3" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> list[str]:
+    actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    assert len(actions) == 1
+    return list(actions[0].choices)
+
+
+def test_docstring_first_line_names_every_subcommand():
+    first_line = synthgen.cli.__doc__.splitlines()[0]
+    words = {w.strip(".,:`") for w in first_line.split()}
+    commands = _subcommands(build_parser())
+    assert len(commands) >= 9
+    missing = [c for c in commands if c not in words]
+    assert not missing, f"synthgen/cli.py docstring first line does not name {missing}"
+    assert build_parser().description == first_line
+
+
+def test_the_demo_is_not_a_synthgen_command_but_train_demo():
+    assert "demo" not in _subcommands(build_parser())
+    assert not (REPO / "synthgen" / "demo.py").exists()
+    result = subprocess.run(
+        [sys.executable, "-m", "train.demo", "--help"], capture_output=True, text=True, timeout=120, cwd=REPO
+    )
+    assert result.returncode == 0, result.stderr
+    assert "--out" in result.stdout and "--train-minutes" in result.stdout
+
+
+def test_synthgen_never_imports_train():
+    offenders = []
+    for path in sorted((REPO / "synthgen").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            offenders += [f"{path.relative_to(REPO)}: import {n}" for n in names if n.split(".")[0] == "train"]
+    assert not offenders
+
+
+def test_bad_override_gives_a_one_line_error_naming_the_field(tmp_path, capsys):
+    scene = REPO / "scenes" / "smoke.yaml"
+    assert main(["render", str(scene), "--out", str(tmp_path / "d"), "--images", "0"]) == 2
+    err = capsys.readouterr().err
+    assert f"{scene}: output.images override: 0 (expected a positive integer)" in err
+    assert not (tmp_path / "d").exists()
