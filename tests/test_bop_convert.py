@@ -13,6 +13,7 @@ from PIL import Image
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_convert import BopFormatError, export_bop, import_bop
+from synthgen.dataset.manifest import FORMAT_VERSION
 from synthgen.dataset.shards import ShardWriter, decode_sample, iter_shard, sha256_file
 
 H, W = 24, 32
@@ -168,7 +169,7 @@ def test_imported_samples_decode_to_the_bop_poses_cameras_depth_and_masks(bop, i
 def test_import_writes_a_complete_manifest_key_to_shard_and_models(bop, imported):
     _, models = bop
     manifest = load(imported / "dataset.json")
-    assert manifest["format"] == "synthgen-bop-webdataset" and manifest["format_version"] == 1
+    assert manifest["format"] == "synthgen-bop-webdataset" and manifest["format_version"] == FORMAT_VERSION == 2
     assert manifest["config"] is None and manifest["source"] == "import-bop"
     assert manifest["state"] == "complete"
     assert manifest["classes"] == ["obj_000001", "obj_000002"]
@@ -337,6 +338,55 @@ def test_export_of_masks_stored_as_rle_writes_0_255_pngs(imported, tmp_path):
     out = export_bop(imported, tmp_path / "exported")
     fields = all_samples(imported)["000007_000001"]
     rles = json.loads(fields["mask_visib.json"])
-    for g, rle in enumerate(rles):
+    assert list(rles) == ["0", "1"]  # BOP's mask file: {instance index in gt.json: RLE}
+    for g, rle in enumerate(rles.values()):
         png = np.asarray(Image.open(io.BytesIO((out / "000007" / "mask_visib" / f"000001_{g:06d}.png").read_bytes())))
         np.testing.assert_array_equal(png, np.where(bop_io.rle_to_mask(rle), 255, 0))
+
+
+def test_export_reads_format_version_1_list_masks(bop, imported, tmp_path):
+    """A dataset written before format_version 2 (mask files as bare lists) exports the same masks."""
+    split, _ = bop
+    old = tmp_path / "old"
+    shutil.copytree(imported / "models", old / "models")
+    manifest = load(imported / "dataset.json")
+    for rel, record in manifest["shards"].items():
+        with ShardWriter(old / rel) as writer:
+            for key, fields in iter_shard(imported / rel):
+                members = {f"{key}.{ext}": data for ext, data in fields.items()}
+                for kind in ("mask", "mask_visib"):
+                    as_dict = json.loads(fields[f"{kind}.json"])
+                    assert list(as_dict) == [str(i) for i in range(len(as_dict))]
+                    members[f"{key}.{kind}.json"] = json.dumps(list(as_dict.values())).encode()
+                writer.add(key, members)
+        rec = writer.record
+        record.update(sha256=rec.sha256, bytes=rec.bytes)
+    (old / "dataset.json").write_text(json.dumps({**manifest, "format_version": 1}))
+    assert isinstance(json.loads(next(iter_shard(old / "shard-000000.tar"))[1]["mask.json"]), list)
+
+    out = export_bop(old, tmp_path / "exported")
+    for scene_id in SCENES:
+        for kind in ("mask", "mask_visib"):
+            names = sorted(p.name for p in (split / f"{scene_id:06d}" / kind).iterdir())
+            assert sorted(p.name for p in (out / f"{scene_id:06d}" / kind).iterdir()) == names
+            for name in names:
+                exported = read_png(out / f"{scene_id:06d}" / kind / name)
+                np.testing.assert_array_equal(exported, read_png(split / f"{scene_id:06d}" / kind / name))
+
+
+def test_export_names_a_mask_file_whose_keys_skip_an_instance(imported, tmp_path):
+    manifest = load(imported / "dataset.json")
+    rel = "shard-000000.tar"
+    samples = list(iter_shard(imported / rel))
+    key = next(k for k, f in samples if len(json.loads(f["gt.json"])) == 2)
+    with ShardWriter(imported / rel) as writer:
+        for k, f in samples:
+            members = {f"{k}.{ext}": data for ext, data in f.items()}
+            if k == key:
+                rles = json.loads(f["mask.json"])
+                members[f"{k}.mask.json"] = json.dumps({"0": rles["0"], "5": rles["1"]}).encode()
+            writer.add(k, members)
+    manifest["shards"][rel]["sha256"] = writer.record.sha256
+    (imported / "dataset.json").write_text(json.dumps(manifest))
+    with pytest.raises(BopFormatError, match=rf"shard-000000.tar:{key}: mask.json: instance keys must be the indices"):
+        export_bop(imported, tmp_path / "exported")

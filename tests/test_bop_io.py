@@ -140,6 +140,34 @@ def test_rle_with_counts_not_summing_to_the_image_is_rejected():
         bop_io.rle_to_mask({"counts": "PPYo0", "size": [3, 2]})
 
 
+def test_mask_files_are_keyed_by_the_gt_index_as_strings_and_round_trip():
+    masks = [np.eye(3, 2, k=k, dtype=bool) for k in range(3)]
+    rles = [bop_io.mask_to_rle(m) for m in masks]
+    on_disk = json.loads(json.dumps(bop_io.rles_to_bop(rles)))
+    assert list(on_disk) == ["0", "1", "2"] and on_disk["2"] == rles[2]
+    assert {int(k): v for k, v in on_disk.items()} == dict(enumerate(rles))  # bop_imagewise.io_load_masks
+    assert bop_io.rles_from_bop(on_disk) == rles
+    assert bop_io.rles_from_bop(dict(reversed(on_disk.items()))) == rles  # order by index, not by position
+    assert bop_io.rles_to_bop([]) == {} and bop_io.rles_from_bop({}) == []
+
+
+def test_mask_files_of_format_version_1_are_bare_lists_and_still_read():
+    rles = [bop_io.mask_to_rle(np.eye(4, dtype=bool)), bop_io.mask_to_rle(np.ones((4, 4), bool))]
+    assert bop_io.rles_from_bop(rles) == rles
+
+
+def test_mask_files_whose_keys_are_not_the_gt_indices_are_rejected():
+    rle = bop_io.mask_to_rle(np.ones((2, 2), bool))
+    with pytest.raises(ValueError, match=r"indices \"0\" .. \"1\" of gt.json.*\['0', '2'\]"):
+        bop_io.rles_from_bop({"0": rle, "2": rle})
+    with pytest.raises(ValueError, match=r"indices .*\['0', 'a'\]"):
+        bop_io.rles_from_bop({"0": rle, "a": rle})
+    with pytest.raises(ValueError, match="indices"):
+        bop_io.rles_from_bop({"1": rle, "01": rle})  # both int 1
+    with pytest.raises(ValueError, match="got str"):
+        bop_io.rles_from_bop("0")
+
+
 # ----------------------------------------------------------------------------- models
 
 

@@ -144,6 +144,37 @@ def test_a_folder_of_another_config_is_refused(tmp_path):
         run_render(smoke_config(images=4, shard_size=2), tmp_path, progress=False)
 
 
+def test_ray_auto_without_a_cluster_is_a_one_line_error_naming_both_ways_out(tmp_path, monkeypatch, capsys):
+    """No cluster is started: ray.init raises what Ray raises when `address="auto"` finds none."""
+    import ray
+
+    from synthgen.cli import main
+
+    calls = []
+
+    def no_cluster(address=None, **kwargs):
+        calls.append(address)
+        raise ConnectionError(  # ray._private.services.canonicalize_bootstrap_address_or_die, Ray 2.x
+            "Could not find any running Ray instance. Please specify the one to connect to by setting the "
+            "`--address` flag or `RAY_ADDRESS` environment variable."
+        )
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(ray, "init", no_cluster)
+    out = tmp_path / "data"
+    assert main(["render", str(SMOKE), "--out", str(out), "--images", "2", "--ray", "auto"]) == 1
+    err = capsys.readouterr().err
+    assert calls == ["auto"]
+    assert err.startswith("synthgen: error: --ray auto: no running Ray cluster found (Could not find any running")
+    assert err.count("\n") == 1 and "Traceback" not in err and "--address" not in err
+    assert "use --ray local to start a local cluster here" in err
+    assert "`ray start --head` and rerun with --ray auto" in err
+    assert not out.exists()  # refused before anything is written
+    with pytest.raises(RuntimeError, match=r"^--ray ray://head:10001: cannot connect to a Ray cluster at ray://head"):
+        run_render(smoke_config(), tmp_path / "other", progress=False, ray_address="ray://head:10001")
+    assert calls == ["auto", "ray://head:10001"]
+
+
 def test_local_ray_cluster_gives_the_same_annotations_as_local_workers(tmp_path):
     import ray
 

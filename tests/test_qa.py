@@ -157,7 +157,7 @@ def test_shifted_full_mask_fails_mask_naming_shard_key_and_instance(dataset):
     key = first_key(dataset, rel)
 
     def shift_first(rles):
-        rles[0] = bop_io.mask_to_rle(np.roll(bop_io.rle_to_mask(rles[0]), 25, axis=1))
+        rles["0"] = bop_io.mask_to_rle(np.roll(bop_io.rle_to_mask(rles["0"]), 25, axis=1))
         return rles
 
     edit_member(dataset, rel, key, "mask.json", shift_first)
@@ -175,10 +175,10 @@ def test_cropped_visible_mask_fails_gt_info(dataset):
     key = first_key(dataset, rel)
 
     def crop_first(rles):
-        mask = bop_io.rle_to_mask(rles[0])
+        mask = bop_io.rle_to_mask(rles["0"])
         rows = np.flatnonzero(mask.any(axis=1))
         mask[: rows[len(rows) // 2]] = False
-        rles[0] = bop_io.mask_to_rle(mask)
+        rles["0"] = bop_io.mask_to_rle(mask)
         return rles
 
     edit_member(dataset, rel, key, "mask_visib.json", crop_first)

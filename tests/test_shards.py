@@ -13,6 +13,7 @@ from PIL import Image
 from sample_factory import sample_from_masks
 
 from synthgen.core.files import TEMP_GLOB
+from synthgen.dataset import bop_io
 from synthgen.dataset.shards import (
     MEMBER_ORDER,
     ShardError,
@@ -102,7 +103,9 @@ def test_plain_tarfile_read_back_gives_bop_units(shards):
     gt_info = json.loads(read[f"{key}.gt_info.json"])
     assert gt_info == [json.loads(json.dumps(a.gt_info(), default=lambda x: x.item())) for a in sample.annotations]
     masks = json.loads(read[f"{key}.mask.json"])
-    assert isinstance(masks, list) and [m["size"] for m in masks] == [[H, W], [H, W]]
+    assert isinstance(masks, dict) and list(masks) == ["0", "1"]
+    assert [list(m) for m in masks.values()] == [["counts", "size"]] * 2  # pycoco_utils.binary_mask_to_rle's keys
+    assert [m["size"] for m in masks.values()] == [[H, W], [H, W]]
     ours = json.loads(read[f"{key}.synthgen.json"])
     assert ours["instance_ids"] == [1, 2] and ours["class_names"] == ["die", "lion_parent"]
     assert ours["in_view_fract"] == [1.0, 1.0] and ours["render"] == {"renderer": "test", "samples": 4}
@@ -283,17 +286,128 @@ def test_missing_or_corrupt_members_are_named_in_the_error(shards):
     with pytest.raises(ShardError, match=r"rgb.jpg: not a decodable image"):
         decode_sample({**fields, "rgb.jpg": b"\xff\xd8garbage"}, source=source)
     with pytest.raises(ShardError, match=r"shard-000000.tar:000000_000000: mask.json: has 1 instances"):
-        one = json.dumps(json.loads(fields["mask.json"])[:1]).encode()
+        one = json.dumps({"0": json.loads(fields["mask.json"])["0"]}).encode()
         decode_sample({**fields, "mask.json": one}, source=source)
+    gap = json.loads(fields["mask.json"])
+    gap = json.dumps({"0": gap["0"], "2": gap["1"]}).encode()
+    with pytest.raises(ShardError, match=r"000000_000000: mask.json: instance keys must be the indices \"0\" .. \"1\""):
+        decode_sample({**fields, "mask.json": gap}, source=source)
+    with pytest.raises(ShardError, match=r"mask_visib.json: expected a JSON list or dict, got str"):
+        decode_sample({**fields, "mask_visib.json": b'"0"'}, source=source)
 
 
-def test_bop_toolkit_dict_masks_and_absent_annotations_decode(shards):
+def test_dict_masks_in_any_key_order_and_absent_annotations_decode(shards):
     paths, _ = shards
     key, members = next(iter_shard(paths[0]))
     ours = decode_sample(members, key=key)
-    as_dict = {f"{i}": rle for i, rle in enumerate(json.loads(members["mask.json"]))}
+    # bop_toolkit's inout.save_json sorts keys as strings ("0", "1", "10", "2"): the order on disk is no order
+    reordered = dict(reversed(json.loads(members["mask.json"]).items()))
+    assert list(reordered) == ["1", "0"]
     theirs = {k: v for k, v in members.items() if k not in ("mask_visib.json", "gt_info.json")}
-    theirs["mask.json"] = json.dumps(as_dict).encode()
+    theirs["mask.json"] = json.dumps(reordered).encode()
     decoded = decode_sample(theirs, key=key)
     assert np.array_equal(decoded["masks"], ours["masks"])
+    assert not np.array_equal(decoded["masks"][0], decoded["masks"][1])
     assert decoded["masks_visib"] is None and decoded["gt_info"] is None
+
+
+# ----------------------------------------------------------------------------- bop_toolkit's own reader
+
+
+def bop_rle_to_binary_mask(rle: dict) -> np.ndarray:
+    """bop_toolkit_lib/pycoco_utils.py rle_to_binary_mask, its branch for uncompressed counts, line for line."""
+    binary_array = np.zeros(np.prod(rle.get("size")), dtype=bool)
+    counts = rle.get("counts")
+    start = 0
+    for i in range(len(counts) - 1):
+        start += counts[i]
+        end = start + counts[i + 1]
+        binary_array[start:end] = (i + 1) % 2
+    return binary_array.reshape(*rle.get("size"), order="F")
+
+
+def pycocotools_rle_to_binary_mask(rle: dict) -> np.ndarray:
+    """The pycocotools decoding (pycoco_utils.rle_to_binary_mask's cocoAPI branch): frPyObjects, then decode."""
+    from pycocotools import mask as mask_utils
+
+    height, width = rle["size"]
+    return mask_utils.decode(mask_utils.frPyObjects(rle, height, width)).astype(bool)
+
+
+def bop_io_load_masks(mask_file, rle_to_binary_mask) -> np.ndarray:
+    """bop_toolkit_lib/dataset/bop_imagewise.py io_load_masks with instance_ids=None, line for line (what
+    bop_webdataset.decode_sample calls on io.BytesIO(sample["mask.json"]) and sample["mask_visib.json"])."""
+    masks_rle = json.load(mask_file)
+    masks_rle = {int(k): v for k, v in masks_rle.items()}
+    instance_ids = sorted(masks_rle.keys())
+    return np.stack([rle_to_binary_mask(masks_rle[instance_id]) for instance_id in instance_ids])
+
+
+def three_instance_sample(seed: int) -> Sample:
+    """Three overlapping boxes; instance 3 touches the top-left pixel (an RLE that starts with a 0 count)."""
+    rng = np.random.default_rng(seed)
+    fulls = [np.zeros((H, W), bool) for _ in range(3)]
+    fulls[0][2:14, 3:19] = True
+    fulls[1][8:22, 10:30] = True
+    fulls[2][0:6, 0:9] = True
+    ids = np.zeros((H, W), np.uint16)
+    for i, full in enumerate(fulls):
+        ids[full] = i + 1  # later instances are in front
+    depth = np.where(ids > 0, 0.8, 0.0)
+    return sample_from_masks(rng, fulls, [("die", 1), ("lion_parent", 9), ("zebra_child", 12)], ids, depth, K, seed)
+
+
+@pytest.mark.parametrize("decoder", [bop_rle_to_binary_mask, pycocotools_rle_to_binary_mask])
+def test_bop_toolkit_io_load_masks_reads_our_masks(tmp_path, decoder):
+    key = "000004_000015"
+    sample = three_instance_sample(3)
+    path = tmp_path / "shard-000000.tar"
+    with ShardWriter(path) as writer:
+        writer.add(key, sample_members(key, sample))
+    with tarfile.open(path) as tar:  # what webdataset hands bop_webdataset.decode_sample: the raw member bytes
+        raw = {name.partition(".")[2]: tar.extractfile(name).read() for name in tar.getnames()}
+    gt = json.loads(raw["gt.json"])
+    assert [g["obj_id"] for g in gt] == [1, 9, 12]
+    for member, field in (("mask.json", "mask"), ("mask_visib.json", "mask_visib")):
+        assert list(json.loads(raw[member])) == ["0", "1", "2"]
+        theirs = bop_io_load_masks(io.BytesIO(raw[member]), decoder)
+        ours = np.stack([getattr(a, field) for a in sample.annotations])
+        assert theirs.shape == (len(gt), H, W) and theirs.dtype == bool
+        assert np.array_equal(theirs, ours), member
+    assert np.any(sample.annotations[0].mask & ~sample.annotations[0].mask_visib)  # the two files differ
+
+
+def test_a_sample_without_instances_writes_empty_mask_objects(tmp_path):
+    sample = sample_from_masks(np.random.default_rng(0), [], [], np.zeros((H, W), np.uint16), np.zeros((H, W)), K, 0)
+    members = sample_members("000000_000000", sample)
+    assert members["000000_000000.mask.json"] == b"{}" and members["000000_000000.mask_visib.json"] == b"{}"
+    assert json.loads(members["000000_000000.gt.json"]) == []
+    path = tmp_path / "shard-000000.tar"
+    with ShardWriter(path) as writer:
+        writer.add("000000_000000", members)
+    (decoded,) = read_shard(path)
+    assert decoded["masks"].shape == decoded["masks_visib"].shape == (0, H, W)
+
+
+def test_a_shard_with_format_version_1_list_masks_still_decodes(tmp_path):
+    """Shards written before format_version 2 hold bare lists [RLE, ...]; written here byte by byte."""
+    samples = {f"000000_{j:06d}": three_instance_sample(j) if j else make_sample(5) for j in range(2)}
+    path = tmp_path / "shard-000000.tar"
+    with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for key, sample in samples.items():
+            for name, data in sample_members(key, sample).items():
+                field = name.partition(".")[2]
+                if field in ("mask.json", "mask_visib.json"):
+                    kind = field.removesuffix(".json")
+                    rles = [bop_io.mask_to_rle(getattr(a, kind)) for a in sample.annotations]
+                    data = json.dumps(rles, separators=(",", ":")).encode()  # as format_version 1 wrote it
+                    assert data.startswith(b'[{"counts":[')
+                info = tarfile.TarInfo(name)
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+    decoded = list(read_shard(path))
+    assert [d["key"] for d in decoded] == list(samples)
+    for d, sample in zip(decoded, samples.values(), strict=True):
+        assert d["masks"].shape == (len(sample.annotations), H, W)
+        assert np.array_equal(d["masks"], np.stack([a.mask for a in sample.annotations]))
+        assert np.array_equal(d["masks_visib"], np.stack([a.mask_visib for a in sample.annotations]))

@@ -16,7 +16,9 @@ synthgen's layout is docs/architecture.md, "Dataset on disk" (members KEY.rgb.pn
 KEY.gt.json, ...; the manifest dataset.json; key_to_shard.json; models/; names and
 files through synthgen.dataset.manifest). Both sides are in BOP units, so poses,
 cameras, gt_info and depth PNGs are copied value for value and image bytes are never
-re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.dataset.bop_io).
+re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.dataset.bop_io; an
+import writes the mask files as {"0": RLE, ...}, an export also reads the bare lists of
+format_version 1).
 
 `import_bop` keys sample (scene, image) as f"{scene_id:06d}_{im_id:06d}" (the BOP
 toolkit's webdataset key) and records both ids in KEY.synthgen.json as
@@ -261,7 +263,7 @@ def _import_members(key: str, scene_id: int, im_id: int, item: dict[str, Any]) -
     for kind in ("mask", "mask_visib"):
         if kind in item:
             rles = [bop_io.mask_to_rle(_read_mask(p, item["shape"])) for p in item[kind]]
-            members[f"{key}.{kind}.json"] = _json_bytes(rles, f"{key}.{kind}.json")
+            members[f"{key}.{kind}.json"] = _json_bytes(bop_io.rles_to_bop(rles), f"{key}.{kind}.json")
     ours = {"source": "bop", "scene_id": scene_id, "im_id": im_id, "omitted": item["omitted"]}
     members[f"{key}.synthgen.json"] = _json_bytes(ours, f"{key}.synthgen.json")
     return members
@@ -385,13 +387,14 @@ class _Scene:
         self.keys: dict[int, str] = {}
 
 
-def _sample_json(fields: dict[str, bytes], member: str, source: str, expected: type) -> Any:
+def _sample_json(fields: dict[str, bytes], member: str, source: str, expected: type | tuple[type, ...]) -> Any:
     try:
         value = json.loads(fields[member])
     except (ValueError, UnicodeDecodeError) as exc:
         raise BopFormatError(f"{source}: {member}: not valid JSON ({exc})") from exc
     if not isinstance(value, expected):
-        raise BopFormatError(f"{source}: {member}: expected a JSON {expected.__name__}, got {type(value).__name__}")
+        names = " or ".join(t.__name__ for t in (expected if isinstance(expected, tuple) else (expected,)))
+        raise BopFormatError(f"{source}: {member}: expected a JSON {names}, got {type(value).__name__}")
     return value
 
 
@@ -441,7 +444,11 @@ def _export_sample(
         member = f"{kind}.json"
         if member not in fields:
             continue
-        rles = _sample_json(fields, member, source, list)
+        parsed = _sample_json(fields, member, source, (dict, list))
+        try:  # {"0": RLE, ...} (BOP, ours since format_version 2) or [RLE, ...] (format_version 1)
+            rles = bop_io.rles_from_bop(parsed)
+        except ValueError as exc:
+            raise BopFormatError(f"{source}: {member}: {exc}") from exc
         if len(rles) != len(gt):
             raise BopFormatError(f"{source}: {member} has {len(rles)} instances, gt.json has {len(gt)}")
         for i, rle in enumerate(rles):

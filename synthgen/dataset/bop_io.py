@@ -11,6 +11,9 @@ In memory synthgen works in metres; on disk it writes the BOP benchmark's units
     masks           COCO RLE, uncompressed, column-major (pycocotools' layout: counts
                     alternate runs of 0 and 1 starting with 0s, so the first count is the
                     number of leading zeros and may be 0)
+    mask files      {"0": RLE, "1": RLE, ...} keyed by the instance's index in gt.json
+                    (bop_imagewise.save_masks / io_load_masks); the bare list [RLE, ...]
+                    of synthgen's format_version 1 is still read
 
 Every function here returns plain Python types (lists, floats, ints) where the result
 goes into JSON, so callers never need to convert numpy scalars.
@@ -43,6 +46,8 @@ __all__ = [
     "pose_from_bop",
     "pose_to_bop",
     "rle_to_mask",
+    "rles_from_bop",
+    "rles_to_bop",
     "symmetries_to_bop",
     "write_models_folder",
 ]
@@ -232,6 +237,48 @@ def rle_to_mask(rle: dict[str, Any]) -> np.ndarray:
         raise ValueError(f"RLE counts sum to {int(runs.sum())}, expected H * W = {height} * {width} = {height * width}")
     values = (np.arange(runs.size) % 2).astype(bool)
     return np.repeat(values, runs).reshape((height, width), order="F")
+
+
+def rles_to_bop(rles: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """A mask file (KEY.mask.json, KEY.mask_visib.json) as BOP writes it: {"0": RLE, "1": RLE, ...}.
+
+    bop_imagewise.save_masks keys each RLE by the instance's index in gt.json; JSON makes
+    the keys strings, and io_load_masks reads them back with int(k). No instances: {}.
+
+    Args:
+        rles: one RLE per instance, in gt.json order (from `mask_to_rle`).
+    """
+    return {str(i): rle for i, rle in enumerate(rles)}
+
+
+def rles_from_bop(value: Any) -> list[dict[str, Any]]:
+    """The RLEs of a parsed mask file, in gt.json order (inverse of `rles_to_bop`).
+
+    Reads BOP's form {"0": RLE, "1": RLE, ...} (synthgen's format_version >= 2, bop_toolkit)
+    and the bare list [RLE, ...] synthgen wrote in format_version 1. The RLEs themselves
+    are not checked here (`rle_to_mask` does).
+
+    Raises:
+        ValueError: neither a JSON object nor a list, or object keys that are not the
+            indices 0..N-1 of gt.json (one mask per instance), e.g. {"0": ..., "2": ...}.
+    """
+    if isinstance(value, list):
+        return value
+    if not isinstance(value, dict):
+        raise ValueError(
+            f'expected a JSON object {{"0": RLE, ...}} keyed by the index in gt.json, got {type(value).__name__}'
+        )
+    try:
+        by_index = {int(k): v for k, v in value.items()}
+    except ValueError:
+        by_index = {}
+    if len(by_index) != len(value) or sorted(by_index) != list(range(len(value))):
+        shown = sorted(value)[:10]
+        raise ValueError(
+            f'instance keys must be the indices "0" .. "{len(value) - 1}" of gt.json (one mask per instance), '
+            f"got {shown}{' ...' if len(value) > 10 else ''}"
+        )
+    return [by_index[i] for i in range(len(value))]
 
 
 # ----------------------------------------------------------------------------- models

@@ -57,7 +57,13 @@ __all__ = [
 ]
 
 FORMAT = "synthgen-bop-webdataset"
-FORMAT_VERSION = 1  # the newest dataset.json layout this synthgen writes and reads
+# The newest dataset layout this synthgen writes (and the newest it reads); readers read every older one.
+#   1: the first layout; KEY.mask.json and KEY.mask_visib.json are bare lists [RLE, ...] in gt.json order.
+#   2: the mask files are BOP's {"0": RLE, "1": RLE, ...}, keyed by the instance's index in gt.json
+#      (bop_toolkit's bop_imagewise.save_masks / io_load_masks, so its bop-webdataset reader reads them).
+# A dataset keeps the version it was started with: resuming a version 1 dataset adds version 2 shards,
+# which every reader reads alike (synthgen.dataset.bop_io.rles_from_bop takes both mask forms).
+FORMAT_VERSION = 2
 MANIFEST_NAME = "dataset.json"
 KEY_TO_SHARD_NAME = "key_to_shard.json"
 SHARD_GLOB = "shard-*.tar"

@@ -156,6 +156,29 @@ def _render_shard(task: ShardTask, out_dir: str) -> tuple[ShardTask, Any, list[s
 # ----------------------------------------------------------------------------- driver
 
 
+def _ray_init(address: str) -> None:
+    """Connect this driver to the Ray cluster at `address` ("local": start one on this machine).
+
+    Raises:
+        RuntimeError: no cluster answers at `address` (one line, naming both ways out:
+            `--ray local`, or `ray start --head` then `--ray auto`).
+    """
+    import ray
+
+    try:
+        ray.init(address=None if address == "local" else address, ignore_reinit_error=True, log_to_driver=False)
+    except ConnectionError as exc:
+        if address == "local":
+            raise
+        # Ray's own text points at its `--address` flag; keep only what it found, then our options.
+        found = " ".join(str(exc).split()).split(". Please")[0].rstrip(".") or type(exc).__name__
+        where = "no running Ray cluster found" if address == "auto" else f"cannot connect to a Ray cluster at {address}"
+        raise RuntimeError(
+            f"--ray {address}: {where} ({found}); use --ray local to start a local cluster here, "
+            "or start one with `ray start --head` and rerun with --ray auto"
+        ) from None
+
+
 def _ray_results(address: str, config: SceneConfig, tasks: list[ShardTask], out_dir: str, workers: int):
     """Run shard tasks on a Ray cluster; yield (task, result or exception) as they finish.
 
@@ -164,7 +187,7 @@ def _ray_results(address: str, config: SceneConfig, tasks: list[ShardTask], out_
     """
     import ray
 
-    ray.init(address=None if address == "local" else address, ignore_reinit_error=True, log_to_driver=False)
+    _ray_init(address)
     remote = ray.remote(num_cpus=1, max_retries=2)(_render_shard_in)
     limit = workers if workers > 0 else max(1, int(ray.cluster_resources().get("CPU", 1)))
     queue, running = list(tasks), {}
@@ -236,11 +259,14 @@ def run_render(
 
     Raises:
         RuntimeError: another run holds the folder, or the folder holds a dataset of a
-            different config, or shards failed after MAX_TRIES attempts.
+            different config, or shards failed after MAX_TRIES attempts, or no Ray
+            cluster answers at ray_address (checked before anything is written).
     """
     from synthgen.dataset.bop_io import write_models_folder
     from synthgen.dataset.shards import sha256_file
 
+    if ray_address:
+        _ray_init(ray_address)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = RenderSummary()

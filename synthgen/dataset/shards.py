@@ -9,12 +9,15 @@ The format is the BOP toolkit's (bop_toolkit_lib/dataset/bop_webdataset.py; docs
     KEY.gt.json                 [{"obj_id", "cam_R_m2c": [9], "cam_t_m2c": [3] (mm)}, ...]
     KEY.gt_info.json            [{"bbox_obj", "bbox_visib", "px_count_all", "px_count_valid",
                                   "px_count_visib", "visib_fract"}, ...]
-    KEY.mask.json               [COCO RLE, ...] full silhouette clipped to the image
-    KEY.mask_visib.json         [COCO RLE, ...] visible pixels
+    KEY.mask.json               {"0": COCO RLE, ...} full silhouette clipped to the image
+    KEY.mask_visib.json         {"0": COCO RLE, ...} visible pixels
     KEY.synthgen.json           ours: in_view_fract, instance ids, class names, the drawn
                                 SceneSpec, renderer info, background_skipped
 
-The per-instance lists are all in the order of Sample.objects. A key has no dots or
+The per-instance lists are all in the order of Sample.objects; the mask files key each
+RLE by the instance's index in gt.json ("0", "1", ...), as bop_toolkit's
+bop_imagewise.save_masks writes them and io_load_masks reads them (the reader here also
+reads the bare lists of format_version 1). A key has no dots or
 slashes: WebDataset splits a member name at the first dot of its basename, so
 "000003_000012.rgb.jpg" is key "000003_000012", field "rgb.jpg". All unit conversion
 goes through synthgen.dataset.bop_io; shard names, dataset.json and key_to_shard.json
@@ -185,10 +188,9 @@ def sample_members(
         gt.append({"obj_id": int(o.class_id), "cam_R_m2c": cam_R, "cam_t_m2c": cam_t})
     members[f"{key}.gt.json"] = _json_bytes(gt, f"{key}.gt.json")
     members[f"{key}.gt_info.json"] = _json_bytes([a.gt_info() for a in annotations], f"{key}.gt_info.json")
-    members[f"{key}.mask.json"] = _json_bytes([bop_io.mask_to_rle(a.mask) for a in annotations], f"{key}.mask.json")
-    members[f"{key}.mask_visib.json"] = _json_bytes(
-        [bop_io.mask_to_rle(a.mask_visib) for a in annotations], f"{key}.mask_visib.json"
-    )
+    for kind in ("mask", "mask_visib"):
+        rles = [bop_io.mask_to_rle(getattr(a, kind)) for a in annotations]
+        members[f"{key}.{kind}.json"] = _json_bytes(bop_io.rles_to_bop(rles), f"{key}.{kind}.json")
     ours = {
         "in_view_fract": [float(a.in_view_fract) for a in annotations],
         "instance_ids": [int(o.instance_id) for o in sample.objects],
@@ -448,7 +450,8 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
          "obj_ids": [int], "poses": [(R (3, 3), t (3,) metres)], "gt_info": [dict],
          "masks", "masks_visib": (N, H, W) bool, "synthgen": dict or None}; gt_info, masks and
         masks_visib are None when the sample has no such member (e.g. imported BOP data). A
-        mask member may be a list (ours) or a dict keyed "0", "1", ... (bop_toolkit's writer).
+        mask member is {"0": RLE, ...} keyed by the index in gt.json (BOP's form, written
+        since format_version 2) or a bare list [RLE, ...] (format_version 1).
 
     Raises:
         ShardError: naming the sample and the member that is missing or corrupt, or
@@ -518,11 +521,10 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
         rles = load_json(member, (list, dict), required=False)
         if rles is None:
             return None
-        if isinstance(rles, dict):  # bop_toolkit's writer keys the instances "0", "1", ...
-            try:
-                rles = [rles[k] for k in sorted(rles, key=int)]
-            except ValueError as exc:
-                raise fail(member, f"instance keys must be integers, got {sorted(rles)}") from exc
+        try:
+            rles = bop_io.rles_from_bop(rles)  # {"0": RLE, ...} (BOP, ours since v2) or [RLE, ...] (v1)
+        except ValueError as exc:
+            raise fail(member, str(exc)) from exc
         masks = []
         for i, rle in enumerate(rles):
             try:
