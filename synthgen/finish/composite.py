@@ -34,20 +34,33 @@ Geometry (OpenCV camera, pixel centres at integer coordinates, x_cam = R x + t):
 
 Applied in that order (flip, rotate about the flipped principal point, shift), the image
 map is T H Fl and the camera-frame map Rz F; the rgb/alpha are resampled once.
+
+Ids and depth under a rotation: no resampling of an id map is exact. Nearest-neighbour
+takes, for each output pixel centre, the id of the nearest source pixel centre, so along
+every silhouette edge it drops about as many of the exact silhouette's pixels as it adds
+(measured on the dice scene: 16-26 pixels per die, all four sides, visib_fract 0.987-0.993
+for a die alone in view). Given the posed meshes (`meshes`), warp_render therefore
+rasterises ids and depth afresh in the warped camera (synthgen.core.raster.zbuffer: the
+triangles, pixel-centre rule and front-face culling of synthgen.core.silhouette), so the
+visible mask of an unoccluded object is its silhouette, as with an unwarped render.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
 
 from synthgen.core.colour import adjust_hsv, linear_to_srgb, quantise, srgb_to_linear
-from synthgen.core.geometry import MIRROR_F, augmented_camera, rotate_poses
+from synthgen.core.geometry import MIRROR_F, augmented_camera, project_points, rotate_poses, transform_points
+from synthgen.core.raster import zbuffer
 from synthgen.scene.spec import AugmentSpec, RenderResult
 
 __all__ = [
     "MIRROR_F",
     "MIRROR_XZ",
+    "WarpMesh",
     "augment_colour",
     "composite",
     "flip_pose",
@@ -57,6 +70,12 @@ __all__ = [
 ]
 
 MIRROR_XZ = np.diag([1.0, -1.0, 1.0])  # reflection in the model's x-z plane (y -> -y)
+
+# One object of a render, for warp_render's exact ids and depth: (instance_id, vertices
+# (n, 3) metres, faces (m, 3) int, closed (watertight, outward normals), R (3, 3), t (3,)),
+# the pose in the camera the render was made with (x_cam = R x + t), as annotate_instances
+# takes them (there in the final camera).
+WarpMesh = tuple[int, np.ndarray, np.ndarray, bool, np.ndarray, np.ndarray]
 
 # Rec. 709 / sRGB luma weights, used for the grey of contrast and of the luma blend.
 _LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
@@ -170,18 +189,75 @@ def _remap_nearest(a: np.ndarray, near_x: np.ndarray, near_y: np.ndarray) -> np.
     return out
 
 
+def _rasterise_ids_depth(
+    meshes: Sequence[WarpMesh], camera_map: np.ndarray, K_new: np.ndarray, seen: np.ndarray, id_dtype: np.dtype
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ids and z of the posed meshes in the warped camera, on the pixels in `seen`.
+
+    Args:
+        meshes: WarpMesh per object, poses in the render's camera.
+        camera_map: (3, 3) render camera -> warped camera (Rz, or Rz F after a flip).
+        K_new: (3, 3) intrinsics of the warped image.
+        seen: (H, W) bool, output pixels whose nearest source pixel is inside the render.
+        id_dtype: dtype of the id map (the render's).
+
+    Returns:
+        ids (H, W) id_dtype, 0 where no object or not seen; depth (H, W) float32 metres, 0 there.
+
+    Raises:
+        ValueError: an object crosses the camera plane, or a mesh's arrays are malformed.
+    """
+    h, w = seen.shape
+    mirrored = np.linalg.det(camera_map) < 0
+    tris, tri_z, owner = [], [], []
+    for k, (instance_id, vertices, faces, closed, R, t) in enumerate(meshes):
+        faces = np.asarray(faces)
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"meshes[{k}] (instance {instance_id}): faces must be (m, 3), got {faces.shape}")
+        R2, t2 = rotate_poses(camera_map, R, t)  # without a flip, exactly warp_pose (bit for bit)
+        cam = transform_points(vertices, R2, t2)
+        if cam[:, 2].min() <= 0:
+            raise ValueError(f"meshes[{k}] (instance {instance_id}): the object crosses the camera plane")
+        corners = cam[faces]
+        if closed:  # the silhouette's culling (synthgen.core.silhouette): camera-facing triangles only
+            normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+            facing = np.einsum("ij,ij->i", normals, corners[:, 0])
+            front = facing > 0 if mirrored else facing < 0  # a flip turns the winding over
+            faces, corners = faces[front], corners[front]
+        tris.append(project_points(cam, K_new)[faces])
+        tri_z.append(corners[..., 2])
+        owner.append(np.full(len(faces), instance_id, dtype=np.int64))
+    ids = np.zeros((h, w), dtype=id_dtype)
+    depth = np.zeros((h, w), dtype=np.float32)
+    if not tris:
+        return ids, depth
+    tri_z_all = np.concatenate(tri_z)
+    face, bary = zbuffer(np.concatenate(tris), tri_z_all, (h, w))
+    hit = (face >= 0) & seen
+    ids[hit] = np.concatenate(owner)[face[hit]]
+    depth[hit] = 1.0 / np.einsum("kj,kj->k", bary[hit], 1.0 / tri_z_all[face[hit]])
+    return ids, depth
+
+
 def warp_render(
-    result: RenderResult, K: np.ndarray, aug: AugmentSpec, mirror_symmetric: bool = False
+    result: RenderResult,
+    K: np.ndarray,
+    aug: AugmentSpec,
+    mirror_symmetric: bool = False,
+    meshes: Sequence[WarpMesh] | None = None,
 ) -> tuple[RenderResult, np.ndarray, np.ndarray]:
     """Apply the flip, in-plane rotation and shift of `aug` to a render, pose-exactly.
 
     See the module docstring for the conventions (content turns clockwise on screen for
-    rotate_deg > 0; flip, then rotation, then shift). rgb and alpha are resampled
-    bilinearly (premultiplied, so edges stay correct); instance ids and depth take the
-    source pixel nearest each output pixel centre, so ids are never blended and depth
-    values are kept (z is unchanged by all three operations). Output pixels whose sample
-    falls outside the source image get rgb 0, alpha 0, id 0, depth 0. Without rotation
-    nothing is resampled: the flip and the integer shift are exact array moves.
+    rotate_deg > 0; flip, then rotation, then shift). Without rotation nothing is
+    resampled: the flip and the integer shift are exact array moves of every array. With
+    a rotation, rgb and alpha are resampled bilinearly (premultiplied, so edges stay
+    correct); instance ids and depth are rasterised from `meshes` in the warped camera
+    (exact: the object seen at each output pixel centre, and its z), or, without
+    `meshes`, take the source pixel nearest each output pixel centre (never blended, but
+    about one pixel off along every edge; module docstring). Output pixels whose nearest
+    source pixel lies outside the source image get rgb 0, alpha 0, id 0, depth 0 either
+    way (the render saw nothing there).
 
     Args:
         result: the render (rgb (H, W, 3) float32 premultiplied linear, alpha (H, W),
@@ -190,6 +266,8 @@ def warp_render(
         aug: shift_px, rotate_deg and flip are used; colour fields are ignored here.
         mirror_symmetric: the caller's word that every object in the image is
             mirror-symmetric; required for aug.flip.
+        meshes: every object of the render (WarpMesh: instance_id, vertices, faces,
+            closed, R, t in the render's camera); used only for a rotation.
 
     Returns:
         (warped, K_new, Rz): the warped RenderResult, the (3, 3) intrinsics of the warped
@@ -197,7 +275,8 @@ def warp_render(
         (R' = Rz R, t' = Rz t, with the flip first when aug.flip).
 
     Raises:
-        ValueError: aug.flip without mirror_symmetric; a non-integer shift; bad shapes.
+        ValueError: aug.flip without mirror_symmetric; a non-integer shift; bad shapes; an
+            object of `meshes` that crosses the camera plane.
     """
     if aug.flip and not mirror_symmetric:
         raise ValueError("aug.flip on an image whose objects are not all mirror-symmetric (pass mirror_symmetric=True)")
@@ -229,7 +308,12 @@ def warp_render(
         # Nearest source pixel, rounded here (exact integer-valued maps), so OpenCV's own
         # rounding never matters; samples outside the source read the constant 0.
         near_x, near_y = np.floor(map_x + 0.5).astype(np.float32), np.floor(map_y + 0.5).astype(np.float32)
-        ids, depth = (_remap_nearest(a, near_x, near_y) for a in (result.instance_ids, result.depth))
+        if meshes is None:
+            ids, depth = (_remap_nearest(a, near_x, near_y) for a in (result.instance_ids, result.depth))
+        else:
+            seen = (near_x >= 0) & (near_x <= w - 1) & (near_y >= 0) & (near_y <= h - 1)
+            camera_map = Rz @ MIRROR_F if aug.flip else Rz
+            ids, depth = _rasterise_ids_depth(meshes, camera_map, K_new, seen, result.instance_ids.dtype)
     warped = RenderResult(
         rgb=np.ascontiguousarray(rgb, dtype=np.float32),
         alpha=np.ascontiguousarray(alpha, dtype=np.float32),

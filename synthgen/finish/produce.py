@@ -68,7 +68,10 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
     K = spec.camera.K_array
     # K_new and Rz come from core.geometry.augmented_camera, as in the sampler's min_in_view
     # re-check: the poses annotated here are the poses the sampler accepted.
-    warped, K_new, Rz = warp_render(result, K, spec.augmentation)
+    # With the meshes, a rotation's ids and depth are rasterised exactly in the final camera.
+    posed = [(o, geometries[o.class_name]) for o in spec.objects]
+    meshes = [(o.instance_id, g.vertices, g.faces, g.closed, o.R_array, o.t_array) for o, g in posed]
+    warped, K_new, Rz = warp_render(result, K, spec.augmentation, meshes=meshes)
     objects = [
         PosedInstance(o.instance_id, o.class_name, o.class_id, *warp_pose(o.R_array, o.t_array, Rz))
         for o in spec.objects
