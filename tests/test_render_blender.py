@@ -357,6 +357,45 @@ def test_blender_hsv_node_applies_the_documented_jitter_and_agrees_with_the_nump
 
 
 @pytest.mark.slow
+def test_compositor_exrs_hold_exact_ids_and_the_planes_depth(renderer, tmp_path, monkeypatch):
+    """The EXRs Blender's compositor writes, as the backend reads them (read_exr, OpenImageIO):
+    RGBA colour; Object Index as exact integers; Depth the z of two planes facing the camera,
+    1e10 where no surface is hit. The RenderResult holds the same ids and depth (0 off objects)."""
+    import synthgen.render.blender as blender
+
+    read, files = blender.read_exr, {}
+
+    def keep(path):
+        planes = read(path)
+        files[Path(path).stem.rstrip("0123456789")] = planes  # a frame number may be appended
+        return planes
+
+    monkeypatch.setattr(blender, "read_exr", keep)
+    near = dataclasses.replace(_colour_patches(tmp_path / "patches"), instance_id=7, t=(0.0, -0.015, 0.15))
+    far = dataclasses.replace(near, instance_id=300, t=(0.0, 0.03, 0.3))
+    result = renderer.render(_spec([near, far]))
+    assert sorted(files) == ["depth", "ids", "rgba"]
+    assert sorted(files["rgba"]) == ["A", "B", "G", "R"] and list(files["ids"]) == list(files["depth"]) == ["V"]
+    for plane in (*files["rgba"].values(), files["ids"]["V"], files["depth"]["V"]):
+        assert plane.shape == (H, W) and plane.dtype == np.float32
+    ids, depth = files["ids"]["V"], files["depth"]["V"]
+    assert set(np.unique(ids).tolist()) == {0.0, 7.0, 300.0}  # stored exactly, not rounded by us
+    assert (ids == 7).sum() > 2000 and (ids == 300).sum() > 500
+    np.testing.assert_allclose(depth[ids == 7], 0.15, rtol=1e-6)
+    np.testing.assert_allclose(depth[ids == 300], 0.3, rtol=1e-6)
+    assert np.all(depth[ids == 0] == np.float32(1e10))
+    np.testing.assert_array_equal(result.instance_ids, ids.astype(np.uint16))
+    np.testing.assert_array_equal(result.depth, np.where(ids > 0, depth, np.float32(0.0)))
+    rgba = files["rgba"]
+    np.testing.assert_array_equal(result.rgb, np.stack([rgba["R"], rgba["G"], rgba["B"]], axis=-1))
+    from scipy.ndimage import binary_erosion
+
+    inside = binary_erosion(ids == 7, iterations=2)  # edge pixels are partly covered
+    assert inside.sum() > 1000 and np.all(rgba["A"][inside] == 1.0)
+    np.testing.assert_array_equal(result.alpha, np.clip(rgba["A"], 0.0, 1.0))
+
+
+@pytest.mark.slow
 def test_denoiser_touches_colour_only(renderer, registry):
     objects = _three_objects(registry)
     noisy = renderer.render(_spec(objects, samples=4))

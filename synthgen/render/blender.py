@@ -7,7 +7,14 @@ jitter is per instance), grown on demand; unused ones are made invisible to all 
 Per image only poses, pass indices, material values, lights, ambient, camera intrinsics,
 resolution, samples and the sampling seed change. Colour, Object Index and Depth come out
 of one render as three uncompressed EXRs written by the compositor into a private temp
-folder, read back with numpy (`read_exr`) and deleted.
+folder, read back with OpenImageIO (`read_exr`) and deleted.
+
+OpenImageIO beside bpy: the OpenImageIO wheel (3.0.x) and bpy each bundle their own
+libOpenImageIO under different sonames (libOpenImageIO.so.3.0.21, libOpenImageIO.so.3.0),
+and the wheel links OpenEXR statically with hidden symbols, so both load into one process
+in either import order (checked with LD_DEBUG=bindings: no symbol of one binds to the
+other), and reading the passes in the bpy process is safe. OpenImageIO is imported on
+the first read.
 
 Pixel convention (verified against synthgen.core.silhouette / synthgen.core.raster in the tests):
 Cycles traces sample 0 of every pixel through the pixel centre and writes the data passes
@@ -155,48 +162,59 @@ def texture_file_name(ply_path: str | Path) -> str | None:
     return None
 
 
-_EXR_TYPES = {0: np.dtype("<u4"), 1: np.dtype("<f2"), 2: np.dtype("<f4")}
-
-
 def read_exr(path: str | Path) -> dict[str, np.ndarray]:
-    """Read an uncompressed scanline OpenEXR file (what the compositor writes here).
+    """Read the channels of an OpenEXR file with OpenImageIO (the compositor's passes here).
+
+    Any file the OpenEXR library reads (scanline or tiled, any compression); of a
+    multi-part file, the first part. Values are not rescaled: half and float channels come
+    back as float32 (half widened exactly), uint channels as uint32 (OpenImageIO would
+    normalise them to [0, 1] if read as float). Channel names are the file's (a Blender
+    BW pass is "V", an RGBA one "R", "G", "B", "A"); look them up by name, as OpenImageIO
+    may reorder them (colour and alpha first).
 
     Returns:
-        channel name -> (H, W) float32 (uint32 channels stay uint32), row 0 = top.
+        channel name -> (H, W) array of the data window, row 0 = top.
 
     Raises:
-        ValueError: naming the file when it is not an uncompressed scanline EXR.
+        ImportError: OpenImageIO is not installed (the message says what to install).
+        FileNotFoundError: the file does not exist.
+        ValueError: naming the file when it is not an OpenEXR file, is a deep image, or
+            cannot be read (OpenImageIO's message quoted).
     """
-    data = Path(path).read_bytes()
-    if len(data) < 8 or data[:4] != b"\x76\x2f\x31\x01":
-        raise ValueError(f"{path}: not an OpenEXR file")
-    if data[5] & 0x1A:  # tiled, deep or multipart
-        raise ValueError(f"{path}: only single-part scanline EXRs are read (flags {data[5]:#x})")
-    pos, attrs = 8, {}
-    while data[pos] != 0:
-        name_end = data.index(b"\0", pos)
-        type_end = data.index(b"\0", name_end + 1)
-        size = int.from_bytes(data[type_end + 1 : type_end + 5], "little")
-        start = type_end + 5
-        attrs[data[pos:name_end].decode()] = data[start : start + size]
-        pos = start + size
-    pos += 1
-    if attrs.get("compression", b"\0")[0] != 0:
-        raise ValueError(f"{path}: compressed EXR (compression {attrs['compression'][0]}); expected NONE")
-    x0, y0, x1, y1 = np.frombuffer(attrs["dataWindow"], dtype="<i4")
-    width, height = int(x1 - x0 + 1), int(y1 - y0 + 1)
-    channels, chlist, i = [], attrs["channels"], 0
-    while chlist[i] != 0:
-        end = chlist.index(b"\0", i)
-        channels.append((chlist[i:end].decode(), _EXR_TYPES[int.from_bytes(chlist[end + 1 : end + 5], "little")]))
-        i = end + 17  # pixel type (4), pLinear + reserved (4), x/y sampling (8)
-    offsets = np.frombuffer(data, dtype="<u8", count=height, offset=pos)
-    line = np.dtype([("y", "<i4"), ("size", "<i4")] + [(name, dt, (width,)) for name, dt in channels])
-    if height > 1 and not np.all(np.diff(offsets.astype(np.int64)) == line.itemsize):
-        raise ValueError(f"{path}: scanlines are not stored contiguously")
-    rows = np.frombuffer(data, dtype=line, count=height, offset=int(offsets[0]))
-    order = np.argsort(rows["y"], kind="stable")
-    return {name: rows[name][order].astype(np.float32 if dt.kind == "f" else dt, copy=False) for name, dt in channels}
+    try:
+        import OpenImageIO as oiio
+    except ImportError as exc:
+        install = "pip install 'OpenImageIO>=3.0.21,<3.1'"
+        raise ImportError(f"{path}: reading EXRs needs OpenImageIO ({exc}); {install}") from exc
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no such EXR file")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ValueError(f"{path}: not a readable OpenEXR file ({oiio.geterror() or 'OpenImageIO gave no reason'})")
+    try:
+        if inp.format_name() != "openexr":
+            raise ValueError(f"{path}: not an OpenEXR file (OpenImageIO reads it as {inp.format_name()})")
+        spec = inp.spec()
+        if spec.deep:
+            raise ValueError(f"{path}: deep EXR; expected flat image channels")
+        names = list(spec.channelnames)
+        formats = list(spec.channelformats) or [spec.format] * len(names)
+        integer = [fmt.basetype == oiio.UINT for fmt in formats]
+        if any(integer):  # one read per channel, each in its own type
+            reads = [(c, c + 1, oiio.UINT if integer[c] else oiio.FLOAT) for c in range(len(names))]
+        else:
+            reads = [(0, len(names), oiio.FLOAT)]
+        planes: dict[str, np.ndarray] = {}
+        for begin, end, fmt in reads:
+            data = inp.read_image(0, 0, begin, end, fmt)
+            if data is None:
+                raise ValueError(f"{path}: channels {names[begin:end]} unreadable ({inp.geterror()})")
+            data = np.asarray(data).reshape(spec.height, spec.width, end - begin)
+            for k in range(end - begin):
+                planes[names[begin + k]] = np.ascontiguousarray(data[..., k])
+        return planes
+    finally:
+        inp.close()
 
 
 @dataclass
