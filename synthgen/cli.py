@@ -1,4 +1,4 @@
-"""The `synthgen` command line: assets, poses, render, check, preview, stats, import-bop, export-bop, render-preview.
+"""The synthgen CLI: assets, poses, render, check, preview, stats, import-bop, export-bop, export-coco, render-preview.
 
 The end-to-end demo (assets to a trained PPN) is `python -m train.demo`; synthgen never imports train.
 
@@ -123,6 +123,13 @@ def _cmd_export_bop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_coco(args: argparse.Namespace) -> int:
+    from synthgen.dataset.coco import export_coco
+
+    print(export_coco(args.dir, args.out, split=args.split).line())
+    return 0
+
+
 def _cmd_render_preview(args: argparse.Namespace) -> int:
     from synthgen.inspect.render_preview import write_render_preview
 
@@ -212,6 +219,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--out", required=True, help="BOP folder to write (new or empty)")
     p.set_defaults(func=_cmd_export_bop)
+
+    p = sub.add_parser("export-coco", help="write a dataset's visible instances as COCO JSON for 2D detectors")
+    p.add_argument("dir", help="dataset folder")
+    p.add_argument("--out", required=True, help="COCO JSON to write; the images go to FILE_images/ beside it")
+    p.add_argument("--split", default=None, help="export this split only (default: every shard)")
+    p.set_defaults(func=_cmd_export_coco)
 
     p = sub.add_parser("render-preview", help="render a few samples of a scene and show them with their masks")
     p.add_argument("scene", help="scene YAML")
