@@ -4,6 +4,7 @@ train/methods and get a command of their name), evaluate a run, or draw its pred
 python -m train ppn --data DIR|URL --val DIR|URL --out RUN [--config tiny|full] [--epochs E]
                     [--max-minutes M] [--device cpu|cuda] [--weights FILE] [--models DIR] ...
 python -m train eval --run RUN --data DIR|URL [--models DIR] [--json FILE] [--split S] [--device cpu|cuda]
+                     [--bop-results FILE.csv]
 python -m train show --run RUN --data DIR|URL --out PNG [--models DIR] [--n N] [--split S]
 
 A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png) when it has
@@ -61,6 +62,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--models", help="BOP models folder (default: DATA/models, else the run's recorded one)")
     e.add_argument("--split", help="the dataset split to evaluate (default: val if present, else all)")
     e.add_argument("--json", help="also write the model's report as JSON here (and CSV beside it)")
+    e.add_argument("--bop-results", metavar="FILE.csv",
+                   help="also write every detection as a BOP challenge results CSV (t in mm, s/image)")  # fmt: skip
     e.add_argument("--checkpoint", choices=("best", "last"), default="best")
     e.add_argument("--max-images", type=int)
     e.add_argument("--device", default="cuda" if _cuda() else "cpu")
@@ -120,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             evaluate_run(
                 args.run, args.data, args.split, json_path=args.json, device=args.device, checkpoint=args.checkpoint,
                 max_images=args.max_images, progress=not args.no_progress, models=args.models,
+                bop_results=args.bop_results,
             )  # fmt: skip
     except KeyboardInterrupt:
         return 130

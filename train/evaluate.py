@@ -14,6 +14,16 @@ Every prediction goes through the method interface (Method.predict: detections p
 the evaluation serves any registered method (PPN today; further methods register in train/methods).
 `evaluate_run` reads a run folder through train.run_folder.load_run.
 
+BOP challenge results (`bop_result_rows`, `write_bop_results`; `python -m train eval --bop-results
+FILE.csv`): every detection the evaluation matches against (after the method's confidence threshold and
+NMS) as one row of the BOP toolkit's bop19 CSV, written exactly as bop_toolkit_lib.inout.save_bop_results
+writes it. scene_id / im_id come from the sample key: a key is SSSSSS_IIIIII, which for a rendered sample
+is (the global shard index, the index in the shard) -- the ids `synthgen export-bop` gives it -- and for
+a sample imported with `synthgen import-bop` is f"{scene_id:06d}_{im_id:06d}" of its BOP scene and image
+(the same ids KEY.synthgen.json records). obj_id is the class's BOP obj_id, t is in millimetres
+(synthgen.dataset.bop_io.pose_to_bop), and time is the wall time of the method's predict for the
+image's batch divided by the batch size (seconds per image, the same for every row of an image).
+
 The baseline, `MeanPoseBaseline`, predicts for every instance of a class that class's mean
 training pose (mean translation, and the rotation nearest the mean rotation matrix): the score a
 network must beat to have learned anything from the image.
@@ -23,6 +33,8 @@ from __future__ import annotations
 
 import csv
 import math
+import re
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,6 +44,7 @@ import torch
 
 from synthgen.core.files import atomic_open
 from synthgen.core.geometry import project_points
+from synthgen.dataset.bop_io import pose_to_bop
 from train import metrics
 from train.data import make_loader
 from train.decode import Detection
@@ -41,16 +54,20 @@ from train.pose_stats import PoseStatistics, pose_statistics
 from train.run_folder import load_run, resolve_split
 
 __all__ = [
+    "BOP_RESULTS_HEADER",
     "RECORD_FIELDS",
     "MeanPoseBaseline",
     "PoseStatistics",
     "batch_instances",
+    "bop_image_ids",
+    "bop_result_rows",
     "evaluate_model",
     "evaluate_run",
     "instance_records",
     "match_detections",
     "matched_estimates",
     "pose_statistics",
+    "write_bop_results",
     "write_records",
 ]
 
@@ -158,6 +175,78 @@ class MeanPoseBaseline:
         return np.asarray(self.stats.mean_R[obj_id]), np.asarray(self.stats.mean_t[obj_id])
 
 
+_KEY_IDS = re.compile(r"(\d+)_(\d+)")
+
+
+def bop_image_ids(key: str) -> tuple[int, int]:
+    """(scene_id, im_id) of a sample key SSSSSS_IIIIII (module docstring: rendered and imported keys).
+
+    Raises:
+        ValueError: a key of another form, naming it.
+    """
+    m = _KEY_IDS.fullmatch(key)
+    if m is None:
+        raise ValueError(
+            f"sample key {key!r}: --bop-results needs keys SCENE_IMAGE of digits (SSSSSS_IIIIII, as synthgen render "
+            "and synthgen import-bop name samples) to give each row its scene_id and im_id; evaluate such a dataset "
+            "or leave --bop-results out"
+        )
+    return int(m.group(1)), int(m.group(2))
+
+
+def bop_result_rows(
+    key: str, detections: Sequence[Detection], objects: ObjectSet, time_s: float | None = None
+) -> list[dict[str, Any]]:
+    """One image's detections as BOP results (the dicts bop_toolkit_lib.inout.save_bop_results takes).
+
+    Args:
+        key: the sample key (scene_id and im_id, `bop_image_ids`).
+        detections: the image's detections (after the threshold and NMS), pose t in metres.
+        objects: the run's classes (class index -> BOP obj_id).
+        time_s: seconds the method took for this image; None: unknown (BOP's -1).
+
+    Returns:
+        [{"scene_id", "im_id", "obj_id", "score", "R" (3, 3), "t" (3, 1) millimetres, "time"}, ...],
+        in the order of `detections`.
+    """
+    scene_id, im_id = bop_image_ids(key)
+    rows = []
+    for det in detections:
+        R, t_mm = pose_to_bop(det.R.double().cpu().numpy(), det.t.double().cpu().numpy())
+        rows.append({
+            "scene_id": scene_id,
+            "im_id": im_id,
+            "obj_id": objects.classes[int(det.class_index)].obj_id,
+            "score": float(det.confidence),
+            "R": np.asarray(R, np.float64).reshape(3, 3),
+            "t": np.asarray(t_mm, np.float64).reshape(3, 1),
+            "time": -1 if time_s is None else float(time_s),
+        })  # fmt: skip
+    return rows
+
+
+BOP_RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+
+
+def write_bop_results(rows: Iterable[dict[str, Any]], path: str | Path) -> None:
+    """BOP challenge results CSV (bop19), byte for byte as bop_toolkit_lib.inout.save_bop_results writes it.
+
+    The header, then one line per row: scene_id,im_id,obj_id,score,R,t,time with R's 9 numbers
+    (row-major) and t's 3 (mm) separated by spaces, numbers as Python's str; lines joined by a
+    newline, none after the last. Written atomically.
+    """
+    lines = [BOP_RESULTS_HEADER]
+    for res in rows:
+        lines.append("{scene_id},{im_id},{obj_id},{score},{R},{t},{time}".format(
+            scene_id=res["scene_id"], im_id=res["im_id"], obj_id=res["obj_id"], score=res["score"],
+            R=" ".join(map(str, np.asarray(res["R"]).flatten().tolist())),
+            t=" ".join(map(str, np.asarray(res["t"]).flatten().tolist())),
+            time=res.get("time", -1),
+        ))  # fmt: skip
+    with atomic_open(path, "w", newline="") as f:
+        f.write("\n".join(lines))
+
+
 def batch_instances(batch: dict[str, Any]) -> Iterator[tuple[int, list[int], list[tuple[np.ndarray, np.ndarray]]]]:
     """(row, obj_ids, poses) of each image of a collated batch, real instances only."""
     valid = batch["valid"].numpy()
@@ -177,6 +266,7 @@ def evaluate_model(
     max_images: int | None = None,
     progress: bool = True,
     baseline: bool = True,
+    bop_results: list[dict[str, Any]] | None = None,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Records of a method (and of the mean-pose baseline) over a loader of resized samples.
 
@@ -187,6 +277,9 @@ def evaluate_model(
             has "K" of the input and "K_source" of the stored image).
         objects: the run's classes. stats: its pose statistics (the baseline's mean poses).
         max_images: stop after this many images. baseline: also score the mean-pose baseline.
+        bop_results: when a list, every image's detections are appended to it as BOP results
+            (`bop_result_rows`), with time = the wall time of `method.predict` for the batch
+            (time.perf_counter) divided by the batch size; images without ground truth included.
 
     Returns:
         (model records, baseline records; [] when baseline is False).
@@ -199,13 +292,17 @@ def evaluate_model(
     seen = 0
     bar = tqdm(desc="evaluate", unit="img", disable=not progress, total=max_images)
     for batch in loader:
-        prediction = method.predict(batch["image"], batch["K"])
+        start = time.perf_counter()
+        prediction = method.predict(batch["image"], batch["K"])  # its detections are on the CPU: synchronised
+        seconds_per_image = (time.perf_counter() - start) / max(len(batch["key"]), 1)
         K_source = batch.get("K_source", batch["K"])
         for b, ids, gt in batch_instances(batch):
             if max_images is not None and seen >= max_images:
                 break
             seen += 1
             bar.update(1)
+            if bop_results is not None:
+                bop_results += bop_result_rows(batch["key"][b], prediction.detections[b], objects, seconds_per_image)
             if not ids:
                 continue
             classes = [objects.index_of(i) for i in ids]
@@ -236,6 +333,7 @@ def evaluate_run(
     progress: bool = True,
     log: Any = print,
     models: str | Path | None = None,
+    bop_results: str | Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate a run's model (and the mean-pose baseline) on a dataset; print and write the tables.
 
@@ -248,6 +346,8 @@ def evaluate_run(
         checkpoint: "best" (falls back to "last") or "last".
         models: the BOP models folder (default: DATA/models for a dataset folder, else the one
             recorded in the run's run.json; train.run_folder.models_folder).
+        bop_results: also write every detection here as a BOP challenge results CSV
+            (`write_bop_results`; module docstring for scene_id, im_id, units and time).
 
     Returns:
         {"report": model report, "baseline": baseline report} (train.metrics.build_report dicts).
@@ -264,7 +364,10 @@ def evaluate_run(
         data, split=split, input_size=method.input_size, max_objects=int(run.meta["max_objects"]),
         **run.settings.loader_kwargs(train=False),
     )  # fmt: skip
-    records, base_records = evaluate_model(method, loader, run.objects, run.stats, max_images, progress)
+    bop_rows: list[dict[str, Any]] | None = [] if bop_results is not None else None
+    records, base_records = evaluate_model(
+        method, loader, run.objects, run.stats, max_images, progress, bop_results=bop_rows
+    )
     report, baseline = build_report(records), build_report(base_records)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
     out.mkdir(parents=True, exist_ok=True)
@@ -274,6 +377,9 @@ def evaluate_run(
     write_records(base_records, out / "baseline_records.csv")
     if json_path is not None:
         write_report(report, json_path, Path(json_path).with_suffix(".csv"))
+    if bop_results is not None:
+        write_bop_results(bop_rows or [], bop_results)
+        log(f"BOP results: {len(bop_rows or [])} detections -> {bop_results}")
     log(f"{method.label} on {data}{f' [{split}]' if split else ''}, {len(records)} instances:")
     log(format_report(report))
     log("Constant mean-pose baseline (each class's mean training pose):")
