@@ -89,7 +89,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     from synthgen.inspect.qa import check_dataset
 
-    report = check_dataset(args.dir, max_samples=args.max_samples)
+    report = check_dataset(args.dir, max_samples=args.max_samples, min_in_view=args.min_in_view)
     print(json.dumps(report.to_dict(), indent=1) if args.json else report.text())
     return 0 if report.ok else 1
 
@@ -193,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--max-samples", type=int, default=None, help="check at most this many samples")
+    p.add_argument("--min-in-view", type=float, default=None, help="in_view_fract bound (default: the config's)")
     p.set_defaults(func=_cmd_check)
 
     p = sub.add_parser("preview", help="contact sheet of samples with projected 3D boxes and axes")

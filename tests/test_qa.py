@@ -283,3 +283,264 @@ def test_pose_outside_the_box_fails_bounds(rendered_box, tmp_path):
     report = check_dataset(dataset)
     bounds = [f for f in report.failures if f.check == "bounds"]
     assert [(f.shard, f.key, f.instance) for f in bounds] == [(rel, key, 0)]
+
+
+# ----------------------------------------------------------------------------- without a scene config
+#
+# A bop-webdataset another tool wrote: no dataset.json config, masks from an independent rasteriser
+# that samples 4x4 points per pixel and keeps a pixel when coverage >= 0.5 (not our pixel-centre test),
+# bboxes in bop_toolkit's calc_2d_bbox convention (w = x_max - x_min, no + 1).
+
+BOX_MM = (40.0, 30.0, 20.0)
+FOREIGN_K = np.array([[300.0, 0.0, 63.5], [0.0, 300.0, 47.5], [0.0, 0.0, 1.0]])
+FOREIGN_SIZE = (128, 96)  # width, height
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def box_corners_m() -> np.ndarray:
+    half = np.array(BOX_MM) / 2000.0
+    return np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+
+
+def supersampled_box_mask(R: np.ndarray, t: np.ndarray, K: np.ndarray, n: int = 4):
+    """The box's silhouette by another method: the convex hull of its projected corners, 4x4 samples
+    per pixel, coverage >= 0.5. Returns (mask on the unbounded canvas, (u0, v0) of its [0, 0])."""
+    from scipy.spatial import ConvexHull
+
+    cam = box_corners_m() @ R.T + t
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    eq = ConvexHull(uv).equations  # inside: a u + b v + c <= 0 for every facet
+    u0, v0 = np.floor(uv.min(axis=0)).astype(int) - 1
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+    us, vs = np.arange(u0, u1 + 1), np.arange(v0, v1 + 1)
+    offs = (np.arange(n) + 0.5) / n - 0.5
+    su = (us[:, None] + offs[None, :]).reshape(-1)
+    sv = (vs[:, None] + offs[None, :]).reshape(-1)
+    pu, pv = np.meshgrid(su, sv)
+    inside = np.all(eq[:, 0, None, None] * pu + eq[:, 1, None, None] * pv + eq[:, 2, None, None] <= 0, axis=0)
+    coverage = inside.reshape(len(vs), n, len(us), n).mean(axis=(1, 3))
+    return coverage >= 0.5, (int(u0), int(v0))
+
+
+def clip_to_image(mask: np.ndarray, origin: tuple[int, int]) -> np.ndarray:
+    width, height = FOREIGN_SIZE
+    out = np.zeros((height, width), dtype=bool)
+    ys, xs = np.nonzero(mask)
+    xs, ys = xs + origin[0], ys + origin[1]
+    keep = (xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)
+    out[ys[keep], xs[keep]] = True
+    return out
+
+
+def bop_bbox(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> list[int]:
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return [-1, -1, -1, -1]
+    return [int(xs.min()) + origin[0], int(ys.min()) + origin[1], int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+
+
+def foreign_pose(rng: np.random.Generator, z: float) -> tuple[np.ndarray, np.ndarray]:
+    return random_rotation(rng), np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.02, 0.02), z])
+
+
+def write_foreign_dataset(root: Path, manifest: bool = False, masks: bool = True) -> Path:
+    """2 shards x 2 samples, 1-2 boxes each (the second in front of the first), plus models/ (mm).
+
+    Without `manifest` the folder has no dataset.json at all; with it, dataset.json has config
+    null (as `synthgen import-bop` writes it) and key_to_shard.json is written.
+    """
+    import trimesh
+    from PIL import Image
+
+    from synthgen.dataset.manifest import new_manifest, shard_record, write_key_to_shard, write_manifest
+
+    rng = np.random.default_rng(7)
+    (root / "models").mkdir(parents=True)
+    trimesh.creation.box(extents=BOX_MM).export(root / "models" / "obj_000001.ply")
+    width, height = FOREIGN_SIZE
+    shards = {}
+    for s in range(2):
+        rel = f"shard-{s:06d}.tar"
+        keys = []
+        with ShardWriter(root / rel) as writer:
+            for i in range(2):
+                key = f"{s:06d}_{i:06d}"
+                keys.append(key)
+                poses = [foreign_pose(rng, 0.3)] + ([foreign_pose(rng, 0.22)] if i == 1 else [])
+                full = [supersampled_box_mask(R, t, FOREIGN_K) for R, t in poses]
+                clipped = [clip_to_image(m, o) for m, o in full]
+                visib = [
+                    c & ~np.any(clipped[g + 1 :], axis=0) if g + 1 < len(clipped) else c for g, c in enumerate(clipped)
+                ]
+                gt, gt_info = [], []
+                for (R, t), (m, o), c, v in zip(poses, full, clipped, visib, strict=True):
+                    cam_R, cam_t = bop_io.pose_to_bop(R, t)
+                    gt.append({"obj_id": 1, "cam_R_m2c": cam_R, "cam_t_m2c": cam_t})
+                    gt_info.append(
+                        {
+                            "bbox_obj": bop_bbox(m, o),
+                            "bbox_visib": bop_bbox(v),
+                            "px_count_all": int(m.sum()),
+                            "px_count_valid": int(c.sum()),
+                            "px_count_visib": int(v.sum()),
+                            "visib_fract": float(v.sum() / m.sum()),
+                        }
+                    )
+                buf = io.BytesIO()
+                Image.fromarray(rng.integers(0, 256, (height, width, 3), dtype=np.uint8)).save(buf, format="PNG")
+                members = {
+                    f"{key}.rgb.png": buf.getvalue(),
+                    f"{key}.camera.json": json.dumps(bop_io.camera_to_bop(FOREIGN_K, 1.0)).encode(),
+                    f"{key}.gt.json": json.dumps(gt).encode(),
+                }
+                if masks:
+                    members[f"{key}.gt_info.json"] = json.dumps(gt_info).encode()
+                    for name, ms in (("mask", clipped), ("mask_visib", visib)):
+                        rles = bop_io.rles_to_bop([bop_io.mask_to_rle(m) for m in ms])
+                        members[f"{key}.{name}.json"] = json.dumps(rles).encode()
+                writer.add(key, members)
+        shards[rel] = shard_record(writer.record, s, "", keys)
+    if manifest:
+        write_key_to_shard(root, "", shards)
+        fields = {"config": None, "config_hash": None, "source": "import-bop", "shards": shards, "state": "complete"}
+        write_manifest(root, new_manifest(fields))
+    return root
+
+
+def test_our_silhouette_meets_the_foreign_tolerances_on_supersampled_masks():
+    """Measure the tolerance: our pixel-centre silhouette of the box against the 4x4-supersampled one."""
+    import trimesh
+
+    from synthgen.core.silhouette import silhouette
+    from synthgen.inspect.qa import (
+        FOREIGN_BBOX_TOL_PX,
+        FOREIGN_COUNT_EDGE_FRACTION,
+        FOREIGN_COUNT_REL_TOL,
+        FOREIGN_MASK_MIN_IOU,
+        _edge_band,
+        _iou,
+    )
+
+    mesh = trimesh.creation.box(extents=np.array(BOX_MM) / 1000.0)
+    rng = np.random.default_rng(3)
+    ious, count_errors, bbox_errors = [], [], []
+    for _ in range(40):
+        R, t = foreign_pose(rng, float(rng.uniform(0.2, 0.6)))
+        theirs, origin = supersampled_box_mask(R, t, FOREIGN_K)
+        sil = silhouette(mesh.vertices, mesh.faces, R, t, FOREIGN_K, FOREIGN_SIZE)
+        ours = sil.image_mask()
+        stored = clip_to_image(theirs, origin)
+        ious.append(_iou(stored, ours))
+        assert not ((stored ^ ours) & ~_edge_band(ours, border_is_edge=False)).any()  # differences only at edges
+        perimeter = int((_edge_band(sil.mask, border_is_edge=True) & sil.mask).sum())
+        count_errors.append(abs(int(theirs.sum()) - sil.px_count_all) / perimeter)
+        bbox_errors.append(max(abs(a - b) for a, b in zip(bop_bbox(theirs, origin), sil.bbox(), strict=True)))
+    # measured (the numbers in synthgen/inspect/qa.py's docstring): IoU 0.971-0.999, count errors
+    # up to 1/6 of the perimeter, bbox errors up to 2 px
+    assert FOREIGN_MASK_MIN_IOU < min(ious) < 0.98  # the two methods do differ, by less than the tolerance
+    assert 0 < max(count_errors) <= FOREIGN_COUNT_EDGE_FRACTION / 2
+    assert FOREIGN_COUNT_REL_TOL > 0 and max(bbox_errors) <= FOREIGN_BBOX_TOL_PX
+
+
+def foreign_check(root: Path, **kwargs):
+    report = check_dataset(root, **kwargs)
+    return report, {(f.check, f.shard, f.key, f.instance) for f in report.failures}
+
+
+@pytest.mark.parametrize("manifest", [False, True], ids=["no-dataset-json", "config-null"])
+def test_dataset_without_config_passes_with_spec_and_bounds_not_applicable(tmp_path, manifest):
+    root = write_foreign_dataset(tmp_path / "data", manifest=manifest)
+    report = check_dataset(root, min_in_view=0.5)
+    assert report.ok, report.text()
+    assert (report.checked_samples, report.total_samples, report.checked_shards) == (4, 4, 2)
+    assert {"spec", "bounds"} <= set(report.not_applicable)
+    assert {"decode", "mask", "gt_info", "in_view", "key_to_shard"} <= set(report.applied)
+    assert ("checksum" in report.not_applicable) is (not manifest)
+    text = report.text()
+    assert text.startswith(f"{root}: OK") and "not applicable: spec" in text and "not applicable: bounds" in text
+    summary = json.loads(json.dumps(report.to_dict()))
+    assert summary["ok"] and "spec" in summary["not_applicable"] and "spec" not in summary["checks"]
+
+
+def test_dataset_without_config_and_min_in_view_skips_in_view(tmp_path):
+    report = check_dataset(write_foreign_dataset(tmp_path / "data"))
+    assert report.ok, report.text()
+    assert "in_view" in report.not_applicable
+
+
+def test_min_in_view_fails_truncated_instances(tmp_path):
+    root = write_foreign_dataset(tmp_path / "data")
+    report = check_dataset(root, min_in_view=1.0)
+    assert report.failures and {f.check for f in report.failures} == {"in_view"}, report.text()
+
+
+def test_dataset_without_masks_checks_what_is_there(tmp_path):
+    report = check_dataset(write_foreign_dataset(tmp_path / "data", masks=False))
+    assert report.ok, report.text()
+    assert {"mask", "gt_info"} <= set(report.not_applicable) and "decode" in report.applied
+
+
+def edit_foreign(root: Path, rel: str, key: str, ext: str, edit) -> None:
+    samples = read_samples(root / rel)
+    for k, members in samples:
+        if k == key:
+            members[f"{key}.{ext}"] = json.dumps(edit(json.loads(members[f"{key}.{ext}"]))).encode()
+    with ShardWriter(root / rel) as writer:
+        for k, members in samples:
+            writer.add(k, members)
+
+
+def test_dataset_without_config_fails_a_shifted_mask_naming_key_and_instance(tmp_path):
+    root = write_foreign_dataset(tmp_path / "data")
+    rel, key = "shard-000001.tar", "000001_000001"
+
+    def shift(rles):
+        rles["1"] = bop_io.mask_to_rle(np.roll(bop_io.rle_to_mask(rles["1"]), 4, axis=1))
+        return rles
+
+    edit_foreign(root, rel, key, "mask.json", shift)
+    report, where = foreign_check(root)
+    assert ("mask", rel, key, 1) in where, report.text()
+    assert {(s, k, i) for _, s, k, i in where} == {(rel, key, 1)}
+    assert f"[mask] {rel} {key} instance 1:" in report.text()
+
+
+@pytest.mark.parametrize(("field", "factor"), [("px_count_visib", 0.9), ("px_count_all", 1.3)])
+def test_dataset_without_config_fails_a_wrong_gt_info_count(tmp_path, field, factor):
+    root = write_foreign_dataset(tmp_path / "data")
+    rel, key = "shard-000000.tar", "000000_000001"
+
+    def bump(infos):
+        infos[0][field] = int(infos[0][field] * factor)
+        return infos
+
+    edit_foreign(root, rel, key, "gt_info.json", bump)
+    report, where = foreign_check(root)
+    assert where == {("gt_info", rel, key, 0)}, report.text()
+    assert field in report.text()
+
+
+def test_dataset_without_config_fails_a_pose_that_is_no_rotation(tmp_path):
+    root = write_foreign_dataset(tmp_path / "data")
+    rel, key = "shard-000000.tar", "000000_000000"
+
+    def scale(gt):
+        gt[0]["cam_R_m2c"] = [v * 1.01 for v in gt[0]["cam_R_m2c"]]
+        return gt
+
+    edit_foreign(root, rel, key, "gt.json", scale)
+    report, where = foreign_check(root)
+    assert ("decode", rel, key, 0) in where and "not a rotation" in report.text()
+
+
+def test_dataset_without_config_names_a_missing_model(tmp_path):
+    root = write_foreign_dataset(tmp_path / "data")
+    (root / "models" / "obj_000001.ply").unlink()
+    report = check_dataset(root)
+    assert {f.check for f in report.failures} == {"decode"}
+    assert "obj_000001.ply" in report.failures[0].message

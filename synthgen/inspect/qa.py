@@ -38,6 +38,52 @@ files are read through synthgen.dataset.manifest.
                   unbounded canvas, visib_fract = px_count_visib / px_count_all (to 1e-9),
                   px_count_valid = (mask & depth > 0).sum() when depth is stored.
 
+Without a scene config (a bop-webdataset from elsewhere: dataset.json with config null,
+as `synthgen import-bop` writes it, or no dataset.json at all, the shards then found by
+globbing shard-*.tar) the checks that need only the dataset's own models
+(DIR/models/obj_XXXXXX.ply, BOP, mm), poses and cameras run, and `spec` and `bounds` are
+reported as not applicable (CheckReport.not_applicable; likewise manifest and checksum
+without dataset.json, in_view without `min_in_view`, mask and gt_info when no sample has
+those members), never as failures:
+
+    decode        the sample decodes, the image is the size its camera.json states (when it
+                  states "width" and "height"; else BOP's DIR/camera.json, if any), cam_K,
+                  R and t are finite, R is a rotation (R^T R = I to 1e-6, det +1), every
+                  obj_id has a readable model.
+    in_view       in_view_fract >= `min_in_view` (`synthgen check --min-in-view`), only
+                  when given; from the model, pose and K as above.
+    mask          mask_visib lies inside mask (exactly); mask matches our silhouette of the
+                  model to the tolerance below.
+    gt_info       px_count_visib = mask_visib.sum() and visib_fract = px_count_visib /
+                  px_count_all (to 1e-6) exactly, as BOP computes them; px_count_all,
+                  bbox_obj and bbox_visib to the tolerance below. px_count_valid is not
+                  checked (it depends on the other tool's depth).
+
+The tolerance. Another renderer's masks differ from our pixel-centre silhouette at edge
+pixels: sub-pixel rasterisation and anti-aliased masks thresholded at some coverage flip
+pixels whose centres lie within ~0.71 px (half a pixel diagonal) of the true edge, and no
+others (a pixel farther from every edge is wholly inside or outside). tests/test_qa.py
+measures it on a box whose masks come from an independent rasteriser (convex hull of the
+projected corners, 4x4 samples per pixel, mask = coverage >= 0.5) over 40 random poses,
+30-200 px across: IoU 0.971-0.999, px_count_all differing by up to 2.9 % of the count but
+at most 1/6 of the silhouette's perimeter pixels (P, the silhouette pixels with an
+8-neighbour outside it), bbox x, y within 1 px and w, h within 2 px (bop_toolkit's
+calc_2d_bbox writes w = x_max - x_min, ours x_max - x_min + 1, and the extreme pixel may
+flip). So:
+
+    mask          IoU >= FOREIGN_MASK_MIN_IOU (0.9), and every differing pixel lies in the
+                  1-px band on either side of our silhouette's edge (an 8-neighbour of
+                  the other value); a mask moved by 2 px or more fails the band test.
+    px_count_all  within max(FOREIGN_COUNT_REL_TOL (2 %) of ours,
+                  FOREIGN_COUNT_EDGE_FRACTION (0.5) x P): half the perimeter is what a
+                  renderer biased by half a pixel along the whole edge would add or lose,
+                  three times the worst case measured; 2 % covers large objects.
+    bbox_obj      each of x, y, w, h within FOREIGN_BBOX_TOL_PX (2) of ours.
+    bbox_visib    each within 1 px of the box of mask_visib (the w, h convention).
+
+Objects under ~20 px across may miss IoU 0.9 from edge pixels alone; BOP's own splits
+keep instances that small out of evaluation, and the band test still applies.
+
 The per-sample checks (decode .. gt_info) cost one silhouette per instance (a few ms);
 `max_samples` bounds them. The dataset-wide checks (manifest, checksum, key_to_shard)
 always cover every shard.
@@ -58,6 +104,7 @@ import numpy as np
 from synthgen.dataset.manifest import (
     FORMAT,
     FORMAT_VERSION,
+    SHARD_GLOB,
     key_to_shard_path,
     manifest_path,
     read_key_to_shard,
@@ -80,6 +127,10 @@ from synthgen.scene.config import (
 
 __all__ = [
     "CHECKS",
+    "FOREIGN_BBOX_TOL_PX",
+    "FOREIGN_COUNT_EDGE_FRACTION",
+    "FOREIGN_COUNT_REL_TOL",
+    "FOREIGN_MASK_MIN_IOU",
     "MASK_MIN_IOU",
     "CheckReport",
     "Failure",
@@ -90,6 +141,10 @@ __all__ = [
 
 CHECKS = ("manifest", "checksum", "key_to_shard", "decode", "spec", "bounds", "in_view", "mask", "gt_info")
 MASK_MIN_IOU = 0.99
+FOREIGN_MASK_MIN_IOU = 0.9
+FOREIGN_COUNT_REL_TOL = 0.02
+FOREIGN_BBOX_TOL_PX = 2
+FOREIGN_COUNT_EDGE_FRACTION = 0.5
 _BOUNDS_TOL_M = 1e-7  # 0.1 micrometre: float noise of mm on disk and of undoing Rz, nothing more
 _SPEC_TOL = 1e-9
 _SECTIONS: dict[str, type] = {
@@ -146,6 +201,8 @@ class CheckReport:
         checked_shards: shards listed in the manifest (checksum and key_to_shard cover all).
         total_samples: samples found in the readable shards.
         max_samples: the limit the per-sample checks ran under (None: all samples).
+        not_applicable: check name -> why it does not apply (e.g. spec and bounds of a
+            dataset without a scene config); these are not failures.
     """
 
     path: str
@@ -154,6 +211,18 @@ class CheckReport:
     checked_shards: int = 0
     total_samples: int = 0
     max_samples: int | None = None
+    not_applicable: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def applied(self) -> list[str]:
+        """The checks that ran: CHECKS less the not-applicable ones."""
+        return [c for c in CHECKS if c not in self.not_applicable]
+
+    def skip(self, check: str, why: str) -> None:
+        """Mark a check not applicable to this dataset (not a failure), saying why."""
+        if check not in CHECKS:
+            raise ValueError(f"unknown check {check!r} (expected one of {', '.join(CHECKS)})")
+        self.not_applicable.setdefault(check, why)
 
     @property
     def ok(self) -> bool:
@@ -189,7 +258,8 @@ class CheckReport:
             "checked_shards": self.checked_shards,
             "total_samples": self.total_samples,
             "max_samples": self.max_samples,
-            "checks": list(CHECKS),
+            "checks": self.applied,
+            "not_applicable": dict(self.not_applicable),
             "failure_counts": self.counts(),
             "failures": [dataclasses.asdict(f) for f in self.failures],
         }
@@ -197,10 +267,11 @@ class CheckReport:
     def text(self, max_failures: int | None = 200) -> str:
         """Human-readable report: a summary line, then one line per failure (first `max_failures`)."""
         scope = f"{self.checked_samples} of {self.total_samples} samples in {self.checked_shards} shards"
+        na = [f"  not applicable: {c} ({why})" for c, why in self.not_applicable.items()]
         if not self.failures:
-            return f"{self.path}: OK ({scope} checked: {', '.join(CHECKS)})"
+            return "\n".join([f"{self.path}: OK ({scope} checked: {', '.join(self.applied)})", *na])
         counts = ", ".join(f"{c} {n}" for c, n in self.counts().items())
-        lines = [f"{self.path}: FAILED, {len(self.failures)} failures ({counts}); {scope} checked"]
+        lines = [f"{self.path}: FAILED, {len(self.failures)} failures ({counts}); {scope} checked", *na]
         shown = self.failures if max_failures is None else self.failures[:max_failures]
         lines += ["  " + f.line() for f in shown]
         if len(shown) < len(self.failures):
@@ -454,7 +525,13 @@ def _gt_info_mismatches(stored: Any, expected: dict[str, Any]) -> list[str]:
 
 
 def _check_sample(
-    report: CheckReport, config: SceneConfig, classes: _Classes | None, rel: str, key: str, members: dict[str, bytes]
+    report: CheckReport,
+    config: SceneConfig,
+    classes: _Classes | None,
+    rel: str,
+    key: str,
+    members: dict[str, bytes],
+    min_in_view: float | None = None,
 ) -> None:
     from synthgen.core.silhouette import mask_bbox, silhouette
     from synthgen.dataset.shards import ShardError, decode_sample
@@ -521,10 +598,12 @@ def _check_sample(
         except ValueError as exc:
             report.add("in_view", f"no silhouette under the stored pose: {exc}", rel, key, i)
             continue
-        if sil.in_view_fract < config.pose.min_in_view - 1e-12:
+        bound = config.pose.min_in_view if min_in_view is None else min_in_view
+        if sil.in_view_fract < bound - 1e-12:
+            which = "pose.min_in_view" if min_in_view is None else "--min-in-view"
             report.add(
                 "in_view",
-                f"in_view_fract {sil.in_view_fract:.4f} < min_in_view {config.pose.min_in_view} "
+                f"in_view_fract {sil.in_view_fract:.4f} < {which} {bound} "
                 f"({sil.px_count_in_image} of {sil.px_count_all} silhouette pixels inside the image)",
                 rel,
                 key,
@@ -558,6 +637,198 @@ def _check_sample(
         problems = _gt_info_mismatches(sample["gt_info"][i], expected)
         if problems:
             report.add("gt_info", "; ".join(problems), rel, key, i)
+
+
+# ----------------------------------------------------------------------------- without a scene config
+
+
+def _edge_band(mask: np.ndarray, border_is_edge: bool) -> np.ndarray:
+    """Pixels with an 8-neighbour of the other value: the 1-px band on both sides of the mask's edge.
+
+    Args:
+        mask: (h, w) bool.
+        border_is_edge: pad with False (a silhouette on its own canvas) rather than by
+            replicating the border (a mask clipped to the image, whose border is no edge).
+    """
+    p = np.pad(mask, 1, mode="constant") if border_is_edge else np.pad(mask, 1, mode="edge")
+    h, w = mask.shape
+    any_in = np.zeros_like(mask)
+    any_out = np.zeros_like(mask)
+    for dy in range(3):
+        for dx in range(3):
+            s = p[dy : dy + h, dx : dx + w]
+            any_in |= s
+            any_out |= ~s
+    return any_in & any_out
+
+
+class _Models:
+    """The dataset's own BOP models (DIR/models/obj_XXXXXX.ply, mm), read once per obj_id, in metres."""
+
+    def __init__(self, root: Path, report: CheckReport):
+        self.folder, self.report = root / "models", report
+        self._meshes: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
+        self.image_size: tuple[Any, Any] | None = None  # BOP's DIR/camera.json {"width", "height"}, if any
+        try:
+            camera = json.loads((root / "camera.json").read_text())
+            self.image_size = (camera.get("width"), camera.get("height"))
+        except (OSError, ValueError, AttributeError):
+            pass
+
+    def get(self, obj_id: int, rel: str, key: str, instance: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(vertices (n, 3) metres, faces (m, 3)) of a class, or None (a `decode` failure, once per class)."""
+        if obj_id not in self._meshes:
+            from synthgen.assets.mesh import read_ply
+            from synthgen.dataset.bop_io import MM_PER_M
+
+            path = self.folder / f"obj_{obj_id:06d}.ply"
+            try:
+                mesh = read_ply(path)
+                self._meshes[obj_id] = (np.asarray(mesh.vertices, float) / MM_PER_M, np.asarray(mesh.faces))
+            except (OSError, ValueError) as exc:
+                self._meshes[obj_id] = None
+                self.report.add(
+                    "decode",
+                    f"obj_id {obj_id}: no readable model {path} ({exc}); its instances' masks, gt_info and "
+                    "in_view were not checked (put the dataset's BOP models folder, in mm, at DIR/models)",
+                    rel,
+                    key,
+                    instance,
+                )
+        return self._meshes[obj_id]
+
+
+def _check_foreign_sample(
+    report: CheckReport,
+    models: _Models,
+    rel: str,
+    key: str,
+    members: dict[str, bytes],
+    min_in_view: float | None,
+    seen: dict[str, int],
+) -> None:
+    """The checks that need only the models, the poses and the cameras (no scene config).
+
+    `seen` counts the samples that had masks ("mask") and gt_info ("gt_info"), so that a
+    dataset without them reports those checks as not applicable.
+    """
+    from synthgen.core.silhouette import mask_bbox, silhouette
+    from synthgen.dataset.shards import ShardError, decode_sample
+
+    try:
+        sample = decode_sample(members, source=f"{rel}:{key}", key=key)
+    except ShardError as exc:
+        report.add("decode", str(exc), rel, key)
+        return
+    height, width = sample["image"].shape[:2]
+    camera = json.loads(members["camera.json"])
+    stated, where = (camera.get("width"), camera.get("height")), "camera.json"
+    if not all(isinstance(v, int) for v in stated):
+        stated, where = models.image_size, "DIR/camera.json"
+    if stated is not None and all(isinstance(v, int) for v in stated) and tuple(stated) != (width, height):
+        report.add("decode", f"image is {width}x{height}, {where} states {stated[0]}x{stated[1]}", rel, key)
+    K = sample["K"]
+    if not np.all(np.isfinite(K)):
+        report.add("decode", f"camera.json cam_K {K.reshape(-1).tolist()} has non-finite values", rel, key)
+        return
+    masks, visibs, infos = sample["masks"], sample["masks_visib"], sample["gt_info"]
+    if masks is not None or visibs is not None:
+        seen["mask"] += 1
+    if infos is not None:
+        seen["gt_info"] += 1
+    for i, (obj_id, (R, t)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            report.add("decode", "cam_R_m2c or cam_t_m2c has non-finite values", rel, key, i)
+            continue
+        if not _is_rotation(R):
+            report.add("decode", f"cam_R_m2c {np.round(R.reshape(-1), 6).tolist()} is not a rotation", rel, key, i)
+            continue
+        info = infos[i] if infos is not None else None
+        stored = masks[i] if masks is not None else None
+        visib = visibs[i] if visibs is not None else None
+        if visib is not None and stored is not None:
+            outside = int((visib & ~stored).sum())
+            if outside:
+                report.add("mask", f"mask_visib.json has {outside} pixels outside mask.json", rel, key, i)
+        if info is not None:
+            _check_foreign_counts(report, rel, key, i, info, visib)
+        mesh = models.get(obj_id, rel, key, i)
+        if mesh is None:
+            continue
+        try:
+            sil = silhouette(mesh[0], mesh[1], R, t, K, (width, height))
+        except ValueError as exc:
+            report.add("mask", f"no silhouette under the stored pose: {exc}", rel, key, i)
+            continue
+        if min_in_view is not None and sil.in_view_fract < min_in_view - 1e-12:
+            report.add(
+                "in_view",
+                f"in_view_fract {sil.in_view_fract:.4f} < --min-in-view {min_in_view} "
+                f"({sil.px_count_in_image} of {sil.px_count_all} silhouette pixels inside the image)",
+                rel,
+                key,
+                i,
+            )
+        if stored is not None:
+            ours = sil.image_mask()
+            iou = _iou(stored, ours)
+            off_edge = int(((stored ^ ours) & ~_edge_band(ours, border_is_edge=False)).sum())
+            if iou < FOREIGN_MASK_MIN_IOU or off_edge:
+                report.add(
+                    "mask",
+                    f"mask.json differs from the projected model: IoU {iou:.4f} (need >= {FOREIGN_MASK_MIN_IOU}), "
+                    f"{off_edge} differing pixels more than 1 px from the silhouette's edge (need 0); "
+                    f"{int(stored.sum())} stored vs {int(ours.sum())} projected pixels",
+                    rel,
+                    key,
+                    i,
+                )
+        if info is not None and isinstance(info, dict):
+            problems = []
+            perimeter = int((_edge_band(sil.mask, border_is_edge=True) & sil.mask).sum())
+            tol = max(FOREIGN_COUNT_REL_TOL * sil.px_count_all, FOREIGN_COUNT_EDGE_FRACTION * perimeter)
+            have = info.get("px_count_all")
+            if not isinstance(have, int | float) or abs(have - sil.px_count_all) > tol:
+                problems.append(
+                    f"px_count_all {have} (recomputed: {sil.px_count_all}, tolerance {tol:.0f} px: "
+                    f"max({FOREIGN_COUNT_REL_TOL:.0%}, {FOREIGN_COUNT_EDGE_FRACTION} x {perimeter} edge pixels))"
+                )
+            want = list(sil.bbox())
+            box = info.get("bbox_obj")
+            near = isinstance(box, list) and len(box) == 4
+            if near:
+                near = all(
+                    isinstance(v, int | float) and abs(v - w) <= FOREIGN_BBOX_TOL_PX
+                    for v, w in zip(box, want, strict=True)
+                )
+            if not near:
+                problems.append(f"bbox_obj {box} (recomputed: {want}, to {FOREIGN_BBOX_TOL_PX} px)")
+            if visib is not None and isinstance(info.get("bbox_visib"), list):
+                want_v = list(mask_bbox(visib))
+                box_v = info["bbox_visib"]
+                if len(box_v) != 4 or any(abs(v - w) > 1 for v, w in zip(box_v, want_v, strict=True)):
+                    problems.append(f"bbox_visib {box_v} (from mask_visib.json: {want_v}, to 1 px)")
+            if problems:
+                report.add("gt_info", "; ".join(problems), rel, key, i)
+
+
+def _check_foreign_counts(report, rel, key, i, info: Any, visib: np.ndarray | None) -> None:
+    """gt_info's own counts agree with each other and with mask_visib (exactly, as BOP computes them)."""
+    if not isinstance(info, dict):
+        report.add("gt_info", f"expected a JSON object, got {type(info).__name__}", rel, key, i)
+        return
+    problems = []
+    px_all, px_visib, fract = info.get("px_count_all"), info.get("px_count_visib"), info.get("visib_fract")
+    if visib is not None and px_visib != int(visib.sum()):
+        problems.append(f"px_count_visib {px_visib} (mask_visib.json has {int(visib.sum())} pixels)")
+    if isinstance(px_all, int | float) and isinstance(px_visib, int | float) and isinstance(fract, int | float):
+        want = px_visib / px_all if px_all else 0.0
+        if abs(fract - want) > 1e-6:
+            problems.append(f"visib_fract {fract} (px_count_visib / px_count_all = {want:.6f})")
+    else:
+        problems.append(f"px_count_all {px_all!r}, px_count_visib {px_visib!r}, visib_fract {fract!r}: need numbers")
+    if problems:
+        report.add("gt_info", "; ".join(problems), rel, key, i)
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -640,34 +911,57 @@ def _shard_samples(path: Path, rel: str, report: CheckReport) -> Iterator[tuple[
         yield item
 
 
-def check_dataset(path: str | Path, max_samples: int | None = None) -> CheckReport:
-    """Check a dataset folder written by `synthgen render` (see the module docstring for each check).
+def check_dataset(path: str | Path, max_samples: int | None = None, min_in_view: float | None = None) -> CheckReport:
+    """Check a dataset folder (see the module docstring for each check).
 
-    Public as `synthgen.qa.check_dataset`.
+    Public as `synthgen.qa.check_dataset`. A folder written by `synthgen render` is checked
+    against its recorded config; one without a config (`import-bop`, or shards of another
+    tool, with or without dataset.json) gets the checks that need only models, poses and
+    cameras ("Without a scene config" in the module docstring), the others reported as
+    not applicable.
 
     Args:
-        path: the dataset folder (holding dataset.json).
+        path: the dataset folder (holding dataset.json, or shard-*.tar and models/).
         max_samples: run the per-sample checks (decode, spec, bounds, in_view, mask,
             gt_info) on at most this many samples, in shard order; None checks all.
             manifest, checksum and key_to_shard always cover every shard.
+        min_in_view: in_view_fract bound for every instance; None: the config's
+            pose.min_in_view, and no in_view check for a dataset without a config.
 
     Returns:
         A CheckReport; `report.ok` is True when nothing failed.
 
     Raises:
-        ValueError: max_samples < 0.
+        ValueError: max_samples < 0, or min_in_view outside [0, 1].
     """
     from synthgen.dataset.shards import ShardError, sha256_file
 
     if max_samples is not None and max_samples < 0:
         raise ValueError(f"max_samples must be >= 0 or None, got {max_samples}")
+    if min_in_view is not None and not 0.0 <= min_in_view <= 1.0:
+        raise ValueError(f"min_in_view must be in [0, 1], got {min_in_view}")
     root = Path(path)
     report = CheckReport(str(root), max_samples=max_samples)
-    manifest = _load_manifest(root, report)
+    globbed = sorted(root.glob(SHARD_GLOB)) + sorted(root.glob(f"*/{SHARD_GLOB}"))
+    has_manifest = manifest_path(root).exists()
+    if not has_manifest and globbed:  # a bop-webdataset from elsewhere: its shards, no records
+        manifest: dict[str, Any] | None = {"shards": {g.relative_to(root).as_posix(): None for g in globbed}}
+        report.skip("manifest", f"no {manifest_path(root).name}: shards found by globbing {SHARD_GLOB}")
+        report.skip("checksum", f"no {manifest_path(root).name} records sizes and sha256")
+    else:
+        manifest = _load_manifest(root, report)
     if manifest is None:
         return report
-    config = _check_config(manifest, report)
+    config = _check_config(manifest, report) if manifest.get("config") is not None else None
     classes = _Classes(config, report) if config is not None else None
+    models = None
+    if not has_manifest or manifest.get("config") is None:
+        models = _Models(root, report)
+        for check in ("spec", "bounds"):
+            report.skip(check, "no scene config in dataset.json: only models, poses and cameras were checked")
+        if min_in_view is None:
+            report.skip("in_view", "no scene config and no --min-in-view bound")
+    seen = {"mask": 0, "gt_info": 0}
 
     # locations: key -> [(split, shard index, rel)] where it was found; unknown: split -> indices of
     # shards that are missing or unreadable (their keys cannot be verified); splits: split -> index -> rel
@@ -690,14 +984,16 @@ def check_dataset(path: str | Path, max_samples: int | None = None) -> CheckRepo
             report.add("checksum", f"{shard_path}: missing (listed in dataset.json); rerun synthgen render", rel)
             unknown.setdefault(split, set()).add(index)
             continue
+        unrecorded = record is None and not has_manifest
         if not isinstance(record, dict):
-            report.add("manifest", f"shard record is {type(record).__name__}, expected a mapping", rel)
+            if not unrecorded:
+                report.add("manifest", f"shard record is {type(record).__name__}, expected a mapping", rel)
             record = {}
         size = shard_path.stat().st_size
-        if size != record.get("bytes"):
+        if not unrecorded and size != record.get("bytes"):
             report.add("checksum", f"{size} bytes, dataset.json says {record.get('bytes')}", rel)
-        digest = sha256_file(shard_path)
-        if digest != record.get("sha256"):
+        digest = "" if unrecorded else sha256_file(shard_path)
+        if not unrecorded and digest != record.get("sha256"):
             report.add(
                 "checksum",
                 f"sha256 {digest[:12]}.. != dataset.json {str(record.get('sha256'))[:12]}..; the shard changed after "
@@ -710,11 +1006,16 @@ def check_dataset(path: str | Path, max_samples: int | None = None) -> CheckRepo
                 keys.append(key)
                 locations.setdefault(key, []).append((split, index, rel))
                 report.total_samples += 1
-                if config is None or (max_samples is not None and report.checked_samples >= max_samples):
+                if (config is None and models is None) or (
+                    max_samples is not None and report.checked_samples >= max_samples
+                ):
                     continue
                 report.checked_samples += 1
                 try:
-                    _check_sample(report, config, classes, rel, key, members)
+                    if config is not None:
+                        _check_sample(report, config, classes, rel, key, members, min_in_view)
+                    else:
+                        _check_foreign_sample(report, models, rel, key, members, min_in_view, seen)
                 except (KeyError, TypeError, ValueError, AttributeError) as exc:
                     report.add("decode", f"malformed annotation ({exc!r})", rel, key)
         except ShardError:
@@ -727,7 +1028,7 @@ def check_dataset(path: str | Path, max_samples: int | None = None) -> CheckRepo
             if absent:
                 why += ("; " if why else "") + f"lacks keys {absent} that its dataset.json record lists"
             report.add("key_to_shard", why or "holds its keys in another order than its dataset.json record", rel)
-        if record.get("samples") != len(keys):
+        if not unrecorded and record.get("samples") != len(keys):
             report.add("key_to_shard", f"holds {len(keys)} samples, dataset.json says {record.get('samples')}", rel)
 
     for key, where in sorted(locations.items()):
@@ -736,8 +1037,15 @@ def check_dataset(path: str | Path, max_samples: int | None = None) -> CheckRepo
                 others = [r for _, _, r in where if r != rel]
                 report.add("key_to_shard", f"key is also in {', '.join(others)} (a key must be in one shard)", rel, key)
     for split, shards in sorted(splits.items()):
-        _check_key_to_shard(root, split, shards, locations, unknown.get(split, set()), report)
+        if has_manifest or key_to_shard_path(root, split).exists():
+            _check_key_to_shard(root, split, shards, locations, unknown.get(split, set()), report)
+    if models is not None and report.checked_samples:
+        for check, member in (("mask", "mask.json / mask_visib.json"), ("gt_info", "gt_info.json")):
+            if not seen[check]:
+                report.skip(check, f"no checked sample has {member}")
 
+    if not has_manifest:
+        return report
     listed = {Path(rel).as_posix() for rel in manifest["shards"]}
     for stray in sorted(root.rglob("shard-*.tar")):
         rel = stray.relative_to(root).as_posix()
