@@ -544,3 +544,18 @@ def test_dataset_without_config_names_a_missing_model(tmp_path):
     report = check_dataset(root)
     assert {f.check for f in report.failures} == {"decode"}
     assert "obj_000001.ply" in report.failures[0].message
+
+
+@pytest.mark.slow
+def test_import_bop_of_an_export_bop_split_passes_with_config_checks_not_applicable(rendered, tmp_path):
+    """Our render -> BOP scenewise (export-bop) -> shards again (import-bop): no scene config survives the trip."""
+    from synthgen.dataset.bop_convert import export_bop, import_bop
+
+    bop = export_bop(rendered, tmp_path / "bop")
+    back = import_bop(bop, bop / "models", tmp_path / "imported", shard_size=3)
+    report = check_dataset(back)
+    assert report.ok, report.text()
+    assert report.checked_samples == 4
+    assert {"spec", "bounds"} <= set(report.not_applicable)
+    assert {"decode", "mask", "gt_info"} <= set(report.applied)
+    assert "not applicable: spec" in report.text()
