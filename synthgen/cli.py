@@ -50,6 +50,16 @@ def _cmd_assets_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_assets_import_bop(args: argparse.Namespace) -> int:
+    from synthgen.assets.importer import import_bop_models
+
+    metas = import_bop_models(Path(args.models_dir), Path(args.into), prefix=args.prefix, points=args.points)
+    for meta in metas:
+        print(f"imported {meta}")
+    print(f"{len(metas)} BOP classes from {args.models_dir} into {args.into} (class ids = BOP obj_ids)")
+    return 0
+
+
 def _cmd_assets_build(args: argparse.Namespace) -> int:
     from synthgen.assets.build import build_builtin_assets
 
@@ -164,6 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--points", type=int, default=10_000, help="model points to sample (default 10000)")
     p.add_argument("--no-clean", action="store_true", help="skip pymeshlab cleaning")
     p.set_defaults(func=_cmd_assets_import)
+    p = asub.add_parser("import-bop", help="import a BOP models folder's objects as classes with BOP's ids")
+    p.add_argument("models_dir", help="BOP models folder (obj_XXXXXX.ply and models_info.json, mm)")
+    p.add_argument("--into", required=True, help="folder for the metadata and meshes (use it in objects.asset_dirs)")
+    p.add_argument("--prefix", default=None, help="class-name prefix (default: the models folder's parent, e.g. lmo)")
+    p.add_argument("--points", type=int, default=10_000, help="model points to sample per class (default 10000)")
+    p.set_defaults(func=_cmd_assets_import_bop)
     p = asub.add_parser("build", help="build the procedural assets into the cache, check and measure them")
     p.add_argument("--update-meta", action="store_true", help="rewrite diameter and bbox in assets_meta/")
     p.set_defaults(func=_cmd_assets_build)

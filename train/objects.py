@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Sequence
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from synthgen.dataset import bop_io
 
-__all__ = ["ObjectClass", "ObjectSet", "load_object_set", "symmetry_transforms"]
+__all__ = ["ObjectClass", "ObjectSet", "dataset_class_names", "load_object_set", "symmetry_transforms"]
 
 CONTINUOUS_SYMMETRY_STEPS = 36  # discretisation of a continuous symmetry (10 degrees) for 2D-Proj
 
@@ -31,7 +32,7 @@ class ObjectClass:
 
     Attributes:
         obj_id: BOP object id (>= 1).
-        name: class name (registry name when known, else "obj_000001").
+        name: class name, as the dataset names it (`dataset_class_names`), else "obj_000001".
         diameter: metres (models_info "diameter" / 1000).
         symmetric: True when models_info lists any symmetry: ADD-S and the symmetric loss apply.
         points: (M, 3) float32 Poisson-disk surface points, metres (synthgen.assets.measure.sample_model_points).
@@ -111,20 +112,68 @@ def symmetry_transforms(info: dict, steps: int = CONTINUOUS_SYMMETRY_STEPS) -> n
     return np.stack(out) if out else np.zeros((0, 4, 4))
 
 
-def _class_name(obj_id: int) -> str:
-    try:
-        from synthgen.assets.registry import load_registry
+_OBJ_NAME_RE = re.compile(r"^obj_(\d{6})$")
 
-        for info in load_registry():
-            if info.class_id == obj_id:
-                return info.name
-    except Exception:
-        pass
-    return f"obj_{obj_id:06d}"
+
+def dataset_class_names(dataset_dir: str | Path, obj_ids: Sequence[int] = ()) -> dict[int, str]:
+    """obj_id -> class name, as a dataset names its classes (never by this machine's ids).
+
+    Read from DIR/dataset.json "classes": entries {"name": ..., "obj_id": ...} (also
+    "class_id" or "id") and "obj_XXXXXX" strings carry their ids. Plain names without ids
+    (what `synthgen render` writes) are paired with ids only when that is unambiguous: one
+    name and one obj_id in `obj_ids`, or else the name's class in the asset registry (the
+    built-ins and the manifest's config.objects.asset_dirs), looked up by name, when those
+    ids are exactly `obj_ids`. Ids not named here are left out (the caller names them
+    obj_XXXXXX).
+
+    Args:
+        dataset_dir: the dataset folder (a missing or unreadable dataset.json gives {}).
+        obj_ids: the ids of the dataset's models folder, for the plain-name pairing.
+    """
+    path = Path(dataset_dir) / "dataset.json"
+    try:
+        manifest = json.loads(path.read_text())
+        classes = manifest.get("classes", [])
+    except (OSError, ValueError, AttributeError):
+        return {}
+    if not isinstance(classes, list):
+        return {}
+    names: dict[int, str] = {}
+    plain: list[str] = []
+    for entry in classes:
+        if isinstance(entry, dict):
+            cid = next((entry[k] for k in ("obj_id", "class_id", "id") if k in entry), None)
+            if isinstance(entry.get("name"), str) and isinstance(cid, int) and not isinstance(cid, bool):
+                names[cid] = entry["name"]
+        elif isinstance(entry, str):
+            match = _OBJ_NAME_RE.match(entry)
+            if match:
+                names[int(match.group(1))] = entry
+            else:
+                plain.append(entry)
+    ids = sorted({int(i) for i in obj_ids} - set(names))
+    if plain and len(plain) == len(ids) == 1:
+        names[ids[0]] = plain[0]
+    elif plain and len(plain) == len(ids):
+        try:
+            from synthgen.assets.registry import load_registry
+
+            dirs = ((manifest.get("config") or {}).get("objects") or {}).get("asset_dirs") or []
+            registry = load_registry([d for d in dirs if isinstance(d, str) and Path(d).is_dir()])
+            by_name = {registry.get(n).class_id: n for n in plain}
+        except (KeyError, ValueError, OSError, AttributeError):
+            by_name = {}
+        if sorted(by_name) == ids:
+            names.update(by_name)
+    return names
 
 
 def load_object_set(
-    models_dir: str | Path, obj_ids: Sequence[int] | None = None, n_points: int = 10_000, seed: int = 0
+    models_dir: str | Path,
+    obj_ids: Sequence[int] | None = None,
+    n_points: int = 10_000,
+    seed: int = 0,
+    class_names: Mapping[int, str] | None = None,
 ) -> ObjectSet:
     """The classes of a BOP models folder.
 
@@ -135,6 +184,9 @@ def load_object_set(
             set is ordered by obj_id.
         n_points: model points per class (the method uses M = 10,000).
         seed: seed of the surface sampling.
+        class_names: obj_id -> name; default the dataset's own names
+            (`dataset_class_names` of the folder holding `models_dir`), "obj_XXXXXX" for
+            the rest.
 
     Raises:
         FileNotFoundError: no models_info.json or a missing PLY, naming the path.
@@ -152,6 +204,8 @@ def load_object_set(
         )
     infos = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
     ids = sorted(infos) if obj_ids is None else sorted({int(i) for i in obj_ids})
+    if class_names is None:
+        class_names = dataset_class_names(models_dir.parent, sorted(infos))
     classes = []
     for obj_id in ids:
         if obj_id not in infos:
@@ -167,7 +221,7 @@ def load_object_set(
         classes.append(
             ObjectClass(
                 obj_id=obj_id,
-                name=_class_name(obj_id),
+                name=class_names.get(obj_id, f"obj_{obj_id:06d}"),
                 diameter=float(info["diameter"]) / bop_io.MM_PER_M,
                 symmetric=len(symmetries) > 0,
                 points=points.astype(np.float32),

@@ -63,6 +63,8 @@ from synthgen.core.files import atomic_open, fsync_dir, temp_path
 __all__ = [
     "SUPPORTED_SUFFIXES",
     "TABLETOP_DIAMETER_RANGE",
+    "bop_symmetries_to_metadata",
+    "import_bop_models",
     "import_mesh",
     "read_mesh_file",
 ]
@@ -912,6 +914,10 @@ def import_mesh(
     class_id: int | None = None,
     points: int = 10_000,
     clean: bool = True,
+    symmetry: dict[str, list] | None = None,
+    recentre: bool = True,
+    builtin_ids_taken: bool = True,
+    source_note: str | None = None,
 ) -> Path:
     """Import a mesh file as a new object class: INTO/NAME.yaml + INTO/NAME/.
 
@@ -932,6 +938,16 @@ def import_mesh(
         class_id: integer id, or None for the smallest unused id >= 1000 (INTO and built-ins).
         points: number of model points to sample and cache.
         clean: remove duplicate/degenerate elements and close small holes (pymeshlab).
+        symmetry: {"discrete": [[16 floats, translation in metres]], "continuous":
+            [{"axis": [3], "offset": [3] metres}]} in the model frame of the file (after
+            the unit scale); None for an asymmetric class. Must be given with
+            recentre=False (a recentred mesh would move the symmetries' origin).
+        recentre: move the origin to the bounding-box centre; False keeps the file's
+            model frame (BOP models, whose poses refer to that frame).
+        builtin_ids_taken: an explicit `class_id` must differ from the built-ins' ids too;
+            False checks it against INTO only (ids need be unique only within a scene,
+            which scene validation checks).
+        source_note: the metadata's `source` text; default "imported from FILE".
 
     Returns:
         Path of the metadata file INTO/NAME.yaml.
@@ -953,7 +969,10 @@ def import_mesh(
         raise ValueError(f"--name {name!r}: class already exists in {where} (choose another name or delete it)")
     if name in builtins:
         raise ValueError(f"--name {name!r}: a built-in class has this name ({builtins[name][1]}); choose another name")
-    cid = _choose_class_id(class_id, [*builtins.values(), *taken.values()])
+    if symmetry is not None and recentre:
+        raise ValueError(f"{path}: symmetries were given with recentre=True (expected recentre=False)")
+    id_scope = [*builtins.values(), *taken.values()] if builtin_ids_taken or class_id is None else [*taken.values()]
+    cid = _choose_class_id(class_id, id_scope)
 
     mesh, source = _read(path, units)
     _check_tabletop(mesh_diameter(mesh.vertices), path, source)  # fail fast, before cleaning
@@ -961,15 +980,17 @@ def import_mesh(
         mesh = _clean(mesh, path)
     if decimate is not None:
         mesh = _decimate(mesh, decimate, path)
-    centre = (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0)) / 2.0
-    mesh = mesh.transformed(offset=-centre)
+    if recentre:
+        centre = (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0)) / 2.0
+        mesh = mesh.transformed(offset=-centre)
     diameter = mesh_diameter(mesh.vertices)
     _check_tabletop(diameter, path, source)
     bbox_min, bbox_size = bounding_box(mesh.vertices)
     _warn_if_open(mesh, path)
     model_points = sample_model_points(mesh, points)
 
-    source_note = f"imported from {path.name}"
+    if source_note is None:
+        source_note = f"imported from {path.name}"
     if source.stage_mpu is not None and source.stage_mpu != UNITS_TO_METRES[source.label]:
         source_note += f" (stage metersPerUnit {source.stage_mpu:g})"
     fields = {
@@ -980,7 +1001,7 @@ def import_mesh(
         "units": source.label,
         "diameter": float(diameter),
         "bbox": {"min": [float(x) for x in bbox_min], "size": [float(x) for x in bbox_size]},
-        "symmetry": {"discrete": [], "continuous": []},
+        "symmetry": symmetry or {"discrete": [], "continuous": []},
         "mirror_symmetric": False,
         "source": source_note,
         "licence": "as the source file (user-provided)",
@@ -1028,3 +1049,146 @@ def _write_atomically(into: Path, name: str, mesh: AssetMesh, model_points: np.n
     shutil.rmtree(tmp, ignore_errors=True)
     log.info("%s -> class %r (id %d): %s", fields["source"], name, fields["class_id"], meta)
     return meta
+
+
+# ------------------------------------------------------------------------------ BOP models
+
+
+_BOP_MODEL_RE = re.compile(r"^obj_(\d{6})\.ply$")
+
+
+def bop_symmetries_to_metadata(entry: dict[str, Any], where: str) -> dict[str, list]:
+    """A models_info.json entry's symmetries (BOP form, mm) -> our metadata form (metres).
+
+    The exact inverse of synthgen.dataset.bop_io.symmetries_to_bop: discrete transforms
+    are 16 floats (4x4 row-major) whose translation is divided into metres; continuous
+    ones keep their axis and get the offset in metres.
+
+    Args:
+        entry: one object's models_info record (symmetries_discrete / _continuous may be absent).
+        where: quoted in errors, e.g. "models/models_info.json: 1".
+
+    Raises:
+        ValueError: naming `where`, the field and the expected form.
+    """
+    scale = UNITS_TO_METRES["mm"]
+    discrete = []
+    for i, t in enumerate(entry.get("symmetries_discrete") or []):
+        arr = np.asarray(t, dtype=np.float64).reshape(-1)
+        if arr.size != 16:
+            raise ValueError(f"{where}: symmetries_discrete[{i}]: {arr.size} numbers (expected 16, 4x4 row-major)")
+        T = arr.reshape(4, 4).copy()
+        T[:3, 3] *= scale
+        discrete.append([float(x) for x in T.reshape(-1)])
+    continuous = []
+    for i, c in enumerate(entry.get("symmetries_continuous") or []):
+        if not isinstance(c, dict) or "axis" not in c or len(c["axis"]) != 3 or len(c.get("offset", [0, 0, 0])) != 3:
+            raise ValueError(f"{where}: symmetries_continuous[{i}]: {c!r} (expected {{'axis': [3], 'offset': [3] mm}})")
+        continuous.append(
+            {"axis": [float(a) for a in c["axis"]], "offset": [float(o) * scale for o in c.get("offset", [0, 0, 0])]}
+        )
+    return {"discrete": discrete, "continuous": continuous}
+
+
+def import_bop_models(
+    models_dir: Path | str,
+    into: Path | str,
+    prefix: str | None = None,
+    points: int = 10_000,
+) -> list[Path]:
+    """Import every obj_XXXXXX.ply of a BOP models folder as a class with BOP's id.
+
+    Each class: class_id = its obj_id, units mm, name f"{prefix}_{obj_id}", the file's
+    model frame kept (no recentring, so BOP poses apply unchanged), and the symmetries of
+    models_info.json beside the meshes converted to metres. A class id may equal a
+    built-in's; a scene listing both is refused by scene validation.
+
+    Args:
+        models_dir: the BOP models folder (obj_XXXXXX.ply, models_info.json; mm).
+        into: folder of user metadata files (created if missing).
+        prefix: class-name prefix; default the models folder's parent name, lower-cased
+            (e.g. "lmo" for lmo/models), other characters than [a-z0-9_] made '_'.
+        points: model points sampled per class.
+
+    Returns:
+        The metadata files written, by obj_id.
+
+    Raises:
+        FileNotFoundError: no such folder, or no models_info.json in it.
+        ValueError: no obj_XXXXXX.ply, a mesh without a models_info entry, bad symmetries,
+            or a name / id already in INTO (all checked before anything is written).
+    """
+    import json
+
+    models_dir = Path(models_dir)
+    if not models_dir.is_dir():
+        raise FileNotFoundError(f"{models_dir}: no such BOP models folder (expected e.g. lmo/models)")
+    info_path = models_dir / "models_info.json"
+    if not info_path.is_file():
+        raise FileNotFoundError(f"{info_path}: missing (a BOP models folder holds models_info.json beside the meshes)")
+    try:
+        models_info = json.loads(info_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{info_path}: not valid JSON ({exc})") from exc
+    if not isinstance(models_info, dict):
+        raise ValueError(f"{info_path}: expected a mapping of obj_id -> model info")
+    if prefix is None:
+        prefix = models_dir.resolve().parent.name
+    prefix = re.sub(r"[^a-z0-9_]", "_", prefix.lower())
+    if not prefix:
+        raise ValueError(f"--prefix {prefix!r}: expected a non-empty class-name prefix, e.g. 'lmo'")
+    meshes = sorted(p for p in models_dir.iterdir() if _BOP_MODEL_RE.match(p.name))
+    if not meshes:
+        raise ValueError(f"{models_dir}: no obj_XXXXXX.ply meshes (expected a BOP models folder)")
+    plan = []
+    for ply in meshes:
+        obj_id = int(_BOP_MODEL_RE.match(ply.name).group(1))
+        entry = models_info.get(str(obj_id))
+        if not isinstance(entry, dict):
+            raise ValueError(f"{info_path}: no entry {str(obj_id)!r} for {ply.name} (expected one per mesh)")
+        symmetry = bop_symmetries_to_metadata(entry, f"{info_path}: {obj_id}")
+        plan.append((ply, obj_id, entry, symmetry))
+    taken = _known_classes(Path(into))
+    taken_ids = {cid: where for cid, where in taken.values() if cid is not None}
+    for _, obj_id, _, _ in plan:
+        name = f"{prefix}_{obj_id}"
+        if name in taken or (Path(into) / name).exists():
+            raise ValueError(f"{into}: class {name!r} already exists (delete it, or choose another --prefix)")
+        if obj_id in taken_ids:
+            raise ValueError(
+                f"{into}: class_id {obj_id} already used by {taken_ids[obj_id]} "
+                "(import into another --into folder: ids need be unique within one folder)"
+            )
+    written = []
+    for ply, obj_id, entry, symmetry in plan:
+        meta = import_mesh(
+            ply,
+            f"{prefix}_{obj_id}",
+            units="mm",
+            into=into,
+            class_id=obj_id,
+            points=points,
+            clean=False,
+            symmetry=symmetry,
+            recentre=False,
+            builtin_ids_taken=False,
+            source_note=f"BOP model {models_dir.resolve().parent.name}/{models_dir.name}/{ply.name}",
+        )
+        _warn_diameter(meta, entry, info_path, obj_id)
+        written.append(meta)
+    return written
+
+
+def _warn_diameter(meta: Path, entry: dict[str, Any], info_path: Path, obj_id: int) -> None:
+    """Log a warning when the measured diameter differs from models_info's by more than 1 %."""
+    from synthgen.assets.registry import parse_metadata
+
+    stated = entry.get("diameter")
+    if not isinstance(stated, int | float) or stated <= 0:
+        return
+    measured = parse_metadata(meta).diameter
+    stated_m = float(stated) * UNITS_TO_METRES["mm"]
+    if abs(measured - stated_m) > 0.01 * stated_m:
+        log.warning(
+            "%s: %d: diameter %g mm, measured %g mm", info_path, obj_id, stated, measured / UNITS_TO_METRES["mm"]
+        )

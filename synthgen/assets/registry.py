@@ -205,27 +205,47 @@ def _builder_version(builder: str) -> str:
 
 
 class AssetRegistry:
-    """The classes a run may use, by name, with meshes and model points on demand."""
+    """The classes a run may use, by name, with meshes and model points on demand.
+
+    Names are unique; class ids need not be (a BOP dataset's imported objects keep BOP's
+    ids, which may equal a built-in's). Ids must be unique only among the classes of one
+    scene: `check_unique_ids`, called where a scene's class list is resolved.
+    """
 
     def __init__(self, infos: list[AssetInfo]):
         self._by_name: dict[str, AssetInfo] = {}
-        ids: dict[int, str] = {}
         for info in infos:
             if info.name in self._by_name:
                 first = self._by_name[info.name].meta_path
                 raise ValueError(f"{info.meta_path}: class name {info.name!r} already defined in {first}")
-            if info.class_id in ids:
-                raise ValueError(
-                    f"{info.meta_path}: class_id {info.class_id} already used by {ids[info.class_id]!r} "
-                    "(expected a unique id)"
-                )
             self._by_name[info.name] = info
-            ids[info.class_id] = info.name
         self._meshes: dict[str, AssetMesh] = {}
 
     def names(self) -> list[str]:
-        """Class names ordered by class id."""
-        return [i.name for i in sorted(self._by_name.values(), key=lambda i: i.class_id)]
+        """Class names ordered by class id (then name, where ids repeat)."""
+        return [i.name for i in sorted(self._by_name.values(), key=lambda i: (i.class_id, i.name))]
+
+    def check_unique_ids(self, names: list[str] | tuple[str, ...], source: str) -> None:
+        """Refuse a class list in which two classes share a class_id.
+
+        Args:
+            names: the classes of one scene (each known to this registry).
+            source: the scene file, quoted in the error.
+
+        Raises:
+            ValueError: naming `source`, the two classes (with their metadata files) and the id.
+            KeyError: an unknown class name.
+        """
+        seen: dict[int, AssetInfo] = {}
+        for name in names:
+            info = self.get(name)
+            first = seen.setdefault(info.class_id, info)
+            if first is not info:
+                raise ValueError(
+                    f"{source}: objects.classes: {first.name!r} ({first.meta_path}) and {info.name!r} "
+                    f"({info.meta_path}) share class_id {info.class_id} (expected unique ids within a scene: "
+                    "drop one, or re-import one with another --class-id)"
+                )
 
     def __iter__(self):
         return iter(self._by_name[n] for n in self.names())

@@ -361,15 +361,16 @@ def _objects(sec: _Section, known_classes: list[str] | None) -> ObjectsConfig:
     if known_classes is not None:
         from synthgen.assets.registry import load_registry
 
-        known = (
-            known_classes + [n for n in load_registry(dirs).names() if n not in known_classes]
-            if dirs
-            else known_classes
-        )
+        registry = load_registry(dirs)
+        known = known_classes + [n for n in registry.names() if n not in known_classes] if dirs else known_classes
         for c in classes:
             if c not in known:
                 sec.fail(c, "a known class: " + ", ".join(known) + " (or import it: synthgen assets import)",
                          sec.where("classes"))  # fmt: skip
+        try:  # class ids need be unique only among this scene's classes
+            registry.check_unique_ids([c for c in classes if c in registry], sec.source)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     return ObjectsConfig(tuple(classes), count, tuple(dirs))
 
 
