@@ -6,11 +6,25 @@ is the largest distance between any two vertices; the bounding box is (min, size
 
 from __future__ import annotations
 
+import logging
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from synthgen.assets.mesh import AssetMesh
 
-__all__ = ["bounding_box", "check_watertight", "mesh_diameter", "sample_model_points"]
+__all__ = [
+    "CollisionMeshError",
+    "CollisionProxy",
+    "bounding_box",
+    "check_watertight",
+    "collision_proxy",
+    "mesh_diameter",
+    "sample_model_points",
+]
+
+log = logging.getLogger(__name__)
 
 
 _PDIST_MAX_HULL = 5000  # hull vertices whose pairwise distances fit in memory (~100 MB)
@@ -93,3 +107,117 @@ def check_watertight(mesh: AssetMesh, name: str) -> None:
             f"asset {name!r}: mesh is not watertight after welding UV seams "
             f"({len(faces)} faces); close its holes (pymeshlab meshing_close_holes)"
         )
+
+
+class CollisionMeshError(RuntimeError):
+    """A class's mesh cannot be intersected exactly, not even through a proxy.
+
+    It recurs on every sample of every shard, so the render pipeline does not retry it.
+    """
+
+
+@dataclass(frozen=True, eq=False)
+class CollisionProxy:
+    """The closed mesh used for a class's exact collision tests.
+
+    Attributes:
+        kind: "mesh" (the mesh as is), "repaired" (trimesh repair: merged vertices,
+            consistent outward winding, holes filled) or "convex_hull" (its convex hull).
+        vertices: (n, 3) float64, metres, model frame.
+        faces: (m, 3) int, outward winding.
+        manifold: the same as a manifold3d.Manifold (positive volume).
+    """
+
+    kind: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    manifold: Any
+
+
+def _as_manifold(vertices: np.ndarray, faces: np.ndarray):
+    """manifold3d.Manifold of a mesh, or None when manifold3d rejects it or it is inside out."""
+    import manifold3d
+
+    if len(faces) < 4:
+        return None
+    try:
+        mesh = manifold3d.Mesh(
+            vert_properties=np.ascontiguousarray(vertices, dtype=np.float32),
+            tri_verts=np.ascontiguousarray(faces, dtype=np.uint32),
+        )
+        result = manifold3d.Manifold(mesh)
+        ok = result.status() == manifold3d.Error.NoError and result.volume() > 0
+    except Exception:  # manifold3d.ManifoldError: "Not manifold" (open edges, flipped faces)
+        return None
+    return result if ok else None
+
+
+def _repaired(vertices: np.ndarray, faces: np.ndarray):
+    """trimesh repair: merge vertices, drop degenerate and duplicate faces, fix winding and
+    normals (outward), fill holes. Returns the trimesh.Trimesh (maybe still not closed)."""
+    import trimesh
+
+    tm = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=True)
+    tm.merge_vertices()
+    tm.update_faces(tm.nondegenerate_faces())
+    tm.update_faces(tm.unique_faces())
+    tm.remove_unreferenced_vertices()
+    trimesh.repair.fix_winding(tm)
+    trimesh.repair.fill_holes(tm)
+    trimesh.repair.fix_normals(tm)
+    if tm.is_watertight and tm.volume < 0:
+        tm.invert()
+    return tm
+
+
+def collision_proxy(vertices: np.ndarray, faces: np.ndarray, name: str) -> CollisionProxy:
+    """A closed stand-in for a class's mesh in exact (manifold3d) intersection tests.
+
+    Real scans are often not manifold (open holes, inconsistently wound faces; BOP's LM-O
+    has three such models), and manifold3d refuses them. In order of preference:
+    the mesh as is; the trimesh-repaired mesh (see `_repaired`); its convex hull, which is
+    always closed. The hull is a superset of the object, so the test stays conservative:
+    no interpenetration can pass, at worst some near placements of concave objects are
+    rejected. Anything but "mesh" is logged as a warning naming the class.
+
+    Args:
+        vertices: (n, 3) float, metres. faces: (m, 3) int.
+        name: the class, for messages.
+
+    Raises:
+        CollisionMeshError: not even the convex hull is a solid (a flat or degenerate mesh).
+    """
+    import trimesh
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    manifold = _as_manifold(vertices, faces)
+    if manifold is not None:
+        return CollisionProxy("mesh", vertices, faces, manifold)
+    try:
+        tm = _repaired(vertices, faces)
+        manifold = _as_manifold(tm.vertices, tm.faces)
+    except Exception:  # a repair that fails leaves the hull
+        manifold = None
+    if manifold is not None:
+        log.warning("class %r: mesh is not manifold (or inside out); exact collisions use its repaired mesh", name)
+        return CollisionProxy("repaired", np.asarray(tm.vertices), np.asarray(tm.faces), manifold)
+    try:
+        hull = trimesh.convex.convex_hull(vertices)
+        manifold = _as_manifold(hull.vertices, hull.faces)
+    except Exception as exc:
+        manifold, reason = None, f"{type(exc).__name__}: {' '.join(str(exc).split())[:120]}"
+    else:
+        reason = "its convex hull is not a solid"
+    if manifold is None:
+        raise CollisionMeshError(
+            f"class {name!r}: mesh ({len(vertices)} vertices, {len(faces)} faces) cannot be intersected "
+            f"for the exact collision test, not even as its convex hull ({reason}); fix the mesh "
+            f"(re-import it closed) or set pose.collision: sphere"
+        )
+    log.warning(
+        "class %r: mesh is not manifold and trimesh repair cannot close it; exact collisions use its "
+        "convex hull (conservative: some near placements are rejected)",
+        name,
+    )
+    return CollisionProxy("convex_hull", np.asarray(hull.vertices), np.asarray(hull.faces), manifold)

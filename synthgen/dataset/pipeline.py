@@ -10,6 +10,9 @@ A shard is written under a temporary name and renamed when complete; the manifes
 (dataset.json) records it with its sha256 only after that. A killed run leaves at most
 temporary files, which the next identical command removes before it renders the
 missing shards. A lock file refuses a second concurrent run into the same folder.
+A failed shard is retried (MAX_TRIES in all), except for errors that would recur on
+every try (NON_RETRYABLE: a class mesh that cannot be collision-tested), which stop the
+run at once.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from synthgen.assets.measure import CollisionMeshError
 from synthgen.core.files import TEMP_GLOB
 from synthgen.dataset.manifest import (
     manifest_path,
@@ -42,9 +46,14 @@ from synthgen.dataset.manifest import (
 )
 from synthgen.scene.config import SceneConfig
 
-__all__ = ["MAX_TRIES", "RenderSummary", "ShardTask", "config_hash", "plan_shards", "run_render"]
+__all__ = ["MAX_TRIES", "NON_RETRYABLE", "RenderSummary", "ShardTask", "config_hash", "plan_shards", "run_render"]
 
 MAX_TRIES = 3
+NON_RETRYABLE: tuple[type[BaseException], ...] = (CollisionMeshError,)  # they recur: the run stops at once
+
+
+class _StopRun(Exception):
+    """A shard failed with a NON_RETRYABLE error: stop the run (the error is in summary.failed)."""
 
 
 @dataclass(frozen=True)
@@ -259,7 +268,8 @@ def run_render(
 
     Raises:
         RuntimeError: another run holds the folder, or the folder holds a dataset of a
-            different config, or shards failed after MAX_TRIES attempts, or no Ray
+            different config, or shards failed after MAX_TRIES attempts, or a shard failed
+            with a NON_RETRYABLE error (the run stops at once, naming the class), or no Ray
             cluster answers at ray_address (checked before anything is written).
     """
     from synthgen.dataset.bop_io import write_models_folder
@@ -322,10 +332,13 @@ def run_render(
 
             bar = tqdm(total=sum(t.samples for t in tasks), initial=sum(t.samples for t in tasks) - sum(
                 t.samples for t in todo), unit="img", desc=f"render {out.name}", dynamic_ncols=True)  # fmt: skip
-        interrupted = False
+        interrupted = stopped = False
 
         def record_result(task: ShardTask, result: Any) -> bool:
             """Book one finished task; False when it failed and should run again."""
+            if isinstance(result, NON_RETRYABLE):
+                summary.failed.append(f"{task.name}: {type(result).__name__}: {result} (not retried: it recurs)")
+                raise _StopRun
             if isinstance(result, BaseException):
                 tries[task.shard] = tries.get(task.shard, 0) + 1
                 if tries[task.shard] < MAX_TRIES:
@@ -380,15 +393,17 @@ def run_render(
                                     result = exc
                                 if not record_result(task, result):
                                     futures[pool.submit(_render_shard, task, str(out))] = task
-                    except KeyboardInterrupt:
-                        # Ctrl-C: workers ignore SIGINT, so stop them here; their unfinished
-                        # shards are only temporary files, removed by the next run.
+                    except (KeyboardInterrupt, _StopRun):
+                        # Ctrl-C or an error that recurs: workers ignore SIGINT, so stop them here;
+                        # their unfinished shards are only temporary files, removed by the next run.
                         for process in list(getattr(pool, "_processes", {}).values()):
                             process.terminate()
                         pool.shutdown(wait=False, cancel_futures=True)
                         raise
         except KeyboardInterrupt:
             interrupted = True
+        except _StopRun:
+            stopped = True
         finally:
             if bar is not None:
                 bar.close()
@@ -402,6 +417,8 @@ def run_render(
         raise KeyboardInterrupt(
             f"stopped: {len(done)} of {len(tasks)} shards complete; rerun the same command to resume"
         )
+    if stopped:
+        raise RuntimeError(f"render stopped: {'; '.join(summary.failed)}")
     if summary.failed:
         raise RuntimeError(
             f"{len(summary.failed)} shard(s) failed after {MAX_TRIES} tries: " + "; ".join(summary.failed)

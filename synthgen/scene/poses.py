@@ -17,11 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from synthgen.assets.measure import CollisionMeshError, CollisionProxy, collision_proxy
 from synthgen.core.geometry import random_rotations
 from synthgen.core.silhouette import NEAR_PLANE, silhouette
 from synthgen.scene.config import CameraConfig, ConfigError, PoseConfig
 
 __all__ = [
+    "CollisionMeshError",
     "ObjectGeometry",
     "PlacedObject",
     "PoseSamplingError",
@@ -47,7 +49,8 @@ class ObjectGeometry:
 
     Attributes:
         radius: max distance of a vertex from the model origin (the bbox centre), metres.
-        closed: watertight with outward normals (enables back-face culling).
+        closed: watertight, consistently wound, outward normals (trimesh is_volume;
+            enables back-face culling).
     """
 
     name: str
@@ -57,19 +60,25 @@ class ObjectGeometry:
     diameter: float
     closed: bool
 
-    def manifold(self):
-        """The mesh as a manifold3d.Manifold (for exact intersection tests), cached."""
-        cached = self.__dict__.get("_manifold")
-        if cached is None:
-            import manifold3d
+    def collision_proxy(self) -> CollisionProxy:
+        """The closed mesh this class's exact collision tests use, built once and cached.
 
-            mesh = manifold3d.Mesh(
-                vert_properties=np.ascontiguousarray(self.vertices, dtype=np.float32),
-                tri_verts=np.ascontiguousarray(self.faces, dtype=np.uint32),
-            )
-            cached = manifold3d.Manifold(mesh)
-            self.__dict__["_manifold"] = cached
+        The mesh as is when manifold3d accepts it, else its trimesh repair, else its
+        convex hull (synthgen.assets.measure.collision_proxy: conservative, and logged
+        once per class); `collision_proxy().kind` records which.
+
+        Raises:
+            CollisionMeshError: not even the convex hull is a solid (recurs: not retried).
+        """
+        cached = self.__dict__.get("_collision_proxy")
+        if cached is None:
+            cached = collision_proxy(self.vertices, self.faces, self.name)
+            self.__dict__["_collision_proxy"] = cached
         return cached
+
+    def manifold(self):
+        """The collision proxy as a manifold3d.Manifold (for exact intersection tests), cached."""
+        return self.collision_proxy().manifold
 
 
 def object_geometry(registry, name: str) -> ObjectGeometry:
@@ -78,7 +87,8 @@ def object_geometry(registry, name: str) -> ObjectGeometry:
 
     info = registry.get(name)
     vertices, faces = registry.mesh(name).welded()
-    closed = bool(trimesh.Trimesh(vertices, faces, process=False).is_watertight)
+    # is_volume: watertight, consistently wound, positive volume (outward normals)
+    closed = bool(trimesh.Trimesh(vertices, faces, process=False).is_volume)
     radius = float(np.linalg.norm(vertices, axis=1).max())
     from synthgen.assets.measure import mesh_diameter
 
@@ -288,17 +298,30 @@ def objects_interpenetrate(
     """Whether two posed objects overlap in volume.
 
     Bounding spheres that do not meet settle it at once; otherwise the exact answer is
-    the volume of the meshes' boolean intersection (manifold3d), above 1e-12 m^3
-    (a thousandth of a cubic millimetre: touching is allowed). With exact=False the
-    bounding-sphere test alone decides (conservative).
+    the volume of the boolean intersection (manifold3d) of the classes' collision proxies
+    (ObjectGeometry.collision_proxy: the mesh itself when it is manifold, else its repair,
+    else its convex hull, so non-manifold scans work too), above 1e-12 m^3 (a thousandth
+    of a cubic millimetre: touching is allowed). With exact=False the bounding-sphere test
+    alone decides (conservative).
+
+    Raises:
+        CollisionMeshError: a class's mesh cannot be intersected even through its proxy.
     """
     if np.linalg.norm(np.asarray(ta) - np.asarray(tb)) >= a.radius + b.radius:
         return False
-    if not exact or not (a.closed and b.closed):
+    if not exact:
         return True
-    ma = a.manifold().transform(np.hstack([Ra, np.reshape(ta, (3, 1))]))
-    mb = b.manifold().transform(np.hstack([Rb, np.reshape(tb, (3, 1))]))
-    return (ma ^ mb).volume() > 1e-12
+    pa, pb = a.collision_proxy(), b.collision_proxy()
+    try:
+        ma = pa.manifold.transform(np.hstack([Ra, np.reshape(ta, (3, 1))]))
+        mb = pb.manifold.transform(np.hstack([Rb, np.reshape(tb, (3, 1))]))
+        volume = (ma ^ mb).volume()
+    except Exception as exc:  # manifold3d.ManifoldError
+        raise CollisionMeshError(
+            f"classes {a.name!r} ({pa.kind}) and {b.name!r} ({pb.kind}): exact collision test failed "
+            f"({type(exc).__name__}: {exc}); fix the meshes or set pose.collision: sphere"
+        ) from exc
+    return volume > 1e-12
 
 
 def sample_scene_poses(
@@ -346,6 +369,7 @@ class ScenePoseSampler:
 
         self.config = config
         self.registry = registry if registry is not None else load_registry(config.objects.asset_dirs)
+        self.registry.check_unique_ids(config.objects.classes, config.source)
         self.geometries = {n: object_geometry(self.registry, n) for n in config.objects.classes}
         self.bounds = {
             n: translation_bounds(config.pose, config.camera, g, config.source) for n, g in self.geometries.items()
