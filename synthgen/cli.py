@@ -51,7 +51,7 @@ def _cmd_assets_import(args: argparse.Namespace) -> int:
 
 
 def _cmd_assets_import_bop(args: argparse.Namespace) -> int:
-    from synthgen.assets.importer import import_bop_models
+    from synthgen.dataset.bop_models import import_bop_models
 
     metas = import_bop_models(Path(args.models_dir), Path(args.into), prefix=args.prefix, points=args.points)
     for meta in metas:

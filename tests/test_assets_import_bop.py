@@ -11,10 +11,10 @@ import trimesh
 import yaml
 from scipy.spatial.distance import pdist
 
-from synthgen.assets.importer import import_bop_models
 from synthgen.assets.registry import AssetRegistry, load_registry, parse_metadata
 from synthgen.cli import main
 from synthgen.dataset.bop_io import symmetries_to_bop
+from synthgen.dataset.bop_models import import_bop_models
 from synthgen.scene.config import ConfigError, load_scene_config
 from train.objects import dataset_class_names, load_object_set
 

@@ -21,9 +21,9 @@ import trimesh
 import yaml
 from scipy.spatial.distance import pdist
 
-from synthgen.assets.importer import import_bop_models
 from synthgen.assets.registry import load_registry
 from synthgen.dataset import bop_io
+from synthgen.dataset.bop_models import import_bop_models
 from synthgen.dataset.pipeline import run_render
 from synthgen.dataset.shards import iter_shard
 from synthgen.qa import check_dataset

@@ -63,9 +63,8 @@ from synthgen.core.files import atomic_open, fsync_dir, temp_path
 __all__ = [
     "SUPPORTED_SUFFIXES",
     "TABLETOP_DIAMETER_RANGE",
-    "bop_symmetries_to_metadata",
-    "import_bop_models",
     "import_mesh",
+    "known_classes",
     "read_mesh_file",
 ]
 
@@ -850,7 +849,7 @@ def _warn_if_open(mesh: AssetMesh, path: Path) -> None:
         log.warning("%s: mesh is not watertight (holes remain); imported anyway", path)
 
 
-def _known_classes(folder: Path) -> dict[str, tuple[int | None, Path]]:
+def known_classes(folder: Path) -> dict[str, tuple[int | None, Path]]:
     """name -> (class_id, file) for every *.yaml in `folder`; tolerant of broken files."""
     import yaml
 
@@ -961,9 +960,9 @@ def import_mesh(
     path = _check_source(Path(path))
     _unit_scale(units, path)
     into = Path(into)
-    taken = _known_classes(into)
+    taken = known_classes(into)
     builtin = builtin_meta_dir()
-    builtins = _known_classes(builtin) if builtin.resolve() != into.resolve() else {}
+    builtins = known_classes(builtin) if builtin.resolve() != into.resolve() else {}
     if name in taken or (into / name).exists():
         where = taken[name][1] if name in taken else into / name
         raise ValueError(f"--name {name!r}: class already exists in {where} (choose another name or delete it)")
@@ -1049,146 +1048,3 @@ def _write_atomically(into: Path, name: str, mesh: AssetMesh, model_points: np.n
     shutil.rmtree(tmp, ignore_errors=True)
     log.info("%s -> class %r (id %d): %s", fields["source"], name, fields["class_id"], meta)
     return meta
-
-
-# ------------------------------------------------------------------------------ BOP models
-
-
-_BOP_MODEL_RE = re.compile(r"^obj_(\d{6})\.ply$")
-
-
-def bop_symmetries_to_metadata(entry: dict[str, Any], where: str) -> dict[str, list]:
-    """A models_info.json entry's symmetries (BOP form, mm) -> our metadata form (metres).
-
-    The exact inverse of synthgen.dataset.bop_io.symmetries_to_bop: discrete transforms
-    are 16 floats (4x4 row-major) whose translation is divided into metres; continuous
-    ones keep their axis and get the offset in metres.
-
-    Args:
-        entry: one object's models_info record (symmetries_discrete / _continuous may be absent).
-        where: quoted in errors, e.g. "models/models_info.json: 1".
-
-    Raises:
-        ValueError: naming `where`, the field and the expected form.
-    """
-    scale = UNITS_TO_METRES["mm"]
-    discrete = []
-    for i, t in enumerate(entry.get("symmetries_discrete") or []):
-        arr = np.asarray(t, dtype=np.float64).reshape(-1)
-        if arr.size != 16:
-            raise ValueError(f"{where}: symmetries_discrete[{i}]: {arr.size} numbers (expected 16, 4x4 row-major)")
-        T = arr.reshape(4, 4).copy()
-        T[:3, 3] *= scale
-        discrete.append([float(x) for x in T.reshape(-1)])
-    continuous = []
-    for i, c in enumerate(entry.get("symmetries_continuous") or []):
-        if not isinstance(c, dict) or "axis" not in c or len(c["axis"]) != 3 or len(c.get("offset", [0, 0, 0])) != 3:
-            raise ValueError(f"{where}: symmetries_continuous[{i}]: {c!r} (expected {{'axis': [3], 'offset': [3] mm}})")
-        continuous.append(
-            {"axis": [float(a) for a in c["axis"]], "offset": [float(o) * scale for o in c.get("offset", [0, 0, 0])]}
-        )
-    return {"discrete": discrete, "continuous": continuous}
-
-
-def import_bop_models(
-    models_dir: Path | str,
-    into: Path | str,
-    prefix: str | None = None,
-    points: int = 10_000,
-) -> list[Path]:
-    """Import every obj_XXXXXX.ply of a BOP models folder as a class with BOP's id.
-
-    Each class: class_id = its obj_id, units mm, name f"{prefix}_{obj_id}", the file's
-    model frame kept (no recentring, so BOP poses apply unchanged), and the symmetries of
-    models_info.json beside the meshes converted to metres. A class id may equal a
-    built-in's; a scene listing both is refused by scene validation.
-
-    Args:
-        models_dir: the BOP models folder (obj_XXXXXX.ply, models_info.json; mm).
-        into: folder of user metadata files (created if missing).
-        prefix: class-name prefix; default the models folder's parent name, lower-cased
-            (e.g. "lmo" for lmo/models), other characters than [a-z0-9_] made '_'.
-        points: model points sampled per class.
-
-    Returns:
-        The metadata files written, by obj_id.
-
-    Raises:
-        FileNotFoundError: no such folder, or no models_info.json in it.
-        ValueError: no obj_XXXXXX.ply, a mesh without a models_info entry, bad symmetries,
-            or a name / id already in INTO (all checked before anything is written).
-    """
-    import json
-
-    models_dir = Path(models_dir)
-    if not models_dir.is_dir():
-        raise FileNotFoundError(f"{models_dir}: no such BOP models folder (expected e.g. lmo/models)")
-    info_path = models_dir / "models_info.json"
-    if not info_path.is_file():
-        raise FileNotFoundError(f"{info_path}: missing (a BOP models folder holds models_info.json beside the meshes)")
-    try:
-        models_info = json.loads(info_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{info_path}: not valid JSON ({exc})") from exc
-    if not isinstance(models_info, dict):
-        raise ValueError(f"{info_path}: expected a mapping of obj_id -> model info")
-    if prefix is None:
-        prefix = models_dir.resolve().parent.name
-    prefix = re.sub(r"[^a-z0-9_]", "_", prefix.lower())
-    if not prefix:
-        raise ValueError(f"--prefix {prefix!r}: expected a non-empty class-name prefix, e.g. 'lmo'")
-    meshes = sorted(p for p in models_dir.iterdir() if _BOP_MODEL_RE.match(p.name))
-    if not meshes:
-        raise ValueError(f"{models_dir}: no obj_XXXXXX.ply meshes (expected a BOP models folder)")
-    plan = []
-    for ply in meshes:
-        obj_id = int(_BOP_MODEL_RE.match(ply.name).group(1))
-        entry = models_info.get(str(obj_id))
-        if not isinstance(entry, dict):
-            raise ValueError(f"{info_path}: no entry {str(obj_id)!r} for {ply.name} (expected one per mesh)")
-        symmetry = bop_symmetries_to_metadata(entry, f"{info_path}: {obj_id}")
-        plan.append((ply, obj_id, entry, symmetry))
-    taken = _known_classes(Path(into))
-    taken_ids = {cid: where for cid, where in taken.values() if cid is not None}
-    for _, obj_id, _, _ in plan:
-        name = f"{prefix}_{obj_id}"
-        if name in taken or (Path(into) / name).exists():
-            raise ValueError(f"{into}: class {name!r} already exists (delete it, or choose another --prefix)")
-        if obj_id in taken_ids:
-            raise ValueError(
-                f"{into}: class_id {obj_id} already used by {taken_ids[obj_id]} "
-                "(import into another --into folder: ids need be unique within one folder)"
-            )
-    written = []
-    for ply, obj_id, entry, symmetry in plan:
-        meta = import_mesh(
-            ply,
-            f"{prefix}_{obj_id}",
-            units="mm",
-            into=into,
-            class_id=obj_id,
-            points=points,
-            clean=False,
-            symmetry=symmetry,
-            recentre=False,
-            builtin_ids_taken=False,
-            source_note=f"BOP model {models_dir.resolve().parent.name}/{models_dir.name}/{ply.name}",
-        )
-        _warn_diameter(meta, entry, info_path, obj_id)
-        written.append(meta)
-    return written
-
-
-def _warn_diameter(meta: Path, entry: dict[str, Any], info_path: Path, obj_id: int) -> None:
-    """Log a warning when the measured diameter differs from models_info's by more than 1 %."""
-    from synthgen.assets.registry import parse_metadata
-
-    stated = entry.get("diameter")
-    if not isinstance(stated, int | float) or stated <= 0:
-        return
-    measured = parse_metadata(meta).diameter
-    stated_m = float(stated) * UNITS_TO_METRES["mm"]
-    if abs(measured - stated_m) > 0.01 * stated_m:
-        log.warning(
-            "%s: %d: diameter %g mm, measured %g mm", info_path, obj_id, stated, measured / UNITS_TO_METRES["mm"]
-        )

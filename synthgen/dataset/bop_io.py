@@ -48,6 +48,7 @@ __all__ = [
     "rle_to_mask",
     "rles_from_bop",
     "rles_to_bop",
+    "symmetries_from_bop",
     "symmetries_to_bop",
     "write_models_folder",
 ]
@@ -315,6 +316,39 @@ def box_corners_model(info: dict[str, Any]) -> np.ndarray:
     lo = np.array([info["min_x"], info["min_y"], info["min_z"]], dtype=np.float64) / MM_PER_M
     size = np.array([info["size_x"], info["size_y"], info["size_z"]], dtype=np.float64) / MM_PER_M
     return box_corners(lo, size)
+
+
+def symmetries_from_bop(entry: dict[str, Any], where: str) -> dict[str, list]:
+    """A models_info.json entry's symmetries (BOP form, mm) -> our metadata form (metres).
+
+    The exact inverse of symmetries_to_bop: discrete transforms
+    are 16 floats (4x4 row-major) whose translation is divided into metres; continuous
+    ones keep their axis and get the offset in metres.
+
+    Args:
+        entry: one object's models_info record (symmetries_discrete / _continuous may be absent).
+        where: quoted in errors, e.g. "models/models_info.json: 1".
+
+    Raises:
+        ValueError: naming `where`, the field and the expected form.
+    """
+    scale = 1.0 / MM_PER_M
+    discrete = []
+    for i, t in enumerate(entry.get("symmetries_discrete") or []):
+        arr = np.asarray(t, dtype=np.float64).reshape(-1)
+        if arr.size != 16:
+            raise ValueError(f"{where}: symmetries_discrete[{i}]: {arr.size} numbers (expected 16, 4x4 row-major)")
+        T = arr.reshape(4, 4).copy()
+        T[:3, 3] *= scale
+        discrete.append([float(x) for x in T.reshape(-1)])
+    continuous = []
+    for i, c in enumerate(entry.get("symmetries_continuous") or []):
+        if not isinstance(c, dict) or "axis" not in c or len(c["axis"]) != 3 or len(c.get("offset", [0, 0, 0])) != 3:
+            raise ValueError(f"{where}: symmetries_continuous[{i}]: {c!r} (expected {{'axis': [3], 'offset': [3] mm}})")
+        continuous.append(
+            {"axis": [float(a) for a in c["axis"]], "offset": [float(o) * scale for o in c.get("offset", [0, 0, 0])]}
+        )
+    return {"discrete": discrete, "continuous": continuous}
 
 
 def models_info_entry(info) -> dict[str, Any]:
