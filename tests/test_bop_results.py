@@ -16,6 +16,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from ppn_oracle import oracle_ppn
 
 from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.pipeline import run_render
@@ -101,48 +102,16 @@ def dataset(tmp_path_factory) -> Path:
 def test_a_perfect_predictor_writes_every_detection_as_bop_results(dataset, tmp_path):
     from torch.utils.data import DataLoader
 
-    from synthgen.core.geometry import rotation_matrix_to_quaternion
     from train.data import ShardStream, collate_samples
-    from train.evaluate import PoseStatistics, evaluate_model
-    from train.methods import MethodContext
-    from train.methods.ppn import PPNMethod
+    from train.evaluate import evaluate_model
     from train.models.ppn import ppn_config
-    from train.objects import load_object_set
-    from train.run_folder import TrainSettings
-    from train.targets import build_ppn_targets
     from train.transforms import resize_to_input
 
     cfg = ppn_config("tiny", 1)
     stream = ShardStream(str(dataset), split=None, shuffle_shards=False,
                          transform=lambda d, rng: resize_to_input(d, cfg.input_size))  # fmt: skip
     batches = list(DataLoader(stream, batch_size=3, collate_fn=collate_samples))  # 3 + 3 + 2 images, both splits
-    K0 = batches[0]["K"][0]
-    stats = PoseStatistics({}, {}, {}, depth_ref=0.15, focal_ref=float((K0[0, 0] * K0[1, 1]).sqrt()) * 1.3)
-
-    def oracle_outputs(batch):  # raw outputs that decode to the ground truth (tests/test_train_run.py)
-        targets = build_ppn_targets(batch, torch.tensor([-1, 0]), 1, cfg.input_size, cfg.grid)
-        assert targets.dropped == 0
-        B, S = targets.conf.shape[0], cfg.grid
-        quat = torch.zeros(B, 1, 4, S, S)
-        quat[:, :, 0] = 1
-        for b, k, y, x in targets.object_cells.nonzero().tolist():
-            quat[b, k, :, y, x] = torch.as_tensor(rotation_matrix_to_quaternion(targets.R[b, k, y, x].double().numpy()))
-        off = targets.offset.clamp(1e-5, 1 - 1e-5)
-        f = (batch["K"][:, 0, 0] * batch["K"][:, 1, 1]).sqrt().view(B, 1, 1, 1)
-        depth = torch.log(targets.t[..., 2].clamp_min(1e-6) / stats.depth_ref * stats.focal_ref / f)
-        conf = torch.where(targets.object_cells, 8.0, -8.0)
-        return {"quat": quat, "offset": torch.log(off / (1 - off)).permute(0, 1, 4, 2, 3), "depth": depth, "conf": conf}
-
-    class Oracle(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.queue = [oracle_outputs(b) for b in batches]
-
-        def forward(self, images):
-            return self.queue.pop(0)
-
-    objects = load_object_set(dataset / "models", [1], n_points=500)
-    method = PPNMethod(cfg, MethodContext(TrainSettings(), objects, stats, torch.device("cpu")), model=Oracle())
+    method, objects, stats = oracle_ppn(batches, dataset / "models", n_points=500)
     seen: list = []  # the detections of each batch, as the evaluation got them
 
     class Recording:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from ppn_oracle import oracle_ppn
 
 from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.pipeline import run_render
@@ -156,48 +157,16 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
     from torch.utils.data import DataLoader
 
     from train.data import ShardStream, collate_samples
-    from train.evaluate import PoseStatistics, evaluate_model
-    from train.methods import MethodContext
-    from train.methods.ppn import PPNMethod
+    from train.evaluate import evaluate_model
     from train.metrics import build_report
     from train.models.ppn import ppn_config
-    from train.objects import load_object_set
-    from train.targets import build_ppn_targets
     from train.transforms import resize_to_input
 
     cfg = ppn_config("tiny", 1)
     stream = ShardStream(str(dataset), split="val", shuffle_shards=False,
                          transform=lambda d, rng: resize_to_input(d, cfg.input_size))  # fmt: skip
     batches = list(DataLoader(stream, batch_size=2, collate_fn=collate_samples))
-    K0 = batches[0]["K"][0]
-    stats = PoseStatistics({}, {}, {}, depth_ref=0.15, focal_ref=float((K0[0, 0] * K0[1, 1]).sqrt()) * 1.3)
-
-    def oracle_outputs(batch):
-        targets = build_ppn_targets(batch, torch.tensor([-1, 0]), 1, cfg.input_size, cfg.grid)
-        assert targets.dropped == 0  # every instance has its own cell, so a perfect prediction exists
-        B, S = targets.conf.shape[0], cfg.grid
-        quat = torch.zeros(B, 1, 4, S, S)
-        quat[:, :, 0] = 1
-        from synthgen.core.geometry import rotation_matrix_to_quaternion
-
-        for b, k, y, x in targets.object_cells.nonzero().tolist():
-            quat[b, k, :, y, x] = torch.as_tensor(rotation_matrix_to_quaternion(targets.R[b, k, y, x].double().numpy()))
-        off = targets.offset.clamp(1e-5, 1 - 1e-5)
-        f = (batch["K"][:, 0, 0] * batch["K"][:, 1, 1]).sqrt().view(B, 1, 1, 1)
-        depth = torch.log(targets.t[..., 2].clamp_min(1e-6) / stats.depth_ref * stats.focal_ref / f)
-        conf = torch.where(targets.object_cells, 8.0, -8.0)
-        return {"quat": quat, "offset": torch.log(off / (1 - off)).permute(0, 1, 4, 2, 3), "depth": depth, "conf": conf}
-
-    class Oracle(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.queue = [oracle_outputs(b) for b in batches]
-
-        def forward(self, images):
-            return self.queue.pop(0)
-
-    objects = load_object_set(dataset / "models", [1], n_points=2000)
-    method = PPNMethod(cfg, MethodContext(TrainSettings(), objects, stats, torch.device("cpu")), model=Oracle())
+    method, objects, stats = oracle_ppn(batches, dataset / "models", n_points=2000)
     records, _ = evaluate_model(method, batches, objects, stats, progress=False, baseline=False)
     row = build_report(records)["overall"]["pooled"]
     assert row["n"] == sum(int(b["valid"].sum()) for b in batches) > 0
