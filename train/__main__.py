@@ -2,7 +2,9 @@
 train/methods and get a command of their name), evaluate a run, or draw its predictions.
 
 python -m train ppn --data DIR|URL --val DIR|URL --out RUN [--config tiny|full] [--epochs E]
-                    [--max-minutes M] [--device cpu|cuda] [--weights FILE] [--models DIR] ...
+                    [--max-minutes M] [--device cpu|cuda] [--weights FILE] [--models DIR]
+                    [--input-size N] [--rotation quat|6d] [--rot-loss-weight W]
+                    [--pose-weights WR,WT] [--sym-early F] ...
 python -m train eval --run RUN --data DIR|URL [--models DIR] [--json FILE] [--split S] [--device cpu|cuda]
                      [--bop-results FILE.csv]
 python -m train show --run RUN --data DIR|URL --out PNG [--models DIR] [--n N] [--split S]
@@ -12,6 +14,10 @@ A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png)
 once when training: it is recorded in RUN/run.json, so `eval` and `show` find it (their
 --models overrides it).
 
+The PPN options (--input-size, --rotation, --rot-loss-weight, --pose-weights, --sym-early) are
+stored in RUN/run.json's "method_config" (train.methods.ppn); their defaults are the network and
+loss without them. Resuming a run with other values is an error naming them.
+
 Library entry points (for scripts): train.workflow.train_and_evaluate (what `python -m train ppn` does),
 train.evaluate.evaluate_run (what `eval` does), train.visualize.draw_predictions (`show`).
 """
@@ -20,9 +26,102 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
+from pathlib import Path
+from typing import Any
 
 __all__ = ["main"]
+
+
+def _pose_weights(text: str) -> tuple[float, float]:
+    try:
+        weights = tuple(float(w) for w in text.split(","))
+    except ValueError:
+        weights = ()
+    if len(weights) != 2 or not all(math.isfinite(w) and w >= 0 for w in weights):
+        raise argparse.ArgumentTypeError(f"expected WR,WT: two numbers >= 0 (e.g. 1,1), got {text!r}")
+    return weights  # type: ignore[return-value]
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction of the planned steps in [0, 1], got {text!r}")
+    return value
+
+
+def _input_size(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 32 or value % 32:
+        raise argparse.ArgumentTypeError(f"expected a multiple of 32 (grid S = N / 32), e.g. 416, got {text!r}")
+    return value
+
+
+def _add_ppn_options(t: argparse.ArgumentParser) -> None:
+    """The PPN's method_config options (train.methods.ppn, train.losses.PPNLossOptions)."""
+    t.add_argument(
+        "--input-size",
+        type=_input_size,
+        default=None,
+        metavar="N",
+        help="network input side, a multiple of 32 (grid S = N / 32; default: the --config's, tiny 320, full 416)",
+    )
+    t.add_argument(
+        "--rotation",
+        choices=("quat", "6d"),
+        default="quat",
+        help="rotation output: the method's quaternion (default) or the 6D form of Zhou et al. 2019",
+    )
+    t.add_argument(
+        "--rot-loss-weight",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="weight of a direct rotation loss at object cells, in [0, 1] per cell (default 0: off)",
+    )
+    t.add_argument(
+        "--pose-weights",
+        type=_pose_weights,
+        default=(1.0, 1.0),
+        metavar="WR,WT",
+        help="weights of the rotation and translation parts of the disentangled L_pose (default 1,1)",
+    )
+    t.add_argument(
+        "--sym-early",
+        type=_fraction,
+        default=0.0,
+        metavar="F",
+        help="for the first F of the planned steps, L_pose's rotation part is symmetric for every "
+        "class (default 0: off)",
+    )
+
+
+def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "input_size": args.input_size,
+        "rotation": args.rotation,
+        "rot_loss_weight": args.rot_loss_weight,
+        "pose_weights": list(args.pose_weights),
+        "sym_early": args.sym_early,
+    }
+
+
+def _with_method_options(settings: Any, options: dict[str, Any]) -> Any:
+    """A copy of the settings carrying the method's options as the attribute `method_options`.
+
+    Not a dataclass field, so run.json's "settings" and the resume check ignore it; the method's
+    new_config reads it (train.methods.ppn, module docstring) and stores the options in method_config.
+    """
+    settings = dataclasses.replace(settings)
+    object.__setattr__(settings, "method_options", options)
+    return settings
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -56,6 +155,8 @@ def _parser() -> argparse.ArgumentParser:
         t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
         t.add_argument("--val-every", type=int, default=defaults.val_every, help="epochs (0: only at the end)")
         t.add_argument("--no-progress", action="store_true")
+        if spec.name == "ppn":
+            _add_ppn_options(t)
     e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
     e.add_argument("--run", required=True, help="a folder written by `python -m train ppn`")
     e.add_argument("--data", required=True, help="a dataset folder (its val split when it has one) or URLs")
@@ -77,6 +178,24 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--split")
     s.add_argument("--device", default="cpu")
     return p
+
+
+def _check_resume_options(out: str, options: dict[str, Any]) -> None:
+    """Raise RunError when RUN/run.json exists with a PPN method_config other than these options."""
+    from train.methods.ppn import config_changes
+    from train.run_folder import RUN_JSON, RunError, read_run_json
+
+    if not (Path(out) / RUN_JSON).exists():
+        return
+    meta = read_run_json(out)
+    if meta["method"] != "ppn":
+        return  # the loop names the method mismatch
+    changes = config_changes(meta["method_config"], options)
+    if changes:
+        raise RunError(
+            f"{Path(out) / RUN_JSON}: this run was started with other PPN options ({'; '.join(changes)}); "
+            "resume with the same options or give a new --out"
+        )
 
 
 def _cuda() -> bool:
@@ -109,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
                 checkpoint_every=args.checkpoint_every,
                 val_every=args.val_every,
             )
+            if args.command == "ppn":
+                options = _ppn_options(args)
+                _check_resume_options(args.out, options)
+                settings = _with_method_options(settings, options)
             train_and_evaluate(
                     args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress,
                     method=args.command,

@@ -1,14 +1,18 @@
 """PPN outputs -> poses per cell (differentiable) and detections (confidence threshold + NMS).
 
-Per cell (g_x, g_y) and class k the network gives a quaternion, two centre-offset logits, a depth
-value and a confidence logit (train.models.ppn). They become a pose as in section 3.1:
+Per cell (g_x, g_y) and class k the network gives a rotation (a quaternion, "quat", or the 6D
+representation of Zhou et al. 2019, "rot6d"; train.models.ppn), two centre-offset logits, a depth
+value and a confidence logit. They become a pose as in section 3.1:
 
     c_x = (sigmoid(o_x) + g_x) * cell - 0.5,   c_y likewise         (pixels, pixel-centre convention)
     t_z = depth_ref * exp(d) * f / focal_ref                        (metres; d clamped to +-4)
     t_x = (c_x - p_x) t_z / f_x,  t_y = (c_y - p_y) t_z / f_y       (Eq. 3.1, general K with skew 0)
-    R   = R(q / |q|)
+    R   = R(q / |q|), or Gram-Schmidt of the 6D output (train.geometry.rotation_6d_to_matrix)
 
-with f = sqrt(f_x f_y) of the input's K. Two changes to the method's plain t_z regression, both ours:
+with f = sqrt(f_x f_y) of the input's K. This is the one place a rotation output becomes a
+matrix: every consumer (loss, detections, evaluation, pictures) reads PPNPoses.R.
+
+Two changes to the method's plain t_z regression, both ours:
 
 - The exponential keeps t_z positive and makes the output scale-free around a typical depth of
   the dataset (`depth_ref`, stored with the run).
@@ -30,7 +34,7 @@ from dataclasses import dataclass
 
 import torch
 
-from train.geometry import project
+from train.geometry import project, quaternion_to_matrix, rotation_6d_to_matrix
 
 __all__ = [
     "NMS_IOU",
@@ -47,20 +51,6 @@ NMS_IOU = 0.3
 DEPTH_LOG_CLAMP = 4.0
 
 
-def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) quaternions (w, x, y, z), any norm -> (..., 3, 3) rotation matrices (normalised first)."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
-
-
 @dataclass
 class PPNPoses:
     """Every cell's proposal, for B images, C classes, an S x S grid.
@@ -68,12 +58,15 @@ class PPNPoses:
     Attributes:
         conf: (B, C, S, S) confidence in [0, 1].
         R: (B, C, S, S, 3, 3). t: (B, C, S, S, 3) metres. centre: (B, C, S, S, 2) pixels (u, v).
+        quat: (B, C, S, S, 4) the unit quaternions (w, x, y, z) R was made from, for the
+            quaternion loss (train.losses.rotation_loss); None when the network outputs 6D.
     """
 
     conf: torch.Tensor
     R: torch.Tensor
     t: torch.Tensor
     centre: torch.Tensor
+    quat: torch.Tensor | None = None
 
 
 def decode_poses(
@@ -86,28 +79,37 @@ def decode_poses(
     """Poses of every cell from raw PPN outputs (module docstring); differentiable.
 
     Args:
-        outputs: "quat" (B, C, 4, S, S), "offset" (B, C, 2, S, S), "depth" (B, C, S, S), "conf" (B, C, S, S).
+        outputs: "quat" (B, C, 4, S, S) or "rot6d" (B, C, 6, S, S), "offset" (B, C, 2, S, S),
+            "depth" (B, C, S, S), "conf" (B, C, S, S).
         K: (B, 3, 3) intrinsics of the network input, pixels.
         input_size: input side in pixels. depth_ref: metres.
         focal_ref: pixels, the focal length the virtual depth refers to; None: the depth output is
             metric (no focal normalisation).
     """
-    quat, offset = outputs["quat"], outputs["offset"]
-    B, _, _, S, _ = quat.shape
+    offset = outputs["offset"]
+    B, _, _, S, _ = offset.shape
     cell = input_size / S
-    gy, gx = torch.meshgrid(torch.arange(S, device=quat.device), torch.arange(S, device=quat.device), indexing="ij")
-    grid = torch.stack([gx, gy], dim=-1).to(quat.dtype)  # (S, S, 2)
+    gy, gx = torch.meshgrid(torch.arange(S, device=offset.device), torch.arange(S, device=offset.device), indexing="ij")
+    grid = torch.stack([gx, gy], dim=-1).to(offset.dtype)  # (S, S, 2)
     centre = (offset.permute(0, 1, 3, 4, 2).sigmoid() + grid) * cell - 0.5  # (B, C, S, S, 2)
     tz = depth_ref * outputs["depth"].clamp(-DEPTH_LOG_CLAMP, DEPTH_LOG_CLAMP).exp()
-    Kb = K.to(quat.dtype).view(B, 1, 1, 1, 3, 3)
+    Kb = K.to(offset.dtype).view(B, 1, 1, 1, 3, 3)
     fx, fy, px, py, skew = Kb[..., 0, 0], Kb[..., 1, 1], Kb[..., 0, 2], Kb[..., 1, 2], Kb[..., 0, 1]
     if focal_ref is not None:
         tz = tz * (fx * fy).sqrt() / focal_ref
     ty = (centre[..., 1] - py) * tz / fy
     tx = (centre[..., 0] - px - skew * ty / tz) * tz / fx
     t = torch.stack([tx, ty, tz], dim=-1)
-    R = quaternion_to_matrix(quat.permute(0, 1, 3, 4, 2))
-    return PPNPoses(conf=outputs["conf"].sigmoid(), R=R, t=t, centre=centre)
+    quat = None
+    if "quat" in outputs:
+        raw = outputs["quat"].permute(0, 1, 3, 4, 2)
+        R = quaternion_to_matrix(raw)
+        quat = raw / raw.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    elif "rot6d" in outputs:
+        R = rotation_6d_to_matrix(outputs["rot6d"].permute(0, 1, 3, 4, 2))
+    else:
+        raise ValueError(f"PPN outputs hold no rotation ('quat' or 'rot6d'); got keys {sorted(outputs)}")
+    return PPNPoses(conf=outputs["conf"].sigmoid(), R=R, t=t, centre=centre, quat=quat)
 
 
 @dataclass(frozen=True)

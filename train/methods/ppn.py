@@ -2,15 +2,24 @@
 
 Wiring only; the pieces are the existing ones:
 
-    config   train.models.ppn.PPNConfig (run.json "method_config" = its fields; settings.config
-             names the size, "tiny" or "full")
+    config   run.json "method_config" = the fields of train.models.ppn.PPNConfig (the architecture:
+             settings.config names the size, "tiny" or "full"; "input_size" and "rotation" may
+             differ from the named size's) and of train.losses.PPNLossOptions ("pose_weights",
+             "rot_loss_weight", "sym_early"); a key that is missing (an older run) takes its
+             default, which is the behaviour before the key existed
     targets  train.targets.build_ppn_targets: per-cell, per-class grid targets
     loss     train.decode.decode_poses, then train.losses.ppn_loss (Eqs. 3.7-3.9) with
-             settings.pose_loss, settings.loss_points model points per class and, in the
-             schedule's late phase, lambda = 1 on every cell
-    log      "pose_mm" (L_pose, millimetres) and "conf" (L_conf)
+             settings.pose_loss, settings.loss_points model points per class, the options above
+             (sym_early: every class's rotation part symmetric while step < sym_early * planned
+             steps) and, in the schedule's late phase, lambda = 1 on every cell
+    log      "pose_mm" (L_pose, millimetres) and "conf" (L_conf); "rot" (L_rot) when rot_loss_weight > 0
     predict  decode_poses + train.decode.detect (threshold settings.conf_threshold, per-class NMS)
     classify the class with the highest confidence at each instance's centre cell
+
+A new run's options come from the CLI (`python -m train ppn --rotation 6d ...`): train.__main__
+hangs them on the settings object as the attribute `method_options` (a dict of the keys above;
+not a TrainSettings field, so run.json's "settings" is unchanged) and `new_config` reads them. A
+resumed run uses its stored method_config.
 """
 
 from __future__ import annotations
@@ -25,13 +34,26 @@ import numpy as np
 import torch
 
 from train.decode import PPNPoses, decode_poses, detect
-from train.losses import PPNLossWeights, ppn_loss
+from train.losses import PPNLossOptions, PPNLossWeights, ppn_loss
 from train.methods.base import MethodContext, MethodSpec, Prediction, StepInfo
 from train.models.ppn import PPN, PPN_CONFIGS, PPNConfig, ppn_config
 from train.objects import ObjectSet
 from train.targets import build_ppn_targets, centre_cells
 
-__all__ = ["SPEC", "PPNMethod", "box_corners", "predicted_classes_at_centres"]
+__all__ = [
+    "OPTION_KEYS",
+    "SPEC",
+    "PPNMethod",
+    "box_corners",
+    "class_symmetry_rotations",
+    "config_changes",
+    "predicted_classes_at_centres",
+    "split_config",
+    "sym_early_active",
+]
+
+# The method_config keys a new run may set (method_options); the rest come from the named size.
+OPTION_KEYS = ("input_size", "rotation", *(f.name for f in dataclasses.fields(PPNLossOptions)))
 
 
 def box_corners(objects: ObjectSet) -> torch.Tensor:
@@ -57,6 +79,65 @@ def predicted_classes_at_centres(
     return out
 
 
+def class_symmetry_rotations(objects: ObjectSet) -> torch.Tensor:
+    """(C, S, 3, 3) float32: per class the identity, then its symmetry rotations, padded with identities.
+
+    The rotation parts of train.objects.ObjectClass.symmetries (continuous symmetries discretised);
+    a class without symmetries has the identity alone (and identities as padding).
+    """
+    per_class = [
+        np.concatenate([np.eye(3)[None], np.asarray(c.symmetries, np.float64).reshape(-1, 4, 4)[:, :3, :3]])
+        for c in objects.classes
+    ]
+    n = max(len(r) for r in per_class)
+    padded = [np.concatenate([r, np.broadcast_to(np.eye(3), (n - len(r), 3, 3))]) for r in per_class]
+    return torch.from_numpy(np.stack(padded).astype(np.float32))
+
+
+def sym_early_active(step: StepInfo, fraction: float) -> bool:
+    """Whether a step is in the symmetric-early phase: step < fraction * planned_steps (never for 0)."""
+    return step.step < fraction * step.planned_steps
+
+
+def split_config(config: Mapping[str, Any]) -> tuple[PPNConfig, PPNLossOptions]:
+    """A method_config -> the architecture and the loss options (missing option keys: defaults).
+
+    Raises:
+        ValueError: a key neither knows, naming it, or a bad value (PPNConfig, PPNLossOptions).
+    """
+    arch_keys = {f.name for f in dataclasses.fields(PPNConfig)}
+    loss_keys = {f.name for f in dataclasses.fields(PPNLossOptions)}
+    unknown = sorted(set(config) - arch_keys - loss_keys)
+    if unknown:
+        raise ValueError(
+            f"PPN method_config: unknown keys {unknown} (known: {sorted(arch_keys | loss_keys)}); "
+            "was the run written by a newer version?"
+        )
+    loss = {k: v for k, v in config.items() if k in loss_keys}
+    if isinstance(loss.get("pose_weights"), list):  # JSON has no tuples
+        loss["pose_weights"] = tuple(loss["pose_weights"])
+    return PPNConfig(**{k: v for k, v in config.items() if k in arch_keys}), PPNLossOptions(**loss)
+
+
+def _config_dict(arch: PPNConfig, options: PPNLossOptions) -> dict[str, Any]:
+    out = {**dataclasses.asdict(arch), **dataclasses.asdict(options)}
+    out["pose_weights"] = list(out["pose_weights"])
+    return out
+
+
+def config_changes(stored: Mapping[str, Any], options: Mapping[str, Any]) -> list[str]:
+    """One "key: stored -> asked" per option in `options` that differs from a run's stored method_config.
+
+    `stored` is read with defaults for missing keys (split_config); `options` as for a new run
+    (OPTION_KEYS; input_size None means the stored size).
+    """
+    current = _config_dict(*split_config(stored))
+    asked = {k: v for k, v in options.items() if not (k == "input_size" and v is None)}
+    if "pose_weights" in asked:
+        asked["pose_weights"] = [float(w) for w in asked["pose_weights"]]
+    return [f"{k}: {current.get(k)!r} -> {v!r}" for k, v in asked.items() if current.get(k) != v]
+
+
 def _class_tensors(objects: ObjectSet, n: int, seed: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """(C, n, 3) model points (a seeded random subset per class, metres) and (C,) symmetric flags."""
     rng = np.random.default_rng(seed)
@@ -75,14 +156,31 @@ class PPNMethod:
         context: settings, classes, pose statistics (depth_ref, focal_ref) and device.
         model: a module with PPN's raw outputs (train.models.ppn.PPN.forward); default: a new
             PPN(config), initialised from torch's global generator.
+        options: the loss options (train.losses.PPNLossOptions; default: none).
+
+    Raises:
+        ValueError: pose weights other than (1, 1) with settings.pose_loss "coupled".
     """
 
     name = "ppn"
-    log_fields = ("pose_mm", "conf")
 
-    def __init__(self, config: PPNConfig, context: MethodContext, model: torch.nn.Module | None = None):
+    def __init__(
+        self,
+        config: PPNConfig,
+        context: MethodContext,
+        model: torch.nn.Module | None = None,
+        options: PPNLossOptions | None = None,
+    ):
+        options = PPNLossOptions() if options is None else options
         self.ppn_config = config
+        self.loss_options = options
         self.settings = context.settings
+        if self.settings.pose_loss == "coupled" and options.pose_weights != (1.0, 1.0):
+            raise ValueError(
+                f"pose_weights {list(options.pose_weights)} need --pose-loss disentangled (coupled L_pose "
+                "has no rotation and translation parts)"
+            )
+        self.log_fields = ("pose_mm", "conf", "rot") if options.rot_loss_weight > 0 else ("pose_mm", "conf")
         self.objects = context.objects
         self.stats = context.stats
         self.device = torch.device(context.device)
@@ -98,7 +196,7 @@ class PPNMethod:
 
     @property
     def config(self) -> dict[str, Any]:
-        return dataclasses.asdict(self.ppn_config)
+        return _config_dict(self.ppn_config, self.loss_options)
 
     @property
     def input_size(self) -> int:
@@ -108,22 +206,39 @@ class PPNMethod:
     def _loss_points(self) -> tuple[torch.Tensor, torch.Tensor]:
         return _class_tensors(self.objects, self.settings.loss_points, self.settings.seed, self.device)
 
+    @cached_property
+    def _symmetries(self) -> torch.Tensor:
+        return class_symmetry_rotations(self.objects).to(self.device)
+
     def targets(self, batch: Mapping[str, Any]) -> Any:
         cfg = self.ppn_config
         return build_ppn_targets(batch, self._table, len(self.objects), cfg.input_size, cfg.grid)
 
     def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
-        """ppn_loss of the batch: {"total", "pose" (mm), "conf"}."""
+        """ppn_loss of the batch: {"total", "pose" (mm), "conf"}, and "rot" when rot_loss_weight > 0."""
         images = batch["image"].to(self.device, non_blocking=True)
         K = batch["K"].to(self.device)
         poses = decode_poses(self.model(images), K, self.input_size, self.stats.depth_ref, self.stats.focal_ref)
         points, symmetric = self._loss_points
+        options = self.loss_options
         return ppn_loss(
-            poses, targets, points, symmetric, self.loss_weights, late=step.late, mode=self.settings.pose_loss
+            poses,
+            targets,
+            points,
+            symmetric,
+            self.loss_weights,
+            late=step.late,
+            mode=self.settings.pose_loss,
+            options=options,
+            all_symmetric=sym_early_active(step, options.sym_early),
+            class_symmetries=self._symmetries if options.rot_loss_weight > 0 else None,
         )
 
     def log_values(self, terms: Mapping[str, float]) -> dict[str, float]:
-        return {"pose_mm": terms["pose"], "conf": terms["conf"]}
+        values = {"pose_mm": terms["pose"], "conf": terms["conf"]}
+        if "rot" in self.log_fields:
+            values["rot"] = terms["rot"]
+        return values
 
     @torch.no_grad()
     def predict(self, images: torch.Tensor, K: torch.Tensor) -> Prediction:
@@ -154,15 +269,28 @@ class PPNMethod:
 
 
 def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
-    return dataclasses.asdict(ppn_config(settings.config, num_classes))
+    """The named size's config with the settings' `method_options` (module docstring) applied.
+
+    Raises:
+        ValueError: an option key not in OPTION_KEYS, or a bad value.
+    """
+    options = dict(getattr(settings, "method_options", None) or {})
+    unknown = sorted(set(options) - set(OPTION_KEYS))
+    if unknown:
+        raise ValueError(f"PPN options: unknown {unknown}; known: {list(OPTION_KEYS)}")
+    if options.get("input_size") is None:
+        options.pop("input_size", None)
+    config = {**dataclasses.asdict(ppn_config(settings.config, num_classes)), **options}
+    return _config_dict(*split_config(config))
 
 
 def _input_size(config: Mapping[str, Any]) -> int:
-    return PPNConfig(**config).input_size
+    return split_config(config)[0].input_size
 
 
 def _build(config: Mapping[str, Any], context: MethodContext) -> PPNMethod:
-    return PPNMethod(PPNConfig(**config), context)
+    arch, options = split_config(config)
+    return PPNMethod(arch, context, options=options)
 
 
 SPEC = MethodSpec(

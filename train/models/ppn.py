@@ -4,7 +4,13 @@ A Darknet-19 encoder (train.models.darknet) turns a square RGB image into an S x
 of d-dimensional features (S = input_size / 32); three parallel decoders (Fig. 3.2 B)
 regress, per grid cell and object class, a rotation (block A), a translation (block B)
 and a confidence (block C). The network returns raw outputs; turning them into poses
-(sigmoid offsets, Eq. 3.1, quaternion normalisation) is the loss's and decoder's job.
+(sigmoid offsets, Eq. 3.1, quaternion normalisation or Gram-Schmidt) is the decoder's job
+(train.decode).
+
+The rotation output is the method's quaternion (`rotation="quat"`, 4 channels per class) or,
+ours, the continuous 6D representation of Zhou et al. 2019 (`rotation="6d"`, 6 channels per class:
+the first two columns of R; train.geometry.rotation_6d_to_matrix). Either way the final bias
+starts at the identity rotation.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from torch import nn
 
 from train.models.darknet import ConvBNLeaky, Darknet19Encoder, load_darknet_weights, scale_channels
 
-__all__ = ["PPN", "PPN_CONFIGS", "PPNConfig", "count_parameters", "ppn_config"]
+__all__ = ["PPN", "PPN_CONFIGS", "ROTATIONS", "PPNConfig", "count_parameters", "ppn_config"]
 
 # Initial confidence logit: sigmoid(-4) ~ 0.018, a low prior so that the many empty
 # cells do not swamp the first steps with false positives (cf. 3.4.3, lambda = 5 / 0.5).
@@ -30,6 +36,12 @@ FINAL_INIT_STD = 1e-3
 # decoder's final 1x1 conv: 7 + 1 = 8 layers for rotation and translation, 6 + 1 = 7 for confidence.
 _POSE_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1), (128, 3))
 _CONF_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1))
+
+# Rotation representations: per class, the output key, its channels and the identity's raw value.
+ROTATIONS: dict[str, tuple[str, tuple[float, ...]]] = {
+    "quat": ("quat", (1.0, 0.0, 0.0, 0.0)),  # (w, x, y, z)
+    "6d": ("rot6d", (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)),  # first column, second column of R = I
+}
 
 
 @dataclass(frozen=True)
@@ -43,6 +55,7 @@ class PPNConfig:
         embed_dim: d, the channels of the encoder's feature grid.
         decoder_width: the decoders' channel multiplier (1.0 = 1024 down to 128).
         num_classes: C, the number of object classes (BOP obj_ids 1..C).
+        rotation: the rotation output, "quat" (the method's quaternion) or "6d" (Zhou et al. 2019).
     """
 
     name: str
@@ -51,6 +64,7 @@ class PPNConfig:
     embed_dim: int
     decoder_width: float
     num_classes: int = 1
+    rotation: str = "quat"
 
     def __post_init__(self) -> None:
         where = f"PPNConfig {self.name!r}"
@@ -70,6 +84,8 @@ class PPNConfig:
             )
         if not _is_int(self.num_classes) or self.num_classes < 1:
             raise ValueError(f"{where}: num_classes must be an int >= 1, got {self.num_classes!r}")
+        if self.rotation not in ROTATIONS:
+            raise ValueError(f"{where}: rotation must be one of {sorted(ROTATIONS)}, got {self.rotation!r}")
 
     @property
     def grid(self) -> int:
@@ -121,7 +137,7 @@ class PPN(nn.Module):
 
     Attributes:
         encoder: Darknet19Encoder(config.width, config.embed_dim).
-        rotation: block A, 8 conv layers to C * 4 channels.
+        rotation: block A, 8 conv layers to C * 4 channels (C * 6 for the 6D output).
         translation: block B, 8 conv layers to C * 3 channels.
         confidence: block C, 7 conv layers to C channels.
     """
@@ -131,12 +147,13 @@ class PPN(nn.Module):
         self.config = config
         c, d, w = config.num_classes, config.embed_dim, config.decoder_width
         self.encoder = Darknet19Encoder(config.width, config.embed_dim)
-        self.rotation = _decoder(d, _POSE_DECODER, w, 4 * c)
+        self._rotation_key, identity = ROTATIONS[config.rotation]
+        self.rotation = _decoder(d, _POSE_DECODER, w, len(identity) * c)
         self.translation = _decoder(d, _POSE_DECODER, w, 3 * c)
         self.confidence = _decoder(d, _CONF_DECODER, w, c)
         with torch.no_grad():
-            # Identity rotation (w, x, y, z) = (1, 0, 0, 0) per class; translation 0; low confidence.
-            self.rotation[-1].bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(c))
+            # Identity rotation per class; translation 0; low confidence.
+            self.rotation[-1].bias.copy_(torch.tensor(identity).repeat(c))
             self.confidence[-1].bias.fill_(CONF_INIT_BIAS)
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -147,7 +164,8 @@ class PPN(nn.Module):
 
         Returns:
             A dict with, for C classes and S = config.grid:
-                "quat": (B, C, 4, S, S) quaternion (w, x, y, z), not normalised.
+                "quat": (B, C, 4, S, S) quaternion (w, x, y, z), not normalised (rotation "quat"), or
+                "rot6d": (B, C, 6, S, S) two 3-vectors, the 6D rotation (rotation "6d").
                 "offset": (B, C, 2, S, S) centre-offset logits (x then y); the centre in
                     grid cells is sigmoid(offset) + (column, row) of the cell (Eq. 3.1's c).
                 "depth": (B, C, S, S) the raw depth (t_z) output.
@@ -167,7 +185,7 @@ class PPN(nn.Module):
         b, c, s = images.shape[0], self.config.num_classes, self.config.grid
         translation = self.translation(features).view(b, c, 3, s, s)
         return {
-            "quat": self.rotation(features).view(b, c, 4, s, s),
+            self._rotation_key: self.rotation(features).view(b, c, -1, s, s),
             "offset": translation[:, :, :2],
             "depth": translation[:, :, 2],
             "conf": self.confidence(features).view(b, c, s, s),
@@ -229,8 +247,9 @@ class PPN(nn.Module):
                     problems.append(f"{label} ({len(keys)}): {', '.join(keys[:5])}{more}")
             raise ValueError(
                 f"{path}: the checkpoint does not match PPN config {self.config.name!r} "
-                f"(num_classes={self.config.num_classes}): {'; '.join(problems)}. "
-                "It was probably trained with a different --config or number of classes; pass the same ones"
+                f"(num_classes={self.config.num_classes}, rotation={self.config.rotation!r}): {'; '.join(problems)}. "
+                "It was probably trained with a different --config, --rotation or number of classes; "
+                "pass the same ones"
             )
         self.load_state_dict(loaded, strict=True)
         return f"loaded {len(loaded)} tensors into PPN {self.config.name!r} from {path}"
