@@ -8,7 +8,16 @@ as stored (2D-Proj in its pixels, with its K), not at the network's input size.
 
 Classification accuracy (several classes only): the class the method predicts at the instance
 (train.methods.base.Method.predicted_classes; PPN: the class with the highest confidence at the
-instance's centre cell).
+instance's centre cell). The same prediction fills the confusion matrix (train.confusion; written as
+eval/confusion.png by `evaluate_run`): the matched detection's class is the instance's own by construction.
+
+Rotation diagnostics (train.symmetry), per detected instance: ``rotation_error_deg``, the geodesic angle
+between the estimated and the true rotation; ``rotation_error_sym_deg``, the same modulo the class's
+rotation group (the rotation parts of its models_info symmetries, continuous ones discretised as in
+train.objects, together with the rotations that leave the bare shape unchanged, computed from its model
+points: 24 for the die, a cube whose pips are only texture); and for a cube-like class (a group of 24)
+``face_correct``, whether the estimate turns the same face toward the camera as the truth does (both
+seen from the true position t_gt, so that only the rotation decides).
 
 Every prediction goes through the method interface (Method.predict: detections per image), so
 the evaluation serves any registered method (PPN today; further methods register in train/methods).
@@ -32,6 +41,7 @@ network must beat to have learned anything from the image.
 from __future__ import annotations
 
 import csv
+import hashlib
 import math
 import re
 import time
@@ -42,16 +52,24 @@ from typing import Any
 import numpy as np
 import torch
 
-from synthgen.core.files import atomic_open
+from synthgen.core.files import atomic_open, write_text_atomic
 from synthgen.core.geometry import project_points
 from synthgen.dataset.bop_io import pose_to_bop
 from train import metrics
 from train.data import make_loader
 from train.decode import Detection
 from train.methods.base import Method
-from train.objects import ObjectSet
+from train.objects import ObjectClass, ObjectSet
 from train.pose_stats import PoseStatistics, pose_statistics
 from train.run_folder import load_run, resolve_split
+from train.symmetry import (
+    CUBE_GROUP_ORDER,
+    class_rotation_group,
+    face_toward_camera,
+    geodesic_deg,
+    geometric_symmetries,
+    rotation_error_modulo,
+)
 
 __all__ = [
     "BOP_RESULTS_HEADER",
@@ -67,6 +85,7 @@ __all__ = [
     "match_detections",
     "matched_estimates",
     "pose_statistics",
+    "rotation_group",
     "write_bop_results",
     "write_records",
 ]
@@ -103,16 +122,38 @@ def matched_estimates(
     return [None if j is None else (detections[j].R.double().numpy(), detections[j].t.double().numpy()) for j in match]
 
 
+_GROUPS: dict[tuple[int, float, str], np.ndarray] = {}
+
+
+def rotation_group(obj: ObjectClass) -> np.ndarray:
+    """(G, 3, 3) the class's rotation group for the diagnostics (module docstring), identity first.
+
+    train.symmetry.class_rotation_group of the class's listed symmetries and of
+    train.symmetry.geometric_symmetries of its model points; computed once per class and set of points
+    in a process (a validation during training calls the evaluation again and again).
+    """
+    digest = hashlib.sha1(np.ascontiguousarray(obj.points).tobytes())
+    digest.update(np.ascontiguousarray(obj.symmetries, np.float64).tobytes())
+    key = (obj.obj_id, float(obj.diameter), digest.hexdigest())
+    if key not in _GROUPS:
+        geometric = geometric_symmetries(obj.points, obj.diameter)
+        _GROUPS[key] = class_rotation_group(obj.symmetries, geometric)
+    return _GROUPS[key]
+
+
 def _errors(
-    R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, obj, K: np.ndarray
-) -> dict[str, float]:
+    R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, obj, K: np.ndarray, group: np.ndarray
+) -> dict[str, Any]:
     pts = obj.points.astype(np.float64)
-    out = {"add_m": metrics.add(R_est, t_est, R_gt, t_gt, pts)}
+    out: dict[str, Any] = {"add_m": metrics.add(R_est, t_est, R_gt, t_gt, pts)}
     # Diagnostics beside the field's metrics: where the error comes from.
     out["t_err_m"] = float(np.linalg.norm(t_est - t_gt))
     out["z_err_m"] = float(abs(t_est[2] - t_gt[2]))
-    cos = (np.trace(R_est @ R_gt.T) - 1.0) / 2.0
-    out["rot_err_deg"] = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    out["rotation_error_deg"] = geodesic_deg(R_est, R_gt)
+    out["rot_err_deg"] = out["rotation_error_deg"]  # the earlier name, which bench/learning_run.py reads
+    out["rotation_error_sym_deg"] = rotation_error_modulo(R_est, R_gt, group)
+    if len(group) == CUBE_GROUP_ORDER:
+        out["face_correct"] = face_toward_camera(R_est, t_gt) == face_toward_camera(R_gt, t_gt)
     out["adds_m"] = metrics.adds(R_est, t_est, R_gt, t_gt, pts) if obj.symmetric else None
     try:
         out["proj2d_px"] = metrics.proj2d(R_est, t_est, R_gt, t_gt, pts, K, list(obj.symmetries))
@@ -137,28 +178,41 @@ def instance_records(
         K_source: (3, 3) intrinsics of the image as stored.
         gt_obj_ids: BOP ids. gt_poses: (R, t metres) per instance.
         estimates: (R, t) per instance, None for an undetected one.
-        predicted_classes: optional predicted class index per instance (classification accuracy).
+        predicted_classes: optional predicted class index per instance (classification accuracy,
+            the confusion matrix).
         key: the sample key, kept in the record.
+
+    Returns:
+        One dict per instance: key, obj_id, class_name, symmetric, diameter; add_m, adds_m, proj2d_px,
+        t_err_m, z_err_m, rot_err_deg, rotation_error_deg, rotation_error_sym_deg (None when undetected);
+        face_correct for a cube-like class (None when undetected); with several classes and
+        `predicted_classes`, class_correct and predicted_class (the predicted class's name, or None).
     """
     records = []
     for i, (obj_id, (R_gt, t_gt)) in enumerate(zip(gt_obj_ids, gt_poses, strict=True)):
         obj = objects.classes[objects.index_of(int(obj_id))]
+        group = rotation_group(obj)
         rec: dict[str, Any] = {
             "key": key,
+            "obj_id": obj.obj_id,
             "class_name": obj.name,
             "symmetric": obj.symmetric,
             "diameter": obj.diameter,
         }
         est = estimates[i]
         if est is None:
-            rec.update(add_m=None, adds_m=None, proj2d_px=None, t_err_m=None, z_err_m=None, rot_err_deg=None)
+            rec.update(add_m=None, adds_m=None, proj2d_px=None, t_err_m=None, z_err_m=None, rot_err_deg=None,
+                       rotation_error_deg=None, rotation_error_sym_deg=None)  # fmt: skip
+            if len(group) == CUBE_GROUP_ORDER:
+                rec["face_correct"] = None
         else:
-            rec.update(
-                _errors(np.asarray(est[0], np.float64), np.asarray(est[1], np.float64), R_gt, t_gt, obj, K_source)
-            )
+            R_est, t_est = np.asarray(est[0], np.float64), np.asarray(est[1], np.float64)
+            rec.update(_errors(R_est, t_est, np.asarray(R_gt, np.float64), np.asarray(t_gt, np.float64), obj,
+                               K_source, group))  # fmt: skip
         if predicted_classes is not None and len(objects) > 1:
             pred = predicted_classes[i]
             rec["class_correct"] = pred is not None and pred == objects.index_of(int(obj_id))
+            rec["predicted_class"] = None if pred is None else objects.classes[int(pred)].name
         records.append(rec)
     return records
 
@@ -341,7 +395,9 @@ def evaluate_run(
         run_dir: a folder written by `python -m train ppn` (train.loop.train_run).
         data: a dataset folder or shard URLs.
         split: the dataset split (default: "val" when the folder has one, else all shards).
-        out_dir: where report.{json,csv}, baseline.{json,csv} and the per-instance records go (default RUN/eval).
+        out_dir: where report.{json,csv}, baseline.{json,csv}, the per-instance records
+            (records.csv, baseline_records.csv), the method's tables (method_tables.txt) and, with
+            several classes, the confusion matrix (confusion.png) go (default RUN/eval).
         json_path: also write the model's report JSON here (and CSV beside it).
         checkpoint: "best" (falls back to "last") or "last".
         models: the BOP models folder (default: DATA/models for a dataset folder, else the one
@@ -355,7 +411,8 @@ def evaluate_run(
     Raises:
         train.run_folder.RunError: no run, checkpoint or models folder, naming what is missing.
     """
-    from train.metrics import build_report, format_report, write_report
+    from train.metrics import build_report, format_method_tables, format_report, write_report
+    from train.plot import plot_confusion
 
     run = load_run(run_dir, device, checkpoint, models=models, data=data)
     method = run.method
@@ -377,10 +434,18 @@ def evaluate_run(
     write_records(base_records, out / "baseline_records.csv")
     if json_path is not None:
         write_report(report, json_path, Path(json_path).with_suffix(".csv"))
+    dataset = Path(str(data).rstrip("/")).name or str(data)
+    tables = format_method_tables(report, dataset)
+    base_tables = format_method_tables(baseline, f"{dataset}, mean-pose baseline")
+    write_text_atomic(out / "method_tables.txt", f"{method.label}\n\n{tables}\n\nBaseline\n\n{base_tables}\n")
+    if report["confusion"] is not None:
+        plot_confusion(report["confusion"], out / "confusion.png", f"{method.label} on {dataset}")
+        log(f"confusion matrix -> {out / 'confusion.png'}")
     if bop_results is not None:
         write_bop_results(bop_rows or [], bop_results)
         log(f"BOP results: {len(bop_rows or [])} detections -> {bop_results}")
     log(f"{method.label} on {data}{f' [{split}]' if split else ''}, {len(records)} instances:")
+    log(tables)
     log(format_report(report))
     log("Constant mean-pose baseline (each class's mean training pose):")
     log(format_report(baseline))
@@ -388,7 +453,8 @@ def evaluate_run(
 
 
 RECORD_FIELDS = ("key", "class_name", "symmetric", "diameter", "add_m", "adds_m", "proj2d_px", "t_err_m", "z_err_m",
-                 "rot_err_deg", "class_correct")  # fmt: skip
+                 "rot_err_deg", "class_correct", "obj_id", "rotation_error_deg", "rotation_error_sym_deg",
+                 "face_correct", "predicted_class")  # fmt: skip
 
 
 def write_records(records: Sequence[dict[str, Any]], path: str | Path) -> None:

@@ -1,4 +1,4 @@
-"""6D pose metrics and the per-class / overall report (ADD, ADD-S, ADD(-S) AUC, 2D-Proj, accuracy).
+"""6D pose metrics and the per-class / overall report (ADD, ADD-S, ADD(-S) AUC, 2D-Proj, accuracy, rotation).
 
 Conventions: a pose (R, t) maps model to camera coordinates, ``x_cam = R @ x + t``; R is (3, 3) float,
 t is (3,) float in metres; model points are (M, 3) float in metres; K is the (3, 3) OpenCV pinhole
@@ -6,7 +6,9 @@ matrix in pixels. All functions are numpy-only and return Python floats or numpy
 
 Definitions follow bop_toolkit ``bop_toolkit_lib/pose_error.py`` (``add``, ``adi``, ``proj``) and the
 YCB-Video toolbox (``evaluate_poses_keyframe.m``, ``VOCap``) for the AUC, as used in the method's
-chapter 3 (section 3.4.2, Tables 3.9 and 3.10).
+chapter 3 (section 3.4.2, Tables 3.9 and 3.10). The rotation diagnostics of the report (geodesic
+errors, true and modulo the class's rotation symmetries, the die's face toward the camera) are ours,
+computed per instance by train.evaluate with train.symmetry; the confusion matrix is train.confusion's.
 """
 
 from __future__ import annotations
@@ -23,13 +25,18 @@ from scipy.spatial import cKDTree
 
 from synthgen.core.files import atomic_open, write_text_atomic
 from synthgen.core.geometry import project_points
+from train.confusion import class_order, confusion_summary
 
 __all__ = [
     "ADD_FRACTION",
     "ADD_THRESHOLD_M",
     "AUC_MAX_THRESHOLD_M",
+    "METHOD_TABLE_3_9",
+    "METHOD_TABLE_3_10",
     "PROJ2D_THRESHOLD_PX",
     "REPORT_COLUMNS",
+    "ROTATION_COLUMNS",
+    "ROTATION_THRESHOLDS_DEG",
     "add",
     "add_batch",
     "add_or_adds",
@@ -41,8 +48,10 @@ __all__ = [
     "correct_2cm",
     "correct_add",
     "correct_proj2d",
+    "format_method_tables",
     "format_report",
     "proj2d",
+    "rotation_shares",
     "write_report",
 ]
 
@@ -61,6 +70,28 @@ REPORT_COLUMNS: tuple[tuple[str, str], ...] = (
     ("proj2d_5px", "2D-Proj"),
     ("class_acc", "Accuracy"),
 )
+
+ROTATION_THRESHOLDS_DEG = (15.0, 30.0, 45.0)  # shares of rotation errors within these angles
+
+# (key, header) of the rotation diagnostics of a report row (detected instances only), in table order.
+ROTATION_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("n_rot", "n det"),
+    ("rot_median_deg", "median"),
+    ("rot_sym_median_deg", "median sym"),
+    *((f"rot_within_{th:g}", f"<={th:g}") for th in ROTATION_THRESHOLDS_DEG),
+    *((f"rot_sym_within_{th:g}", f"sym<={th:g}") for th in ROTATION_THRESHOLDS_DEG),
+    ("face_acc", "face"),
+)
+
+# The method's own layout: (key, header) of Table 3.9 (per dataset) and Table 3.10 (per class). Its
+# "ADD AUC" is the ADD(-S) AUC of section 3.4.2 (equal to the ADD AUC for a class without symmetries).
+METHOD_TABLE_3_9: tuple[tuple[str, str], ...] = (
+    ("add_s_10pct", "ADD(-S)"),
+    ("add_s_auc", "ADD AUC"),
+    ("proj2d_5px", "2D-Proj"),
+    ("class_acc", "Accuracy"),
+)
+METHOD_TABLE_3_10 = METHOD_TABLE_3_9[:3]
 
 
 # --------------------------------------------------------------------------- validation helpers
@@ -321,6 +352,21 @@ def classification_accuracy(pred_labels: Any, true_labels: Any) -> float:
     return float(np.mean(pred == true))
 
 
+def rotation_shares(errors_deg: Iterable[float], thresholds: Sequence[float] = ROTATION_THRESHOLDS_DEG) -> list[float]:
+    """Percent of rotation errors within each threshold (``error <= threshold``, degrees); [] thresholds give [].
+
+    Args:
+        errors_deg: (N,) errors in degrees, N >= 1; inf or NaN (no estimate) is never within.
+
+    Raises:
+        ValueError: on no errors.
+    """
+    e = np.asarray(list(errors_deg), np.float64).ravel()
+    if e.size == 0:
+        raise ValueError("rotation_shares: no errors")
+    return [100.0 * float(np.mean(e <= th)) for th in thresholds]
+
+
 # --------------------------------------------------------------------------- report
 
 
@@ -349,6 +395,24 @@ def _metrics_row(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _rotation_row(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
+    # Over the detected instances: what the network learned about rotation where it made an estimate
+    # (the misses are already failures in every pose metric). None where no instance has the field.
+    true = [float(r["rotation_error_deg"]) for r in recs if r.get("rotation_error_deg") is not None]
+    sym = [float(r["rotation_error_sym_deg"]) for r in recs if r.get("rotation_error_sym_deg") is not None]
+    faces = [bool(r["face_correct"]) for r in recs if r.get("face_correct") is not None]
+    row: dict[str, Any] = {
+        "n_rot": len(true),
+        "rot_median_deg": float(np.median(true)) if true else None,
+        "rot_sym_median_deg": float(np.median(sym)) if sym else None,
+    }
+    for prefix, errors in (("rot_within", true), ("rot_sym_within", sym)):
+        shares = rotation_shares(errors) if errors else [None] * len(ROTATION_THRESHOLDS_DEG)
+        row.update({f"{prefix}_{th:g}": v for th, v in zip(ROTATION_THRESHOLDS_DEG, shares, strict=True)})
+    row["face_acc"] = 100.0 * float(np.mean(faces)) if faces else None
+    return row
+
+
 def build_report(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Per-class and overall pose tables from per-instance records (Tables 3.9 / 3.10 of the method).
 
@@ -358,11 +422,22 @@ def build_report(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     ADD(-S) AUC and ADD AUC over 0-10 cm (:func:`auc_ycb`), 2D-Proj < 5 px, classification accuracy
     (None when no record of the row has ``class_correct``); ``n`` is the instance count.
 
+    Rotation diagnostics (:data:`ROTATION_COLUMNS`), over the detected instances only (``n_rot`` of them),
+    from the optional record fields ``rotation_error_deg`` and ``rotation_error_sym_deg`` (degrees, true
+    and modulo the class's rotation symmetries; None when undetected) and ``face_correct`` (bool, cube-like
+    classes): the median errors in degrees, the percent within 15, 30 and 45 degrees
+    (:func:`rotation_shares`) and the percent of right faces toward the camera; None where no record of
+    the row has the field. Optional ``obj_id`` orders the classes, optional ``predicted_class`` (a name
+    or None) feeds the confusion matrix.
+
     Returns:
-        ``{"per_class": [row, ...], "overall": {"class_mean": row, "pooled": row}, "thresholds": {...}}``;
-        a row holds ``class_name`` (per-class rows), ``symmetric`` and the :data:`REPORT_COLUMNS` keys.
-        ``class_mean`` averages the per-class values (how the method reports "MEAN", Table 3.10;
-        ``n`` is the total); ``pooled`` computes each metric over all instances together.
+        ``{"per_class": [row, ...], "overall": {"class_mean": row, "pooled": row}, "thresholds": {...},
+        "confusion": train.confusion.confusion_summary(records)}`` (None for fewer than two classes or no
+        ``predicted_class``); a row holds ``class_name`` (per-class rows), ``symmetric``, the
+        :data:`REPORT_COLUMNS` and the :data:`ROTATION_COLUMNS` keys. ``class_mean`` averages the
+        per-class values (how the method reports "MEAN", Table 3.10; ``n`` and ``n_rot`` are totals);
+        ``pooled`` computes each metric over all instances together. Classes are in
+        train.confusion.class_order (by obj_id when the records carry it, each parent before its child).
 
     Raises:
         ValueError: on no records, a missing field, or a class marked both symmetric and not.
@@ -375,17 +450,20 @@ def build_report(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             if key not in rec:
                 raise ValueError(f"records[{i}]: missing field {key!r} (expected {key}, see build_report)")
         by_class.setdefault(str(rec["class_name"]), []).append(rec)
+    obj_ids = {str(r["class_name"]): int(r["obj_id"]) for r in records if r.get("obj_id") is not None}
     per_class = []
-    for name, recs in by_class.items():
+    for name in class_order(list(by_class), obj_ids):
+        recs = by_class[name]
         syms = {bool(r["symmetric"]) for r in recs}
         if len(syms) != 1:
             raise ValueError(f"class {name!r}: records disagree on 'symmetric' (expected one value per class)")
-        per_class.append({"class_name": name, "symmetric": syms.pop(), **_metrics_row(recs)})
+        per_class.append({"class_name": name, "symmetric": syms.pop(), **_metrics_row(recs), **_rotation_row(recs)})
     class_mean: dict[str, Any] = {"class_name": "MEAN", "symmetric": None, "n": len(records)}
-    for key, _ in REPORT_COLUMNS[1:]:
+    for key, _ in REPORT_COLUMNS[1:] + ROTATION_COLUMNS[1:]:
         vals = [row[key] for row in per_class if row[key] is not None]
         class_mean[key] = float(np.mean(vals)) if vals else None
-    pooled = {"class_name": "ALL", "symmetric": None, **_metrics_row(list(records))}
+    class_mean["n_rot"] = sum(row["n_rot"] for row in per_class)
+    pooled = {"class_name": "ALL", "symmetric": None, **_metrics_row(list(records)), **_rotation_row(list(records))}
     return {
         "per_class": per_class,
         "overall": {"class_mean": class_mean, "pooled": pooled},
@@ -394,7 +472,9 @@ def build_report(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             "add_abs_m": ADD_THRESHOLD_M,
             "auc_max_m": AUC_MAX_THRESHOLD_M,
             "proj2d_px": PROJ2D_THRESHOLD_PX,
+            "rotation_deg": list(ROTATION_THRESHOLDS_DEG),
         },
+        "confusion": confusion_summary(records),
     }
 
 
@@ -406,9 +486,9 @@ def _fmt(v: Any) -> str:
     return f"{v:.2f}"
 
 
-def _table(title: str, first: str, rows: list[dict[str, Any]]) -> str:
-    header = [first] + [h for _, h in REPORT_COLUMNS]
-    body = [[str(r["class_name"])] + [_fmt(r[k]) for k, _ in REPORT_COLUMNS] for r in rows]
+def _table(title: str, first: str, rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str]]) -> str:
+    header = [first] + [h for _, h in columns]
+    body = [[str(r["class_name"])] + [_fmt(r.get(k)) for k, _ in columns] for r in rows]
     widths = [max(len(line[c]) for line in [header, *body]) for c in range(len(header))]
     lines = [title]
     for line in [header, *body]:
@@ -417,25 +497,70 @@ def _table(title: str, first: str, rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _parent_child_lines(confusion: Mapping[str, Any] | None) -> str | None:
+    if not confusion or not confusion["parent_child"]:
+        return None
+    lines = ["Parent <-> child confusion (% of the true class's instances predicted as the other one)"]
+    for pair in confusion["parent_child"]:
+        lines.append(
+            f"{pair['parent']} -> {pair['child']}: {_fmt(pair['parent_as_child'])} (n {pair['n_parent']});  "
+            f"{pair['child']} -> {pair['parent']}: {_fmt(pair['child_as_parent'])} (n {pair['n_child']})"
+        )
+    return "\n".join(lines)
+
+
 def format_report(report: Mapping[str, Any]) -> str:
-    """Aligned text tables (overall, then per class) of a :func:`build_report` result; values in %."""
+    """Aligned text tables of a :func:`build_report` result: overall and per class (the method's Tables 3.9
+    and 3.10, with every column of the report), the rotation diagnostics, the parent/child confusion.
+
+    Pose values in %; rotation medians in degrees, shares in %.
+    """
     th = report["thresholds"]
     note = (
         f"ADD(-S): < {th['add_fraction_of_diameter']:.0%} diameter; ADD(-S)<2cm: < {th['add_abs_m'] * 100:g} cm; "
         f"AUC: 0-{th['auc_max_m'] * 100:g} cm (YCB-Video toolbox); 2D-Proj: < {th['proj2d_px']:g} px. All in %."
     )
     overall = [report["overall"]["class_mean"], report["overall"]["pooled"]]
+    per_class = [*report["per_class"], report["overall"]["class_mean"]]
+    rotation = [*report["per_class"], *overall]
+    parts = [
+        _table("Overall, Table 3.9 layout (MEAN: average over classes; ALL: all instances pooled)", "Set", overall,
+               REPORT_COLUMNS),
+        _table("Per class, Table 3.10 layout (each parent beside its child; MEAN last)", "Objects", per_class,
+               REPORT_COLUMNS),
+        _table(
+            "Rotation, detected instances: median geodesic error (degrees) and % within 15/30/45 degrees\n"
+            "(sym: modulo the class's rotation symmetries, listed and geometric; face: % showing the camera the right "
+            "face, cube-like classes)",
+            "Objects", rotation, ROTATION_COLUMNS,
+        ),
+    ]  # fmt: skip
+    pairs = _parent_child_lines(report.get("confusion"))
+    if pairs is not None:
+        parts.append(pairs)
+    parts.append(note)
+    return "\n\n".join(parts)
+
+
+def format_method_tables(report: Mapping[str, Any], dataset: str = "this dataset") -> str:
+    """The method's own two tables from a :func:`build_report` result, its columns only, values in %.
+
+    Table 3.9: one row for `dataset` (the class mean: "averaged over all object classes"), ADD(-S),
+    ADD AUC, 2D-Proj, Accuracy. Table 3.10: ADD(-S), ADD AUC, 2D-Proj per class, MEAN last. "ADD AUC"
+    is the ADD(-S) AUC of the method's section 3.4.2 (report key ``add_s_auc``).
+    """
+    mean = report["overall"]["class_mean"]
     return "\n\n".join(
         [
-            _table("Overall (MEAN: average over classes; ALL: all instances pooled)", "Set", overall),
-            _table("Per class", "Objects", list(report["per_class"])),
-            note,
+            _table("Table 3.9 (overall)", "Dataset", [{**mean, "class_name": dataset}], METHOD_TABLE_3_9),
+            _table("Table 3.10 (per class)", "Objects", [*report["per_class"], mean], METHOD_TABLE_3_10),
         ]
     )
 
 
 def write_report(report: Mapping[str, Any], json_path: str | Path, csv_path: str | Path) -> None:
-    """Write a :func:`build_report` result as JSON (the whole dict) and CSV (one row per class, MEAN, ALL).
+    """Write a :func:`build_report` result as JSON (the whole dict) and CSV (one row per class, MEAN, ALL;
+    the pose and the rotation columns).
 
     Missing values are JSON ``null`` and empty CSV cells. Parent folders are created; both files are
     written atomically (synthgen.core.files).
@@ -444,7 +569,7 @@ def write_report(report: Mapping[str, Any], json_path: str | Path, csv_path: str
     json_path.parent.mkdir(parents=True, exist_ok=True)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(json_path, json.dumps(report, indent=2, allow_nan=False) + "\n")
-    fields = ["class_name", "symmetric"] + [k for k, _ in REPORT_COLUMNS]
+    fields = ["class_name", "symmetric"] + [k for k, _ in REPORT_COLUMNS + ROTATION_COLUMNS]
     rows = [*report["per_class"], report["overall"]["class_mean"], report["overall"]["pooled"]]
     with atomic_open(csv_path, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")

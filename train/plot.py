@@ -1,7 +1,8 @@
-"""The learning-curve picture of a run (RUN/learning_curve.png) from its log.csv, drawn with Pillow.
+"""A run's pictures, drawn with Pillow: the learning curve (RUN/learning_curve.png) from its log.csv, and
+the evaluation's confusion matrix (RUN/eval/confusion.png) from a report's "confusion" entry.
 
-Two panels sharing the step axis: training losses (total, alpha-free L_pose in mm and L_conf,
-each on a log scale normalised to its first value) and validation metrics in percent.
+The learning curve has two panels sharing the step axis: training losses (total, alpha-free L_pose in mm
+and L_conf, each on a log scale normalised to its first value) and validation metrics in percent.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import csv
 import math
 from pathlib import Path
 
-__all__ = ["plot_learning_curve"]
+__all__ = ["plot_confusion", "plot_learning_curve"]
 
 LOSS_SERIES = (("loss", "total loss", (31, 119, 180)), ("pose_mm", "L_pose (mm)", (214, 39, 40)),
                ("conf", "L_conf", (44, 160, 44)))  # fmt: skip
@@ -95,6 +96,63 @@ def plot_learning_curve(log_csv: str | Path, out_png: str | Path, size: tuple[in
         s = x_lo + frac * (x_hi - x_lo)
         draw.text((x_of(s) - 10, H - 32), f"{s:.0f}", fill=(90, 90, 90), font=font)
     draw.text(((left + right) // 2 - 20, H - 18), "step", fill="black", font=font)
+    out_png = Path(out_png)
+    write_image_atomic(out_png, img)
+    return out_png
+
+
+def plot_confusion(confusion: dict, out_png: str | Path, title: str = "classification confusion") -> Path:
+    """Draw a confusion matrix (train.confusion.confusion_summary's dict) into `out_png`; returns the path.
+
+    Rows are the true classes, columns the predicted ones, in the dict's order (each parent beside its
+    child); a last column "none" counts instances without a prediction when there are any. Each cell
+    shows its count and its share of the row (percent), shaded by that share; the diagonal is blue,
+    the rest red, and a frame joins each parent/child pair's 2 x 2 block.
+    """
+    from PIL import Image, ImageDraw
+
+    from synthgen.core.files import write_image_atomic
+    from synthgen.core.fonts import load_font
+
+    classes = list(confusion["classes"])
+    counts = [list(map(int, row)) for row in confusion["counts"]]
+    unpredicted = [int(v) for v in confusion.get("unpredicted", [0] * len(classes))]
+    columns = classes + (["none"] if any(unpredicted) else [])
+    rows = [row + ([u] if any(unpredicted) else []) for row, u in zip(counts, unpredicted, strict=True)]
+    font, small = load_font(13), load_font(11)
+    cell = 58
+    label_w = 8 + 7 * max(len(c) for c in columns)
+    left, top = label_w + 24, 48 + label_w
+    W, H = left + cell * len(columns) + 20, top + cell * len(classes) + 40
+    img = Image.new("RGB", (W, H), "white")
+    draw = ImageDraw.Draw(img)
+    draw.text((10, 8), f"{title} (rows: true class, columns: predicted; count and % of the row)", fill="black",
+              font=font)  # fmt: skip
+    # Column labels, rotated to read bottom-up above their column.
+    for j, name in enumerate(columns):
+        label = Image.new("RGB", (label_w, 18), "white")
+        ImageDraw.Draw(label).text((2, 2), name, fill="black", font=small)
+        label = label.rotate(90, expand=True)
+        img.paste(label, (left + j * cell + (cell - 18) // 2, top - label_w - 6))
+    draw.text((left, H - 28), "predicted", fill=(90, 90, 90), font=font)
+    for i, (name, row) in enumerate(zip(classes, rows, strict=True)):
+        total = sum(row)
+        y = top + i * cell
+        draw.text((8, y + cell // 2 - 7), name, fill="black", font=small)
+        for j, n in enumerate(row):
+            share = n / total if total else 0.0
+            x = left + j * cell
+            base = (31, 119, 180) if i == j else (214, 39, 40)
+            fill = tuple(round(255 - (255 - c) * share) for c in base)
+            draw.rectangle([x, y, x + cell, y + cell], fill=fill, outline=(200, 200, 200))
+            ink = "white" if share > 0.55 else "black"
+            draw.text((x + 6, y + 10), str(n), fill=ink, font=font)
+            draw.text((x + 6, y + 32), f"{100 * share:.0f}%" if total else "-", fill=ink, font=small)
+    index = {name: k for k, name in enumerate(classes)}
+    for pair in confusion.get("parent_child", []):
+        k = min(index[pair["parent"]], index[pair["child"]])
+        x, y = left + k * cell, top + k * cell
+        draw.rectangle([x, y, x + 2 * cell, y + 2 * cell], outline="black", width=2)
     out_png = Path(out_png)
     write_image_atomic(out_png, img)
     return out_png
