@@ -6,7 +6,10 @@ epoch the shard list is put in an order drawn from (seed, epoch) only, so every 
 worker agrees on it, and then dealt out round-robin to the global workers
 (rank * num_workers + worker_id): every sample is read exactly once per epoch over all
 ranks and workers. Splitting is by shard, so ranks and workers get whole shards (a worker
-with no shard yields nothing; ranks may get different sample counts).
+with no shard yields nothing; ranks may get different sample counts, so train.loop ends an
+epoch on every rank when the first runs out: train.distributed.batches_on_every_rank). The
+rank and world size are torch.distributed's when its process group is started (torchrun),
+else given, else 0 and 1.
 
 A sample becomes a dict of tensors with the instances padded to `max_objects`
 (docs/architecture.md, "Dataset on disk"; units converted by synthgen.dataset.bop_io on decode):

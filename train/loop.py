@@ -14,6 +14,14 @@ switch of the confidence loss, and the learning-rate decay) depends on the step 
 (Ctrl-C) and SIGTERM (a scheduler stopping the job) save a checkpoint and raise
 KeyboardInterrupt; the same command resumes.
 
+Under torchrun (`python -m torch.distributed.run --nproc_per_node N -m train ppn ...`) the
+loop runs on N ranks (train.distributed): the model is wrapped in DistributedDataParallel for
+the training step, `batch_size` is per rank (a step trains on N * batch_size images), each rank
+reads its own shards (train.data), an epoch ends on every rank when the first one runs out of
+full batches, the --max-minutes plan and the stop are rank 0's decisions, and rank 0 alone
+writes run.json, the checkpoints and log.csv and validates while the others wait. A resume
+needs the same number of ranks (run.json "world_size"); all ranks load the same checkpoint.
+
 RUN/log.csv columns: kind ("train" or "val"), step, epoch, elapsed_s, images, loss (the total),
 then the method's log_fields (PPN: pose_mm, conf), lr, late, then the validation metrics
 (add_s_10pct, add_s_auc, add_auc, proj2d_5px, class_acc; percent).
@@ -40,6 +48,7 @@ from tqdm import tqdm
 
 from synthgen.core.files import atomic_open
 from train.data import ShardStream, make_loader
+from train.distributed import Session, Trace, batches_on_every_rank, session, swapped_model
 from train.evaluate import evaluate_model
 from train.methods import Method, MethodContext, StepInfo, get_method
 from train.metrics import build_report
@@ -100,7 +109,7 @@ def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.
 
     instances: list[tuple[int, np.ndarray, np.ndarray]] = []
     samples = most = 0
-    stream = ShardStream(source, split=split, shuffle_shards=False)
+    stream = ShardStream(source, split=split, shuffle_shards=False, rank=0, world_size=1)
     for shard in stream.shards:
         if Path(shard).is_file():
             for key, fields in iter_shard(shard):
@@ -112,7 +121,7 @@ def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.
                     instances.append((int(gt["obj_id"]), R, t))
                 samples, most = samples + 1, max(most, len(gts))
         else:
-            one = ShardStream([shard], shuffle_shards=False, max_objects=64)
+            one = ShardStream([shard], shuffle_shards=False, max_objects=64, rank=0, world_size=1)
             for sample in one:
                 real = np.flatnonzero(sample["valid"].numpy())
                 for i in real:
@@ -124,7 +133,7 @@ def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.
 
 def _input_focal(source: str, split: str | None, size: int) -> float:
     """sqrt(f_x f_y) of the first training sample's K after the resize to the network input (pixels)."""
-    stream = ShardStream(source, split=split, shuffle_shards=False, transform=InputResize(size))
+    stream = ShardStream(source, split=split, shuffle_shards=False, transform=InputResize(size), rank=0, world_size=1)
     K = next(iter(stream))["K"]
     return float((K[0, 0] * K[1, 1]).sqrt())
 
@@ -173,16 +182,38 @@ def train_run(
     Returns:
         {"step": steps done, "stopped": True when stop_after_steps ended it before the plan}.
 
+    Under torchrun it trains on every rank (module docstring; "cuda" becomes cuda:LOCAL_RANK); the
+    process group is started here unless the caller started it.
+
     Raises:
-        RunError: a run folder with another method or other settings, no models, no CUDA; the
-            message says what to do.
+        RunError: a run folder with another method, other settings or another number of ranks, no
+            models, no CUDA, fewer shards than ranks; the message says what to do.
         ValueError: an unknown method, listing the known ones.
         KeyboardInterrupt: SIGINT or SIGTERM, after the checkpoint is saved.
     """
+    with session(device) as run:
+        return _train_run(data, val, out, settings, device, models, progress, stop_after_steps, log, method, run)
+
+
+def _train_run(
+    data: str,
+    val: str | None,
+    out: str | Path,
+    settings: TrainSettings | None,
+    device: str | torch.device,
+    models: str | Path | None,
+    progress: bool,
+    stop_after_steps: int | None,
+    log: Callable[[str], None],
+    method: str,
+    run: Session,
+) -> dict[str, Any]:
     spec = get_method(method)
     settings = TrainSettings() if settings is None else settings
     out = Path(out)
-    dev = resolve_device(device)
+    dev = resolve_device(run.device(device))
+    if not run.is_main:  # one voice: rank 0 logs and shows progress
+        log, progress = _quiet, False
     torch.manual_seed(settings.seed)
     train_split = resolve_split(data, "train")
     val_split = resolve_split(val, "val") if val else None
@@ -201,6 +232,12 @@ def train_run(
                 f"{meta_path}: this run was started with other settings ({'; '.join(diff)}); "
                 "resume with the same settings or give a new --out"
             )
+        if int(meta.get("world_size", 1)) != run.world_size:
+            raise RunError(
+                f"{meta_path}: this run was trained on {meta.get('world_size', 1)} process(es), not "
+                f"{run.world_size}; resume it with `torchrun --nproc_per_node {meta.get('world_size', 1)}` "
+                "(or without torchrun for 1) or give a new --out"
+            )
         models_dir = models_folder(models, data, meta)
         objects = load_object_set(models_dir, meta["obj_ids"], settings.eval_points, settings.seed)
         stats = PoseStatistics.from_json(meta["pose_statistics"])
@@ -211,8 +248,11 @@ def train_run(
     else:
         models_dir = models_folder(models, data)
         instances, n_train, most = _scan_instances(data, train_split)
-        if n_train < settings.batch_size:
-            raise RunError(f"--data {data}: {n_train} training samples, fewer than one batch of {settings.batch_size}")
+        if n_train < settings.batch_size * run.world_size:
+            raise RunError(
+                f"--data {data}: {n_train} training samples, fewer than one batch of {settings.batch_size} "
+                f"on each of {run.world_size} rank(s)"
+            )
         size = spec.input_size(spec.new_config(settings, 1))
         stats = pose_statistics(instances, _input_focal(data, train_split, size))
         objects = load_object_set(models_dir, sorted(stats.counts), settings.eval_points, settings.seed)
@@ -230,14 +270,22 @@ def train_run(
             "val": None if val is None else str(val),
             "models": str(models_dir),
             "torch": torch.__version__,
+            "world_size": run.world_size,
         }
         out.mkdir(parents=True, exist_ok=True)
+    if run.distributed:
+        shards = len(ShardStream(data, split=train_split, shuffle_shards=False, rank=0, world_size=1).shards)
+        if shards < run.world_size:
+            raise RunError(
+                f"--data {data}: {shards} training shard(s) for {run.world_size} ranks; every rank reads whole "
+                "shards, so render with a smaller shard_size or use fewer processes"
+            )
     max_objects = int(meta["max_objects"])
     net = spec.build(config, MethodContext(settings, objects, stats, dev))
     model = net.model
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     state = _State()
-    steps_per_epoch = n_train // settings.batch_size
+    steps_per_epoch = n_train // (settings.batch_size * run.world_size)
     ckpt: dict[str, Any] = {}
     if last_path.exists():
         ckpt = load_checkpoint(last_path, dev)
@@ -251,10 +299,14 @@ def train_run(
         if settings.weights:
             log(net.load_weights(settings.weights))
         state.planned_steps = settings.epochs * steps_per_epoch
-    write_run_json(out, meta)
+    run.barrier()  # every rank has read the run folder before rank 0 writes to it
     fields = log_fields(net)
     log_path = out / "log.csv"
-    _truncate_log(log_path, state.step, fields)
+    if run.is_main:
+        write_run_json(out, meta)
+        _truncate_log(log_path, state.step, fields)
+    ddp = run.wrap(model, dev)  # None alone; the training step runs through it
+    trace = Trace(run)
     loader = make_loader(
         data, split=train_split, input_size=net.input_size, max_objects=max_objects, **settings.loader_kwargs(True)
     )
@@ -271,6 +323,9 @@ def train_run(
 
     def save(path: Path = last_path) -> None:
         state.elapsed_s = time.monotonic() - start
+        if not run.is_main:
+            return
+        trace.saved(state.step, path)
         save_checkpoint(
             path,
             {
@@ -283,6 +338,9 @@ def train_run(
 
     def validate() -> None:
         if val_loader is None:
+            return
+        if not run.is_main:
+            run.barrier()  # rank 0 validates
             return
         model.eval()
         records, _ = evaluate_model(
@@ -301,6 +359,7 @@ def train_run(
         if row["add_s_auc"] > state.best_auc:
             state.best_auc = row["add_s_auc"]
             save(checkpoint_path(out, "best"))
+        run.barrier()
 
     model.train()
     bar = tqdm(total=state.planned_steps, initial=state.step, desc=f"train {net.label}", unit="step",
@@ -311,7 +370,9 @@ def train_run(
             while state.step < state.planned_steps:
                 loader.dataset.set_epoch(state.epoch)
                 skip = state.batch_in_epoch
-                for batch in loader:
+                seen = 0
+                for batch in batches_on_every_rank(loader, run):
+                    seen += 1
                     if skip:
                         skip -= 1
                         continue
@@ -321,8 +382,10 @@ def train_run(
                     for group in optimiser.param_groups:
                         group["lr"] = lr
                     late = state.step >= settings.late_conf_fraction * state.planned_steps
+                    trace.batch(state.step, state.epoch, batch["key"])
                     targets = net.targets(batch)
-                    terms = net.loss_terms(batch, targets, StepInfo(state.step, state.planned_steps, late))
+                    with swapped_model(net, ddp):
+                        terms = net.loss_terms(batch, targets, StepInfo(state.step, state.planned_steps, late))
                     optimiser.zero_grad(set_to_none=True)
                     terms["total"].backward()
                     optimiser.step()
@@ -334,11 +397,13 @@ def train_run(
                         mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
                         window.clear()
                         values = net.log_values(mean)
-                        _append_log(log_path, fields, {
-                            "kind": "train", "step": state.step, "epoch": state.epoch,
-                            "elapsed_s": round(time.monotonic() - start, 1), "images": state.step * settings.batch_size,
-                            "loss": mean["total"], **values, "lr": lr, "late": int(late),
-                        })  # fmt: skip
+                        if run.is_main:  # rank 0's losses (its own batches; DDP averages the gradients only)
+                            _append_log(log_path, fields, {
+                                "kind": "train", "step": state.step, "epoch": state.epoch,
+                                "elapsed_s": round(time.monotonic() - start, 1),
+                                "images": state.step * settings.batch_size * run.world_size,
+                                "loss": mean["total"], **values, "lr": lr, "late": int(late),
+                            })  # fmt: skip
                         bar.set_postfix(loss=f"{mean['total']:.3f}", **{k: f"{v:.4g}" for k, v in values.items()})
                     if budget_s is not None and not planned_fixed:
                         # Fix the planned steps from the step time measured after a warm-up.
@@ -348,9 +413,11 @@ def train_run(
                             per_step = (time.monotonic() - timing_from[1]) / 20
                             remaining = 0.85 * budget_s - (time.monotonic() - start)  # 15% for validations
                             planned = state.step + max(1, int(remaining / per_step))
-                            state.planned_steps = min(state.planned_steps, planned)
+                            # Rank 0's plan on every rank: the schedule must agree.
+                            state.planned_steps = run.broadcast_int(min(state.planned_steps, planned))
                             meta["planned_fixed_by_time"] = state.planned_steps
-                            write_run_json(out, meta)
+                            if run.is_main:
+                                write_run_json(out, meta)
                             planned_fixed = True
                             bar.total = state.planned_steps
                             log(
@@ -361,10 +428,15 @@ def train_run(
                         save()
                     if stop_after_steps is not None and state.step >= stop_after_steps:
                         raise _Stop
-                    if budget_s is not None and time.monotonic() - start > budget_s:
+                    if budget_s is not None and run.any_rank(time.monotonic() - start > budget_s):
                         log(f"--max-minutes {settings.max_minutes} reached at step {state.step}")
                         raise _Stop
                 else:
+                    if not seen:
+                        raise RunError(
+                            f"--data {data}: epoch {state.epoch} gave a rank or DataLoader worker no full batch of "
+                            f"{settings.batch_size}; use a smaller --batch-size, fewer --workers or fewer processes"
+                        )
                     state.epoch += 1
                     state.batch_in_epoch = 0
                     if (
@@ -381,19 +453,31 @@ def train_run(
         save()
         log(f"interrupted at step {state.step}; checkpoint saved, run the same command to resume")
         raise
+    except torch.distributed.DistError:  # another rank stopped (killed or failed): keep what rank 0 has
+        save()
+        log(f"a rank stopped at step {state.step}; checkpoint saved, run the same command to resume")
+        raise
     finally:
         bar.close()
+    run.sync_buffers(model)  # every rank ends with rank 0's model, BatchNorm statistics included
+    trace.final(state.step, model)
     save()
     if interrupted and (stop_after_steps is not None and state.step < state.planned_steps):
+        run.barrier()  # the checkpoint is written before any rank returns (a caller may resume at once)
         return {"step": state.step, "stopped": True}
     validate()
     save()
-    if log_path.exists():  # no row yet when log_every exceeds the steps and there is no validation
+    run.barrier()
+    if run.is_main and log_path.exists():  # no row yet when log_every exceeds the steps and no validation
         plot_learning_curve(log_path, out / "learning_curve.png")
     return {"step": state.step, "stopped": False}
 
 
 class _Stop(Exception):
+    pass
+
+
+def _quiet(line: str) -> None:
     pass
 
 

@@ -14,7 +14,8 @@ A run is a folder (docs/architecture.md, "Trainer"):
 run.json's keys: "settings" (TrainSettings), "method" (a train.methods name, "ppn") and
 "method_config" (that method's JSON config), "obj_ids", "class_names", "pose_statistics"
 (train.pose_stats), "train_samples", "max_objects", "data", "val", "models" (the resolved BOP
-models folder, absolute), "torch". A run.json of the older layout ("ppn_config" instead of
+models folder, absolute), "torch", "world_size" (the number of torchrun ranks it trains on; a
+resume needs the same; absent in older runs: 1). A run.json of the older layout ("ppn_config" instead of
 "method" / "method_config", no "models") reads as method "ppn" with that config.
 
 This module is the one place that reads and writes these files and finds a run's models
@@ -69,7 +70,8 @@ class TrainSettings:
         config: the method's named size (PPN: "tiny" or "full", train.models.ppn.PPN_CONFIGS).
         epochs: passes over the training shards (planned).
         max_minutes: wall-clock budget; the planned steps are cut to fit it (train.loop).
-        batch_size, lr, weight_decay: Adam's.
+        batch_size: images per step and rank (under torchrun N ranks train on N * batch_size a step).
+        lr, weight_decay: Adam's.
         lr_final_fraction: the learning rate decays (cosine) to lr * this at the last planned step.
         late_conf_fraction: the schedule's late phase starts after this fraction of the planned
             steps (PPN: lambda = 1 on every cell from then on).

@@ -4,6 +4,10 @@ The loop (train.loop) trains and checkpoints; it does not evaluate. This module 
 caller that runs the final evaluation (train.evaluate.evaluate_run) and the prediction
 sheet (train.visualize.draw_predictions) once a run has finished, so scripts (the demo,
 benchmarks) and the CLI share one path.
+
+Under torchrun (train.distributed) every rank trains; rank 0 alone then evaluates and draws,
+while the other ranks return as soon as training ends (no barrier: an evaluation may outlast
+any collective's timeout, and nothing after it needs them).
 """
 
 from __future__ import annotations
@@ -40,16 +44,18 @@ def train_and_evaluate(
     Raises:
         train.run_folder.RunError, ValueError, KeyboardInterrupt: as train.loop.train_run.
     """
+    from train.distributed import session
     from train.evaluate import evaluate_run
     from train.loop import sigterm_as_interrupt, train_run
     from train.run_folder import TrainSettings
     from train.visualize import draw_predictions
 
     settings = TrainSettings() if settings is None else settings
-    with sigterm_as_interrupt():  # a scheduler stopping the job (also while evaluating) exits like Ctrl-C
+    with sigterm_as_interrupt(), session(device) as run:  # SIGTERM (also while evaluating) exits like Ctrl-C
         result = train_run(data, val, out, settings, device, models, progress, stop_after_steps, log, method)
-        if result["stopped"] or val is None:
-            return result
+        if result["stopped"] or val is None or not run.is_main:
+            return result  # under torchrun rank 0 alone evaluates; the other ranks are done
+        device = run.device(device)
         result.update(evaluate_run(out, val, device=device, progress=progress, log=log, models=models))
         sheet = draw_predictions(out, val, Path(out) / "predictions.png", device=device, models=models)
     log(f"predictions drawn in {sheet}")

@@ -1,0 +1,128 @@
+"""Training under torchrun: 2 CPU processes (gloo) train the tiny PPN on generated shards, then resume.
+
+What is checked, from the SYNTHGEN_TRAIN_TRACE records each rank writes (train.distributed):
+the ranks train on disjoint samples within every epoch, end with identical models, rank 0
+alone writes checkpoints, and a second launch resumes from the checkpoint and finishes. The
+shards are uneven on purpose (3 shards for 2 ranks), so the epoch end must agree.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from test_train_data import PER_SHARD, SHARDS, write_dataset
+from test_train_run_folder import write_models
+
+from synthgen.core.files import TEMP_GLOB
+from train.distributed import TRACE_ENV, Session, batches_on_every_rank, state_sha256
+from train.loop import train_run
+from train.run_folder import RunError, TrainSettings, load_checkpoint
+
+pytestmark = pytest.mark.slow
+
+RANKS, BATCH = 2, 2
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    """3 shards of 4 samples (16x12 images, obj_ids 1..4) with DIR/models: 2 shards for one rank, 1 for the other."""
+    folder = tmp_path_factory.mktemp("dist_dataset")
+    write_dataset(folder)
+    write_models(folder / "models")
+    return folder
+
+
+# Each rank trains --epochs 1, then the same run again with --epochs 2 (a resume), in one launch: the
+# imports (most of the time on a CPU) are paid once. The driver starts the process group itself, so both
+# runs use it (train.distributed.session leaves a caller's group running).
+DRIVER = """
+import sys
+import torch.distributed as dist
+from train.run_folder import TrainSettings
+from train.workflow import train_and_evaluate
+
+data, out, batch = sys.argv[1], sys.argv[2], int(sys.argv[3])
+dist.init_process_group("gloo")
+for epochs in (1, 2):
+    settings = TrainSettings(batch_size=batch, epochs=epochs, num_workers=0, augment=False, eval_points=200,
+                             loss_points=100, shuffle_buffer=0)
+    train_and_evaluate(data, None, out, settings, "cpu", progress=False, log=lambda line: print(line, flush=True))
+dist.destroy_process_group()
+"""
+
+
+def torchrun(data: Path, run: Path, trace: Path) -> subprocess.CompletedProcess:
+    """`python -m torch.distributed.run --nproc_per_node RANKS` running DRIVER on every rank."""
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={RANKS}",
+               "--no-python", sys.executable, "-c", DRIVER, str(data), str(run), str(BATCH)]  # fmt: skip
+    env = {**os.environ, TRACE_ENV: str(trace), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return done
+
+
+def records(trace: Path, rank: int) -> list[dict]:
+    return [json.loads(line) for line in (trace / f"rank-{rank}.jsonl").read_text().splitlines()]
+
+
+def final(trace: Path, rank: int) -> dict:
+    return json.loads((trace / f"rank-{rank}.final.json").read_text())
+
+
+def keys_by_epoch(trace: Path, rank: int) -> dict[int, set[str]]:
+    out: dict[int, set[str]] = {}
+    for r in records(trace, rank):
+        if "keys" in r:
+            out.setdefault(r["epoch"], set()).update(r["keys"])
+    return out
+
+
+def test_two_ranks_train_disjoint_samples_to_identical_weights_and_resume(dataset, tmp_path):
+    run, trace = tmp_path / "run", tmp_path / "trace"
+    planned = SHARDS * PER_SHARD // (BATCH * RANKS)  # 3 steps an epoch as planned; uneven shards give fewer
+    done = torchrun(dataset, run, trace)
+
+    steps = {rank: [r["step"] for r in records(trace, rank) if "keys" in r] for rank in range(RANKS)}
+    assert steps[0] == steps[1] == list(range(2 * planned)), steps  # the ranks stepped together, then resumed
+    assert f"resuming {run} at step {planned}" in done.stdout
+    by_rank = [keys_by_epoch(trace, rank) for rank in range(RANKS)]
+    assert set(by_rank[0]) == set(by_rank[1]) == {0, 1, 2}  # each epoch ended early: one shard on one rank
+    for epoch in by_rank[0]:
+        assert by_rank[0][epoch] and by_rank[1][epoch]
+        assert not by_rank[0][epoch] & by_rank[1][epoch], epoch  # disjoint samples
+    ends = [final(trace, rank) for rank in range(RANKS)]
+    assert ends[0]["world_size"] == RANKS and ends[0]["step"] == ends[1]["step"] == 2 * planned
+    assert ends[0]["state_sha256"] == ends[1]["state_sha256"]  # identical parameters (and buffers)
+    saved = {rank: [r["step"] for r in records(trace, rank) if "saved" in r] for rank in range(RANKS)}
+    assert planned in saved[0] and 2 * planned in saved[0] and saved[1] == []  # rank 0 alone checkpoints
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["state"]["step"] == 2 * planned
+    assert not list(run.rglob(TEMP_GLOB))
+    assert json.loads((run / "run.json").read_text())["world_size"] == RANKS
+
+    settings = TrainSettings(batch_size=BATCH, epochs=3, num_workers=0, augment=False, eval_points=200,
+                             loss_points=100, shuffle_buffer=0)  # fmt: skip
+    with pytest.raises(RunError, match=rf"trained on {RANKS} process\(es\), not 1; resume it with"):
+        train_run(str(dataset), None, run, settings, progress=False, log=lambda s: None)
+
+
+def test_alone_every_rank_helper_is_a_no_op():
+    alone = Session()
+    assert not alone.distributed and alone.is_main and alone.device("cuda") == "cuda"
+    assert alone.every_rank(True) and not alone.every_rank(False) and alone.any_rank(True)
+    assert alone.broadcast_int(7) == 7 and alone.wrap(torch.nn.Linear(2, 2), torch.device("cpu")) is None
+    assert list(batches_on_every_rank([1, 2, 3], alone)) == [1, 2, 3]
+    assert Session(1, 2, 1).device("cuda") == "cuda:1"
+
+
+def test_the_state_hash_changes_with_any_parameter_or_buffer():
+    model = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.BatchNorm2d(4))
+    before = state_sha256(model)
+    model[1].running_mean[0] += 1e-6
+    assert state_sha256(model) != before
