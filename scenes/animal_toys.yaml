@@ -25,6 +25,8 @@ augmentation:
   contrast: [0.8, 1.2]
   saturation: [0.8, 1.2]
   hue: 0.02
+# exposure: not given, so the defaults: auto-exposure of the rendered objects to a median of
+# 128 (sRGB) +- 0.5 stop per image, highlights protected (docs/exposure.md)
 output:
   images: 5000
   shard_size: 250

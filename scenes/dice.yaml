@@ -36,6 +36,8 @@ augmentation:
   exposure_stops: [-0.5, 0.5]
   noise_std: 0.01
   blur_sigma_px: [0.0, 0.8]
+# exposure: not given, so the defaults: auto-exposure of the rendered objects to a median of
+# 128 (sRGB) +- 0.5 stop per image, highlights protected (docs/exposure.md)
 output:
   images: 2500
   shard_size: 250

@@ -270,9 +270,22 @@ def test_view_direction_rotated_into_the_camera_points_from_object_to_camera(smo
 
 
 @pytest.mark.slow
-def test_stats_sheet_has_nine_panels_and_is_not_blank(smoke_dataset, tmp_path):
+def test_stats_sheet_has_eleven_panels_and_is_not_blank(smoke_dataset, tmp_path):
     out = write_stats(smoke_dataset, tmp_path / "stats.png")
     with Image.open(out) as im:
         sheet = np.asarray(im.convert("RGB"))
-    assert sheet.shape == (STATS_HEADER + 3 * PANEL_SIZE[1], COLUMNS * PANEL_SIZE[0], 3)
+    assert sheet.shape == (STATS_HEADER + 4 * PANEL_SIZE[1], COLUMNS * PANEL_SIZE[0], 3)
     assert sheet.std() > 10
+    figures = json.loads(out.with_suffix(".json").read_text())
+    assert figures["exposure"]["mode"] == "auto" and figures["instances"] == dataset_stats(smoke_dataset)["instances"]
+
+
+@pytest.mark.slow
+def test_stats_brightness_is_measured_in_the_stored_image_within_mask_visib(smoke_dataset, samples):
+    from synthgen.finish.exposure import object_brightness
+
+    stats = dataset_stats(smoke_dataset)
+    expected = [object_brightness(s["image"], m) for s in samples for m in s["masks_visib"]]
+    np.testing.assert_array_equal(stats["brightness_median_px"], [e[0] for e in expected])
+    np.testing.assert_array_equal(stats["clipped_share"], [e[1] for e in expected])
+    assert 0 < stats["brightness"]["brightness_median"] < 255 and stats["brightness"]["instances_measured"] > 0

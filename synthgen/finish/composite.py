@@ -5,6 +5,7 @@ in linear light, the conversion to sRGB happens once):
 
     result, K_new, Rz = warp_render(result, K, aug)        # geometry: rgb, alpha, ids, depth
     R_new, t_new = warp_pose(R, t, Rz)                     # per object: R' = Rz R, t' = Rz t
+    result, _ = expose_render(result, spec.exposure)       # synthgen.finish.exposure: rgb only
     linear = composite(result.rgb, result.alpha, background_srgb)
     image = augment_colour(linear, aug)                    # -> sRGB uint8, the one conversion
 

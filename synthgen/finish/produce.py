@@ -1,8 +1,10 @@
-"""One sample from a SceneSpec: render -> pose-exact 2D warp -> annotate -> composite -> colour.
+"""One sample from a SceneSpec: render -> pose-exact 2D warp -> annotate -> expose -> composite -> colour.
 
 Annotations are computed after the geometric augmentation, from the updated K, R, t
-and the warped instance map, so they describe the final image exactly. The colour
-part of the augmentation runs last and never touches annotations.
+and the warped instance map, so they describe the final image exactly. The exposure
+(synthgen.finish.exposure: the rendered objects metered in the final framing and scaled
+to the spec's target, before the photographic background goes behind them) and the
+colour part of the augmentation run last and change rgb only, never an annotation.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         geometries: class name -> synthgen.scene.poses.ObjectGeometry (welded meshes).
     """
     from synthgen.finish.composite import augment_colour, composite, warp_pose, warp_render
+    from synthgen.finish.exposure import expose_render
 
     clock = [time.perf_counter()]
 
@@ -90,7 +93,8 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
     timings["annotate"] = lap()
     width, height = spec.camera.width, spec.camera.height
     background, skipped = backgrounds.load_or_fallback(spec.background, width, height)
-    linear = composite(warped.rgb, warped.alpha, background)
+    exposed, exposure_info = expose_render(warped, spec.exposure)
+    linear = composite(exposed.rgb, exposed.alpha, background)
     image = augment_colour(linear, spec.augmentation)
     timings["finish"] = lap()
     return Sample(
@@ -101,7 +105,7 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         objects=objects,
         annotations=annotations,
         spec=spec,
-        render_info=dict(result.info),
+        render_info={**result.info, "exposure": exposure_info},
         background_skipped=bool(skipped),
         timings=timings,
     )

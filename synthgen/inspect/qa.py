@@ -116,6 +116,7 @@ from synthgen.scene.config import (
     AugmentationConfig,
     BackgroundConfig,
     CameraConfig,
+    ExposureConfig,
     LightingConfig,
     MaterialsConfig,
     ObjectsConfig,
@@ -155,6 +156,7 @@ _SECTIONS: dict[str, type] = {
     "materials": MaterialsConfig,
     "background": BackgroundConfig,
     "augmentation": AugmentationConfig,
+    "exposure": ExposureConfig,
     "output": OutputConfig,
     "render": RenderConfig,
 }
@@ -321,12 +323,20 @@ def config_from_manifest(data: dict[str, Any]) -> SceneConfig:
     The manifest holds the resolved, already validated config, so the dataclasses are
     rebuilt directly (lists become tuples again) rather than re-parsed from YAML;
     `pipeline.config_hash` of the result equals the manifest's config_hash for a
-    faithful rebuild.
+    faithful rebuild. A manifest written before the exposure model has no "exposure"
+    section: its images were not exposed, so it rebuilds with exposure mode "off".
 
     Raises:
         ValueError: naming the section and field that is unknown, missing or not a mapping.
     """
-    return _build(SceneConfig, data, "config", _SECTIONS)
+    config = _build(SceneConfig, data, "config", _SECTIONS)
+    if isinstance(data, dict) and "exposure" not in data:
+        config = dataclasses.replace(config, exposure=_LEGACY_EXPOSURE)
+    return config
+
+
+# What a manifest without an exposure section was rendered with: the render as it was.
+_LEGACY_EXPOSURE = ExposureConfig(mode="off", offset_stops=(0.0, 0.0), shoulder_knee=None)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -863,8 +873,19 @@ def _load_manifest(root: Path, report: CheckReport) -> dict[str, Any] | None:
     return manifest
 
 
+def _rebuilt_hash(config: SceneConfig, recorded: dict[str, Any]) -> str:
+    """pipeline.config_hash of a rebuilt config, without the sections the manifest predates."""
+    from synthgen.dataset.pipeline import config_hash
+
+    if "exposure" in recorded:
+        return config_hash(config)
+    data = dataclasses.asdict(config)
+    del data["exposure"]
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
 def _check_config(manifest: dict[str, Any], report: CheckReport) -> SceneConfig | None:
-    from synthgen.dataset.pipeline import config_hash, plan_shards
+    from synthgen.dataset.pipeline import plan_shards
 
     try:
         config = config_from_manifest(manifest["config"])
@@ -878,7 +899,7 @@ def _check_config(manifest: dict[str, Any], report: CheckReport) -> SceneConfig 
             f"config_hash {str(manifest['config_hash'])[:12]} is not the hash of the recorded "
             f"config ({raw[:12]}): dataset.json was edited",
         )
-    elif config_hash(config) != raw:
+    elif _rebuilt_hash(config, manifest["config"]) != raw:
         report.add("manifest", "the recorded config does not rebuild into the same SceneConfig (hash differs)")
     out = config.output
     planned = [shard_relpath(t.split, t.name) for t in plan_shards(out.images, out.shard_size, out.splits)]

@@ -1,8 +1,9 @@
 """Dataset statistics: what poses, visibilities and classes a rendered dataset holds.
 
-`dataset_stats` reads only the JSON members of every sample (camera, gt, gt_info,
-synthgen), never images or masks, so it is quick on large datasets; `write_stats` draws
-the numbers as one PNG of labelled histogram panels with PIL (no plotting library):
+`dataset_stats` reads the JSON members of every sample (camera, gt, gt_info, synthgen)
+and, for the brightness panels, the image and the visible masks (`brightness=False`
+skips them: then only JSON is read, quick on large datasets); `write_stats` draws the
+numbers as one PNG of labelled histogram panels with PIL (no plotting library):
 
     depth t_z (m)                  with the scene's pose.z range, when it was given
     lateral offset t_x, t_y (m)    two overlaid series
@@ -13,6 +14,10 @@ the numbers as one PNG of labelled histogram panels with PIL (no plotting librar
     rotation angle of R, with the uniform-SO(3) density (1 - cos a) / pi overlaid
     visib_fract (BOP), in_view_fract (ours, with the scene's min_in_view)
     objects per image, instances per class
+    object brightness: per instance, the median max(r, g, b) of the stored image within the
+        visible mask, and the share of those pixels at >= 250 (clipped); with the median of
+        the one and the 90th percentile of the other (synthgen.finish.exposure.object_brightness,
+        the measure of docs/exposure.md)
 
 The panel drawers (`histogram_panel`, `bar_panel`, `heatmap_panel`) are reusable: each
 returns a PIL image of the requested size with title, axis ticks and counts.
@@ -20,6 +25,7 @@ returns a PIL image of the requested size with title, axis ticks and counts.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from collections.abc import Sequence
@@ -28,19 +34,22 @@ from typing import Any
 
 import numpy as np
 
-from synthgen.core.files import write_image_atomic
+from synthgen.core.files import write_image_atomic, write_json_atomic
 from synthgen.core.fonts import load_font
 from synthgen.core.geometry import project_points
 from synthgen.dataset import bop_io
 from synthgen.dataset.manifest import dataset_shards, instance_class_names, load_manifest
+from synthgen.finish.exposure import CLIP_LEVEL, object_brightness
 
 __all__ = [
     "bar_panel",
+    "brightness_summary",
     "dataset_stats",
     "heatmap_panel",
     "histogram_panel",
     "nice_ticks",
     "rotation_angle_density",
+    "stats_summary",
     "write_stats",
 ]
 
@@ -77,8 +86,60 @@ def _json_member(members: dict[str, bytes], member: str, where: str, required: b
         raise ShardError(f"{where}: {member}: not valid JSON ({exc})") from exc
 
 
-def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str, Any]:
+def brightness_summary(median: np.ndarray, clipped: np.ndarray) -> dict[str, float | int]:
+    """The exposure figures of per-instance brightness: what docs/exposure.md targets.
+
+    Args:
+        median: (N,) per-instance median max-channel value (0-255), NaN for no mask.
+        clipped: (N,) per-instance share of clipped pixels (0-1), NaN for no mask.
+
+    Returns:
+        {"brightness_median": median of `median`, "clipped_share_p90": 90th percentile of
+        `clipped` (numpy's linear interpolation), "instances_measured": instances with a
+        visible pixel}; NaN figures when none was measured.
+    """
+    median, clipped = np.asarray(median, dtype=np.float64), np.asarray(clipped, dtype=np.float64)
+    ok = np.isfinite(median) & np.isfinite(clipped)
+    if not ok.any():
+        return {"brightness_median": math.nan, "clipped_share_p90": math.nan, "instances_measured": 0}
+    return {
+        "brightness_median": float(np.median(median[ok])),
+        "clipped_share_p90": float(np.percentile(clipped[ok], 90)),
+        "instances_measured": int(ok.sum()),
+    }
+
+
+def _instance_brightness(members: dict[str, bytes], n: int, where: str) -> tuple[list[float], list[float]]:
+    """(median, clipped share) per instance of one sample; NaN without an image or masks."""
+    from PIL import Image
+
+    from synthgen.dataset.shards import ShardError
+
+    rgb = next((members[m] for m in ("rgb.jpg", "rgb.png", "rgb.jpeg") if m in members), None)
+    raw = _json_member(members, "mask_visib.json", where, required=False)
+    if rgb is None or raw is None:
+        return [math.nan] * n, [math.nan] * n
+    try:
+        with Image.open(io.BytesIO(rgb)) as im:
+            image = np.asarray(im.convert("RGB"), dtype=np.uint8)
+        rles = bop_io.rles_from_bop(raw)
+        masks = [bop_io.rle_to_mask(r) for r in rles]
+    except (OSError, ValueError) as exc:
+        raise ShardError(f"{where}: rgb or mask_visib.json: {exc}") from exc
+    if len(masks) != n or any(m.shape != image.shape[:2] for m in masks):
+        raise ShardError(f"{where}: mask_visib.json: {len(masks)} masks for {n} instances of a {image.shape} image")
+    pairs = [object_brightness(image, m) for m in masks]
+    return [p[0] for p in pairs], [p[1] for p in pairs]
+
+
+def dataset_stats(dataset_dir: str | Path, split: str | None = None, brightness: bool = True) -> dict[str, Any]:
     """The per-instance and per-image numbers of a dataset (all splits, or one).
+
+    Args:
+        dataset_dir: the dataset folder.
+        split: one split, or None for all.
+        brightness: decode every image and visible mask for the object brightness
+            figures (else they are NaN and only JSON members are read).
 
     Returns:
         A dict; per-instance arrays are (N,) float64 in instance order (shard order, then
@@ -96,7 +157,14 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
             "visib_fract": gt_info (BOP), "in_view_fract": from synthgen.json (NaN where absent),
             "z_range": the config's pose.z [min, max] in metres, or None,
             "min_in_view": the config's pose.min_in_view, or None,
-            "count_range": the config's objects.count [min, max] instances per image, or None.
+            "count_range": the config's objects.count [min, max] instances per image, or None,
+            "brightness_median_px": per instance, the median max(r, g, b) (0-255) of the stored
+                image within the visible mask; "clipped_share": the share of those pixels
+                at >= 250 (synthgen.finish.exposure.object_brightness; NaN without a mask),
+            "brightness": brightness_summary of the two (the median brightness and the
+                90th percentile of the clipped share),
+            "exposure": the config's exposure section as recorded, or None (rendered before
+                the exposure model, or not by synthgen).
 
     Raises:
         FileNotFoundError, ValueError: see synthgen.dataset.manifest.dataset_shards.
@@ -109,6 +177,7 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
     names: list[str] = []
     obj_ids: list[int] = []
     t_all, R_all, K_all, uv_all, visib, in_view = [], [], [], [], [], []
+    bright, clipped = [], []
     for entry in shards:
         for key, members in iter_shard(entry.path):
             where = f"{entry.path}:{key}"
@@ -135,6 +204,12 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
             with np.errstate(divide="ignore", invalid="ignore"):  # an origin at z = 0 has no projection
                 uv_all.append(project_points(np.array(ts, dtype=np.float64).reshape(-1, 3), K))  # model origins
             t_all += ts
+            if brightness:
+                b, c = _instance_brightness(members, len(gt), where)
+            else:
+                b, c = [math.nan] * len(gt), [math.nan] * len(gt)
+            bright += b
+            clipped += c
             names += instance_class_names(ids, ours)
             obj_ids += ids
             keys.append(key)
@@ -161,6 +236,8 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
     pose = manifest.get("config", {}).get("pose", {}) or {}
     z_range = pose.get("z")
     count = manifest.get("config", {}).get("objects", {}).get("count")
+    bright_a, clipped_a = np.array(bright, dtype=np.float64), np.array(clipped, dtype=np.float64)
+    exposure = manifest.get("config", {}).get("exposure")
     return {
         "images": len(keys),
         "instances": n,
@@ -181,6 +258,10 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None) -> dict[str
         "z_range": [float(z) for z in z_range] if isinstance(z_range, list | tuple) and len(z_range) == 2 else None,
         "min_in_view": float(pose["min_in_view"]) if isinstance(pose.get("min_in_view"), int | float) else None,
         "count_range": [int(c) for c in count] if isinstance(count, list | tuple) and len(count) == 2 else None,
+        "brightness_median_px": bright_a,
+        "clipped_share": clipped_a,
+        "brightness": brightness_summary(bright_a, clipped_a),
+        "exposure": exposure if isinstance(exposure, dict) else None,
     }
 
 
@@ -552,15 +633,81 @@ def _panels(stats: dict[str, Any]) -> list:
     panels.append(
         bar_panel(size, list(classes), list(classes.values()), title="instances per class", horizontal=True)
     )  # fmt: skip
+    panels += _brightness_panels(stats)
     return panels
 
 
+# The exposure targets of docs/exposure.md, drawn as guides: median object brightness in
+# [90, 170] (real LINEMOD-Occlusion test images: 131), clipped share p90 <= 5 % (real: 1 %).
+BRIGHTNESS_TARGET = (90.0, 170.0)
+CLIPPED_P90_TARGET = 0.05
+
+
+def _brightness_panels(stats: dict[str, Any]) -> list:
+    """Per-instance object brightness and clipped share, with their summary figures."""
+    summary = stats["brightness"]
+    median, p90 = summary["brightness_median"], summary["clipped_share_p90"]
+    exposure = stats.get("exposure") or {}
+    mode = exposure.get("mode", "none recorded")
+    figure = f"median {median:.0f}" if math.isfinite(median) else "not measured"
+    brightness = histogram_panel(
+        PANEL_SIZE, [("brightness", stats["brightness_median_px"], _BAR)], bins=32, value_range=(0.0, 256.0),
+        title=f"object brightness: {figure}", xlabel=f"median max(r, g, b) in mask_visib (exposure: {mode})",
+        vlines=[("target 90-170", v) for v in BRIGHTNESS_TARGET], xticks=range(0, 257, 32),
+    )  # fmt: skip
+    figure = f"p90 {100 * p90:.1f} %" if math.isfinite(p90) else "not measured"
+    guides = [("target p90 <= 5 %", CLIPPED_P90_TARGET)]
+    if math.isfinite(p90):
+        guides.append(("p90", p90))
+    clipped = histogram_panel(
+        PANEL_SIZE, [("clipped", stats["clipped_share"], _BAR)], bins=20, value_range=(0.0, 1.0),
+        title=f"clipped share: {figure}", xlabel=f"share of mask_visib pixels with max(r, g, b) >= {CLIP_LEVEL}",
+        vlines=guides,
+    )  # fmt: skip
+    return [brightness, clipped]
+
+
+def stats_summary(stats: dict[str, Any]) -> dict[str, Any]:
+    """The JSON-ready figures of `dataset_stats`: counts, the exposure and its measure.
+
+    Returns:
+        {"images", "instances", "class_counts", "exposure" (the config's section or None),
+        "brightness": brightness_summary, "brightness_target": [90, 170],
+        "clipped_share_p90_target": 0.05, "per_instance": {"keys" (the image's key per
+        instance), "class_names", "brightness_median_px", "clipped_share"} (NaN as null)}.
+    """
+    per_image_keys = [
+        k for k, n in zip(stats["keys"], stats["objects_per_image"].tolist(), strict=True) for _ in range(n)
+    ]
+
+    def plain(values: np.ndarray) -> list[float | None]:
+        return [float(v) if math.isfinite(v) else None for v in values.tolist()]
+
+    b = stats["brightness"]
+    return {
+        "images": stats["images"],
+        "instances": stats["instances"],
+        "class_counts": stats["class_counts"],
+        "exposure": stats["exposure"],
+        "brightness": {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in b.items()},
+        "brightness_target": list(BRIGHTNESS_TARGET),
+        "clipped_share_p90_target": CLIPPED_P90_TARGET,
+        "per_instance": {
+            "keys": per_image_keys,
+            "class_names": stats["class_names"],
+            "brightness_median_px": plain(stats["brightness_median_px"]),
+            "clipped_share": plain(stats["clipped_share"]),
+        },
+    }
+
+
 def write_stats(dataset_dir: str | Path, out_png: str | Path, split: str | None = None) -> Path:
-    """Write the dataset's statistics (see the module docstring) as one PNG of panels.
+    """Write the dataset's statistics (see the module docstring) as one PNG of panels, and
+    their figures (`stats_summary`) beside it as JSON (the PNG's path with suffix .json).
 
     Returns:
         The PNG path; the sheet is COLUMNS panels of PANEL_SIZE wide, below a header of
-        HEADER_HEIGHT px: (3 * 440, 34 + 3 * 300) for the nine panels.
+        HEADER_HEIGHT px: (3 * 440, 34 + 4 * 300) for the eleven panels.
 
     Raises:
         as `dataset_stats`.
@@ -580,6 +727,12 @@ def write_stats(dataset_dir: str | Path, out_png: str | Path, split: str | None 
         f"{root.name}{f' (split {split})' if split else ''}: {stats['images']} images, "
         f"{stats['instances']} instances, {classes} {'class' if classes == 1 else 'classes'} with instances"
     )
+    b = stats["brightness"]
+    if math.isfinite(b["brightness_median"]):
+        header += (
+            f"; object brightness median {b['brightness_median']:.0f}, "
+            f"clipped share p90 {100 * b['clipped_share_p90']:.1f} %"
+        )
     draw.text((8, 8), header, fill=(0, 0, 0), font=load_font(16))
     for k in range(1, rows):
         y = HEADER_HEIGHT + k * PANEL_SIZE[1]
@@ -590,4 +743,5 @@ def write_stats(dataset_dir: str | Path, out_png: str | Path, split: str | None 
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_image_atomic(out, sheet)
+    write_json_atomic(out.with_suffix(".json"), stats_summary(stats))
     return out

@@ -21,6 +21,7 @@ __all__ = [
     "BackgroundConfig",
     "CameraConfig",
     "ConfigError",
+    "ExposureConfig",
     "LightingConfig",
     "MaterialsConfig",
     "ObjectsConfig",
@@ -155,6 +156,30 @@ class AugmentationConfig:
 
 
 @dataclass(frozen=True)
+class ExposureConfig:
+    """Auto-exposure of the rendered objects (synthgen.finish.exposure, docs/exposure.md).
+
+    mode "auto" meters each image's rendered objects (each instance's median max-channel
+    value, linear; their median) and scales them so that it lands on `target_brightness`
+    (an sRGB code value, 0-255) times 2**offset, the offset drawn per image, uniform in
+    `offset_stops`, unless that would put some instance's `highlight_percentile`-th
+    percentile above `highlight_level` (sRGB code value): then the gain is lowered to
+    keep it there, by at most `highlight_max_stops` (None percentile: no highlight
+    protection). `shoulder_knee` (linear, in (0, 1),
+    or None) compresses highlights above it instead of clipping. mode "off" keeps the
+    render's own scale (the light powers decide).
+    """
+
+    mode: str = "auto"
+    target_brightness: float = 128.0
+    offset_stops: tuple[float, float] = (-0.5, 0.5)
+    highlight_percentile: float | None = 98.0
+    highlight_level: float = 240.0
+    highlight_max_stops: float = 1.0
+    shoulder_knee: float | None = None
+
+
+@dataclass(frozen=True)
 class OutputConfig:
     """What a render run writes. splits: name -> fraction, fractions summing to 1."""
 
@@ -189,6 +214,7 @@ class SceneConfig:
     materials: MaterialsConfig = field(default_factory=MaterialsConfig)
     background: BackgroundConfig = field(default_factory=BackgroundConfig)
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
+    exposure: ExposureConfig = field(default_factory=ExposureConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
 
@@ -476,6 +502,39 @@ def _augmentation(sec: _Section) -> AugmentationConfig:
     return cfg
 
 
+def _exposure(sec: _Section) -> ExposureConfig:
+    """The exposure section; every key optional (ExposureConfig's defaults)."""
+    default = ExposureConfig()
+    mode = sec.choice("mode", default.mode, ("auto", "off"))
+    knee = sec.raw("shoulder_knee", default.shoulder_knee)
+    if knee is not None:
+        if isinstance(knee, bool) or not isinstance(knee, int | float) or not 0.05 <= knee <= 0.95:
+            sec.fail(knee, "a linear value in [0.05, 0.95], or null for a hard clip", sec.where("shoulder_knee"))
+        knee = float(knee)
+    percentile = sec.raw("highlight_percentile", default.highlight_percentile)
+    if percentile is not None:
+        if isinstance(percentile, bool) or not isinstance(percentile, int | float) or not 50 <= percentile <= 100:
+            sec.fail(percentile, "a percentile in [50, 100], or null for no highlight protection",
+                     sec.where("highlight_percentile"))  # fmt: skip
+        percentile = float(percentile)
+    target = sec.number("target_brightness", default.target_brightness, lo=1.0, hi=254.0)
+    level = sec.number("highlight_level", default.highlight_level, lo=1.0, hi=255.0)
+    if level < target:
+        sec.fail(level, f"highlight_level >= target_brightness ({target:g}), sRGB code values 0-255",
+                 sec.where("highlight_level"))  # fmt: skip
+    cfg = ExposureConfig(
+        mode=mode,
+        target_brightness=target,
+        offset_stops=sec.interval("offset_stops", default.offset_stops, lo=-4.0, hi=4.0, unit="stops"),
+        highlight_percentile=percentile,
+        highlight_level=level,
+        highlight_max_stops=sec.number("highlight_max_stops", default.highlight_max_stops, lo=0.0, hi=10.0),
+        shoulder_knee=knee,
+    )
+    sec.finish(" (see docs/exposure.md)")
+    return cfg
+
+
 def _output(sec: _Section) -> OutputConfig:
     splits_raw = sec.raw("splits", None)
     splits: tuple[tuple[str, float], ...] = ()
@@ -547,6 +606,7 @@ def parse_scene_config(data: Any, source: str = "<scene>", known_classes: list[s
         materials=_materials(top.section("materials")),
         background=_background(top.section("background")),
         augmentation=_augmentation(top.section("augmentation")),
+        exposure=_exposure(top.section("exposure")),
         output=_output(top.section("output")),
         render=_render(top.section("render")),
     )

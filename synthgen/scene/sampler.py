@@ -3,7 +3,8 @@
 Each sample draws from generators derived from (dataset seed, shard, index) with numpy
 SeedSequence spawn keys: (shard, index) for the object poses (the same stream as
 `poses.ScenePoseSampler`), (shard, index, k) for camera jitter, lights, materials,
-background and augmentation, so one part can change without shifting the others.
+background, augmentation and exposure offset, so one part can change without shifting
+the others (the exposure stream, k = 6, came last: every earlier draw of a seed stays).
 The draw is separate from the apply (torchvision-v2 style): renderers and
 augmenters only apply what is recorded here.
 """
@@ -22,6 +23,7 @@ from synthgen.scene.spec import (
     AugmentSpec,
     BackgroundSpec,
     CameraSpec,
+    ExposureSpec,
     LightSpec,
     MaterialSpec,
     ObjectSpec,
@@ -31,7 +33,7 @@ from synthgen.scene.spec import (
 
 __all__ = ["SceneSampler", "augmented_camera_and_poses", "color_temperature_to_rgb"]
 
-_CAMERA, _LIGHTS, _MATERIALS, _BACKGROUND, _AUGMENT = 1, 2, 3, 4, 5
+_CAMERA, _LIGHTS, _MATERIALS, _BACKGROUND, _AUGMENT, _EXPOSURE = 1, 2, 3, 4, 5, 6
 _AUGMENT_TRIES = 20
 
 
@@ -164,6 +166,20 @@ class SceneSampler:
             flip=a.flip,  # False: refused in __init__ (and when the scene file is read)
         )
 
+    def _exposure(self, rng: np.random.Generator) -> ExposureSpec:
+        e = self.config.exposure
+        if e.mode == "off":
+            return ExposureSpec(mode="off", target_brightness=float(e.target_brightness), highlight_percentile=None)
+        return ExposureSpec(
+            mode=e.mode,
+            target_brightness=float(e.target_brightness),
+            offset_stops=float(rng.uniform(*e.offset_stops)),
+            highlight_percentile=e.highlight_percentile,
+            highlight_level=float(e.highlight_level),
+            highlight_max_stops=float(e.highlight_max_stops),
+            shoulder_knee=e.shoulder_knee,
+        )
+
     def _augmentation_keeps_in_view(self, K: np.ndarray, placed: list[PlacedObject], aug: AugmentSpec) -> bool:
         """Eq. 3.12 must hold in the final image: re-check min_in_view after shift and rotation,
         with the augmented K and poses the annotations will use (augmented_camera_and_poses)."""
@@ -222,4 +238,5 @@ class SceneSampler:
             augmentation=augmentation,
             render=self.render_settings,
             seed_path=(seed, shard, index),
+            exposure=self._exposure(_stream(seed, shard, index, _EXPOSURE)),
         )

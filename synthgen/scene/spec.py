@@ -18,6 +18,7 @@ __all__ = [
     "AugmentSpec",
     "BackgroundSpec",
     "CameraSpec",
+    "ExposureSpec",
     "LightSpec",
     "MaterialSpec",
     "ObjectSpec",
@@ -154,6 +155,35 @@ class AugmentSpec:
 
 
 @dataclass(frozen=True)
+class ExposureSpec:
+    """The exposure of the rendered objects, drawn per image (synthgen.finish.exposure).
+
+    Attributes:
+        mode: "auto" (meter the rendered objects, scale them to `target_brightness`) or
+            "off" (the render's linear light as it is: the form of specs written before
+            the exposure model, hence the default of a spec built in code).
+        target_brightness: sRGB code value (0-255) the objects' metered median max-channel
+            value is scaled to, before the offset.
+        offset_stops: this image's offset from the target, in stops (gain 2**offset).
+        highlight_percentile: per instance, the percentile of max-channel values kept at
+            or below `highlight_level` (highlight protection); None: no protection.
+        highlight_level: sRGB code value (0-255) of that limit.
+        highlight_max_stops: the most the highlight protection may lower the gain, in
+            stops (a specular glint does not black out the rest of the image).
+        shoulder_knee: linear value above which the object's highlights are compressed
+            smoothly towards 1 (a film-like shoulder); None: hard clip only.
+    """
+
+    mode: str = "off"
+    target_brightness: float = 128.0
+    offset_stops: float = 0.0
+    highlight_percentile: float | None = 98.0
+    highlight_level: float = 240.0
+    highlight_max_stops: float = 1.0
+    shoulder_knee: float | None = None
+
+
+@dataclass(frozen=True)
 class RenderSettings:
     """Quality settings: samples per pixel, denoiser on or off, preset name."""
 
@@ -169,6 +199,8 @@ class SceneSpec:
     Attributes:
         ambient: uniform environment radiance (linear, RGB equal), 0 = dark.
         seed_path: (dataset seed, shard index, sample index) this spec was drawn from.
+        exposure: how the finish stage exposes the rendered objects (ExposureSpec; "off"
+            unless the sampler drew it, as in specs recorded before the exposure model).
     """
 
     camera: CameraSpec
@@ -179,6 +211,7 @@ class SceneSpec:
     augmentation: AugmentSpec = field(default_factory=AugmentSpec)
     render: RenderSettings = field(default_factory=RenderSettings)
     seed_path: tuple[int, int, int] = (0, 0, 0)
+    exposure: ExposureSpec = field(default_factory=ExposureSpec)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready nested dict (tuples become lists)."""
