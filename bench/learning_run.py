@@ -76,6 +76,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True)
     parser.add_argument("--dataset", choices=sorted(SOURCE), default="dice", help="which scene the run trained on")
+    parser.add_argument("--scene", help="the scene the data was rendered from (default scenes/DATASET.yaml)")
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
     parser.add_argument("--notes", help="a markdown file whose text is added below the tables (the reading of them)")
     args = parser.parse_args()
@@ -96,11 +97,12 @@ def main() -> None:
                "pose_weights", "sym_early", "input_size")}  # fmt: skip
     heading = f"## Learning run: tiny PPN on rendered {args.dataset.replace('_', ' ')} (bench/learning_run.py)"
     source = SOURCE[args.dataset]
+    scene = args.scene or f"scenes/{args.dataset}.yaml"
     lines = [
         heading,
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; torch {meta['torch']}. Data: "
-        f"`synthgen render scenes/{args.dataset}.yaml` ({meta['train_samples']} train images; validation on the "
+        f"`synthgen render {scene}` ({meta['train_samples']} train images; validation on the "
         f"val split, {model['n']} instances), Blender fast preset, exposure on, built-in backgrounds. Command: "
         f"`python -m train ppn --data DATA --val DATA --out RUN --config {s['config']} --epochs {s['epochs']} "
         f"--max-minutes {s['max_minutes']} --batch-size {s['batch_size']} --lr {s['lr']} "

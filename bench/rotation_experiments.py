@@ -3,13 +3,14 @@ same number of steps, one change at a time against the unchanged baseline; the r
 of each run written to BENCHMARKS.md.
 
     .venv/bin/python bench/rotation_experiments.py --data DATA --root RUNS [--epochs 3]
-        [--parallel 2] [--threads 1] [--only base,rot6d,...] [--notes FILE]
+        [--max-minutes M] [--parallel 2] [--threads 1] [--only base,rot6d,...] [--notes FILE]
 
 DATA is a dataset folder rendered by `synthgen render scenes/dice.yaml` (its train split trains,
 its val split evaluates). The budget is a number of steps (--epochs passes over the train split),
-not minutes, so runs that share the machine (--parallel) still get the same budget; the wall time
-of each is reported beside it. A variant whose RUNS/NAME/eval/report.json exists is not trained
-again, so an interrupted sweep resumes.
+so runs that share the machine (--parallel) still get the same budget; or, with --max-minutes,
+the same wall-clock time for runs started together (--parallel = the number of variants), each
+fitting its schedule to it. The wall time and steps of each are reported beside it. A variant
+whose RUNS/NAME/eval/report.json exists is not trained again, so an interrupted sweep resumes.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ def run_variant(name: str, args: argparse.Namespace) -> dict:
         cmd = [
             sys.executable, "-m", "train", "ppn", "--data", args.data, "--val", args.data, "--out", str(out),
             "--config", "tiny", "--epochs", str(args.epochs), "--batch-size", str(args.batch_size),
+            *(["--max-minutes", str(args.max_minutes)] if args.max_minutes else []),
             "--workers", "1", "--val-every", "0", "--seed", "0", "--no-progress", *VARIANTS[name][1],
         ]  # fmt: skip
         env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
@@ -86,8 +88,10 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)
+    parser.add_argument("--scene", default="scenes/dice.yaml", help="the scene DATA was rendered from (for the record)")
     parser.add_argument("--root", required=True, help="folder of the runs, one subfolder per variant")
     parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--max-minutes", type=float, help="a wall-clock budget per run instead of --epochs alone")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--parallel", type=int, default=1, help="variants trained at once")
     parser.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 1) // 2))
@@ -103,15 +107,18 @@ def main() -> None:
         results = list(pool.map(lambda n: run_variant(n, args), names))
 
     base = results[0]["baseline"]
+    budget_flag = f" --max-minutes {args.max_minutes:g}" if args.max_minutes else ""
+    budget = (f"{args.max_minutes:g} minutes of training (at most {args.epochs} epochs), all started together"
+              if args.max_minutes else f"{args.epochs} epochs")  # fmt: skip
     head = "| variant | what changed | " + " | ".join(label for _, label in FIGURES) + " | steps | wall min |"
     lines = [
         "## Rotation experiments: tiny PPN on dice (bench/rotation_experiments.py)",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; {args.parallel} runs at a time, "
-        f"{args.threads} torch thread(s) each. Data: {Path(args.data).name} (`synthgen render scenes/dice.yaml`, "
+        f"{args.threads} torch thread(s) each. Data: `{args.scene}` rendered ({Path(args.data).name}, "
         f"exposure on), validation split. Command: `python bench/rotation_experiments.py --data DATA --root RUNS "
-        f"--epochs {args.epochs} --parallel {args.parallel} --threads {args.threads}`. Every variant: "
-        f"{args.epochs} epochs, batch {args.batch_size}, seed 0; each changes one thing against `base`. "
+        f"--epochs {args.epochs}{budget_flag} --parallel {args.parallel} --threads {args.threads}`. Every variant: "
+        f"{budget}, batch {args.batch_size}, seed 0; each changes one thing against `base`. "
         "Rotation figures over the detected instances; 'mod 24' is the error modulo the die's computed "
         "symmetry group (the bare cube's 24 rotations); percentages are shares of instances.",
         "",
