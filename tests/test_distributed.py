@@ -16,28 +16,22 @@ import sys
 from pathlib import Path
 
 import pytest
+import test_train_run_folder
 import torch
-from test_train_data import PER_SHARD, SHARDS, write_dataset
-from test_train_run_folder import write_models
+from test_train_data import PER_SHARD, SHARDS
 
 from synthgen.core.files import TEMP_GLOB
 from train.distributed import TRACE_ENV, Session, batches_on_every_rank, state_sha256
 from train.loop import train_run
 from train.run_folder import RunError, TrainSettings, load_checkpoint
 
+# 3 shards of 4 samples with DIR/models (a module-scoped fixture): 2 shards for one rank, 1 for the other.
+dataset = test_train_run_folder.dataset
+
 pytestmark = pytest.mark.slow
 
 RANKS, BATCH = 2, 2
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    """3 shards of 4 samples (16x12 images, obj_ids 1..4) with DIR/models: 2 shards for one rank, 1 for the other."""
-    folder = tmp_path_factory.mktemp("dist_dataset")
-    write_dataset(folder)
-    write_models(folder / "models")
-    return folder
 
 
 # Each rank trains --epochs 1, then the same run again with --epochs 2 (a resume), in one launch: the
