@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import trimesh
 import yaml
-from scipy.spatial.distance import pdist
+from test_assets_import_bop import _info
 
 from synthgen.assets.registry import load_registry
 from synthgen.dataset import bop_io
@@ -37,15 +37,6 @@ CYL_AXIS = [0.0, 0.0, 1.0]
 CYL_OFFSET_MM = [0.0, 0.0, 2.5]
 IMAGES = 3
 OVERLAP_M3 = 1e-9  # 1 mm^3
-
-
-def _info(mesh: trimesh.Trimesh) -> dict:
-    """A models_info.json entry (mm) measured from the mesh."""
-    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
-    entry = {"diameter": float(pdist(mesh.vertices).max())}
-    for axis, a, s in zip("xyz", lo, hi - lo, strict=True):
-        entry[f"min_{axis}"], entry[f"size_{axis}"] = float(a), float(s)
-    return entry
 
 
 def _write_models(models: Path) -> dict:

@@ -150,7 +150,7 @@ def _errors(
     out["t_err_m"] = float(np.linalg.norm(t_est - t_gt))
     out["z_err_m"] = float(abs(t_est[2] - t_gt[2]))
     out["rotation_error_deg"] = geodesic_deg(R_est, R_gt)
-    out["rot_err_deg"] = out["rotation_error_deg"]  # the earlier name, which bench/learning_run.py reads
+    out["rot_err_deg"] = out["rotation_error_deg"]  # the earlier records.csv column, kept for its readers
     out["rotation_error_sym_deg"] = rotation_error_modulo(R_est, R_gt, group)
     if len(group) == CUBE_GROUP_ORDER:
         out["face_correct"] = face_toward_camera(R_est, t_gt) == face_toward_camera(R_gt, t_gt)

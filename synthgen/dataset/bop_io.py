@@ -293,19 +293,32 @@ def symmetries_to_bop(info) -> dict[str, list]:
          "symmetries_continuous": [{"axis": [3 floats], "offset": [3 floats, mm]}, ...]}
         (empty lists for an asymmetric object; BOP readers accept both absent and empty).
     """
-    discrete = []
-    for i, transform in enumerate(info.symmetries_discrete):
-        T = np.asarray(transform, dtype=np.float64).reshape(-1)
-        if T.size != 16:
-            raise ValueError(f"{info.name}: symmetries_discrete[{i}]: expected 16 numbers, got {T.size}")
-        T = T.reshape(4, 4).copy()
-        T[:3, 3] *= MM_PER_M
-        discrete.append([float(x) for x in T.reshape(-1)])
+    discrete = _scaled_transforms(
+        info.symmetries_discrete,
+        MM_PER_M,
+        lambda i, n: f"{info.name}: symmetries_discrete[{i}]: expected 16 numbers, got {n}",
+    )
     continuous = [
         {"axis": [float(a) for a in axis], "offset": [float(o) * MM_PER_M for o in offset]}
         for axis, offset in info.symmetries_continuous
     ]
     return {"symmetries_discrete": discrete, "symmetries_continuous": continuous}
+
+
+def _scaled_transforms(transforms, scale: float, error) -> list[list[float]]:
+    """4x4 row-major transforms (16 numbers each) with their translation multiplied by `scale`.
+
+    error(i, n) is the message of the ValueError raised for transform i holding n numbers.
+    """
+    out = []
+    for i, transform in enumerate(transforms):
+        T = np.asarray(transform, dtype=np.float64).reshape(-1)
+        if T.size != 16:
+            raise ValueError(error(i, T.size))
+        T = T.reshape(4, 4).copy()
+        T[:3, 3] *= scale
+        out.append([float(x) for x in T.reshape(-1)])
+    return out
 
 
 def box_corners_model(info: dict[str, Any]) -> np.ndarray:
@@ -333,14 +346,11 @@ def symmetries_from_bop(entry: dict[str, Any], where: str) -> dict[str, list]:
         ValueError: naming `where`, the field and the expected form.
     """
     scale = 1.0 / MM_PER_M
-    discrete = []
-    for i, t in enumerate(entry.get("symmetries_discrete") or []):
-        arr = np.asarray(t, dtype=np.float64).reshape(-1)
-        if arr.size != 16:
-            raise ValueError(f"{where}: symmetries_discrete[{i}]: {arr.size} numbers (expected 16, 4x4 row-major)")
-        T = arr.reshape(4, 4).copy()
-        T[:3, 3] *= scale
-        discrete.append([float(x) for x in T.reshape(-1)])
+    discrete = _scaled_transforms(
+        entry.get("symmetries_discrete") or [],
+        scale,
+        lambda i, n: f"{where}: symmetries_discrete[{i}]: {n} numbers (expected 16, 4x4 row-major)",
+    )
     continuous = []
     for i, c in enumerate(entry.get("symmetries_continuous") or []):
         if not isinstance(c, dict) or "axis" not in c or len(c["axis"]) != 3 or len(c.get("offset", [0, 0, 0])) != 3:
