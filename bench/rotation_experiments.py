@@ -38,6 +38,7 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "symearly": ("symmetric L_pose for every class in the first 50% of steps", ["--sym-early", "0.5"]),
     "in416": ("input 416x416 (tiny widths)", ["--input-size", "416"]),
     "lr3e-3": ("learning rate 3e-3", ["--lr", "3e-3"]),
+    "crop": ("crop rotation head (anchor classification on object crops)", ["--rotation-head", "crop"]),
 }
 
 FIGURES = (

@@ -36,10 +36,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Each rank trains --epochs 1, then the same run again with --epochs 2 (a resume), in one launch: the
 # imports (most of the time on a CPU) are paid once. The driver starts the process group itself, so both
-# runs use it (train.distributed.session leaves a caller's group running).
+# runs use it (train.distributed.session leaves a caller's group running). The PPN has the crop rotation
+# head (train.crop_rotation), whose forward runs inside the DDP-wrapped model's.
 DRIVER = """
 import sys
 import torch.distributed as dist
+from train.__main__ import _with_method_options
 from train.run_folder import TrainSettings
 from train.workflow import train_and_evaluate
 
@@ -48,6 +50,8 @@ dist.init_process_group("gloo")
 for epochs in (1, 2):
     settings = TrainSettings(batch_size=batch, epochs=epochs, num_workers=0, augment=False, eval_points=200,
                              loss_points=100, shuffle_buffer=0)
+    # the crop rotation head too: its parameters must be reduced and stay identical across ranks
+    settings = _with_method_options(settings, {"rotation_head": "crop", "crop_size": 32})
     train_and_evaluate(data, None, out, settings, "cpu", progress=False, log=lambda line: print(line, flush=True))
 dist.destroy_process_group()
 """

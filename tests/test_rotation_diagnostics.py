@@ -11,7 +11,7 @@ from PIL import Image
 
 from train import metrics as M
 from train.confusion import class_order, confusion_matrix, confusion_summary, parent_child_pairs
-from train.evaluate import instance_records, rotation_group
+from train.evaluate import instance_records
 from train.objects import ObjectClass, ObjectSet
 from train.plot import plot_confusion
 from train.symmetry import (
@@ -20,6 +20,7 @@ from train.symmetry import (
     face_toward_camera,
     geodesic_deg,
     geometric_symmetries,
+    object_rotation_group,
     rotation_error_modulo,
 )
 
@@ -250,7 +251,7 @@ K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 
 def test_instance_records_carry_true_and_modulo_rotation_errors_and_the_face():
     objects = ObjectSet((cube_class(), scalene_class()))
-    assert len(rotation_group(objects.classes[0])) == 24 and len(rotation_group(objects.classes[1])) == 1
+    assert len(object_rotation_group(objects.classes[0])) == 24 and len(object_rotation_group(objects.classes[1])) == 1
     t = np.array([0.0, 0.0, 0.5])
     gt = [(np.eye(3), t)] * 4
     estimates = [(rot([0, 0, 1], 90), t), (rot([1, 0, 0], 90), t), None, (rot([0, 0, 1], 90), t)]

@@ -243,6 +243,7 @@ OPTION_CASES = {
     "pose_weights": {"pose_weights": [2.0, 0.5]},
     "sym_early": {"sym_early": 0.5},
     "input_96": {"input_size": 96},
+    "crop_head": {"rotation_head": "crop", "crop_size": 32},
 }
 
 
@@ -267,6 +268,7 @@ def test_one_training_step_and_a_prediction_run_with_each_option(options):
         assert all(torch.isfinite(p.grad).all() for p in method.model.parameters() if p.grad is not None)
         optimiser.step()
     assert ("rot" in terms) == (options.get("rot_loss_weight", 0) > 0)
+    assert ("crop_rot" in terms) == (options.get("rotation_head") == "crop")
     assert set(method.log_values({k: float(v.detach()) for k, v in terms.items()})) == set(method.log_fields)
     method.model.eval()
     prediction = method.predict(batch["image"], batch["K"])
@@ -287,6 +289,7 @@ def test_a_method_config_without_the_new_keys_loads_with_the_old_behaviour():
     assert {k: new[k] for k in OLD_TINY_CONFIG} == OLD_TINY_CONFIG
     assert {k: new[k] for k in set(new) - set(OLD_TINY_CONFIG)} == {
         "rotation": "quat", "pose_weights": [1.0, 1.0], "rot_loss_weight": 0.0, "sym_early": 0.0,
+        "rotation_head": "grid", "crop_size": 64,
     }  # fmt: skip
     assert config_changes(OLD_TINY_CONFIG, {"input_size": None, "rotation": "quat", "pose_weights": [1, 1]}) == []
 

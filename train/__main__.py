@@ -4,7 +4,7 @@ train/methods and get a command of their name), evaluate a run, or draw its pred
 python -m train ppn --data DIR|URL --val DIR|URL --out RUN [--config tiny|full] [--epochs E]
                     [--max-minutes M] [--device cpu|cuda] [--weights FILE] [--models DIR]
                     [--input-size N] [--rotation quat|6d] [--rot-loss-weight W]
-                    [--pose-weights WR,WT] [--sym-early F] ...
+                    [--pose-weights WR,WT] [--sym-early F] [--rotation-head grid|crop] ...
 python -m train eval --run RUN --data DIR|URL [--models DIR] [--json FILE] [--split S] [--device cpu|cuda]
                      [--bop-results FILE.csv]
 python -m train show --run RUN --data DIR|URL --out PNG [--models DIR] [--n N] [--split S]
@@ -14,7 +14,8 @@ A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png)
 once when training: it is recorded in RUN/run.json, so `eval` and `show` find it (their
 --models overrides it).
 
-The PPN options (--input-size, --rotation, --rot-loss-weight, --pose-weights, --sym-early) are
+The PPN options (--input-size, --rotation, --rot-loss-weight, --pose-weights, --sym-early,
+--rotation-head, --crop-size) are
 stored in RUN/run.json's "method_config" (train.methods.ppn); their defaults are the network and
 loss without them. Resuming a run with other values is an error naming them.
 
@@ -101,6 +102,20 @@ def _add_ppn_options(t: argparse.ArgumentParser) -> None:
         help="for the first F of the planned steps, L_pose's rotation part is symmetric for every "
         "class (default 0: off)",
     )
+    t.add_argument(
+        "--rotation-head",
+        choices=("grid", "crop"),
+        default="grid",
+        help="where detections take their rotation from: the grid cell (the method's, default) or a small "
+        "CNN on a crop around each object, modulo the shape's symmetries plus which one (ours)",
+    )
+    t.add_argument(
+        "--crop-size",
+        type=int,
+        default=64,
+        metavar="N",
+        help="the crop head's input side in pixels, a multiple of 16 (default 64)",
+    )
 
 
 def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -110,6 +125,8 @@ def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
         "rot_loss_weight": args.rot_loss_weight,
         "pose_weights": list(args.pose_weights),
         "sym_early": args.sym_early,
+        "rotation_head": args.rotation_head,
+        "crop_size": args.crop_size,
     }
 
 

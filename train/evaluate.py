@@ -41,7 +41,6 @@ network must beat to have learned anything from the image.
 from __future__ import annotations
 
 import csv
-import hashlib
 import math
 import re
 import time
@@ -59,15 +58,14 @@ from train import metrics
 from train.data import make_loader
 from train.decode import Detection
 from train.methods.base import Method
-from train.objects import ObjectClass, ObjectSet
+from train.objects import ObjectSet
 from train.pose_stats import PoseStatistics, pose_statistics
 from train.run_folder import load_run, resolve_split
 from train.symmetry import (
     CUBE_GROUP_ORDER,
-    class_rotation_group,
     face_toward_camera,
     geodesic_deg,
-    geometric_symmetries,
+    object_rotation_group,
     rotation_error_modulo,
 )
 
@@ -85,7 +83,6 @@ __all__ = [
     "match_detections",
     "matched_estimates",
     "pose_statistics",
-    "rotation_group",
     "write_bop_results",
     "write_records",
 ]
@@ -120,25 +117,6 @@ def matched_estimates(
     """Each instance's matched pose (R, t) as float64 numpy (`match_detections`), None when undetected."""
     match = match_detections(gt_classes, gt_t, detections, K)
     return [None if j is None else (detections[j].R.double().numpy(), detections[j].t.double().numpy()) for j in match]
-
-
-_GROUPS: dict[tuple[int, float, str], np.ndarray] = {}
-
-
-def rotation_group(obj: ObjectClass) -> np.ndarray:
-    """(G, 3, 3) the class's rotation group for the diagnostics (module docstring), identity first.
-
-    train.symmetry.class_rotation_group of the class's listed symmetries and of
-    train.symmetry.geometric_symmetries of its model points; computed once per class and set of points
-    in a process (a validation during training calls the evaluation again and again).
-    """
-    digest = hashlib.sha1(np.ascontiguousarray(obj.points).tobytes())
-    digest.update(np.ascontiguousarray(obj.symmetries, np.float64).tobytes())
-    key = (obj.obj_id, float(obj.diameter), digest.hexdigest())
-    if key not in _GROUPS:
-        geometric = geometric_symmetries(obj.points, obj.diameter)
-        _GROUPS[key] = class_rotation_group(obj.symmetries, geometric)
-    return _GROUPS[key]
 
 
 def _errors(
@@ -191,7 +169,7 @@ def instance_records(
     records = []
     for i, (obj_id, (R_gt, t_gt)) in enumerate(zip(gt_obj_ids, gt_poses, strict=True)):
         obj = objects.classes[objects.index_of(int(obj_id))]
-        group = rotation_group(obj)
+        group = object_rotation_group(obj)
         rec: dict[str, Any] = {
             "key": key,
             "obj_id": obj.obj_id,

@@ -12,6 +12,7 @@ R_gt. Rotations are (..., 3, 3) float arrays; angles are degrees.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 from collections.abc import Sequence
 from typing import Any
@@ -28,6 +29,7 @@ __all__ = [
     "face_toward_camera",
     "geodesic_deg",
     "geometric_symmetries",
+    "object_rotation_group",
     "rotation_error_modulo",
 ]
 
@@ -215,3 +217,23 @@ def face_toward_camera(R: Any, t: Any) -> int:
         raise ValueError("t must not be zero (the camera is at the object's origin)")
     normals_cam = _FACE_NORMALS @ R.T  # (6, 3): R n for each face
     return int(np.argmax(normals_cam @ (-t / norm)))
+
+
+_GROUPS: dict[tuple[int, float, str], np.ndarray] = {}
+
+
+def object_rotation_group(obj: Any) -> np.ndarray:
+    """(G, 3, 3) a class's rotation group, identity first: its listed symmetries and its bare shape's.
+
+    :func:`class_rotation_group` of `obj.symmetries` (models_info, (S, 4, 4)) and of
+    :func:`geometric_symmetries` of `obj.points` (metres) with `obj.diameter`; `obj` is a
+    train.objects.ObjectClass. Computed once per class and set of points in a process (a validation
+    during training asks again and again); the die gives 24, an animal toy 1.
+    """
+    digest = hashlib.sha1(np.ascontiguousarray(obj.points).tobytes())
+    digest.update(np.ascontiguousarray(obj.symmetries, np.float64).tobytes())
+    key = (obj.obj_id, float(obj.diameter), digest.hexdigest())
+    if key not in _GROUPS:
+        geometric = geometric_symmetries(obj.points, obj.diameter)
+        _GROUPS[key] = class_rotation_group(obj.symmetries, geometric)
+    return _GROUPS[key]

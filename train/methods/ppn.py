@@ -13,7 +13,12 @@ Wiring only; the pieces are the existing ones:
              (sym_early: every class's rotation part symmetric while step < sym_early * planned
              steps) and, in the schedule's late phase, lambda = 1 on every cell
     log      "pose_mm" (L_pose, millimetres) and "conf" (L_conf); "rot" (L_rot) when rot_loss_weight > 0
-    predict  decode_poses + train.decode.detect (threshold settings.conf_threshold, per-class NMS)
+    predict  decode_poses + train.decode.detect (threshold settings.conf_threshold, per-class NMS);
+             with rotation_head "crop" each detection's rotation is then the crop head's, from a crop
+             around its predicted translation (train.crop_rotation)
+    crop     rotation_head "crop" (ours): the crop head trains on crops around the true
+             translations (jittered by CROP_JITTER), instances at least MIN_CROP_VISIB visible;
+             its cross-entropy over rotation anchors is added to the total and logged as "crop_rot"
     classify the class with the highest confidence at each instance's centre cell
 
 A new run's options come from the CLI (`python -m train ppn --rotation 6d ...`): train.__main__
@@ -33,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.decode import PPNPoses, decode_poses, detect
 from train.losses import PPNLossOptions, PPNLossWeights, ppn_loss
 from train.methods.base import MethodContext, MethodSpec, Prediction, StepInfo
@@ -53,7 +59,15 @@ __all__ = [
 ]
 
 # The method_config keys a new run may set (method_options); the rest come from the named size.
-OPTION_KEYS = ("input_size", "rotation", *(f.name for f in dataclasses.fields(PPNLossOptions)))
+OPTION_KEYS = (
+    "input_size",
+    "rotation",
+    "rotation_head",
+    "crop_size",
+    *(f.name for f in dataclasses.fields(PPNLossOptions)),
+)
+CROP_JITTER = 0.15  # training crops: centre moved by up to 15% of the side, side scaled by up to +-15%
+MIN_CROP_VISIB = 0.1  # training crops: instances less visible than this are left out
 
 
 def box_corners(objects: ObjectSet) -> torch.Tensor:
@@ -92,6 +106,12 @@ def class_symmetry_rotations(objects: ObjectSet) -> torch.Tensor:
     n = max(len(r) for r in per_class)
     padded = [np.concatenate([r, np.broadcast_to(np.eye(3), (n - len(r), 3, 3))]) for r in per_class]
     return torch.from_numpy(np.stack(padded).astype(np.float32))
+
+
+def _with_identity(symmetries: np.ndarray) -> np.ndarray:
+    """(1 + S, 3, 3): the identity, then the rotation parts of (S, 4, 4) model-frame symmetries."""
+    listed = np.asarray(symmetries, np.float64).reshape(-1, 4, 4)[:, :3, :3]
+    return np.concatenate([np.eye(3)[None], listed])
 
 
 def sym_early_active(step: StepInfo, fraction: float) -> bool:
@@ -182,9 +202,17 @@ class PPNMethod:
             )
         self.log_fields = ("pose_mm", "conf", "rot") if options.rot_loss_weight > 0 else ("pose_mm", "conf")
         self.objects = context.objects
+        self.crop = config.rotation_head == "crop"
+        if self.crop:
+            self.log_fields = (*self.log_fields, "crop_rot")
         self.stats = context.stats
         self.device = torch.device(context.device)
-        self.model = (PPN(config) if model is None else model).to(self.device)
+        if model is None:
+            symmetries = [_with_identity(c.symmetries) for c in self.objects.classes] if self.crop else None
+            model = PPN(config, rotation_symmetries=symmetries)
+        self.model = model.to(self.device)
+        self._bare_model = self.model
+        self._diameters = torch.tensor([c.diameter for c in self.objects.classes], dtype=torch.float32)
         self.loss_weights = PPNLossWeights()
         self.conf_threshold = float(self.settings.conf_threshold)
         self._table = torch.from_numpy(self.objects.lookup_table())
@@ -215,13 +243,22 @@ class PPNMethod:
         return build_ppn_targets(batch, self._table, len(self.objects), cfg.input_size, cfg.grid)
 
     def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
-        """ppn_loss of the batch: {"total", "pose" (mm), "conf"}, and "rot" when rot_loss_weight > 0."""
+        """ppn_loss of the batch: {"total", "pose" (mm), "conf"}; "rot" if rot_loss_weight > 0; "crop_rot" (crop head).
+
+        The crop head runs inside the model's forward (PPN.forward's crops), so under
+        DistributedDataParallel its gradients are reduced with the rest.
+        """
         images = batch["image"].to(self.device, non_blocking=True)
         K = batch["K"].to(self.device)
-        poses = decode_poses(self.model(images), K, self.input_size, self.stats.depth_ref, self.stats.focal_ref)
+        if self.crop:
+            crops, classes, R_allo, weight = self._training_crops(images, K, batch)
+            outputs = self.model(images, crops=crops, crop_classes=classes)
+        else:
+            outputs = self.model(images)
+        poses = decode_poses(outputs, K, self.input_size, self.stats.depth_ref, self.stats.focal_ref)
         points, symmetric = self._loss_points
         options = self.loss_options
-        return ppn_loss(
+        terms = ppn_loss(
             poses,
             targets,
             points,
@@ -233,11 +270,73 @@ class PPNMethod:
             all_symmetric=sym_early_active(step, options.sym_early),
             class_symmetries=self._symmetries if options.rot_loss_weight > 0 else None,
         )
+        if self.crop:
+            terms["crop_rot"] = weight * self._crop_head.loss_from_logits(outputs["crop_logits"], classes, R_allo)
+            terms["total"] = terms["total"] + terms["crop_rot"]
+        return terms
+
+    @property
+    def _crop_head(self) -> Any:
+        """The CropRotationHead of the bare model (also within a training step, when method.model is DDP's wrapper)."""
+        return self._bare_model.crop_rotation
+
+    def _training_crops(
+        self, images: torch.Tensor, K: torch.Tensor, batch: Mapping[str, Any]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+        """Crops of the batch's visible instances at their true translations, jittered (module docstring).
+
+        Returns crops, their class indices, their true allocentric rotations and the loss weight: 1,
+        or 0 for a batch without a visible instance, which gets one blank crop so that every
+        parameter still takes part in the step (DistributedDataParallel needs that).
+        """
+        valid = batch["valid"].to(self.device)
+        t = batch["t"].to(self.device)
+        keep = valid & (t[..., 2] > 0)
+        if "visib_fract" in batch:  # NaN (no gt_info) counts as visible
+            keep &= ~(batch["visib_fract"].to(self.device) < MIN_CROP_VISIB)
+        b, m = keep.nonzero(as_tuple=True)
+        size = self.ppn_config.crop_size
+        if len(b) == 0:
+            blank = torch.zeros(1, 3, size, size, device=self.device)
+            return (
+                blank,
+                torch.zeros(1, dtype=torch.long, device=self.device),
+                torch.eye(3, device=self.device)[None],
+                0.0,
+            )
+        classes = self._table.to(self.device)[batch["obj_ids"].to(self.device)[b, m]]
+        diameters = self._diameters.to(self.device)[classes]
+        crops, R_ray = crop_instances(images, b, K[b], t[b, m], diameters, size, jitter=CROP_JITTER)
+        R_allo = egocentric_to_allocentric(batch["R"].to(self.device)[b, m], R_ray)
+        return crops, classes, R_allo, 1.0
+
+    def _crop_rotations(self, images: torch.Tensor, K: torch.Tensor, detections: list[list[Any]]) -> list[list[Any]]:
+        """Detections with their rotation replaced by the crop head's, cropped at their own translation."""
+        flat = [(b, d) for b, dets in enumerate(detections) for d in dets]
+        if not flat:
+            return detections
+        b = torch.tensor([i for i, _ in flat], device=self.device)
+        classes = torch.tensor([d.class_index for _, d in flat], device=self.device)
+        t = torch.stack([d.t for _, d in flat]).to(self.device, torch.float32)
+        crops, R_ray = crop_instances(
+            images,
+            b,
+            K.to(self.device, torch.float32)[b],
+            t,
+            self._diameters.to(self.device)[classes],
+            self.ppn_config.crop_size,
+        )
+        R = self._crop_head.rotation(crops, classes, R_ray).float().cpu()
+        out: list[list[Any]] = [[] for _ in detections]
+        for i, (j, d) in enumerate(flat):
+            out[j].append(dataclasses.replace(d, R=R[i]))
+        return out
 
     def log_values(self, terms: Mapping[str, float]) -> dict[str, float]:
         values = {"pose_mm": terms["pose"], "conf": terms["conf"]}
-        if "rot" in self.log_fields:
-            values["rot"] = terms["rot"]
+        for key in ("rot", "crop_rot"):
+            if key in self.log_fields:
+                values[key] = terms[key]
         return values
 
     @torch.no_grad()
@@ -251,7 +350,10 @@ class PPNMethod:
         out = self.model(images.to(self.device))
         poses = decode_poses(out, K.to(self.device), size, self.stats.depth_ref, self.stats.focal_ref)
         poses = PPNPoses(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
-        return Prediction(detections=detect(poses, K, self._corners, self.conf_threshold), raw=poses)
+        detections = detect(poses, K, self._corners, self.conf_threshold)
+        if self.crop:
+            detections = self._crop_rotations(images.to(self.device), K, detections)
+        return Prediction(detections=detections, raw=poses)
 
     def predicted_classes(
         self, prediction: Prediction, index: int, K: torch.Tensor, translations: Sequence[np.ndarray]

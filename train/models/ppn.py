@@ -11,21 +11,29 @@ The rotation output is the method's quaternion (`rotation="quat"`, 4 channels pe
 ours, the continuous 6D representation of Zhou et al. 2019 (`rotation="6d"`, 6 channels per class:
 the first two columns of R; train.geometry.rotation_6d_to_matrix). Either way the final bias
 starts at the identity rotation.
+
+`rotation_head="crop"` (ours) adds a second rotation path, `crop_rotation`
+(train.crop_rotation.CropRotationHead): a small CNN on a crop around each object that classifies
+its rotation over anchors spread on SO(3). The grid's
+rotation output stays (its loss keeps shaping the encoder); the method takes the crop head's
+rotation for detections (train.methods.ppn).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
 
+from train.crop_rotation import CropRotationHead
 from train.models.darknet import ConvBNLeaky, Darknet19Encoder, load_darknet_weights, scale_channels
 
-__all__ = ["PPN", "PPN_CONFIGS", "ROTATIONS", "PPNConfig", "count_parameters", "ppn_config"]
+__all__ = ["PPN", "PPN_CONFIGS", "ROTATIONS", "ROTATION_HEADS", "PPNConfig", "count_parameters", "ppn_config"]
 
 # Initial confidence logit: sigmoid(-4) ~ 0.018, a low prior so that the many empty
 # cells do not swamp the first steps with false positives (cf. 3.4.3, lambda = 5 / 0.5).
@@ -36,6 +44,8 @@ FINAL_INIT_STD = 1e-3
 # decoder's final 1x1 conv: 7 + 1 = 8 layers for rotation and translation, 6 + 1 = 7 for confidence.
 _POSE_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1), (128, 3))
 _CONF_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1))
+
+ROTATION_HEADS = ("grid", "crop")
 
 # Rotation representations: per class, the output key, its channels and the identity's raw value.
 ROTATIONS: dict[str, tuple[str, tuple[float, ...]]] = {
@@ -56,6 +66,9 @@ class PPNConfig:
         decoder_width: the decoders' channel multiplier (1.0 = 1024 down to 128).
         num_classes: C, the number of object classes (BOP obj_ids 1..C).
         rotation: the rotation output, "quat" (the method's quaternion) or "6d" (Zhou et al. 2019).
+        rotation_head: where detections take their rotation from: "grid" (the method's: the
+            grid cell's rotation output) or "crop" (ours: CropRotationHead on object crops).
+        crop_size: the crop head's input side in pixels.
     """
 
     name: str
@@ -65,6 +78,8 @@ class PPNConfig:
     decoder_width: float
     num_classes: int = 1
     rotation: str = "quat"
+    rotation_head: str = "grid"
+    crop_size: int = 64
 
     def __post_init__(self) -> None:
         where = f"PPNConfig {self.name!r}"
@@ -86,6 +101,12 @@ class PPNConfig:
             raise ValueError(f"{where}: num_classes must be an int >= 1, got {self.num_classes!r}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"{where}: rotation must be one of {sorted(ROTATIONS)}, got {self.rotation!r}")
+        if self.rotation_head not in ROTATION_HEADS:
+            raise ValueError(
+                f"{where}: rotation_head must be one of {list(ROTATION_HEADS)}, got {self.rotation_head!r}"
+            )
+        if not _is_int(self.crop_size) or self.crop_size < 16 or self.crop_size % 16:
+            raise ValueError(f"{where}: crop_size must be a multiple of 16 (e.g. 64), got {self.crop_size!r}")
 
     @property
     def grid(self) -> int:
@@ -134,15 +155,21 @@ class PPN(nn.Module):
 
     Args:
         config: the architecture (PPN_CONFIGS or ppn_config).
+        rotation_symmetries: with config.rotation_head "crop", per class its (S, 3, 3) model-frame
+            symmetry rotations, identity first (the models_info ones), for the crop head's targets.
+
+    Raises:
+        ValueError: rotation_head "crop" without one entry per class.
 
     Attributes:
         encoder: Darknet19Encoder(config.width, config.embed_dim).
         rotation: block A, 8 conv layers to C * 4 channels (C * 6 for the 6D output).
         translation: block B, 8 conv layers to C * 3 channels.
         confidence: block C, 7 conv layers to C channels.
+        crop_rotation: the CropRotationHead (rotation_head "crop"), else None.
     """
 
-    def __init__(self, config: PPNConfig) -> None:
+    def __init__(self, config: PPNConfig, rotation_symmetries: Sequence[Any] | None = None) -> None:
         super().__init__()
         self.config = config
         c, d, w = config.num_classes, config.embed_dim, config.decoder_width
@@ -155,12 +182,27 @@ class PPN(nn.Module):
             # Identity rotation per class; translation 0; low confidence.
             self.rotation[-1].bias.copy_(torch.tensor(identity).repeat(c))
             self.confidence[-1].bias.fill_(CONF_INIT_BIAS)
+        self.crop_rotation: CropRotationHead | None = None
+        if config.rotation_head == "crop":
+            if rotation_symmetries is None or len(rotation_symmetries) != c:
+                got = None if rotation_symmetries is None else len(rotation_symmetries)
+                raise ValueError(
+                    f"PPN config {config.name!r}: rotation_head 'crop' needs the symmetries of each of the {c} "
+                    f"classes, got {got}"
+                )
+            self.crop_rotation = CropRotationHead(list(rotation_symmetries), size=config.crop_size)
 
-    def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Raw per-cell, per-class outputs for a batch of images.
+    def forward(
+        self, images: torch.Tensor, crops: torch.Tensor | None = None, crop_classes: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Raw per-cell, per-class outputs for a batch of images (and the crop head's, given crops).
 
         Args:
             images: (B, 3, N, N) float RGB in [0, 1], N = config.input_size.
+            crops, crop_classes: with rotation_head "crop", (M, 3, s, s) instance crops and their (M,)
+                class indices (train.crop_rotation.crop_instances); the result then also has
+                "crop_logits" (M, anchors). In the forward pass so that DistributedDataParallel
+                sees the crop head's parameters used.
 
         Returns:
             A dict with, for C classes and S = config.grid:
@@ -184,12 +226,19 @@ class PPN(nn.Module):
         features = self.encoder(images)
         b, c, s = images.shape[0], self.config.num_classes, self.config.grid
         translation = self.translation(features).view(b, c, 3, s, s)
-        return {
+        out = {
             self._rotation_key: self.rotation(features).view(b, c, -1, s, s),
             "offset": translation[:, :, :2],
             "depth": translation[:, :, 2],
             "conf": self.confidence(features).view(b, c, s, s),
         }
+        if crops is not None:
+            if self.crop_rotation is None:
+                raise ValueError(
+                    f"PPN config {self.config.name!r} has no crop head (rotation_head 'grid'); pass no crops"
+                )
+            out["crop_logits"] = self.crop_rotation(crops, crop_classes)
+        return out
 
     def load_weights(self, path: str | Path) -> str:
         """Load a local weight file; nothing is ever downloaded.

@@ -1,0 +1,204 @@
+"""The crop rotation head: ray rotations, allocentric rotations, crops, anchors, targets, decoding, learning."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from synthgen.core.geometry import random_rotations
+from train.crop_rotation import (
+    CROP_MARGIN,
+    CropRotationHead,
+    allocentric_to_egocentric,
+    crop_instances,
+    egocentric_to_allocentric,
+    ray_rotation,
+    rotation_anchors,
+)
+from train.symmetry import geodesic_deg
+
+K = torch.tensor([[500.0, 0.0, 160.0], [0.0, 350.0, 120.0], [0.0, 0.0, 1.0]])  # f_x != f_y: a resized input
+
+
+def rotations(n: int, seed: int = 0) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    return torch.tensor(np.stack([random_rotations(rng) for _ in range(n)]), dtype=torch.float32)
+
+
+def test_the_ray_rotation_takes_the_optical_axis_onto_the_ray_and_is_the_identity_at_the_principal_point():
+    uv = torch.tensor([[160.0, 120.0], [0.0, 0.0], [319.0, 17.0], [40.0, 239.0]])
+    R = ray_rotation(K.expand(4, 3, 3), uv)
+    rays = torch.linalg.solve(K.expand(4, 3, 3), torch.cat([uv, torch.ones(4, 1)], 1).unsqueeze(-1)).squeeze(-1)
+    rays = rays / rays.norm(dim=1, keepdim=True)
+    torch.testing.assert_close(R[:, :, 2], rays, atol=1e-6, rtol=0)
+    torch.testing.assert_close(R[0], torch.eye(3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3).expand(4, 3, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(4), atol=1e-5, rtol=0)
+    # the smallest such rotation: its axis is perpendicular to the optical axis (no roll about it)
+    assert float(geodesic_deg(R[1].double().numpy(), np.eye(3))) == pytest.approx(
+        float(np.degrees(np.arccos(rays[1, 2]))), abs=1e-3
+    )
+
+
+def test_allocentric_and_egocentric_rotations_round_trip():
+    R = rotations(5)
+    R_ray = ray_rotation(K.expand(5, 3, 3), torch.rand(5, 2) * 300)
+    torch.testing.assert_close(allocentric_to_egocentric(egocentric_to_allocentric(R, R_ray), R_ray), R, atol=1e-5,
+                               rtol=0)  # fmt: skip
+
+
+def test_an_object_seen_off_axis_under_the_same_allocentric_rotation_looks_the_same():
+    """Two instances with one allocentric rotation at different rays: the same object-to-ray geometry."""
+    R_allo = rotations(1)[0]
+    uv = torch.tensor([[160.0, 120.0], [300.0, 30.0]])
+    R_ray = ray_rotation(K.expand(2, 3, 3), uv)
+    R_ego = allocentric_to_egocentric(R_allo.expand(2, 3, 3), R_ray)
+    # the direction from the object to the camera, in model coordinates, is the same for both
+    view_dirs = [-(R_ego[i].T @ R_ray[i][:, 2]) for i in range(2)]
+    torch.testing.assert_close(view_dirs[0], view_dirs[1], atol=1e-5, rtol=0)
+
+
+def test_a_crop_is_centred_on_the_projection_and_spans_the_margin_times_the_diameter_on_both_axes():
+    """A disc of a sphere's projected size, drawn under f_x != f_y, fills 1 / CROP_MARGIN of the crop on both axes."""
+    H, W, size, diameter = 240, 320, 64, 0.04
+    t = torch.tensor([[0.03, -0.02, 0.5]])
+    u = float(K[0, 0] * t[0, 0] / t[0, 2] + K[0, 2])
+    v = float(K[1, 1] * t[0, 1] / t[0, 2] + K[1, 2])
+    rx, ry = float(K[0, 0]) * diameter / 2 / 0.5, float(K[1, 1]) * diameter / 2 / 0.5
+    yy, xx = np.mgrid[0:H, 0:W]
+    disc = ((xx - u) / rx) ** 2 + ((yy - v) / ry) ** 2 <= 1.0
+    image = torch.zeros(1, 3, H, W)
+    image[0, :, torch.from_numpy(disc)] = 1.0
+    crops, R_ray = crop_instances(image, torch.tensor([0]), K[None], t, diameter, size)
+    mask = crops[0, 0].numpy() > 0.5
+    rows, cols = np.nonzero(mask)
+    expected = size / CROP_MARGIN
+    assert cols.max() - cols.min() + 1 == pytest.approx(expected, abs=2.0)
+    assert rows.max() - rows.min() + 1 == pytest.approx(expected, abs=2.0)
+    assert (cols.min() + cols.max()) / 2 == pytest.approx((size - 1) / 2, abs=1.0)
+    assert (rows.min() + rows.max()) / 2 == pytest.approx((size - 1) / 2, abs=1.0)
+    torch.testing.assert_close(R_ray, ray_rotation(K[None], torch.tensor([[u, v]])), atol=1e-5, rtol=0)
+
+
+def test_jittered_crops_stay_within_the_jitter_and_uint8_images_are_scaled():
+    images = torch.full((1, 3, 240, 320), 255, dtype=torch.uint8)
+    t = torch.tensor([[0.0, 0.0, 0.4]]).expand(50, 3)
+    gen = torch.Generator().manual_seed(0)
+    crops, R_ray = crop_instances(images, torch.zeros(50, dtype=torch.long), K.expand(50, 3, 3), t, 0.03, 32,
+                                  jitter=0.1, generator=gen)  # fmt: skip
+    assert crops.shape == (50, 3, 32, 32) and float(crops.max()) == pytest.approx(1.0)
+    angles = geodesic_deg(R_ray.double().numpy(), np.eye(3))
+    # the centre moves by at most 10% of a side of 1.25 * f * 0.03 / 0.4 px
+    limit = np.degrees(np.arctan(0.1 * CROP_MARGIN * 0.03 / 0.4 * np.sqrt(2)))
+    assert 0 < angles.max() <= limit + 1e-3
+
+
+def rotz(deg: float) -> torch.Tensor:
+    a = np.radians(deg)
+    return torch.tensor(
+        [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]], dtype=torch.float32
+    )
+
+
+def test_the_anchors_are_rotations_that_cover_so3_within_14_degrees():
+    A = rotation_anchors(4096)
+    torch.testing.assert_close(A @ A.transpose(1, 2), torch.eye(3).expand(4096, 3, 3), atol=1e-5, rtol=0)
+    assert torch.allclose(torch.linalg.det(A), torch.ones(4096), atol=1e-5)
+    torch.testing.assert_close(rotation_anchors(4096), A)  # deterministic: a checkpoint's logits keep their meaning
+    R = rotations(1000, seed=1)
+    cos = ((torch.einsum("bij,nij->bn", R, A) - 1) / 2).clamp(-1, 1)
+    nearest = torch.rad2deg(torch.acos(cos.max(dim=1).values))
+    assert float(nearest.max()) < 14.0 and float(nearest.median()) < 9.0
+
+
+def test_the_soft_target_peaks_at_the_true_rotation_and_splits_over_listed_symmetries():
+    head = CropRotationHead([np.eye(3)[None], np.stack([np.eye(3), rotz(180).double().numpy()])], size=16)
+    R = rotations(3, seed=2)
+    for k in (0, 1):
+        target = head.targets(R, torch.full((3,), k))
+        torch.testing.assert_close(target.sum(dim=1), torch.ones(3))
+        best = head.anchors[target.argmax(dim=1)].double().numpy()
+        err = geodesic_deg(best, R.double().numpy())
+        if k == 1:  # either of the two equivalent poses
+            err = np.minimum(err, geodesic_deg(best, (R @ rotz(180)).double().numpy()))
+        assert float(np.max(err)) < 14.0
+    # class 1 lists a half turn about z: R and R Rz(180) carry equal mass
+    target = head.targets(R[:1], torch.tensor([1]))[0]
+    near = [
+        geodesic_deg(head.anchors.double().numpy(), (R[0] @ S).double().numpy()) < 45 for S in (torch.eye(3), rotz(180))
+    ]
+    assert float(target[torch.from_numpy(near[0])].sum()) == pytest.approx(
+        float(target[torch.from_numpy(near[1])].sum()), rel=0.05
+    )
+    assert float(target[torch.from_numpy(near[0] | near[1])].sum()) > 0.95
+
+
+def test_decoding_refines_between_anchors_and_turns_the_rotation_into_the_camera_frame():
+    head = CropRotationHead([np.eye(3)[None]], size=16)
+    R = rotations(20, seed=4)
+    logits = head.targets(R, torch.zeros(20, dtype=torch.long)).clamp_min(1e-30).log()
+    decoded = head.decode(logits)
+    err = geodesic_deg(decoded.double().numpy(), R.double().numpy())
+    best = head.anchors[logits.argmax(dim=1)]
+    err_best = geodesic_deg(best.double().numpy(), R.double().numpy())
+    assert err.max() < 3.0 and err.mean() < err_best.mean()
+    R_ray = ray_rotation(K.expand(20, 3, 3), torch.rand(20, 2, generator=torch.Generator().manual_seed(0)) * 300)
+    head.forward = lambda crops, classes: logits  # the decoding alone, for these logits
+    torch.testing.assert_close(head.rotation(torch.zeros(20, 3, 16, 16), torch.zeros(20, dtype=torch.long), R_ray),
+                               R_ray @ decoded, atol=1e-5, rtol=0)  # fmt: skip
+
+
+def test_the_head_learns_the_in_plane_turn_of_an_asymmetric_pattern_in_a_few_steps():
+    """Real training steps: an L-shaped mark turned by 0, 90, 180 or 270 degrees about the view axis."""
+    torch.manual_seed(0)
+    base = torch.zeros(3, 16, 16)
+    base[:, 2:14, 3:6] = 1.0  # the L's stem
+    base[:, 11:14, 3:12] = 1.0  # its foot
+    turns = [0, 90, 180, 270]
+    crops = torch.stack([torch.rot90(base, k=-k, dims=(1, 2)) for k in range(4)])  # clockwise on screen = +z (y down)
+    R_allo = torch.stack([rotz(a) for a in turns])
+    head = CropRotationHead([np.eye(3)[None]], size=16, width=4, anchors=512)
+    optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
+    classes = torch.zeros(16, dtype=torch.long)
+    for _ in range(60):
+        pick = torch.randint(4, (16,))
+        loss = head.loss(crops[pick] + 0.05 * torch.randn(16, 3, 16, 16), classes, R_allo[pick])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    head.eval()
+    with torch.no_grad():
+        decoded = head.decode(head(crops, classes[:4]))
+    err = geodesic_deg(decoded.double().numpy(), R_allo.double().numpy())
+    assert err.max() < 20.0, err
+
+
+def test_a_crop_head_ppn_gives_its_detections_the_crop_heads_rotation_at_their_own_translation():
+    from tests.test_rotation_options import context, one_cube_batch
+    from train.__main__ import _with_method_options
+    from train.methods.ppn import SPEC
+    from train.run_folder import TrainSettings
+
+    torch.manual_seed(0)
+    settings = _with_method_options(TrainSettings(loss_points=200), {"input_size": 64, "rotation_head": "crop",
+                                                                      "crop_size": 32})  # fmt: skip
+    method = SPEC.build(SPEC.new_config(settings, 1), context(settings))
+    head = method.model.crop_rotation
+    assert head is not None and method.log_fields[-1] == "crop_rot"
+    with torch.no_grad():
+        method.model.confidence[-1].bias.fill_(4.0)  # every cell detects
+        head.net.head[-1].bias.copy_(torch.randn(head.net.head[-1].bias.shape) * 5)
+    method.model.eval()
+    batch = one_cube_batch(64)
+    prediction = method.predict(batch["image"], batch["K"])
+    dets = prediction.detections[0]
+    assert dets
+    d = dets[0]
+    diameter = method.objects.classes[0].diameter
+    crops, R_ray = crop_instances(batch["image"][:1], torch.tensor([0]), batch["K"][:1], d.t[None], diameter, 32)
+    with torch.no_grad():
+        expected = head.rotation(crops, torch.tensor([0]), R_ray)[0]
+    torch.testing.assert_close(d.R, expected, atol=1e-5, rtol=0)
+    gx, gy = d.cell
+    assert float(geodesic_deg(d.R.double().numpy(), prediction.raw.R[0, 0, gy, gx].double().numpy())) > 1.0
