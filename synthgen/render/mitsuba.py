@@ -48,6 +48,7 @@ __all__ = [
     "MitsubaRenderer",
     "camera_geometry",
     "choose_variant",
+    "smooth_normals",
 ]
 
 VARIANT_ENV = "SYNTHGEN_MITSUBA_VARIANT"
@@ -176,7 +177,7 @@ _mesh_cache: dict[Path, _MeshData] = {}
 _GREY_SRGB = 180  # colour of a mesh with neither texture nor vertex colours (AssetMesh.vertex_rgb)
 
 
-def _smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted vertex normals; vertices split along UV seams share one normal."""
     key = np.round(vertices / 1e-9).astype(np.int64)
     _, inverse = np.unique(key, axis=0, return_inverse=True)
@@ -219,7 +220,7 @@ def _load_mesh(folder: str, where: str) -> _MeshData:
         _mesh_cache[path] = _MeshData(
             path=path,
             vertices=mesh.vertices,
-            normals=_smooth_normals(mesh.vertices, mesh.faces),
+            normals=smooth_normals(mesh.vertices, mesh.faces),
             faces=mesh.faces.astype(np.uint32),
             texcoords=texcoords,
             textured=textured,
@@ -284,6 +285,11 @@ class MitsubaRenderer:
         self._sensors: dict[tuple[Any, ...], tuple[Any, Any]] = {}  # camera -> (RGB, exact) sensors
         self._integrators: tuple[Any, Any] | None = None  # (path, aov)
 
+    @property
+    def mi(self) -> Any:
+        """The mitsuba module with this renderer's variant set (for code that builds its own scenes)."""
+        return self._mi
+
     def close(self) -> None:
         """Drop this renderer's Mitsuba objects (the numpy mesh cache is per process)."""
         self._sensors.clear()
@@ -291,7 +297,7 @@ class MitsubaRenderer:
 
     # ---------------------------------------------------------------- scene parts
 
-    def _new_mesh(
+    def new_mesh(
         self, name: str, arrays: dict[str, Any], bsdf: Any = None, vertex_color: np.ndarray | None = None
     ) -> Any:
         """A Mitsuba mesh from flat numpy buffers: vertex_positions, faces, optional
@@ -354,7 +360,7 @@ class MitsubaRenderer:
         }
         if data.texcoords is not None:
             arrays["vertex_texcoords"] = data.texcoords.ravel()
-        return self._new_mesh(f"object_{k}", arrays, bsdf, vertex_color=None if data.textured else color)
+        return self.new_mesh(f"object_{k}", arrays, bsdf, vertex_color=None if data.textured else color)
 
     def _light(self, light: LightSpec, camera: CameraSpec, world: np.ndarray) -> dict[str, Any]:
         """A point light, or a sphere emitter when the sphere cannot be seen by the camera
@@ -510,7 +516,7 @@ class MitsubaRenderer:
             # One merged world-frame mesh: prim_index is then a global triangle index.
             starts = np.cumsum([0] + [len(d.vertices) for d in datas[:-1]], dtype=np.uint32)
             faces = [d.faces + start for d, start in zip(datas, starts, strict=True)]
-            merged = self._new_mesh(
+            merged = self.new_mesh(
                 "all_objects",
                 {"vertex_positions": np.concatenate(positions).astype(np.float32).ravel(),
                  "faces": np.concatenate(faces).ravel()},
