@@ -224,13 +224,9 @@ class CropRenderer:
         return self._models[key]
 
     def _mesh(self, model: _ClassModel, positions: np.ndarray, normals: np.ndarray) -> Any:
-        arrays = {
-            "vertex_positions": positions.astype(np.float32).ravel(),
-            "faces": model.faces.ravel(),
-            "vertex_normals": normals.astype(np.float32).ravel(),
-        }
-        if model.texcoords is not None:
-            arrays["vertex_texcoords"] = model.texcoords.ravel()
+        from synthgen.render.mitsuba import mesh_arrays
+
+        arrays = mesh_arrays(positions, model.faces, normals, model.texcoords)
         return self._backend.new_mesh("object", arrays, model.bsdf, vertex_color=model.vertex_color)
 
     def _scene(self, mesh: Any, light_position: np.ndarray, light_intensity: float) -> Any:

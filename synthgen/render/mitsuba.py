@@ -48,6 +48,7 @@ __all__ = [
     "MitsubaRenderer",
     "camera_geometry",
     "choose_variant",
+    "mesh_arrays",
     "smooth_normals",
 ]
 
@@ -175,6 +176,20 @@ class _MeshData:
 
 _mesh_cache: dict[Path, _MeshData] = {}
 _GREY_SRGB = 180  # colour of a mesh with neither texture nor vertex colours (AssetMesh.vertex_rgb)
+
+
+def mesh_arrays(
+    positions: np.ndarray, faces: np.ndarray, normals: np.ndarray, texcoords: np.ndarray | None
+) -> dict[str, np.ndarray]:
+    """The flat buffers `MitsubaRenderer.new_mesh` takes: float32 positions and normals, the faces, texcoords if any."""
+    arrays = {
+        "vertex_positions": positions.astype(np.float32).ravel(),
+        "faces": faces.ravel(),
+        "vertex_normals": normals.astype(np.float32).ravel(),
+    }
+    if texcoords is not None:
+        arrays["vertex_texcoords"] = texcoords.ravel()
+    return arrays
 
 
 def smooth_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -353,13 +368,7 @@ class MitsubaRenderer:
         # n @ A^-1 = n @ R^T world^-1, and world is diagonal.
         normals = (data.normals @ obj.R_array.T) / np.diag(world)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
-        arrays = {
-            "vertex_positions": positions.astype(np.float32).ravel(),
-            "faces": data.faces.ravel(),
-            "vertex_normals": normals.astype(np.float32).ravel(),
-        }
-        if data.texcoords is not None:
-            arrays["vertex_texcoords"] = data.texcoords.ravel()
+        arrays = mesh_arrays(positions, data.faces, normals, data.texcoords)
         return self.new_mesh(f"object_{k}", arrays, bsdf, vertex_color=None if data.textured else color)
 
     def _light(self, light: LightSpec, camera: CameraSpec, world: np.ndarray) -> dict[str, Any]:

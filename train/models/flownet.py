@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from train.models.darknet import scale_channels
-from train.models.resnet import load_state_dict_file
+from train.models.weights import load_state_dict_file
 
 __all__ = ["FLOWNET_MEAN", "FLOW_DIV", "FlowNetS", "load_flownets_weights"]
 

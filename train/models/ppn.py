@@ -22,7 +22,7 @@ rotation for detections (train.methods.ppn).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -32,6 +32,7 @@ from torch import nn
 
 from train.crop_rotation import CropRotationHead
 from train.models.darknet import ConvBNLeaky, Darknet19Encoder, load_darknet_weights, scale_channels
+from train.models.weights import load_state_dict_file
 
 __all__ = ["PPN", "PPN_CONFIGS", "ROTATIONS", "ROTATION_HEADS", "PPNConfig", "count_parameters", "ppn_config"]
 
@@ -245,7 +246,7 @@ class PPN(nn.Module):
 
         A `.weights` file is Darknet's format and fills the encoder only (load_darknet_weights);
         anything else is a PyTorch file (torch.load, weights_only) holding a state dict of the
-        whole PPN, bare or under a "model" key, loaded strictly.
+        whole PPN, bare or under a "model" or "state_dict" key, loaded strictly (train.models.weights).
 
         Args:
             path: the weight file.
@@ -262,46 +263,18 @@ class PPN(nn.Module):
         if path.suffix.lower() == ".weights":
             count = load_darknet_weights(self.encoder, path)
             return f"loaded {count} Darknet conv layers into the encoder from {path}"
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such weight file")
-        try:
-            loaded = torch.load(path, map_location="cpu", weights_only=True)
-        except OSError:
-            raise
-        except Exception as err:  # a non-checkpoint file fails in many ways inside the unpickler
-            raise ValueError(
-                f"{path}: not a PyTorch weight file ({err.__class__.__name__}: {str(err).splitlines()[0]}); "
-                "give a state dict saved with torch.save, or a Darknet file named *.weights"
-            ) from err
-        if isinstance(loaded, Mapping) and "model" in loaded:
-            loaded = loaded["model"]
-        if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
-            raise ValueError(
-                f"{path}: expected a state dict (name -> tensor) or a dict with a 'model' state dict, "
-                f"got {type(loaded).__name__}"
-            )
-        own = self.state_dict()
-        missing = [k for k in own if k not in loaded]
-        unexpected = [k for k in loaded if k not in own]
-        wrong_shape = [
-            f"{k} {tuple(loaded[k].shape)} vs {tuple(v.shape)}"
-            for k, v in own.items()
-            if k in loaded and loaded[k].shape != v.shape
-        ]
-        if missing or unexpected or wrong_shape:
-            problems = []
-            for label, keys in (("missing keys", missing), ("unexpected keys", unexpected), ("shapes", wrong_shape)):
-                if keys:
-                    more = f" and {len(keys) - 5} more" if len(keys) > 5 else ""
-                    problems.append(f"{label} ({len(keys)}): {', '.join(keys[:5])}{more}")
-            raise ValueError(
-                f"{path}: the checkpoint does not match PPN config {self.config.name!r} "
-                f"(num_classes={self.config.num_classes}, rotation={self.config.rotation!r}): {'; '.join(problems)}. "
-                "It was probably trained with a different --config, --rotation or number of classes; "
-                "pass the same ones"
-            )
-        self.load_state_dict(loaded, strict=True)
-        return f"loaded {len(loaded)} tensors into PPN {self.config.name!r} from {path}"
+        label = (
+            f"PPN config {self.config.name!r} (num_classes={self.config.num_classes}, "
+            f"rotation={self.config.rotation!r}, rotation_head={self.config.rotation_head!r})"
+        )
+        return load_state_dict_file(
+            self,
+            path,
+            label=label,
+            fix="It was probably trained with a different --config, --rotation, --rotation-head or number of "
+            "classes; pass the same ones",
+            not_weights_hint="give a state dict saved with torch.save, or a Darknet file named *.weights",
+        )
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -22,13 +22,13 @@ which the fc holds 513,000. `num_classes=None` leaves out avgpool and fc (an enc
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from train.models.darknet import scale_channels
+from train.models.weights import load_state_dict_file
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -37,7 +37,6 @@ __all__ = [
     "BasicBlock",
     "ResNet18",
     "load_resnet18_weights",
-    "load_state_dict_file",
 ]
 
 # The input normalisation of torchvision's ImageNet weights, for RGB in [0, 1].
@@ -46,7 +45,6 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 RESNET18_CHANNELS = (64, 128, 256, 512)  # layer1..layer4 at width 1
 BLOCKS_PER_LAYER = 2
 IMAGENET_CLASSES = 1000
-_MAX_KEYS_LISTED = 5
 
 
 class BasicBlock(nn.Module):
@@ -153,77 +151,6 @@ class ResNet18(nn.Module):
         if self.fc is None:
             return x
         return self.fc(torch.flatten(self.avgpool(x), 1))
-
-
-def load_state_dict_file(
-    model: nn.Module, path: str | Path, *, label: str, fix: str, ignore: Callable[[str], bool] | None = None
-) -> str:
-    """Load a local PyTorch state dict file into `model` strictly; nothing is ever downloaded.
-
-    The file (torch.load, weights_only=True) holds a state dict (name -> tensor), bare or under a
-    "state_dict" or "model" key (other entries of such a dict, e.g. "arch", are ignored). Keys
-    for which `ignore` is true are dropped first. A BatchNorm `num_batches_tracked` counter the
-    file lacks (checkpoints older than PyTorch 0.4.1) keeps the model's value; every other key
-    must match in name and shape. Nothing changes unless the whole file matches.
-
-    Args:
-        model: the module to fill.
-        path: the weight file.
-        label: what the model is, for messages ("ResNet18 width=0.25").
-        fix: the end of a mismatch message: what the user should do.
-        ignore: a predicate on the file's keys, for tensors deliberately left out of the model.
-
-    Returns:
-        A one-line description of what was loaded, for the log.
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: not a PyTorch weight file, or its tensors do not match the model (the message
-            lists the missing, unexpected and wrong-shape keys, at most 5 of each, and ends with `fix`).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such weight file")
-    try:
-        loaded = torch.load(path, map_location="cpu", weights_only=True)
-    except OSError:
-        raise
-    except Exception as err:  # a non-checkpoint file fails in many ways inside the unpickler
-        raise ValueError(
-            f"{path}: not a PyTorch weight file ({err.__class__.__name__}: {str(err).splitlines()[0]}); "
-            "give a state dict saved with torch.save"
-        ) from err
-    if isinstance(loaded, Mapping):
-        for key in ("state_dict", "model"):
-            if isinstance(loaded.get(key), Mapping):
-                loaded = loaded[key]
-                break
-    if not isinstance(loaded, Mapping) or not all(isinstance(v, torch.Tensor) for v in loaded.values()):
-        raise ValueError(
-            f"{path}: expected a state dict (name -> tensor), bare or under a 'state_dict' or 'model' key, "
-            f"got {type(loaded).__name__}"
-        )
-    state = {k: v for k, v in loaded.items() if ignore is None or not ignore(k)}
-    own = model.state_dict()
-    for key, value in own.items():
-        if key.endswith("num_batches_tracked") and key not in state:
-            state[key] = value
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    wrong_shape = [
-        f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}"
-        for k, v in own.items()
-        if k in state and state[k].shape != v.shape
-    ]
-    if missing or unexpected or wrong_shape:
-        problems = []
-        for name, keys in (("missing keys", missing), ("unexpected keys", unexpected), ("shapes", wrong_shape)):
-            if keys:
-                more = f" and {len(keys) - _MAX_KEYS_LISTED} more" if len(keys) > _MAX_KEYS_LISTED else ""
-                problems.append(f"{name} ({len(keys)}): {', '.join(keys[:_MAX_KEYS_LISTED])}{more}")
-        raise ValueError(f"{path}: the weights do not match {label}: {'; '.join(problems)}. {fix}")
-    model.load_state_dict(state, strict=True)
-    return f"loaded {len(state)} tensors into {label} from {path}"
 
 
 def load_resnet18_weights(model: ResNet18, path: str | Path) -> str:
