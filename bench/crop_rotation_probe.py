@@ -83,8 +83,19 @@ def main() -> None:
         help="classify over this many rotation anchors (soft targets) instead of regressing",
     )
     ap.add_argument("--sigma-deg", type=float, default=15.0, help="width of the soft anchor targets")
+    ap.add_argument("--jitter", type=float, default=0.1, help="training crop jitter (fraction of the side)")
     ap.add_argument("--out", type=Path, default=None, help="write the curve as JSON here")
+    ap.add_argument(
+        "--into-run",
+        nargs=2,
+        type=Path,
+        metavar=("RUN", "NEW_RUN"),
+        help="with --bins 4096: copy the --rotation-head crop run RUN to NEW_RUN with this probe's network as its "
+        "crop head (its checkpoints' crop_rotation.net.*), for `python -m train eval --run NEW_RUN`",
+    )
     args = ap.parse_args()
+    if args.into_run and args.bins != 4096:
+        ap.error("--into-run needs --bins 4096, the crop head's anchors")
     torch.manual_seed(0)
     info = json.loads((args.data / "models" / "models_info.json").read_text())
     diameter_m = float(next(iter(info.values()))["diameter"]) / 1000.0
@@ -155,7 +166,7 @@ def main() -> None:
         pick = train_ids[torch.randint(len(train_ids), (args.batch,))]
         t = train["t"][pick]
         crops, R_ray = crop_instances(
-            train["images"], train["idx"][pick], train["K"][pick], t, diameter_m, args.crop, jitter=0.1
+            train["images"], train["idx"][pick], train["K"][pick], t, diameter_m, args.crop, jitter=args.jitter
         )
         target = train["R"][pick] if args.egocentric else egocentric_to_allocentric(train["R"][pick], R_ray)
         out = net(crops)
@@ -174,6 +185,30 @@ def main() -> None:
         step += 1
     if args.out:
         args.out.write_text(json.dumps(curve, indent=1))
+    if args.into_run:
+        into_run(net, *args.into_run)
+
+
+def into_run(net: torch.nn.Module, run: Path, new_run: Path) -> None:
+    """Copy a crop-head PPN run with `net` as its crop head's network, in every checkpoint."""
+    import shutil
+
+    if new_run.exists():
+        raise SystemExit(f"{new_run} exists; give a new folder")
+    shutil.copytree(run, new_run, ignore=shutil.ignore_patterns("eval", "predictions.png"))
+    for path in sorted((new_run / "checkpoints").glob("*.pt")):
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        model = checkpoint["model"]
+        head = {k: v for k, v in net.state_dict().items()}
+        missing = [k for k in head if f"crop_rotation.net.{k}" not in model]
+        if missing:
+            raise SystemExit(
+                f"{path}: no crop head with these keys ({missing[:3]}...); was it a --rotation-head crop run?"
+            )
+        for key, value in head.items():
+            model[f"crop_rotation.net.{key}"] = value
+        torch.save(checkpoint, path)
+        print(f"{path}: crop head replaced by the probe's network")
 
 
 if __name__ == "__main__":

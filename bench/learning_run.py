@@ -89,12 +89,12 @@ def main() -> None:
         log = list(csv.DictReader(f))
     train_rows = [r for r in log if r["kind"] == "train"]
     last = dict(train_rows[-1])
-    import torch
+    from train.methods.ppn import OPTION_KEYS
+    from train.run_folder import load_checkpoint
 
-    last["step"] = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)["state"]["step"]
+    last["step"] = load_checkpoint(run / "checkpoints" / "last.pt")["state"]["step"]
     s = meta["settings"]
-    options = {k: v for k, v in meta.get("method_config", {}).items() if k in ("rotation", "rot_loss_weight",
-               "pose_weights", "sym_early", "input_size")}  # fmt: skip
+    options = {k: v for k, v in meta.get("method_config", {}).items() if k in OPTION_KEYS}
     heading = f"## Learning run: tiny PPN on rendered {args.dataset.replace('_', ' ')} (bench/learning_run.py)"
     source = SOURCE[args.dataset]
     scene = args.scene or f"scenes/{args.dataset}.yaml"
