@@ -33,8 +33,12 @@ ALLOWED: dict[str, set[str]] = {
     },
 }
 # The trainer reads datasets; it never draws with, samples from or renders through synthgen.
-# train.demo, the end-to-end job, is the one module that drives every stage.
+# train.demo, the end-to-end job, is the one module that drives every stage. train.crop_render, the
+# refinement's renderer in the loop, is the one that renders: through synthgen's Mitsuba backend and
+# its scene specs (camera, material), so a refinement crop looks like the dataset's renders.
 TRAIN_ALLOWED = {"synthgen", "synthgen.core", "synthgen.assets", "synthgen.dataset"}
+TRAIN_RENDERER = "train.crop_render"
+TRAIN_RENDERER_ALLOWED = TRAIN_ALLOWED | {"synthgen.render", "synthgen.scene"}
 TOP_LEVEL = {"synthgen.cli", "synthgen.qa"}  # entry points: may import any stage, imported by no stage
 
 
@@ -146,7 +150,9 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
                 bad.append(f"{a} -> {b} ({pa} may import only {sorted(ALLOWED[pa]) or 'nothing'})")
             elif pb in TOP_LEVEL and pa != "train":
                 bad.append(f"{a} -> {b} ({pb} is an entry point; no stage imports it)")
-            elif pa == "train" and a != "train.demo" and pb not in TRAIN_ALLOWED:
+            elif pa == "train" and a == TRAIN_RENDERER and pb not in TRAIN_RENDERER_ALLOWED:
+                bad.append(f"{a} -> {b} (the trainer's renderer imports only {sorted(TRAIN_RENDERER_ALLOWED)})")
+            elif pa == "train" and a not in ("train.demo", TRAIN_RENDERER) and pb not in TRAIN_ALLOWED:
                 bad.append(f"{a} -> {b} (the trainer imports only {sorted(TRAIN_ALLOWED)})")
     return bad
 
