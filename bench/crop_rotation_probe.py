@@ -27,11 +27,11 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from train.crop_rotation import (  # noqa: E402
+    CropRotationHead,
     CropRotationNet,
     allocentric_to_egocentric,
     crop_instances,
     egocentric_to_allocentric,
-    rotation_anchors,
 )
 from train.data import ShardStream  # noqa: E402
 from train.geometry import rotation_6d_to_matrix  # noqa: E402
@@ -110,14 +110,15 @@ def main() -> None:
     )
     train_ids = torch.nonzero(keep).squeeze(1)
     G = torch.from_numpy(cube_rotations()).float()
-    A = rotation_anchors(args.bins) if args.bins else None
     net = CropRotationNet(outputs=args.bins if args.bins else 6 + (len(G) if args.group else 0))
-    sigma = np.radians(args.sigma_deg)
+
+    # the trainer's head, for its soft targets (an asymmetric class: the die's pips break the cube's symmetry)
+    targets_of = CropRotationHead([np.eye(3)[None]], anchors=args.bins, sigma_deg=args.sigma_deg) if args.bins else None
+
+    A = targets_of.anchors if args.bins else None
 
     def anchor_targets(R: torch.Tensor) -> torch.Tensor:
-        cos = ((torch.einsum("bij,nij->bn", R, A) - 1) / 2).clamp(-1, 1)
-        w = torch.exp(-(torch.acos(cos) ** 2) / (2 * sigma**2))
-        return w / w.sum(dim=1, keepdim=True)
+        return targets_of.targets(R, torch.zeros(len(R), dtype=torch.long))
 
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     group = cube_rotations()

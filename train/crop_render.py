@@ -244,18 +244,12 @@ class CropRenderer:
         )
 
     def _sensor(self, K: np.ndarray, size: int, to_world: np.ndarray) -> Any:
-        from synthgen.render.mitsuba import NEAR_CLIP, camera_geometry
+        from synthgen.render.mitsuba import camera_geometry, perspective_sensor
 
         geo = camera_geometry(CameraSpec(size, size, tuple(K.ravel().tolist())))
         return self._mi.load_dict(
             {
-                "type": "perspective",
-                "fov": geo.fov_x_deg,
-                "fov_axis": "x",
-                "principal_point_offset_x": geo.principal_point_offset[0],
-                "principal_point_offset_y": geo.principal_point_offset[1],
-                "near_clip": NEAR_CLIP,
-                "to_world": self._mi.ScalarTransform4f(to_world.tolist()),
+                **perspective_sensor(self._mi, geo, to_world),
                 "film": {
                     "type": "hdrfilm",
                     "width": size,

@@ -49,6 +49,7 @@ __all__ = [
     "camera_geometry",
     "choose_variant",
     "mesh_arrays",
+    "perspective_sensor",
     "smooth_normals",
 ]
 
@@ -176,6 +177,19 @@ class _MeshData:
 
 _mesh_cache: dict[Path, _MeshData] = {}
 _GREY_SRGB = 180  # colour of a mesh with neither texture nor vertex colours (AssetMesh.vertex_rgb)
+
+
+def perspective_sensor(mi: Any, geo: CameraGeometry, to_world: np.ndarray) -> dict[str, Any]:
+    """A Mitsuba perspective sensor dict (no film, no sampler) for a camera's geometry, placed by `to_world` (4x4)."""
+    return {
+        "type": "perspective",
+        "fov": geo.fov_x_deg,
+        "fov_axis": "x",
+        "principal_point_offset_x": geo.principal_point_offset[0],
+        "principal_point_offset_y": geo.principal_point_offset[1],
+        "near_clip": NEAR_CLIP,
+        "to_world": mi.ScalarTransform4f(np.asarray(to_world).tolist()),
+    }
 
 
 def mesh_arrays(
@@ -414,13 +428,7 @@ class MitsubaRenderer:
                 else:
                     sampler = {"type": "independent", "sample_count": 1}
                 sensor = {
-                    "type": "perspective",
-                    "fov": geo.fov_x_deg,
-                    "fov_axis": "x",
-                    "principal_point_offset_x": geo.principal_point_offset[0],
-                    "principal_point_offset_y": geo.principal_point_offset[1],
-                    "near_clip": NEAR_CLIP,
-                    "to_world": mi.ScalarTransform4f(geo.sensor_to_world.tolist()),
+                    **perspective_sensor(mi, geo, geo.sensor_to_world),
                     "film": film,
                     "sampler": sampler,
                 }

@@ -99,10 +99,7 @@ def class_symmetry_rotations(objects: ObjectSet) -> torch.Tensor:
     The rotation parts of train.objects.ObjectClass.symmetries (continuous symmetries discretised);
     a class without symmetries has the identity alone (and identities as padding).
     """
-    per_class = [
-        np.concatenate([np.eye(3)[None], np.asarray(c.symmetries, np.float64).reshape(-1, 4, 4)[:, :3, :3]])
-        for c in objects.classes
-    ]
+    per_class = [_with_identity(c.symmetries) for c in objects.classes]
     n = max(len(r) for r in per_class)
     padded = [np.concatenate([r, np.broadcast_to(np.eye(3), (n - len(r), 3, 3))]) for r in per_class]
     return torch.from_numpy(np.stack(padded).astype(np.float32))
