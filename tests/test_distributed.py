@@ -110,7 +110,12 @@ def test_two_ranks_train_disjoint_samples_to_identical_weights_and_resume(datase
     assert ends[0]["state_sha256"] == ends[1]["state_sha256"]  # identical parameters (and buffers)
     saved = {rank: [r["step"] for r in records(trace, rank) if "saved" in r] for rank in range(RANKS)}
     assert planned in saved[0] and 2 * planned in saved[0] and saved[1] == []  # rank 0 alone checkpoints
-    assert load_checkpoint(run / "checkpoints" / "last.pt")["state"]["step"] == 2 * planned
+    last = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert last["state"]["step"] == 2 * planned
+    # the crop head (a new run's crop_schedule "constant") kept the base rate; the rest decayed
+    groups = {g["name"]: g for g in last["optimiser"]["param_groups"]}
+    assert set(groups) == {"ppn", "crop_head"} and groups["crop_head"]["schedule"] == "constant"
+    assert groups["crop_head"]["lr"] == TrainSettings().lr > groups["ppn"]["lr"]
     assert not list(run.rglob(TEMP_GLOB))
     assert json.loads((run / "run.json").read_text())["world_size"] == RANKS
 

@@ -17,6 +17,7 @@ from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaterni
 from train.__main__ import _check_resume_options, _parser, _with_method_options
 from train.decode import PPNPoses, decode_poses
 from train.geometry import matrix_to_quaternion, matrix_to_rotation_6d, rotation_6d_to_matrix
+from train.loop import _load_optimiser, _optimiser
 from train.losses import PPNLossOptions, ppn_loss, rotation_loss
 from train.methods.base import MethodContext, StepInfo
 from train.methods.ppn import SPEC, PPNMethod, class_symmetry_rotations, config_changes, split_config
@@ -289,8 +290,9 @@ def test_a_method_config_without_the_new_keys_loads_with_the_old_behaviour():
     assert {k: new[k] for k in OLD_TINY_CONFIG} == OLD_TINY_CONFIG
     assert {k: new[k] for k in set(new) - set(OLD_TINY_CONFIG)} == {
         "rotation": "quat", "pose_weights": [1.0, 1.0], "rot_loss_weight": 0.0, "sym_early": 0.0,
-        "rotation_head": "grid", "crop_size": 64,
+        "rotation_head": "grid", "crop_size": 64, "crop_schedule": "constant",
     }  # fmt: skip
+    assert split_config(OLD_TINY_CONFIG)[0].crop_schedule == "run"  # a stored run without the key
     assert config_changes(OLD_TINY_CONFIG, {"input_size": None, "rotation": "quat", "pose_weights": [1, 1]}) == []
 
 
@@ -330,3 +332,33 @@ def test_resuming_with_other_ppn_options_is_an_error_naming_them(tmp_path):
         _check_resume_options(str(tmp_path), {**same, "rotation": "6d"})
     with pytest.raises(RunError, match="input_size: 320 -> 416"):
         _check_resume_options(str(tmp_path), {**same, "input_size": 416})
+
+
+def test_the_crop_head_gets_its_own_parameter_group_only_with_the_constant_schedule():
+    def groups(options):
+        method = SPEC.build(SPEC.new_config(_with_method_options(TrainSettings(), options), 1), context())
+        return method, method.parameter_groups()
+
+    method, [one] = groups({"rotation_head": "crop", "crop_size": 32, "crop_schedule": "run"})
+    assert (one.name, one.schedule) == ("ppn", "cosine") and len(one.params) == len(list(method.model.parameters()))
+    method, [one] = groups({})  # the grid head: nothing to split
+    assert len(one.params) == len(list(method.model.parameters()))
+    method, [ppn, head] = groups({"rotation_head": "crop", "crop_size": 32})  # the new-run default
+    assert (ppn.schedule, head.name, head.schedule) == ("cosine", "crop_head", "constant")
+    ids = [id(p) for p in (*ppn.params, *head.params)]
+    assert len(ids) == len(set(ids)) and set(ids) == {id(p) for p in method.model.parameters()}
+    assert {id(p) for p in head.params} == {id(p) for p in method.model.crop_rotation.parameters()}
+
+
+def test_resuming_a_checkpoint_with_other_parameter_groups_is_an_error_naming_them(tmp_path):
+    def optimiser(options):
+        method = SPEC.build(SPEC.new_config(_with_method_options(TrainSettings(), options), 1), context())
+        return _optimiser(method, method.model, TrainSettings())
+
+    two = optimiser({"rotation_head": "crop", "crop_size": 32})
+    one = optimiser({"rotation_head": "crop", "crop_size": 32, "crop_schedule": "run"})
+    with pytest.raises(RunError, match=r"last.pt: the checkpoint's optimiser has parameter groups \['ppn'\], "
+                                       r"this run has \['ppn', 'crop_head'\]"):  # fmt: skip
+        _load_optimiser(two, one.state_dict(), tmp_path / "last.pt")
+    _load_optimiser(one, one.state_dict(), tmp_path / "last.pt")
+    assert [(g["name"], g["schedule"]) for g in one.param_groups] == [("ppn", "cosine")]

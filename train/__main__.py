@@ -15,7 +15,7 @@ once when training: it is recorded in RUN/run.json, so `eval` and `show` find it
 --models overrides it).
 
 The PPN options (--input-size, --rotation, --rot-loss-weight, --pose-weights, --sym-early,
---rotation-head, --crop-size) are
+--rotation-head, --crop-size, --crop-schedule) are
 stored in RUN/run.json's "method_config" (train.methods.ppn); their defaults are the network and
 loss without them. Resuming a run with other values is an error naming them.
 
@@ -110,12 +110,50 @@ def _add_ppn_options(t: argparse.ArgumentParser) -> None:
         "CNN on a crop around each object, modulo the shape's symmetries plus which one (ours)",
     )
     t.add_argument(
+        "--crop-schedule",
+        choices=("constant", "run"),
+        default=None,
+        help="the crop head's learning rate: the base --lr throughout (a new run's default; the head only "
+        "starts to learn after a few hundred steps) or the run's cosine decay; a resumed run keeps its own",
+    )
+    t.add_argument(
         "--crop-size",
         type=int,
         default=64,
         metavar="N",
         help="the crop head's input side in pixels, a multiple of 16 (default 64)",
     )
+
+
+def _add_marn_options(t: argparse.ArgumentParser) -> None:
+    from train.methods.marn import MARNOptions
+    from train.models.marn import VARIANTS
+
+    d = MARNOptions()
+    t.add_argument("--variant", choices=VARIANTS, default=None,
+                   help="the ablation: v1 features only, v2 + flow, v3 + one attention map, v4 + N maps "
+                   "(default v4, the method's MARN)")  # fmt: skip
+    t.add_argument("--update", choices=("deepim", "plain"), default=None,
+                   help="the pose update: DeepIM's disentangled one (default) or the method's literal c + dc, "
+                   "t_z + dt_z")  # fmt: skip
+    t.add_argument("--crop", choices=("zoom", "fixed"), default=None,
+                   help="the crop window: the projected box enlarged 1.4x (default) or the method's fixed "
+                   "256 px window")  # fmt: skip
+    t.add_argument("--crop-size", type=int, default=None, metavar="N",
+                   help="the crop side, a multiple of 64 (default: the config's, 64 tiny, 256 full)")  # fmt: skip
+    t.add_argument("--crops-per-image", type=int, default=None, metavar="P",
+                   help=f"training crops per image (default {d.crops_per_image})")  # fmt: skip
+    t.add_argument("--spp", type=int, default=None, help=f"samples per pixel of the crop renders (default {d.spp})")
+    t.add_argument("--flow-freeze-epochs", type=int, default=None, metavar="E",
+                   help=f"FlowNetS frozen for the first E epochs (default {d.flow_freeze_epochs}, "
+                   "the method's)")  # fmt: skip
+
+
+def _marn_options(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "variant": args.variant, "update": args.update, "window": args.crop, "crop_size": args.crop_size,
+        "crops_per_image": args.crops_per_image, "spp": args.spp, "flow_freeze_epochs": args.flow_freeze_epochs,
+    }  # fmt: skip
 
 
 def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -127,6 +165,7 @@ def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
         "sym_early": args.sym_early,
         "rotation_head": args.rotation_head,
         "crop_size": args.crop_size,
+        "crop_schedule": args.crop_schedule,
     }
 
 
@@ -174,6 +213,8 @@ def _parser() -> argparse.ArgumentParser:
         t.add_argument("--no-progress", action="store_true")
         if spec.name == "ppn":
             _add_ppn_options(t)
+        if spec.name == "marn":
+            _add_marn_options(t)
     e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
     e.add_argument("--run", required=True, help="a folder written by `python -m train ppn`")
     e.add_argument("--data", required=True, help="a dataset folder (its val split when it has one) or URLs")
@@ -182,6 +223,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="also write the model's report as JSON here (and CSV beside it)")
     e.add_argument("--bop-results", metavar="FILE.csv",
                    help="also write every detection as a BOP challenge results CSV (t in mm, s/image)")  # fmt: skip
+    e.add_argument("--refine", type=int, metavar="K",
+                   help="a MARN run: refine perturbed ground-truth poses K times and score every "
+                   "iteration 0..K")  # fmt: skip
     e.add_argument("--checkpoint", choices=("best", "last"), default="best")
     e.add_argument("--max-images", type=int)
     e.add_argument("--device", default="cuda" if _cuda() else "cpu")
@@ -249,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
                 options = _ppn_options(args)
                 _check_resume_options(args.out, options)
                 settings = _with_method_options(settings, options)
+            if args.command == "marn":
+                settings = _with_method_options(settings, _marn_options(args))
             train_and_evaluate(
                     args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress,
                     method=args.command,
@@ -257,6 +303,13 @@ def main(argv: list[str] | None = None) -> int:
             from train.visualize import draw_predictions
 
             print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device, models=args.models))
+        elif args.refine is not None:
+            from train.refine_eval import evaluate_refinement_run
+
+            evaluate_refinement_run(
+                args.run, args.data, args.refine, args.split, device=args.device, checkpoint=args.checkpoint,
+                max_images=args.max_images, progress=not args.no_progress, models=args.models,
+            )  # fmt: skip
         else:
             from train.evaluate import evaluate_run
 

@@ -70,7 +70,7 @@ from train.run_folder import (
 )
 from train.transforms import InputResize
 
-__all__ = ["VAL_FIELDS", "log_fields", "sigterm_as_interrupt", "train_run"]
+__all__ = ["VAL_FIELDS", "log_fields", "method_loader_kwargs", "sigterm_as_interrupt", "train_run"]
 
 TRAIN_HEAD = ("kind", "step", "epoch", "elapsed_s", "images", "loss")
 SCHEDULE_FIELDS = ("lr", "late")
@@ -131,11 +131,64 @@ def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.
     return instances, samples, most
 
 
-def _input_focal(source: str, split: str | None, size: int) -> float:
-    """sqrt(f_x f_y) of the first training sample's K after the resize to the network input (pixels)."""
-    stream = ShardStream(source, split=split, shuffle_shards=False, transform=InputResize(size), rank=0, world_size=1)
+def _input_focal(source: str, split: str | None, size: int | None) -> float:
+    """sqrt(f_x f_y) of the first training sample's K after the resize to the network input (None: as stored)."""
+    resize = None if size is None else InputResize(size)
+    stream = ShardStream(source, split=split, shuffle_shards=False, transform=resize, rank=0, world_size=1)
     K = next(iter(stream))["K"]
     return float((K[0, 0] * K[1, 1]).sqrt())
+
+
+def method_loader_kwargs(net: Method, settings: TrainSettings, train: bool) -> dict[str, Any]:
+    """make_loader's arguments for a method's training (train=True) or evaluation loader.
+
+    The run's loader_kwargs with the method's input size and sample hook; a method that reads
+    images as stored (input_size None) gets no augmentation (OnlineAugment resizes to a square).
+    """
+    kwargs = settings.loader_kwargs(train)
+    kwargs["augment"] = kwargs["augment"] and net.input_size is not None
+    return {**kwargs, "input_size": net.input_size, "sample_hook": net.sample_hook(train)}
+
+
+def _optimiser(net: Method, model: torch.nn.Module, settings: TrainSettings) -> torch.optim.Adam:
+    """Adam over the method's parameter groups, each group carrying its "name" and "schedule".
+
+    Raises:
+        RunError: the groups leave out or repeat one of the model's parameters (a method bug).
+    """
+    groups = net.parameter_groups()
+    grouped = [id(p) for g in groups for p in g.params]
+    if len(grouped) != len(set(grouped)) or set(grouped) != {id(p) for p in model.parameters()}:
+        raise RunError(
+            f"{net.name}: parameter_groups() must list each of the model's parameters exactly once "
+            f"(groups {[g.name for g in groups]})"
+        )
+    return torch.optim.Adam(
+        [{"params": list(g.params), "name": g.name, "schedule": g.schedule} for g in groups],
+        lr=settings.lr,
+        weight_decay=settings.weight_decay,
+    )
+
+
+def _load_optimiser(optimiser: torch.optim.Optimizer, state: dict[str, Any], path: Path) -> None:
+    """Restore the optimiser of a checkpoint whose run had the same parameter groups.
+
+    Raises:
+        RunError: the groups differ (e.g. a run started with one schedule for all, resumed with
+            another), naming the checkpoint and both sets of groups.
+    """
+    saved = [g.get("name", "?") for g in state["param_groups"]]
+    mine = [g["name"] for g in optimiser.param_groups]
+    sizes = [len(g["params"]) for g in state["param_groups"]], [len(g["params"]) for g in optimiser.param_groups]
+    if len(saved) != len(mine) or sizes[0] != sizes[1]:
+        raise RunError(
+            f"{path}: the checkpoint's optimiser has parameter groups {saved}, this run has {mine}; "
+            "resume with the options the run was started with (RUN/run.json, method_config)"
+        )
+    optimiser.load_state_dict(state)
+    for group, name in zip(optimiser.param_groups, mine, strict=True):  # old checkpoints: no name key
+        group.setdefault("name", name)
+        group.setdefault("schedule", "cosine")
 
 
 def _lr_at(step: int, planned: int, settings: TrainSettings) -> float:
@@ -281,16 +334,16 @@ def _train_run(
                 "shards, so render with a smaller shard_size or use fewer processes"
             )
     max_objects = int(meta["max_objects"])
-    net = spec.build(config, MethodContext(settings, objects, stats, dev))
+    net = spec.build(config, MethodContext(settings, objects, stats, dev, str(models_dir)))
     model = net.model
-    optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    optimiser = _optimiser(net, model, settings)
     state = _State()
     steps_per_epoch = n_train // (settings.batch_size * run.world_size)
     ckpt: dict[str, Any] = {}
     if last_path.exists():
         ckpt = load_checkpoint(last_path, dev)
         net.load_state_dict(ckpt["model"])
-        optimiser.load_state_dict(ckpt["optimiser"])
+        _load_optimiser(optimiser, ckpt["optimiser"], last_path)
         state = _State(**ckpt["state"])
         if "planned_fixed_by_time" not in meta:  # --epochs may change on resume
             state.planned_steps = settings.epochs * steps_per_epoch
@@ -307,13 +360,11 @@ def _train_run(
         _truncate_log(log_path, state.step, fields)
     ddp = run.wrap(model, dev)  # None alone; the training step runs through it
     trace = Trace(run)
-    loader = make_loader(
-        data, split=train_split, input_size=net.input_size, max_objects=max_objects, **settings.loader_kwargs(True)
-    )
+    loader = make_loader(data, split=train_split, max_objects=max_objects, **method_loader_kwargs(net, settings, True))
     val_loader = None
-    if val:
+    if val and net.detects:  # a refiner (MARN) has no detections to validate: it is evaluated at the end
         val_loader = make_loader(
-            val, split=val_split, input_size=net.input_size, max_objects=max_objects, **settings.loader_kwargs(False)
+            val, split=val_split, max_objects=max_objects, **method_loader_kwargs(net, settings, False)
         )
     budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
     planned_fixed = "planned_fixed_by_time" in meta
@@ -380,12 +431,14 @@ def _train_run(
                         break
                     lr = _lr_at(state.step, state.planned_steps, settings)
                     for group in optimiser.param_groups:
-                        group["lr"] = lr
+                        group["lr"] = settings.lr if group["schedule"] == "constant" else lr
                     late = state.step >= settings.late_conf_fraction * state.planned_steps
                     trace.batch(state.step, state.epoch, batch["key"])
                     targets = net.targets(batch)
                     with swapped_model(net, ddp):
-                        terms = net.loss_terms(batch, targets, StepInfo(state.step, state.planned_steps, late))
+                        terms = net.loss_terms(
+                            batch, targets, StepInfo(state.step, state.planned_steps, late, state.epoch)
+                        )
                     optimiser.zero_grad(set_to_none=True)
                     terms["total"].backward()
                     optimiser.step()

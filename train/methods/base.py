@@ -10,6 +10,8 @@ and the `Method` it builds:
     build       spec.build(method_config, MethodContext) -> Method (a fresh network)
     targets     Method.targets(batch) -> whatever its loss reads
     loss        Method.loss_terms(batch, targets, StepInfo) -> {"total": ..., other terms}
+    optimise    Method.parameter_groups() -> ParameterGroup per part of the model: which
+                parameters follow the run's learning-rate schedule and which keep the base rate
     log         Method.log_fields, Method.log_values(mean terms) -> its RUN/log.csv columns
     predict     Method.predict(images, K) -> Prediction: detections (class, confidence, pose) per image
     classify    Method.predicted_classes(prediction, b, K, translations) -> a class per instance, or None
@@ -36,7 +38,9 @@ from train.decode import Detection
 from train.objects import ObjectSet
 from train.pose_stats import PoseStatistics
 
-__all__ = ["Detection", "Method", "MethodContext", "MethodSpec", "Prediction", "StepInfo"]
+__all__ = ["Detection", "Method", "MethodContext", "MethodSpec", "ParameterGroup", "Prediction", "StepInfo"]
+
+LR_SCHEDULES = ("cosine", "constant")
 
 
 @dataclass(frozen=True)
@@ -49,12 +53,14 @@ class MethodContext:
         objects: the run's classes (index k = the network's class k), metres.
         stats: the run's training-set pose statistics (reference depth and focal length).
         device: where the network runs.
+        models_dir: the BOP models folder the classes came from (a method that renders reads it).
     """
 
     settings: Any
     objects: ObjectSet
     stats: PoseStatistics
     device: torch.device
+    models_dir: str | None = None
 
 
 @dataclass(frozen=True)
@@ -66,11 +72,35 @@ class StepInfo:
         planned_steps: the steps the run plans in all (fixed by --epochs or --max-minutes).
         late: the schedule's late phase (step >= settings.late_conf_fraction * planned_steps),
             e.g. PPN's confidence weights switch to lambda = 1 there.
+        epoch: the epoch the step is in (0-based; MARN's FlowNetS is frozen for the first ones).
     """
 
     step: int
     planned_steps: int
     late: bool
+    epoch: int = 0
+
+
+@dataclass(frozen=True)
+class ParameterGroup:
+    """Parameters the optimiser treats alike (one Adam param group).
+
+    Attributes:
+        name: a label for logs and errors ("ppn", "crop_head").
+        params: the parameters.
+        schedule: "cosine" (the run's schedule, train.loop) or "constant" (the base rate throughout).
+
+    Raises:
+        ValueError: an unknown schedule.
+    """
+
+    name: str
+    params: tuple[torch.nn.Parameter, ...]
+    schedule: str = "cosine"
+
+    def __post_init__(self) -> None:
+        if self.schedule not in LR_SCHEDULES:
+            raise ValueError(f"ParameterGroup {self.name!r}: schedule must be one of {list(LR_SCHEDULES)}")
 
 
 @dataclass(frozen=True)
@@ -95,16 +125,23 @@ class Method(Protocol):
         label: a short human name for logs and pictures ("PPN tiny").
         config: the JSON method_config it was built from.
         model: the torch module the optimiser trains and checkpoints hold.
-        input_size: the square network input side, pixels.
+        input_size: the square network input side, pixels; None: images as stored.
         log_fields: the method's columns in RUN/log.csv, in order (after "loss").
+        detects: whether `predict` finds objects in images (PPN); a refiner (MARN) needs initial
+            poses instead, so the loop skips its detection validation.
     """
 
     name: str
     label: str
     config: dict[str, Any]
     model: torch.nn.Module
-    input_size: int
+    input_size: int | None
     log_fields: tuple[str, ...]
+    detects: bool
+
+    def sample_hook(self, train: bool) -> Any:
+        """A train.data.ShardStream sample hook for its loaders (None: the samples as they are)."""
+        ...
 
     def targets(self, batch: Mapping[str, Any]) -> Any:
         """Training targets of a collated batch (on the CPU is fine; the loss moves them)."""
@@ -116,6 +153,10 @@ class Method(Protocol):
 
     def log_values(self, terms: Mapping[str, float]) -> dict[str, float]:
         """The log_fields' values from the loss terms averaged over a log window."""
+        ...
+
+    def parameter_groups(self) -> list[ParameterGroup]:
+        """The model's parameters, each exactly once, grouped by learning-rate schedule."""
         ...
 
     def predict(self, images: torch.Tensor, K: torch.Tensor) -> Prediction:

@@ -18,7 +18,9 @@ Wiring only; the pieces are the existing ones:
              around its predicted translation (train.crop_rotation)
     crop     rotation_head "crop" (ours): the crop head trains on crops around the true
              translations (jittered by CROP_JITTER), instances at least MIN_CROP_VISIB visible;
-             its cross-entropy over rotation anchors is added to the total and logged as "crop_rot"
+             its cross-entropy over rotation anchors is added to the total and logged as "crop_rot";
+             with crop_schedule "constant" its parameters keep the base learning rate
+             (parameter_groups) while the rest follow the run's cosine decay
     classify the class with the highest confidence at each instance's centre cell
 
 A new run's options come from the CLI (`python -m train ppn --rotation 6d ...`): train.__main__
@@ -41,7 +43,7 @@ import torch
 from train.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.decode import PPNPoses, decode_poses, detect
 from train.losses import PPNLossOptions, PPNLossWeights, ppn_loss
-from train.methods.base import MethodContext, MethodSpec, Prediction, StepInfo
+from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
 from train.models.ppn import PPN, PPN_CONFIGS, PPNConfig, ppn_config
 from train.objects import ObjectSet
 from train.targets import build_ppn_targets, centre_cells
@@ -64,10 +66,14 @@ OPTION_KEYS = (
     "rotation",
     "rotation_head",
     "crop_size",
+    "crop_schedule",
     *(f.name for f in dataclasses.fields(PPNLossOptions)),
 )
 CROP_JITTER = 0.15  # training crops: centre moved by up to 15% of the side, side scaled by up to +-15%
 MIN_CROP_VISIB = 0.1  # training crops: instances less visible than this are left out
+# A new run's crop head keeps the base learning rate (PPNConfig.crop_schedule); a stored
+# method_config without the key is a run from before it, on the run's schedule ("run").
+NEW_RUN_CROP_SCHEDULE = "constant"
 
 
 def box_corners(objects: ObjectSet) -> torch.Tensor:
@@ -146,10 +152,10 @@ def config_changes(stored: Mapping[str, Any], options: Mapping[str, Any]) -> lis
     """One "key: stored -> asked" per option in `options` that differs from a run's stored method_config.
 
     `stored` is read with defaults for missing keys (split_config); `options` as for a new run
-    (OPTION_KEYS; input_size None means the stored size).
+    (OPTION_KEYS; None means the stored value).
     """
     current = _config_dict(*split_config(stored))
-    asked = {k: v for k, v in options.items() if not (k == "input_size" and v is None)}
+    asked = {k: v for k, v in options.items() if v is not None}
     if "pose_weights" in asked:
         asked["pose_weights"] = [float(w) for w in asked["pose_weights"]]
     return [f"{k}: {current.get(k)!r} -> {v!r}" for k, v in asked.items() if current.get(k) != v]
@@ -180,6 +186,7 @@ class PPNMethod:
     """
 
     name = "ppn"
+    detects = True
 
     def __init__(
         self,
@@ -234,6 +241,21 @@ class PPNMethod:
     @cached_property
     def _symmetries(self) -> torch.Tensor:
         return class_symmetry_rotations(self.objects).to(self.device)
+
+    def parameter_groups(self) -> list[ParameterGroup]:
+        """One group on the run's schedule; with crop_schedule "constant" the crop head in a second.
+
+        One group otherwise, so that checkpoints written before the key existed still resume.
+        """
+        if not (self.crop and self.ppn_config.crop_schedule == "constant"):
+            return [ParameterGroup("ppn", tuple(self._bare_model.parameters()))]
+        head = tuple(self._crop_head.parameters())
+        ids = {id(p) for p in head}
+        rest = tuple(p for p in self._bare_model.parameters() if id(p) not in ids)
+        return [ParameterGroup("ppn", rest), ParameterGroup("crop_head", head, "constant")]
+
+    def sample_hook(self, train: bool) -> None:
+        return None
 
     def targets(self, batch: Mapping[str, Any]) -> Any:
         cfg = self.ppn_config
@@ -379,6 +401,8 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
         raise ValueError(f"PPN options: unknown {unknown}; known: {list(OPTION_KEYS)}")
     if options.get("input_size") is None:
         options.pop("input_size", None)
+    if options.get("crop_schedule") is None:  # a new run's default; stored configs without it: "run"
+        options["crop_schedule"] = NEW_RUN_CROP_SCHEDULE
     config = {**dataclasses.asdict(ppn_config(settings.config, num_classes)), **options}
     return _config_dict(*split_config(config))
 

@@ -34,7 +34,16 @@ from train.crop_rotation import CropRotationHead
 from train.models.darknet import ConvBNLeaky, Darknet19Encoder, load_darknet_weights, scale_channels
 from train.models.weights import load_state_dict_file
 
-__all__ = ["PPN", "PPN_CONFIGS", "ROTATIONS", "ROTATION_HEADS", "PPNConfig", "count_parameters", "ppn_config"]
+__all__ = [
+    "CROP_SCHEDULES",
+    "PPN",
+    "PPN_CONFIGS",
+    "ROTATIONS",
+    "ROTATION_HEADS",
+    "PPNConfig",
+    "count_parameters",
+    "ppn_config",
+]
 
 # Initial confidence logit: sigmoid(-4) ~ 0.018, a low prior so that the many empty
 # cells do not swamp the first steps with false positives (cf. 3.4.3, lambda = 5 / 0.5).
@@ -47,6 +56,7 @@ _POSE_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1), (1
 _CONF_DECODER = ((1024, 3), (512, 1), (512, 3), (256, 1), (256, 3), (128, 1))
 
 ROTATION_HEADS = ("grid", "crop")
+CROP_SCHEDULES = ("constant", "run")
 
 # Rotation representations: per class, the output key, its channels and the identity's raw value.
 ROTATIONS: dict[str, tuple[str, tuple[float, ...]]] = {
@@ -70,6 +80,9 @@ class PPNConfig:
         rotation_head: where detections take their rotation from: "grid" (the method's: the
             grid cell's rotation output) or "crop" (ours: CropRotationHead on object crops).
         crop_size: the crop head's input side in pixels.
+        crop_schedule: the crop head's learning rate: "constant" (the run's base rate throughout,
+            ours: the head only starts to learn after some hundred steps, and a decayed rate then
+            stalls it) or "run" (the run's cosine schedule, as before this key existed).
     """
 
     name: str
@@ -81,6 +94,7 @@ class PPNConfig:
     rotation: str = "quat"
     rotation_head: str = "grid"
     crop_size: int = 64
+    crop_schedule: str = "run"
 
     def __post_init__(self) -> None:
         where = f"PPNConfig {self.name!r}"
@@ -108,6 +122,10 @@ class PPNConfig:
             )
         if not _is_int(self.crop_size) or self.crop_size < 16 or self.crop_size % 16:
             raise ValueError(f"{where}: crop_size must be a multiple of 16 (e.g. 64), got {self.crop_size!r}")
+        if self.crop_schedule not in CROP_SCHEDULES:
+            raise ValueError(
+                f"{where}: crop_schedule must be one of {list(CROP_SCHEDULES)}, got {self.crop_schedule!r}"
+            )
 
     @property
     def grid(self) -> int:
