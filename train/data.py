@@ -161,6 +161,10 @@ class ShardStream(IterableDataset):
             before it becomes tensors (e.g. train.transforms.OnlineAugment or a resize); rng is
             a numpy Generator seeded by (seed, epoch, global worker), so a given epoch and
             worker layout always augment the same way (exact resume).
+        sample_hook: optional ``f(sample, rng) -> sample`` applied to each sample's tensors (after
+            `sample_to_tensors`), with a generator seeded like the transform's: where a method adds
+            fields made from the sample, in the worker (train.refine_samples.RefineSamples renders
+            MARN's crops there).
 
     Raises:
         ValueError: no shards, a split with a non-folder source, or a bad argument.
@@ -179,6 +183,7 @@ class ShardStream(IterableDataset):
         rank: int | None = None,
         world_size: int | None = None,
         transform: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
+        sample_hook: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
     ):
         super().__init__()
         if max_objects < 1:
@@ -196,6 +201,7 @@ class ShardStream(IterableDataset):
         self.decode_masks = decode_masks
         self.max_objects = int(max_objects)
         self.transform = transform
+        self.sample_hook = sample_hook
         self._explicit_rank = None if rank is None else (int(rank), int(world_size))
         self._rank_world = self._explicit_rank or _distributed_rank_world() or (0, 1)
         # Shared memory, so set_epoch in the main process reaches persistent workers too.
@@ -249,7 +255,8 @@ class ShardStream(IterableDataset):
     def _tensors(self, decoded: dict[str, Any], source: str, rng: np.random.Generator) -> dict[str, Any]:
         if self.transform is not None:
             decoded = self.transform(decoded, rng)
-        return sample_to_tensors(decoded, **self._convert(source))
+        sample = sample_to_tensors(decoded, **self._convert(source))
+        return sample if self.sample_hook is None else self.sample_hook(sample, rng)
 
     def _convert(self, source: str) -> dict[str, Any]:
         return {"max_objects": self.max_objects, "decode_masks": self.decode_masks, "source": source}

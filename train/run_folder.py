@@ -347,7 +347,7 @@ def load_run(
     folder = models_folder(models, data, meta)
     objects = load_object_set(folder, meta["obj_ids"], n_points or settings.eval_points, settings.seed)
     stats = PoseStatistics.from_json(meta["pose_statistics"])
-    method = spec.build(meta["method_config"], MethodContext(settings, objects, stats, dev))
+    method = spec.build(meta["method_config"], MethodContext(settings, objects, stats, dev, str(folder)))
     method.load_state_dict(load_checkpoint(path, "cpu")["model"])
     method.model.eval()
     return LoadedRun(run, meta, settings, method, objects, stats, folder, path)

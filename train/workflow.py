@@ -16,7 +16,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["train_and_evaluate"]
+__all__ = ["FINAL_REFINE_ITERATIONS", "train_and_evaluate"]
+
+FINAL_REFINE_ITERATIONS = 2  # a finished MARN run is scored after 0, 1 and 2 iterations (the method's LINEMOD count)
 
 
 def train_and_evaluate(
@@ -56,6 +58,13 @@ def train_and_evaluate(
         if result["stopped"] or val is None or not run.is_main:
             return result  # under torchrun rank 0 alone evaluates; the other ranks are done
         device = run.device(device)
+        if method == "marn":  # a refiner: scored on perturbed ground truth, iteration by iteration
+            from train.refine_eval import evaluate_refinement_run
+
+            result["refine"] = evaluate_refinement_run(
+                out, val, FINAL_REFINE_ITERATIONS, device=device, progress=progress, log=log, models=models
+            )
+            return result
         result.update(evaluate_run(out, val, device=device, progress=progress, log=log, models=models))
         sheet = draw_predictions(out, val, Path(out) / "predictions.png", device=device, models=models)
     log(f"predictions drawn in {sheet}")

@@ -1,4 +1,4 @@
-"""The trainer's methods by name: PPN today; further methods register here.
+"""The trainer's methods by name: PPN and MARN; further methods register here.
 
 A method is a `train.methods.base.MethodSpec` (how to configure and build it) and the `Method`
 it builds (targets, loss terms, log fields, predict, checkpoint state). To add one, write
@@ -10,11 +10,12 @@ train/methods/NAME.py with a SPEC and add it to METHODS; train.loop, train.evalu
 from __future__ import annotations
 
 from train.methods.base import Method, MethodContext, MethodSpec, Prediction, StepInfo
+from train.methods.marn import SPEC as MARN_SPEC
 from train.methods.ppn import SPEC as PPN_SPEC
 
 __all__ = ["METHODS", "Method", "MethodContext", "MethodSpec", "Prediction", "StepInfo", "get_method"]
 
-METHODS: dict[str, MethodSpec] = {PPN_SPEC.name: PPN_SPEC}
+METHODS: dict[str, MethodSpec] = {PPN_SPEC.name: PPN_SPEC, MARN_SPEC.name: MARN_SPEC}
 
 
 def get_method(name: str) -> MethodSpec:

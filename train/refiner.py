@@ -1,0 +1,162 @@
+"""MARN's refinement step around a pose estimate: crops, the render, the update, and the loss L_ref.
+
+One refinement iteration for B object estimates (method 3.2, Fig. 3.3):
+
+1. the crop window of each estimate (train.crop_window: "zoom", the default, or the method's
+   "fixed" 256 px window), centred on the projection of its translation;
+2. the image crop I_im cut from that window, pixels outside the projected box padded by
+   epsilon = 10 px masked (train.crop_window.mask_crops), and the render I_r of the object alone
+   at the estimate through the crop's intrinsics (train.crop_render);
+3. MARN on the two crops gives the residual; train.pose_update applies it (R_new = dR R, and the
+   translation update of the mode, "deepim" by default).
+
+`refine` repeats this K times, each iteration starting from the previous one's pose, detached (no
+gradient flows between iterations, as in DeepIM), and returns every iteration's pose, so an
+evaluation scores iteration 0 (the input) to K. `refinement_loss` is L_ref: the mean distance
+between the model points under the refined and the true pose, for a symmetric class the mean
+distance to the closest true point (ADD-S).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from train.crop_render import CropRender, CropRequest
+from train.crop_window import CropWindows, crop_windows, cut_crops, mask_crops
+from train.pose_update import apply_pose_delta
+
+__all__ = ["RefineCrops", "refine", "refinement_crops", "refinement_loss", "render_crops"]
+
+RenderMany = Callable[[Sequence[CropRequest]], list[CropRender]]
+
+
+@dataclass(frozen=True)
+class RefineCrops:
+    """The two crops MARN compares for B estimates, and where they came from.
+
+    Attributes:
+        image: (B, 3, S, S) the image crops, masked outside the padded projected box.
+        render: (B, 3, S, S) the renders of the objects alone at the estimates (black elsewhere).
+        windows: the crop windows (centre, side in image pixels, box, K_crop).
+    """
+
+    image: torch.Tensor
+    render: torch.Tensor
+    windows: CropWindows
+
+
+def render_crops(
+    render_many: RenderMany,
+    models_dir: str,
+    obj_ids: Sequence[int],
+    R: torch.Tensor,
+    t: torch.Tensor,
+    windows: CropWindows,
+    seed: int = 0,
+) -> torch.Tensor:
+    """(B, 3, S, S) float32 renders of each object at (R, t) through its window's K_crop.
+
+    Args:
+        render_many: train.crop_render.CropRenderer.render_many or CropRenderPool.render_many.
+        models_dir: the BOP models folder. obj_ids: (B) BOP ids. R, t: (B, 3, 3), (B, 3) metres.
+        windows: B windows (their K_crop and size). seed: the sampler seed of the first crop.
+    """
+    R_np, t_np, K_np = (x.detach().double().cpu().numpy() for x in (R, t, windows.K_crop))
+    requests = [
+        CropRequest(models_dir, int(obj_ids[i]), R_np[i], t_np[i], K_np[i], windows.size, seed + i)
+        for i in range(len(obj_ids))
+    ]
+    renders = render_many(requests)
+    if not renders:
+        return torch.zeros(0, 3, windows.size, windows.size)
+    return torch.from_numpy(np.stack([r.rgb for r in renders])).permute(0, 3, 1, 2).contiguous()
+
+
+def refinement_crops(
+    images: torch.Tensor,
+    image_index: torch.Tensor,
+    K: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    box_corners: torch.Tensor,
+    size: int,
+    window: str,
+    render: Callable[[CropWindows], torch.Tensor],
+) -> RefineCrops:
+    """The image and render crops of B estimates (module docstring, steps 1-2).
+
+    Args:
+        images: (N, 3, H, W) float images in [0, 1]. image_index: (B,) the image of each estimate.
+        K: (B, 3, 3) each estimate's image intrinsics, pixels.
+        R, t: (B, 3, 3), (B, 3) the estimates, metres.
+        box_corners: (B, 8, 3) each estimate's model box, metres.
+        size: S, the crop side. window: "zoom" or "fixed".
+        render: windows -> (B, 3, S, S) renders at (R, t) (e.g. `render_crops` with the ids bound).
+    """
+    windows = crop_windows(R.detach().double(), t.detach().double(), K.double(), box_corners.double(), size, window)
+    windows = CropWindows(*(x.float() for x in (windows.centre, windows.side, windows.box, windows.K_crop)), size)
+    image = mask_crops(cut_crops(images, windows, image_index), windows)
+    return RefineCrops(image, render(windows).to(image.device, image.dtype), windows)
+
+
+def refine(
+    marn: torch.nn.Module,
+    crops_at: Callable[[torch.Tensor, torch.Tensor], RefineCrops],
+    K: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    iterations: int,
+    mode: str = "deepim",
+    first: RefineCrops | None = None,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Poses after each of `iterations` refinement steps, the input first: [(R_0, t_0), ..., (R_K, t_K)].
+
+    Args:
+        marn: train.models.marn.MARN (its mode: call eval() for inference).
+        crops_at: (R, t) -> RefineCrops at those estimates (`refinement_crops` with the images bound).
+        K: (B, 3, 3) image intrinsics. R, t: (B, 3, 3), (B, 3) the initial estimates, metres.
+        iterations: K >= 0. mode: the pose update ("deepim" or "plain", train.pose_update).
+        first: the crops at the initial estimates when already made (e.g. rendered by a DataLoader worker).
+
+    Each step starts from the previous pose detached; the returned poses of steps >= 1 carry the
+    gradient of their own step only.
+    """
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    poses = [(R, t)]
+    for k in range(iterations):
+        R_k, t_k = (x.detach() for x in poses[-1])
+        crops = first if (k == 0 and first is not None) else crops_at(R_k, t_k)
+        out = marn(crops.image, crops.render)
+        poses.append(
+            apply_pose_delta(R_k, t_k, out["delta_quat"], out["delta_t"], K, mode, crop_side=crops.windows.side)
+        )
+    return poses
+
+
+def refinement_loss(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    points: torch.Tensor,
+    symmetric: torch.Tensor,
+) -> torch.Tensor:
+    """(B,) L_ref per estimate: the mean model-point distance (metres) between (R, t) and (R_gt, t_gt).
+
+    Args:
+        R, t: (B, 3, 3), (B, 3) the refined poses. R_gt, t_gt: the true poses.
+        points: (B, P, 3) each estimate's model points, metres.
+        symmetric: (B,) bool: ADD-S (the mean distance to the closest true point) where True.
+    """
+    est = points @ R.transpose(1, 2) + t[:, None]
+    gt = points @ R_gt.transpose(1, 2) + t_gt[:, None]
+    add = (est - gt).norm(dim=-1).mean(dim=-1)
+    if not bool(symmetric.any()):
+        return add
+    adds = torch.cdist(est, gt).min(dim=-1).values.mean(dim=-1)
+    return torch.where(symmetric, adds, add)
