@@ -222,3 +222,28 @@ def test_the_marn_command_trains_and_eval_refine_scores_every_iteration(dataset,
     text = (run / "eval" / "refine_tables.md").read_text()
     assert "| 0 |" in text and "| 2 |" in text and "median ADD (mm) by iteration" in text
     assert "perturbed ground truth refined 2 times" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_ppn_detections_refined_keep_their_matches_and_a_fresh_marn_barely_moves_them(dataset):
+    """The oracle PPN (exact poses) through detection_records: iteration 0 is exact, every iteration scores
+    every instance, and an untrained MARN (near-zero residual) moves the poses by well under a millimetre."""
+    from ppn_oracle import oracle_ppn
+
+    from train.refine_eval import detection_records
+
+    small = make_loader(dataset, batch_size=4, num_workers=0, split="val", shuffle_shards=False, input_size=320)
+    full = make_loader(dataset, batch_size=4, num_workers=0, split="val", shuffle_shards=False)
+    ppn, _, _ = oracle_ppn(list(small), dataset / "models", 500)
+    marn = _method(dataset)
+    marn.model.eval()
+    renderer = process_renderer(None, 4)
+    records, seconds, images = detection_records(ppn, marn, (small, full), 2, renderer.render_many, progress=False)
+    assert images == 4 and len(records) == 3 and seconds["ppn_s"] > 0 and seconds["refine_s"] > 0
+    n = sum(int(b["valid"].sum()) for b in full)
+    assert all(len(r) == n for r in records)
+    detected = [r["add_m"] is not None for r in records[0]]  # NMS may drop a die hidden behind another
+    assert sum(detected) >= n - 1 and all(r["add_m"] < 1e-6 for r in records[0] if r["add_m"] is not None)
+    for r0, r2 in zip(records[0], records[2], strict=True):  # the same instance, refined twice
+        assert r0["key"] == r2["key"] and (r0["add_m"] is None) == (r2["add_m"] is None)
+        assert r2["add_m"] is None or r2["add_m"] < 1e-3

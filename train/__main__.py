@@ -223,6 +223,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="also write the model's report as JSON here (and CSV beside it)")
     e.add_argument("--bop-results", metavar="FILE.csv",
                    help="also write every detection as a BOP challenge results CSV (t in mm, s/image)")  # fmt: skip
+    e.add_argument("--marn", metavar="MARN_RUN",
+                   help="with --refine and a PPN --run: refine PPN's detections with this MARN run")  # fmt: skip
     e.add_argument("--refine", type=int, metavar="K",
                    help="a MARN run: refine perturbed ground-truth poses K times and score every "
                    "iteration 0..K")  # fmt: skip
@@ -303,6 +305,16 @@ def main(argv: list[str] | None = None) -> int:
             from train.visualize import draw_predictions
 
             print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device, models=args.models))
+        elif args.marn is not None:
+            from train.refine_eval import evaluate_detections_refined
+
+            if args.refine is None:
+                raise RunError("--marn needs --refine K, the number of refinement iterations")
+            evaluate_detections_refined(
+                args.run, args.marn, args.data, args.refine, args.split, device=args.device,
+                checkpoint=args.checkpoint, max_images=args.max_images, progress=not args.no_progress,
+                models=args.models,
+            )  # fmt: skip
         elif args.refine is not None:
             from train.refine_eval import evaluate_refinement_run
 

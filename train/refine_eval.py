@@ -10,6 +10,14 @@ the perturbed input, the baseline every later row must beat.
 Written to RUN/eval/ (or out_dir): refine_report.json ({"iterations": [report per iteration],
 "fps": ...}), refine_tables.md (the overall table by iteration and the per-class table of the
 last), and the frames per second of the refinement (crops, renders and MARN; per image).
+
+`python -m train eval --run PPN_RUN --marn MARN_RUN --data DIR --refine K` (`evaluate_detections_refined`)
+refines PPN's own detections instead: PPN reads the resized input as always, MARN the image as
+stored (a second loader over the same samples in the same order, so its crops keep the stored
+resolution and square pixels). Every detection is refined; each ground-truth instance keeps the
+detection PPN's matching gave it at iteration 0 (train.evaluate.match_detections), so iteration k
+scores the same detections after k steps. Frames per second are measured for PPN alone and for
+PPN + K iterations. Written to PPN_RUN/eval/refined/ (or out_dir).
 """
 
 from __future__ import annotations
@@ -25,13 +33,13 @@ import torch
 
 from synthgen.core.files import write_text_atomic
 from train.data import make_loader
-from train.evaluate import instance_records
+from train.evaluate import batch_instances, instance_records, match_detections
 from train.loop import method_loader_kwargs
 from train.metrics import build_report
 from train.refine_samples import process_renderer
 from train.run_folder import RunError, load_run, resolve_split
 
-__all__ = ["evaluate_refinement_run", "format_iterations", "refine_records"]
+__all__ = ["evaluate_detections_refined", "evaluate_refinement_run", "format_iterations", "refine_records"]
 
 ITERATION_COLUMNS = (
     ("add_s_10pct", "ADD(-S) < 10% d"),
@@ -169,6 +177,158 @@ def evaluate_refinement_run(
     text = f"{table}\n\n{medians}\n{speed}\n\nPer class after iteration {iterations}:\n\n{_per_class(reports[-1])}\n"
     write_text_atomic(out / "refine_tables.md", text)
     result = {"iterations": reports, "fps": fps, "images": images, "median_add_mm": errors}
+    write_text_atomic(out / "refine_report.json", json.dumps(result, indent=1, default=str))
+    log(text)
+    return result
+
+
+def detection_records(
+    ppn: Any,
+    marn: Any,
+    loaders: tuple[Any, Any],
+    iterations: int,
+    render_many: Callable[..., Any],
+    max_images: int | None = None,
+    progress: bool = True,
+) -> tuple[list[list[dict[str, Any]]], dict[str, float], int]:
+    """Per iteration 0..K the records of every ground-truth instance (None pose when undetected).
+
+    Args:
+        ppn: a detecting method (train.methods.ppn.PPNMethod). marn: a train.methods.marn.MARNMethod.
+        loaders: (PPN's loader at its input size, a loader of the same samples as stored), same order.
+        iterations: K. render_many: a crop renderer's. max_images: stop after this many.
+
+    Returns:
+        (records per iteration, {"ppn_s": seconds in PPN, "refine_s": seconds refining}, images).
+    """
+    from tqdm import tqdm
+
+    per_iteration: list[list[dict[str, Any]]] = [[] for _ in range(iterations + 1)]
+    seconds = {"ppn_s": 0.0, "refine_s": 0.0}
+    seen = 0
+    bar = tqdm(desc=f"PPN + MARN x{iterations}", unit="img", disable=not progress, total=max_images)
+    for small, full in zip(*loaders, strict=False):
+        if small["key"] != full["key"]:
+            raise RunError(f"the two loaders disagree on the samples: {small['key'][:2]} vs {full['key'][:2]}")
+        start = time.perf_counter()
+        prediction = ppn.predict(small["image"], small["K"])
+        seconds["ppn_s"] += time.perf_counter() - start
+        flat = [(b, d) for b, dets in enumerate(prediction.detections) for d in dets]
+        poses: list[tuple[torch.Tensor, torch.Tensor]] = []
+        if flat:
+            index = torch.tensor([b for b, _ in flat])
+            start = time.perf_counter()
+            poses = marn.refine(
+                full["image"], index, full["K"][index], torch.tensor([d.class_index for _, d in flat]),
+                torch.stack([d.R for _, d in flat]), torch.stack([d.t for _, d in flat]), iterations, render_many,
+            )  # fmt: skip
+            seconds["refine_s"] += time.perf_counter() - start
+        first = {}
+        for j, (b, _) in enumerate(flat):
+            first.setdefault(b, j)  # each image's detections are consecutive in flat, in their order
+        for b, ids, gt in batch_instances(small):
+            if max_images is not None and seen >= max_images:
+                break
+            seen += 1
+            bar.update(1)
+            if not ids:
+                continue
+            classes = [ppn.objects.index_of(i) for i in ids]
+            match = match_detections(
+                classes, [t for _, t in gt], prediction.detections[b], small["K"][b].double().numpy()
+            )
+            K = full["K"][b].double().numpy()
+            for k in range(iterations + 1):
+                estimates = [
+                    None
+                    if m is None
+                    else (poses[k][0][first[b] + m].double().numpy(), poses[k][1][first[b] + m].double().numpy())
+                    for m in match
+                ]
+                per_iteration[k] += instance_records(ppn.objects, K, ids, gt, estimates, None, small["key"][b])
+        if max_images is not None and seen >= max_images:
+            break
+    bar.close()
+    return per_iteration, seconds, seen
+
+
+def evaluate_detections_refined(
+    ppn_run: str | Path,
+    marn_run: str | Path,
+    data: str,
+    iterations: int,
+    split: str | None = None,
+    out_dir: str | Path | None = None,
+    device: str | torch.device = "cpu",
+    checkpoint: str = "best",
+    max_images: int | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    models: str | Path | None = None,
+) -> dict[str, Any]:
+    """PPN's detections refined K times by a MARN run (module docstring); print and write the tables.
+
+    Returns:
+        {"iterations": [build_report per iteration 0..K], "fps_ppn", "fps_ppn_marn", "images"}.
+
+    Raises:
+        train.run_folder.RunError: the runs are not a PPN and a MARN run of the same classes, K < 0.
+    """
+    if iterations < 0:
+        raise RunError(f"--refine {iterations}: give the number of refinement iterations, K >= 0")
+    ppn_loaded = load_run(ppn_run, device, checkpoint, models=models, data=data)
+    marn_loaded = load_run(marn_run, device, checkpoint, models=models, data=data)
+    ppn, marn = ppn_loaded.method, marn_loaded.method
+    if not ppn.detects or marn.name != "marn":
+        raise RunError(
+            f"--run {ppn_run} ({ppn.name}) --marn {marn_run} ({marn.name}): give a detecting run (ppn) and a MARN run"
+        )
+    if ppn.objects.obj_ids != marn.objects.obj_ids:
+        raise RunError(
+            f"--marn {marn_run}: trained on obj_ids {marn.objects.obj_ids}, the PPN run on {ppn.objects.obj_ids}; "
+            "train MARN on the same classes"
+        )
+    split = split if split is not None else resolve_split(data, "val")
+    kwargs = {**ppn_loaded.settings.loader_kwargs(train=False), "num_workers": 0}
+    max_objects = int(ppn_loaded.meta["max_objects"])
+    loaders = (
+        make_loader(data, split=split, input_size=ppn.input_size, max_objects=max_objects, **kwargs),
+        make_loader(data, split=split, input_size=None, max_objects=max_objects, **kwargs),
+    )
+    renderer = process_renderer(None, marn.options.spp)
+    per_iteration, seconds, images = detection_records(
+        ppn, marn, loaders, iterations, renderer.render_many, max_images, progress
+    )
+    if not per_iteration[0]:
+        raise RunError(f"{data} [{split}]: no ground-truth instance to score")
+    reports = [build_report(records) for records in per_iteration]
+    fps_ppn = images / seconds["ppn_s"] if seconds["ppn_s"] > 0 else float("nan")
+    total = seconds["ppn_s"] + seconds["refine_s"]
+    fps_both = images / total if total > 0 else float("nan")
+    out = Path(out_dir) if out_dir is not None else Path(ppn_run) / "eval" / "refined"
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = Path(str(data).rstrip("/")).name or str(data)
+    table = format_iterations(
+        reports, f"{ppn.label} + {marn.label} on {dataset} [{split}]: PPN's detections refined {iterations} "
+        f"times ({images} images, {len(per_iteration[0])} instances; iteration 0 = PPN alone)",
+    )  # fmt: skip
+    detected = [r for r in per_iteration[0] if r["add_m"] is not None]
+    rot = [r["rotation_error_deg"] for r in detected]
+    reach = marn.options.rotation_deg[1]
+    inside = 100 * sum(e <= reach for e in rot) / max(len(rot), 1)
+    basin = (
+        f"PPN's rotation errors: median {statistics.median(rot):.1f} deg, {inside:.1f}% within MARN's "
+        f"{reach:g}-degree training range"
+        if rot
+        else "PPN detected nothing"
+    )
+    speed = (
+        f"frames per second ({device}): PPN alone {fps_ppn:.2f}, PPN + {iterations} MARN iterations {fps_both:.2f} "
+        f"(renderer {renderer.variant})"
+    )
+    text = f"{table}\n\n{basin}\n{speed}\n\nPer class after iteration {iterations}:\n\n{_per_class(reports[-1])}\n"
+    write_text_atomic(out / "refine_tables.md", text)
+    result = {"iterations": reports, "fps_ppn": fps_ppn, "fps_ppn_marn": fps_both, "images": images}
     write_text_atomic(out / "refine_report.json", json.dumps(result, indent=1, default=str))
     log(text)
     return result
