@@ -19,14 +19,14 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from bench.variants import checkpoint_steps, train_once  # noqa: E402
 
 # name -> (what changed, extra `python -m train ppn` flags); each differs from "base" in one thing.
 VARIANTS: dict[str, tuple[str, list[str]]] = {
@@ -57,26 +57,16 @@ def run_variant(name: str, args: argparse.Namespace) -> dict:
     """Train and evaluate one variant (or read its finished report); its figures and wall time."""
     out = Path(args.root) / name
     report = out / "eval" / "report.json"
-    took_path = out / "wall_s.txt"
-    if not report.exists():
-        cmd = [
-            sys.executable, "-m", "train", "ppn", "--data", args.data, "--val", args.data, "--out", str(out),
-            "--config", "tiny", "--epochs", str(args.epochs), "--batch-size", str(args.batch_size),
-            *(["--max-minutes", str(args.max_minutes)] if args.max_minutes else []),
-            "--workers", "1", "--val-every", "0", "--seed", "0", "--no-progress", *VARIANTS[name][1],
-        ]  # fmt: skip
-        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
-        out.mkdir(parents=True, exist_ok=True)
-        start = time.monotonic()
-        with (out / "stdout.txt").open("a") as log:
-            subprocess.run(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, check=True)
-        took_path.write_text(f"{time.monotonic() - start:.1f}\n")
+    cmd = [
+        "ppn", "--data", args.data, "--val", args.data, "--out", str(out),
+        "--config", "tiny", "--epochs", str(args.epochs), "--batch-size", str(args.batch_size),
+        *(["--max-minutes", str(args.max_minutes)] if args.max_minutes else []),
+        "--workers", "1", "--val-every", "0", "--seed", "0", "--no-progress", *VARIANTS[name][1],
+    ]  # fmt: skip
+    wall = train_once(cmd, out, args.threads, report)
     rep = json.loads(report.read_text())["overall"]["class_mean"]
     base = json.loads((out / "eval" / "baseline.json").read_text())["overall"]["class_mean"]
-    import torch
-
-    steps = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)["state"]["step"]
-    wall = float(took_path.read_text()) if took_path.exists() else float("nan")
+    steps = checkpoint_steps(out)
     return {"name": name, "report": rep, "baseline": base, "wall_s": wall, "steps": steps}
 
 
