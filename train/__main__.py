@@ -8,6 +8,11 @@ python -m train ppn --data DIR|URL --val DIR|URL --out RUN [--config tiny|full] 
 python -m train eval --run RUN --data DIR|URL [--models DIR] [--json FILE] [--split S] [--device cpu|cuda]
                      [--bop-results FILE.csv]
 python -m train show --run RUN --data DIR|URL --out PNG [--models DIR] [--n N] [--split S]
+python -m train marn --data DIR --val DIR --out RUN [--config tiny|full] [--variant v1..v4] [--update deepim|plain]
+                     [--crop zoom|fixed] ...
+python -m train eval --run MARN_RUN --data DIR --refine K     (perturbed ground truth refined, iterations 0..K)
+python -m train eval --run PPN_RUN --marn MARN_RUN --data DIR --refine K    (PPN's detections refined)
+python -m train predict --run RUN [--marn MARN_RUN --refine K] --camera CAMERA.json INPUT --out DIR
 
 A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png) when it has
 --val. The BOP models folder is DATA/models for a dataset folder; with shard URLs give --models
@@ -232,6 +237,16 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--max-images", type=int)
     e.add_argument("--device", default="cuda" if _cuda() else "cpu")
     e.add_argument("--no-progress", action="store_true")
+    r = sub.add_parser("predict", help="detect (and refine) objects in your own images, a folder or a video")
+    r.add_argument("--run", required=True, help="a PPN run")
+    r.add_argument("--marn", metavar="MARN_RUN", help="refine the detections with this MARN run (with --refine)")
+    r.add_argument("--refine", type=int, default=0, metavar="K", help="MARN iterations (default 0: PPN alone)")
+    r.add_argument("--camera", required=True, help="the images' intrinsics, a BOP camera.json (fx, fy, cx, cy, "
+                   "width, height)")  # fmt: skip
+    r.add_argument("input", help="an image, a folder of images or a video file")
+    r.add_argument("--out", required=True, help="folder for poses/, overlays/, results.csv and summary.json")
+    r.add_argument("--models", help="BOP models folder (default: the run's recorded one)")
+    r.add_argument("--device", default="cuda" if _cuda() else "cpu")
     s = sub.add_parser("show", help="draw a run's predictions (cyan) and the ground truth (red) on dataset images")
     s.add_argument("--run", required=True)
     s.add_argument("--data", required=True)
@@ -301,6 +316,10 @@ def main(argv: list[str] | None = None) -> int:
                     args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress,
                     method=args.command,
                 )  # fmt: skip
+        elif args.command == "predict":
+            from train.predict import predict
+
+            predict(args.run, args.input, args.camera, args.out, args.marn, args.refine, args.device, args.models)
         elif args.command == "show":
             from train.visualize import draw_predictions
 
