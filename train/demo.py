@@ -1,13 +1,15 @@
 """The main job on embedded defaults, end to end: what `make demo` runs.
 
-python -m train.demo [--out out/demo] [--train-minutes M]
+python -m train.demo [--out out/demo] [--train-minutes M] [--marn-minutes M]
 
 Build and check the built-in assets, print the class table, draw their turntable
 sheets, sample Eq. 3.12 poses for the dice and animal-toy scenes and draw them, render
 a small dice dataset into shards, check it, draw its preview and statistics, render a
 few dice samples with each backend (masks drawn beside each image, one renderer per
 process), then train the tiny PPN on the dataset for a few minutes and print its
-evaluation tables (and the mean-pose baseline's). Every stage is a library call; the
+evaluation tables (and the mean-pose baseline's), train the tiny MARN on the dataset's perturbed
+ground truth for a minute or two and print its metrics after each refinement iteration, on
+perturbed ground truth and on the PPN's own detections. Every stage is a library call; the
 stages and their order are docs/architecture.md, "Flow". It lives in train/ because it
 trains: train imports synthgen, never the other way round (docs/architecture.md,
 "Module map").
@@ -46,13 +48,37 @@ def _train_and_evaluate(data: Path, run: Path, train_minutes: float) -> None:
     train_and_evaluate(str(data), str(data), run, settings, device)
 
 
-def run_demo(out: Path, train_minutes: float = 3.0) -> None:
+def _train_and_refine(data: Path, ppn_run: Path, run: Path, marn_minutes: float) -> None:
+    """Train the tiny MARN on `data`'s perturbed ground truth into `run`, score it on the val split's
+    perturbed ground truth (iterations 0..2, written to run/eval/), then refine the PPN run's own
+    detections twice (ppn_run/eval/refined/); both print their tables by iteration."""
+    import dataclasses
+
+    import torch
+
+    from train.__main__ import _with_method_options
+    from train.refine_eval import evaluate_detections_refined
+    from train.run_folder import TrainSettings
+    from train.workflow import FINAL_REFINE_ITERATIONS, train_and_evaluate
+
+    settings = dataclasses.replace(
+        TrainSettings(), config="tiny", epochs=400, max_minutes=marn_minutes, batch_size=4, val_every=0
+    )
+    # FlowNetS from scratch here (no weights to load): nothing to keep frozen in a run this short
+    settings = _with_method_options(settings, {"flow_freeze_epochs": 0})
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    train_and_evaluate(str(data), str(data), run, settings, device, method="marn")
+    evaluate_detections_refined(ppn_run, run, str(data), FINAL_REFINE_ITERATIONS, device=device)
+
+
+def run_demo(out: Path, train_minutes: float = 3.0, marn_minutes: float = 1.5) -> None:
     """Run every stage that exists on the built-in assets and scenes, writing into `out`.
 
     Args:
         out: output folder (created): sheets, pose pictures, dice_dataset/, render
             previews and the ppn_tiny_run/ run folder.
         train_minutes: wall-clock budget of the PPN training, minutes.
+        marn_minutes: wall-clock budget of the MARN training, minutes.
 
     Raises:
         RuntimeError: a stage failed (render, dataset check); the message names it.
@@ -113,6 +139,10 @@ def run_demo(out: Path, train_minutes: float = 3.0) -> None:
     run = out / "ppn_tiny_run"
     _train_and_evaluate(data, run, train_minutes)
     print(f"   run folder {run}/: log.csv, learning_curve.png, predictions.png, eval/ (JSON + CSV tables)")
+    print(f"== the tiny MARN trained (at most {marn_minutes:g} minutes) on perturbed ground truth, then refining")
+    marn = out / "marn_tiny_run"
+    _train_and_refine(data, run, marn, marn_minutes)
+    print(f"   run folder {marn}/: eval/refine_tables.md; PPN + MARN: {run}/eval/refined/refine_tables.md")
     print(f"== done in {time.time() - start:.1f} s; pictures in {out}/")
 
 
@@ -120,6 +150,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m train.demo", description=__doc__.splitlines()[0])
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--train-minutes", type=float, default=3.0, help="tiny PPN training budget (default 3)")
+    p.add_argument("--marn-minutes", type=float, default=1.5, help="tiny MARN training budget (default 1.5)")
     return p
 
 
@@ -131,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     from synthgen.scene.poses import PoseSamplingError
 
     try:
-        run_demo(Path(args.out), args.train_minutes)
+        run_demo(Path(args.out), args.train_minutes, args.marn_minutes)
     except (ConfigError, PoseSamplingError, RenderError, ValueError, KeyError, FileNotFoundError) as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"demo: error: {message}", file=sys.stderr)

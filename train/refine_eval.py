@@ -17,7 +17,8 @@ stored (a second loader over the same samples in the same order, so its crops ke
 resolution and square pixels). Every detection is refined; each ground-truth instance keeps the
 detection PPN's matching gave it at iteration 0 (train.evaluate.match_detections), so iteration k
 scores the same detections after k steps. Frames per second are measured for PPN alone and for
-PPN + K iterations. Written to PPN_RUN/eval/refined/ (or out_dir).
+PPN + K iterations. Written to PPN_RUN/eval/refined/ (or out_dir), with refined_predictions.png: the
+first images with the true boxes and each iteration's.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from synthgen.core.files import write_text_atomic
@@ -39,7 +41,18 @@ from train.metrics import build_report
 from train.refine_samples import process_renderer
 from train.run_folder import RunError, load_run, resolve_split
 
-__all__ = ["evaluate_detections_refined", "evaluate_refinement_run", "format_iterations", "refine_records"]
+__all__ = [
+    "detection_records",
+    "draw_refinement_sheet",
+    "evaluate_detections_refined",
+    "evaluate_refinement_run",
+    "format_iterations",
+    "refine_records",
+]
+
+SHEET_IMAGES = 8  # images on the refinement sheet
+SHEET_COLUMNS = 4
+TILE_WIDTH = 320
 
 ITERATION_COLUMNS = (
     ("add_s_10pct", "ADD(-S) < 10% d"),
@@ -190,6 +203,8 @@ def detection_records(
     render_many: Callable[..., Any],
     max_images: int | None = None,
     progress: bool = True,
+    sheet: list[dict[str, Any]] | None = None,
+    sheet_images: int = SHEET_IMAGES,
 ) -> tuple[list[list[dict[str, Any]]], dict[str, float], int]:
     """Per iteration 0..K the records of every ground-truth instance (None pose when undetected).
 
@@ -197,6 +212,9 @@ def detection_records(
         ppn: a detecting method (train.methods.ppn.PPNMethod). marn: a train.methods.marn.MARNMethod.
         loaders: (PPN's loader at its input size, a loader of the same samples as stored), same order.
         iterations: K. render_many: a crop renderer's. max_images: stop after this many.
+        sheet: when a list, the first `sheet_images` images are appended to it for `draw_refinement_sheet`
+            ({"key", "image" (H, W, 3) uint8, "K", "gt": [(obj_id, R, t)], "estimates": per iteration
+            [(obj_id, R, t)] of the matched detections}).
 
     Returns:
         (records per iteration, {"ppn_s": seconds in PPN, "refine_s": seconds refining}, images).
@@ -238,6 +256,8 @@ def detection_records(
                 classes, [t for _, t in gt], prediction.detections[b], small["K"][b].double().numpy()
             )
             K = full["K"][b].double().numpy()
+            if sheet is not None and len(sheet) < sheet_images:
+                sheet.append(_sheet_item(full, b, ids, gt, match, first.get(b, 0), poses, iterations))
             for k in range(iterations + 1):
                 estimates = [
                     None
@@ -250,6 +270,63 @@ def detection_records(
             break
     bar.close()
     return per_iteration, seconds, seen
+
+
+def _sheet_item(full, b, ids, gt, match, offset, poses, iterations) -> dict[str, Any]:
+    image = (full["image"][b].permute(1, 2, 0).numpy() * 255).round().clip(0, 255).astype(np.uint8)
+    estimates = [
+        [(ids[i], poses[k][0][offset + m].double().numpy(), poses[k][1][offset + m].double().numpy())
+         for i, m in enumerate(match) if m is not None]
+        for k in range(iterations + 1)
+    ]  # fmt: skip
+    return {"key": full["key"][b], "image": image, "K": full["K"][b].double().numpy(),
+            "gt": [(ids[i], R, t) for i, (R, t) in enumerate(gt)], "estimates": estimates}  # fmt: skip
+
+
+def draw_refinement_sheet(items: Sequence[dict[str, Any]], objects: Any, out_png: str | Path, title: str) -> Path:
+    """The images of `detection_records(sheet=...)` with the true box (red) and each iteration's (PPN's in
+    cyan, then from blue to yellow for the refinements), in tiles of TILE_WIDTH pixels."""
+    from PIL import Image, ImageDraw
+
+    from synthgen.core.files import write_image_atomic
+    from synthgen.core.fonts import load_font
+    from synthgen.core.geometry import BOX_EDGES, project_segments, transform_points
+
+    if not items:
+        raise ValueError("draw_refinement_sheet: no images")
+    font = load_font(12)
+    n_iter = len(items[0]["estimates"])
+    colours = [(0, 230, 230)] + [
+        (int(60 + 195 * k / max(n_iter - 1, 1)), int(90 + 140 * k / max(n_iter - 1, 1)), int(255 * (1 - k / n_iter)))
+        for k in range(1, n_iter)
+    ]
+    tiles = []
+    for item in items:
+        image = item["image"]
+        scale = TILE_WIDTH / image.shape[1]
+        size = (TILE_WIDTH, round(image.shape[0] * scale))
+        tile = Image.fromarray(image).resize(size, Image.Resampling.BILINEAR)
+        draw = ImageDraw.Draw(tile)
+        boxes = [((230, 40, 40), 2, item["gt"])] + [(colours[k], 1, e) for k, e in enumerate(item["estimates"])]
+        for colour, width, poses in boxes:
+            for obj_id, R, t in poses:
+                cam = transform_points(objects.classes[objects.index_of(obj_id)].box_corners, R, t)
+                for a, c in (seg for seg in project_segments(cam, BOX_EDGES, item["K"], scale, size) if seg):
+                    draw.line([a, c], fill=colour, width=width)
+        draw.text((4, 2), item["key"], fill="white", font=font)
+        tiles.append(tile)
+    columns = min(SHEET_COLUMNS, len(tiles))
+    tw, th = tiles[0].size
+    rows = (len(tiles) + columns - 1) // columns
+    sheet = Image.new("RGB", (tw * columns, th * rows + 20), (20, 20, 20))
+    for i, tile in enumerate(tiles):
+        sheet.paste(tile, ((i % columns) * tw, (i // columns) * th + 20))
+    legend = f"{title}: red = truth, cyan = PPN, then iterations 1..{n_iter - 1} from blue to yellow"
+    ImageDraw.Draw(sheet).text((4, 3), legend, fill="white", font=font)
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    write_image_atomic(out_png, sheet)
+    return out_png
 
 
 def evaluate_detections_refined(
@@ -296,8 +373,9 @@ def evaluate_detections_refined(
         make_loader(data, split=split, input_size=None, max_objects=max_objects, **kwargs),
     )
     renderer = process_renderer(None, marn.options.spp)
+    items: list[dict[str, Any]] = []
     per_iteration, seconds, images = detection_records(
-        ppn, marn, loaders, iterations, renderer.render_many, max_images, progress
+        ppn, marn, loaders, iterations, renderer.render_many, max_images, progress, sheet=items
     )
     if not per_iteration[0]:
         raise RunError(f"{data} [{split}]: no ground-truth instance to score")
@@ -328,6 +406,8 @@ def evaluate_detections_refined(
     )
     text = f"{table}\n\n{basin}\n{speed}\n\nPer class after iteration {iterations}:\n\n{_per_class(reports[-1])}\n"
     write_text_atomic(out / "refine_tables.md", text)
+    sheet = draw_refinement_sheet(items, ppn.objects, out / "refined_predictions.png", f"{ppn.label} + {marn.label}")
+    log(f"each iteration's boxes drawn in {sheet}")
     result = {"iterations": reports, "fps_ppn": fps_ppn, "fps_ppn_marn": fps_both, "images": images}
     write_text_atomic(out / "refine_report.json", json.dumps(result, indent=1, default=str))
     log(text)
