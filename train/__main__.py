@@ -220,6 +220,13 @@ def _parser() -> argparse.ArgumentParser:
             _add_ppn_options(t)
         if spec.name == "marn":
             _add_marn_options(t)
+        if spec.name == "e2e":
+            t.add_argument(
+                "--from-ppn", metavar="PPN_RUN", help="start PPN from this run (its config and last weights)"
+            )
+            t.add_argument("--from-marn", metavar="MARN_RUN", help="start MARN from this run")
+            t.add_argument("--refine-iterations", type=int, default=None, metavar="K",
+                           help="MARN iterations at prediction and evaluation (default 2)")  # fmt: skip
     e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
     e.add_argument("--run", required=True, help="a folder written by `python -m train ppn`")
     e.add_argument("--data", required=True, help="a dataset folder (its val split when it has one) or URLs")
@@ -312,6 +319,10 @@ def main(argv: list[str] | None = None) -> int:
                 settings = _with_method_options(settings, options)
             if args.command == "marn":
                 settings = _with_method_options(settings, _marn_options(args))
+            if args.command == "e2e":
+                options = {"from_ppn": args.from_ppn, "from_marn": args.from_marn,
+                           "refine_iterations": args.refine_iterations}  # fmt: skip
+                settings = _with_method_options(settings, {k: v for k, v in options.items() if v is not None})
             train_and_evaluate(
                     args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress,
                     method=args.command,

@@ -351,6 +351,9 @@ def _train_run(
     else:
         if settings.weights:
             log(net.load_weights(settings.weights))
+        started = net.initialise_new_run()
+        if started:
+            log(started)
         state.planned_steps = settings.epochs * steps_per_epoch
     run.barrier()  # every rank has read the run folder before rank 0 writes to it
     fields = log_fields(net)

@@ -25,7 +25,15 @@ import numpy as np
 
 from synthgen.core.geometry import project_points
 
-__all__ = ["AugmentParams", "InputResize", "OnlineAugment", "crop_and_resize", "object_centres_px", "resize_to_input"]
+__all__ = [
+    "AugmentParams",
+    "InputResize",
+    "OnlineAugment",
+    "crop_and_resize",
+    "object_centres_px",
+    "resize_batch_to_input",
+    "resize_to_input",
+]
 
 
 def object_centres_px(K: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -93,6 +101,23 @@ def resize_to_input(decoded: dict[str, Any], size: int) -> dict[str, Any]:
     """The whole image resized to size x size (aspect ratio not kept, as in the method), K updated."""
     h, w = decoded["image"].shape[:2]
     return crop_and_resize(decoded, (0.0, 0.0, float(w), float(h)), (size, size))
+
+
+def resize_batch_to_input(images: Any, K: Any, size: int) -> tuple[Any, Any]:
+    """`resize_to_input` for a torch batch: (B, 3, H, W) images and (B, 3, 3) K -> size x size and the new K.
+
+    Bilinear with antialiasing (torch), where the loaders use OpenCV's area filter: the pixels differ
+    slightly, the intrinsics are the same exact map (`crop_and_resize` with the whole image as window).
+    For a method that reads images as stored and feeds a resized copy to a network (train e2e).
+    """
+    import torch
+    import torch.nn.functional as F
+
+    h, w = images.shape[-2:]
+    small = F.interpolate(images, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    sx, sy = size / w, size / h
+    A = torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype=K.dtype)
+    return small, A.to(K.device) @ K
 
 
 class InputResize:

@@ -59,7 +59,7 @@ def draw_predictions(
     run = load_run(run_dir, device, models=models, data=data, n_points=2000)
     method, objects = run.method, run.objects
     split = split if split is not None else resolve_split(data, "val")
-    resize = InputResize(method.input_size)
+    resize = InputResize(method.input_size) if method.input_size is not None else (lambda decoded, rng: decoded)
     keep_original: dict[str, dict] = {}
 
     def transform(decoded, rng):

@@ -1,4 +1,4 @@
-"""The trainer's methods by name: PPN and MARN; further methods register here.
+"""The trainer's methods by name: PPN, MARN and both end to end (e2e); further methods register here.
 
 A method is a `train.methods.base.MethodSpec` (how to configure and build it) and the `Method`
 it builds (targets, loss terms, log fields, predict, checkpoint state). To add one, write
@@ -10,12 +10,13 @@ train/methods/NAME.py with a SPEC and add it to METHODS; train.loop, train.evalu
 from __future__ import annotations
 
 from train.methods.base import Method, MethodContext, MethodSpec, Prediction, StepInfo
+from train.methods.e2e import SPEC as E2E_SPEC
 from train.methods.marn import SPEC as MARN_SPEC
 from train.methods.ppn import SPEC as PPN_SPEC
 
 __all__ = ["METHODS", "Method", "MethodContext", "MethodSpec", "Prediction", "StepInfo", "get_method"]
 
-METHODS: dict[str, MethodSpec] = {PPN_SPEC.name: PPN_SPEC, MARN_SPEC.name: MARN_SPEC}
+METHODS: dict[str, MethodSpec] = {spec.name: spec for spec in (PPN_SPEC, MARN_SPEC, E2E_SPEC)}
 
 
 def get_method(name: str) -> MethodSpec:

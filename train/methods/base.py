@@ -139,6 +139,10 @@ class Method(Protocol):
     log_fields: tuple[str, ...]
     detects: bool
 
+    def initialise_new_run(self) -> str | None:
+        """Anything a new run starts from besides --weights (e2e: its source runs); a log line or None."""
+        ...
+
     def sample_hook(self, train: bool) -> Any:
         """A train.data.ShardStream sample hook for its loaders (None: the samples as they are)."""
         ...

@@ -186,6 +186,9 @@ class MARNMethod:
             min_visib=o.min_visib,
         )
 
+    def initialise_new_run(self) -> None:
+        return None
+
     def sample_hook(self, train: bool) -> RefineSamples:
         return self.samples()
 

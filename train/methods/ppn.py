@@ -257,6 +257,9 @@ class PPNMethod:
     def sample_hook(self, train: bool) -> None:
         return None
 
+    def initialise_new_run(self) -> None:
+        return None
+
     def targets(self, batch: Mapping[str, Any]) -> Any:
         cfg = self.ppn_config
         return build_ppn_targets(batch, self._table, len(self.objects), cfg.input_size, cfg.grid)
