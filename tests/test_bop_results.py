@@ -9,7 +9,6 @@ a perfect predictor (the approach of tests/test_train_run.py) goes through the e
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -17,16 +16,13 @@ import numpy as np
 import pytest
 import torch
 from ppn_oracle import oracle_ppn
+from smoke_dataset import render_smoke_dataset
 
 from synthgen.dataset.manifest import dataset_shards
-from synthgen.dataset.pipeline import run_render
 from synthgen.dataset.shards import iter_shard
-from synthgen.scene.config import load_scene_config
 from train.__main__ import main
 from train.decode import Detection
 from train.evaluate import bop_image_ids, bop_result_rows, write_bop_results
-
-SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
 
 
 def load_bop_results(path: Path) -> list[dict]:
@@ -87,15 +83,7 @@ def test_rows_carry_the_bop_obj_id_mm_and_the_key_ids_and_the_file_is_bop_toolki
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     """8 rendered smoke images (Mitsuba) in 2 shards of 4: train = global shard 0, val = global shard 1."""
-    cfg = load_scene_config(SMOKE)
-    cfg = replace(
-        cfg,
-        output=replace(cfg.output, images=8, shard_size=4, splits=(("train", 0.5), ("val", 0.5))),
-        render=replace(cfg.render, renderer="mitsuba"),
-    )
-    out = tmp_path_factory.mktemp("bop_results_dataset")
-    run_render(cfg, out, workers=1, progress=False)
-    return out
+    return render_smoke_dataset(tmp_path_factory.mktemp("bop_results_dataset"))
 
 
 @pytest.mark.slow

@@ -14,36 +14,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from smoke_dataset import render_smoke_dataset
 
-from synthgen.dataset.pipeline import run_render
-from synthgen.scene.config import load_scene_config
 from train.__main__ import _with_method_options, main
 from train.crop_window import crop_windows, cut_crops
 from train.data import make_loader
+from train.losses import model_point_distance
 from train.methods.base import MethodContext, StepInfo
 from train.methods.marn import SPEC, MARNOptions
 from train.objects import load_object_set
 from train.pose_update import pose_delta
 from train.refine_samples import RefineSamples, perturb_pose, process_renderer
-from train.refiner import RefineCrops, refine, refinement_loss, render_crops
+from train.refiner import RefineCrops, refine, render_crops
 from train.run_folder import TrainSettings
 
-SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
 SIZE = 64
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     """8 rendered smoke images (Mitsuba, dice) in 2 shards of 4: train, val."""
-    cfg = load_scene_config(SMOKE)
-    cfg = replace(
-        cfg,
-        output=replace(cfg.output, images=8, shard_size=4, splits=(("train", 0.5), ("val", 0.5))),
-        render=replace(cfg.render, renderer="mitsuba"),
-    )
-    out = tmp_path_factory.mktemp("marn_dataset")
-    run_render(cfg, out, workers=1, progress=False)
-    return out
+    return render_smoke_dataset(tmp_path_factory.mktemp("marn_dataset"))
 
 
 def _objects(dataset: Path):
@@ -79,12 +70,12 @@ def test_l_ref_is_the_point_distance_and_adds_forgives_a_symmetry():
     pts = torch.tensor([[[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]]]) * 0.01
     eye, t = torch.eye(3)[None], torch.tensor([[0.0, 0.0, 0.5]])
     shifted = t + torch.tensor([[0.003, 0.004, 0.0]])  # 5 mm
-    assert refinement_loss(eye, shifted, eye, t, pts, torch.tensor([False])).item() == pytest.approx(0.005)
+    assert model_point_distance(eye, shifted, eye, t, pts, torch.tensor([False])).item() == pytest.approx(0.005)
     half_turn = torch.tensor([[[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]]])  # maps the point set onto itself
-    assert refinement_loss(half_turn, t, eye, t, pts, torch.tensor([False])).item() == pytest.approx(
+    assert model_point_distance(half_turn, t, eye, t, pts, torch.tensor([False])).item() == pytest.approx(
         0.02
     )  # every point goes to -p: 2 cm
-    assert refinement_loss(half_turn, t, eye, t, pts, torch.tensor([True])).item() == pytest.approx(0.0, abs=1e-9)
+    assert model_point_distance(half_turn, t, eye, t, pts, torch.tensor([True])).item() == pytest.approx(0.0, abs=1e-9)
 
 
 class _Exact(torch.nn.Module):

@@ -12,9 +12,8 @@ One refinement iteration for B object estimates (method 3.2, Fig. 3.3):
 
 `refine` repeats this K times, each iteration starting from the previous one's pose, detached (no
 gradient flows between iterations, as in DeepIM), and returns every iteration's pose, so an
-evaluation scores iteration 0 (the input) to K. `refinement_loss` is L_ref: the mean distance
-between the model points under the refined and the true pose, for a symmetric class the mean
-distance to the closest true point (ADD-S).
+evaluation scores iteration 0 (the input) to K. L_ref is PPN's point-matching term applied to the refined
+pose ("the same loss term used in PPN", method 3.3): train.losses.model_point_distance.
 """
 
 from __future__ import annotations
@@ -29,7 +28,7 @@ from train.crop_render import CropRender, CropRequest
 from train.crop_window import CropWindows, crop_windows, cut_crops, mask_crops
 from train.pose_update import apply_pose_delta
 
-__all__ = ["RefineCrops", "refine", "refinement_crops", "refinement_loss", "render_crops"]
+__all__ = ["RefineCrops", "refine", "refinement_crops", "render_crops"]
 
 RenderMany = Callable[[Sequence[CropRequest]], list[CropRender]]
 
@@ -136,27 +135,3 @@ def refine(
             apply_pose_delta(R_k, t_k, out["delta_quat"], out["delta_t"], K, mode, crop_side=crops.windows.side)
         )
     return poses
-
-
-def refinement_loss(
-    R: torch.Tensor,
-    t: torch.Tensor,
-    R_gt: torch.Tensor,
-    t_gt: torch.Tensor,
-    points: torch.Tensor,
-    symmetric: torch.Tensor,
-) -> torch.Tensor:
-    """(B,) L_ref per estimate: the mean model-point distance (metres) between (R, t) and (R_gt, t_gt).
-
-    Args:
-        R, t: (B, 3, 3), (B, 3) the refined poses. R_gt, t_gt: the true poses.
-        points: (B, P, 3) each estimate's model points, metres.
-        symmetric: (B,) bool: ADD-S (the mean distance to the closest true point) where True.
-    """
-    est = points @ R.transpose(1, 2) + t[:, None]
-    gt = points @ R_gt.transpose(1, 2) + t_gt[:, None]
-    add = (est - gt).norm(dim=-1).mean(dim=-1)
-    if not bool(symmetric.any()):
-        return add
-    adds = torch.cdist(est, gt).min(dim=-1).values.mean(dim=-1)
-    return torch.where(symmetric, adds, add)

@@ -34,13 +34,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.losses import model_point_distance
 from train.methods import marn as marn_method
 from train.methods import ppn as ppn_method
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
 from train.models.marn import orthogonality_loss
 from train.pose_update import apply_pose_delta
 from train.refine_samples import process_renderer
-from train.refiner import refinement_crops, refinement_loss, render_crops
+from train.refiner import refinement_crops, render_crops
 from train.transforms import resize_batch_to_input
 
 __all__ = ["LOSS_WEIGHTS", "SPEC", "E2EMethod"]
@@ -130,7 +131,7 @@ class E2EMethod:
             R, t = apply_pose_delta(R0, t0, out["delta_quat"], out["delta_t"], batch["K"][index].float(),
                                     self.marn.options.update, crop_side=crops.windows.side)  # fmt: skip
             points, symmetric = self.marn._loss_points
-            ref = MM_PER_M * refinement_loss(R, t, R_gt, t_gt, points[cls], symmetric[cls]).mean()
+            ref = MM_PER_M * model_point_distance(R, t, R_gt, t_gt, points[cls], symmetric[cls]).mean()
             if out["attention"] is not None:
                 orth = orthogonality_loss(out["attention"])
             total = total + gamma * ref + kappa * orth

@@ -10,7 +10,7 @@ Wiring only; the pieces are the existing ones:
              perturbed by 5-45 degrees and 0-1 diameter, each rendered, in the DataLoader workers;
              images as stored (input_size None: no resize, so the crops keep square pixels)
     loss     gamma L_ref + kappa L_orth (method 3.4.3, (gamma, kappa) = (0.1, 0.01)): L_ref the mean
-             model-point distance after one update (train.refiner.refinement_loss; ADD-S for
+             model-point distance after one update (train.losses.model_point_distance, PPN's term; ADD-S for
              symmetric classes), in millimetres, L_orth = ||A^T A - I|| over the attention maps
              (train.models.marn.orthogonality_loss; variants v3, v4)
     schedule FlowNetS frozen for the first `flow_freeze_epochs` epochs (the method: 2), then trained
@@ -35,12 +35,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.losses import model_point_distance
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
 from train.models.marn import MARN, MARN_CONFIGS, MARNConfig, marn_config, orthogonality_loss
 from train.models.weights import load_state_dict_file
 from train.pose_update import POSE_UPDATE_MODES, apply_pose_delta
 from train.refine_samples import MIN_VISIB, ROTATION_RANGE_DEG, SHIFT_RANGE_DIAMETERS, RefineSamples
-from train.refiner import RefineCrops, refine, refinement_crops, refinement_loss, render_crops
+from train.refiner import RefineCrops, refine, refinement_crops, render_crops
 
 __all__ = ["OPTION_KEYS", "SPEC", "MARNMethod", "MARNOptions", "split_config"]
 
@@ -233,11 +234,11 @@ class MARNMethod:
         )  # fmt: skip
         points, symmetric = self._loss_points
         cls = rows["ref_class"]
-        ref = MM_PER_M * refinement_loss(R, t, rows["ref_R"], rows["ref_t"], points[cls], symmetric[cls]).mean()
+        ref = MM_PER_M * model_point_distance(R, t, rows["ref_R"], rows["ref_t"], points[cls], symmetric[cls]).mean()
         with torch.no_grad():
             start = (
                 MM_PER_M
-                * refinement_loss(
+                * model_point_distance(
                     rows["ref_R0"], rows["ref_t0"], rows["ref_R"], rows["ref_t"], points[cls], symmetric[cls]
                 ).mean()
             )
