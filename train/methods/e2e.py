@@ -114,6 +114,15 @@ class E2EMethod:
         return resize_batch_to_input(images, K, self.ppn.input_size)
 
     def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
+        """alpha L_pose + beta L_conf (+ alpha L_crop) + gamma L_ref + kappa L_orth (module docstring).
+
+        Raises:
+            ValueError: under torchrun with more than one rank (the two parts' steps bypass the
+                DistributedDataParallel wrapper, so the ranks' gradients would not be reduced).
+        """
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            if torch.distributed.get_world_size() > 1:
+                raise ValueError("e2e trains in one process only; run it without torchrun (or with one rank)")
         alpha, beta, gamma, kappa = self.loss_weights
         small, K_small = self._small(batch["image"], batch["K"])
         b_small = {**batch, "image": small, "K": K_small}
