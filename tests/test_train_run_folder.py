@@ -18,6 +18,7 @@ from synthgen.core.files import TEMP_GLOB
 from train.evaluate import evaluate_run
 from train.loop import train_run
 from train.methods import METHODS, MethodContext, MethodSpec, Prediction, StepInfo, get_method
+from train.methods.base import ParameterGroup
 from train.methods.ppn import PPNMethod
 from train.models.ppn import PPN, ppn_config
 from train.pose_stats import PoseStatistics
@@ -143,9 +144,9 @@ def test_load_run_reads_a_hand_made_ppn_run_of_the_older_layout(dataset, tmp_pat
 
 
 def test_an_unknown_method_is_an_error_listing_the_known_ones():
-    assert get_method("ppn").name == "ppn"
-    with pytest.raises(ValueError, match=r"unknown training method 'marn'; known methods: ppn"):
-        get_method("marn")
+    assert [get_method(name).name for name in ("ppn", "marn", "e2e")] == ["ppn", "marn", "e2e"]
+    with pytest.raises(ValueError, match=r"unknown training method 'deepim'; known methods: e2e, marn, ppn"):
+        get_method("deepim")
 
 
 class ToyMethod:
@@ -154,6 +155,7 @@ class ToyMethod:
     name = "toy"
     label = "toy net"
     log_fields = ("count_err",)
+    detects = True
 
     def __init__(self, config, context: MethodContext):
         self.config = dict(config)
@@ -161,6 +163,15 @@ class ToyMethod:
         self.device = context.device
         self.model = torch.nn.Conv2d(3, 1, 3).to(self.device)
         self.steps_seen: list[StepInfo] = []
+
+    def parameter_groups(self):
+        return [ParameterGroup("toy", tuple(self.model.parameters()))]
+
+    def sample_hook(self, train):
+        return None
+
+    def initialise_new_run(self):
+        return None
 
     def targets(self, batch):
         return batch["valid"].float().sum(dim=1)
