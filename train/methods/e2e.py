@@ -35,9 +35,11 @@ import numpy as np
 import torch
 
 from train.losses import model_point_distance
-from train.methods import marn as marn_method
-from train.methods import ppn as ppn_method
+from train.matching import batch_instances, match_detections
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
+from train.methods.marn import SPEC as MARN_SPEC
+from train.methods.ppn import PPN_CONFIGS
+from train.methods.ppn import SPEC as PPN_SPEC
 from train.models.marn import orthogonality_loss
 from train.pose_update import apply_pose_delta
 from train.refine_samples import process_renderer
@@ -68,8 +70,8 @@ class E2EMethod:
         self.loss_weights = weights
         self.refine_iterations = int(config.get("refine_iterations", REFINE_ITERATIONS))
         self.init = dict(config.get("init") or {})
-        self.ppn = ppn_method.SPEC.build(config["ppn"], context)
-        self.marn = marn_method.SPEC.build(config["marn"], context)
+        self.ppn = PPN_SPEC.build(config["ppn"], context)
+        self.marn = MARN_SPEC.build(config["marn"], context)
         self.objects = context.objects
         self.settings = context.settings
         self.device = torch.device(context.device)
@@ -90,13 +92,13 @@ class E2EMethod:
 
     def initialise_new_run(self) -> str | None:
         """Load the source runs' last checkpoints (the config's "init"), for a new run; a log line or None."""
-        from train.run_folder import checkpoint_path, load_checkpoint
-
         lines = []
         for part, method in (("ppn", self.ppn), ("marn", self.marn)):
             if self.init.get(part):
-                path = checkpoint_path(Path(self.init[part]), "last")
-                method.load_state_dict(load_checkpoint(path, "cpu")["model"])
+                path = Path(self.init[part]) / "checkpoints" / "last.pt"  # train.run_folder.checkpoint_path
+                # our own run's checkpoint (train.run_folder.load_checkpoint; the method registry is below
+                # the run folder, so it reads the file itself)
+                method.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
                 lines.append(f"{part} from {path}")
         return "e2e starts with " + ", ".join(lines) if lines else None
 
@@ -149,8 +151,6 @@ class E2EMethod:
 
     def _matched(self, batch: Mapping[str, Any], small: torch.Tensor, K_small: torch.Tensor) -> Any:
         """(image index, class, detected R, t, true R, t) of PPN's detections matched to the truth, or None."""
-        from train.evaluate import batch_instances, match_detections  # train.evaluate imports the registry
-
         training = self.ppn.model.training
         self.ppn.model.eval()
         try:
@@ -234,19 +234,30 @@ class E2EMethod:
         return self.ppn.load_weights(path)
 
 
+def _source_meta(run: str, part: str) -> dict[str, Any]:
+    """A source run's run.json (the current layout, "method" and "method_config"); ValueError naming it."""
+    import json
+
+    path = Path(run) / "run.json"
+    try:
+        meta = json.loads(path.read_text())
+        meta["method"], meta["method_config"], meta["obj_ids"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"--from-{part} {run}: no run.json of a trained run there ({exc})") from exc
+    return meta
+
+
 def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
     """Both parts' configs: from --from-ppn / --from-marn runs, else fresh ones of settings.config."""
-    from train.run_folder import read_run_json
-
     options = dict(getattr(settings, "method_options", None) or {})
     init = {"ppn": options.pop("from_ppn", None), "marn": options.pop("from_marn", None)}
     refine = options.pop("refine_iterations", None)
     if options:
         raise ValueError(f"e2e options: unknown {sorted(options)}")
     parts = {}
-    for part, spec, expected in (("ppn", ppn_method.SPEC, "ppn"), ("marn", marn_method.SPEC, "marn")):
+    for part, spec, expected in (("ppn", PPN_SPEC, "ppn"), ("marn", MARN_SPEC, "marn")):
         if init[part]:
-            meta = read_run_json(init[part])
+            meta = _source_meta(init[part], part)
             if meta["method"] != expected:
                 raise ValueError(f"--from-{part} {init[part]}: a {meta['method']!r} run, not a {expected!r} one")
             if len(meta["obj_ids"]) != num_classes:
@@ -265,10 +276,10 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
 SPEC = MethodSpec(
     name="e2e",
     summary="train PPN and MARN end to end (L_total = 0.1 L_pose + 0.05 L_conf + 0.1 L_ref + 0.01 L_orth)",
-    configs=tuple(ppn_method.PPN_CONFIGS),
+    configs=tuple(PPN_CONFIGS),
     new_config=_new_config,
     # The PPN's input: the loop measures the training set's focal length there (PPN's pose statistics);
     # the method itself reads images as stored (E2EMethod.input_size None).
-    input_size=lambda config: ppn_method.SPEC.input_size(config["ppn"]),
+    input_size=lambda config: PPN_SPEC.input_size(config["ppn"]),
     build=lambda config, context: E2EMethod(config, context),
 )
