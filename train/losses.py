@@ -43,13 +43,22 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from train.decode import PPNPoses
 from train.geometry import matrix_to_quaternion
+from train.objects import ObjectSet
 from train.targets import PPNTargets
 
-__all__ = ["PPNLossOptions", "PPNLossWeights", "model_point_distance", "ppn_loss", "rotation_loss"]
+__all__ = [
+    "PPNLossOptions",
+    "PPNLossWeights",
+    "class_loss_points",
+    "model_point_distance",
+    "ppn_loss",
+    "rotation_loss",
+]
 
 MM_PER_M = 1000.0
 
@@ -121,6 +130,21 @@ def rotation_loss(
     else:
         err = ((R_pred.unsqueeze(1) - R_sym) ** 2).sum(dim=(-1, -2)) / 8.0
     return err.min(dim=1).values
+
+
+def class_loss_points(
+    objects: ObjectSet, n: int, seed: int, device: torch.device | str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(C, n, 3) model points (a seeded random subset per class, metres) and (C,) symmetric flags.
+
+    What `model_point_distance` reads for PPN's L_pose and MARN's L_ref (settings.loss_points per class).
+    """
+    rng = np.random.default_rng(seed)
+    pts = []
+    for c in objects.classes:
+        idx = rng.choice(len(c.points), size=min(n, len(c.points)), replace=False)
+        pts.append(torch.from_numpy(c.points[idx]))
+    return torch.stack(pts).to(device), torch.tensor([c.symmetric for c in objects.classes], device=device)
 
 
 def model_point_distance(

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from train.losses import model_point_distance
+from train.losses import class_loss_points, model_point_distance
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
 from train.models.marn import MARN, MARN_CONFIGS, MARNConfig, marn_config, orthogonality_loss
 from train.models.weights import load_state_dict_file
@@ -198,15 +198,8 @@ class MARNMethod:
 
     @cached_property
     def _loss_points(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(C, n, 3) model points (a seeded random subset per class, metres) and (C,) symmetric flags."""
-        rng = np.random.default_rng(self.settings.seed)
-        pts = []
-        n = self.settings.loss_points
-        for c in self.objects.classes:
-            idx = rng.choice(len(c.points), size=min(n, len(c.points)), replace=False)
-            pts.append(torch.from_numpy(c.points[idx]))
-        flags = torch.tensor([c.symmetric for c in self.objects.classes])
-        return torch.stack(pts).to(self.device), flags.to(self.device)
+        """(C, n, 3) model points and (C,) symmetric flags, as PPN's L_pose reads them."""
+        return class_loss_points(self.objects, self.settings.loss_points, self.settings.seed, self.device)
 
     def targets(self, batch: Mapping[str, Any]) -> None:
         return None

@@ -42,7 +42,7 @@ import torch
 
 from train.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.decode import PPNPoses, decode_poses, detect
-from train.losses import PPNLossOptions, PPNLossWeights, ppn_loss
+from train.losses import PPNLossOptions, PPNLossWeights, class_loss_points, ppn_loss
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
 from train.models.ppn import PPN, PPN_CONFIGS, PPNConfig, ppn_config
 from train.objects import ObjectSet
@@ -161,16 +161,6 @@ def config_changes(stored: Mapping[str, Any], options: Mapping[str, Any]) -> lis
     return [f"{k}: {current.get(k)!r} -> {v!r}" for k, v in asked.items() if current.get(k) != v]
 
 
-def _class_tensors(objects: ObjectSet, n: int, seed: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """(C, n, 3) model points (a seeded random subset per class, metres) and (C,) symmetric flags."""
-    rng = np.random.default_rng(seed)
-    pts = []
-    for c in objects.classes:
-        idx = rng.choice(len(c.points), size=min(n, len(c.points)), replace=False)
-        pts.append(torch.from_numpy(c.points[idx]))
-    return torch.stack(pts).to(device), torch.tensor([c.symmetric for c in objects.classes], device=device)
-
-
 class PPNMethod:
     """The PPN method (module docstring); satisfies train.methods.base.Method.
 
@@ -236,7 +226,7 @@ class PPNMethod:
 
     @cached_property
     def _loss_points(self) -> tuple[torch.Tensor, torch.Tensor]:
-        return _class_tensors(self.objects, self.settings.loss_points, self.settings.seed, self.device)
+        return class_loss_points(self.objects, self.settings.loss_points, self.settings.seed, self.device)
 
     @cached_property
     def _symmetries(self) -> torch.Tensor:
