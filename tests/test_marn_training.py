@@ -101,12 +101,11 @@ def test_refine_chains_iterations_from_each_previous_pose(zero):
     R0 = torch.from_numpy(perturb_pose(np.eye(3), t_gt[0].numpy(), 0.03, np.random.default_rng(1))[0]).float()[None]
     t0 = t_gt + torch.tensor([[0.01, -0.005, 0.02]])
     marn = _Exact(R_gt, t_gt, K, torch.tensor([80.0]), zero)
-    windows = crop_windows(R0.double(), t0.double(), K.double(), torch.zeros(8, 3, dtype=torch.float64), SIZE)
 
     def crops_at(R, t):
         marn.poses.append((R, t))
         return RefineCrops(torch.zeros(1, 3, SIZE, SIZE), torch.zeros(1, 3, SIZE, SIZE),
-                           replace(windows, side=torch.tensor([80.0])))  # fmt: skip
+                           torch.tensor([80.0]))  # fmt: skip
 
     poses = refine(marn, crops_at, K, R0, t0, iterations=3)
     assert len(poses) == 4 and torch.equal(poses[0][0], R0) and torch.equal(poses[0][1], t0)

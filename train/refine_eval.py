@@ -39,6 +39,7 @@ from train.evaluate import batch_instances, instance_records, match_detections
 from train.loop import method_loader_kwargs
 from train.metrics import build_report
 from train.refine_samples import process_renderer
+from train.refiner import RefineCrops
 from train.run_folder import RunError, load_run, resolve_split
 
 __all__ = [
@@ -91,9 +92,11 @@ def refine_records(
             n_images = keep
         rows = method.rows(batch)
         start = time.perf_counter()
+        # the sample hook already cut and rendered the crops at the perturbed poses: iteration 1's input
+        first = RefineCrops(rows["ref_image"], rows["ref_render"], rows["ref_side"])
         poses = method.refine(
             batch["image"], rows["image_index"].cpu(), rows["K"].cpu(), rows["ref_class"].cpu(),
-            rows["ref_R0"].cpu(), rows["ref_t0"].cpu(), iterations, render_many,
+            rows["ref_R0"].cpu(), rows["ref_t0"].cpu(), iterations, render_many, first=first,
         )  # fmt: skip
         seconds += time.perf_counter() - start
         for j in range(len(rows["ref_class"])):

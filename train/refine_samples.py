@@ -211,7 +211,7 @@ class RefineSamples:
         out["ref_t0"][:n] = t0.float()
         out["ref_R"][:n] = R_gt.float()
         out["ref_t"][:n] = t_gt.float()
-        out["ref_side"][:n] = crops.windows.side
+        out["ref_side"][:n] = crops.side
         out["ref_class"][:n] = torch.tensor(classes)
         out["ref_valid"][:n] = True
         return out

@@ -40,12 +40,12 @@ class RefineCrops:
     Attributes:
         image: (B, 3, S, S) the image crops, masked outside the padded projected box.
         render: (B, 3, S, S) the renders of the objects alone at the estimates (black elsewhere).
-        windows: the crop windows (centre, side in image pixels, box, K_crop).
+        side: (B,) the crop windows' sides, image pixels (what the "deepim" update scales by).
     """
 
     image: torch.Tensor
     render: torch.Tensor
-    windows: CropWindows
+    side: torch.Tensor
 
 
 def render_crops(
@@ -99,7 +99,7 @@ def refinement_crops(
     windows = crop_windows(R.detach().double(), t.detach().double(), K.double(), box_corners.double(), size, window)
     windows = CropWindows(*(x.float() for x in (windows.centre, windows.side, windows.box, windows.K_crop)), size)
     image = mask_crops(cut_crops(images, windows, image_index), windows)
-    return RefineCrops(image, render(windows).to(image.device, image.dtype), windows)
+    return RefineCrops(image, render(windows).to(image.device, image.dtype), windows.side)
 
 
 def refine(
@@ -131,7 +131,5 @@ def refine(
         R_k, t_k = (x.detach() for x in poses[-1])
         crops = first if (k == 0 and first is not None) else crops_at(R_k, t_k)
         out = marn(crops.image, crops.render)
-        poses.append(
-            apply_pose_delta(R_k, t_k, out["delta_quat"], out["delta_t"], K, mode, crop_side=crops.windows.side)
-        )
+        poses.append(apply_pose_delta(R_k, t_k, out["delta_quat"], out["delta_t"], K, mode, crop_side=crops.side))
     return poses

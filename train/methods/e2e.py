@@ -140,7 +140,7 @@ class E2EMethod:
             index, cls, R0, t0, R_gt, t_gt = rows
             out, crops = self._marn_forward(batch["image"], index, batch["K"][index].float(), cls, R0, t0)
             R, t = apply_pose_delta(R0, t0, out["delta_quat"], out["delta_t"], batch["K"][index].float(),
-                                    self.marn.options.update, crop_side=crops.windows.side)  # fmt: skip
+                                    self.marn.options.update, crop_side=crops.side)  # fmt: skip
             points, symmetric = self.marn._loss_points
             ref = MM_PER_M * model_point_distance(R, t, R_gt, t_gt, points[cls], symmetric[cls]).mean()
             if out["attention"] is not None:
