@@ -184,23 +184,17 @@ def predict(
         start = time.perf_counter()
         (found,) = ppn.predict(x, torch.from_numpy(np.asarray(resized["K"], np.float32))[None]).detections
         times["ppn_s"] += time.perf_counter() - start
-        R = [d.R for d in found]
-        t = [d.t for d in found]
         if marn is not None and found:
             start = time.perf_counter()
             full = torch.from_numpy(image).permute(2, 0, 1)[None].float().div_(255.0)
-            poses = marn.refine(
-                full, torch.zeros(len(found), dtype=torch.int64), torch.from_numpy(K).float().expand(len(found), 3, 3),
-                torch.tensor([d.class_index for d in found]), torch.stack(R), torch.stack(t), refine, render_many,
-            )  # fmt: skip
+            (found,) = marn.refine_detections(full, torch.from_numpy(K).float()[None], [found], refine, render_many)[-1]
             times["refine_s"] += time.perf_counter() - start
-            R, t = list(poses[-1][0]), list(poses[-1][1])
         frame_s = times["ppn_s"] + times["refine_s"] - frame_start  # this frame's seconds (BOP's "time")
         dets = []
-        for d, R_d, t_d in zip(found, R, t, strict=True):
+        for d in found:
             obj_id = objects.obj_ids[d.class_index]
-            R_np = R_d.double().numpy()
-            t_mm = (t_d.double().numpy() * MM_PER_M).tolist()
+            R_np = d.R.double().numpy()
+            t_mm = (d.t.double().numpy() * MM_PER_M).tolist()
             dets.append({"class": objects.names[d.class_index], "obj_id": obj_id, "score": float(d.confidence),
                          "R": R_np.tolist(), "t_mm": t_mm})  # fmt: skip
             rows.append({"scene_id": 0, "im_id": index, "obj_id": obj_id, "score": float(d.confidence),

@@ -234,19 +234,9 @@ def detection_records(
         start = time.perf_counter()
         prediction = ppn.predict(small["image"], small["K"])
         seconds["ppn_s"] += time.perf_counter() - start
-        flat = [(b, d) for b, dets in enumerate(prediction.detections) for d in dets]
-        poses: list[tuple[torch.Tensor, torch.Tensor]] = []
-        if flat:
-            index = torch.tensor([b for b, _ in flat])
-            start = time.perf_counter()
-            poses = marn.refine(
-                full["image"], index, full["K"][index], torch.tensor([d.class_index for _, d in flat]),
-                torch.stack([d.R for _, d in flat]), torch.stack([d.t for _, d in flat]), iterations, render_many,
-            )  # fmt: skip
-            seconds["refine_s"] += time.perf_counter() - start
-        first = {}
-        for j, (b, _) in enumerate(flat):
-            first.setdefault(b, j)  # each image's detections are consecutive in flat, in their order
+        start = time.perf_counter()
+        refined = marn.refine_detections(full["image"], full["K"], prediction.detections, iterations, render_many)
+        seconds["refine_s"] += time.perf_counter() - start
         for b, ids, gt in batch_instances(small):
             if max_images is not None and seen >= max_images:
                 break
@@ -260,12 +250,10 @@ def detection_records(
             )
             K = full["K"][b].double().numpy()
             if sheet is not None and len(sheet) < sheet_images:
-                sheet.append(_sheet_item(full, b, ids, gt, match, first.get(b, 0), poses, iterations))
+                sheet.append(_sheet_item(full, b, ids, gt, match, [dets[b] for dets in refined]))
             for k in range(iterations + 1):
                 estimates = [
-                    None
-                    if m is None
-                    else (poses[k][0][first[b] + m].double().numpy(), poses[k][1][first[b] + m].double().numpy())
+                    None if m is None else (refined[k][b][m].R.double().numpy(), refined[k][b][m].t.double().numpy())
                     for m in match
                 ]
                 per_iteration[k] += instance_records(ppn.objects, K, ids, gt, estimates, None, small["key"][b])
@@ -275,13 +263,13 @@ def detection_records(
     return per_iteration, seconds, seen
 
 
-def _sheet_item(full, b, ids, gt, match, offset, poses, iterations) -> dict[str, Any]:
+def _sheet_item(full, b, ids, gt, match, per_iteration) -> dict[str, Any]:
+    """Image b of the stored batch with its truth and, per iteration, its matched detections' poses."""
     image = (full["image"][b].permute(1, 2, 0).numpy() * 255).round().clip(0, 255).astype(np.uint8)
     estimates = [
-        [(ids[i], poses[k][0][offset + m].double().numpy(), poses[k][1][offset + m].double().numpy())
-         for i, m in enumerate(match) if m is not None]
-        for k in range(iterations + 1)
-    ]  # fmt: skip
+        [(ids[i], dets[m].R.double().numpy(), dets[m].t.double().numpy()) for i, m in enumerate(match) if m is not None]
+        for dets in per_iteration
+    ]
     return {"key": full["key"][b], "image": image, "K": full["K"][b].double().numpy(),
             "gt": [(ids[i], R, t) for i, (R, t) in enumerate(gt)], "estimates": estimates}  # fmt: skip
 

@@ -34,23 +34,18 @@ from typing import Any
 import numpy as np
 import torch
 
-from train.losses import model_point_distance
 from train.matching import batch_instances, match_detections
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
 from train.methods.marn import SPEC as MARN_SPEC
 from train.methods.ppn import PPN_CONFIGS
 from train.methods.ppn import SPEC as PPN_SPEC
-from train.models.marn import orthogonality_loss
-from train.pose_update import apply_pose_delta
 from train.refine_samples import process_renderer
-from train.refiner import refinement_crops, render_crops
 from train.transforms import resize_batch_to_input
 
 __all__ = ["LOSS_WEIGHTS", "SPEC", "E2EMethod"]
 
 LOSS_WEIGHTS = (0.1, 0.05, 0.1, 0.01)  # (alpha, beta, gamma, kappa), method 3.4.3
 REFINE_ITERATIONS = 2  # MARN iterations at prediction (the method's LINEMOD setting)
-MM_PER_M = 1000.0
 
 
 class E2EMethod:
@@ -138,13 +133,10 @@ class E2EMethod:
         ref = orth = zero
         if rows is not None:
             index, cls, R0, t0, R_gt, t_gt = rows
-            out, crops = self._marn_forward(batch["image"], index, batch["K"][index].float(), cls, R0, t0)
-            R, t = apply_pose_delta(R0, t0, out["delta_quat"], out["delta_t"], batch["K"][index].float(),
-                                    self.marn.options.update, crop_side=crops.side)  # fmt: skip
-            points, symmetric = self.marn._loss_points
-            ref = MM_PER_M * model_point_distance(R, t, R_gt, t_gt, points[cls], symmetric[cls]).mean()
-            if out["attention"] is not None:
-                orth = orthogonality_loss(out["attention"])
+            K = batch["K"][index].float()
+            render_many = process_renderer(None, self.marn.options.spp).render_many
+            crops = self.marn.crops(batch["image"], index, K, cls, R0, t0, render_many)
+            ref, orth = self.marn.update_loss(crops, K, cls, R0, t0, R_gt, t_gt)
             total = total + gamma * ref + kappa * orth
         n = zero + (0 if rows is None else len(rows[0]))
         return {**terms, "total": total, "ref": ref, "orth": orth, "refined": n}
@@ -174,18 +166,6 @@ class E2EMethod:
         R0, t0, R_gt, t_gt = (torch.stack([p[j] for p in picked]).float().to(self.device) for j in (2, 3, 4, 5))
         return index, cls, R0, t0, R_gt, t_gt
 
-    def _marn_forward(self, images, index, K, cls, R0, t0):
-        ids = [self.objects.obj_ids[int(c)] for c in cls]
-        corners = torch.from_numpy(np.stack([self.objects.classes[int(c)].box_corners for c in cls]))
-        renderer = process_renderer(None, self.marn.options.spp)
-
-        def render(windows: Any) -> torch.Tensor:
-            return render_crops(renderer.render_many, self.marn.models_dir, ids, R0, t0, windows)
-
-        crops = refinement_crops(images, index, K, R0, t0, corners, self.marn.marn_config.crop_size,
-                                 self.marn.options.window, render)  # fmt: skip
-        return self.marn.model(crops.image.to(self.device), crops.render.to(self.device)), crops
-
     def log_values(self, terms: Mapping[str, float]) -> dict[str, float]:
         return {
             **self.ppn.log_values(terms),
@@ -203,20 +183,9 @@ class E2EMethod:
         """
         small, K_small = self._small(images, K)
         prediction = self.ppn.predict(small, K_small)
-        flat = [(b, d) for b, dets in enumerate(prediction.detections) for d in dets]
-        if not flat or self.refine_iterations == 0:
-            return Prediction(prediction.detections, raw=(prediction, K_small))
-        index = torch.tensor([b for b, _ in flat])
-        poses = self.marn.refine(
-            images, index, K[index].float(), torch.tensor([d.class_index for _, d in flat]),
-            torch.stack([d.R for _, d in flat]), torch.stack([d.t for _, d in flat]), self.refine_iterations,
-            process_renderer(None, self.marn.options.spp).render_many,
-        )  # fmt: skip
-        R, t = poses[-1]
-        out: list[list[Any]] = [[] for _ in prediction.detections]
-        for j, (b, d) in enumerate(flat):
-            out[b].append(dataclasses.replace(d, R=R[j], t=t[j]))
-        return Prediction(out, raw=(prediction, K_small))
+        render_many = process_renderer(None, self.marn.options.spp).render_many
+        refined = self.marn.refine_detections(images, K, prediction.detections, self.refine_iterations, render_many)
+        return Prediction(refined[-1], raw=(prediction, K_small))
 
     def predicted_classes(
         self, prediction: Prediction, index: int, K: torch.Tensor, translations: Sequence[np.ndarray]

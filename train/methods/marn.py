@@ -220,14 +220,12 @@ class MARNMethod:
         if len(rows["ref_valid"]) == 0:  # no visible instance in the batch: a zero loss that still backpropagates
             zero = sum(p.sum() for p in self.model.parameters() if p.requires_grad) * 0.0
             return {"total": zero, "ref": zero.detach(), "start": zero.detach(), "orth": zero.detach()}
-        out = self.model(rows["ref_image"], rows["ref_render"])
-        R, t = apply_pose_delta(
-            rows["ref_R0"], rows["ref_t0"], out["delta_quat"], out["delta_t"], rows["K"], self.options.update,
-            crop_side=rows["ref_side"],
-        )  # fmt: skip
-        points, symmetric = self._loss_points
         cls = rows["ref_class"]
-        ref = MM_PER_M * model_point_distance(R, t, rows["ref_R"], rows["ref_t"], points[cls], symmetric[cls]).mean()
+        crops = RefineCrops(rows["ref_image"], rows["ref_render"], rows["ref_side"])
+        ref, orth = self.update_loss(
+            crops, rows["K"], cls, rows["ref_R0"], rows["ref_t0"], rows["ref_R"], rows["ref_t"]
+        )
+        points, symmetric = self._loss_points
         with torch.no_grad():
             start = (
                 MM_PER_M
@@ -235,12 +233,53 @@ class MARNMethod:
                     rows["ref_R0"], rows["ref_t0"], rows["ref_R"], rows["ref_t"], points[cls], symmetric[cls]
                 ).mean()
             )
-        orth = orthogonality_loss(out["attention"]) if out["attention"] is not None else ref.new_zeros(())
         total = self.options.gamma * ref + self.options.kappa * orth
         return {"total": total, "ref": ref, "start": start, "orth": orth}
 
+    def update_loss(
+        self,
+        crops: RefineCrops,
+        K: torch.Tensor,
+        classes: torch.Tensor,
+        R0: torch.Tensor,
+        t0: torch.Tensor,
+        R_gt: torch.Tensor,
+        t_gt: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(L_ref in mm, L_orth) of one update from (R0, t0) with these crops (0 for L_orth without attention)."""
+        out = self.model(crops.image.to(self.device), crops.render.to(self.device))
+        R, t = apply_pose_delta(R0, t0, out["delta_quat"], out["delta_t"], K, self.options.update, crop_side=crops.side)
+        points, symmetric = self._loss_points
+        ref = MM_PER_M * model_point_distance(R, t, R_gt, t_gt, points[classes], symmetric[classes]).mean()
+        orth = orthogonality_loss(out["attention"]) if out["attention"] is not None else ref.new_zeros(())
+        return ref, orth
+
     def log_values(self, terms: Mapping[str, float]) -> dict[str, float]:
         return {"ref_mm": terms["ref"], "start_mm": terms["start"], "orth": terms["orth"]}
+
+    def crops(
+        self,
+        images: torch.Tensor,
+        image_index: torch.Tensor,
+        K: torch.Tensor,
+        classes: torch.Tensor,
+        R: torch.Tensor,
+        t: torch.Tensor,
+        render_many: Any,
+    ) -> RefineCrops:
+        """The masked image crops and the renders at B estimates (train.refiner.refinement_crops).
+
+        Args: as `refine`.
+        """
+        ids = [self.objects.obj_ids[int(c)] for c in classes]
+        corners = torch.from_numpy(np.stack([self.objects.classes[int(c)].box_corners for c in classes]))
+
+        def render(windows: Any) -> torch.Tensor:
+            return render_crops(render_many, self.models_dir, ids, R, t, windows)
+
+        return refinement_crops(
+            images, image_index, K, R, t, corners, self.marn_config.crop_size, self.options.window, render
+        )
 
     def refine(
         self,
@@ -262,19 +301,41 @@ class MARNMethod:
             render_many: a crop renderer's render_many (train.crop_render).
             first: the crops at the initial poses when already rendered.
         """
-        ids = [self.objects.obj_ids[int(c)] for c in classes]
-        corners = torch.from_numpy(np.stack([self.objects.classes[int(c)].box_corners for c in classes]))
-        o, size = self.options, self.marn_config.crop_size
 
         def crops_at(R_k: torch.Tensor, t_k: torch.Tensor) -> RefineCrops:
-            def render(windows: Any) -> torch.Tensor:
-                return render_crops(render_many, self.models_dir, ids, R_k, t_k, windows)
-
-            return refinement_crops(images, image_index, K, R_k, t_k, corners, size, o.window, render)
+            return self.crops(images, image_index, K, classes, R_k, t_k, render_many)
 
         with torch.no_grad():
-            poses = refine(self.model, crops_at, K.float(), R.float(), t.float(), iterations, o.update, first)
+            poses = refine(
+                self.model, crops_at, K.float(), R.float(), t.float(), iterations, self.options.update, first
+            )
         return [(R_k.cpu(), t_k.cpu()) for R_k, t_k in poses]
+
+    def refine_detections(
+        self, images: torch.Tensor, K: torch.Tensor, detections: list[list[Any]], iterations: int, render_many: Any
+    ) -> list[list[list[Any]]]:
+        """Every image's detections after 0..`iterations` refinement steps: [iteration][image][detection].
+
+        Args:
+            images: (B, 3, H, W) float in [0, 1], the images the detections are in, as stored.
+            K: (B, 3, 3) their intrinsics. detections: per image, train.decode.Detection (R, t metres).
+            iterations, render_many: as `refine`. Iteration 0 is `detections` itself.
+        """
+        flat = [(b, d) for b, dets in enumerate(detections) for d in dets]
+        if not flat:
+            return [detections for _ in range(iterations + 1)]
+        index = torch.tensor([b for b, _ in flat])
+        poses = self.refine(
+            images, index, K[index].float(), torch.tensor([d.class_index for _, d in flat]),
+            torch.stack([d.R for _, d in flat]), torch.stack([d.t for _, d in flat]), iterations, render_many,
+        )  # fmt: skip
+        out = []
+        for R, t in poses:
+            per_image: list[list[Any]] = [[] for _ in detections]
+            for j, (b, d) in enumerate(flat):
+                per_image[b].append(dataclasses.replace(d, R=R[j], t=t[j]))
+            out.append(per_image)
+        return out
 
     def predict(self, images: torch.Tensor, K: torch.Tensor) -> Prediction:
         raise NotImplementedError(
