@@ -131,17 +131,19 @@ def _add_ppn_options(t: argparse.ArgumentParser) -> None:
 
 
 def _add_marn_options(t: argparse.ArgumentParser) -> None:
+    from train.crop_window import WINDOWS
     from train.methods.marn import MARNOptions
     from train.models.marn import VARIANTS
+    from train.pose_update import POSE_UPDATE_MODES
 
     d = MARNOptions()
     t.add_argument("--variant", choices=VARIANTS, default=None,
                    help="the ablation: v1 features only, v2 + flow, v3 + one attention map, v4 + N maps "
                    "(default v4, the method's MARN)")  # fmt: skip
-    t.add_argument("--update", choices=("deepim", "plain"), default=None,
+    t.add_argument("--update", choices=POSE_UPDATE_MODES, default=None,
                    help="the pose update: DeepIM's disentangled one (default) or the method's literal c + dc, "
                    "t_z + dt_z")  # fmt: skip
-    t.add_argument("--crop", choices=("zoom", "fixed"), default=None,
+    t.add_argument("--crop", choices=WINDOWS, default=None,
                    help="the crop window: the projected box enlarged 1.4x (default) or the method's fixed "
                    "256 px window")  # fmt: skip
     t.add_argument("--crop-size", type=int, default=None, metavar="N",

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.crop_window import WINDOWS
 from train.losses import class_loss_points, model_point_distance
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
 from train.models.marn import MARN, MARN_CONFIGS, MARNConfig, marn_config, orthogonality_loss
@@ -46,7 +47,6 @@ from train.refiner import RefineCrops, refine, refinement_crops, render_crops
 __all__ = ["OPTION_KEYS", "SPEC", "MARNMethod", "MARNOptions", "split_config"]
 
 MM_PER_M = 1000.0
-WINDOWS = ("zoom", "fixed")
 
 
 @dataclass(frozen=True)
