@@ -212,6 +212,11 @@ def test_the_marn_command_trains_and_eval_refine_scores_every_iteration(dataset,
     text = (run / "eval" / "refine_tables.md").read_text()
     assert "| 0 |" in text and "| 2 |" in text and "median ADD (mm) by iteration" in text
     assert "perturbed ground truth refined 2 times" in capsys.readouterr().out
+    # a refiner detects nothing: the detection commands say so and which command scores it
+    for command in (["eval", "--run", str(run), "--data", str(dataset)],
+                    ["show", "--run", str(run), "--data", str(dataset), "--out", str(tmp_path / "s.png")]):  # fmt: skip
+        assert main([*command, "--no-progress"] if command[0] == "eval" else command) == 2
+        assert "refines given poses and detects nothing" in capsys.readouterr().err
 
 
 @pytest.mark.slow

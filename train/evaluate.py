@@ -60,7 +60,7 @@ from train.matching import batch_instances, match_detections, matched_estimates
 from train.methods.base import Method
 from train.objects import ObjectSet
 from train.pose_stats import PoseStatistics, pose_statistics
-from train.run_folder import load_run, resolve_split
+from train.run_folder import RunError, load_run, resolve_split
 from train.symmetry import (
     CUBE_GROUP_ORDER,
     face_toward_camera,
@@ -83,6 +83,7 @@ __all__ = [
     "match_detections",
     "matched_estimates",
     "pose_statistics",
+    "require_detector",
     "write_bop_results",
     "write_records",
 ]
@@ -312,6 +313,16 @@ def evaluate_model(
     return records, base_records
 
 
+def require_detector(method: Method, run_dir: str | Path) -> None:
+    """RunError naming the run and the command to use when its method detects nothing (a MARN run)."""
+    if not method.detects:
+        raise RunError(
+            f"{run_dir}: a {method.name} run refines given poses and detects nothing; score it with "
+            f"`python -m train eval --run {run_dir} --data DIR --refine K`, or refine a PPN run's detections "
+            f"with `python -m train eval --run PPN_RUN --marn {run_dir} --data DIR --refine K`"
+        )
+
+
 def evaluate_run(
     run_dir: str | Path,
     data: str,
@@ -353,6 +364,7 @@ def evaluate_run(
 
     run = load_run(run_dir, device, checkpoint, models=models, data=data)
     method = run.method
+    require_detector(method, run_dir)
     split = split if split is not None else resolve_split(data, "val")
     loader = make_loader(
         data, split=split, input_size=method.input_size, max_objects=int(run.meta["max_objects"]),

@@ -16,7 +16,7 @@ from synthgen.core.files import write_image_atomic
 from synthgen.core.fonts import load_font
 from synthgen.core.geometry import BOX_EDGES, project_points, project_segments, transform_points
 from train.data import ShardStream
-from train.evaluate import instance_records, matched_estimates
+from train.evaluate import instance_records, matched_estimates, require_detector
 from train.run_folder import load_run, resolve_split
 from train.transforms import InputResize
 
@@ -58,6 +58,7 @@ def draw_predictions(
 
     run = load_run(run_dir, device, models=models, data=data, n_points=2000)
     method, objects = run.method, run.objects
+    require_detector(method, run_dir)
     split = split if split is not None else resolve_split(data, "val")
     resize = InputResize(method.input_size) if method.input_size is not None else (lambda decoded, rng: decoded)
     keep_original: dict[str, dict] = {}
