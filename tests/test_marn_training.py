@@ -212,6 +212,9 @@ def test_the_marn_command_trains_and_eval_refine_scores_every_iteration(dataset,
     text = (run / "eval" / "refine_tables.md").read_text()
     assert "| 0 |" in text and "| 2 |" in text and "median ADD (mm) by iteration" in text
     assert "perturbed ground truth refined 2 times" in capsys.readouterr().out
+    # resuming with other MARN options is refused, naming them (as for PPN)
+    assert main(["marn", "--data", str(dataset), "--out", str(run), "--variant", "v2", "--no-progress"]) == 2
+    assert "other MARN options (variant: 'v4' -> 'v2')" in capsys.readouterr().err
     # a refiner detects nothing: the detection commands say so and which command scores it
     for command in (["eval", "--run", str(run), "--data", str(dataset)],
                     ["show", "--run", str(run), "--data", str(dataset), "--out", str(tmp_path / "s.png")]):  # fmt: skip

@@ -267,21 +267,21 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _check_resume_options(out: str, options: dict[str, Any]) -> None:
-    """Raise RunError when RUN/run.json exists with a PPN method_config other than these options."""
-    from train.methods.ppn import config_changes
+def _check_resume_options(out: str, options: dict[str, Any], method: str = "ppn") -> None:
+    """Raise RunError when RUN/run.json exists with a PPN (or MARN) method_config other than these options."""
+    from train.methods import marn, ppn
     from train.run_folder import RUN_JSON, RunError, read_run_json
 
     if not (Path(out) / RUN_JSON).exists():
         return
     meta = read_run_json(out)
-    if meta["method"] != "ppn":
+    if meta["method"] != method:
         return  # the loop names the method mismatch
-    changes = config_changes(meta["method_config"], options)
+    changes = {"ppn": ppn.config_changes, "marn": marn.config_changes}[method](meta["method_config"], options)
     if changes:
         raise RunError(
-            f"{Path(out) / RUN_JSON}: this run was started with other PPN options ({'; '.join(changes)}); "
-            "resume with the same options or give a new --out"
+            f"{Path(out) / RUN_JSON}: this run was started with other {method.upper()} options "
+            f"({'; '.join(changes)}); resume with the same options or give a new --out"
         )
 
 
@@ -320,7 +320,9 @@ def main(argv: list[str] | None = None) -> int:
                 _check_resume_options(args.out, options)
                 settings = _with_method_options(settings, options)
             if args.command == "marn":
-                settings = _with_method_options(settings, _marn_options(args))
+                options = _marn_options(args)
+                _check_resume_options(args.out, options, "marn")
+                settings = _with_method_options(settings, options)
             if args.command == "e2e":
                 options = {"from_ppn": args.from_ppn, "from_marn": args.from_marn,
                            "refine_iterations": args.refine_iterations}  # fmt: skip

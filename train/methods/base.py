@@ -38,7 +38,16 @@ from train.decode import Detection
 from train.objects import ObjectSet
 from train.pose_stats import PoseStatistics
 
-__all__ = ["Detection", "Method", "MethodContext", "MethodSpec", "ParameterGroup", "Prediction", "StepInfo"]
+__all__ = [
+    "Detection",
+    "Method",
+    "MethodContext",
+    "MethodSpec",
+    "ParameterGroup",
+    "Prediction",
+    "StepInfo",
+    "changed_options",
+]
 
 LR_SCHEDULES = ("cosine", "constant")
 
@@ -207,3 +216,12 @@ class MethodSpec:
     new_config: Callable[[Any, int], dict[str, Any]]
     input_size: Callable[[Mapping[str, Any]], int]
     build: Callable[[Mapping[str, Any], MethodContext], Method]
+
+
+def changed_options(current: Mapping[str, Any], asked: Mapping[str, Any]) -> list[str]:
+    """One "key: stored -> asked" per asked option (None: not asked) that differs from a run's config.
+
+    `current` is the stored method_config read with its defaults; what a resume with other CLI
+    options is refused with (train.__main__).
+    """
+    return [f"{k}: {current.get(k)!r} -> {v!r}" for k, v in asked.items() if v is not None and current.get(k) != v]

@@ -37,14 +37,14 @@ import torch
 
 from train.crop_window import WINDOWS
 from train.losses import class_loss_points, model_point_distance
-from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
+from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo, changed_options
 from train.models.marn import MARN, MARN_CONFIGS, MARNConfig, marn_config, orthogonality_loss
 from train.models.weights import load_state_dict_file
 from train.pose_update import POSE_UPDATE_MODES, apply_pose_delta
 from train.refine_samples import MIN_VISIB, ROTATION_RANGE_DEG, SHIFT_RANGE_DIAMETERS, RefineSamples
 from train.refiner import RefineCrops, refine, refinement_crops, render_crops
 
-__all__ = ["OPTION_KEYS", "SPEC", "MARNMethod", "MARNOptions", "split_config"]
+__all__ = ["OPTION_KEYS", "SPEC", "MARNMethod", "MARNOptions", "config_changes", "split_config"]
 
 MM_PER_M = 1000.0
 
@@ -132,6 +132,12 @@ def _config_dict(arch: MARNConfig, options: MARNOptions) -> dict[str, Any]:
     for key in ("rotation_deg", "shift"):
         out[key] = list(out[key])
     return out
+
+
+def config_changes(stored: Mapping[str, Any], options: Mapping[str, Any]) -> list[str]:
+    """One "key: stored -> asked" per option in `options` (OPTION_KEYS; None: not asked) that differs
+    from a run's stored method_config (read with defaults for missing keys)."""
+    return changed_options(_config_dict(*split_config(stored)), options)
 
 
 class MARNMethod:

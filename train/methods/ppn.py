@@ -43,7 +43,7 @@ import torch
 from train.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.decode import PPNPoses, decode_poses, detect
 from train.losses import PPNLossOptions, PPNLossWeights, class_loss_points, ppn_loss
-from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
+from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo, changed_options
 from train.models.ppn import PPN, PPN_CONFIGS, PPNConfig, ppn_config
 from train.objects import ObjectSet
 from train.targets import build_ppn_targets, centre_cells
@@ -154,11 +154,10 @@ def config_changes(stored: Mapping[str, Any], options: Mapping[str, Any]) -> lis
     `stored` is read with defaults for missing keys (split_config); `options` as for a new run
     (OPTION_KEYS; None means the stored value).
     """
-    current = _config_dict(*split_config(stored))
-    asked = {k: v for k, v in options.items() if v is not None}
-    if "pose_weights" in asked:
+    asked = dict(options)
+    if asked.get("pose_weights") is not None:
         asked["pose_weights"] = [float(w) for w in asked["pose_weights"]]
-    return [f"{k}: {current.get(k)!r} -> {v!r}" for k, v in asked.items() if current.get(k) != v]
+    return changed_options(_config_dict(*split_config(stored)), asked)
 
 
 class PPNMethod:
