@@ -46,7 +46,18 @@ from synthgen.dataset.manifest import (
 )
 from synthgen.scene.config import SceneConfig
 
-__all__ = ["MAX_TRIES", "NON_RETRYABLE", "RenderSummary", "ShardTask", "config_hash", "plan_shards", "run_render"]
+__all__ = [
+    "MAX_TRIES",
+    "NON_RETRYABLE",
+    "RenderSummary",
+    "ShardTask",
+    "config_hash",
+    "plan_shards",
+    "render_sample",
+    "run_render",
+    "sample_key",
+    "software_versions",
+]
 
 MAX_TRIES = 3
 NON_RETRYABLE: tuple[type[BaseException], ...] = (CollisionMeshError,)  # they recur: the run stops at once
@@ -142,19 +153,48 @@ def _render_shard_in(config: SceneConfig, task: ShardTask, out_dir: str):
     return _render_shard(task, out_dir)
 
 
-def _render_shard(task: ShardTask, out_dir: str) -> tuple[ShardTask, Any, list[str], int, dict]:
-    from synthgen.dataset.shards import ShardWriter, sample_members
+def sample_key(shard: int, index: int) -> str:
+    """The key of sample `index` of global shard `shard`: "SSSSSS_IIIIII" (docs/architecture.md, "Dataset on disk")."""
+    return f"{shard:06d}_{index:06d}"
+
+
+def render_sample(
+    sampler: Any, renderer: Any, output: Any, shard: int, index: int
+) -> tuple[str, dict[str, bytes], Any]:
+    """Draw, render, finish and encode sample `index` of global shard `shard`: the one per-sample path.
+
+    `synthgen render` (each shard task) and the trainer's online generation
+    (synthgen.dataset.online) both call this, so an online sample is byte-for-byte the
+    sample a render of the same scene, seed and key writes into its shard.
+
+    Args:
+        sampler: the scene's synthgen.scene.sampler.SceneSampler.
+        renderer: this process's renderer (synthgen.render.factory.make_renderer).
+        output: the scene's OutputConfig (image format, JPEG quality, depth).
+        shard, index: the seed path (seed, shard, index) of the sample.
+
+    Returns:
+        (key, {"KEY.rgb.png": bytes, ...} from synthgen.dataset.shards.sample_members, the Sample).
+    """
+    from synthgen.dataset.shards import sample_members
     from synthgen.finish.produce import produce_sample
+
+    spec = sampler.sample(shard, index)
+    sample = produce_sample(spec, renderer, sampler.backgrounds, sampler.poses.geometries)
+    key = sample_key(shard, index)
+    return key, sample_members(key, sample, output.image_format, output.jpeg_quality, output.depth), sample
+
+
+def _render_shard(task: ShardTask, out_dir: str) -> tuple[ShardTask, Any, list[str], int, dict]:
+    from synthgen.dataset.shards import ShardWriter
 
     sampler, renderer, output = _WORKER["sampler"], _WORKER["renderer"], _WORKER["output"]
     folder = Path(out_dir) / task.split if task.split else Path(out_dir)
     keys, skipped, info = [], 0, {}
     with ShardWriter(folder / task.name) as writer:
         for j in range(task.samples):
-            spec = sampler.sample(task.shard, j)
-            sample = produce_sample(spec, renderer, sampler.backgrounds, sampler.poses.geometries)
-            key = f"{task.shard:06d}_{j:06d}"
-            writer.add(key, sample_members(key, sample, output.image_format, output.jpeg_quality, output.depth))
+            key, members, sample = render_sample(sampler, renderer, output, task.shard, j)
+            writer.add(key, members)
             keys.append(key)
             skipped += int(sample.background_skipped)
             info = sample.render_info
@@ -241,7 +281,8 @@ class _Lock:
         self.fh.close()
 
 
-def _versions(renderer: str) -> dict[str, str]:
+def software_versions(renderer: str) -> dict[str, str]:
+    """The versions a manifest records: synthgen, bpy, mitsuba, numpy and the renderer used."""
     from importlib.metadata import PackageNotFoundError, version
 
     import synthgen
@@ -298,7 +339,7 @@ def run_render(
                     "config": dataclasses.asdict(config),
                     "config_hash": digest,
                     "seed": config.seed,
-                    "versions": _versions(config.render.renderer),
+                    "versions": software_versions(config.render.renderer),
                     "classes": list(config.objects.classes),
                     "images": config.output.images,
                     "shards": {},
