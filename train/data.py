@@ -11,6 +11,11 @@ epoch on every rank when the first runs out: train.distributed.batches_on_every_
 rank and world size are torch.distributed's when its process group is started (torchrun),
 else given, else 0 and 1.
 
+`OnlineStream` (`--online SCENE.yaml`) yields samples rendered while training instead: drawn,
+rendered and encoded on the shard writer's own path (synthgen.dataset.online), so a sample is
+what ShardStream would yield for the same key of a rendered dataset. Both share the per-sample
+path below (transform, `sample_to_tensors`, sample_hook), the epoch and the rank/worker dealing.
+
 A sample becomes a dict of tensors with the instances padded to `max_objects`
 (docs/architecture.md, "Dataset on disk"; units converted by synthgen.dataset.bop_io on decode):
 
@@ -34,8 +39,12 @@ train.run_folder.TrainSettings.loader_kwargs).
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
+import multiprocessing.util
+import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -45,10 +54,19 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from synthgen.dataset.manifest import dataset_shards
+from synthgen.dataset.online import (
+    ONLINE_FIRST_SHARD,
+    OnlineCache,
+    OnlineRenderer,
+    SceneConfig,
+    load_online_config,
+    online_seed_path,
+    prepare_cache,
+)
 from synthgen.dataset.shards import decode_sample, iter_shard
 from train.transforms import InputResize, OnlineAugment
 
-__all__ = ["ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
+__all__ = ["OnlineSource", "OnlineStream", "ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
 
 
 def sample_to_tensors(
@@ -139,7 +157,76 @@ def _resolve_shards(source: str | Path | Sequence[str | Path], split: str | None
     return shards
 
 
-class ShardStream(IterableDataset):
+Transform = Callable[[dict[str, Any], np.random.Generator], dict[str, Any]]
+SampleHook = Callable[[dict[str, Any], np.random.Generator], dict[str, Any]]
+
+
+class _SampleStream(IterableDataset):
+    """What ShardStream and OnlineStream share: one sample's path from members to tensors, the epoch
+    (shared memory, so `set_epoch` in the main process reaches persistent workers), and this
+    worker's place among all ranks' DataLoader workers. Arguments as ShardStream's."""
+
+    def __init__(
+        self,
+        seed: int,
+        epoch: int,
+        decode_masks: bool,
+        max_objects: int,
+        rank: int | None,
+        world_size: int | None,
+        transform: Transform | None,
+        sample_hook: SampleHook | None,
+    ):
+        super().__init__()
+        if max_objects < 1:
+            raise ValueError(f"max_objects must be >= 1, got {max_objects}")
+        if (rank is None) != (world_size is None):
+            raise ValueError(f"give both rank and world_size or neither, got rank={rank}, world_size={world_size}")
+        if world_size is not None and not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        self.seed = int(seed)
+        self.decode_masks = decode_masks
+        self.max_objects = int(max_objects)
+        self.transform = transform
+        self.sample_hook = sample_hook
+        self._explicit_rank = None if rank is None else (int(rank), int(world_size))
+        self._rank_world = self._explicit_rank or _distributed_rank_world() or (0, 1)
+        self._epoch = multiprocessing.RawValue("q", int(epoch))
+
+    @property
+    def epoch(self) -> int:
+        """The epoch the next iteration reads."""
+        return int(self._epoch.value)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the epoch (the shard and sample order) for the next iteration, before `iter(loader)`."""
+        self._epoch.value = int(epoch)
+
+    def _worker_place(self) -> tuple[int, int, int, int]:
+        """(global worker, all workers, this rank's worker id, this rank's workers): global worker =
+        rank * num_workers + worker_id."""
+        info = get_worker_info()
+        worker_id, num_workers = (0, 1) if info is None else (info.id, info.num_workers)
+        rank, world = self._explicit_rank or _distributed_rank_world() or self._rank_world
+        return rank * num_workers + worker_id, world * num_workers, worker_id, num_workers
+
+    def _needed(self, fields: dict[str, Any]) -> dict[str, Any]:
+        """The members this stream uses: depth is never returned, masks only with decode_masks (decoding
+        them is most of the cost of a sample otherwise)."""
+        unused = ("depth.png",) if self.decode_masks else ("depth.png", "mask.json", "mask_visib.json")
+        return {k: v for k, v in fields.items() if k not in unused}
+
+    def _tensors(self, decoded: dict[str, Any], source: str, rng: np.random.Generator) -> dict[str, Any]:
+        if self.transform is not None:
+            decoded = self.transform(decoded, rng)
+        sample = sample_to_tensors(decoded, **self._convert(source))
+        return sample if self.sample_hook is None else self.sample_hook(sample, rng)
+
+    def _convert(self, source: str) -> dict[str, Any]:
+        return {"max_objects": self.max_objects, "decode_masks": self.decode_masks, "source": source}
+
+
+class ShardStream(_SampleStream):
     """The samples of a bop-webdataset, once per epoch over all ranks and DataLoader workers.
 
     Args:
@@ -182,39 +269,23 @@ class ShardStream(IterableDataset):
         max_objects: int = 8,
         rank: int | None = None,
         world_size: int | None = None,
-        transform: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
-        sample_hook: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
+        transform: Transform | None = None,
+        sample_hook: SampleHook | None = None,
     ):
-        super().__init__()
-        if max_objects < 1:
-            raise ValueError(f"max_objects must be >= 1, got {max_objects}")
+        super().__init__(seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook)
         if shuffle_buffer < 0:
             raise ValueError(f"shuffle_buffer must be >= 0, got {shuffle_buffer}")
-        if (rank is None) != (world_size is None):
-            raise ValueError(f"give both rank and world_size or neither, got rank={rank}, world_size={world_size}")
-        if world_size is not None and not 0 <= rank < world_size:
-            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
         self.shards = _resolve_shards(source, split)
         self.shuffle_shards = shuffle_shards
         self.shuffle_buffer = int(shuffle_buffer)
-        self.seed = int(seed)
-        self.decode_masks = decode_masks
-        self.max_objects = int(max_objects)
-        self.transform = transform
-        self.sample_hook = sample_hook
-        self._explicit_rank = None if rank is None else (int(rank), int(world_size))
-        self._rank_world = self._explicit_rank or _distributed_rank_world() or (0, 1)
-        # Shared memory, so set_epoch in the main process reaches persistent workers too.
-        self._epoch = multiprocessing.RawValue("q", int(epoch))
 
-    @property
-    def epoch(self) -> int:
-        """The epoch the next iteration reads."""
-        return int(self._epoch.value)
+    def skip_batches(self, batches: int, batch_size: int, num_workers: int) -> int:
+        """Resume inside an epoch: the batches the caller must read and discard itself (all of them).
 
-    def set_epoch(self, epoch: int) -> None:
-        """Set the epoch (the shard and sample order) for the next iteration, before `iter(loader)`."""
-        self._epoch.value = int(epoch)
+        A shard's samples are only reached by reading it, so the loop reads the epoch's first
+        `batches` batches again and drops them (OnlineStream skips by arithmetic instead).
+        """
+        return int(batches)
 
     def shard_order(self, epoch: int | None = None) -> list[str]:
         """All shards in the order of `epoch` (default: the current one), before splitting."""
@@ -225,10 +296,7 @@ class ShardStream(IterableDataset):
         return [self.shards[i] for i in order]
 
     def _worker_shards(self, epoch: int) -> tuple[list[str], int]:
-        info = get_worker_info()
-        worker_id, num_workers = (0, 1) if info is None else (info.id, info.num_workers)
-        rank, world = self._explicit_rank or _distributed_rank_world() or self._rank_world
-        global_worker, total = rank * num_workers + worker_id, world * num_workers
+        global_worker, total, _, _ = self._worker_place()
         return self.shard_order(epoch)[global_worker::total], global_worker
 
     def _decoded(self, shards: list[str], rng: np.random.Generator) -> Iterator[dict[str, Any]]:
@@ -245,21 +313,6 @@ class ShardStream(IterableDataset):
                 for fields in stream:
                     source = f"{shard}:{fields['__key__']}"
                     yield self._tensors(decode_sample(self._needed(fields), source=source), source, rng)
-
-    def _needed(self, fields: dict[str, Any]) -> dict[str, Any]:
-        """The members this stream uses: depth is never returned, masks only with decode_masks (decoding
-        them is most of the cost of a sample otherwise)."""
-        unused = ("depth.png",) if self.decode_masks else ("depth.png", "mask.json", "mask_visib.json")
-        return {k: v for k, v in fields.items() if k not in unused}
-
-    def _tensors(self, decoded: dict[str, Any], source: str, rng: np.random.Generator) -> dict[str, Any]:
-        if self.transform is not None:
-            decoded = self.transform(decoded, rng)
-        sample = sample_to_tensors(decoded, **self._convert(source))
-        return sample if self.sample_hook is None else self.sample_hook(sample, rng)
-
-    def _convert(self, source: str) -> dict[str, Any]:
-        return {"max_objects": self.max_objects, "decode_masks": self.decode_masks, "source": source}
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         epoch = self.epoch
@@ -279,6 +332,190 @@ class ShardStream(IterableDataset):
             yield sample
         for i in rng.permutation(len(buffer)):
             yield buffer[i]
+
+
+@dataclass(frozen=True)
+class OnlineSource:
+    """Training data made while training (`--online SCENE.yaml`): what OnlineStream is built from.
+
+    Attributes (OnlineStream's arguments): scene (the scene file), epoch_images (None: the
+    scene's output.images), first_shard, renderer ("mitsuba" or "blender"), reuse (R),
+    cache (a folder, or None).
+    """
+
+    scene: str
+    epoch_images: int | None = None
+    first_shard: int = ONLINE_FIRST_SHARD
+    renderer: str = "mitsuba"
+    reuse: int = 0
+    cache: str | None = None
+
+    def stream_kwargs(self) -> dict[str, Any]:
+        """OnlineStream's arguments for this source."""
+        return dataclasses.asdict(self)
+
+    def __str__(self) -> str:
+        return f"--online {self.scene}"
+
+
+class OnlineStream(_SampleStream):
+    """Samples rendered while training, on the shard writer's own path (synthgen.dataset.online).
+
+    Image n of epoch e is sample j of virtual shard v (synthgen.dataset.online.online_seed_path:
+    v = first_shard + e * S + n // shard_size, S = ceil(epoch_images / shard_size)), drawn with
+    SceneSampler.sample(v, j), made by produce_sample and encoded by sample_members exactly as a
+    `synthgen render` shard task does, then decoded by decode_sample like a shard member: what it
+    yields for a key is what ShardStream yields for that key of a rendered dataset. Images are
+    dealt round-robin to the global workers (rank * num_workers + worker_id takes n = that,
+    that + all workers, ...), so no two workers and no two epochs make the same key, and every
+    renderer has the same share. Each worker builds its own sampler and renderer on its first
+    iteration and keeps them for later epochs (persistent workers); they are closed when the
+    worker exits. The augmentation (transform, sample_hook) of a fresh sample is seeded by
+    (seed, v, j), so it does not depend on the worker layout or on a resume.
+
+    Args:
+        scene: a scene YAML path or a SceneConfig (synthgen.dataset.online.load_online_config).
+        epoch_images: fresh images per epoch (default: the scene's output.images).
+        first_shard: the first virtual shard (default ONLINE_FIRST_SHARD = 1,000,000, beyond the
+            shards of any dataset rendered from the same scene and seed; 0 gives a render's keys).
+        renderer: "mitsuba" (default) or "blender", replacing the scene's render.renderer.
+        reuse: R; after each fresh sample, R samples drawn at random (seeded by seed, epoch and
+            worker) from a per-worker buffer of the last `reuse_buffer` fresh ones, each with a
+            fresh augmentation: an epoch yields epoch_images * (R + 1) samples. The buffer starts
+            empty on every iteration, so after a resume too.
+        cache: also write what is rendered to this folder as complete shards
+            (synthgen.dataset.online.OnlineCache; `synthgen check` passes on it).
+        seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook: as
+            ShardStream's.
+
+    Raises:
+        ValueError: a bad argument, a scene file that does not load, or a cache folder that
+            holds another dataset (the message names it).
+    """
+
+    def __init__(
+        self,
+        scene: str | Path | SceneConfig,
+        epoch_images: int | None = None,
+        first_shard: int = ONLINE_FIRST_SHARD,
+        renderer: str = "mitsuba",
+        reuse: int = 0,
+        cache: str | Path | None = None,
+        reuse_buffer: int = 64,
+        seed: int = 0,
+        epoch: int = 0,
+        decode_masks: bool = False,
+        max_objects: int = 8,
+        rank: int | None = None,
+        world_size: int | None = None,
+        transform: Transform | None = None,
+        sample_hook: SampleHook | None = None,
+    ):
+        super().__init__(seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook)
+        self.config = load_online_config(scene, renderer)
+        self.epoch_images = self.config.output.images if epoch_images is None else int(epoch_images)
+        if self.epoch_images < 1:
+            raise ValueError(f"epoch_images must be >= 1, got {epoch_images}")
+        if first_shard < 0:
+            raise ValueError(f"first_shard must be >= 0, got {first_shard}")
+        if reuse < 0 or reuse_buffer < 1:
+            raise ValueError(f"reuse must be >= 0 and reuse_buffer >= 1, got {reuse} and {reuse_buffer}")
+        self.first_shard = int(first_shard)
+        self.reuse = int(reuse)
+        self.reuse_buffer = int(reuse_buffer)
+        self.cache = None if cache is None else Path(cache)
+        if self.cache is not None:
+            prepare_cache(self.cache, self.config, self.first_shard)
+        # (epoch, batches, batch_size, num_workers) of a resume inside an epoch (skip_batches), shared
+        # like the epoch so that persistent workers see it.
+        self._skip = multiprocessing.RawArray("q", 4)
+        self._skip[0] = -1
+        self._maker: OnlineRenderer | None = None
+        self._cache_writer: OnlineCache | None = None
+        self._owner = -1
+
+    @property
+    def epoch_samples(self) -> int:
+        """Samples one epoch yields over all workers: epoch_images * (reuse + 1)."""
+        return self.epoch_images * (self.reuse + 1)
+
+    def skip_batches(self, batches: int, batch_size: int, num_workers: int) -> int:
+        """Resume inside the current epoch after `batches` batches without rendering them; returns 0.
+
+        A DataLoader over an IterableDataset takes batch b from worker b % W (W = num_workers, 1
+        for none), each batch `batch_size` consecutive samples of that worker, so worker w has
+        yielded ((batches - w + W - 1) // W) * batch_size samples, of which ceil(that / (R + 1))
+        fresh ones: it starts at the next fresh image, found by index arithmetic. Call it after
+        `set_epoch` and before `iter(loader)`; it applies to that epoch only.
+        """
+        self._skip[:] = [self.epoch, int(batches), int(batch_size), max(1, int(num_workers))]
+        return 0
+
+    def _fresh_skipped(self, epoch: int, worker_id: int, num_workers: int) -> int:
+        skip_epoch, batches, batch_size, workers = self._skip[:]
+        if skip_epoch != epoch or batches <= 0:
+            return 0
+        if workers != num_workers:
+            raise RuntimeError(
+                f"OnlineStream.skip_batches was given num_workers={workers}, the DataLoader has {num_workers}"
+            )
+        yielded = (batches - worker_id + num_workers - 1) // num_workers * batch_size
+        return -(-yielded // (self.reuse + 1))
+
+    def _worker_maker(self) -> OnlineRenderer:
+        """This process's renderer (and cache writer), built on first use; a forked copy builds its own."""
+        if self._maker is None or self._owner != os.getpid():
+            self._maker = OnlineRenderer(self.config)
+            self._cache_writer = None
+            if self.cache is not None:
+                self._cache_writer = OnlineCache(self.cache, self.config, self.first_shard)
+            self._owner = os.getpid()
+            multiprocessing.util.Finalize(self, _close_online, (self._maker, self._cache_writer), exitpriority=10)
+        return self._maker
+
+    def close(self) -> None:
+        """Close this process's renderer and drop its partial cache shard (also done at exit)."""
+        if self._owner == os.getpid() and self._maker is not None:
+            _close_online(self._maker, self._cache_writer)
+        self._maker, self._cache_writer = None, None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_maker"], state["_cache_writer"], state["_owner"] = None, None, -1
+        return state
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        epoch = self.epoch
+        global_worker, total, worker_id, num_workers = self._worker_place()
+        maker = self._worker_maker()
+        size = self.config.output.shard_size
+        start = global_worker + self._fresh_skipped(epoch, worker_id, num_workers) * total
+        reuse_rng = np.random.default_rng([self.seed, epoch, global_worker, 3])
+        buffer: list[dict[str, Any]] = []
+        for n in range(start, self.epoch_images, total):
+            shard, index = online_seed_path(self.first_shard, epoch, n, self.epoch_images, size)
+            key, members = maker.members(shard, index)
+            if self._cache_writer is not None:
+                self._cache_writer.add(key, members)
+            fields = {name[len(key) + 1 :]: data for name, data in members.items()}
+            source = f"online:{key}"
+            decoded = decode_sample(self._needed(fields), source=source, key=key)
+            yield self._tensors(dict(decoded), source, np.random.default_rng([self.seed, shard, index]))
+            if not self.reuse:
+                continue
+            if len(buffer) < self.reuse_buffer:
+                buffer.append(decoded)
+            else:
+                buffer[int(reuse_rng.integers(len(buffer)))] = decoded
+            for _ in range(self.reuse):
+                again = buffer[int(reuse_rng.integers(len(buffer)))]
+                yield self._tensors(dict(again), f"online:{again['key']} (reused)", reuse_rng)
+
+
+def _close_online(maker: OnlineRenderer, cache: OnlineCache | None) -> None:
+    if cache is not None:
+        cache.close()
+    maker.close()
 
 
 def _distributed_rank_world() -> tuple[int, int] | None:
@@ -311,7 +548,7 @@ def collate_samples(batch: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def make_loader(
-    source: str | Path | Sequence[str | Path],
+    source: str | Path | Sequence[str | Path] | OnlineSource,
     batch_size: int,
     num_workers: int,
     *,
@@ -322,14 +559,15 @@ def make_loader(
     augment: bool = False,
     **kw: Any,
 ) -> DataLoader:
-    """A DataLoader over `ShardStream(source, **kw)` batched with `collate_samples`.
+    """A DataLoader over `ShardStream(source, **kw)` (an OnlineSource: `OnlineStream`) batched with `collate_samples`.
 
     Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before
     each `iter(loader)`); each prefetches `prefetch_factor` batches. pin_memory defaults to
     whether CUDA is available.
 
     Args:
-        source, kw: as ShardStream (split, shuffle_shards, shuffle_buffer, seed, max_objects, ...).
+        source, kw: as ShardStream (split, shuffle_shards, shuffle_buffer, seed, max_objects, ...); an
+            OnlineSource gives an OnlineStream (split and the shuffles do not apply and are dropped).
         batch_size, num_workers, drop_last: as torch's DataLoader.
         input_size: resize every image to input_size x input_size with K updated
             (train.transforms.InputResize), so each sample also has "K_source"; None: as stored.
@@ -345,7 +583,12 @@ def make_loader(
         kw["transform"] = OnlineAugment(input_size) if augment else InputResize(input_size)
     elif augment:
         raise ValueError("make_loader: augment=True needs input_size (the network input the crop is resized to)")
-    dataset = ShardStream(source, **kw)
+    if isinstance(source, OnlineSource):  # drawn fresh: nothing to split or shuffle
+        for unused in ("split", "shuffle_shards", "shuffle_buffer"):
+            kw.pop(unused, None)
+        dataset: ShardStream | OnlineStream = OnlineStream(**source.stream_kwargs(), **kw)
+    else:
+        dataset = ShardStream(source, **kw)
     workers = num_workers > 0
     return DataLoader(
         dataset,
