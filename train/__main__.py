@@ -14,6 +14,10 @@ python -m train eval --run MARN_RUN --data DIR --refine K     (perturbed ground 
 python -m train eval --run PPN_RUN --marn MARN_RUN --data DIR --refine K    (PPN's detections refined)
 python -m train predict --run RUN [--marn MARN_RUN --refine K] --camera CAMERA.json INPUT --out DIR
 
+Instead of --data, `--online SCENE.yaml` renders the training samples while training
+(train.data.OnlineStream; --online-renderer, --online-reuse R, --online-images N, --cache DIR;
+--workers N renderer processes); validation still reads --val shards.
+
 A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png) when it has
 --val. The BOP models folder is DATA/models for a dataset folder; with shard URLs give --models
 once when training: it is recorded in RUN/run.json, so `eval` and `show` find it (their
@@ -196,7 +200,21 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for spec in METHODS.values():
         t = sub.add_parser(spec.name, help=spec.summary)
-        t.add_argument("--data", required=True, help="training shards: a dataset folder (its train split) or URLs")
+        source = t.add_mutually_exclusive_group(required=True)
+        source.add_argument("--data", help="training shards: a dataset folder (its train split) or URLs")
+        source.add_argument("--online", metavar="SCENE.yaml",
+                            help="render the training samples while training from this scene file, on the "
+                            "`synthgen render` path (no dataset on disk; --val still reads shards)")  # fmt: skip
+        t.add_argument("--online-renderer", choices=("mitsuba", "blender"), default="mitsuba",
+                       help="with --online: the renderer of the DataLoader workers (default mitsuba)")  # fmt: skip
+        t.add_argument("--online-reuse", type=int, default=0, metavar="R",
+                       help="with --online: after each fresh sample, R more drawn from a buffer of recent ones, "
+                       "each augmented anew (default 0)")  # fmt: skip
+        t.add_argument("--online-images", type=int, default=None, metavar="N",
+                       help="with --online: fresh images per epoch (default: the scene's output.images)")  # fmt: skip
+        t.add_argument("--cache", metavar="DIR",
+                       help="with --online: also keep what is rendered in DIR as complete shards that "
+                       "`synthgen check` passes (partial shards are dropped when a worker stops)")  # fmt: skip
         t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
         t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
         t.add_argument("--config", choices=spec.configs, default=defaults.config,
@@ -209,7 +227,8 @@ def _parser() -> argparse.ArgumentParser:
         t.add_argument("--batch-size", type=int, default=defaults.batch_size)
         t.add_argument("--lr", type=float, default=defaults.lr)
         t.add_argument("--seed", type=int, default=defaults.seed)
-        t.add_argument("--workers", type=int, default=defaults.num_workers, help="DataLoader workers")
+        t.add_argument("--workers", type=int, default=defaults.num_workers,
+                       help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
         t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
         t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
         t.add_argument("--no-augment", action="store_true", help="no online augmentation")
@@ -285,6 +304,31 @@ def _check_resume_options(out: str, options: dict[str, Any], method: str = "ppn"
         )
 
 
+def _training_data(args: argparse.Namespace) -> Any:
+    """--data as given, or with --online a train.data.OnlineSource of the --online-* options and --cache.
+
+    Raises:
+        RunError: an --online-* option or --cache without --online, or a negative count.
+    """
+    from train.data import OnlineSource
+    from train.run_folder import RunError
+
+    online_only = {"--online-renderer": args.online_renderer != "mitsuba", "--online-reuse": args.online_reuse != 0,
+                   "--online-images": args.online_images is not None, "--cache": args.cache is not None}  # fmt: skip
+    if args.online is None:
+        given = [name for name, set_ in online_only.items() if set_]
+        if given:
+            raise RunError(f"{', '.join(given)} only apply with --online SCENE.yaml, not with --data")
+        return args.data
+    if args.online_reuse < 0:
+        raise RunError(f"--online-reuse {args.online_reuse}: expected an integer >= 0")
+    if args.online_images is not None and args.online_images < 1:
+        raise RunError(f"--online-images {args.online_images}: expected an integer >= 1")
+    return OnlineSource(
+        args.online, args.online_images, renderer=args.online_renderer, reuse=args.online_reuse, cache=args.cache
+    )
+
+
 def _cuda() -> bool:
     import torch
 
@@ -328,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
                            "refine_iterations": args.refine_iterations}  # fmt: skip
                 settings = _with_method_options(settings, {k: v for k, v in options.items() if v is not None})
             train_and_evaluate(
-                    args.data, args.val, args.out, settings, args.device, args.models, not args.no_progress,
+                    _training_data(args), args.val, args.out, settings, args.device, args.models, not args.no_progress,
                     method=args.command,
                 )  # fmt: skip
         elif args.command == "predict":

@@ -47,7 +47,7 @@ import torch
 from tqdm import tqdm
 
 from synthgen.core.files import atomic_open
-from train.data import ShardStream, make_loader
+from train.data import OnlineSource, ShardStream, make_loader
 from train.distributed import Session, Trace, batches_on_every_rank, session, swapped_model
 from train.evaluate import evaluate_model
 from train.methods import Method, MethodContext, StepInfo, get_method
@@ -139,6 +139,59 @@ def _input_focal(source: str, split: str | None, size: int | None) -> float:
     return float((K[0, 0] * K[1, 1]).sqrt())
 
 
+ONLINE_POSE_SAMPLES = 256  # specs drawn (not rendered) for an online run's pose statistics
+
+
+def _online_start(online: OnlineSource, size: int | None) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], float]:
+    """An online run's training instances and input focal, from the first epoch's SceneSpecs (no render).
+
+    The first min(ONLINE_POSE_SAMPLES, epoch images) samples of epoch 0, with their augmentation
+    applied to K and the poses (synthgen.dataset.online.spec_instances), stand in for a scan of the
+    training shards; the focal is sqrt(f_x f_y) of the first one's K after the resize to the input.
+    """
+    from synthgen.dataset.online import load_online_config, online_seed_path, spec_instances
+
+    config = load_online_config(online.scene, online.renderer)
+    images = config.output.images if online.epoch_images is None else online.epoch_images
+    size_k = config.output.shard_size
+    paths = [
+        online_seed_path(online.first_shard, 0, n, images, size_k) for n in range(min(ONLINE_POSE_SAMPLES, images))
+    ]
+    instances, cameras = spec_instances(config, paths)
+    K = cameras[0]
+    if size is not None:
+        blank = np.zeros((config.camera.height, config.camera.width, 3), np.uint8)
+        K = InputResize(size)({"image": blank, "K": K, "depth": None, "masks": None, "masks_visib": None})["K"]
+    return instances, float(np.sqrt(K[0, 0] * K[1, 1]))
+
+
+def online_record(online: OnlineSource) -> dict[str, Any]:
+    """run.json's "online": what decides an online run's training samples (a resume must match it)."""
+    from synthgen.dataset.online import load_online_config
+    from synthgen.dataset.pipeline import config_hash
+
+    config = load_online_config(online.scene, online.renderer)
+    images = config.output.images if online.epoch_images is None else online.epoch_images
+    return {
+        "scene": str(Path(online.scene).resolve()),
+        "config_hash": config_hash(config),
+        "renderer": online.renderer,
+        "reuse": online.reuse,
+        "cache": None if online.cache is None else str(Path(online.cache).resolve()),
+        "first_shard": online.first_shard,
+        "epoch_images": images,
+    }
+
+
+def _online_changes(old: dict[str, Any] | None, new: dict[str, Any] | None) -> list[str]:
+    """One "field: old -> new" per online setting that differs (a run on shards has none: None)."""
+    if old == new:
+        return []
+    if old is None or new is None:
+        return [f"online: {'--data' if old is None else '--online'} -> {'--data' if new is None else '--online'}"]
+    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+
+
 def method_loader_kwargs(net: Method, settings: TrainSettings, train: bool) -> dict[str, Any]:
     """make_loader's arguments for a method's training (train=True) or evaluation loader.
 
@@ -208,7 +261,7 @@ class _State:
 
 
 def train_run(
-    data: str,
+    data: str | OnlineSource,
     val: str | None,
     out: str | Path,
     settings: TrainSettings | None = None,
@@ -222,7 +275,10 @@ def train_run(
     """Train (or resume) a run of `method` in `out` (module docstring); no final evaluation.
 
     Args:
-        data: training shards: a dataset folder (its "train" split when it has one) or URLs.
+        data: training shards: a dataset folder (its "train" split when it has one) or URLs; or an
+            train.data.OnlineSource: samples rendered while training (train.data.OnlineStream), no
+            shards read; pose statistics from the scene's specs, the models folder written to
+            RUN/models (or the cache's DIR/models), run.json "online" records the settings.
         val: validation shards: a dataset folder (its "val" split when it has one) or URLs; None: no validation.
         out: the run folder; an existing run with the same method and settings resumes.
         settings: TrainSettings (default: TrainSettings()). device: "cpu" or "cuda[:i]".
@@ -249,7 +305,7 @@ def train_run(
 
 
 def _train_run(
-    data: str,
+    data: str | OnlineSource,
     val: str | None,
     out: str | Path,
     settings: TrainSettings | None,
@@ -268,7 +324,9 @@ def _train_run(
     if not run.is_main:  # one voice: rank 0 logs and shows progress
         log, progress = _quiet, False
     torch.manual_seed(settings.seed)
-    train_split = resolve_split(data, "train")
+    online = data if isinstance(data, OnlineSource) else None
+    online_meta = None if online is None else online_record(online)
+    train_split = None if online is not None else resolve_split(data, "train")
     val_split = resolve_split(val, "val") if val else None
     meta_path = out / RUN_JSON
     last_path = checkpoint_path(out, "last")
@@ -280,6 +338,13 @@ def _train_run(
                 f"resume it with `python -m train {meta['method']}` or give a new --out"
             )
         diff = settings.changes_from(meta["settings"])
+        online_diff = _online_changes(meta.get("online"), online_meta)
+        if online_diff:
+            raise RunError(
+                f"{meta_path}: this run was started with other online settings ({'; '.join(online_diff)}); "
+                "resume with the same --online, --online-renderer, --online-reuse, --online-images and --cache "
+                "(or --data), or give a new --out"
+            )
         if diff:
             raise RunError(
                 f"{meta_path}: this run was started with other settings ({'; '.join(diff)}); "
@@ -291,7 +356,7 @@ def _train_run(
                 f"{run.world_size}; resume it with `torchrun --nproc_per_node {meta.get('world_size', 1)}` "
                 "(or without torchrun for 1) or give a new --out"
             )
-        models_dir = models_folder(models, data, meta)
+        models_dir = models_folder(models, None if online is not None else data, meta)
         objects = load_object_set(models_dir, meta["obj_ids"], settings.eval_points, settings.seed)
         stats = PoseStatistics.from_json(meta["pose_statistics"])
         config = meta["method_config"]
@@ -299,15 +364,27 @@ def _train_run(
         meta["settings"] = dataclasses.asdict(settings)
         meta["models"] = str(models_dir)
     else:
-        models_dir = models_folder(models, data)
-        instances, n_train, most = _scan_instances(data, train_split)
+        size = spec.input_size(spec.new_config(settings, 1))
+        if online is not None:
+            from synthgen.dataset.online import load_online_config, write_models
+
+            scene = load_online_config(online.scene, online.renderer)
+            if models is None:
+                write_models(online.cache or out, scene)  # the cache's DIR/models, else RUN/models
+            models_dir = models_folder(models, online.cache or out)
+            instances, focal = _online_start(online, size)
+            n_train = int(online_meta["epoch_images"]) * (online.reuse + 1)
+            most = scene.objects.count[1]
+        else:
+            models_dir = models_folder(models, data)
+            instances, n_train, most = _scan_instances(data, train_split)
+            focal = _input_focal(data, train_split, size)
         if n_train < settings.batch_size * run.world_size:
             raise RunError(
                 f"--data {data}: {n_train} training samples, fewer than one batch of {settings.batch_size} "
                 f"on each of {run.world_size} rank(s)"
             )
-        size = spec.input_size(spec.new_config(settings, 1))
-        stats = pose_statistics(instances, _input_focal(data, train_split, size))
+        stats = pose_statistics(instances, focal)
         objects = load_object_set(models_dir, sorted(stats.counts), settings.eval_points, settings.seed)
         config = spec.new_config(settings, len(objects))
         meta = {
@@ -319,14 +396,15 @@ def _train_run(
             "pose_statistics": stats.to_json(),
             "train_samples": n_train,
             "max_objects": max(8, most),
-            "data": str(data),
+            "data": None if online is not None else str(data),
+            "online": online_meta,
             "val": None if val is None else str(val),
             "models": str(models_dir),
             "torch": torch.__version__,
             "world_size": run.world_size,
         }
         out.mkdir(parents=True, exist_ok=True)
-    if run.distributed:
+    if run.distributed and online is None:  # online images are dealt one by one: any number of ranks
         shards = len(ShardStream(data, split=train_split, shuffle_shards=False, rank=0, world_size=1).shards)
         if shards < run.world_size:
             raise RunError(
@@ -423,8 +501,10 @@ def _train_run(
         with sigterm_as_interrupt():
             while state.step < state.planned_steps:
                 loader.dataset.set_epoch(state.epoch)
-                skip = state.batch_in_epoch
-                seen = 0
+                # ShardStream: read and discard the batches already trained on; OnlineStream skips
+                # them by index arithmetic, without rendering them (seen counts them either way).
+                skip = loader.dataset.skip_batches(state.batch_in_epoch, settings.batch_size, loader.num_workers)
+                seen = state.batch_in_epoch - skip
                 for batch in batches_on_every_rank(loader, run):
                     seen += 1
                     if skip:

@@ -22,7 +22,7 @@ FINAL_REFINE_ITERATIONS = 2  # a finished MARN run is scored after 0, 1 and 2 it
 
 
 def train_and_evaluate(
-    data: str,
+    data: Any,
     val: str | None,
     out: str | Path,
     settings: Any = None,
@@ -36,7 +36,8 @@ def train_and_evaluate(
     """Train (or resume) a run, then, when it finished and has validation data, its final evaluation.
 
     Args:
-        data, val, out, device, models, progress, stop_after_steps, log, method: as train.loop.train_run.
+        data, val, out, device, models, progress, stop_after_steps, log, method: as train.loop.train_run
+            (data: shards, or a train.data.OnlineSource).
         settings: a train.run_folder.TrainSettings (default: TrainSettings()).
 
     Returns:
