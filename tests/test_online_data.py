@@ -1,0 +1,210 @@
+"""Online generation (train.data.OnlineStream, synthgen.dataset.online, `python -m train ppn --online`).
+
+Real Mitsuba renders of a tiny scene (64x48, 1 spp, one or two dice): the online path gives a
+render's bytes for the same key, workers and epochs never share a key, a resumed run continues
+the stream without repeating a key, the --cache folder passes `synthgen check` and reads back, and
+a resume with other online settings is refused naming them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from synthgen.dataset.online import (
+    ONLINE_FIRST_SHARD,
+    OnlineCache,
+    load_online_config,
+    online_seed_path,
+    prepare_cache,
+)
+from synthgen.dataset.pipeline import run_render, sample_key
+from synthgen.dataset.shards import iter_shard
+from synthgen.qa import check_dataset
+from train.__main__ import main
+from train.data import OnlineSource, OnlineStream, ShardStream, make_loader
+from train.distributed import TRACE_ENV
+from train.loop import train_run
+from train.run_folder import TrainSettings
+
+pytestmark = pytest.mark.slow
+
+TINY = """\
+name: tiny_online
+seed: 3
+camera:
+  width: 64
+  height: 48
+  K: [[80.0, 0.0, 31.5], [0.0, 80.0, 23.5], [0.0, 0.0, 1.0]]
+objects:
+  classes: [die]
+  count: [1, 2]
+pose:
+  mode: frustum
+  z: [0.08, 0.16]
+  min_in_view: 0.8
+lighting:
+  count: [1, 1]
+output:
+  images: 4
+  shard_size: 2
+  image_format: png
+render:
+  renderer: mitsuba
+  preset: fast
+  samples: 1
+"""
+TIMINGS = ("render_seconds", "total_seconds")  # the only part of a sample that is not a function of its key
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("scene") / "tiny_online.yaml"
+    path.write_text(TINY)
+    return path
+
+
+def _keys(epoch: int, images: int, first: int = ONLINE_FIRST_SHARD, size: int = 2) -> list[str]:
+    return [sample_key(*online_seed_path(first, epoch, n, images, size)) for n in range(images)]
+
+
+def _without_timings(data: bytes) -> dict:
+    ours = json.loads(data)
+    for name in TIMINGS:
+        ours["render"].pop(name)
+    return ours
+
+
+def test_the_online_path_gives_the_samples_synthgen_render_writes_for_the_same_keys(scene, tmp_path):
+    dataset = tmp_path / "rendered"
+    run_render(load_online_config(scene), dataset, workers=1, progress=False)
+    cache = tmp_path / "cache"
+    stream = OnlineStream(scene, first_shard=0, decode_masks=True, rank=0, world_size=1, cache=cache)
+    online = list(stream)
+    stream.close()
+    rendered = list(ShardStream(dataset, shuffle_shards=False, decode_masks=True, rank=0, world_size=1))
+    assert [s["key"] for s in online] == [s["key"] for s in rendered] == _keys(0, 4, first=0)
+    for a, b in zip(online, rendered, strict=True):
+        assert set(a) == set(b)
+        for name in set(a) - {"key"}:
+            assert torch.equal(a[name], b[name]), (a["key"], name)
+    # One worker, in order, shards of shard_size: the cache holds the render's shards member for member.
+    for name in ("shard-000000.tar", "shard-000001.tar"):
+        ours, theirs = dict(iter_shard(cache / name)), dict(iter_shard(dataset / name))
+        assert list(ours) == list(theirs)
+        for key, fields in theirs.items():
+            assert set(ours[key]) == set(fields)
+            for ext in ("gt.json", "gt_info.json", "mask.json", "mask_visib.json", "camera.json", "rgb.png"):
+                assert ours[key][ext] == fields[ext], (key, ext)
+            assert ours[key]["depth.png"] == fields["depth.png"], key
+            assert _without_timings(ours[key]["synthgen.json"]) == _without_timings(fields["synthgen.json"])
+    report = check_dataset(cache)
+    assert report.ok, report.text()
+    manifest = json.loads((cache / "dataset.json").read_text())
+    assert manifest["online"]["first_shard"] == 0 and manifest["state"] == "complete"
+    with pytest.raises(ValueError, match=r"dataset.json: --cache .* not an online cache"):
+        prepare_cache(dataset, load_online_config(scene), 0)
+
+
+def test_two_workers_and_two_epochs_never_make_the_same_key_and_the_cache_passes_check(scene, tmp_path):
+    cache = tmp_path / "cache"
+    source = OnlineSource(str(scene), epoch_images=3, cache=str(cache))
+    loader = make_loader(source, batch_size=1, num_workers=2, shuffle_shards=True, shuffle_buffer=8)
+    seen: list[str] = []
+    for epoch in range(2):
+        loader.dataset.set_epoch(epoch)
+        keys = [k for batch in loader for k in batch["key"]]
+        # batch b comes from worker b % 2, and worker w renders images w, w + 2, ...: the epoch in order.
+        assert keys == _keys(epoch, 3), (epoch, keys)
+        seen += keys
+    del loader  # the workers exit (a partial cache shard would be dropped here)
+    assert len(set(seen)) == len(seen) == 6
+    assert min(int(k.split("_")[0]) for k in seen) == ONLINE_FIRST_SHARD
+    report = check_dataset(cache)
+    assert report.ok, report.text()
+    back = [s["key"] for s in ShardStream(cache, shuffle_shards=False, rank=0, world_size=1)]
+    assert sorted(back) == sorted(seen)  # each worker's 2 epochs filled whole shards of 2
+    assert not [p.name for p in cache.iterdir() if p.name.startswith(".") and p.name != ".synthgen.lock"]
+
+
+def test_skip_arithmetic_counts_each_workers_batches_and_the_reused_samples(scene):
+    stream = OnlineStream(scene, reuse=1, rank=0, world_size=1)
+    stream.set_epoch(2)
+    assert stream.skip_batches(3, 2, 2) == 0  # the loop reads nothing again
+    # batches 0 and 2 came from worker 0 (4 samples, 2 of them fresh), batch 1 from worker 1 (2, 1 fresh)
+    assert stream._fresh_skipped(2, 0, 2) == 2
+    assert stream._fresh_skipped(2, 1, 2) == 1
+    assert stream._fresh_skipped(3, 0, 2) == 0  # another epoch starts at its beginning
+    with pytest.raises(RuntimeError, match="num_workers=2, the DataLoader has 3"):
+        stream._fresh_skipped(2, 0, 3)
+
+
+def test_a_partial_cache_shard_is_dropped_and_dead_writers_temporaries_are_removed(scene, tmp_path):
+    config = load_online_config(scene)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    dead, alive = cache / ".online-999999999-00000000.tar", cache / f".x.tar.tmp-{os.getpid()}-00000000"
+    dead.write_bytes(b"x")
+    alive.write_bytes(b"x")
+    prepare_cache(cache, config, ONLINE_FIRST_SHARD)
+    assert not dead.exists() and alive.exists()
+    alive.unlink()
+    writer = OnlineCache(cache, config, ONLINE_FIRST_SHARD)
+    writer.add("1000000_000000", {"1000000_000000.gt.json": b"[]"})  # one of shard_size 2
+    writer.close()
+    assert sorted(p.name for p in cache.iterdir()) == [".synthgen.lock", "models"]
+
+
+SETTINGS = replace(TrainSettings(), epochs=2, batch_size=2, num_workers=2, val_every=0)  # what the CLI below builds
+CLI = ["--input-size", "64", "--epochs", "2", "--batch-size", "2", "--workers", "2", "--val-every", "0", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def resumed_run(scene, tmp_path_factory) -> tuple[Path, list[dict]]:
+    """An online PPN run stopped after 1 of its 4 steps (train.loop), then resumed by the CLI; its trace."""
+    from train.__main__ import _with_method_options
+
+    root = tmp_path_factory.mktemp("online_run")
+    run, trace = root / "run", root / "trace"
+    source = OnlineSource(str(scene))  # 4 images: each of the 2 workers makes one batch of 2 per epoch
+    settings = _with_method_options(SETTINGS, {"input_size": 64})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(TRACE_ENV, str(trace))
+        stopped = train_run(source, None, run, settings, progress=False, stop_after_steps=1, log=lambda s: None)
+        assert stopped == {"step": 1, "stopped": True}
+        assert main(["ppn", "--online", str(scene), "--out", str(run), *CLI]) == 0
+    rows = [json.loads(line) for line in (trace / "rank-0.jsonl").read_text().splitlines()]
+    return run, [r for r in rows if "keys" in r]
+
+
+def test_a_resumed_online_run_continues_the_stream_and_never_repeats_a_key(resumed_run):
+    run, batches = resumed_run
+    assert [b["step"] for b in batches] == [0, 1, 2, 3]
+    keys = [k for b in batches for k in b["keys"]]
+    assert len(set(keys)) == len(keys) == 8
+    # Epoch 0: worker 0's batch (images 0, 2) before the stop, worker 1's (1, 3) after it, not rendered twice.
+    assert batches[0]["keys"] == [_keys(0, 4)[0], _keys(0, 4)[2]]
+    assert batches[1]["keys"] == [_keys(0, 4)[1], _keys(0, 4)[3]]
+    assert sorted(keys) == sorted(_keys(0, 4) + _keys(1, 4))
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["online"]["first_shard"] == ONLINE_FIRST_SHARD and meta["online"]["epoch_images"] == 4
+    assert meta["data"] is None and (run / "models" / "models_info.json").exists()
+    assert meta["train_samples"] == 4 and meta["max_objects"] == 8
+
+
+def test_a_resume_with_other_online_settings_is_refused_naming_them(resumed_run, scene, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(resumed_run[0], run)
+    status = main(["ppn", "--online", str(scene), "--out", str(run), *CLI, "--online-reuse", "1",
+                   "--online-images", "6"])  # fmt: skip
+    assert status == 2
+    err = capsys.readouterr().err
+    assert "other online settings" in err and "reuse: 0 -> 1" in err and "epoch_images: 4 -> 6" in err, err
+    assert main(["ppn", "--data", str(tmp_path / "shard-{000000..000001}.tar"), "--out", str(run), *CLI]) == 2
+    assert "online: --online -> --data" in capsys.readouterr().err
