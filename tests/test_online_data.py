@@ -208,3 +208,14 @@ def test_a_resume_with_other_online_settings_is_refused_naming_them(resumed_run,
     assert "other online settings" in err and "reuse: 0 -> 1" in err and "epoch_images: 4 -> 6" in err, err
     assert main(["ppn", "--data", str(tmp_path / "shard-{000000..000001}.tar"), "--out", str(run), *CLI]) == 2
     assert "online: --online -> --data" in capsys.readouterr().err
+
+
+def test_online_options_without_online_and_both_sources_are_usage_errors(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    assert (
+        main(["ppn", "--data", str(tmp_path), "--out", run, "--cache", str(tmp_path / "c"), "--online-reuse", "2"]) == 2
+    )
+    assert "--online-reuse, --cache only apply with --online SCENE.yaml" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["ppn", "--data", str(tmp_path), "--online", "scene.yaml", "--out", run])
+    assert "not allowed with argument" in capsys.readouterr().err

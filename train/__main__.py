@@ -324,8 +324,12 @@ def _training_data(args: argparse.Namespace) -> Any:
         raise RunError(f"--online-reuse {args.online_reuse}: expected an integer >= 0")
     if args.online_images is not None and args.online_images < 1:
         raise RunError(f"--online-images {args.online_images}: expected an integer >= 1")
-    return OnlineSource(
-        args.online, args.online_images, renderer=args.online_renderer, reuse=args.online_reuse, cache=args.cache
+    return OnlineSource(  # the absolute path: the scene's recorded source, hence its config hash, is that string
+        str(Path(args.online).resolve()),
+        args.online_images,
+        renderer=args.online_renderer,
+        reuse=args.online_reuse,
+        cache=args.cache,
     )
 
 
