@@ -561,9 +561,9 @@ def make_loader(
 ) -> DataLoader:
     """A DataLoader over `ShardStream(source, **kw)` (an OnlineSource: `OnlineStream`) batched with `collate_samples`.
 
-    Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before
-    each `iter(loader)`); each prefetches `prefetch_factor` batches. pin_memory defaults to
-    whether CUDA is available.
+    Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before each
+    `iter(loader)`; an OnlineStream's are spawned processes); each prefetches `prefetch_factor`
+    batches. pin_memory defaults to whether CUDA is available.
 
     Args:
         source, kw: as ShardStream (split, shuffle_shards, shuffle_buffer, seed, max_objects, ...); an
@@ -590,8 +590,12 @@ def make_loader(
     else:
         dataset = ShardStream(source, **kw)
     workers = num_workers > 0
+    # Online workers render: spawned, not forked, so a renderer never inherits the parent's CUDA
+    # context (torch on the GPU) or a half-initialised renderer library; each starts clean.
+    context = multiprocessing.get_context("spawn") if workers and isinstance(dataset, OnlineStream) else None
     return DataLoader(
         dataset,
+        multiprocessing_context=context,
         batch_size=batch_size,
         num_workers=num_workers,
         collate_fn=collate_samples,
