@@ -326,6 +326,7 @@ def _train_run(
     torch.manual_seed(settings.seed)
     online = data if isinstance(data, OnlineSource) else None
     online_meta = None if online is None else online_record(online)
+    where = str(online) if online is not None else f"--data {data}"  # how errors name the training data
     train_split = None if online is not None else resolve_split(data, "train")
     val_split = resolve_split(val, "val") if val else None
     meta_path = out / RUN_JSON
@@ -381,7 +382,7 @@ def _train_run(
             focal = _input_focal(data, train_split, size)
         if n_train < settings.batch_size * run.world_size:
             raise RunError(
-                f"--data {data}: {n_train} training samples, fewer than one batch of {settings.batch_size} "
+                f"{where}: {n_train} training samples, fewer than one batch of {settings.batch_size} "
                 f"on each of {run.world_size} rank(s)"
             )
         stats = pose_statistics(instances, focal)
@@ -570,7 +571,7 @@ def _train_run(
                 else:
                     if not seen:
                         raise RunError(
-                            f"--data {data}: epoch {state.epoch} gave a rank or DataLoader worker no full batch of "
+                            f"{where}: epoch {state.epoch} gave a rank or DataLoader worker no full batch of "
                             f"{settings.batch_size}; use a smaller --batch-size, fewer --workers or fewer processes"
                         )
                     state.epoch += 1
