@@ -1,7 +1,8 @@
 """Online generation (train.data.OnlineStream, synthgen.dataset.online, `python -m train ppn --online`).
 
 Real Mitsuba renders of a tiny scene (64x48, 1 spp, one or two dice): the online path gives a
-render's bytes for the same key, workers and epochs never share a key, a resumed run continues
+render's annotations, masks, camera and depth byte for byte for the same key (the image to float
+rounding), workers and epochs never share a key, a resumed run continues
 the stream without repeating a key, the --cache folder passes `synthgen check` and reads back, and
 a resume with other online settings is refused naming them.
 """
@@ -60,7 +61,10 @@ render:
   preset: fast
   samples: 1
 """
-TIMINGS = ("render_seconds", "total_seconds")  # the only part of a sample that is not a function of its key
+# Mitsuba's LLVM render repeats only to float rounding (the metered exposure differs in the 8th digit
+# between two processes), so its timings and metering are left out and the image may move by 1 level;
+# every annotation, the camera, the depth and the spec are exact.
+NOT_EXACT = ("render_seconds", "total_seconds")
 
 
 @pytest.fixture(scope="module")
@@ -74,11 +78,18 @@ def _keys(epoch: int, images: int, first: int = ONLINE_FIRST_SHARD, size: int = 
     return [sample_key(*online_seed_path(first, epoch, n, images, size)) for n in range(images)]
 
 
-def _without_timings(data: bytes) -> dict:
+def _exact_part(data: bytes) -> dict:
+    """KEY.synthgen.json without what is not a function of the key (NOT_EXACT, the exposure's metering)."""
     ours = json.loads(data)
-    for name in TIMINGS:
+    for name in NOT_EXACT:
         ours["render"].pop(name)
+    exposure = ours["render"].pop("exposure")
+    ours["render"]["exposure_settings"] = {k: v for k, v in exposure.items() if not k.startswith(("metered", "gain"))}
     return ours
+
+
+def _same_image(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a.shape == b.shape and float((a - b).abs().max()) <= 1.5 / 255
 
 
 def test_the_online_path_gives_the_samples_synthgen_render_writes_for_the_same_keys(scene, tmp_path):
@@ -92,7 +103,8 @@ def test_the_online_path_gives_the_samples_synthgen_render_writes_for_the_same_k
     assert [s["key"] for s in online] == [s["key"] for s in rendered] == _keys(0, 4, first=0)
     for a, b in zip(online, rendered, strict=True):
         assert set(a) == set(b)
-        for name in set(a) - {"key"}:
+        assert _same_image(a["image"], b["image"]), a["key"]
+        for name in set(a) - {"key", "image"}:
             assert torch.equal(a[name], b[name]), (a["key"], name)
     # One worker, in order, shards of shard_size: the cache holds the render's shards member for member.
     for name in ("shard-000000.tar", "shard-000001.tar"):
@@ -100,10 +112,9 @@ def test_the_online_path_gives_the_samples_synthgen_render_writes_for_the_same_k
         assert list(ours) == list(theirs)
         for key, fields in theirs.items():
             assert set(ours[key]) == set(fields)
-            for ext in ("gt.json", "gt_info.json", "mask.json", "mask_visib.json", "camera.json", "rgb.png"):
+            for ext in ("gt.json", "gt_info.json", "mask.json", "mask_visib.json", "camera.json", "depth.png"):
                 assert ours[key][ext] == fields[ext], (key, ext)
-            assert ours[key]["depth.png"] == fields["depth.png"], key
-            assert _without_timings(ours[key]["synthgen.json"]) == _without_timings(fields["synthgen.json"])
+            assert _exact_part(ours[key]["synthgen.json"]) == _exact_part(fields["synthgen.json"]), key
     report = check_dataset(cache)
     assert report.ok, report.text()
     manifest = json.loads((cache / "dataset.json").read_text())

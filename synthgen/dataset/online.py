@@ -4,8 +4,10 @@ The trainer's `--online SCENE.yaml` (train.data.OnlineStream) reads no dataset: 
 worker owns one `OnlineRenderer` (a SceneSampler and one renderer, built in the worker, kept for
 every later epoch) and makes sample `index` of virtual shard `shard` with
 synthgen.dataset.pipeline.render_sample, the function every `synthgen render` shard task calls.
-So an online sample is byte-for-byte what a render of the same scene, seed and key writes, and
-decodes (synthgen.dataset.shards.decode_sample) to what the shard reader yields.
+So an online sample is what a render of the same scene, seed and key writes (annotations, masks,
+camera and depth byte for byte; the render itself repeats to float rounding only, so the image may
+differ by a level and the metered exposure in the last digits), and decodes
+(synthgen.dataset.shards.decode_sample) to what the shard reader yields.
 
 Keys (docs/architecture.md, "Online generation"): an epoch of E images is cut into
 S = ceil(E / shard_size) virtual shards; image n of epoch e is sample j = n % shard_size of

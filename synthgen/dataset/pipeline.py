@@ -164,8 +164,8 @@ def render_sample(
     """Draw, render, finish and encode sample `index` of global shard `shard`: the one per-sample path.
 
     `synthgen render` (each shard task) and the trainer's online generation
-    (synthgen.dataset.online) both call this, so an online sample is byte-for-byte the
-    sample a render of the same scene, seed and key writes into its shard.
+    (synthgen.dataset.online) both call this, so an online sample is the sample a render of
+    the same scene, seed and key writes into its shard (to the renderer's float rounding).
 
     Args:
         sampler: the scene's synthgen.scene.sampler.SceneSampler.
