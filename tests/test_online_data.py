@@ -230,3 +230,15 @@ def test_online_options_without_online_and_both_sources_are_usage_errors(tmp_pat
     with pytest.raises(SystemExit):
         main(["ppn", "--data", str(tmp_path), "--online", "scene.yaml", "--out", run])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_an_online_run_stopped_mid_epoch_refuses_a_resume_with_other_workers(scene, tmp_path, capsys):
+    from train.__main__ import _with_method_options
+
+    run = tmp_path / "run"
+    settings = _with_method_options(SETTINGS, {"input_size": 64})
+    train_run(OnlineSource(str(scene)), None, run, settings, progress=False, stop_after_steps=1, log=lambda s: None)
+    one_worker = [a if a != "2" or CLI[i - 1] != "--workers" else "1" for i, a in enumerate(CLI)]
+    assert main(["ppn", "--online", str(scene), "--out", str(run), *one_worker]) == 2
+    err = capsys.readouterr().err
+    assert "middle of epoch 0 with --workers 2" in err and "resume it with --workers 2" in err, err

@@ -362,6 +362,7 @@ def _train_run(
         stats = PoseStatistics.from_json(meta["pose_statistics"])
         config = meta["method_config"]
         n_train = int(meta["train_samples"])
+        stored_workers = int(meta["settings"].get("num_workers", settings.num_workers))
         meta["settings"] = dataclasses.asdict(settings)
         meta["models"] = str(models_dir)
     else:
@@ -426,6 +427,13 @@ def _train_run(
         state = _State(**ckpt["state"])
         if "planned_fixed_by_time" not in meta:  # --epochs may change on resume
             state.planned_steps = settings.epochs * steps_per_epoch
+        if online is not None and state.batch_in_epoch and stored_workers != settings.num_workers:
+            # The online stream skips by index arithmetic over the workers that made the batches.
+            raise RunError(
+                f"{meta_path}: this online run stopped in the middle of epoch {state.epoch} with --workers "
+                f"{stored_workers}; resume it with --workers {stored_workers} (the batches already trained on "
+                "are skipped by worker), or give a new --out"
+            )
         log(f"resuming {out} at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
     else:
         if settings.weights:
