@@ -142,21 +142,20 @@ def _input_focal(source: str, split: str | None, size: int | None) -> float:
 ONLINE_POSE_SAMPLES = 256  # specs drawn (not rendered) for an online run's pose statistics
 
 
-def _online_start(online: OnlineSource, size: int | None) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], float]:
+def _online_start(
+    config: Any, first_shard: int, images: int, size: int | None
+) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], float]:
     """An online run's training instances and input focal, from the first epoch's SceneSpecs (no render).
 
-    The first min(ONLINE_POSE_SAMPLES, epoch images) samples of epoch 0, with their augmentation
-    applied to K and the poses (synthgen.dataset.online.spec_instances), stand in for a scan of the
-    training shards; the focal is sqrt(f_x f_y) of the first one's K after the resize to the input.
+    The first min(ONLINE_POSE_SAMPLES, `images`) samples of epoch 0 of the scene `config`, with their
+    augmentation applied to K and the poses (synthgen.dataset.online.spec_instances), stand in for a
+    scan of the training shards; the focal is sqrt(f_x f_y) of the first one's K after the resize to
+    the input.
     """
-    from synthgen.dataset.online import load_online_config, online_seed_path, spec_instances
+    from synthgen.dataset.online import online_seed_path, spec_instances
 
-    config = load_online_config(online.scene, online.renderer)
-    images = config.output.images if online.epoch_images is None else online.epoch_images
     size_k = config.output.shard_size
-    paths = [
-        online_seed_path(online.first_shard, 0, n, images, size_k) for n in range(min(ONLINE_POSE_SAMPLES, images))
-    ]
+    paths = [online_seed_path(first_shard, 0, n, images, size_k) for n in range(min(ONLINE_POSE_SAMPLES, images))]
     instances, cameras = spec_instances(config, paths)
     K = cameras[0]
     if size is not None:
@@ -165,13 +164,13 @@ def _online_start(online: OnlineSource, size: int | None) -> tuple[list[tuple[in
     return instances, float(np.sqrt(K[0, 0] * K[1, 1]))
 
 
-def online_record(online: OnlineSource) -> dict[str, Any]:
-    """run.json's "online": what decides an online run's training samples (a resume must match it)."""
-    from synthgen.dataset.online import load_online_config
+def online_record(online: OnlineSource, config: Any) -> dict[str, Any]:
+    """run.json's "online": what decides an online run's training samples (a resume must match it).
+
+    `config` is the source's scene config (synthgen.dataset.online.load_online_config).
+    """
     from synthgen.dataset.pipeline import config_hash
 
-    config = load_online_config(online.scene, online.renderer)
-    images = config.output.images if online.epoch_images is None else online.epoch_images
     return {
         "scene": str(Path(online.scene).resolve()),
         "config_hash": config_hash(config),
@@ -179,7 +178,7 @@ def online_record(online: OnlineSource) -> dict[str, Any]:
         "reuse": online.reuse,
         "cache": None if online.cache is None else str(Path(online.cache).resolve()),
         "first_shard": online.first_shard,
-        "epoch_images": images,
+        "epoch_images": config.output.images if online.epoch_images is None else online.epoch_images,
     }
 
 
@@ -325,7 +324,12 @@ def _train_run(
         log, progress = _quiet, False
     torch.manual_seed(settings.seed)
     online = data if isinstance(data, OnlineSource) else None
-    online_meta = None if online is None else online_record(online)
+    online_config, online_meta = None, None
+    if online is not None:
+        from synthgen.dataset.online import load_online_config
+
+        online_config = load_online_config(online.scene, online.renderer)
+        online_meta = online_record(online, online_config)
     where = str(online) if online is not None else f"--data {data}"  # how errors name the training data
     train_split = None if online is not None else resolve_split(data, "train")
     val_split = resolve_split(val, "val") if val else None
@@ -368,15 +372,15 @@ def _train_run(
     else:
         size = spec.input_size(spec.new_config(settings, 1))
         if online is not None:
-            from synthgen.dataset.online import load_online_config, write_models
+            from synthgen.dataset.online import write_models
 
-            scene = load_online_config(online.scene, online.renderer)
             if models is None:
-                write_models(online.cache or out, scene)  # the cache's DIR/models, else RUN/models
+                write_models(online.cache or out, online_config)  # the cache's DIR/models, else RUN/models
             models_dir = models_folder(models, online.cache or out)
-            instances, focal = _online_start(online, size)
-            n_train = int(online_meta["epoch_images"]) * (online.reuse + 1)
-            most = scene.objects.count[1]
+            images = int(online_meta["epoch_images"])
+            instances, focal = _online_start(online_config, online.first_shard, images, size)
+            n_train = images * (online.reuse + 1)
+            most = online_config.objects.count[1]
         else:
             models_dir = models_folder(models, data)
             instances, n_train, most = _scan_instances(data, train_split)
