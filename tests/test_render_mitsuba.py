@@ -353,3 +353,49 @@ def test_factory_builds_the_mitsuba_backend():
     r = make_renderer("mitsuba")
     assert r.name == "mitsuba"
     r.close()
+
+
+@pytest.mark.slow
+def test_the_kept_scene_renders_a_small_spec_after_a_big_one_as_a_fresh_renderer_does(renderer, registry):
+    # The module's renderer has rendered three objects and two lights (one a point light),
+    # so its kept scene holds slots this spec leaves parked: a parked mesh or a light
+    # left on would show in the ids, the alpha or the brightness.
+    cam = _camera()
+    big = _spec(cam, _scene_objects(registry), samples=4)
+    renderer.render(big)
+    small = _spec(cam, [_object(registry, 1, "die", (0.01, 0.0, 0.11), (5, 60, 20))], samples=16,
+                  ambient=0.0, lights=(LightSpec((0.2, -0.4, 0.05), 20.0, radius_m=0.05),))  # fmt: skip
+    kept = renderer.render(small)
+    fresh_renderer = MitsubaRenderer()
+    try:
+        fresh = fresh_renderer.render(small)
+    finally:
+        fresh_renderer.close()
+    assert np.array_equal(kept.instance_ids, fresh.instance_ids)
+    assert np.array_equal(kept.depth, fresh.depth)
+    inside = fresh.instance_ids == 1
+    assert inside.sum() > 1000 and set(np.unique(kept.instance_ids)) == {0, 1}
+    assert kept.alpha[~inside].max() <= fresh.alpha[~inside].max() + 1e-6  # nothing parked in view
+    ratio = kept.rgb[inside].mean() / fresh.rgb[inside].mean()
+    assert 0.95 < ratio < 1.05, f"kept / fresh brightness {ratio:.3f}: a parked light still shines"
+
+
+@pytest.mark.slow
+def test_the_scene_is_kept_while_specs_fit_and_grows_once_when_one_does_not(registry):
+    r = MitsubaRenderer()
+    try:
+        cam = _camera()
+        one = _spec(cam, [_object(registry, 1, "die", (0.0, 0.0, 0.12), (30, 40, 10))], samples=1)
+        r.render(one)
+        first = r._kept
+        r.render(one)
+        assert r._kept is first  # the same scene: only parameters changed
+        r.render(_spec(cam, _scene_objects(registry), samples=1))
+        grown = r._kept
+        assert grown is not first
+        meshes, points, spheres = grown.capacity()
+        assert sorted(meshes.values()) == [1, 2] and (points, spheres) == (1, 1)  # two dice, a zebra; LIGHTS
+        r.render(one)
+        assert r._kept is grown  # a smaller spec fits the grown pools
+    finally:
+        r.close()

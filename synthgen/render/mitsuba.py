@@ -266,8 +266,16 @@ def _base_color_linear(data: _MeshData, m: MaterialSpec) -> np.ndarray:
     (synthgen.core.colour.adjust_hsv on the sRGB-encoded palette, then decoded)."""
     if m.hue_shift % 1.0 == 0.0 and m.saturation_scale == 1.0 and m.value_scale == 1.0:
         return data.color_linear
-    jittered = adjust_hsv(data.palette / 255.0, m.hue_shift, m.saturation_scale, m.value_scale)
-    return srgb_to_linear(jittered)[data.palette_index].reshape(data.color_shape)
+    jittered = srgb_to_linear(adjust_hsv(data.palette / 255.0, m.hue_shift, m.saturation_scale, m.value_scale))
+    # np.take on the contiguous float32 palette: about 3x faster than fancy indexing.
+    return np.take(jittered, data.palette_index, axis=0).reshape(data.color_shape)
+
+
+def posed_normals(normals: np.ndarray, R: np.ndarray, world: np.ndarray) -> np.ndarray:
+    """Model-frame normals (n, 3) rotated by R into the (diagonal) world: the inverse
+    transpose of A = world R, which on row vectors is n @ A^-1 = n @ R^T world^-1."""
+    posed = (normals @ R.T) / np.diag(world)
+    return posed / np.maximum(np.linalg.norm(posed, axis=1, keepdims=True), 1e-30)
 
 
 def _sphere_may_be_seen(center: np.ndarray, radius: float, camera: CameraSpec) -> bool:
@@ -288,8 +296,11 @@ class MitsubaRenderer:
     """Render SceneSpecs with Mitsuba 3 (see the module docstring for what comes out).
 
     One per process: Mitsuba's variant is process-wide, and meshes are cached per process.
-    The scene is rebuilt from a dict for every image (a few tens of ms at five objects,
-    mostly Mitsuba's BVH build); sensors and integrators are built once per camera.
+    In JIT variants the scene is kept across images (_KeptScene: pools of mesh and light
+    slots updated through mi.traverse, unused ones parked), so the kernels are compiled
+    once and reused; what remains per image is Mitsuba's BVH rebuild (Embree, high
+    quality, every shape) and the upload of what changed. Scalar variants rebuild the
+    scene per image. Sensors and integrators are built once.
     """
 
     name = "mitsuba"
@@ -313,6 +324,7 @@ class MitsubaRenderer:
         self._jit = not self.variant.startswith("scalar_")
         self._sensors: dict[tuple[Any, ...], tuple[Any, Any]] = {}  # camera -> (RGB, exact) sensors
         self._integrators: tuple[Any, Any] | None = None  # (path, aov)
+        self._kept: _KeptScene | None = None  # the JIT variants' scene, kept across images
 
     @property
     def mi(self) -> Any:
@@ -323,6 +335,7 @@ class MitsubaRenderer:
         """Drop this renderer's Mitsuba objects (the numpy mesh cache is per process)."""
         self._sensors.clear()
         self._integrators = None
+        self._kept = None
 
     # ---------------------------------------------------------------- scene parts
 
@@ -356,6 +369,23 @@ class MitsubaRenderer:
             mesh.add_attribute("vertex_color", 3, floats(vertex_color.astype(np.float32).ravel()))
         return mesh
 
+    def object_bsdf(self, data: _MeshData, color: np.ndarray, material: MaterialSpec) -> Any:
+        """A principled BSDF whose base colour is `color` (linear RGB): a raw bitmap for a
+        textured mesh, else the mesh's "vertex_color" attribute."""
+        mi = self._mi
+        if data.textured:
+            base = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(color)), "raw": True}
+        else:
+            base = {"type": "mesh_attribute", "name": "vertex_color"}
+        return mi.load_dict(
+            {
+                "type": "principled",
+                "base_color": base,
+                "roughness": float(material.roughness),
+                "specular": float(material.specular),
+            }
+        )
+
     def _object_mesh(self, k: int, obj: ObjectSpec, data: _MeshData, world: np.ndarray, positions: np.ndarray) -> Any:
         """Object k's mesh with its principled BSDF, posed: `positions` (n, 3) are
         world @ (R x_model + t), `world` the diagonal CameraGeometry.world_from_opencv.
@@ -364,25 +394,9 @@ class MitsubaRenderer:
         vertex-colour attributes on instanced meshes (llvm_ad_rgb) and segfaults
         path-tracing instances (scalar_rgb); instancing also bought no speed here.
         """
-        mi = self._mi
         color = _base_color_linear(data, obj.material)
-        if data.textured:
-            base = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(color)), "raw": True}
-        else:
-            base = {"type": "mesh_attribute", "name": "vertex_color"}
-        bsdf = mi.load_dict(
-            {
-                "type": "principled",
-                "base_color": base,
-                "roughness": float(obj.material.roughness),
-                "specular": float(obj.material.specular),
-            }
-        )
-        # Normals take the inverse transpose of A = world R; (A^-1)^T on row vectors is
-        # n @ A^-1 = n @ R^T world^-1, and world is diagonal.
-        normals = (data.normals @ obj.R_array.T) / np.diag(world)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
-        arrays = mesh_arrays(positions, data.faces, normals, data.texcoords)
+        bsdf = self.object_bsdf(data, color, obj.material)
+        arrays = mesh_arrays(positions, data.faces, posed_normals(data.normals, obj.R_array, world), data.texcoords)
         return self.new_mesh(f"object_{k}", arrays, bsdf, vertex_color=None if data.textured else color)
 
     def _light(self, light: LightSpec, camera: CameraSpec, world: np.ndarray) -> dict[str, Any]:
@@ -404,11 +418,10 @@ class MitsubaRenderer:
             }
         return {"type": "point", "position": position, "intensity": {"type": "rgb", "value": intensity.tolist()}}
 
-    def _sensor_pair(self, cam: CameraSpec, geo: CameraGeometry) -> tuple[Any, Any]:
-        """(RGB sensor, exact sensor) for a camera, built once: the RGB one samples pixels
-        uniformly and filters (Gaussian); the exact one shoots one ray through each pixel
-        centre into a box-filtered film."""
-        key = (cam.width, cam.height, tuple(cam.K))
+    def _sensor_pair(self, cam: CameraSpec, geo: CameraGeometry, key: tuple[Any, ...]) -> tuple[Any, Any]:
+        """(RGB sensor, exact sensor) for a camera, built once per `key`: the RGB one
+        samples pixels uniformly and filters (Gaussian); the exact one shoots one ray
+        through each pixel centre into a box-filtered film."""
         if key not in self._sensors:
             mi = self._mi
             if len(self._sensors) > 16:
@@ -500,21 +513,99 @@ class MitsubaRenderer:
         self, spec: SceneSpec, datas: list[_MeshData], geo: CameraGeometry, spp: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """(H, W, 4) float32 RGBA, (H, W) uint16 ids, (H, W) float32 depth, seconds in mi.render."""
+        if self._jit:
+            return self._render_kept(spec, datas, geo, spp)
+        return self._render_rebuilt(spec, datas, geo, spp)
+
+    def _render_kept(
+        self, spec: SceneSpec, datas: list[_MeshData], geo: CameraGeometry, spp: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The JIT path: one scene kept per process and updated through mi.traverse.
+
+        The scene holds a pool of slots per mesh, and of point and sphere lights; a spec
+        takes the slots it needs, the rest are parked (see _KeptScene). A spec needing
+        more slots than the scene has rebuilds it with bigger pools, once. Both passes run
+        on this one scene, with one kept sensor pair per film size whose intrinsics are
+        updated per image; the kernels are then the same from image to image (drjit's
+        cache hits) and only the BVH is rebuilt.
+        """
         mi = self._mi
         cam = spec.camera
         world = geo.world_from_opencv
-        rgb_sensor, exact_sensor = self._sensor_pair(cam, geo)
+        lights = [self._light(light, cam, world) for light in spec.lights]
+        need_meshes: dict[Path, int] = {}
+        for data in datas:
+            need_meshes[data.path] = need_meshes.get(data.path, 0) + 1
+        need_points = sum(light["type"] == "point" for light in lights)
+        need_spheres = len(lights) - need_points
+        kept = self._kept
+        if kept is None or not kept.fits(need_meshes, need_points, need_spheres):
+            old = kept.capacity() if kept is not None else ({}, 0, 0)
+            pools = dict(old[0])
+            for path, n in need_meshes.items():
+                pools[path] = max(pools.get(path, 0), n)
+            kept = self._kept = _KeptScene(
+                self, {p: _load_mesh(str(p.parent), str(p)) for p in pools}, pools,
+                max(old[1], need_points), max(old[2], need_spheres),
+            )  # fmt: skip
+        shape_ids = kept.pose(spec, datas, world, lights)
+        rgb_sensor, exact_sensor = self._kept_sensors(cam, geo)
+        path, aov = self._integrator_pair()
+        seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
+        t0 = time.perf_counter()
+        rgba = np.array(mi.render(kept.scene, sensor=rgb_sensor, integrator=path, spp=spp, seed=seed), np.float32)
+        render_s = time.perf_counter() - t0
+        h, w = cam.height, cam.width
+        ids = np.zeros((h, w), dtype=np.uint16)
+        depth = np.zeros((h, w), dtype=np.float32)
+        if not datas:
+            return rgba, ids, depth, render_s
+        t0 = time.perf_counter()
+        out = np.array(mi.render(kept.scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
+        render_s += time.perf_counter() - t0
+        if out.shape != (h, w, 4):
+            raise RuntimeError(f"id pass gave shape {out.shape}, expected ({h}, {w}, 4)")
+        z, index = out[..., 2], np.rint(out[..., 3]).astype(np.int64)
+        hit = z > 0  # a miss reads as position 0; every hit lies beyond the near clip
+        # Shape id -> instance id through a lookup table (registry ids are small integers).
+        lookup = np.zeros(max(shape_ids) + 2, dtype=np.uint16)
+        lookup[shape_ids] = np.arange(1, len(shape_ids) + 1)
+        ids = np.where(hit, lookup[np.clip(index, 0, len(lookup) - 1)], 0).astype(np.uint16)
+        seen = ids > 0
+        depth[seen] = z[seen]
+        return rgba, ids, depth, render_s
+
+    def _kept_sensors(self, cam: CameraSpec, geo: CameraGeometry) -> tuple[Any, Any]:
+        """The (RGB, exact) sensor pair for this film size, its intrinsics set to `geo`
+        through mi.traverse (fov and principal point are not compiled into the kernels)."""
+        pair = self._sensor_pair(cam, geo, (cam.width, cam.height))
+        for sensor in pair:
+            params = self._mi.traverse(sensor)
+            params["x_fov"] = geo.fov_x_deg
+            params["principal_point_offset_x"] = geo.principal_point_offset[0]
+            params["principal_point_offset_y"] = geo.principal_point_offset[1]
+            params.update()
+        return pair
+
+    def _render_rebuilt(
+        self, spec: SceneSpec, datas: list[_MeshData], geo: CameraGeometry, spp: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The scalar path: the scene built from a dict for this image; the id pass runs
+        on one mesh merging every object, whose prim_index is a global triangle index."""
+        mi = self._mi
+        cam = spec.camera
+        world = geo.world_from_opencv
+        rgb_sensor, exact_sensor = self._sensor_pair(cam, geo, (cam.width, cam.height, tuple(cam.K)))
         path, aov = self._integrator_pair()
         scene: dict[str, Any] = {"type": "scene"}
         if spec.ambient > 0:
             scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(spec.ambient)}}
         for i, light in enumerate(spec.lights):
             scene[f"light_{i}"] = self._light(light, cam, world)
-        meshes, positions = [], []
+        positions = []
         for k, (obj, data) in enumerate(zip(spec.objects, datas, strict=True)):
             positions.append(data.vertices @ (world @ obj.R_array).T + world @ obj.t_array)
-            meshes.append(self._object_mesh(k + 1, obj, data, world, positions[-1]))
-            scene[f"object_{k}"] = meshes[-1]
+            scene[f"object_{k}"] = self._object_mesh(k + 1, obj, data, world, positions[-1])
         rgb_scene = mi.load_dict(scene)
         seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
         t0 = time.perf_counter()
@@ -525,34 +616,23 @@ class MitsubaRenderer:
         depth = np.zeros((h, w), dtype=np.float32)
         if not datas:
             return rgba, ids, depth, render_s
-        if self._jit:
-            id_scene = rgb_scene
-            shape_ids = [self._registry_id(m) for m in meshes]
-            face_to_instance = None
-        else:
-            # One merged world-frame mesh: prim_index is then a global triangle index.
-            starts = np.cumsum([0] + [len(d.vertices) for d in datas[:-1]], dtype=np.uint32)
-            faces = [d.faces + start for d, start in zip(datas, starts, strict=True)]
-            merged = self.new_mesh(
-                "all_objects",
-                {"vertex_positions": np.concatenate(positions).astype(np.float32).ravel(),
-                 "faces": np.concatenate(faces).ravel()},
-            )  # fmt: skip
-            id_scene = mi.load_dict({"type": "scene", "objects": merged})
-            counts = [len(d.faces) for d in datas]
-            face_to_instance = np.repeat(np.arange(1, len(datas) + 1, dtype=np.uint16), counts)
+        starts = np.cumsum([0] + [len(d.vertices) for d in datas[:-1]], dtype=np.uint32)
+        faces = [d.faces + start for d, start in zip(datas, starts, strict=True)]
+        merged = self.new_mesh(
+            "all_objects",
+            {"vertex_positions": np.concatenate(positions).astype(np.float32).ravel(),
+             "faces": np.concatenate(faces).ravel()},
+        )  # fmt: skip
+        id_scene = mi.load_dict({"type": "scene", "objects": merged})
+        face_to_instance = np.repeat(np.arange(1, len(datas) + 1, dtype=np.uint16), [len(d.faces) for d in datas])
         t0 = time.perf_counter()
         out = np.array(mi.render(id_scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
         render_s += time.perf_counter() - t0
         if out.shape != (h, w, 4):
             raise RuntimeError(f"id pass gave shape {out.shape}, expected ({h}, {w}, 4)")
         z, index = out[..., 2], np.rint(out[..., 3]).astype(np.int64)
-        hit = z > 0  # a miss reads as position 0; every hit lies beyond the near clip
-        if face_to_instance is None:
-            for k, shape_id in enumerate(shape_ids):
-                ids[hit & (index == shape_id)] = k + 1
-        else:
-            ids[hit] = face_to_instance[np.clip(index[hit], 0, len(face_to_instance) - 1)]
+        hit = z > 0
+        ids[hit] = face_to_instance[np.clip(index[hit], 0, len(face_to_instance) - 1)]
         seen = ids > 0
         depth[seen] = z[seen]
         return rgba, ids, depth, render_s
@@ -565,3 +645,155 @@ class MitsubaRenderer:
         if shape_id >= 2**24:  # the AOV carries it as a float32
             raise RuntimeError(f"shape registry id {shape_id} is not exact in float32")
         return shape_id
+
+
+_PARKED_AT = (0.0, 0.0, -10.0)  # behind the camera (metres, world frame)
+
+
+class _KeptScene:
+    """A Mitsuba scene kept across images: pools of mesh slots and light slots.
+
+    Every slot exists in the scene from the start; an image takes the slots it needs and
+    the others are parked:
+    - a parked mesh has all its vertices at one point behind the camera (no area: no ray
+      hits it, and it adds nothing to the BVH's bounds worth a ray's while);
+    - a parked light has sampling weight 0, so emitter sampling never picks it (the
+      scene's emitter distribution is rebuilt from the weights), and no power.
+    The ambient light is one constant emitter whose weight is 0 when the ambient is 0.
+    What each slot holds is remembered, so a pose updates only what changed.
+    """
+
+    def __init__(self, renderer: MitsubaRenderer, datas: dict[Path, _MeshData], pools: dict[Path, int],
+                 points: int, spheres: int):  # fmt: skip
+        mi = renderer.mi
+        self._mi = mi
+        self.datas = datas
+        scene: dict[str, Any] = {
+            "type": "scene",
+            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": 0.0}},
+        }
+        self.slots: dict[Path, list[str]] = {}
+        meshes: dict[str, Any] = {}
+        for path, count in pools.items():
+            data = datas[path]
+            parked = np.broadcast_to(np.asarray(_PARKED_AT), data.vertices.shape)
+            arrays = mesh_arrays(parked, data.faces, data.normals, data.texcoords)
+            names = []
+            for _ in range(count):
+                name = f"mesh_{len(meshes)}"
+                bsdf = renderer.object_bsdf(data, data.color_linear, MaterialSpec())
+                vertex_color = None if data.textured else data.color_linear
+                meshes[name] = scene[name] = renderer.new_mesh(name, arrays, bsdf, vertex_color=vertex_color)
+                names.append(name)
+            self.slots[path] = names
+        self.points = [f"point_{i}" for i in range(points)]
+        self.spheres = [f"sphere_{i}" for i in range(spheres)]
+        for name in self.points:
+            scene[name] = {"type": "point", "position": list(_PARKED_AT), "intensity": {"type": "rgb", "value": 0.0}}
+        for name in self.spheres:
+            scene[name] = {
+                "type": "sphere",
+                "center": list(_PARKED_AT),
+                "radius": 1e-3,
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 0.0}},
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
+            }
+        self.scene = mi.load_dict(scene)
+        self.params = mi.traverse(self.scene)
+        self.shape_ids = {name: renderer._registry_id(mesh) for name, mesh in meshes.items()}
+        # What each slot (and its "/color", "/bsdf" parts) holds now; absent: as built.
+        self._held: dict[str, Any] = {}
+        self._floats = type(self.params[f"{next(iter(meshes))}.vertex_positions"]) if meshes else None
+
+    def capacity(self) -> tuple[dict[Path, int], int, int]:
+        """(slots per mesh, point lights, sphere lights)."""
+        return {p: len(n) for p, n in self.slots.items()}, len(self.points), len(self.spheres)
+
+    def fits(self, meshes: dict[Path, int], points: int, spheres: int) -> bool:
+        """Whether an image needing these slots fits the pools."""
+        have = self.capacity()
+        return all(have[0].get(p, 0) >= n for p, n in meshes.items()) and points <= have[1] and spheres <= have[2]
+
+    def _set(self, slot: str, state: Any, values: dict[str, Any], part: str = "") -> None:
+        """Write `values` (parameter suffix -> value) into `slot` unless its `part` holds `state` already."""
+        if self._held.get(slot + part) == state:
+            return
+        for suffix, value in values.items():
+            self.params[f"{slot}.{suffix}"] = value
+        self._held[slot + part] = state
+
+    def pose(
+        self, spec: SceneSpec, datas: list[_MeshData], world: np.ndarray, lights: list[dict[str, Any]]
+    ) -> list[int]:
+        """Put `spec` in the scene: its objects in slots, its lights (`_light` dicts) and
+        ambient; park the rest. Returns each object's shape registry id (what the id
+        pass reports)."""
+        taken: dict[Path, int] = {}
+        slots = []
+        for obj, data in zip(spec.objects, datas, strict=True):
+            j = taken.get(data.path, 0)
+            taken[data.path] = j + 1
+            slots.append(self.slots[data.path][j])
+            self._pose_object(slots[-1], obj, data, world)
+        for path, names in self.slots.items():
+            for slot in names[taken.get(path, 0) :]:
+                if self._held.get(slot, "parked") != "parked":
+                    parked = np.broadcast_to(np.float32(_PARKED_AT), self.datas[path].vertices.shape)
+                    self.params[f"{slot}.vertex_positions"] = self._floats(np.ascontiguousarray(parked).ravel())
+                    self._held[slot] = "parked"
+        self._set_lights(lights, float(spec.ambient))
+        self.params.update()
+        return [self.shape_ids[slot] for slot in slots]
+
+    def _pose_object(self, slot: str, obj: ObjectSpec, data: _MeshData, world: np.ndarray) -> None:
+        """Mesh `slot` posed as `obj`, with its material (the colour re-uploaded only when its jitter changed)."""
+        floats = self._floats
+        positions = data.vertices @ (world @ obj.R_array).T + world @ obj.t_array
+        normals = posed_normals(data.normals, obj.R_array, world)
+        self.params[f"{slot}.vertex_positions"] = floats(positions.astype(np.float32).ravel())
+        self.params[f"{slot}.vertex_normals"] = floats(normals.astype(np.float32).ravel())
+        self._held[slot] = "posed"
+        m = obj.material
+        jitter = (m.hue_shift, m.saturation_scale, m.value_scale)
+        if self._held.get(slot + "/color", (0.0, 1.0, 1.0)) != jitter:  # built un-jittered
+            color = _base_color_linear(data, m)
+            if data.textured:
+                self.params[f"{slot}.bsdf.base_color.data"] = self._mi.TensorXf(np.ascontiguousarray(color))
+            else:
+                self.params[f"{slot}.vertex_color"] = floats(color.astype(np.float32).ravel())
+            self._held[slot + "/color"] = jitter
+        bsdf = {"bsdf.roughness.value": float(m.roughness), "bsdf.specular": float(m.specular)}
+        self._set(slot, (m.roughness, m.specular), bsdf, part="/bsdf")
+
+    def _set_lights(self, lights: list[dict[str, Any]], ambient: float) -> None:
+        """Point and sphere lights into their slots (the rest off), and the ambient."""
+        mi = self._mi
+        points = iter(light for light in lights if light["type"] == "point")
+        spheres = iter(light for light in lights if light["type"] == "sphere")
+        for slot in self.points:
+            light = next(points, None)
+            if light is None:
+                self._set(slot, "off", {"sampling_weight": 0.0, "intensity.value": mi.Color3f(0.0)})
+                continue
+            self._set(slot, ("on", str(light)), {
+                "sampling_weight": 1.0,
+                "position": mi.Point3f(light["position"]),
+                "intensity.value": mi.Color3f(light["intensity"]["value"]),
+            })  # fmt: skip
+        for slot in self.spheres:
+            light = next(spheres, None)
+            if light is None:
+                self._set(slot, "off", {
+                    "emitter.sampling_weight": 0.0,
+                    "emitter.radiance.value": mi.Color3f(0.0),
+                    "to_world": mi.Transform4f().translate(list(_PARKED_AT)).scale(1e-3),
+                })  # fmt: skip
+                continue
+            self._set(slot, ("on", str(light)), {
+                "emitter.sampling_weight": 1.0,
+                "emitter.radiance.value": mi.Color3f(light["emitter"]["radiance"]["value"]),
+                "to_world": mi.Transform4f().translate(light["center"]).scale(light["radius"]),
+            })  # fmt: skip
+        # Some emitter must keep a weight: with no light at all, the ambient (black) does.
+        weight = 1.0 if ambient > 0 or not lights else 0.0
+        self._set("ambient", (ambient, weight), {"sampling_weight": weight, "radiance.value": mi.Color3f(ambient)})
