@@ -64,12 +64,6 @@ def test_missing_image_set_names_the_list_file(voc_root):
         BackgroundLibrary(voc_root, image_set="val")
 
 
-def test_image_set_listing_a_missing_image_is_an_error(voc_root):
-    (voc_root / "VOCdevkit/VOC2012/ImageSets/Main/bad.txt").write_text("2008_000001\n2099_999999\n")
-    with pytest.raises(ValueError, match=r"2099_999999\.jpg"):
-        BackgroundLibrary(voc_root, image_set="bad")
-
-
 def test_plain_folder_lists_images_recursively_sorted_and_ignores_other_files(tmp_path):
     write_photo(tmp_path / "b" / "z.png")
     write_photo(tmp_path / "a.JPG")
@@ -178,6 +172,7 @@ def test_grayscale_alpha_palette_and_16_bit_photos_become_rgb(tmp_path, mode):
 def test_corrupt_jpeg_raises_background_error_naming_the_file(tmp_path):
     bad = tmp_path / "broken.jpg"
     bad.write_bytes(np.random.default_rng(0).bytes(2000))
+    write_photo(tmp_path / "ok.png")  # the library leaves broken.jpg out; `load` still reads any spec's path
     library = BackgroundLibrary(tmp_path)
     with pytest.raises(BackgroundError, match=r"broken\.jpg"):
         library.load(BackgroundSpec("photo", str(bad), 0), 32, 24)
@@ -191,17 +186,17 @@ def test_truncated_jpeg_raises_background_error(tmp_path):
 
 
 def test_unreadable_photo_falls_back_to_a_procedural_background_and_is_counted(tmp_path):
-    bad = tmp_path / "broken.jpg"
-    bad.write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    bad = write_photo(tmp_path / "broken.jpg")
     write_photo(tmp_path / "ok.png")
     library = BackgroundLibrary(tmp_path)
+    bad.write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")  # broken after the construction-time check
     spec = BackgroundSpec("photo", str(bad), 9)
     image, skipped = library.load_or_fallback(spec, 48, 32)
-    assert skipped and library.skipped == [str(bad)]
+    assert skipped and library.skipped == {"failed to load": [str(bad)]}
     assert image.shape == (32, 48, 3) and image.std() > 1  # a texture, not a black image
     assert np.array_equal(image, procedural_texture(9, 48, 32))
     _, skipped = library.load_or_fallback(BackgroundSpec("photo", library.photos[1], 0), 48, 32)
-    assert not skipped and len(library.skipped) == 1
+    assert not skipped and library.skipped == {"failed to load": [str(bad)]}
 
 
 # --------------------------------------------------------------------------- procedural

@@ -13,12 +13,25 @@ Sources:
         VOCdevkit, as VOCdevkit itself or as one VOC20xx folder. With `image_set`, only
         the ids listed in ``VOC20xx/ImageSets/Main/<image_set>.txt`` are used.
     any other folder: every .jpg/.jpeg/.png/.bmp/.webp below it, recursively, sorted.
+
+Bad inputs are skipped and counted, never a crash in compositing. A folder library checks
+every file's header when it is built (no pixels decoded) and leaves out, by reason:
+    "missing": listed in the image set, but no such file;
+    "unreadable": not an image, a corrupt header, a truncated PNG (chunk CRCs), or a JPEG
+        without its end marker that then fails to decode;
+    "too small": shorter side under MIN_PHOTO_SIDE;
+    "too large": over MAX_PHOTO_PIXELS and not a baseline JPEG (which is decoded reduced).
+What slips through fails in `load_or_fallback`, which draws a procedural texture instead
+("failed to load"). `BackgroundLibrary.skipped` maps each reason to its paths and
+`skip_summary` says it in one line. A folder with no usable photo is an error at construction.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -28,12 +41,16 @@ from PIL import Image, ImageOps
 from synthgen.core.colour import hsv_to_rgb
 from synthgen.scene.spec import BackgroundSpec
 
-_DECODED_CACHE_SIZE = 32  # decoded photos kept per library (first in, first out)
+_DECODED_CACHE_SIZE = 32  # decoded photos kept per library (first in, first out) ...
+_DECODED_CACHE_BYTES = 512 * 2**20  # ... and at most this many bytes of them
 
 __all__ = [
     "BUILTIN_PHOTOS",
     "IMAGE_SUFFIXES",
+    "MAX_PHOTO_PIXELS",
+    "MIN_PHOTO_SIDE",
     "PROCEDURAL_KINDS",
+    "SKIP_REASONS",
     "BackgroundError",
     "BackgroundLibrary",
     "builtin_photo_paths",
@@ -67,6 +84,22 @@ BUILTIN_PHOTOS = (
 PROCEDURAL_KINDS = ("noise", "stripes", "checker", "clutter", "wood", "marble")
 
 _SEED_BOUND = 2**31  # seeds drawn by `choose` are in [0, 2**31)
+
+# Photos with a shorter side under this many pixels are skipped, not upscaled: at that size
+# they are icons, thumbnails or placeholders, and scaled to cover a render they would be a few
+# flat blocks, which teach nothing a procedural texture would not and hide a broken input.
+MIN_PHOTO_SIDE = 16
+
+# Most pixels a photo is decoded to (RGB: 3 bytes each, so 120 MB). Larger baseline JPEGs are
+# decoded at 1/2, 1/4 or 1/8 scale by libjpeg (PIL draft mode), never at full size; larger
+# images of other formats, and progressive JPEGs (libjpeg buffers every coefficient of those,
+# about 2 bytes a pixel whatever the scale), are skipped as "too large".
+MAX_PHOTO_PIXELS = 40_000_000
+
+# Why a photo was left out; the keys of BackgroundLibrary.skipped, in the order summaries use.
+SKIP_REASONS = ("missing", "unreadable", "too small", "too large", "failed to load")
+_JPEG_FORMATS = ("JPEG", "MPO")  # PIL's names for JPEG files
+_SUMMARY_NAMES = 3  # file names quoted per reason in a one-line summary
 
 
 class BackgroundError(RuntimeError):
@@ -140,10 +173,12 @@ def find_voc_images(folder: str | Path, image_set: str | None = None) -> list[Pa
         image_set: list name (e.g. "train", "val", "cat_trainval"), or None for all images.
 
     Returns:
-        Sorted image paths, or None when `folder` is not a VOC layout.
+        Image paths (all images sorted, or the listed ids in list order), or None when
+        `folder` is not a VOC layout. Listed ids are not checked against the disk:
+        BackgroundLibrary skips and counts the ones without an image ("missing").
 
     Raises:
-        ValueError: when the list file does not exist, or lists ids without an image.
+        ValueError: when the list file does not exist.
     """
     years = _voc_year_folders(Path(folder))
     if not years:
@@ -163,32 +198,75 @@ def find_voc_images(folder: str | Path, image_set: str | None = None) -> list[Pa
             available = sorted(p.stem for p in (year / "ImageSets" / "Main").glob("*.txt"))
             hint = f"available: {', '.join(available[:12])}" if available else "no lists there"
             raise ValueError(f"{list_file}: no such image-set list (background.image_set: {image_set!r}; {hint})")
-        listed = [images / f"{image_id}.jpg" for image_id in _read_image_set(list_file)]
-        missing = [p for p in listed if not p.is_file()]
-        if missing:
-            raise ValueError(
-                f"{list_file}: {len(missing)} listed ids have no image in {images} "
-                f"(first: {missing[0].name}; expected JPEGImages/<id>.jpg for every id)"
-            )
-        paths += listed
+        paths += [images / f"{image_id}.jpg" for image_id in _read_image_set(list_file)]
     return paths
 
 
 # --------------------------------------------------------------------------- photos
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """Decode an image file to (h, w, 3) uint8 RGB.
+@contextlib.contextmanager
+def _own_pixel_budget() -> Iterator[None]:
+    """Turn PIL's decompression-bomb check off while a photo is opened and decoded.
+
+    PIL checks in Image.open, before draft() can shrink a JPEG's decode, so a 20000x20000
+    JPEG would be refused although it decodes to 5000x5000. MAX_PHOTO_PIXELS replaces the
+    check, from the header and before any pixel is decoded. The setting is process-wide;
+    synthgen opens images from one thread per process (workers are processes).
+    """
+    saved = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None
+    try:
+        yield
+    finally:
+        Image.MAX_IMAGE_PIXELS = saved
+
+
+def _decode_scale(im: Image.Image, max_pixels: int) -> int | None:
+    """1, 2, 4 or 8: the least reduction that brings `im` within `max_pixels`; None if none can.
+
+    Only baseline JPEGs decode reduced (libjpeg's DCT scaling, output ceil(size / scale));
+    MPO is the JPEG variant some cameras write.
+    """
+    width, height = im.size
+    if width * height <= max_pixels:
+        return 1
+    if im.format not in _JPEG_FORMATS or im.info.get("progressive"):
+        return None
+    for scale in (2, 4, 8):
+        if -(-width // scale) * -(-height // scale) <= max_pixels:
+            return scale
+    return None
+
+
+def read_rgb(path: str | Path, max_pixels: int = MAX_PHOTO_PIXELS) -> np.ndarray:
+    """Decode an image file to (h, w, 3) uint8 RGB, never to more than `max_pixels` pixels.
 
     EXIF orientation is applied. Grayscale becomes three equal channels, palettes are
-    expanded, 16-bit images are scaled to 8 bits, and transparent parts (RGBA, LA,
-    palette transparency) are composited over mid-grey.
+    expanded, 16-bit images are scaled to 8 bits (65535 -> 255, not clipped), CMYK is
+    converted with PIL's profile-less formula (R = 255 - C, darkened by K), and
+    transparent parts (RGBA, LA, palette transparency) are composited over mid-grey. A
+    baseline JPEG over `max_pixels` is decoded at 1/2, 1/4 or 1/8 scale (so memory stays
+    bounded); any other image over it is refused before decoding.
 
     Raises:
-        BackgroundError: naming the file when it is missing, unreadable or corrupt.
+        BackgroundError: naming the file when it is missing, unreadable, corrupt, or too
+            large to decode within `max_pixels`.
     """
     try:
-        with Image.open(path) as im:
+        with _own_pixel_budget(), Image.open(path) as im:
+            scale = _decode_scale(im, max_pixels)
+            if scale is None:
+                kind = "progressive JPEG" if im.info.get("progressive") else im.format
+                raise BackgroundError(
+                    path,
+                    f"{im.width}x{im.height} is over {max_pixels} pixels and cannot be decoded reduced "
+                    f"(only baseline JPEGs can; this is a {kind}); downscale it or save it as a baseline JPEG",
+                )
+            if scale > 1:
+                im.draft(None, (im.width // scale, im.height // scale))
+                if im.width * im.height > max_pixels:  # draft() declined (e.g. an unusual JPEG)
+                    raise BackgroundError(path, f"{im.width}x{im.height} could not be decoded reduced")
             im.load()  # decode now: truncated or corrupt data fails here, not later
             im = ImageOps.exif_transpose(im)
             if im.mode in ("I", "I;16", "I;16B", "I;16L", "I;16N", "F"):
@@ -211,6 +289,38 @@ def read_rgb(path: str | Path) -> np.ndarray:
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:
         raise BackgroundError(path, f"decoded to an unusable array of shape {rgb.shape}")
     return np.ascontiguousarray(rgb)
+
+
+def _check_photo(path: str | Path, max_pixels: int = MAX_PHOTO_PIXELS) -> str | None:
+    """Why `path` cannot serve as a background (one of SKIP_REASONS), or None if it looks usable.
+
+    Reads the header only: the size, and for a PNG every chunk's CRC (no inflating), so a
+    truncated or damaged PNG is caught. A JPEG that does not end with its EOI marker (cut
+    short, or trailing data after it) is decoded in full to decide, which is rare.
+    """
+    try:
+        with open(path, "rb") as fh, _own_pixel_budget(), Image.open(fh) as im:
+            size, fmt = im.size, im.format
+            scale = _decode_scale(im, max_pixels)
+            if fmt == "PNG":
+                im.verify()
+            elif fmt in _JPEG_FORMATS:
+                fh.seek(-2, os.SEEK_END)
+                ends_with_eoi = fh.read(2) == b"\xff\xd9"
+    except FileNotFoundError:
+        return "missing"
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
+        return "unreadable"  # the same PIL errors read_rgb turns into a BackgroundError
+    if min(size) < MIN_PHOTO_SIDE:
+        return "too small"
+    if scale is None:
+        return "too large"
+    if fmt in _JPEG_FORMATS and not ends_with_eoi:
+        try:
+            read_rgb(path, max_pixels)
+        except BackgroundError:
+            return "unreadable"
+    return None
 
 
 def cover_crop(
@@ -419,23 +529,31 @@ class BackgroundLibrary:
         image_set: the VOC image-set name used, or None.
         photos: the photo paths, in a fixed (sorted) order.
         max_zoom: photos are magnified by a random factor in [1, max_zoom] beyond "just covers".
-        skipped: paths of photos that failed to load in `load_or_fallback`, one entry per
-            failure, so a run summary can report them.
+        found: image files found in the source, usable or not.
+        skipped: reason (one of SKIP_REASONS) -> paths left out for it, each path once:
+            checked at construction, plus "failed to load" for photos that passed the
+            check but failed in `load_or_fallback`. Those stay in `photos`, so `choose`
+            draws the same specs; their loads fall back to a procedural texture.
     """
 
     def __init__(self, source: str | Path = "builtin", image_set: str | None = None, max_zoom: float = 1.5):
-        """Find the photos of `source`.
+        """Find the photos of `source` and check each file's header (no pixels are decoded).
+
+        Files that are missing, unreadable, too small or too large (see SKIP_REASONS) are
+        left out of `photos`, recorded in `skipped` and logged in one warning. The builtin
+        photos ship with scikit-image and are not checked.
 
         Raises:
-            ValueError: the folder does not exist or holds no images; `image_set` names a
-                list that does not exist, or is given for a folder that is not VOC.
+            ValueError: the folder does not exist or holds no usable image; `image_set`
+                names a list that does not exist, or is given for a folder that is not VOC.
         """
         if max_zoom < 1.0:
             raise ValueError(f"max_zoom {max_zoom} (expected >= 1)")
         self._decoded: dict[str, np.ndarray] = {}
+        self._unloadable: set[str] = set()
         self.max_zoom = float(max_zoom)
         self.image_set = image_set
-        self.skipped: list[str] = []
+        self.skipped: dict[str, list[str]] = {}
         if str(source) == "builtin":
             if image_set is not None:
                 raise ValueError(
@@ -443,6 +561,7 @@ class BackgroundLibrary:
                 )
             self.source = "builtin"
             self.photos = tuple(str(p) for p in builtin_photo_paths())
+            self.found = len(self.photos)
             return
         folder = Path(source)
         self.source = str(folder)
@@ -464,8 +583,63 @@ class BackgroundLibrary:
                 else "expected a VOC layout (VOCdevkit/VOC20xx/JPEGImages/*.jpg) or image files "
                 f"({', '.join(IMAGE_SUFFIXES)}) anywhere below it"
             )
-            raise ValueError(f"{folder}: no background images found ({what})")
-        self.photos = tuple(str(p) for p in paths)
+            raise ValueError(
+                f"{folder}: no background images found ({what}; add images there, "
+                "or set background.source to another folder or 'builtin')"
+            )
+        self.found = len(paths)
+        self.photos = self._usable(paths)
+        if not self.photos:
+            raise ValueError(
+                f"{folder}: none of the {len(paths)} background images is usable ({self._skip_counts()}; "
+                f"first: {next(iter(self.skipped.values()))[0]}); replace or remove them, "
+                "or set background.source to another folder or 'builtin'"
+            )
+        if self.skipped:
+            log.warning("%s", self.skip_summary())
+
+    def _usable(self, paths: Sequence[str | Path]) -> tuple[str, ...]:
+        """The paths that pass `_check_photo`; the others are recorded in `skipped`."""
+        usable = []
+        for path in paths:
+            reason = _check_photo(path)
+            if reason is None:
+                usable.append(str(path))
+            else:
+                self.skipped.setdefault(reason, []).append(str(path))
+        return tuple(usable)
+
+    def _skip_counts(self) -> str:
+        """The count per reason, in SKIP_REASONS order, e.g. "2 unreadable, 1 too small"."""
+        return ", ".join(f"{len(self.skipped[r])} {r}" for r in SKIP_REASONS if self.skipped.get(r))
+
+    def skip_summary(self) -> str:
+        """One line saying which images were skipped and why; "" when none were.
+
+        For example ``backgrounds data/voc: skipped 3 of 120 images: 2 unreadable (a.jpg,
+        b/c.png), 1 missing (2008_000009.jpg)``. Names are relative to the source folder, at
+        most a few per reason; `skipped` holds every path.
+        """
+        total = sum(len(paths) for paths in self.skipped.values())
+        if not total:
+            return ""
+        parts = []
+        for reason in SKIP_REASONS:
+            paths = self.skipped.get(reason, [])
+            if not paths:
+                continue
+            names = [self._short_name(p) for p in paths[:_SUMMARY_NAMES]]
+            if len(paths) > _SUMMARY_NAMES:
+                names.append(f"+{len(paths) - _SUMMARY_NAMES} more")
+            parts.append(f"{len(paths)} {reason} ({', '.join(names)})")
+        return f"backgrounds {self.source}: skipped {total} of {self.found} images: {', '.join(parts)}"
+
+    def _short_name(self, path: str) -> str:
+        """`path` relative to the source folder when it lies below it, else unchanged."""
+        try:
+            return Path(path).relative_to(self.source).as_posix()
+        except ValueError:
+            return path
 
     @classmethod
     def from_config(cls, config) -> BackgroundLibrary:
@@ -518,24 +692,31 @@ class BackgroundLibrary:
         image = self._decoded.get(spec.path)
         if image is None:
             image = read_rgb(spec.path)
-            if len(self._decoded) >= _DECODED_CACHE_SIZE:
-                self._decoded.pop(next(iter(self._decoded)))
+            cached = sum(im.nbytes for im in self._decoded.values())
+            while self._decoded and (
+                len(self._decoded) >= _DECODED_CACHE_SIZE or cached + image.nbytes > _DECODED_CACHE_BYTES
+            ):
+                cached -= self._decoded.pop(next(iter(self._decoded))).nbytes
             self._decoded[spec.path] = image
         return cover_crop(image, width, height, np.random.default_rng(spec.seed), self.max_zoom)
 
     def load_or_fallback(self, spec: BackgroundSpec, width: int, height: int) -> tuple[np.ndarray, bool]:
         """Like `load`, but an unreadable photo is replaced by procedural_texture(spec.seed).
 
-        The failure is logged and recorded in `self.skipped`, so it is reported, never a
-        silent black image.
+        The first failure of a path is logged and recorded in `skipped["failed to load"]`,
+        so it is reported, never a silent black image; later specs naming it fall back
+        without trying to decode it again.
 
         Returns:
             (image, skipped): the (height, width, 3) uint8 background and whether the
             photo was replaced.
         """
+        if spec.kind == "photo" and spec.path in self._unloadable:
+            return procedural_texture(spec.seed, width, height), True
         try:
             return self.load(spec, width, height), False
         except BackgroundError as exc:
-            self.skipped.append(exc.path)
+            self._unloadable.add(str(spec.path))
+            self.skipped.setdefault("failed to load", []).append(str(spec.path))
             log.warning("%s; using a procedural background instead", exc)
             return procedural_texture(spec.seed, width, height), True
