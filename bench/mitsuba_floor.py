@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import tarfile
 import time
 from pathlib import Path
 
@@ -191,15 +192,148 @@ def dice_specs(images: int, count: tuple[int, int], seed_shard: int = 0) -> list
     return [sampler.sample(seed_shard, i) for i in range(images)]
 
 
+def _rebuilt_seconds(renderer, spec) -> float:
+    """Our backend with the scene rebuilt for this image (the path scalar variants take):
+    the baseline the kept scene replaced."""
+    from synthgen.render.mitsuba import _load_mesh, camera_geometry
+
+    start = time.perf_counter()
+    datas = [_load_mesh(o.mesh_folder, o.class_name) for o in spec.objects]
+    renderer._render_rebuilt(spec, datas, camera_geometry(spec.camera), int(spec.render.samples))
+    return time.perf_counter() - start
+
+
+def compare(count: tuple[int, int], images: int, warmup: int = 2) -> dict:
+    """Floor, our render call and the rebuilt baseline on the same specs, interleaved per
+    image (so a drift in machine load hits all three alike); medians over `images`."""
+    import drjit as dr
+
+    from synthgen.render.mitsuba import MitsubaRenderer
+
+    specs = dice_specs(images + warmup, count)
+    floor, ours = BareKeptScene(specs), MitsubaRenderer()
+    rows: dict[str, list[float]] = {k: [] for k in ("floor", "ours", "update", "rgb", "id", "rebuilt")}
+    compiled = {"ours": 0, "rebuilt": 0}
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    for n, spec in enumerate(specs):
+        start = time.perf_counter()
+        floor.render(spec)
+        t_floor = time.perf_counter() - start
+        dr.kernel_history()  # drop the floor's kernels
+        start = time.perf_counter()
+        info = ours.render(spec).info
+        t_ours = time.perf_counter() - start
+        misses_ours = sum(not k.get("cache_hit", True) for k in dr.kernel_history())
+        t_rebuilt = _rebuilt_seconds(ours, spec)
+        misses_rebuilt = sum(not k.get("cache_hit", True) for k in dr.kernel_history())
+        if n < warmup:
+            continue
+        compiled["ours"] += misses_ours
+        compiled["rebuilt"] += misses_rebuilt
+        rows["floor"].append(t_floor)
+        rows["ours"].append(t_ours)
+        rows["update"].append(info["scene_update_seconds"])
+        rows["id"].append(info["id_pass_seconds"])
+        rows["rgb"].append(info["render_seconds"] - info["id_pass_seconds"])
+        rows["rebuilt"].append(t_rebuilt)
+    ours.close()
+    out = {k: float(np.median(v)) for k, v in rows.items()}
+    out["ratio"] = float(np.sum(rows["ours"]) / np.sum(rows["floor"]))
+    out["rebuilt_ratio"] = float(np.sum(rows["rebuilt"]) / np.sum(rows["floor"]))
+    out["compiled_per_image"] = {k: v / images for k, v in compiled.items()}
+    out["count"], out["images"], out["variant"] = count, images, ours.variant
+    return out
+
+
+def end_to_end(images: int, shard_size: int) -> dict:
+    """`synthgen render scenes/dice.yaml` (Mitsuba, one worker) against the floor on the
+    same specs: seconds per image, wall clock, startup and writing included."""
+    import tempfile
+    from dataclasses import replace
+
+    from synthgen.dataset.pipeline import run_render
+    from synthgen.render.factory import run_in_fresh_process
+    from synthgen.scene.config import load_scene_config
+
+    base = load_scene_config(REPO / "scenes" / "dice.yaml")
+    config = replace(base, output=replace(base.output, images=images, shard_size=shard_size, splits=()),
+                     render=replace(base.render, renderer="mitsuba"))  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        run_render(config, Path(tmp) / "out", workers=1, progress=False)
+        wall = time.perf_counter() - start
+        keys = set()
+        for shard in (Path(tmp) / "out").rglob("*.tar"):
+            with tarfile.open(shard) as tar:
+                keys |= {name.split(".")[0] for name in tar.getnames()}
+    floor = run_in_fresh_process(_floor_of_config, sorted(keys))
+    return {"images": images, "wall_s": wall, "s_per_image": wall / images, "floor": floor,
+            "ratio": wall / images / floor}  # fmt: skip
+
+
+def _floor_of_config(keys: list[str]) -> float:
+    """Mean floor seconds per image over the specs of `keys` ("SSSSSS_IIIIII") of scenes/dice.yaml (one warm-up)."""
+    from synthgen.scene.config import load_scene_config
+    from synthgen.scene.sampler import SceneSampler
+
+    sampler = SceneSampler(load_scene_config(REPO / "scenes" / "dice.yaml"))
+    specs = [sampler.sample(int(k[:6]), int(k[7:])) for k in keys]
+    times = floor_seconds([specs[0], *specs], warmup=1)
+    return float(np.mean(times))
+
+
 def main() -> None:
+    import os
+    import platform
+
+    from bench.report import update_section
+    from synthgen.render.factory import run_in_fresh_process
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--images", type=int, default=12, help="timed images (after one warm-up)")
-    parser.add_argument("--count", type=int, nargs=2, default=[1, 5], metavar=("MIN", "MAX"))
-    parser.add_argument("--variant", default="llvm_ad_rgb")
+    parser.add_argument("--images", type=int, default=12, help="timed images per object count (after 2 warm-ups)")
+    parser.add_argument("--e2e-images", type=int, default=24, help="images of the end-to-end synthgen render run")
+    parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
     args = parser.parse_args()
-    times = floor_seconds(dice_specs(args.images + 1, tuple(args.count)), args.variant)
-    print(f"floor ({args.variant}, {args.count[0]}-{args.count[1]} dice): {np.mean(times):.3f} s/img "
-          f"(min {min(times):.3f}, max {max(times):.3f})")  # fmt: skip
+    rows = [run_in_fresh_process(compare, (n, n), args.images) for n in (1, 3, 5)]
+    for row in rows:
+        print(row, flush=True)
+    e2e = end_to_end(args.e2e_images, max(1, args.e2e_images // 4))
+    print(e2e, flush=True)
+    heading = "## Mitsuba against its floor (bench/mitsuba_floor.py)"
+    lines = [
+        heading,
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, no GPU; "
+        f"{time.strftime('%Y-%m-%d')}; `{' '.join([Path(sys.executable).name, *sys.argv])}`; variant "
+        f"{rows[0]['variant']}. 640x480, scenes/dice.yaml specs (fast preset, 8 spp) with 1, 3 and 5 dice; "
+        f"{args.images} timed images per row after 2 warm-ups, the three measurements interleaved per image; "
+        "medians (ratios: sums).",
+        "",
+        "- **floor**: bench/mitsuba_floor.py's bare kept scene (positions, normals, lights through "
+        "`mi.traverse`; both passes; read-back). Same meshes, textures, BSDF type, spp.",
+        "- **ours**: `MitsubaRenderer.render()`, the whole call: material jitter, checks, ids and depth included.",
+        "- **rebuilt**: our backend with the scene built from a dict for each image (what it did before).",
+        "",
+        "| dice | floor s | ours s | ours / floor | scene update s | RGB pass s | id pass s | rebuilt s "
+        "| rebuilt / floor | kernels compiled per image (ours / rebuilt) |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for r in rows:
+        c = r["compiled_per_image"]
+        lines.append(
+            f"| {r['count'][0]} | {r['floor']:.3f} | {r['ours']:.3f} | {r['ratio']:.2f}x | {r['update']:.3f} "
+            f"| {r['rgb']:.3f} | {r['id']:.3f} | {r['rebuilt']:.3f} | {r['rebuilt_ratio']:.2f}x "
+            f"| {c['ours']:.1f} / {c['rebuilt']:.1f} |"
+        )
+    lines += [
+        "",
+        f"End to end, `synthgen render scenes/dice.yaml` (Mitsuba, 1 worker, {e2e['images']} images, 1-5 dice, "
+        f"startup, annotation, compositing and shard writing included): {e2e['s_per_image']:.3f} s/image against "
+        f"the floor's {e2e['floor']:.3f} s/image on the same specs: **{e2e['ratio']:.2f}x**.",
+    ]
+    section = "\n".join(lines) + "\n"
+    update_section(args.out, heading, section)
+    print(section)
 
 
 if __name__ == "__main__":

@@ -80,7 +80,8 @@ def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, 
     return fwd, (time.perf_counter() - t0) / (iters * batch)
 
 
-def _loader_rate(data: str, workers: int, batches: int, batch: int) -> float:
+def shard_loader(data: str, workers: int, batch: int):
+    """The training loader `python -m train ppn --data DATA` builds (tiny PPN input size)."""
     import dataclasses
 
     from train.data import make_loader
@@ -88,10 +89,14 @@ def _loader_rate(data: str, workers: int, batches: int, batch: int) -> float:
     from train.run_folder import TrainSettings, resolve_split
 
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
-    loader = make_loader(data, split=resolve_split(data, "train"), input_size=ppn_config("tiny", 1).input_size,
-                         max_objects=8, **settings.loader_kwargs(train=True))  # fmt: skip
+    return make_loader(data, split=resolve_split(data, "train"), input_size=ppn_config("tiny", 1).input_size,
+                       max_objects=8, **settings.loader_kwargs(train=True))  # fmt: skip
+
+
+def loader_rate(loader, batches: int) -> float:
+    """Samples/s a loader delivers after its first batch (worker start-up is not the steady state)."""
     it = iter(loader)
-    next(it)  # worker start-up and the first batch are not the steady state
+    next(it)
     t0 = time.perf_counter()
     n = 0
     for _ in range(batches):
@@ -99,23 +104,17 @@ def _loader_rate(data: str, workers: int, batches: int, batch: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def _loader_wait(data: str, workers: int, steps: int, batch: int) -> tuple[float, float]:
-    """Real tiny-PPN training steps fed by the loader: (seconds waiting for batches, seconds in steps)."""
-    import dataclasses
-
+def loader_wait(loader, steps: int) -> tuple[float, float]:
+    """Real tiny-PPN training steps fed by `loader`: (seconds waiting for batches, seconds in steps),
+    after a first batch that is not counted."""
     import torch
 
-    from train.data import make_loader
     from train.decode import decode_poses
     from train.losses import ppn_loss
     from train.models.ppn import PPN, ppn_config
-    from train.run_folder import TrainSettings, resolve_split
     from train.targets import build_ppn_targets
 
     cfg = ppn_config("tiny", 1)
-    settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
-    loader = make_loader(data, split=resolve_split(data, "train"), input_size=cfg.input_size, max_objects=8,
-                         **settings.loader_kwargs(train=True))  # fmt: skip
     model = PPN(cfg)
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     points = torch.rand(1, 500, 3) * 0.016 - 0.008
@@ -188,10 +187,10 @@ def main() -> None:
     consumption = 1.0 / tiny_step
     loader_rows = []
     for workers in (0, 1, 2):
-        rate = _loader_rate(args.data, workers, batches=args.loader_batches, batch=16)
+        rate = loader_rate(shard_loader(args.data, workers, 16), batches=args.loader_batches)
         loader_rows.append((workers, rate))
         print(f"loader, {workers} workers: {rate:.1f} samples/s (tiny step consumes {consumption:.1f})")
-    wait, work = _loader_wait(args.data, 1, steps=args.loader_batches, batch=16)
+    wait, work = loader_wait(shard_loader(args.data, 1, 16), steps=args.loader_batches)
     print(f"training with 1 loader worker: {wait:.2f} s waiting for data, {work:.2f} s in steps")
     t_fast, t_slow, diff = _adds_timing(10_000, 5)
     print(

@@ -19,7 +19,9 @@ except that for fx != fy the world is stretched along y by fy / fx (Mitsuba's pi
 has square pixels); `camera_geometry` is the one place that knows this.
 
 RenderResult.info: renderer, mitsuba_version, variant, samples, render_seconds (time in
-both mi.render calls, JIT evaluation included) and total_seconds (the whole render()).
+both mi.render calls, JIT evaluation included), total_seconds (the whole render()) and,
+for JIT variants, scene_update_seconds (posing the kept scene: uploads and Mitsuba's BVH
+rebuild) and id_pass_seconds (the id/depth pass, part of render_seconds).
 Mitsuba is imported inside functions only, never when this module is imported.
 """
 
@@ -325,6 +327,7 @@ class MitsubaRenderer:
         self._sensors: dict[tuple[Any, ...], tuple[Any, Any]] = {}  # camera -> (RGB, exact) sensors
         self._integrators: tuple[Any, Any] | None = None  # (path, aov)
         self._kept: _KeptScene | None = None  # the JIT variants' scene, kept across images
+        self._timings: dict[str, float] = {}  # the last render's phases, for RenderResult.info
 
     @property
     def mi(self) -> Any:
@@ -481,6 +484,7 @@ class MitsubaRenderer:
         spp = int(spec.render.samples)
         if spp < 1:
             raise ValueError(f"render.samples: {spp} (expected >= 1)")
+        self._timings: dict[str, float] = {}
         try:
             if mi.variant() != self.variant:
                 mi.set_variant(self.variant)
@@ -506,6 +510,7 @@ class MitsubaRenderer:
                 "samples": spp,
                 "render_seconds": render_s,
                 "total_seconds": time.perf_counter() - start,
+                **self._timings,
             },
         )
 
@@ -548,8 +553,10 @@ class MitsubaRenderer:
                 self, {p: _load_mesh(str(p.parent), str(p)) for p in pools}, pools,
                 max(old[1], need_points), max(old[2], need_spheres),
             )  # fmt: skip
+        t0 = time.perf_counter()
         shape_ids = kept.pose(spec, datas, world, lights)
         rgb_sensor, exact_sensor = self._kept_sensors(cam, geo)
+        self._timings["scene_update_seconds"] = time.perf_counter() - t0
         path, aov = self._integrator_pair()
         seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
         t0 = time.perf_counter()
@@ -562,6 +569,7 @@ class MitsubaRenderer:
             return rgba, ids, depth, render_s
         t0 = time.perf_counter()
         out = np.array(mi.render(kept.scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
+        self._timings["id_pass_seconds"] = time.perf_counter() - t0
         render_s += time.perf_counter() - t0
         if out.shape != (h, w, 4):
             raise RuntimeError(f"id pass gave shape {out.shape}, expected ({h}, {w}, 4)")
