@@ -13,10 +13,17 @@ missing shards. A lock file refuses a second concurrent run into the same folder
 A failed shard is retried (MAX_TRIES in all), except for errors that would recur on
 every try (NON_RETRYABLE: a class mesh that cannot be collision-tested), which stop the
 run at once.
+
+Stopping: SIGTERM (`kill`, a batch scheduler, a container stop) stops a run as Ctrl-C does:
+the driver ends its renderer processes, books the complete shards, removes the partial
+ones and marks the manifest "incomplete"; the same command resumes. A renderer process
+also dies with the driver when the driver is killed outright (SIGKILL, an out-of-memory
+kill: `exit_with_parent`), so no run leaves renderers behind.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import fcntl
 import hashlib
@@ -25,9 +32,13 @@ import math
 import multiprocessing
 import os
 import signal
+import sys
+import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,10 +63,12 @@ __all__ = [
     "RenderSummary",
     "ShardTask",
     "config_hash",
+    "exit_with_parent",
     "plan_shards",
     "render_sample",
     "run_render",
     "sample_key",
+    "sigterm_as_interrupt",
     "software_versions",
 ]
 
@@ -124,6 +137,64 @@ def config_hash(config: SceneConfig) -> str:
     return hashlib.sha256(json.dumps(dataclasses.asdict(config), sort_keys=True).encode()).hexdigest()
 
 
+# ----------------------------------------------------------------------------- processes
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def exit_with_parent() -> None:
+    """Have the kernel SIGKILL this child process when its parent dies (Linux; elsewhere a no-op).
+
+    Call it first thing in a worker process (a renderer, a DataLoader worker). A parent that
+    stops cleanly ends its workers itself; this covers a parent killed outright (SIGKILL, an
+    out-of-memory kill), which would otherwise leave its workers running as orphans. The
+    parent is the thread that started the worker, so start workers from a thread that
+    outlives them (the main thread).
+    """
+    parent = multiprocessing.parent_process()
+    if not sys.platform.startswith("linux") or parent is None:
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+        return  # not fatal: the parent still ends its workers when it stops cleanly
+    if os.getppid() != parent.pid:  # the parent died before the prctl call took effect
+        os._exit(1)
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block SIGTERM raises KeyboardInterrupt like Ctrl-C (main thread only; restored after)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _stop_pool(pool: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
+    """End a pool's worker processes now (SIGTERM, then SIGKILL after grace_s) and drop its queued tasks.
+
+    Their unfinished shards are only temporary files, removed by the next run.
+    """
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for process in processes:
+        process.terminate()
+    deadline = time.monotonic() + grace_s
+    for process in processes:
+        process.join(max(0.0, deadline - time.monotonic()))
+        if process.is_alive():
+            process.kill()
+            process.join()
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
 # ----------------------------------------------------------------------------- workers
 
 _WORKER: dict[str, Any] = {}
@@ -138,6 +209,7 @@ def _worker_init(config: SceneConfig) -> None:
     if _WORKER.get("config_hash") == digest:
         return
     if multiprocessing.parent_process() is not None:
+        exit_with_parent()
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
     if "renderer" in _WORKER:
         _WORKER.pop("renderer").close()
@@ -312,13 +384,19 @@ def run_render(
             different config, or shards failed after MAX_TRIES attempts, or a shard failed
             with a NON_RETRYABLE error (the run stops at once, naming the class), or no Ray
             cluster answers at ray_address (checked before anything is written).
+        KeyboardInterrupt: Ctrl-C or SIGTERM, after the worker processes are ended and the
+            complete shards are booked (manifest state "incomplete"); the same call resumes.
     """
+    if ray_address:
+        _ray_init(ray_address)
+    with sigterm_as_interrupt():
+        return _run_render(config, Path(out_dir), workers, progress, ray_address)
+
+
+def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ray_address: str | None) -> RenderSummary:
     from synthgen.dataset.bop_io import write_models_folder
     from synthgen.dataset.shards import sha256_file
 
-    if ray_address:
-        _ray_init(ray_address)
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = RenderSummary()
     start = time.time()
@@ -407,40 +485,39 @@ def run_render(
                              if not record_result(t, r)]  # fmt: skip
                     pending = retry
                     continue
-                with ProcessPoolExecutor(
+                pool = ProcessPoolExecutor(
                     max(1, min(workers, len(pending))),
                     mp_context=multiprocessing.get_context("spawn"),
                     initializer=_worker_init,
                     initargs=(config,),
-                ) as pool:
+                )
+                try:
                     futures = {pool.submit(_render_shard, t, str(out)): t for t in pending}
                     pending = []
-                    try:
-                        while futures:
-                            finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                            for future in finished:
-                                task = futures.pop(future)
-                                try:
-                                    result = future.result()
-                                except BrokenProcessPool as exc:  # a worker died: new pool, same shards
-                                    pending += [task, *futures.values()]
-                                    futures = {}
-                                    summary.retries += 1
-                                    pool_restarts += 1
-                                    if pool_restarts > MAX_TRIES * len(tasks):
-                                        raise RuntimeError(f"renderer processes keep dying: {exc}") from exc
-                                    break
-                                except Exception as exc:  # the shard's render raised
-                                    result = exc
-                                if not record_result(task, result):
-                                    futures[pool.submit(_render_shard, task, str(out))] = task
-                    except (KeyboardInterrupt, _StopRun):
-                        # Ctrl-C or an error that recurs: workers ignore SIGINT, so stop them here;
-                        # their unfinished shards are only temporary files, removed by the next run.
-                        for process in list(getattr(pool, "_processes", {}).values()):
-                            process.terminate()
-                        pool.shutdown(wait=False, cancel_futures=True)
-                        raise
+                    while futures:
+                        finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                        for future in finished:
+                            task = futures.pop(future)
+                            try:
+                                result = future.result()
+                            except BrokenProcessPool as exc:  # a worker died: new pool, same shards
+                                pending += [task, *futures.values()]
+                                futures = {}
+                                summary.retries += 1
+                                pool_restarts += 1
+                                if pool_restarts > MAX_TRIES * len(tasks):
+                                    raise RuntimeError(f"renderer processes keep dying: {exc}") from exc
+                                break
+                            except Exception as exc:  # the shard's render raised
+                                result = exc
+                            if not record_result(task, result):
+                                futures[pool.submit(_render_shard, task, str(out))] = task
+                except BaseException:
+                    # Ctrl-C, SIGTERM or an error that recurs: workers ignore SIGINT and would go on
+                    # with their queued shards, so end them here rather than wait for them.
+                    _stop_pool(pool)
+                    raise
+                pool.shutdown()
         except KeyboardInterrupt:
             interrupted = True
         except _StopRun:
@@ -448,6 +525,9 @@ def run_render(
         finally:
             if bar is not None:
                 bar.close()
+        if (interrupted or stopped) and not ray_address:  # our workers are ended: their partial shards go now
+            for stale in out.rglob(TEMP_GLOB):
+                stale.unlink(missing_ok=True)
         for split in {t.split for t in tasks}:
             write_key_to_shard(out, split, done)
         complete = len(done) == len(tasks)
