@@ -242,3 +242,18 @@ def test_an_online_run_stopped_mid_epoch_refuses_a_resume_with_other_workers(sce
     assert main(["ppn", "--online", str(scene), "--out", str(run), *one_worker]) == 2
     err = capsys.readouterr().err
     assert "middle of epoch 0 with --workers 2" in err and "resume it with --workers 2" in err, err
+
+
+def test_marn_trains_online_from_blender_renders_with_no_dataset_on_disk(scene, tmp_path):
+    # The MARN method and the Blender renderer on the online path: one epoch of the tiny scene
+    # (4 images, batches of 2, one renderer process), with its crops rendered by MARN's Mitsuba.
+    run = tmp_path / "marn"
+    args = ["marn", "--online", str(scene), "--online-renderer", "blender", "--out", str(run), "--epochs", "1",
+            "--batch-size", "2", "--workers", "1", "--crop-size", "64", "--crops-per-image", "1", "--spp", "1",
+            "--flow-freeze-epochs", "0", "--val-every", "0", "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["method"] == "marn" and meta["data"] is None and meta["train_samples"] == 4
+    assert meta["online"]["renderer"] == "blender"
+    assert (run / "checkpoints" / "last.pt").is_file()
+    assert not list(tmp_path.rglob("*.tar")), "an online run without --cache writes no shard"
