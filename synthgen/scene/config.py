@@ -7,6 +7,8 @@ expected form, e.g. ``scenes/dice.yaml: pose.z: [0.9, 0.3] (expected [min, max] 
 
 from __future__ import annotations
 
+import math
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -219,6 +221,20 @@ class SceneConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
 
 
+# Bad values are quoted in messages, but never at any length: a YAML file can nest deeply
+# or share one list through aliases a billion times.
+_QUOTE = reprlib.Repr()
+_QUOTE.maxstring, _QUOTE.maxother, _QUOTE.maxlevel = 120, 120, 4
+_QUOTE.maxlist = _QUOTE.maxtuple = _QUOTE.maxdict = _QUOTE.maxset = 12
+
+
+def _is_number(value: Any) -> bool:
+    """A finite int or float; bools (YAML yes/no/true) are not numbers here."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    return isinstance(value, int) or math.isfinite(value)
+
+
 class _Section:
     """Reads one mapping of the YAML, tracking which keys were used."""
 
@@ -227,7 +243,7 @@ class _Section:
         if data is None:
             data = {}
         if not isinstance(data, dict):
-            self.fail(data, "a mapping of fields", where=path)
+            self.fail(data, "a mapping of fields, key: value", where=path or "top level")
         self.data = data
         self.used: set[str] = set()
 
@@ -235,7 +251,7 @@ class _Section:
         return f"{self.path}.{key}" if self.path else key
 
     def fail(self, value: Any, expected: str, where: str | None = None, problem: str = "") -> None:
-        what = f"{value!r}" + (f": {problem}" if problem else "")
+        what = _QUOTE.repr(value) + (f": {problem}" if problem else "")
         raise ConfigError(f"{self.source}: {where}: {what} (expected {expected})")
 
     def has(self, key: str) -> bool:
@@ -250,10 +266,11 @@ class _Section:
 
     def number(self, key: str, default: float, lo: float | None = None, hi: float | None = None,
                integer: bool = False) -> Any:  # fmt: skip
+        """A finite number in [lo, hi]."""
         value = self.raw(key, default)
         kind = "an integer" if integer else "a number"
         rng = _range_text(lo, hi)
-        ok_type = isinstance(value, int) if integer else isinstance(value, int | float)
+        ok_type = isinstance(value, int) if integer else _is_number(value)
         if isinstance(value, bool) or not ok_type:
             self.fail(value, kind + rng, self.where(key))
         if (lo is not None and value < lo) or (hi is not None and value > hi):
@@ -272,7 +289,7 @@ class _Section:
         if not isinstance(value, list | tuple) or len(value) != 2:
             self.fail(value, expected, self.where(key))
         for v in value:
-            bad_type = not isinstance(v, int) if integer else not isinstance(v, int | float)
+            bad_type = not isinstance(v, int) if integer else not _is_number(v)
             if isinstance(v, bool) or bad_type:
                 self.fail(value, expected, self.where(key))
             if (lo is not None and v < lo) or (hi is not None and v > hi):
@@ -323,8 +340,8 @@ def _camera(sec: _Section) -> CameraConfig:
     preset = sec.string("preset", None)
     if preset is not None and preset not in CAMERA_PRESETS:
         sec.fail(preset, "one of " + ", ".join(CAMERA_PRESETS), sec.where("preset"))
-    if preset is None and not (sec.has("K") and sec.has("width") and sec.has("height")):
-        missing = [k for k in ("width", "height", "K") if not sec.has(k)]
+    missing = [k for k in ("width", "height", "K") if sec.data.get(k) is None]  # `K:` alone is null
+    if preset is None and missing:
         raise ConfigError(
             f"{sec.source}: {sec.path}: missing {', '.join(missing)} "
             f"(expected width, height and K, or a preset: {', '.join(CAMERA_PRESETS)})"
@@ -335,7 +352,7 @@ def _camera(sec: _Section) -> CameraConfig:
     K = sec.raw("K", None)
     expected_K = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] or [fx, fy, cx, cy] with fx, fy > 0 (pixels)"
     if K is not None:
-        is_num = lambda v: isinstance(v, int | float) and not isinstance(v, bool)
+        is_num = _is_number
         flat = None
         if isinstance(K, list) and len(K) == 4 and all(is_num(v) for v in K):
             flat = np.array(K, dtype=np.float64)
@@ -383,11 +400,21 @@ def _objects(sec: _Section, known_classes: list[str] | None) -> ObjectsConfig:
         sec.fail(dirs, "a list of folder paths holding imported assets' metadata", sec.where("asset_dirs"))
     sec.finish()
     base = Path(sec.source).parent
-    dirs = [str((base / d).resolve()) if not Path(d).is_absolute() else d for d in dirs]
+    try:
+        dirs = [str((base / d).resolve()) if not Path(d).is_absolute() else d for d in dirs]
+        missing = [d for d in dirs if not Path(d).is_dir()]
+    except (OSError, ValueError):  # a path the OS refuses (a NUL byte, too long)
+        missing = dirs
+    if missing:
+        sec.fail(missing[0], "existing folders of asset metadata (synthgen assets import --into FOLDER), "
+                 "relative to the scene file", sec.where("asset_dirs"), problem="no such folder")  # fmt: skip
     if known_classes is not None:
         from synthgen.assets.registry import load_registry
 
-        registry = load_registry(dirs)
+        try:
+            registry = load_registry(dirs)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            sec.fail(dirs, "folders of valid asset metadata YAML", sec.where("asset_dirs"), problem=str(exc))
         known = known_classes + [n for n in registry.names() if n not in known_classes] if dirs else known_classes
         for c in classes:
             if c not in known:
@@ -405,10 +432,11 @@ def _pose(sec: _Section) -> PoseConfig:
     z_raw = sec.raw("z", "auto")
     z = None
     if z_raw != "auto":
+        if any(_is_number(v) and v <= 0 for v in (z_raw if isinstance(z_raw, list | tuple) else [z_raw])):
+            sec.fail(z_raw, "[min, max] in [0.001, 100.0] metres with min <= max, or auto",
+                     sec.where("z"), problem="depths must be > 0 (in front of the camera)")  # fmt: skip
         sec.used.discard("z")
         z = sec.interval("z", None, lo=1e-3, hi=100.0, unit="metres, or auto")
-        if z[0] <= 0:
-            sec.fail(list(z), "[min, max] with 0 < min <= max, metres", sec.where("z"))
     x = sec.interval("x", None, lo=-100.0, hi=100.0, unit="metres")
     y = sec.interval("y", None, lo=-100.0, hi=100.0, unit="metres")
     if mode == "box":
@@ -422,12 +450,16 @@ def _pose(sec: _Section) -> PoseConfig:
         key = "x" if x is not None else "y"
         sec.fail(list(x or y), "no x/y in frustum mode (lateral bounds follow the camera; use mode: box)",
                  sec.where(key))  # fmt: skip
+    min_in_view = sec.number("min_in_view", 0.8, lo=0.0, hi=1.0)
+    if min_in_view == 0:
+        sec.fail(0, "a number in (0.0, 1.0], the least fraction of each object's silhouette inside the image",
+                 sec.where("min_in_view"), problem="would accept objects wholly out of view")  # fmt: skip
     cfg = PoseConfig(
         mode=mode,
         z=z,
         x=x,
         y=y,
-        min_in_view=sec.number("min_in_view", 0.8, lo=0.0, hi=1.0),
+        min_in_view=min_in_view,
         min_diameter_px=sec.number("min_diameter_px", 32.0, lo=1.0),
         rotation=sec.choice("rotation", "uniform", ("uniform", "identity")),
         max_attempts=sec.number("max_attempts", 200, lo=1, hi=100000, integer=True),
@@ -466,7 +498,11 @@ def _background(sec: _Section) -> BackgroundConfig:
     source = sec.string("source", "builtin")
     if source != "builtin":
         path = Path(source) if Path(source).is_absolute() else (Path(sec.source).parent / source)
-        if not path.is_dir():
+        try:
+            is_dir = path.is_dir()
+        except (OSError, ValueError):  # a path the OS refuses (a NUL byte, too long)
+            is_dir = False
+        if not is_dir:
             sec.fail(source, "'builtin' or an existing folder of images (VOC layout or plain)", sec.where("source"))
         source = str(path.resolve())
     cfg = BackgroundConfig(
@@ -545,7 +581,7 @@ def _output(sec: _Section) -> OutputConfig:
         for name, frac in splits_raw.items():
             if not isinstance(name, str) or not name.isidentifier():
                 sec.fail(name, "split names that are plain words (train, val, test)", sec.where("splits"))
-            if isinstance(frac, bool) or not isinstance(frac, int | float) or frac <= 0:
+            if not _is_number(frac) or frac <= 0:
                 sec.fail(splits_raw, expected, sec.where("splits"))
         if abs(sum(splits_raw.values()) - 1.0) > 1e-6:
             sec.fail(splits_raw, expected, sec.where("splits"), problem=f"fractions sum to {sum(splits_raw.values())}")
@@ -628,9 +664,15 @@ def load_scene_config(path: str | Path, check_classes: bool = True) -> SceneConf
     if not path.is_file():
         raise ConfigError(f"{path}: no such scene file (expected a YAML file such as scenes/dice.yaml)")
     try:
-        data = yaml.safe_load(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot be read as UTF-8 text ({exc}) (expected a YAML scene file)") from None
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply to read (expected a YAML scene file)") from None
     known = None
     if check_classes:
         from synthgen.assets.registry import load_registry

@@ -28,6 +28,7 @@ __all__ = [
     "PlacedObject",
     "PoseSamplingError",
     "TranslationBounds",
+    "check_scene_feasible",
     "object_geometry",
     "objects_interpenetrate",
     "sample_in_view_pose",
@@ -37,6 +38,8 @@ __all__ = [
 ]
 
 _PROBE_ROTATIONS = 24
+_BISECTIONS = 8
+_PREFLIGHT_TRIES = 2  # whole scenes the crowding check tries before it calls a count infeasible
 
 
 class PoseSamplingError(RuntimeError):
@@ -79,6 +82,22 @@ class ObjectGeometry:
     def manifold(self):
         """The collision proxy as a manifold3d.Manifold (for exact intersection tests), cached."""
         return self.collision_proxy().manifold
+
+    def inner_radius(self) -> float:
+        """Radius of the largest ball about the model origin inside the collision proxy, metres.
+
+        0 when the origin lies outside the proxy. Two objects whose inner balls overlap
+        interpenetrate, whatever their rotations: the exact test need not run.
+        """
+        cached = self.__dict__.get("_inner_radius")
+        if cached is None:
+            import trimesh
+
+            proxy = self.collision_proxy()
+            mesh = trimesh.Trimesh(proxy.vertices, proxy.faces, process=False)
+            cached = max(0.0, float(trimesh.proximity.signed_distance(mesh, np.zeros((1, 3)))[0]))
+            self.__dict__["_inner_radius"] = cached
+        return cached
 
 
 def object_geometry(registry, name: str) -> ObjectGeometry:
@@ -156,8 +175,10 @@ def _d_zmin(geom: ObjectGeometry, K: np.ndarray, width: int, height: int) -> flo
     return max(geom.radius / np.sin(theta), geom.radius + NEAR_PLANE)
 
 
-def _probe_in_view(geom: ObjectGeometry, t: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> float:
-    """Best in_view_fract over a fixed set of rotations at translation t.
+def _probe_in_view(
+    geom: ObjectGeometry, t: np.ndarray, K: np.ndarray, size: tuple[int, int], enough: float = np.inf
+) -> float:
+    """Best in_view_fract over a fixed set of rotations at translation t (the first >= enough, if any).
 
     A feasibility probe only: when the object would span more than 256 px, camera and
     image are scaled down together (in_view_fract is a ratio, nearly scale-free), so
@@ -178,6 +199,8 @@ def _probe_in_view(geom: ObjectGeometry, t: np.ndarray, K: np.ndarray, size: tup
             best = max(best, silhouette(geom.vertices, geom.faces, R, t, K, size, geom.closed).in_view_fract)
         except ValueError:
             continue
+        if best >= enough:
+            break
     return best
 
 
@@ -185,15 +208,50 @@ def _feasible_z_from(geom: ObjectGeometry, K: np.ndarray, size: tuple[int, int],
     """Smallest centred depth at which some probe rotation meets min_in_view (bisection)."""
     hi = _d_zmin(geom, K, *size)
     lo = geom.radius + NEAR_PLANE
-    if _probe_in_view(geom, np.array([0, 0, lo]), K, size) >= min_in_view:
+    if _probe_in_view(geom, np.array([0, 0, lo]), K, size, min_in_view) >= min_in_view:
         return lo
-    for _ in range(14):
+    for _ in range(_BISECTIONS):
         mid = 0.5 * (lo + hi)
-        if _probe_in_view(geom, np.array([0, 0, mid]), K, size) >= min_in_view:
+        if _probe_in_view(geom, np.array([0, 0, mid]), K, size, min_in_view) >= min_in_view:
             hi = mid
         else:
             lo = mid
     return hi
+
+
+def _feasible_z_to(
+    geom: ObjectGeometry, K: np.ndarray, size: tuple[int, int], min_in_view: float, z_ok: float
+) -> float:
+    """Largest centred depth at which some probe rotation meets min_in_view, given a depth z_ok that does.
+
+    Far away an object covers no pixel centre at all (px_count_all 0) and is never
+    accepted; the depth doubles until that happens, then bisection finds the edge.
+    """
+    lo, hi = z_ok, 2.0 * z_ok
+    for _ in range(40):
+        if _probe_in_view(geom, np.array([0, 0, hi]), K, size, min_in_view) < min_in_view:
+            break
+        lo, hi = hi, 2.0 * hi
+    else:
+        return hi
+    for _ in range(_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if _probe_in_view(geom, np.array([0, 0, mid]), K, size, min_in_view) >= min_in_view:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def _raise_out_of_view_box(source: str, geom: ObjectGeometry, bounds: TranslationBounds, z: float) -> None:
+    """Box mode: the literal x/y bounds keep the object out of view at depth z."""
+    (xl, xh), (yl, yh) = bounds.lateral(z)
+    left, right, top, bottom = _half_fov_tangents(np.asarray(bounds.K), *bounds.image_size)
+    raise ConfigError(
+        f"{source}: pose.x/pose.y: [{xl}, {xh}] x [{yl}, {yh}] keeps {geom.name!r} out of view "
+        f"(at z = {z} m the image spans x in [{-left * z:.4f}, {right * z:.4f}] and "
+        f"y in [{-top * z:.4f}, {bottom * z:.4f}] m; expected bounds that include points of that range)"
+    )
 
 
 def translation_bounds(
@@ -226,21 +284,48 @@ def translation_bounds(
     z_probe = z[1]
     (xl, xh), (yl, yh) = bounds.lateral(z_probe)
     t_probe = np.array([np.clip(0.0, xl, xh), np.clip(0.0, yl, yh), z_probe])
-    if _probe_in_view(geom, t_probe, K, size) >= pose.min_in_view:
+    if _probe_in_view(geom, t_probe, K, size, pose.min_in_view) >= pose.min_in_view:
         return bounds
-    if pose.mode == "box" and (t_probe[0] != 0 or t_probe[1] != 0):
-        left, right, top, bottom = _half_fov_tangents(K, *size)
-        raise ConfigError(
-            f"{source}: pose.x/pose.y: [{xl}, {xh}] x [{yl}, {yh}] keeps {geom.name!r} out of view "
-            f"(at z = {z_probe} m the image spans x in [{-left * z_probe:.4f}, {right * z_probe:.4f}] and "
-            f"y in [{-top * z_probe:.4f}, {bottom * z_probe:.4f}] m; expected bounds that include points of that range)"
-        )
+    if (t_probe[0] != 0 or t_probe[1] != 0) and _probe_in_view(
+        geom, np.array([0, 0, z_probe]), K, size, pose.min_in_view
+    ) >= (pose.min_in_view):
+        _raise_out_of_view_box(source, geom, bounds, z_probe)
+    if pose.mode == "frustum" and _probe_in_view(geom, np.array([0, 0, z[0]]), K, size, pose.min_in_view) >= (
+        pose.min_in_view
+    ):
+        return bounds  # the far end is too far, the near end is not: proposals beyond are rejected
+    # The probe failed: find the depths at which the centred object can meet min_in_view.
+    # Near the lens it overflows the image; far away it covers no pixel at all.
     z_from = _feasible_z_from(geom, K, size, pose.min_in_view)
-    raise ConfigError(
-        f"{source}: pose.z: [{z[0]}, {z[1]}] is too near for {geom.name!r} (diameter {geom.diameter:.4f} m): "
-        f"min_in_view {pose.min_in_view} can be met only from z >= {z_from:.4f} m and the object is fully "
-        f"in view from z >= {d_zmin:.4f} m (expected a z range reaching beyond {z_from:.4f} m)"
-    )
+    centred_ok = _probe_in_view(geom, np.array([0, 0, z_from]), K, size, pose.min_in_view) >= pose.min_in_view
+    if not centred_ok:
+        raise ConfigError(
+            f"{source}: pose.min_in_view: {pose.min_in_view} cannot be met by {geom.name!r} (diameter "
+            f"{geom.diameter:.4f} m) at any depth in this {size[0]}x{size[1]} camera: it covers no pixel even "
+            f"where it first fits in the image, z = {z_from:.4f} m (expected a larger image or focal length)"
+        )
+    z_to = _feasible_z_to(geom, K, size, pose.min_in_view, z_from)
+    feasible = f"min_in_view {pose.min_in_view} can be met only for z in [{z_from:.4f}, {z_to:.4f}] m"
+    if z[1] < z_from:
+        raise ConfigError(
+            f"{source}: pose.z: [{z[0]}, {z[1]}] is too near for {geom.name!r} (diameter {geom.diameter:.4f} m): "
+            f"{feasible}; it is fully in view from z >= {d_zmin:.4f} m "
+            f"(expected a z range reaching beyond {z_from:.4f} m, within [{z_from:.4f}, {z_to:.4f}])"
+        )
+    if z[0] > z_to:
+        raise ConfigError(
+            f"{source}: pose.z: [{z[0]}, {z[1]}] is too far for {geom.name!r} (diameter {geom.diameter:.4f} m): "
+            f"beyond z = {z_to:.4f} m it covers no pixel of the {size[0]}x{size[1]} image; {feasible} "
+            f"(expected a z range reaching below {z_to:.4f} m, within [{z_from:.4f}, {z_to:.4f}])"
+        )
+    if pose.mode == "box":
+        # Some depth of the range works for a centred object, so the lateral bounds keep it out.
+        z_probe = float(np.clip(z_to, *z))
+        (xl, xh), (yl, yh) = bounds.lateral(z_probe)
+        t_probe = np.array([np.clip(0.0, xl, xh), np.clip(0.0, yl, yh), z_probe])
+        if _probe_in_view(geom, t_probe, K, size, pose.min_in_view) < pose.min_in_view:
+            _raise_out_of_view_box(source, geom, bounds, z_probe)
+    return bounds  # part of the z range is too far, part is not: proposals there are rejected
 
 
 def sample_rng(seed: int, shard: int, index: int) -> np.random.Generator:
@@ -307,10 +392,13 @@ def objects_interpenetrate(
     Raises:
         CollisionMeshError: a class's mesh cannot be intersected even through its proxy.
     """
-    if np.linalg.norm(np.asarray(ta) - np.asarray(tb)) >= a.radius + b.radius:
+    distance = float(np.linalg.norm(np.asarray(ta) - np.asarray(tb)))
+    if distance >= a.radius + b.radius:
         return False
     if not exact:
         return True
+    if _ball_overlap_volume(a.inner_radius(), b.inner_radius(), distance) > 1e-11:
+        return True  # the balls inside both proxies overlap by more than the exact test's tolerance
     pa, pb = a.collision_proxy(), b.collision_proxy()
     try:
         ma = pa.manifold.transform(np.hstack([Ra, np.reshape(ta, (3, 1))]))
@@ -322,6 +410,15 @@ def objects_interpenetrate(
             f"({type(exc).__name__}: {exc}); fix the meshes or set pose.collision: sphere"
         ) from exc
     return volume > 1e-12
+
+
+def _ball_overlap_volume(r1: float, r2: float, d: float) -> float:
+    """Volume (m^3) common to balls of radii r1, r2 (metres) whose centres are d apart."""
+    if d >= r1 + r2:
+        return 0.0
+    if d <= abs(r1 - r2):
+        return 4.0 / 3.0 * np.pi * min(r1, r2) ** 3
+    return float(np.pi * (r1 + r2 - d) ** 2 * (d * d + 2 * d * (r1 + r2) - 3 * (r1 - r2) ** 2) / (12 * d))
 
 
 def sample_scene_poses(
@@ -382,3 +479,59 @@ class ScenePoseSampler:
             rng, self.geometries, self.bounds, self.config.objects.classes, self.config.objects.count,
             self.config.pose,
         )  # fmt: skip
+
+
+def check_scene_feasible(config, registry=None) -> ScenePoseSampler:
+    """Check, before any render, that a scene's objects can be placed at all.
+
+    Builds the ScenePoseSampler (each class's Eq. 3.12 bounds are checked then, see
+    `translation_bounds`) and places objects.count's maximum in one scene, in view and
+    collision-free, within pose.max_attempts per object: the largest classes first,
+    cycling through the classes when there are fewer classes than objects. A scene that
+    fails _PREFLIGHT_TRIES such tries would fail images of the render the same way.
+
+    Returns:
+        The ScenePoseSampler built for the check.
+
+    Raises:
+        ConfigError: an infeasible pose section, or objects.count beyond what fits; the
+            message gives the count that was placed and the fields to change.
+    """
+    sampler = ScenePoseSampler(config, registry)
+    geometries, pose = sampler.geometries, config.pose
+    n = config.objects.count[1]
+    by_size = sorted(config.objects.classes, key=lambda name: -geometries[name].radius)
+    chosen = [by_size[i % len(by_size)] for i in range(n)]
+    rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(2**32 - 1,)))
+    # Bounding spheres first: cheap, and stricter than the mesh test, so a scene they
+    # place is placeable; the exact test (pose.collision: mesh) only when they do not.
+    exact_tries = _PREFLIGHT_TRIES if pose.collision == "mesh" else 0
+    most = 0
+    for exact in [False] * _PREFLIGHT_TRIES + [True] * exact_tries:
+        placed: list[PlacedObject] = []
+        try:
+            for name in chosen:
+                geom = geometries[name]
+
+                def free(R, t, geom=geom, exact=exact, placed=placed):
+                    return not any(
+                        objects_interpenetrate(geom, R, t, geometries[p.name], p.R, p.t, exact) for p in placed
+                    )
+
+                placed.append(
+                    sample_in_view_pose(rng, geom, sampler.bounds[name], pose.min_in_view, pose.rotation,
+                                        pose.max_attempts, free)
+                )  # fmt: skip
+        except PoseSamplingError:
+            most = max(most, len(placed))
+            continue
+        return sampler
+    z = sampler.bounds[chosen[most]].z
+    classes = ", ".join(repr(c) for c in dict.fromkeys(chosen))
+    fewer = f"objects.count max <= {most}" if most else "a smaller object or a larger image"
+    raise ConfigError(
+        f"{config.source}: objects.count: {list(config.objects.count)}: only {most} of {n} objects ({classes}) "
+        f"could be placed in view (min_in_view {pose.min_in_view}) and without collision in z "
+        f"[{z[0]:.4f}, {z[1]:.4f}] m, in {_PREFLIGHT_TRIES} tries of pose.max_attempts {pose.max_attempts} "
+        f"per object (expected {fewer}, a wider pose.z, or a larger pose.max_attempts)"
+    )
