@@ -63,6 +63,7 @@ from synthgen.dataset.online import (
     online_seed_path,
     prepare_cache,
 )
+from synthgen.dataset.pipeline import exit_with_parent
 from synthgen.dataset.shards import decode_sample, iter_shard
 from train.transforms import InputResize, OnlineAugment
 
@@ -563,7 +564,8 @@ def make_loader(
 
     Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before each
     `iter(loader)`; an OnlineStream's are spawned processes); each prefetches `prefetch_factor`
-    batches. pin_memory defaults to whether CUDA is available.
+    batches, and dies with the process that made the loader, also one killed outright
+    (synthgen.dataset.pipeline.exit_with_parent). pin_memory defaults to whether CUDA is available.
 
     Args:
         source, kw: as ShardStream (split, shuffle_shards, shuffle_buffer, seed, max_objects, ...); an
@@ -603,4 +605,11 @@ def make_loader(
         drop_last=drop_last,
         persistent_workers=workers,
         prefetch_factor=prefetch_factor if workers else None,
+        worker_init_fn=_worker_started if workers else None,
     )
+
+
+def _worker_started(worker_id: int) -> None:
+    # A trainer stopped by a signal ends its workers itself; one killed outright (SIGKILL, out of
+    # memory) would leave them rendering or reading as orphans: the kernel ends them with it.
+    exit_with_parent()

@@ -33,11 +33,8 @@ import csv
 import dataclasses
 import json
 import math
-import signal
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +44,7 @@ import torch
 from tqdm import tqdm
 
 from synthgen.core.files import atomic_open
+from synthgen.dataset.pipeline import sigterm_as_interrupt  # the one SIGTERM rule of render and train
 from train.data import OnlineSource, ShardStream, make_loader
 from train.distributed import Session, Trace, batches_on_every_rank, session, swapped_model
 from train.evaluate import evaluate_model
@@ -80,23 +78,6 @@ VAL_FIELDS = ("add_s_10pct", "add_s_auc", "add_auc", "proj2d_5px", "class_acc")
 def log_fields(method: Method) -> tuple[str, ...]:
     """The columns of RUN/log.csv for a method (module docstring)."""
     return (*TRAIN_HEAD, *method.log_fields, *SCHEDULE_FIELDS, *VAL_FIELDS)
-
-
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
-@contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    """Within the block SIGTERM raises KeyboardInterrupt like Ctrl-C (main thread only; restored after)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], int, int]:
