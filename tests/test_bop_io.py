@@ -6,6 +6,8 @@ import re
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from synthgen.assets.mesh import read_ply
 from synthgen.core.geometry import random_rotations
@@ -131,6 +133,29 @@ def test_rle_matches_the_pycocotools_definition_and_round_trips():
             assert sum(rle["counts"]) == mask.size
             back = bop_io.rle_to_mask(json.loads(json.dumps(rle)))
             assert back.dtype == bool and np.array_equal(back, mask)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    height=st.integers(1, 9),
+    width=st.integers(1, 12),
+    density=st.sampled_from([0.0, 0.1, 0.5, 0.9, 1.0]),
+    empty_left=st.integers(0, 12),
+    empty_right=st.integers(0, 12),
+    seed=st.integers(0, 2**16),
+)
+def test_rle_of_masks_with_empty_columns_on_either_side_matches_pycocotools(
+    height, width, density, empty_left, empty_right, seed
+):
+    # mask_to_rle flattens only the columns between the first and the last set one: the
+    # empty columns around them must come out as the same runs of 0s pycocotools counts.
+    mask = np.random.default_rng(seed).random((height, width)) < density
+    mask[:, :empty_left] = False
+    mask[:, max(0, width - empty_right) :] = False
+    rle = bop_io.mask_to_rle(mask)
+    assert rle["counts"] == pycocotools_rle_counts(mask)
+    assert all(c > 0 for c in rle["counts"][1:])
+    assert np.array_equal(bop_io.rle_to_mask(rle), mask)
 
 
 def test_rle_with_counts_not_summing_to_the_image_is_rejected():

@@ -207,13 +207,27 @@ def mask_to_rle(mask: np.ndarray) -> dict[str, Any]:
     if mask.ndim != 2:
         raise ValueError(f"mask must be (H, W), got {mask.shape}")
     height, width = mask.shape
-    flat = mask.astype(bool).ravel(order="F")
-    if flat.size == 0:
-        return {"counts": [], "size": [int(height), int(width)]}
+    size = [int(height), int(width)]
+    if mask.size == 0:
+        return {"counts": [], "size": size}
+    mask = mask if mask.dtype == bool else mask.astype(bool)
+    columns = np.flatnonzero(mask.any(axis=0))
+    if columns.size == 0:
+        return {"counts": [int(height * width)], "size": size}
+    # Column-major, the columns outside [first, last] are runs of 0s before and after: only
+    # the columns in between are flattened (a small object's mask is a few % of the image).
+    first, last = int(columns[0]), int(columns[-1])
+    flat = mask[:, first : last + 1].ravel(order="F")
     changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    runs = np.diff(np.concatenate(([0], changes, [flat.size])))
-    counts = ([0] if flat[0] else []) + runs.tolist()
-    return {"counts": [int(c) for c in counts], "size": [int(height), int(width)]}
+    runs = np.diff(np.concatenate(([0], changes, [flat.size]))).tolist()
+    if flat[0]:
+        runs.insert(0, 0)
+    runs[0] += first * height  # leading 0s: the empty columns before
+    if not flat[-1]:
+        runs[-1] += (width - 1 - last) * height  # trailing 0s: the empty columns after
+    elif last < width - 1:
+        runs.append((width - 1 - last) * height)
+    return {"counts": [int(c) for c in runs], "size": size}
 
 
 def rle_to_mask(rle: dict[str, Any]) -> np.ndarray:
