@@ -356,15 +356,14 @@ def test_factory_builds_the_mitsuba_backend():
 
 
 @pytest.mark.slow
-def test_the_kept_scene_renders_a_small_spec_after_a_big_one_as_a_fresh_renderer_does(renderer, registry):
-    # The module's renderer has rendered three objects and two lights (one a point light),
-    # so its kept scene holds slots this spec leaves parked: a parked mesh or a light
-    # left on would show in the ids, the alpha or the brightness.
+def test_kept_meshes_render_a_small_spec_after_a_big_one_as_a_fresh_renderer_does(renderer, registry):
+    # The module's renderer has posed three objects under two lights (one a point light), so
+    # it holds mesh copies this spec does not use: a copy left in the scene, a stale pose or
+    # colour, or a light carried over would show in the ids, the alpha or the brightness.
     cam = _camera()
-    big = _spec(cam, _scene_objects(registry), samples=4)
-    renderer.render(big)
-    small = _spec(cam, [_object(registry, 1, "die", (0.01, 0.0, 0.11), (5, 60, 20))], samples=16,
-                  ambient=0.0, lights=(LightSpec((0.2, -0.4, 0.05), 20.0, radius_m=0.05),))  # fmt: skip
+    renderer.render(_spec(cam, _scene_objects(registry), samples=4))
+    small = _spec(cam, [_object(registry, 1, "die", (0.01, 0.0, 0.11), (5, 60, 20), MaterialSpec(hue_shift=0.3))],
+                  samples=16, ambient=0.0, lights=(LightSpec((0.2, -0.4, 0.05), 20.0, radius_m=0.05),))  # fmt: skip
     kept = renderer.render(small)
     fresh_renderer = MitsubaRenderer()
     try:
@@ -375,27 +374,25 @@ def test_the_kept_scene_renders_a_small_spec_after_a_big_one_as_a_fresh_renderer
     assert np.array_equal(kept.depth, fresh.depth)
     inside = fresh.instance_ids == 1
     assert inside.sum() > 1000 and set(np.unique(kept.instance_ids)) == {0, 1}
-    assert kept.alpha[~inside].max() <= fresh.alpha[~inside].max() + 1e-6  # nothing parked in view
-    ratio = kept.rgb[inside].mean() / fresh.rgb[inside].mean()
-    assert 0.95 < ratio < 1.05, f"kept / fresh brightness {ratio:.3f}: a parked light still shines"
+    assert kept.alpha[~inside].max() <= fresh.alpha[~inside].max() + 1e-6  # nothing else in view
+    for c in range(3):
+        ratio = kept.rgb[inside][:, c].mean() / fresh.rgb[inside][:, c].mean()
+        assert 0.95 < ratio < 1.05, f"channel {c}: kept / fresh {ratio:.3f}: a stale colour or light"
 
 
 @pytest.mark.slow
-def test_the_scene_is_kept_while_specs_fit_and_grows_once_when_one_does_not(registry):
+def test_mesh_copies_are_made_once_and_reused(registry):
     r = MitsubaRenderer()
     try:
         cam = _camera()
         one = _spec(cam, [_object(registry, 1, "die", (0.0, 0.0, 0.12), (30, 40, 10))], samples=1)
         r.render(one)
-        first = r._kept
+        first = dict(r._pool.copies)
         r.render(one)
-        assert r._kept is first  # the same scene: only parameters changed
+        assert r._pool.copies == first  # the same copy, posed again
         r.render(_spec(cam, _scene_objects(registry), samples=1))
-        grown = r._kept
-        assert grown is not first
-        meshes, points, spheres = grown.capacity()
-        assert sorted(meshes.values()) == [1, 2] and (points, spheres) == (1, 1)  # two dice, a zebra; LIGHTS
-        r.render(one)
-        assert r._kept is grown  # a smaller spec fits the grown pools
+        assert sorted(r._pool.capacity().values()) == [1, 2]  # two dice, a zebra
+        die = next(p for p in r._pool.copies if p in first)
+        assert r._pool.copies[die][0] is first[die][0]  # the first die's copy kept
     finally:
         r.close()

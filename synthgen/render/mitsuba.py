@@ -20,8 +20,8 @@ has square pixels); `camera_geometry` is the one place that knows this.
 
 RenderResult.info: renderer, mitsuba_version, variant, samples, render_seconds (time in
 both mi.render calls, JIT evaluation included), total_seconds (the whole render()) and,
-for JIT variants, scene_update_seconds (posing the kept scene: uploads and Mitsuba's BVH
-rebuild) and id_pass_seconds (the id/depth pass, part of render_seconds).
+for JIT variants, scene_update_seconds (posing the kept meshes, uploads included, and
+assembling the scene with Mitsuba's BVH build) and id_pass_seconds (the id/depth pass, part of render_seconds).
 Mitsuba is imported inside functions only, never when this module is imported.
 """
 
@@ -298,11 +298,12 @@ class MitsubaRenderer:
     """Render SceneSpecs with Mitsuba 3 (see the module docstring for what comes out).
 
     One per process: Mitsuba's variant is process-wide, and meshes are cached per process.
-    In JIT variants the scene is kept across images (_KeptScene: pools of mesh and light
-    slots updated through mi.traverse, unused ones parked), so the kernels are compiled
-    once and reused; what remains per image is Mitsuba's BVH rebuild (Embree, high
-    quality, every shape) and the upload of what changed. Scalar variants rebuild the
-    scene per image. Sensors and integrators are built once.
+    In JIT variants the meshes are kept across images (_MeshPool: per mesh file, copies
+    with their own BSDF and texture, posed through mi.traverse) and the scene is assembled
+    from the copies an image uses; drjit reuses the compiled kernels from image to image,
+    and what remains per image is the upload of what changed and Mitsuba's BVH build of
+    the shapes in view. Scalar variants build every mesh anew per image. Sensors and
+    integrators are built once.
     """
 
     name = "mitsuba"
@@ -326,7 +327,7 @@ class MitsubaRenderer:
         self._jit = not self.variant.startswith("scalar_")
         self._sensors: dict[tuple[Any, ...], tuple[Any, Any]] = {}  # camera -> (RGB, exact) sensors
         self._integrators: tuple[Any, Any] | None = None  # (path, aov)
-        self._kept: _KeptScene | None = None  # the JIT variants' scene, kept across images
+        self._pool: _MeshPool | None = None  # the JIT variants' meshes, kept across images
         self._timings: dict[str, float] = {}  # the last render's phases, for RenderResult.info
 
     @property
@@ -338,7 +339,7 @@ class MitsubaRenderer:
         """Drop this renderer's Mitsuba objects (the numpy mesh cache is per process)."""
         self._sensors.clear()
         self._integrators = None
-        self._kept = None
+        self._pool = None
 
     # ---------------------------------------------------------------- scene parts
 
@@ -525,42 +526,23 @@ class MitsubaRenderer:
     def _render_kept(
         self, spec: SceneSpec, datas: list[_MeshData], geo: CameraGeometry, spp: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """The JIT path: one scene kept per process and updated through mi.traverse.
-
-        The scene holds a pool of slots per mesh, and of point and sphere lights; a spec
-        takes the slots it needs, the rest are parked (see _KeptScene). A spec needing
-        more slots than the scene has rebuilds it with bigger pools, once. Both passes run
-        on this one scene, with one kept sensor pair per film size whose intrinsics are
-        updated per image; the kernels are then the same from image to image (drjit's
-        cache hits) and only the BVH is rebuilt.
-        """
+        """The JIT path: kept mesh copies posed through mi.traverse (_MeshPool), one scene of
+        them and the image's lights, and one kept sensor pair per film size whose
+        intrinsics are updated per image. Both passes run on that scene."""
         mi = self._mi
         cam = spec.camera
         world = geo.world_from_opencv
         lights = [self._light(light, cam, world) for light in spec.lights]
-        need_meshes: dict[Path, int] = {}
-        for data in datas:
-            need_meshes[data.path] = need_meshes.get(data.path, 0) + 1
-        need_points = sum(light["type"] == "point" for light in lights)
-        need_spheres = len(lights) - need_points
-        kept = self._kept
-        if kept is None or not kept.fits(need_meshes, need_points, need_spheres):
-            old = kept.capacity() if kept is not None else ({}, 0, 0)
-            pools = dict(old[0])
-            for path, n in need_meshes.items():
-                pools[path] = max(pools.get(path, 0), n)
-            kept = self._kept = _KeptScene(
-                self, {p: _load_mesh(str(p.parent), str(p)) for p in pools}, pools,
-                max(old[1], need_points), max(old[2], need_spheres),
-            )  # fmt: skip
         t0 = time.perf_counter()
-        shape_ids = kept.pose(spec, datas, world, lights)
+        if self._pool is None:
+            self._pool = _MeshPool(self)
+        scene, shape_ids = self._pool.scene(spec, datas, world, lights)
         rgb_sensor, exact_sensor = self._kept_sensors(cam, geo)
         self._timings["scene_update_seconds"] = time.perf_counter() - t0
         path, aov = self._integrator_pair()
         seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
         t0 = time.perf_counter()
-        rgba = np.array(mi.render(kept.scene, sensor=rgb_sensor, integrator=path, spp=spp, seed=seed), np.float32)
+        rgba = np.array(mi.render(scene, sensor=rgb_sensor, integrator=path, spp=spp, seed=seed), np.float32)
         render_s = time.perf_counter() - t0
         h, w = cam.height, cam.width
         ids = np.zeros((h, w), dtype=np.uint16)
@@ -568,7 +550,7 @@ class MitsubaRenderer:
         if not datas:
             return rgba, ids, depth, render_s
         t0 = time.perf_counter()
-        out = np.array(mi.render(kept.scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
+        out = np.array(mi.render(scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
         self._timings["id_pass_seconds"] = time.perf_counter() - t0
         render_s += time.perf_counter() - t0
         if out.shape != (h, w, 4):
@@ -655,153 +637,76 @@ class MitsubaRenderer:
         return shape_id
 
 
-_PARKED_AT = (0.0, 0.0, -10.0)  # behind the camera (metres, world frame)
+class _MeshPool:
+    """Posed meshes kept across images: per mesh file, as many copies as one image has needed.
 
-
-class _KeptScene:
-    """A Mitsuba scene kept across images: pools of mesh slots and light slots.
-
-    Every slot exists in the scene from the start; an image takes the slots it needs and
-    the others are parked:
-    - a parked mesh has all its vertices at one point behind the camera (no area: no ray
-      hits it, and it adds nothing to the BVH's bounds worth a ray's while);
-    - a parked light has sampling weight 0, so emitter sampling never picks it (the
-      scene's emitter distribution is rebuilt from the weights), and no power.
-    The ambient light is one constant emitter whose weight is 0 when the ambient is 0.
-    What each slot holds is remembered, so a pose updates only what changed.
+    A copy is a Mitsuba mesh with its own principled BSDF and texture, made once. Per image
+    each object takes a copy of its mesh and updates it through mi.traverse: vertex
+    positions and normals, the colour (re-uploaded only when its jitter changed), roughness
+    and specular. The scene is then assembled from the copies this image uses and its
+    lights: Mitsuba rebuilds the whole BVH (Embree, high quality) whenever any shape
+    changes, so copies left in the scene, even parked out of view, would cost BVH time
+    on every image (a measured 0.1-0.2 s per image for three unused toy meshes).
     """
 
-    def __init__(self, renderer: MitsubaRenderer, datas: dict[Path, _MeshData], pools: dict[Path, int],
-                 points: int, spheres: int):  # fmt: skip
-        mi = renderer.mi
-        self._mi = mi
-        self.datas = datas
-        scene: dict[str, Any] = {
-            "type": "scene",
-            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": 0.0}},
-        }
-        self.slots: dict[Path, list[str]] = {}
-        meshes: dict[str, Any] = {}
-        for path, count in pools.items():
-            data = datas[path]
-            parked = np.broadcast_to(np.asarray(_PARKED_AT), data.vertices.shape)
-            arrays = mesh_arrays(parked, data.faces, data.normals, data.texcoords)
-            names = []
-            for _ in range(count):
-                name = f"mesh_{len(meshes)}"
-                bsdf = renderer.object_bsdf(data, data.color_linear, MaterialSpec())
-                vertex_color = None if data.textured else data.color_linear
-                meshes[name] = scene[name] = renderer.new_mesh(name, arrays, bsdf, vertex_color=vertex_color)
-                names.append(name)
-            self.slots[path] = names
-        self.points = [f"point_{i}" for i in range(points)]
-        self.spheres = [f"sphere_{i}" for i in range(spheres)]
-        for name in self.points:
-            scene[name] = {"type": "point", "position": list(_PARKED_AT), "intensity": {"type": "rgb", "value": 0.0}}
-        for name in self.spheres:
-            scene[name] = {
-                "type": "sphere",
-                "center": list(_PARKED_AT),
-                "radius": 1e-3,
-                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 0.0}},
-                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
-            }
-        self.scene = mi.load_dict(scene)
-        self.params = mi.traverse(self.scene)
-        self.shape_ids = {name: renderer._registry_id(mesh) for name, mesh in meshes.items()}
-        # What each slot (and its "/color", "/bsdf" parts) holds now; absent: as built.
-        self._held: dict[str, Any] = {}
-        self._floats = type(self.params[f"{next(iter(meshes))}.vertex_positions"]) if meshes else None
+    def __init__(self, renderer: MitsubaRenderer):
+        self._renderer = renderer
+        self._mi = renderer.mi
+        self.copies: dict[Path, list[tuple[Any, Any, int]]] = {}  # path -> [(mesh, params, registry id)]
+        self._held: dict[int, Any] = {}  # id(mesh) -> (jitter, roughness, specular) it holds
 
-    def capacity(self) -> tuple[dict[Path, int], int, int]:
-        """(slots per mesh, point lights, sphere lights)."""
-        return {p: len(n) for p, n in self.slots.items()}, len(self.points), len(self.spheres)
+    def capacity(self) -> dict[Path, int]:
+        """Copies made per mesh file."""
+        return {p: len(c) for p, c in self.copies.items()}
 
-    def fits(self, meshes: dict[Path, int], points: int, spheres: int) -> bool:
-        """Whether an image needing these slots fits the pools."""
-        have = self.capacity()
-        return all(have[0].get(p, 0) >= n for p, n in meshes.items()) and points <= have[1] and spheres <= have[2]
+    def _copy(self, data: _MeshData, j: int) -> tuple[Any, Any, int]:
+        """Copy j of `data`'s mesh, made on first use."""
+        copies = self.copies.setdefault(data.path, [])
+        while len(copies) <= j:
+            r = self._renderer
+            bsdf = r.object_bsdf(data, data.color_linear, MaterialSpec())
+            arrays = mesh_arrays(data.vertices, data.faces, data.normals, data.texcoords)
+            mesh = r.new_mesh(f"{data.path.parent.name}_{len(copies)}", arrays, bsdf,
+                              vertex_color=None if data.textured else data.color_linear)  # fmt: skip
+            copies.append((mesh, self._mi.traverse(mesh), r._registry_id(mesh)))
+            self._held[id(mesh)] = ((0.0, 1.0, 1.0), None, None)  # un-jittered colour
+        return copies[j]
 
-    def _set(self, slot: str, state: Any, values: dict[str, Any], part: str = "") -> None:
-        """Write `values` (parameter suffix -> value) into `slot` unless its `part` holds `state` already."""
-        if self._held.get(slot + part) == state:
-            return
-        for suffix, value in values.items():
-            self.params[f"{slot}.{suffix}"] = value
-        self._held[slot + part] = state
-
-    def pose(
-        self, spec: SceneSpec, datas: list[_MeshData], world: np.ndarray, lights: list[dict[str, Any]]
-    ) -> list[int]:
-        """Put `spec` in the scene: its objects in slots, its lights (`_light` dicts) and
-        ambient; park the rest. Returns each object's shape registry id (what the id
-        pass reports)."""
+    def scene(self, spec: SceneSpec, datas: list[_MeshData], world: np.ndarray,
+              lights: list[dict[str, Any]]) -> tuple[Any, list[int]]:  # fmt: skip
+        """The scene of `spec` (its objects posed in their copies, its lights and ambient)
+        and each object's shape registry id (what the id pass reports)."""
+        scene: dict[str, Any] = {"type": "scene"}
+        if spec.ambient > 0:
+            scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(spec.ambient)}}
+        for i, light in enumerate(lights):
+            scene[f"light_{i}"] = light
         taken: dict[Path, int] = {}
-        slots = []
-        for obj, data in zip(spec.objects, datas, strict=True):
+        shape_ids = []
+        for k, (obj, data) in enumerate(zip(spec.objects, datas, strict=True)):
             j = taken.get(data.path, 0)
             taken[data.path] = j + 1
-            slots.append(self.slots[data.path][j])
-            self._pose_object(slots[-1], obj, data, world)
-        for path, names in self.slots.items():
-            for slot in names[taken.get(path, 0) :]:
-                if self._held.get(slot, "parked") != "parked":
-                    parked = np.broadcast_to(np.float32(_PARKED_AT), self.datas[path].vertices.shape)
-                    self.params[f"{slot}.vertex_positions"] = self._floats(np.ascontiguousarray(parked).ravel())
-                    self._held[slot] = "parked"
-        self._set_lights(lights, float(spec.ambient))
-        self.params.update()
-        return [self.shape_ids[slot] for slot in slots]
+            mesh, params, shape_id = self._copy(data, j)
+            self._pose(mesh, params, obj, data, world)
+            scene[f"object_{k}"] = mesh
+            shape_ids.append(shape_id)
+        return self._mi.load_dict(scene), shape_ids
 
-    def _pose_object(self, slot: str, obj: ObjectSpec, data: _MeshData, world: np.ndarray) -> None:
-        """Mesh `slot` posed as `obj`, with its material (the colour re-uploaded only when its jitter changed)."""
-        floats = self._floats
+    def _pose(self, mesh: Any, params: Any, obj: ObjectSpec, data: _MeshData, world: np.ndarray) -> None:
+        floats = type(params["vertex_positions"])
         positions = data.vertices @ (world @ obj.R_array).T + world @ obj.t_array
-        normals = posed_normals(data.normals, obj.R_array, world)
-        self.params[f"{slot}.vertex_positions"] = floats(positions.astype(np.float32).ravel())
-        self.params[f"{slot}.vertex_normals"] = floats(normals.astype(np.float32).ravel())
-        self._held[slot] = "posed"
+        params["vertex_positions"] = floats(positions.astype(np.float32).ravel())
+        params["vertex_normals"] = floats(posed_normals(data.normals, obj.R_array, world).astype(np.float32).ravel())
         m = obj.material
-        jitter = (m.hue_shift, m.saturation_scale, m.value_scale)
-        if self._held.get(slot + "/color", (0.0, 1.0, 1.0)) != jitter:  # built un-jittered
+        jitter, roughness, specular = self._held[id(mesh)]
+        if jitter != (m.hue_shift, m.saturation_scale, m.value_scale):
             color = _base_color_linear(data, m)
             if data.textured:
-                self.params[f"{slot}.bsdf.base_color.data"] = self._mi.TensorXf(np.ascontiguousarray(color))
+                params["bsdf.base_color.data"] = self._mi.TensorXf(np.ascontiguousarray(color))
             else:
-                self.params[f"{slot}.vertex_color"] = floats(color.astype(np.float32).ravel())
-            self._held[slot + "/color"] = jitter
-        bsdf = {"bsdf.roughness.value": float(m.roughness), "bsdf.specular": float(m.specular)}
-        self._set(slot, (m.roughness, m.specular), bsdf, part="/bsdf")
-
-    def _set_lights(self, lights: list[dict[str, Any]], ambient: float) -> None:
-        """Point and sphere lights into their slots (the rest off), and the ambient."""
-        mi = self._mi
-        points = iter(light for light in lights if light["type"] == "point")
-        spheres = iter(light for light in lights if light["type"] == "sphere")
-        for slot in self.points:
-            light = next(points, None)
-            if light is None:
-                self._set(slot, "off", {"sampling_weight": 0.0, "intensity.value": mi.Color3f(0.0)})
-                continue
-            self._set(slot, ("on", str(light)), {
-                "sampling_weight": 1.0,
-                "position": mi.Point3f(light["position"]),
-                "intensity.value": mi.Color3f(light["intensity"]["value"]),
-            })  # fmt: skip
-        for slot in self.spheres:
-            light = next(spheres, None)
-            if light is None:
-                self._set(slot, "off", {
-                    "emitter.sampling_weight": 0.0,
-                    "emitter.radiance.value": mi.Color3f(0.0),
-                    "to_world": mi.Transform4f().translate(list(_PARKED_AT)).scale(1e-3),
-                })  # fmt: skip
-                continue
-            self._set(slot, ("on", str(light)), {
-                "emitter.sampling_weight": 1.0,
-                "emitter.radiance.value": mi.Color3f(light["emitter"]["radiance"]["value"]),
-                "to_world": mi.Transform4f().translate(light["center"]).scale(light["radius"]),
-            })  # fmt: skip
-        # Some emitter must keep a weight: with no light at all, the ambient (black) does.
-        weight = 1.0 if ambient > 0 or not lights else 0.0
-        self._set("ambient", (ambient, weight), {"sampling_weight": weight, "radiance.value": mi.Color3f(ambient)})
+                params["vertex_color"] = floats(color.astype(np.float32).ravel())
+        if (roughness, specular) != (m.roughness, m.specular):
+            params["bsdf.roughness.value"] = float(m.roughness)
+            params["bsdf.specular"] = float(m.specular)
+        self._held[id(mesh)] = ((m.hue_shift, m.saturation_scale, m.value_scale), m.roughness, m.specular)
+        params.update()
