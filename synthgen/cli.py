@@ -85,9 +85,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
         load_scene_config(args.scene), images=args.images, shard_size=args.shard_size, renderer=args.renderer,
         seed=args.seed,
     )  # fmt: skip
+    from synthgen.scene.backgrounds import BackgroundLibrary
     from synthgen.scene.poses import check_scene_feasible
 
     check_scene_feasible(config)  # an infeasible pose section or count fails here (exit 2), before any render
+    # A background folder with no usable photo fails here too; skipped photos are counted once.
+    if line := BackgroundLibrary.from_config(config.background).skip_summary():
+        print(line, file=sys.stderr)
     try:
         summary = run_render(config, args.out, workers=args.workers, ray_address=args.ray)
     except RuntimeError as exc:

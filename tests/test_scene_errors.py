@@ -295,3 +295,18 @@ def test_no_file_makes_the_loader_hang_or_raise_anything_but_config_error(tmp_pa
             within(5.0, load_scene_config, path, False)
         except ConfigError as exc:
             assert str(exc).startswith(f"{path}: "), exc
+
+
+@pytest.mark.slow
+def test_render_with_a_background_folder_of_only_broken_photos_exits_2_before_writing(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "a.jpg").write_bytes(b"\xff\xd8 not a jpeg at all" * 20)
+    (photos / "b.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(50))
+    scene = write_scene(tmp_path, with_field("background.source", str(photos)))
+    out = tmp_path / "out"
+    proc = run_cli("render", str(scene), "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    assert str(photos) in proc.stderr and "usable" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
