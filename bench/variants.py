@@ -39,4 +39,4 @@ def checkpoint_steps(out: Path) -> int:
     """The training steps of RUN's last checkpoint."""
     import torch
 
-    return int(torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)["state"]["step"])
+    return int(torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)["state"]["step"])

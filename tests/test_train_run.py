@@ -82,8 +82,8 @@ def test_a_stopped_run_resumes_to_exactly_the_weights_of_an_uninterrupted_one(da
     messages: list[str] = []
     train_run(str(dataset), None, tmp_path / "resumed", settings, progress=False, log=messages.append)
     assert any("resuming" in m and "step 4" in m for m in messages)
-    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=False)
-    b = torch.load(tmp_path / "resumed" / "checkpoints" / "last.pt", weights_only=False)
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "resumed" / "checkpoints" / "last.pt", weights_only=True)
     assert a["state"]["step"] == b["state"]["step"] == 9
     for name, value in a["model"].items():
         assert torch.equal(value, b["model"][name]), name
@@ -140,7 +140,7 @@ def test_a_signalled_training_run_saves_a_checkpoint_and_the_same_command_resume
     proc.send_signal(sig)
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, out.decode()
-    step = torch.load(run / "checkpoints" / "last.pt", weights_only=False)["state"]["step"]
+    step = torch.load(run / "checkpoints" / "last.pt", weights_only=True)["state"]["step"]
     assert step >= 10  # the first log row is written at step 10
     assert b"checkpoint saved" in out
     messages: list[str] = []

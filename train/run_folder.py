@@ -4,7 +4,9 @@ A run is a folder (docs/architecture.md, "Trainer"):
 
     RUN/run.json            settings, method name and config, classes (obj_ids), pose statistics,
                             the training data, the BOP models folder it was built from
-    RUN/checkpoints/last.pt model, optimiser, step / epoch / batch position (atomic; every N steps and on exit)
+    RUN/checkpoints/last.pt model, optimiser, step / epoch / batch position, RNG states (atomic; every N
+                            steps and on exit); tensors and plain Python values only, read with
+                            torch.load(weights_only=True)
     RUN/checkpoints/best.pt the model with the best validation ADD(-S) AUC so far
     RUN/log.csv             one row per logged training window and per validation (train.loop)
     RUN/learning_curve.png  losses and validation metrics against the step (train.plot)
@@ -27,15 +29,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import random
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from synthgen.core.files import atomic_open, write_json_atomic
 from train.methods import Method, MethodContext, get_method
+from train.models.weights import WeightFileError, load_checked_state, read_torch_file
 from train.objects import ObjectSet, load_object_set
 from train.pose_stats import PoseStatistics
 
@@ -46,11 +51,14 @@ __all__ = [
     "TrainSettings",
     "checkpoint_path",
     "load_checkpoint",
+    "load_method_state",
     "load_run",
     "models_folder",
     "read_run_json",
     "resolve_device",
     "resolve_split",
+    "restore_rng_state",
+    "rng_state",
     "save_checkpoint",
     "write_run_json",
 ]
@@ -217,20 +225,106 @@ def checkpoint_path(run_dir: str | Path, which: str = "last") -> Path:
 
 
 def save_checkpoint(path: str | Path, payload: Mapping[str, Any]) -> None:
-    """torch.save `payload` to `path` atomically (synthgen.core.files.atomic_open); creates the folder."""
+    """torch.save `payload` to `path` atomically (synthgen.core.files.atomic_open); creates the folder.
+
+    The payload should hold tensors and plain Python values only (dicts, lists, tuples, str, int,
+    float, bool, None), so that load_checkpoint reads it with weights_only=True. Unless it has an
+    "rng" entry, the process's RNG states are added under "rng" (rng_state()).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    payload = dict(payload)
+    payload.setdefault("rng", rng_state())
     with atomic_open(path, "wb") as fh:
-        torch.save(dict(payload), fh)
+        torch.save(payload, fh)
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint written by `save_checkpoint`, tensors mapped to `device`.
+    """A checkpoint written by `save_checkpoint`, tensors mapped to `device` (torch.load, weights_only=True).
 
     Keys: "model" (the method's state_dict), "optimiser", "state" (step, epoch, batch_in_epoch,
-    planned_steps, elapsed_s, best_auc) and "log_window" (train.loop).
+    planned_steps, elapsed_s, best_auc), "log_window" (train.loop) and "rng" (rng_state(); absent
+    in checkpoints written before it was stored).
+
+    Raises:
+        FileNotFoundError: no such file.
+        WeightFileError (a ValueError): the file is truncated or not a PyTorch file, holds pickled
+            Python objects (a checkpoint of an older trainer), or is no dict with a "model" entry;
+            the message names the file and what to do.
     """
-    return torch.load(path, map_location=device, weights_only=False)
+    path = Path(path)
+    ckpt = read_torch_file(
+        path,
+        kind="checkpoint",
+        fix="it was cut short or damaged (checkpoints are written atomically: by a copy, or a full disk); copy "
+        "it again, evaluate the run's other checkpoint (--checkpoint best / last), or delete it to train the "
+        "run again from its start",
+        refused_fix="it was written by an older trainer, which pickled them. Start the run again with a new "
+        "--out; or, if you trust the file, keep its weights for --weights: "
+        f"torch.save(torch.load({str(path)!r}, weights_only=False)['model'], 'model.pt')",
+        map_location=device,
+    )
+    if not isinstance(ckpt, Mapping) or "model" not in ckpt:
+        keys = sorted(map(str, ckpt)) if isinstance(ckpt, Mapping) else type(ckpt).__name__
+        raise WeightFileError(
+            f"{path}: not a checkpoint written by `python -m train` (expected a dict with 'model', got {keys})"
+        )
+    return dict(ckpt)
+
+
+def load_method_state(method: Method, state: Mapping[str, Any], path: str | Path) -> None:
+    """Restore a checkpoint's "model" (read from `path`) into `method`, after checking every key and shape.
+
+    Raises:
+        WeightFileError (a ValueError): the keys or shapes differ from the method's (at most 5 of the
+            missing, unexpected and wrong-shape keys listed, the rest counted); nothing is loaded.
+    """
+    load_checked_state(
+        method,
+        state,
+        path,
+        label=method.label,
+        fix="The checkpoint was written by a run of another method, --config or class list; was it copied "
+        "from another run folder? Use that run's own folder, or start a new --out",
+    )
+
+
+def rng_state() -> dict[str, Any]:
+    """The process's global RNG states (torch, CUDA when initialised, numpy's legacy one, Python's) as
+    tensors and plain Python values, which torch.load(weights_only=True) reads back; see restore_rng_state.
+    """
+    name, keys, pos, has_gauss, cached_gaussian = np.random.get_state(legacy=True)
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "bit_generator": str(name),
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached_gaussian),
+        },
+        "python": random.getstate(),  # (version, tuple of 625 ints, None): plain types
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: Mapping[str, Any]) -> None:
+    """Set the process's global RNG states to `state` (rng_state(), maybe read back from a checkpoint).
+
+    The CUDA states are restored when this process has as many GPUs as were saved; a checkpoint
+    loaded onto a GPU (map_location) is fine, the states are copied back to the CPU.
+    """
+    torch.set_rng_state(state["torch"].cpu())
+    legacy = state["numpy"]
+    keys = legacy["keys"].cpu().numpy().astype(np.uint32)
+    np.random.set_state((legacy["bit_generator"], keys, legacy["pos"], legacy["has_gauss"], legacy["cached_gaussian"]))
+    version, internal, gauss_next = state["python"]
+    random.setstate((version, tuple(internal), gauss_next))
+    cuda = state.get("cuda")
+    if cuda is not None and torch.cuda.is_available() and torch.cuda.device_count() == len(cuda):
+        torch.cuda.set_rng_state_all([s.cpu() for s in cuda])
 
 
 # ----------------------------------------------------------------------------- models folder
@@ -333,6 +427,8 @@ def load_run(
 
     Raises:
         RunError: no run.json, no such checkpoint or no models folder, naming the path.
+        WeightFileError (a ValueError): a checkpoint that is unreadable, of an older trainer, or of
+            another architecture (load_checkpoint, load_method_state).
     """
     run = Path(run_dir)
     meta = read_run_json(run)
@@ -348,6 +444,6 @@ def load_run(
     objects = load_object_set(folder, meta["obj_ids"], n_points or settings.eval_points, settings.seed)
     stats = PoseStatistics.from_json(meta["pose_statistics"])
     method = spec.build(meta["method_config"], MethodContext(settings, objects, stats, dev, str(folder)))
-    method.load_state_dict(load_checkpoint(path, "cpu")["model"])
+    load_method_state(method, load_checkpoint(path, "cpu")["model"], path)
     method.model.eval()
     return LoadedRun(run, meta, settings, method, objects, stats, folder, path)

@@ -39,6 +39,7 @@ from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Predic
 from train.methods.marn import SPEC as MARN_SPEC
 from train.methods.ppn import PPN_CONFIGS
 from train.methods.ppn import SPEC as PPN_SPEC
+from train.models.weights import WeightFileError, load_checked_state, read_torch_file
 from train.refine_samples import process_renderer
 from train.transforms import resize_batch_to_input
 
@@ -86,14 +87,32 @@ class E2EMethod:
         return self._config
 
     def initialise_new_run(self) -> str | None:
-        """Load the source runs' last checkpoints (the config's "init"), for a new run; a log line or None."""
+        """Load the source runs' last checkpoints (the config's "init"), for a new run; a log line or None.
+
+        Raises:
+            FileNotFoundError: a source run without checkpoints/last.pt.
+            train.models.weights.WeightFileError (a ValueError): a checkpoint that is unreadable, of an
+                older trainer, or whose tensors do not fit the source run's config (keys listed).
+        """
         lines = []
         for part, method in (("ppn", self.ppn), ("marn", self.marn)):
             if self.init.get(part):
                 path = Path(self.init[part]) / "checkpoints" / "last.pt"  # train.run_folder.checkpoint_path
                 # our own run's checkpoint (train.run_folder.load_checkpoint; the method registry is below
-                # the run folder, so it reads the file itself)
-                method.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["model"])
+                # the run folder, so it reads the file itself, through the same checks)
+                ckpt = read_torch_file(
+                    path, kind="checkpoint", fix=f"the --from-{part} run's last checkpoint is damaged; copy it again"
+                )
+                if not isinstance(ckpt, Mapping) or "model" not in ckpt:
+                    raise WeightFileError(f"{path}: not a checkpoint written by `python -m train` (no 'model')")
+                load_checked_state(
+                    method,
+                    ckpt["model"],
+                    path,
+                    label=method.label,
+                    fix=f"The --from-{part} run {self.init[part]} has another {part.upper()} architecture than "
+                    "its run.json says; was its checkpoint copied from another run?",
+                )
                 lines.append(f"{part} from {path}")
         return "e2e starts with " + ", ".join(lines) if lines else None
 

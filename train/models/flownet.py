@@ -187,7 +187,8 @@ def load_flownets_weights(model: FlowNetS, path: str | Path) -> str:
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: not a weight file, or its keys/shapes do not match (listed in the message);
+        train.models.weights.WeightFileError (a ValueError): truncated or not a PyTorch file, pickled
+            objects weights_only refuses, or keys/shapes that do not match (listed in the message);
             a FlowNetS with batch norm ("flownets_bn") has extra keys and is rejected.
     """
     return load_state_dict_file(

@@ -274,8 +274,10 @@ class PPN(nn.Module):
 
         Raises:
             FileNotFoundError: no such file.
-            ValueError: the file is not a weight file, or its tensors do not match this
-                architecture (the message lists missing/unexpected keys and names --config).
+            ValueError: a damaged Darknet file (load_darknet_weights); for a PyTorch file a
+                train.models.weights.WeightFileError (a ValueError): truncated or not a PyTorch file,
+                or tensors that do not match this architecture (the message lists missing, unexpected
+                and wrong-shape keys and names --config).
         """
         path = Path(path)
         if path.suffix.lower() == ".weights":

@@ -168,7 +168,8 @@ def load_resnet18_weights(model: ResNet18, path: str | Path) -> str:
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: not a weight file, or its keys/shapes do not match (listed in the message).
+        train.models.weights.WeightFileError (a ValueError): truncated or not a PyTorch file, pickled
+            objects weights_only refuses, or keys/shapes that do not match (listed in the message).
     """
     head = "no classifier" if model.fc is None else f"{model.fc.out_features} classes"
     label = f"ResNet18 (width={model.width:g}, {head})"
