@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -94,6 +95,19 @@ def test_resuming_with_other_settings_is_an_error_naming_the_setting(dataset, tm
     train_run(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1), progress=False, log=lambda s: None)
     with pytest.raises(RunError, match=r"lr: 0.001 -> 0.01.*new --out"):
         train_run(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1, lr=0.01), progress=False)
+
+
+def test_resuming_from_a_last_checkpoint_of_another_architecture_names_it_and_lists_the_shapes(dataset, tmp_path):
+    from train.models.ppn import PPN, ppn_config
+    from train.run_folder import checkpoint_path, save_checkpoint
+
+    run = tmp_path / "run"
+    train_run(str(dataset), None, run, replace(FAST, epochs=1), progress=False, log=lambda s: None)
+    last = checkpoint_path(run, "last")
+    ckpt = torch.load(last, weights_only=True)
+    save_checkpoint(last, {**ckpt, "model": PPN(ppn_config("tiny", 5)).state_dict()})  # 5 classes, not 1
+    with pytest.raises(ValueError, match=rf"{re.escape(str(last))}: the weights do not match PPN tiny.*shapes \("):
+        train_run(str(dataset), None, run, replace(FAST, epochs=2), progress=False, log=lambda s: None)
 
 
 def test_cli_trains_and_evaluates_writing_the_json_report(dataset, tmp_path, capsys):

@@ -59,10 +59,12 @@ from train.run_folder import (
     TrainSettings,
     checkpoint_path,
     load_checkpoint,
+    load_method_state,
     models_folder,
     read_run_json,
     resolve_device,
     resolve_split,
+    restore_rng_state,
     save_checkpoint,
     write_run_json,
 )
@@ -407,7 +409,9 @@ def _train_run(
     ckpt: dict[str, Any] = {}
     if last_path.exists():
         ckpt = load_checkpoint(last_path, dev)
-        net.load_state_dict(ckpt["model"])
+        load_method_state(net, ckpt["model"], last_path)  # a mismatch lists the keys and shapes
+        if "rng" in ckpt:  # the global RNGs where the stopped run left them (crop jitter draws from torch's)
+            restore_rng_state(ckpt["rng"])
         _load_optimiser(optimiser, ckpt["optimiser"], last_path)
         state = _State(**ckpt["state"])
         if "planned_fixed_by_time" not in meta:  # --epochs may change on resume
