@@ -114,14 +114,14 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _cmd_preview(args: argparse.Namespace) -> int:
     from synthgen.inspect.preview import write_preview
 
-    print(f"wrote {write_preview(args.dir, args.out, n=args.n, split=args.split)}")
+    print(f"wrote {write_preview(args.dir, args.out, n=args.n, split=args.split, on_error=args.on_error)}")
     return 0
 
 
 def _cmd_stats(args: argparse.Namespace) -> int:
     from synthgen.inspect.stats import write_stats
 
-    print(f"wrote {write_stats(args.dir, args.out)}")
+    print(f"wrote {write_stats(args.dir, args.out, on_error=args.on_error)}")
     return 0
 
 
@@ -136,7 +136,7 @@ def _cmd_import_bop(args: argparse.Namespace) -> int:
 def _cmd_export_bop(args: argparse.Namespace) -> int:
     from synthgen.dataset.bop_convert import export_bop
 
-    print(f"exported {args.dir} to {export_bop(args.dir, args.out)} (bop-scenewise)")
+    print(f"exported {args.dir} to {export_bop(args.dir, args.out, on_error=args.on_error)} (bop-scenewise)")
     return 0
 
 
@@ -153,6 +153,16 @@ def _cmd_render_preview(args: argparse.Namespace) -> int:
     out = write_render_preview(args.scene, args.out, n_images=args.n, renderer=args.renderer)
     print(f"wrote {out}")
     return 0
+
+
+def _add_on_error(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--on-error",
+        choices=["raise", "skip"],
+        default="raise",
+        help="a bad sample or corrupt shard: stop with an error naming shard, key and member (raise, the "
+        "default; exit 2), or leave it out and print the count (skip)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -212,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.set_defaults(func=_cmd_render)
 
+    # check has no --on-error: it reports every bad sample (and a corrupt shard's cut-off point) and exits 1
     p = sub.add_parser("check", help="check a dataset: bounds, in-view, masks, gt_info, checksums (exit 1 on failure)")
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -224,11 +235,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--n", type=int, default=16, help="samples to show (default 16)")
     p.add_argument("--split", default=None, help="split to show (default: the first)")
+    _add_on_error(p)
     p.set_defaults(func=_cmd_preview)
 
     p = sub.add_parser("stats", help="histograms of depth, offsets, rotations, visibility, counts")
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--out", required=True, help="PNG file to write")
+    _add_on_error(p)
     p.set_defaults(func=_cmd_stats)
 
     p = sub.add_parser("import-bop", help="read a BOP scenewise split into synthgen shards")
@@ -242,6 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export-bop", help="write a synthgen dataset as a BOP scenewise split")
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--out", required=True, help="BOP folder to write (new or empty)")
+    _add_on_error(p)
     p.set_defaults(func=_cmd_export_bop)
 
     p = sub.add_parser("export-coco", help="write a dataset's visible instances as COCO JSON for 2D detectors")

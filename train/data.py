@@ -40,6 +40,7 @@ train.run_folder.TrainSettings.loader_kwargs).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import multiprocessing
 import multiprocessing.util
 import os
@@ -64,7 +65,7 @@ from synthgen.dataset.online import (
     prepare_cache,
 )
 from synthgen.dataset.pipeline import exit_with_parent
-from synthgen.dataset.shards import decode_sample, iter_shard
+from synthgen.dataset.shards import ON_ERROR, SampleError, SkippedSamples, decode_sample, iter_shard
 from train.transforms import InputResize, OnlineAugment
 
 __all__ = ["OnlineSource", "OnlineStream", "ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
@@ -84,6 +85,7 @@ def sample_to_tensors(
     Raises:
         ValueError: the sample has more instances than max_objects, or has no masks
             while decode_masks is set; the message names the sample.
+        SampleError: a gt_info record without a number visib_fract or 4-number bbox_visib.
     """
     source = source or str(decoded["key"])
     n = len(decoded["obj_ids"])
@@ -106,8 +108,13 @@ def sample_to_tensors(
         visib_fract[:n], bbox_visib[:n] = np.nan, np.nan
     else:
         for i, info in enumerate(gt_info):
-            visib_fract[i] = info["visib_fract"]
-            bbox_visib[i] = info["bbox_visib"]
+            for name, target in (("visib_fract", visib_fract), ("bbox_visib", bbox_visib)):
+                try:
+                    target[i] = info[name]
+                except (KeyError, TypeError, ValueError) as exc:
+                    why = f"no {name!r}" if isinstance(exc, KeyError) else f"{name} {info[name]!r} ({exc})"
+                    raise SampleError(f"{source}: gt_info.json: instance {i}: {why}", key=str(decoded["key"]),
+                                      member="gt_info.json", instance=i) from exc  # fmt: skip
     out = {
         "image": torch.from_numpy(image).float().div_(255.0),
         "K": torch.from_numpy(np.asarray(decoded["K"], np.float32)),
@@ -157,6 +164,9 @@ def _resolve_shards(source: str | Path | Sequence[str | Path], split: str | None
         raise ValueError(f"no shards in source {source!r}")
     return shards
 
+
+ON_ERROR_ENV = "SYNTHGEN_ON_ERROR"  # ShardStream's on_error when none is given ("raise" or "skip")
+_log = logging.getLogger("train.data")
 
 Transform = Callable[[dict[str, Any], np.random.Generator], dict[str, Any]]
 SampleHook = Callable[[dict[str, Any], np.random.Generator], dict[str, Any]]
@@ -253,6 +263,13 @@ class ShardStream(_SampleStream):
             `sample_to_tensors`), with a generator seeded like the transform's: where a method adds
             fields made from the sample, in the worker (train.refine_samples.RefineSamples renders
             MARN's crops there).
+        on_error: a bad sample or shard (synthgen.dataset.shards.ShardError: links, unsafe
+            names, oversize members, bad JSON, NaN poses, ...): "raise" stops the epoch with an
+            error naming the shard, key and member; "skip" leaves the sample out (or the rest
+            of a corrupt shard) and counts it: `skipped` is the total over all workers, and
+            each worker logs its count (logger "train.data", a warning) at the end of its
+            epoch. None: $SYNTHGEN_ON_ERROR (how `python -m train --on-error` reaches the
+            stream), else "raise".
 
     Raises:
         ValueError: no shards, a split with a non-folder source, or a bad argument.
@@ -272,13 +289,26 @@ class ShardStream(_SampleStream):
         world_size: int | None = None,
         transform: Transform | None = None,
         sample_hook: SampleHook | None = None,
+        on_error: str | None = None,
     ):
         super().__init__(seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook)
         if shuffle_buffer < 0:
             raise ValueError(f"shuffle_buffer must be >= 0, got {shuffle_buffer}")
+        if on_error is None:
+            on_error = os.environ.get(ON_ERROR_ENV) or "raise"
+        if on_error not in ON_ERROR:
+            raise ValueError(f"on_error: {on_error!r} (expected one of {', '.join(ON_ERROR)}; ${ON_ERROR_ENV})")
+        self.on_error = on_error
         self.shards = _resolve_shards(source, split)
         self.shuffle_shards = shuffle_shards
         self.shuffle_buffer = int(shuffle_buffer)
+        # samples and shards skipped, over all workers (shared memory, like the epoch)
+        self._skipped = multiprocessing.Value("q", 0)
+
+    @property
+    def skipped(self) -> int:
+        """Bad samples plus corrupt shards left out so far under on_error="skip" (all workers)."""
+        return int(self._skipped.value)
 
     def skip_batches(self, batches: int, batch_size: int, num_workers: int) -> int:
         """Resume inside an epoch: the batches the caller must read and discard itself (all of them).
@@ -300,25 +330,47 @@ class ShardStream(_SampleStream):
         global_worker, total, _, _ = self._worker_place()
         return self.shard_order(epoch)[global_worker::total], global_worker
 
-    def _decoded(self, shards: list[str], rng: np.random.Generator) -> Iterator[dict[str, Any]]:
+    def _decoded(
+        self, shards: list[str], rng: np.random.Generator, skipped: SkippedSamples
+    ) -> Iterator[dict[str, Any]]:
         for shard in shards:
             if _is_local(shard):
-                for key, fields in iter_shard(shard):
-                    source = f"{shard}:{key}"
-                    yield self._tensors(decode_sample(self._needed(fields), source=source, key=key), source, rng)
+                samples = ((key, fields, f"{shard}:{key}") for key, fields in iter_shard(shard, skipped.handle))
             else:
                 import webdataset as wds
 
                 # One URL at a time, splitting done above: WebDataset must not split again.
                 stream = wds.WebDataset([shard], shardshuffle=False, nodesplitter=None, workersplitter=None)
-                for fields in stream:
-                    source = f"{shard}:{fields['__key__']}"
-                    yield self._tensors(decode_sample(self._needed(fields), source=source), source, rng)
+                samples = ((None, fields, f"{shard}:{fields['__key__']}") for fields in stream)
+            for key, fields, source in samples:
+                try:
+                    sample = self._tensors(decode_sample(self._needed(fields), source=source, key=key), source, rng)
+                except SampleError as exc:
+                    skipped.handle(exc)
+                    continue
+                yield sample
+
+    def _count(self, skipped: SkippedSamples, epoch: int, global_worker: int) -> None:
+        """Add this worker's skips to the shared total and log them."""
+        if not skipped:
+            return
+        with self._skipped.get_lock():
+            self._skipped.value += skipped.samples + skipped.shards
+        _log.warning("epoch %d, worker %d: %s", epoch, global_worker, skipped.summary())
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         epoch = self.epoch
         shards, global_worker = self._worker_shards(epoch)
-        samples = self._decoded(shards, np.random.default_rng([self.seed, epoch, global_worker, 2]))
+        skipped = SkippedSamples(self.on_error)
+        try:
+            yield from self._shuffled(shards, epoch, global_worker, skipped)
+        finally:
+            self._count(skipped, epoch, global_worker)
+
+    def _shuffled(
+        self, shards: list[str], epoch: int, global_worker: int, skipped: SkippedSamples
+    ) -> Iterator[dict[str, Any]]:
+        samples = self._decoded(shards, np.random.default_rng([self.seed, epoch, global_worker, 2]), skipped)
         if self.shuffle_buffer <= 1:
             yield from samples
             return

@@ -38,6 +38,7 @@ import io
 import json
 import re
 import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +56,15 @@ from synthgen.dataset.manifest import (
     write_key_to_shard,
     write_manifest,
 )
-from synthgen.dataset.shards import ShardWriter, _json_bytes, iter_shard, sha256_file
+from synthgen.dataset.shards import (
+    SampleError,
+    ShardWriter,
+    SkippedSamples,
+    _json_bytes,
+    decode_sample,
+    iter_shard,
+    sha256_file,
+)
 
 __all__ = ["BopFormatError", "export_bop", "import_bop"]
 
@@ -376,6 +385,10 @@ def import_bop(
 # ----------------------------------------------------------------------------- export
 
 
+class _BadSample(BopFormatError, SampleError):
+    """A sample export cannot write: a BopFormatError, and a SampleError that on_error "skip" skips."""
+
+
 class _Scene:
     """What export collects for one output scene folder."""
 
@@ -390,7 +403,7 @@ class _Scene:
 def _sample_json(fields: dict[str, bytes], member: str, source: str, expected: type | tuple[type, ...]) -> Any:
     try:
         value = json.loads(fields[member])
-    except (ValueError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise BopFormatError(f"{source}: {member}: not valid JSON ({exc})") from exc
     if not isinstance(value, expected):
         names = " or ".join(t.__name__ for t in (expected if isinstance(expected, tuple) else (expected,)))
@@ -410,6 +423,12 @@ def _export_sample(
     for member in ("camera.json", "gt.json"):
         if member not in fields:
             raise BopFormatError(f"{source}: {member}: missing member")
+    # what BOP would read must be sound: JSON, finite rotations, depth_scale > 0, RLEs of the image's
+    # size whose counts sum to H * W (raises SampleError naming the member); the bytes are copied as stored
+    try:
+        decode_sample(fields, source=source, key=key)
+    except SampleError as exc:
+        raise _BadSample(str(exc), exc.shard, exc.key, exc.member, exc.instance) from exc
     rgb = "rgb.jpg" if "rgb.jpg" in fields else "rgb.png"
     if rgb not in fields:
         raise BopFormatError(f"{source}: rgb.jpg: missing member (neither rgb.jpg nor rgb.png)")
@@ -459,7 +478,7 @@ def _export_sample(
             _write_export_file(scene.folder / kind / f"{im_id:06d}_{i:06d}.png", _mask_png(mask))
 
 
-def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
+def export_bop(dataset_dir: str | Path, out_dir: str | Path, on_error: str = "raise") -> Path:
     """Write a synthgen dataset as BOP scenewise folders.
 
     Layout: OUT/models/ (a copy of DIR/models/), and per split of the dataset a folder
@@ -475,6 +494,9 @@ def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
     Args:
         dataset_dir: a complete synthgen dataset (dataset.json state "complete").
         out_dir: where to write; must not exist or be empty.
+        on_error: a bad sample or corrupt shard: "raise" (nothing is written), or "skip"
+            (the sample, or the rest of the shard, is left out of the export and counted
+            on stderr; the other samples keep their scene and image ids).
 
     Returns:
         out_dir as a Path.
@@ -484,8 +506,14 @@ def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
             sha256 differs from the manifest, a sample missing rgb / camera / gt, instance
             counts of gt, gt_info and masks that disagree, two samples for one image,
             or a non-empty out_dir.
-        ShardError: a corrupt or truncated shard.
+        ShardError: a corrupt or truncated shard; SampleError: a bad sample (a link or
+            unsafe member name, an oversize member, bad JSON, a NaN or non-rotation pose,
+            depth_scale <= 0, masks of the wrong size), naming shard, key and member.
+
+    Output paths are made only from integer scene / image ids and the manifest's split
+    names (checked to be plain folder names), never from member names.
     """
+    skipped = SkippedSamples(on_error)
     dataset, out = Path(dataset_dir), Path(out_dir)
     manifest_file = manifest_path(dataset)
     try:
@@ -512,21 +540,30 @@ def export_bop(dataset_dir: str | Path, out_dir: str | Path) -> Path:
         ordered = sorted(shards.items(), key=lambda kv: (str(kv[1].get("split", "")), int(kv[1]["shard_index"])))
         for rel, record in ordered:
             path = dataset / rel
+            if Path(rel).is_absolute() or ".." in Path(rel).parts:
+                raise BopFormatError(f"{manifest_file}: shard path {rel!r} leaves the dataset folder")
             if not path.is_file():
                 raise BopFormatError(f"{path}: missing (listed in {manifest_file})")
             if sha256_file(path) != record.get("sha256"):
                 raise BopFormatError(f"{path}: sha256 differs from {manifest_file}; the shard is damaged, re-render it")
             split = str(record.get("split", ""))
+            if split and not re.fullmatch(r"[A-Za-z0-9_\-]+", split):
+                raise BopFormatError(f"{manifest_file}: {rel}: split {split!r} is not a plain folder name")
             split_out = tmp / split if split else tmp
-            for position, (key, fields) in enumerate(iter_shard(path)):
+            for position, (key, fields) in enumerate(iter_shard(path, skipped.handle)):
                 default_ids = (int(record["shard_index"]), position)
-                _export_sample(scenes, split_out, split, key, fields, f"{path}:{key}", default_ids)
+                try:
+                    _export_sample(scenes, split_out, split, key, fields, f"{path}:{key}", default_ids)
+                except SampleError as exc:
+                    skipped.handle(exc)
         for scene in scenes.values():
             _write_export_file(scene.folder / "scene_gt.json", _bop_scene_json(scene.gt))
             _write_export_file(scene.folder / "scene_camera.json", _bop_scene_json(scene.camera))
             if scene.gt_info:
                 _write_export_file(scene.folder / "scene_gt_info.json", _bop_scene_json(scene.gt_info))
         shutil.copytree(models, tmp / "models")
+        if skipped:
+            print(f"synthgen export-bop: {skipped.summary()}", file=sys.stderr)
         if out.exists():
             out.rmdir()
         tmp.replace(out)

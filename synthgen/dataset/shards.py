@@ -29,10 +29,11 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import tarfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,12 +44,18 @@ from synthgen.core.files import fsync_dir, temp_path
 from synthgen.dataset import bop_io
 
 __all__ = [
+    "DEFAULT_MAX_MEMBER_MB",
     "MEMBER_ORDER",
+    "ON_ERROR",
+    "ROTATION_ATOL",
+    "SampleError",
     "ShardError",
     "ShardRecord",
     "ShardWriter",
+    "SkippedSamples",
     "decode_sample",
     "iter_shard",
+    "max_member_bytes",
     "read_shard",
     "sample_members",
     "sha256_file",
@@ -60,10 +67,83 @@ MEMBER_ORDER = (
 )  # fmt: skip
 _KEY_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 _BLOCK = tarfile.BLOCKSIZE
+DEFAULT_MAX_MEMBER_MB = 256  # one member's cap unless SYNTHGEN_MAX_MEMBER_MB says otherwise
+ROTATION_ATOL = 1e-4  # |R R^T - I| and |det R - 1| a stored cam_R_m2c may have (float32 round trips pass)
+ON_ERROR = ("raise", "skip")
 
 
 class ShardError(ValueError):
     """A shard or a sample in it is corrupt, truncated or incomplete (the message names which)."""
+
+
+class SampleError(ShardError):
+    """One sample of a shard is bad; the rest of the shard can still be read.
+
+    Attributes:
+        shard: the shard file (or the source that names it), or None.
+        key: the sample key, or None when the member has no KEY.EXT name.
+        member: the member or field at fault ("gt.json", "000001.rgb.jpg"), or None.
+        instance: the 0-based index into gt.json where it applies, or None.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        shard: str | None = None,
+        key: str | None = None,
+        member: str | None = None,
+        instance: int | None = None,
+    ):
+        super().__init__(message)
+        self.shard, self.key, self.member, self.instance = shard, key, member, instance
+
+
+OnError = Callable[[ShardError], None]
+
+
+class SkippedSamples:
+    """What readers do with a bad sample or shard: raise it, or skip it and count it.
+
+    `handle` is the `on_error` of `iter_shard`; callers also pass it the SampleError of a
+    sample that does not decode. Under "skip" a SampleError counts one sample and any
+    other ShardError one shard cut short (its remaining samples are not read).
+
+    Args:
+        on_error: "raise" or "skip" (ON_ERROR).
+        examples: how many messages to keep for `summary`.
+    """
+
+    def __init__(self, on_error: str = "raise", examples: int = 3):
+        if on_error not in ON_ERROR:
+            raise ValueError(f"on_error: {on_error!r} (expected one of {', '.join(ON_ERROR)})")
+        self.on_error = on_error
+        self.samples = 0
+        self.shards = 0
+        self.messages: list[str] = []
+        self._examples = int(examples)
+
+    def handle(self, error: ShardError) -> None:
+        """Raise `error` under "raise"; else count it and keep its message."""
+        if self.on_error == "raise":
+            raise error
+        if isinstance(error, SampleError):
+            self.samples += 1
+        else:
+            self.shards += 1
+        if len(self.messages) < self._examples:
+            self.messages.append(str(error))
+
+    def __bool__(self) -> bool:
+        return bool(self.samples or self.shards)
+
+    def summary(self) -> str:
+        """One line: what was skipped and the first messages ("" when nothing was)."""
+        if not self:
+            return ""
+        parts = [f"{self.samples} bad sample{'s' * (self.samples != 1)}"] if self.samples else []
+        if self.shards:
+            parts.append(f"the rest of {self.shards} corrupt shard{'s' * (self.shards != 1)}")
+        return f"skipped {' and '.join(parts)} (--on-error skip); first: " + " | ".join(self.messages)
 
 
 @dataclass(frozen=True)
@@ -348,20 +428,75 @@ def _split_member_name(name: str) -> tuple[str | None, str | None]:
     return (f"{folder}/{stem}" if folder else stem), ext
 
 
-def _tar_members(tar: tarfile.TarFile, path: Path) -> Iterator[tuple[str, bytes]]:
-    """(member name, data) of every regular file; then checks the end-of-archive marker."""
+def max_member_bytes() -> int:
+    """The size cap of one tar member: SYNTHGEN_MAX_MEMBER_MB (MiB) or 256 MiB.
+
+    Raises:
+        ValueError: SYNTHGEN_MAX_MEMBER_MB is not a positive number.
+    """
+    text = os.environ.get("SYNTHGEN_MAX_MEMBER_MB", "")
+    if not text:
+        return DEFAULT_MAX_MEMBER_MB << 20
+    try:
+        megabytes = float(text)
+    except ValueError:
+        megabytes = math.nan
+    if not (math.isfinite(megabytes) and megabytes > 0):
+        raise ValueError(f"SYNTHGEN_MAX_MEMBER_MB={text!r}: expected a positive number of MiB, e.g. 256")
+    return int(megabytes * (1 << 20))
+
+
+def _unsafe_name(name: str) -> str | None:
+    """Why a member name could point outside a folder it were extracted to, or None."""
+    if name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name):
+        return "is an absolute path"
+    if "\\" in name or "\x00" in name:
+        return "has a backslash or NUL byte"
+    if ".." in name.split("/"):
+        return "has a '..' component"
+    return None
+
+
+def _member_problem(info: tarfile.TarInfo, limit: int) -> str | None:
+    """Why a member is not a plain sample file (its data is never read then), or None."""
+    unsafe = _unsafe_name(info.name)
+    if unsafe:
+        return f"unsafe member name: {unsafe} (shards hold only KEY.EXT names)"
+    if info.issym() or info.islnk():
+        kind = "symlink" if info.issym() else "hardlink"
+        return f"is a {kind} to {info.linkname!r} (shards hold only regular files; links are not followed)"
+    if info.type not in (tarfile.REGTYPE, tarfile.AREGTYPE):
+        return f"is a tar member of type {info.type!r}, not a regular file"
+    if info.size > limit:
+        return (
+            f"is {info.size} bytes, over the cap of {limit} bytes ({limit / (1 << 20):g} MiB) per member "
+            "(raise SYNTHGEN_MAX_MEMBER_MB if it is genuine)"
+        )
+    return None
+
+
+def _tar_members(tar: tarfile.TarFile, path: Path, limit: int) -> Iterator[tuple[str, bytes | None, str | None]]:
+    """(member name, data, None) of every regular file, (name, None, why) of a member that is
+    not a plain sample file (link, device, unsafe name, over `limit` bytes: judged from its
+    header, its data is never read); folders are passed over. Then checks the end-of-archive
+    marker.
+    """
     end, last = 0, "its start"
     try:
         for info in tar:
-            if info.isfile():
+            if info.offset < end:  # a hostile size field could send tarfile backwards: stop, never loop
+                raise tarfile.ReadError(f"member {info.name!r} starts before the end of {last!r}")
+            problem = None if info.isdir() and not _unsafe_name(info.name) else _member_problem(info, limit)
+            data = None
+            if problem is None and info.isfile():
                 data = tar.extractfile(info).read()
                 if len(data) != info.size:
                     raise tarfile.ReadError(f"member {info.name} has {len(data)} of {info.size} bytes")
             end = info.offset_data + (-(-info.size // _BLOCK) * _BLOCK if info.isfile() else 0)
             last = info.name
-            if info.isfile():  # folders and links carry no sample data (WebDataset skips them too)
-                yield info.name, data
-    except (tarfile.TarError, EOFError, OSError) as exc:
+            if problem is not None or data is not None:  # folders carry no sample data (WebDataset skips them too)
+                yield info.name, data, problem
+    except (tarfile.TarError, EOFError, OSError, ValueError, OverflowError) as exc:
         raise ShardError(f"{path}: truncated or corrupt tar after {last} ({exc}); re-render this shard") from exc
     # tarfile stops silently at a truncated header, so check the two zero blocks that end a tar
     with open(path, "rb") as fh:
@@ -374,39 +509,73 @@ def _tar_members(tar: tarfile.TarFile, path: Path) -> Iterator[tuple[str, bytes]
         )
 
 
-def iter_shard(path: str | Path) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """The samples of a shard, in file order, with Python's plain tarfile.
+def iter_shard(
+    path: str | Path, on_error: OnError | None = None, max_bytes: int | None = None
+) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """The samples of a shard, in file order, with Python's plain tarfile (nothing is extracted).
+
+    Args:
+        path: the shard file.
+        on_error: called with each SampleError (a member that is a link or a device, has an
+            unsafe or unsplittable name, is over the size cap, repeats, or splits its
+            sample) and each ShardError (the tar is corrupt or truncated from some point
+            on). When it returns, the bad sample is left out and reading goes on (after a
+            ShardError, the shard ends there); None: raise. `SkippedSamples.handle` is one.
+        max_bytes: the size cap of one member, checked from its header before its data is
+            read; None: `max_member_bytes()` (SYNTHGEN_MAX_MEMBER_MB, default 256 MiB).
 
     Yields:
         (key, {"rgb.jpg": bytes, "camera.json": bytes, ...}) per sample: the same split
         of member names into key and field that WebDataset makes.
 
     Raises:
-        ShardError: naming the file, when it is not a tar, is truncated or corrupt,
-            has a member not named KEY.EXT, or has a sample's members not together.
+        ShardError: naming the file (SampleError: and the key and member), when it is not
+            a tar, is truncated or corrupt, or has a bad member as above, and on_error
+            is None or raises.
     """
     path = Path(path)
+    limit = max_member_bytes() if max_bytes is None else int(max_bytes)
+
+    def bad(error: ShardError) -> None:
+        if on_error is None:
+            raise error
+        on_error(error)
+
     try:
         tar = tarfile.open(path, mode="r:")
-    except tarfile.TarError as exc:
-        raise ShardError(f"{path}: not a readable tar ({exc})") from exc
+    except (tarfile.TarError, EOFError, ValueError, OverflowError) as exc:
+        bad(ShardError(f"{path}: not a readable tar ({exc})"))
+        return
     with tar:
-        key, fields, seen = None, {}, set()
-        for name, data in _tar_members(tar, path):
+        key, fields, seen, dropped = None, {}, set(), None
+        members = _tar_members(tar, path, limit)
+        while True:
+            try:
+                name, data, problem = next(members)
+            except StopIteration:
+                break
+            except ShardError as exc:
+                bad(exc)
+                return  # the last sample is incomplete or unverified: never yielded
             member_key, ext = _split_member_name(name)
-            if member_key is None:
-                raise ShardError(f"{path}: member {name!r} is not named KEY.EXT")
+            if problem is None and member_key is None:
+                problem = "is not named KEY.EXT (e.g. 000003_000012.rgb.jpg)"
             if member_key != key:
-                if key is not None:
+                if key is not None and key != dropped:
                     yield key, fields
-                if member_key in seen:
-                    raise ShardError(f"{path}: members of sample {member_key!r} are not contiguous (at {name!r})")
-                seen.add(member_key)
                 key, fields = member_key, {}
-            if ext in fields:
-                raise ShardError(f"{path}: member {name!r} appears twice")
-            fields[ext] = data
-        if key is not None:
+                if problem is None and member_key in seen:
+                    problem = f"comes after other samples' members: the members of {member_key!r} are not contiguous"
+                seen.add(member_key)
+            if problem is None and ext in fields:
+                problem = "appears twice"
+            if problem is not None:
+                dropped = key
+                bad(SampleError(f"{path}: {name!r}: {problem}", shard=str(path), key=key, member=name))
+                continue
+            if key != dropped:
+                fields[ext] = data
+        if key is not None and key != dropped:
             yield key, fields
 
 
@@ -428,10 +597,42 @@ def _decode_png_u16(data: bytes) -> np.ndarray:
     return arr
 
 
-def read_shard(path: str | Path) -> Iterator[dict[str, Any]]:
-    """`iter_shard` + `decode_sample`: the decoded samples of a shard, errors naming file and key."""
-    for key, fields in iter_shard(path):
-        yield decode_sample(fields, source=f"{path}:{key}", key=key)
+def read_shard(path: str | Path, skipped: SkippedSamples | None = None) -> Iterator[dict[str, Any]]:
+    """`iter_shard` + `decode_sample`: the decoded samples of a shard, errors naming file and key.
+
+    skipped: where bad samples go (SkippedSamples("skip") counts and leaves them out);
+    None: the first one raises.
+    """
+    skipped = SkippedSamples("raise") if skipped is None else skipped
+    for key, fields in iter_shard(path, skipped.handle):
+        try:
+            decoded = decode_sample(fields, source=f"{path}:{key}", key=key)
+        except SampleError as exc:
+            skipped.handle(exc)
+            continue
+        yield decoded
+
+
+def _png_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a PNG's IHDR chunk without decoding it, or None if it is no PNG."""
+    if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+
+
+def pose_problem(R: np.ndarray, t: np.ndarray, atol: float = ROTATION_ATOL) -> str | None:
+    """Why (R (3, 3), t (3,)) is no rigid pose, or None: non-finite values, or R not a rotation
+    (R R^T = I and det R = +1, each to `atol`)."""
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return f"cam_R_m2c or cam_t_m2c has non-finite values (R {R.reshape(-1).tolist()}, t {t.tolist()})"
+    error = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if error > atol or abs(det - 1.0) > atol:
+        return (
+            f"cam_R_m2c {np.round(R.reshape(-1), 6).tolist()} is not a rotation "
+            f"(max |R R^T - I| {error:.2g}, det {det:.6g}; expected orthonormal with det +1 to {atol:g})"
+        )
+    return None
 
 
 def decode_sample(members: dict[str, Any], source: str | None = None, key: str | None = None) -> dict[str, Any]:
@@ -454,8 +655,10 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
         since format_version 2) or a bare list [RLE, ...] (format_version 1).
 
     Raises:
-        ShardError: naming the sample and the member that is missing or corrupt, or
-            when the per-instance lists disagree in length or mask size.
+        SampleError: naming the sample and the member that is missing or corrupt (not
+            JSON, a NaN or non-rotation pose, a depth_scale <= 0, an RLE whose size is not
+            the image's or whose counts do not sum to H * W), or when the per-instance lists
+            disagree in length or mask size. Never a KeyError, TypeError or JSONDecodeError.
     """
     if key is None:
         key = members.get("__key__")
@@ -465,8 +668,11 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
         url = members.get("__url__")
         source = f"{url}:{key}" if url else str(key or "<sample>")
 
-    def fail(member: str, why: str) -> ShardError:
-        return ShardError(f"{source}: {member}: {why}")
+    shard = source.rpartition(":")[0] or None
+
+    def fail(member: str, why: str, instance: int | None = None) -> SampleError:
+        where = f"instance {instance}: " if instance is not None else ""
+        return SampleError(f"{source}: {member}: {where}{why}", shard, key, member, instance)
 
     def load_json(member: str, expected: type | tuple[type, ...], required: bool = True) -> Any:
         if member not in members:
@@ -475,7 +681,7 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
             return None
         try:
             value = json.loads(members[member])
-        except (ValueError, UnicodeDecodeError) as exc:
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             raise fail(member, f"not valid JSON ({exc})") from exc
         if not isinstance(value, expected):
             kinds = expected if isinstance(expected, tuple) else (expected,)
@@ -495,11 +701,18 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
     camera = load_json("camera.json", dict)
     try:
         K, depth_scale = bop_io.camera_from_bop(camera)
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, OverflowError) as exc:
         raise fail("camera.json", str(exc)) from exc
+    if not np.all(np.isfinite(K)):
+        raise fail("camera.json", f"cam_K {K.reshape(-1).tolist()} has non-finite values")
+    if not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise fail("camera.json", f"depth_scale {depth_scale!r}: expected a positive number of mm per depth-PNG unit")
 
     depth = None
     if "depth.png" in members:
+        stated = _png_size(members["depth.png"])
+        if stated is not None and stated != (height, width):  # before decoding: a tiny PNG may claim a huge size
+            raise fail("depth.png", f"is {stated}, the image is {(height, width)}")
         try:
             depth = bop_io.depth_from_png_u16(_decode_png_u16(members["depth.png"]), depth_scale)
         except ValueError as exc:
@@ -510,12 +723,24 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
     gt = load_json("gt.json", list)
     obj_ids, poses = [], []
     for i, record in enumerate(gt):
+        if not isinstance(record, dict):
+            raise fail("gt.json", f"expected a JSON object per instance, got {type(record).__name__}", i)
+        for name in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
+            if name not in record:
+                raise fail("gt.json", f"no {name!r} (got keys {sorted(record)})", i)
         try:
             obj_ids.append(int(record["obj_id"]))
-            poses.append(bop_io.pose_from_bop(record["cam_R_m2c"], record["cam_t_m2c"]))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise fail("gt.json", f"instance {i}: {exc!r}") from exc
+            R, t = bop_io.pose_from_bop(record["cam_R_m2c"], record["cam_t_m2c"])
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise fail("gt.json", str(exc), i) from exc
+        problem = pose_problem(R, t)
+        if problem:
+            raise fail("gt.json", problem, i)
+        poses.append((R, t))
     gt_info = load_json("gt_info.json", list, required=False)
+    for i, info in enumerate(gt_info or []):
+        if not isinstance(info, dict):
+            raise fail("gt_info.json", f"expected a JSON object per instance, got {type(info).__name__}", i)
 
     def load_masks(member: str) -> np.ndarray | None:
         rles = load_json(member, (list, dict), required=False)
@@ -527,12 +752,13 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
             raise fail(member, str(exc)) from exc
         masks = []
         for i, rle in enumerate(rles):
+            size = rle.get("size") if isinstance(rle, dict) else None
+            if size != [height, width]:  # before decoding: a hostile size would allocate H * W first
+                raise fail(member, f"RLE size {size!r}, the image is [H, W] = {[height, width]}", i)
             try:
                 mask = bop_io.rle_to_mask(rle)
-            except (ValueError, TypeError) as exc:
-                raise fail(member, f"instance {i}: {exc}") from exc
-            if mask.shape != (height, width):
-                raise fail(member, f"instance {i}: mask is {mask.shape}, the image is {(height, width)}")
+            except (ValueError, TypeError, OverflowError) as exc:
+                raise fail(member, str(exc), i) from exc
             masks.append(mask)
         return np.stack(masks) if masks else np.zeros((0, height, width), dtype=bool)
 

@@ -14,9 +14,10 @@ borders, so boxes of truncated objects are drawn up to the image edge.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from synthgen.core.fonts import load_font
 from synthgen.core.geometry import BOX_EDGES, NEAR_M, project_points, project_segments, transform_points
 from synthgen.dataset.bop_io import MM_PER_M, box_corners_model
 from synthgen.dataset.manifest import ShardEntry, dataset_shards, instance_class_names, load_models_info
+
+if TYPE_CHECKING:
+    from synthgen.dataset.shards import SkippedSamples
 
 __all__ = [
     "AXIS_COLOURS",
@@ -163,9 +167,12 @@ def sheet_size(n: int, image_size: tuple[int, int], tile_width: int = 320, colum
     return cols * tile_width + (cols + 1) * GAP, HEADER_HEIGHT + rows * (CAPTION_HEIGHT + tile_height + GAP)
 
 
-def _chosen_samples(shards: list[ShardEntry], n: int, pick: str) -> Iterator[tuple[ShardEntry, dict[str, Any]]]:
-    """Decode the n samples to show: the first n, or n spread evenly over the dataset's keys."""
-    from synthgen.dataset.shards import decode_sample, iter_shard
+def _chosen_samples(
+    shards: list[ShardEntry], n: int, pick: str, skipped: SkippedSamples
+) -> Iterator[tuple[ShardEntry, dict[str, Any]]]:
+    """Decode the n samples to show: the first n, or n spread evenly over the dataset's keys;
+    bad samples go to `skipped` (raised, or left out and counted)."""
+    from synthgen.dataset.shards import SampleError, decode_sample, iter_shard
 
     if pick not in ("spread", "first"):
         raise ValueError(f"pick: {pick!r} (expected 'spread' or 'first')")
@@ -178,17 +185,23 @@ def _chosen_samples(shards: list[ShardEntry], n: int, pick: str) -> Iterator[tup
     for s, entry in enumerate(shards):
         if wanted is not None and not any(w[0] == s for w in wanted):
             continue
-        for key, members in iter_shard(entry.path):
+        for key, members in iter_shard(entry.path, skipped.handle):
             if wanted is not None and (s, key) not in wanted:
                 continue
-            yield entry, decode_sample(members, source=f"{entry.path}:{key}", key=key)
+            try:
+                decoded = decode_sample(members, source=f"{entry.path}:{key}", key=key)
+            except SampleError as exc:
+                skipped.handle(exc)
+                continue
+            yield entry, decoded
             shown += 1
             if shown >= n:
                 return
 
 
 def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, split: str | None = None,
-                  tile_width: int = 320, columns: int = 4, pick: str = "spread") -> Path:  # fmt: skip
+                  tile_width: int = 320, columns: int = 4, pick: str = "spread",
+                  on_error: str = "raise") -> Path:  # fmt: skip
     """Write a contact sheet of n samples of a dataset with their 3D boxes, axes and labels.
 
     Args:
@@ -201,15 +214,22 @@ def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, spl
         columns: tiles per row.
         pick: "spread" (n keys evenly spread over the dataset, first and last included)
             or "first" (the first n in shard order).
+        on_error: a bad sample or corrupt shard: "raise", or "skip" (left out, so the
+            sheet may show fewer; the count goes to stderr).
 
     Returns:
         The PNG path; its size is `sheet_size(shown, (W, H), tile_width, columns)`.
 
     Raises:
         FileNotFoundError: no shards or no models folder. ValueError: unknown split,
-            n < 1, or an empty dataset. synthgen.dataset.shards.ShardError: a corrupt shard.
+            n < 1, or an empty dataset. synthgen.dataset.shards.ShardError: under on_error
+            "raise", a corrupt shard or (SampleError) a bad sample, naming shard, key and member.
     """
     from PIL import Image, ImageDraw
+
+    from synthgen.dataset.shards import SkippedSamples
+
+    skipped = SkippedSamples(on_error)
 
     if n < 1:
         raise ValueError(f"n: {n} (expected at least 1 sample)")
@@ -217,7 +237,9 @@ def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, spl
     models_info = load_models_info(root)
     shards = dataset_shards(root, split)
     tiles = [(entry, sample, draw_tile(sample, models_info, tile_width)) for entry, sample in
-             _chosen_samples(shards, n, pick)]  # fmt: skip
+             _chosen_samples(shards, n, pick, skipped)]  # fmt: skip
+    if skipped:
+        print(f"synthgen preview: {skipped.summary()}", file=sys.stderr)
     if not tiles:
         raise ValueError(f"{root}: no samples" + (f" in split {split!r}" if split else ""))
     image_h, image_w = tiles[0][1]["image"].shape[:2]

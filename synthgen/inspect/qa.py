@@ -549,7 +549,7 @@ def _check_sample(
     try:
         sample = decode_sample(members, source=f"{rel}:{key}", key=key)
     except ShardError as exc:
-        report.add("decode", str(exc), rel, key)
+        report.add("decode", str(exc), rel, key, getattr(exc, "instance", None))
         return
     cam = config.camera
     height, width = sample["image"].shape[:2]
@@ -728,7 +728,7 @@ def _check_foreign_sample(
     try:
         sample = decode_sample(members, source=f"{rel}:{key}", key=key)
     except ShardError as exc:
-        report.add("decode", str(exc), rel, key)
+        report.add("decode", str(exc), rel, key, getattr(exc, "instance", None))
         return
     height, width = sample["image"].shape[:2]
     camera = json.loads(members["camera.json"])
@@ -917,10 +917,17 @@ def _check_config(manifest: dict[str, Any], report: CheckReport) -> SceneConfig 
 
 
 def _shard_samples(path: Path, rel: str, report: CheckReport) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """The samples of one shard; a ShardError ends the shard with a `decode` failure."""
-    from synthgen.dataset.shards import ShardError, iter_shard
+    """The samples of one shard. A bad sample (a link, an unsafe name, an oversize member: a
+    SampleError) is a `decode` failure and left out; any other ShardError (a corrupt or
+    truncated tar) ends the shard with a `decode` failure and is raised."""
+    from synthgen.dataset.shards import SampleError, ShardError, iter_shard
 
-    samples = iter_shard(path)
+    def bad_sample(exc: ShardError) -> None:
+        if not isinstance(exc, SampleError):
+            raise exc
+        report.add("decode", f"{exc} (sample not checked)", rel, exc.key)
+
+    samples = iter_shard(path, bad_sample)
     while True:
         try:
             item = next(samples)

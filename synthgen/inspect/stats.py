@@ -28,6 +28,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -82,7 +83,7 @@ def _json_member(members: dict[str, bytes], member: str, where: str, required: b
         return None
     try:
         return json.loads(members[member])
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:
         raise ShardError(f"{where}: {member}: not valid JSON ({exc})") from exc
 
 
@@ -123,8 +124,12 @@ def _instance_brightness(members: dict[str, bytes], n: int, where: str) -> tuple
         with Image.open(io.BytesIO(rgb)) as im:
             image = np.asarray(im.convert("RGB"), dtype=np.uint8)
         rles = bop_io.rles_from_bop(raw)
+        for r in rles:  # before decoding: a hostile size would allocate H * W first
+            size = r.get("size") if isinstance(r, dict) else None
+            if size != list(image.shape[:2]):
+                raise ValueError(f"RLE size {size!r}, the image is {list(image.shape[:2])}")
         masks = [bop_io.rle_to_mask(r) for r in rles]
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, TypeError, OverflowError) as exc:
         raise ShardError(f"{where}: rgb or mask_visib.json: {exc}") from exc
     if len(masks) != n or any(m.shape != image.shape[:2] for m in masks):
         raise ShardError(f"{where}: mask_visib.json: {len(masks)} masks for {n} instances of a {image.shape} image")
@@ -132,7 +137,75 @@ def _instance_brightness(members: dict[str, bytes], n: int, where: str) -> tuple
     return [p[0] for p in pairs], [p[1] for p in pairs]
 
 
-def dataset_stats(dataset_dir: str | Path, split: str | None = None, brightness: bool = True) -> dict[str, Any]:
+def _sample_numbers(members: dict[str, bytes], where: str, key: str, brightness: bool) -> dict[str, Any]:
+    """One sample's rows for `dataset_stats` (lists per instance, and K and the projected origins).
+
+    Raises:
+        SampleError: naming the sample, member and field: a missing or malformed member, a
+            NaN or non-rotation pose, instance counts that disagree. Never KeyError or TypeError.
+    """
+    from synthgen.dataset.shards import SampleError, ShardError, pose_problem
+
+    def load(member: str, expected: type, required: bool = True) -> Any:
+        try:
+            value = _json_member(members, member, where, required)
+        except ShardError as exc:
+            raise SampleError(str(exc), where, key, member) from exc
+        if value is not None and not isinstance(value, expected):
+            raise SampleError(f"{where}: {member}: expected a JSON {expected.__name__}, got {type(value).__name__}",
+                              where, key, member)  # fmt: skip
+        return value
+
+    member, instance = "camera.json", None
+    try:
+        K, _ = bop_io.camera_from_bop(load("camera.json", dict))
+        gt, gt_info, ours = load("gt.json", list), load("gt_info.json", list), load("synthgen.json", dict, False)
+        if len(gt_info) != len(gt):
+            raise ValueError(f"gt_info.json has {len(gt_info)} instances, gt.json {len(gt)}")
+        member = "gt.json"
+        ids, Rs, ts = [], [], []
+        for i, g in enumerate(gt):
+            instance = i  # the except below names it
+            R, t = bop_io.pose_from_bop(g["cam_R_m2c"], g["cam_t_m2c"])
+            problem = pose_problem(R, t)
+            if problem:
+                raise ValueError(problem)
+            ids.append(int(g["obj_id"]))
+            Rs.append(R)
+            ts.append(t)
+        member, instance = "gt_info.json", None
+        visib = []
+        for i, info in enumerate(gt_info):
+            instance = i
+            visib.append(float(info.get("visib_fract", math.nan)))
+        member, instance = "synthgen.json", None
+        fractions = (ours or {}).get("in_view_fract")
+        if not isinstance(fractions, list) or len(fractions) != len(gt):
+            fractions = [math.nan] * len(gt)
+        in_view = [float(f) for f in fractions]
+        names = instance_class_names(ids, ours)
+    except SampleError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError) as exc:
+        why = f"no {exc.args[0]!r}" if isinstance(exc, KeyError) and exc.args else str(exc)
+        at = f"instance {instance}: " if instance is not None else ""
+        raise SampleError(f"{where}: {member}: {at}{why}", where, key, member, instance) from exc
+    with np.errstate(divide="ignore", invalid="ignore"):  # an origin at z = 0 has no projection
+        uv = project_points(np.array(ts, dtype=np.float64).reshape(-1, 3), K)  # model origins
+    if brightness:
+        try:
+            bright, clipped = _instance_brightness(members, len(gt), where)
+        except ShardError as exc:
+            raise SampleError(str(exc), where, key, "mask_visib.json") from exc
+    else:
+        bright, clipped = [math.nan] * len(gt), [math.nan] * len(gt)
+    return {"K": K, "R": Rs, "t": ts, "uv": uv, "ids": ids, "names": names, "visib": visib,
+            "in_view": in_view, "bright": bright, "clipped": clipped}  # fmt: skip
+
+
+def dataset_stats(
+    dataset_dir: str | Path, split: str | None = None, brightness: bool = True, on_error: str = "raise"
+) -> dict[str, Any]:
     """The per-instance and per-image numbers of a dataset (all splits, or one).
 
     Args:
@@ -140,6 +213,8 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None, brightness:
         split: one split, or None for all.
         brightness: decode every image and visible mask for the object brightness
             figures (else they are NaN and only JSON members are read).
+        on_error: a bad sample or corrupt shard: "raise", or "skip" (left out and counted
+            in "skipped").
 
     Returns:
         A dict; per-instance arrays are (N,) float64 in instance order (shard order, then
@@ -164,13 +239,18 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None, brightness:
             "brightness": brightness_summary of the two (the median brightness and the
                 90th percentile of the clipped share),
             "exposure": the config's exposure section as recorded, or None (rendered before
-                the exposure model, or not by synthgen).
+                the exposure model, or not by synthgen),
+            "skipped": the SkippedSamples of on_error "skip" (falsy when none was).
 
     Raises:
         FileNotFoundError, ValueError: see synthgen.dataset.manifest.dataset_shards.
-        synthgen.dataset.shards.ShardError: a corrupt shard or a sample missing a member.
+        synthgen.dataset.shards.ShardError: under on_error "raise", a corrupt shard, or
+            (SampleError) a sample with a missing or malformed member, naming shard, key
+            and member.
     """
-    from synthgen.dataset.shards import ShardError, iter_shard
+    from synthgen.dataset.shards import SampleError, SkippedSamples, iter_shard
+
+    skipped = SkippedSamples(on_error)
 
     shards = dataset_shards(dataset_dir, split)
     keys, per_image = [], []
@@ -179,41 +259,24 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None, brightness:
     t_all, R_all, K_all, uv_all, visib, in_view = [], [], [], [], [], []
     bright, clipped = [], []
     for entry in shards:
-        for key, members in iter_shard(entry.path):
-            where = f"{entry.path}:{key}"
-
-            def load(member: str, required: bool = True, members: dict = members, where: str = where) -> Any:
-                return _json_member(members, member, where, required)
-
-            K, _ = bop_io.camera_from_bop(load("camera.json"))
-            gt, gt_info, ours = load("gt.json"), load("gt_info.json"), load("synthgen.json", required=False)
-            if len(gt_info) != len(gt):
-                raise ShardError(f"{where}: gt_info.json has {len(gt_info)} instances, gt.json {len(gt)}")
-            ids = [int(g["obj_id"]) for g in gt]
-            fractions = (ours or {}).get("in_view_fract")
-            if not isinstance(fractions, list) or len(fractions) != len(gt):
-                fractions = [math.nan] * len(gt)
-            ts = []
-            for g, info, fraction in zip(gt, gt_info, fractions, strict=True):
-                R, t = bop_io.pose_from_bop(g["cam_R_m2c"], g["cam_t_m2c"])
-                R_all.append(R)
-                ts.append(t)
-                K_all.append(K)
-                visib.append(float(info.get("visib_fract", math.nan)))
-                in_view.append(float(fraction))
-            with np.errstate(divide="ignore", invalid="ignore"):  # an origin at z = 0 has no projection
-                uv_all.append(project_points(np.array(ts, dtype=np.float64).reshape(-1, 3), K))  # model origins
-            t_all += ts
-            if brightness:
-                b, c = _instance_brightness(members, len(gt), where)
-            else:
-                b, c = [math.nan] * len(gt), [math.nan] * len(gt)
-            bright += b
-            clipped += c
-            names += instance_class_names(ids, ours)
-            obj_ids += ids
+        for key, members in iter_shard(entry.path, skipped.handle):
+            try:
+                row = _sample_numbers(members, f"{entry.path}:{key}", key, brightness)
+            except SampleError as exc:
+                skipped.handle(exc)
+                continue
+            R_all += row["R"]
+            t_all += row["t"]
+            K_all += [row["K"]] * len(row["t"])
+            uv_all.append(row["uv"])
+            visib += row["visib"]
+            in_view += row["in_view"]
+            bright += row["bright"]
+            clipped += row["clipped"]
+            names += row["names"]
+            obj_ids += row["ids"]
             keys.append(key)
-            per_image.append(len(gt))
+            per_image.append(len(row["t"]))
 
     n = len(t_all)
     t = np.array(t_all, dtype=np.float64).reshape(n, 3)
@@ -233,11 +296,12 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None, brightness:
         class_counts.setdefault(name, 0)
     for name in names:
         class_counts[name] += 1
-    pose = manifest.get("config", {}).get("pose", {}) or {}
+    config = manifest.get("config") or {}  # None for a dataset imported from BOP
+    pose = config.get("pose", {}) or {}
     z_range = pose.get("z")
-    count = manifest.get("config", {}).get("objects", {}).get("count")
+    count = (config.get("objects") or {}).get("count")
     bright_a, clipped_a = np.array(bright, dtype=np.float64), np.array(clipped, dtype=np.float64)
-    exposure = manifest.get("config", {}).get("exposure")
+    exposure = config.get("exposure")
     return {
         "images": len(keys),
         "instances": n,
@@ -262,6 +326,7 @@ def dataset_stats(dataset_dir: str | Path, split: str | None = None, brightness:
         "clipped_share": clipped_a,
         "brightness": brightness_summary(bright_a, clipped_a),
         "exposure": exposure if isinstance(exposure, dict) else None,
+        "skipped": skipped,
     }
 
 
@@ -689,6 +754,9 @@ def stats_summary(stats: dict[str, Any]) -> dict[str, Any]:
         "instances": stats["instances"],
         "class_counts": stats["class_counts"],
         "exposure": stats["exposure"],
+        "skipped": {"samples": skipped.samples, "shards": skipped.shards}
+        if (skipped := stats.get("skipped"))
+        else None,
         "brightness": {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in b.items()},
         "brightness_target": list(BRIGHTNESS_TARGET),
         "clipped_share_p90_target": CLIPPED_P90_TARGET,
@@ -701,20 +769,25 @@ def stats_summary(stats: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def write_stats(dataset_dir: str | Path, out_png: str | Path, split: str | None = None) -> Path:
+def write_stats(
+    dataset_dir: str | Path, out_png: str | Path, split: str | None = None, on_error: str = "raise"
+) -> Path:
     """Write the dataset's statistics (see the module docstring) as one PNG of panels, and
     their figures (`stats_summary`) beside it as JSON (the PNG's path with suffix .json).
 
     Returns:
         The PNG path; the sheet is COLUMNS panels of PANEL_SIZE wide, below a header of
-        HEADER_HEIGHT px: (3 * 440, 34 + 4 * 300) for the eleven panels.
+        HEADER_HEIGHT px: (3 * 440, 34 + 4 * 300) for the eleven panels. Under on_error
+        "skip" the count of skipped samples goes to stderr.
 
     Raises:
         as `dataset_stats`.
     """
     from PIL import Image, ImageDraw
 
-    stats = dataset_stats(dataset_dir, split)
+    stats = dataset_stats(dataset_dir, split, on_error=on_error)
+    if stats["skipped"]:
+        print(f"synthgen stats: {stats['skipped'].summary()}", file=sys.stderr)
     panels = _panels(stats)
     rows = math.ceil(len(panels) / COLUMNS)
     sheet = Image.new("RGB", (COLUMNS * PANEL_SIZE[0], HEADER_HEIGHT + rows * PANEL_SIZE[1]), (255, 255, 255))
