@@ -243,7 +243,7 @@ HOSTILE_MEMBERS = {
     "RLE counts not H*W": ("mask_visib.json", json_edit(short_counts), r"mask_visib\.json: instance 0: RLE counts sum"),
     "NaN translation": ("gt.json", json_edit(nan_pose), r"gt\.json: instance 0: .*non-finite"),
     "scaled rotation": ("gt.json", json_edit(scaled_rotation), r"gt\.json: instance 0: cam_R_m2c .* is not a rotation"),
-    "mirrored rotation": ("gt.json", json_edit(mirrored_rotation), r"instance 0: cam_R_m2c .* not a rotation .*det -1"),
+    "mirrored rotation": ("gt.json", json_edit(mirrored_rotation), r"gt\.json: instance 0: .* not a rotation .*det -1"),
     "zero depth_scale": (
         "camera.json", json_edit(lambda c: {**c, "depth_scale": 0.0}), r"camera\.json: depth_scale 0\.0: expected a"
     ),
@@ -409,3 +409,13 @@ def test_random_bytes_raise_only_our_errors(tmp_path, blob):
     path = tmp_path / "random.tar"
     path.write_bytes(blob)
     read_everything(path)
+
+
+def test_train_on_error_option_reaches_the_shard_stream(dataset, monkeypatch):
+    from train.__main__ import _parser, _training_data
+    from train.data import ON_ERROR_ENV, ShardStream
+
+    monkeypatch.setenv(ON_ERROR_ENV, "raise")  # restored after the test, whatever the option sets
+    args = _parser().parse_args(["ppn", "--data", str(dataset), "--out", "run", "--on-error", "skip"])
+    _training_data(args)
+    assert ShardStream(dataset, rank=0, world_size=1).on_error == "skip"

@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -202,6 +203,9 @@ def _parser() -> argparse.ArgumentParser:
         t = sub.add_parser(spec.name, help=spec.summary)
         source = t.add_mutually_exclusive_group(required=True)
         source.add_argument("--data", help="training shards: a dataset folder (its train split) or URLs")
+        t.add_argument("--on-error", choices=("raise", "skip"), default=None,
+                       help="a bad sample or corrupt shard in --data/--val: stop naming shard, key and member "
+                       "(raise, the default) or leave it out and log the count each epoch (skip)")  # fmt: skip
         source.add_argument("--online", metavar="SCENE.yaml",
                             help="render the training samples while training from this scene file, on the "
                             "`synthgen render` path (no dataset on disk; --val still reads shards)")  # fmt: skip
@@ -310,9 +314,11 @@ def _training_data(args: argparse.Namespace) -> Any:
     Raises:
         RunError: an --online-* option or --cache without --online, or a negative count.
     """
-    from train.data import OnlineSource
+    from train.data import ON_ERROR_ENV, OnlineSource
     from train.run_folder import RunError
 
+    if args.on_error is not None:  # the environment reaches every ShardStream the run builds, workers included
+        os.environ[ON_ERROR_ENV] = args.on_error
     online_only = {"--online-renderer": args.online_renderer != "mitsuba", "--online-reuse": args.online_reuse != 0,
                    "--online-images": args.online_images is not None, "--cache": args.cache is not None}  # fmt: skip
     if args.online is None:
