@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from synthgen.assets.measure import bounding_box, mesh_diameter, sample_model_points
-from synthgen.assets.mesh import AssetMesh
+from synthgen.assets.mesh import AssetMesh, MeshFileNotFoundError, MeshInputError
 from synthgen.assets.registry import UNITS_TO_METRES, builtin_meta_dir, write_metadata
 from synthgen.core.colour import linear_to_srgb_u8, srgb_to_linear
 from synthgen.core.files import atomic_open, fsync_dir, temp_path
@@ -63,6 +63,8 @@ from synthgen.core.files import atomic_open, fsync_dir, temp_path
 __all__ = [
     "SUPPORTED_SUFFIXES",
     "TABLETOP_DIAMETER_RANGE",
+    "MeshFileNotFoundError",
+    "MeshInputError",
     "import_mesh",
     "known_classes",
     "read_mesh_file",
@@ -104,6 +106,69 @@ class _SourceUnits:
 def _image_rgb(image: Any) -> np.ndarray:
     """A PIL image (any mode) -> (H, W, 3) uint8, alpha dropped."""
     return np.asarray(image.convert("RGB"), dtype=np.uint8)
+
+
+def _read_texture(tex_path: Path, mesh_path: Path) -> np.ndarray | None:
+    """A texture file -> (H, W, 3) uint8, or None with a warning when it is not an image."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(tex_path) as image:
+            return _image_rgb(image)
+    except (OSError, UnidentifiedImageError, ValueError) as exc:  # PIL: truncated or not an image
+        log.warning(
+            "%s: texture %s is not a readable image (%s); importing without the texture "
+            "(replace the image and import again to keep it)",
+            mesh_path,
+            tex_path,
+            _first_line(exc),
+        )
+        return None
+
+
+def _warn_unreadable_obj_textures(path: Path) -> None:
+    """Warn about each MTL or map_Kd image an OBJ names that is missing or not an image.
+
+    trimesh imports such an OBJ silently without the texture (Kd colour or grey), so
+    the user would only find out from grey renders.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    mtl_names = []
+    with open(path, "rb") as fh:
+        for raw in fh:
+            if raw.startswith(b"mtllib"):
+                mtl_names += raw.decode("utf-8", "replace").split()[1:]
+    for mtl_name in mtl_names:
+        mtl = path.parent / mtl_name
+        if not mtl.is_file():
+            log.warning(
+                "%s: material library %s not found beside it; importing without its colours and textures",
+                path,
+                mtl,
+            )
+            continue
+        for line in mtl.read_text(errors="replace").splitlines():
+            tok = line.split()
+            if len(tok) < 2 or tok[0] != "map_Kd":
+                continue
+            image_path = mtl.parent / tok[-1]  # options (-s, -o ...) come before the file name
+            why = "not found" if not image_path.is_file() else None
+            if why is None:
+                try:
+                    with Image.open(image_path) as image:
+                        image.load()
+                except (OSError, UnidentifiedImageError, ValueError) as exc:
+                    why = f"not a readable image ({_first_line(exc)})"
+            if why is not None:
+                log.warning(
+                    "%s: texture %s (map_Kd in %s) %s; importing without the texture "
+                    "(put the image there and import again to keep it)",
+                    path,
+                    image_path,
+                    mtl.name,
+                    why,
+                )
 
 
 def _sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -156,7 +221,9 @@ def _merge_parts(parts: list[_Part], path: Path) -> AssetMesh:
     """Concatenate parts into one AssetMesh (still in source units); see module doc."""
     parts = [p for p in parts if len(p.faces)]
     if not parts:
-        raise ValueError(f"{path}: no triangles found (expected at least one mesh with faces)")
+        raise MeshInputError(
+            f"{path}: no triangles found (an empty file, a point cloud or lines): export the mesh with its faces"
+        )
     offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
     vertices = np.concatenate([p.vertices for p in parts])
     faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets[:-1], strict=True)])
@@ -200,7 +267,8 @@ def _trimesh_part(geom: Any, transform: np.ndarray, linear_colors: bool) -> _Par
     from trimesh.visual.material import PBRMaterial
 
     rot, shift = transform[:3, :3], transform[:3, 3]
-    vertices = np.asarray(geom.vertices, dtype=np.float64) @ rot.T + shift
+    with np.errstate(invalid="ignore", over="ignore"):  # inf vertices: _check_finite names them
+        vertices = np.asarray(geom.vertices, dtype=np.float64) @ rot.T + shift
     faces = np.asarray(geom.faces, dtype=np.int64).reshape(-1, 3)
     if np.linalg.det(rot) < 0:  # a mirroring transform turns the winding inside out
         faces = faces[:, ::-1]
@@ -239,10 +307,15 @@ def _read_trimesh_file(path: Path) -> list[_Part]:
     """OBJ (+MTL), GLB and glTF through trimesh, vertices kept as stored (no merging)."""
     import trimesh
 
+    if path.suffix.lower() == ".obj":
+        _warn_unreadable_obj_textures(path)
     try:
         loaded = trimesh.load(str(path), process=False)
     except Exception as exc:  # trimesh raises many kinds for a malformed file
-        raise ValueError(f"{path}: could not read it as {path.suffix.lower()}: {exc}") from exc
+        raise MeshInputError(
+            f"{path}: could not read it as {path.suffix.lower()} ({type(exc).__name__}: {_first_line(exc)}); "
+            "the file is damaged or of another format: export it again"
+        ) from exc
     linear = path.suffix.lower() in (".glb", ".gltf")
     if isinstance(loaded, trimesh.Trimesh):
         return [_trimesh_part(loaded, np.eye(4), linear)]
@@ -262,7 +335,7 @@ def _ply_header(path: Path) -> tuple[bool, str | None]:
     head = path.read_bytes()[:65536]
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
-        raise ValueError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
+        raise MeshInputError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
     element, face_texcoord, texture = None, False, None
     for line in head[:end].decode("ascii", "replace").splitlines():
         tok = line.split()
@@ -284,7 +357,6 @@ def _read_ply_file(path: Path) -> list[_Part]:
     vertices along the seams (trimesh's loader does it).
     """
     import trimesh
-    from PIL import Image
     from trimesh.exchange.ply import load_ply
 
     face_texcoord, texture_name = _ply_header(path)
@@ -292,9 +364,14 @@ def _read_ply_file(path: Path) -> list[_Part]:
     if texture_name:
         tex_path = path.parent / texture_name
         if tex_path.is_file():
-            texture = _image_rgb(Image.open(tex_path))
+            texture = _read_texture(tex_path, path)
         else:
-            log.warning("%s: TextureFile %s not found beside it; importing without the texture", path, tex_path)
+            log.warning(
+                "%s: TextureFile %s not found beside it; importing without the texture "
+                "(put the image there and import again to keep it)",
+                path,
+                tex_path,
+            )
     try:
         if face_texcoord:
             geom = trimesh.load(str(path), process=False)
@@ -306,7 +383,10 @@ def _read_ply_file(path: Path) -> list[_Part]:
         with open(path, "rb") as fh:
             kw = load_ply(fh, resolver=None, fix_texture=False, skip_materials=True)
     except Exception as exc:  # trimesh raises many kinds for a malformed file
-        raise ValueError(f"{path}: could not read it as PLY: {exc}") from exc
+        raise MeshInputError(
+            f"{path}: could not read it as PLY ({type(exc).__name__}: {_first_line(exc)}); "
+            "the file is truncated or damaged: export it again"
+        ) from exc
     vertices = np.asarray(kw.get("vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
     polygons = np.asarray(kw.get("faces", np.zeros((0, 3))), dtype=np.int64)
     polygons = polygons.reshape(-1, 3) if polygons.size == 0 else polygons
@@ -481,12 +561,12 @@ def _usd_mesh_parts(prim: Any, xform_cache: Any, time: Any, path: Path) -> list[
     indices = np.asarray(indices, dtype=np.int64)
     where = f"{path}: {prim.GetPath()}"
     if counts.sum() != len(indices):
-        raise ValueError(
+        raise MeshInputError(
             f"{where}: faceVertexCounts sum to {counts.sum()} but there are {len(indices)} "
             "faceVertexIndices (expected equal)"
         )
     if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
-        raise ValueError(f"{where}: faceVertexIndices outside 0..{len(points) - 1}")
+        raise MeshInputError(f"{where}: faceVertexIndices outside 0..{len(points) - 1}")
     matrix = np.asarray(xform_cache.GetLocalToWorldTransform(prim), dtype=np.float64)  # row-vector convention
     world = points @ matrix[:3, :3] + matrix[3, :3]
     # Fan-triangulate every polygon, keeping corner ids so corner primvars follow.
@@ -576,12 +656,14 @@ def _read_usd_file(path: Path) -> tuple[list[_Part], float | None]:
     try:
         stage = Usd.Stage.Open(str(path))
     except Tf.ErrorException as exc:
-        raise ValueError(f"{path}: could not open it as a USD stage: {exc}") from exc
+        raise MeshInputError(
+            f"{path}: could not open it as a USD stage ({_first_line(exc)}); the file is damaged or of another format"
+        ) from exc
     if stage is None:
-        raise ValueError(f"{path}: could not open it as a USD stage")
+        raise MeshInputError(f"{path}: could not open it as a USD stage (damaged or of another format)")
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) if UsdGeom.StageHasAuthoredMetersPerUnit(stage) else None
     if mpu is not None and not mpu > 0:
-        raise ValueError(f"{path}: metersPerUnit {mpu} (expected a positive number)")
+        raise MeshInputError(f"{path}: metersPerUnit {mpu} (expected a positive number)")
     time = Usd.TimeCode.EarliestTime()  # the default value, else the first time sample
     xform_cache = UsdGeom.XformCache(time)
     chosen = []
@@ -611,15 +693,104 @@ def _unit_scale(units: str, path: Path) -> float:
     return UNITS_TO_METRES[units]
 
 
+_FORMAT_OF_SUFFIX = {
+    ".obj": ("obj",),
+    ".ply": ("ply",),
+    ".glb": ("glb",),
+    ".gltf": ("gltf",),
+    ".usd": ("usda", "usdc"),
+    ".usda": ("usda",),
+    ".usdc": ("usdc",),
+    ".usdz": ("usdz",),
+}
+_FORMAT_NAMES = {
+    "obj": "an OBJ (.obj)",
+    "ply": "a PLY (.ply)",
+    "glb": "a binary glTF (.glb)",
+    "gltf": "a glTF JSON (.gltf)",
+    "usda": "a USD text layer (.usda)",
+    "usdc": "a USD crate (.usdc)",
+    "usdz": "a zip archive (.usdz, or another zip)",
+    "stl": "an STL (.stl, not supported)",
+    "fbx": "an FBX (.fbx, not supported)",
+    "binary": "binary data",
+}
+_OBJ_KEYWORDS = (b"v", b"vt", b"vn", b"f", b"o", b"g", b"s", b"usemtl", b"mtllib", b"l", b"p")
+
+
+def _first_line(exc: BaseException) -> str:
+    """An exception's message, first non-empty line only (USD and trimesh write pages)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[0][:200] if lines else type(exc).__name__
+
+
+def _sniff_format(path: Path) -> str | None:
+    """What the first bytes of a file say it is (a key of _FORMAT_NAMES), or None.
+
+    Magic numbers: 'ply', 'glTF', 'PXR-USDC', '#usda', zip's 'PK\\x03\\x04', FBX's
+    'Kaydara FBX Binary'; STL by 'solid ... facet' or by its binary size rule
+    (84 + 50 bytes per triangle); JSON by '{'; OBJ by its line keywords. Text that is
+    none of these, or an empty file, is None (the reader decides).
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    magic = {b"ply": "ply", b"glTF": "glb", b"PXR-USDC": "usdc", b"#usda": "usda", b"PK\x03\x04": "usdz"}
+    for prefix, fmt in magic.items():
+        if head.startswith(prefix):
+            return fmt
+    if head.startswith(b"Kaydara FBX Binary"):
+        return "fbx"
+    if len(head) >= 84 and size == 84 + 50 * int.from_bytes(head[80:84], "little"):
+        return "stl"
+    text = head.lstrip()
+    if text.startswith(b"solid") and b"facet" in head:
+        return "stl"
+    if text.startswith(b"{"):
+        return "gltf"
+    if b"\x00" in head:
+        return "binary"
+    words = [line.split()[0] for line in head.splitlines()[:-1] if line.split() and not line.startswith(b"#")]
+    if words and all(w in _OBJ_KEYWORDS for w in words[:20]):
+        return "obj"
+    return None
+
+
 def _check_source(path: Path) -> Path:
+    """The mesh file exists, has a supported suffix and content that matches it.
+
+    Raises:
+        MeshFileNotFoundError: no such file.
+        MeshInputError: unsupported suffix, or the content is of another format (or
+            binary where text is expected, or lacks the format's magic number).
+    """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: mesh file not found (check the path)")
-    if path.suffix.lower() not in SUPPORTED_SUFFIXES:
-        raise ValueError(
-            f"{path}: unsupported mesh format {path.suffix!r} (supported: {', '.join(SUPPORTED_SUFFIXES)})"
+        raise MeshFileNotFoundError(f"{path}: mesh file not found (check the path)")
+    suffix = path.suffix.lower()
+    if suffix not in SUPPORTED_SUFFIXES:
+        raise MeshInputError(
+            f"{path}: unsupported mesh format {path.suffix!r} (supported: {', '.join(SUPPORTED_SUFFIXES)}); "
+            "convert it, e.g. to .ply or .obj with MeshLab, Blender or trimesh"
         )
-    return path
+    found, expected = _sniff_format(path), _FORMAT_OF_SUFFIX[suffix]
+    if found in expected:
+        return path
+    if found in (None, "binary") and expected[0] in ("ply", "glb", "usdc", "usdz"):
+        raise MeshInputError(
+            f"{path}: not {_FORMAT_NAMES[expected[0]]} file (it lacks the format's magic number): "
+            "the file is damaged or of another format; export it again"
+        )
+    if found is None:
+        return path  # text the sniffer does not know: the reader decides
+    if found == "binary":
+        raise MeshInputError(
+            f"{path}: binary content, but {suffix} is a text format: the file is damaged or of another "
+            "format; export it again"
+        )
+    right = next((sfx for sfx, fmts in _FORMAT_OF_SUFFIX.items() if fmts == (found,)), None)
+    fix = f"rename it to {path.stem}{right}" if right else "convert it to one of " + ", ".join(SUPPORTED_SUFFIXES)
+    raise MeshInputError(f"{path}: the content is {_FORMAT_NAMES[found]} file, not {suffix}: {fix}")
 
 
 def _read(path: Path, units: str) -> tuple[AssetMesh, _SourceUnits]:
@@ -641,7 +812,19 @@ def _read(path: Path, units: str) -> tuple[AssetMesh, _SourceUnits]:
             log.warning("%s: stage metersPerUnit %g overrides --units %s", path, stage_mpu, units)
         source = _SourceUnits(stage_mpu, label, stage_mpu)
     mesh = _merge_parts(parts, path)
+    _check_finite(mesh, path)
     return mesh.transformed(scale=source.scale), source
+
+
+def _check_finite(mesh: AssetMesh, path: Path) -> None:
+    """Refuse NaN/inf vertices: dropping them would cut holes where the scan has its bug."""
+    finite = np.isfinite(mesh.vertices).all(axis=1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise MeshInputError(
+            f"{path}: {len(bad)} of {len(finite)} vertices have NaN or inf coordinates (first: vertex {bad[0]}); "
+            "fix or re-export the mesh (NaNs often come from a failed normalisation or unit conversion)"
+        )
 
 
 def read_mesh_file(path: Path | str, units: str = "m") -> AssetMesh:
@@ -658,8 +841,10 @@ def read_mesh_file(path: Path | str, units: str = "m") -> AssetMesh:
         recentred.
 
     Raises:
-        FileNotFoundError: the file does not exist.
-        ValueError: unsupported suffix, unknown units, unreadable or empty file.
+        MeshFileNotFoundError: the file does not exist.
+        MeshInputError: unsupported suffix, content of another format, unreadable or
+            empty file, NaN/inf vertices.
+        ValueError: unknown units.
     """
     return _read(Path(path), units)[0]
 
@@ -738,10 +923,13 @@ def _close_holes(mesh: AssetMesh, path: Path, max_hole_edges: int = 30) -> Asset
     welded_v, welded_f = mesh.vertices[first], inverse.reshape(-1)[mesh.faces]
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=welded_v, face_matrix=welded_f.astype(np.int32)))
+    if not ms.get_topological_measures()["is_mesh_two_manifold"]:
+        log.warning("%s: small holes not closed: the mesh has non-manifold edges or vertices", path)
+        return mesh
     try:
         ms.meshing_close_holes(maxholesize=max_hole_edges, selfintersection=False)
-    except pymeshlab.PyMeshLabException as exc:  # e.g. non-manifold input
-        log.warning("%s: holes not closed (%s)", path, str(exc).splitlines()[0])
+    except pymeshlab.PyMeshLabException as exc:
+        log.warning("%s: small holes not closed (%s)", path, _first_line(exc))
         return mesh
     out_v = ms.current_mesh().vertex_matrix()
     out_f = np.asarray(ms.current_mesh().face_matrix(), dtype=np.int64)
@@ -752,6 +940,12 @@ def _close_holes(mesh: AssetMesh, path: Path, max_hole_edges: int = 30) -> Asset
     if len(out_f) == m:
         return mesh
     new_faces = first[out_f[m:]]
+    log.warning(
+        "%s: repaired: closed holes of up to %d edges with %d patch faces (--no-clean keeps them open)",
+        path,
+        max_hole_edges,
+        len(new_faces),
+    )
     return AssetMesh(
         mesh.vertices,
         np.concatenate([mesh.faces, new_faces]),
@@ -773,9 +967,17 @@ def _clean(mesh: AssetMesh, path: Path) -> AssetMesh:
     ms.meshing_remove_duplicate_faces()
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
+    n_before = len(mesh.faces)
     mesh = _from_pymeshlab(ms, mesh)
+    if len(mesh.faces) < n_before and len(mesh.faces):
+        log.warning(
+            "%s: repaired: removed %d duplicate or zero-area faces of %d", path, n_before - len(mesh.faces), n_before
+        )
     if not len(mesh.faces):
-        raise ValueError(f"{path}: no faces left after removing duplicate and zero-area faces (the mesh is degenerate)")
+        raise MeshInputError(
+            f"{path}: no faces left after removing duplicate and zero-area faces "
+            "(every face is degenerate): export the mesh again"
+        )
     return _close_holes(mesh, path)
 
 
@@ -824,9 +1026,9 @@ def _check_tabletop(diameter_m: float, path: Path, source: _SourceUnits) -> None
             f"{_num(diameter_m)} m is not a tabletop object ({expected}; metersPerUnit overrides --units)"
         )
         if best is None:
-            raise ValueError(f"{head}; no metersPerUnit among 1, 0.01, 0.001 fits: check the file's scale")
+            raise MeshInputError(f"{head}; no metersPerUnit among 1, 0.01, 0.001 fits: check the file's scale")
         mpu = UNITS_TO_METRES[best]
-        raise ValueError(
+        raise MeshInputError(
             f"{head}; fix the stage's metersPerUnit, e.g. {mpu:g} ({best}) would give {_num(fits[best])} m"
         )
     in_metres = f"{_num(diameter_m)} m, " if source.label != "m" else ""
@@ -835,18 +1037,75 @@ def _check_tabletop(diameter_m: float, path: Path, source: _SourceUnits) -> None
         f"is not a tabletop object ({in_metres}{expected})"
     )
     if best is None:
-        raise ValueError(
-            f"{head}; no unit among {', '.join(UNITS_TO_METRES)} brings it into range: check the file's scale"
+        raise MeshInputError(
+            f"{head}; no --units among {', '.join(UNITS_TO_METRES)} brings it into range: check the file's scale"
         )
-    raise ValueError(f"{head}; did you mean --units {best} ({_num(fits[best])} m)?")
+    raise MeshInputError(f"{head}; did you mean --units {best} ({_num(fits[best])} m)?")
 
 
-def _warn_if_open(mesh: AssetMesh, path: Path) -> None:
+def _check_surface(mesh: AssetMesh, path: Path) -> None:
+    """Refuse a mesh whose faces all have zero area (also with clean=False)."""
+    v = mesh.vertices[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    if not (area > 0).any():
+        raise MeshInputError(
+            f"{path}: all {len(area)} faces have zero area (degenerate: collinear or repeated vertices); "
+            "export the mesh again"
+        )
+
+
+def _check_closed(mesh: AssetMesh, path: Path, name: str) -> None:
+    """Accept an open or non-manifold mesh with a warning when the pipeline can use it; else refuse.
+
+    What is not repaired (holes over 30 edges, non-manifold edges) stays: a repair would
+    change the rendered surface (a big patch invents geometry, removing the faces at a
+    non-manifold edge deletes real geometry, and splitting its vertices is undone by
+    the welding every geometry user does). Such a mesh still works downstream:
+    silhouettes draw every triangle when the mesh is not closed (synthgen.core.silhouette,
+    closed=False, exact for open surfaces), and the pose sampler's exact collisions use
+    a closed stand-in (synthgen.assets.measure.collision_proxy: trimesh repair, else the
+    convex hull). That stand-in is built here, so a mesh it cannot make solid (a flat
+    sheet) is refused at import rather than failing in the first render.
+
+    Raises:
+        MeshInputError: no collision proxy can be built.
+    """
     import trimesh
 
+    from synthgen.assets.measure import CollisionMeshError, collision_proxy
+
     vertices, faces = mesh.welded()
-    if not trimesh.Trimesh(vertices, faces, process=False).is_watertight:
-        log.warning("%s: mesh is not watertight (holes remain); imported anyway", path)
+    tm = trimesh.Trimesh(vertices, faces, process=False)
+    with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's centre of mass of a flat mesh
+        if tm.is_volume:
+            return
+    edges = np.sort(tm.edges, axis=1)
+    _, uses = np.unique(edges, axis=0, return_counts=True)
+    open_edges, non_manifold = int((uses == 1).sum()), int((uses > 2).sum())
+    problems = [f"{open_edges} open (boundary) edges"] if open_edges else []
+    problems += [f"{non_manifold} non-manifold edges"] if non_manifold else []
+    try:
+        with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's centre of mass of a flat mesh
+            proxy = collision_proxy(vertices, faces, name)
+    except CollisionMeshError as exc:
+        raise MeshInputError(
+            f"{path}: the mesh encloses no volume (a flat sheet{': ' + ', '.join(problems) if problems else ''}; "
+            "not even its convex hull is a solid), so poses cannot be collision-checked: import a closed mesh"
+        ) from exc
+    problems = problems or ["inconsistently wound or inside-out faces"]
+    collisions = {
+        "mesh": "the mesh itself",
+        "repaired": "a trimesh-repaired copy (close the mesh, e.g. MeshLab 'Close Holes', to control the repair)",
+        "convex_hull": "its convex hull, which rejects some near placements (close the mesh, e.g. MeshLab "
+        "'Close Holes' / 'Repair non Manifold Edges', for tighter ones)",
+    }
+    log.warning(
+        "%s: mesh is not watertight (%s remain after cleaning); imported anyway: silhouettes are drawn "
+        "without back-face culling and exact collisions use %s",
+        path,
+        ", ".join(problems),
+        collisions[proxy.kind],
+    )
 
 
 def known_classes(folder: Path) -> dict[str, tuple[int | None, Path]]:
@@ -925,7 +1184,19 @@ def import_mesh(
     check -> measure diameter and bbox -> write NAME/mesh.ply (+ texture.png),
     NAME/model_points_{points}.npy (Poisson-disk) and NAME.yaml. Everything is written
     in a temporary folder inside INTO and renamed into place, so a failed import leaves
-    INTO as it was. An open (non-watertight) mesh only logs a warning.
+    INTO as it was.
+
+    Bad inputs: every problem with the file is a MeshInputError naming the file, what is
+    wrong and the fix (missing file, unsupported suffix, content of another format,
+    no faces, NaN/inf vertices, zero-area faces only, a size outside
+    TABLETOP_DIAMETER_RANGE, which names the --units that fits). Repairs log a warning:
+    small holes closed, duplicate and zero-area faces dropped (clean=True). A mesh left
+    open or non-manifold is imported with a warning when the pipeline can use it, and
+    refused when no solid collision stand-in exists (`_check_closed` says why). A
+    missing or unreadable texture (PLY TextureFile, OBJ map_Kd, also a missing MTL)
+    imports without the texture, with a warning naming the image: the geometry, which
+    annotations and collisions depend on, is intact, and the class can be imported
+    again once the image is restored.
 
     Args:
         path: the mesh file (SUPPORTED_SUFFIXES).
@@ -952,9 +1223,9 @@ def import_mesh(
         Path of the metadata file INTO/NAME.yaml.
 
     Raises:
-        FileNotFoundError: `path` does not exist.
-        ValueError: bad name, taken name or id, unsupported suffix, unknown units, empty
-            mesh, or a size outside 0.005..2 m (the message suggests the right --units).
+        MeshFileNotFoundError: `path` does not exist (a FileNotFoundError).
+        MeshInputError: the file cannot become an asset (see "Bad inputs"; a ValueError).
+        ValueError: bad name, taken name or id, unknown units.
     """
     _check_args(name, decimate, class_id, points)
     path = _check_source(Path(path))
@@ -974,6 +1245,7 @@ def import_mesh(
     cid = _choose_class_id(class_id, id_scope)
 
     mesh, source = _read(path, units)
+    _check_surface(mesh, path)
     _check_tabletop(mesh_diameter(mesh.vertices), path, source)  # fail fast, before cleaning
     if clean:
         mesh = _clean(mesh, path)
@@ -985,7 +1257,8 @@ def import_mesh(
     diameter = mesh_diameter(mesh.vertices)
     _check_tabletop(diameter, path, source)
     bbox_min, bbox_size = bounding_box(mesh.vertices)
-    _warn_if_open(mesh, path)
+    _check_surface(mesh, path)  # decimation can flatten a mesh too
+    _check_closed(mesh, path, name)
     model_points = sample_model_points(mesh, points)
 
     if source_note is None:

@@ -44,7 +44,8 @@ def mesh_diameter(vertices: np.ndarray) -> float:
     import trimesh
     from scipy.spatial.distance import pdist
 
-    hull = np.asarray(trimesh.PointCloud(np.asarray(vertices, dtype=np.float64)).convex_hull.vertices)
+    with np.errstate(invalid="ignore", divide="ignore"):  # trimesh's hull of a flat set divides by volume 0
+        hull = np.asarray(trimesh.PointCloud(np.asarray(vertices, dtype=np.float64)).convex_hull.vertices)
     if len(hull) <= _PDIST_MAX_HULL:
         return float(pdist(hull).max())
     centre = (hull.min(axis=0) + hull.max(axis=0)) / 2.0
@@ -203,7 +204,8 @@ def collision_proxy(vertices: np.ndarray, faces: np.ndarray, name: str) -> Colli
         log.warning("class %r: mesh is not manifold (or inside out); exact collisions use its repaired mesh", name)
         return CollisionProxy("repaired", np.asarray(tm.vertices), np.asarray(tm.faces), manifold)
     try:
-        hull = trimesh.convex.convex_hull(vertices)
+        with np.errstate(invalid="ignore", divide="ignore"):  # the hull of a flat mesh has volume 0
+            hull = trimesh.convex.convex_hull(vertices)
         manifold = _as_manifold(hull.vertices, hull.faces)
     except Exception as exc:
         manifold, reason = None, f"{type(exc).__name__}: {' '.join(str(exc).split())[:120]}"

@@ -15,7 +15,27 @@ import numpy as np
 
 from synthgen.core.files import atomic_open, write_bytes_atomic
 
-__all__ = ["AssetMesh", "load_asset_mesh", "read_ply", "save_asset_mesh", "write_ply"]
+__all__ = [
+    "AssetMesh",
+    "MeshFileNotFoundError",
+    "MeshInputError",
+    "load_asset_mesh",
+    "read_ply",
+    "save_asset_mesh",
+    "write_ply",
+]
+
+
+class MeshInputError(ValueError):
+    """A mesh file (or a texture it names) that cannot become an asset as it is.
+
+    The message names the file, what is wrong and the fix. A ValueError, so the CLI
+    reports it as a one-line error with exit status 2.
+    """
+
+
+class MeshFileNotFoundError(MeshInputError, FileNotFoundError):
+    """A mesh file, or a file it names (MTL, texture), does not exist."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,13 +178,37 @@ def read_ply(path: str | Path) -> AssetMesh:
     """Read a PLY written by `write_ply` (or any binary-LE / ASCII triangle PLY).
 
     Raises:
-        ValueError: naming the file when the header or the faces are not understood.
+        MeshFileNotFoundError: the file does not exist.
+        MeshInputError: naming the file when the header, the data or the faces are not
+            understood (not a PLY, truncated, polygons, non-finite vertices).
     """
     path = Path(path)
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as exc:
+        raise MeshFileNotFoundError(f"{path}: mesh file not found (check the path)") from exc
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
-        raise ValueError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
+        raise MeshInputError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
+    try:
+        mesh = _parse_ply(path, data, end)
+    except MeshInputError:
+        raise
+    except (ValueError, KeyError, IndexError) as exc:  # numpy's "buffer is smaller than requested size" and kin
+        raise MeshInputError(
+            f"{path}: PLY data does not match its header ({type(exc).__name__}: {exc}); "
+            "the file is truncated or damaged: export it again"
+        ) from exc
+    if not np.isfinite(mesh.vertices).all():
+        bad = np.flatnonzero(~np.isfinite(mesh.vertices).all(axis=1))
+        raise MeshInputError(
+            f"{path}: {len(bad)} vertices with NaN or inf coordinates (first: vertex {bad[0]}); export it again"
+        )
+    return mesh
+
+
+def _parse_ply(path: Path, data: bytes, end: int) -> AssetMesh:
+    """read_ply's body: parse the header and elements of `data`."""
     body_start = data.index(b"\n", end) + 1
     lines = data[:end].decode("ascii", "replace").splitlines()
     fmt, elements = None, []
@@ -179,7 +223,7 @@ def read_ply(path: str | Path) -> AssetMesh:
         elif tok[0] == "property":
             elements[-1][2].append(tok[1:])
     if fmt not in ("binary_little_endian", "ascii"):
-        raise ValueError(f"{path}: PLY format {fmt!r} not supported (expected binary_little_endian or ascii)")
+        raise MeshInputError(f"{path}: PLY format {fmt!r} not supported (expected binary_little_endian or ascii)")
     arrays: dict[str, np.ndarray] = {}
     faces = None
     if fmt == "ascii":
@@ -202,7 +246,7 @@ def read_ply(path: str | Path) -> AssetMesh:
                 dt = np.dtype([("n", count_t), ("idx", index_t, (3,))])
                 rec = np.frombuffer(data, dtype=dt, count=count, offset=offset)
                 if count and not np.all(rec["n"] == 3):
-                    raise ValueError(f"{path}: faces must be triangles (found polygons)")
+                    raise MeshInputError(f"{path}: faces must be triangles (found polygons)")
                 faces = rec["idx"].astype(np.int64)
             else:
                 dt = np.dtype([(p[1], _PLY_DTYPES[p[0]]) for p in props])
@@ -211,7 +255,7 @@ def read_ply(path: str | Path) -> AssetMesh:
                     arrays = {k: rec[k].astype(np.float64) for k in rec.dtype.names}
             offset += dt.itemsize * count
     if faces is None or "x" not in arrays:
-        raise ValueError(f"{path}: PLY has no vertex positions or no faces")
+        raise MeshInputError(f"{path}: PLY has no vertex positions or no faces")
     vertices = np.stack([arrays["x"], arrays["y"], arrays["z"]], axis=1)
     uv = None
     for un, vn in (("u", "v"), ("s", "t"), ("texture_u", "texture_v")):
@@ -244,8 +288,13 @@ def save_asset_mesh(folder: str | Path, mesh: AssetMesh) -> Path:
 
 
 def load_asset_mesh(ply_path: str | Path) -> AssetMesh:
-    """Read a mesh PLY and, when it names one, its texture PNG beside it."""
-    from PIL import Image
+    """Read a mesh PLY and, when it names one, its texture PNG beside it.
+
+    Raises:
+        MeshFileNotFoundError: the PLY or the texture it names is missing.
+        MeshInputError: the PLY is not readable (read_ply), or the texture is not an image.
+    """
+    from PIL import Image, UnidentifiedImageError
 
     ply_path = Path(ply_path)
     mesh = read_ply(ply_path)
@@ -254,7 +303,16 @@ def load_asset_mesh(ply_path: str | Path) -> AssetMesh:
         if line.startswith("comment TextureFile "):
             tex_path = ply_path.parent / line.split(" ", 2)[2].strip()
             if not tex_path.exists():
-                raise FileNotFoundError(f"{ply_path}: texture {tex_path} named in the PLY is missing")
-            tex = np.asarray(Image.open(tex_path).convert("RGB"))
+                raise MeshFileNotFoundError(
+                    f"{ply_path}: texture {tex_path} named in the PLY is missing (restore it, or re-import the class)"
+                )
+            try:
+                with Image.open(tex_path) as image:
+                    tex = np.asarray(image.convert("RGB"))
+            except (OSError, UnidentifiedImageError, ValueError) as exc:  # PIL: truncated or not an image
+                raise MeshInputError(
+                    f"{ply_path}: texture {tex_path} is not a readable image ({exc}); "
+                    "restore it, or re-import the class"
+                ) from exc
             return replace(mesh, texture=tex)
     return mesh
