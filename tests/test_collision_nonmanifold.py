@@ -160,17 +160,21 @@ def test_sphere_collision_still_works_and_builds_no_proxy():
     assert all("_collision_proxy" not in g.__dict__ for g in geometries.values())
 
 
-def test_render_stops_at_once_on_a_mesh_that_cannot_be_collision_tested(tmp_path):
+def test_render_stops_at_once_on_a_mesh_that_cannot_be_collision_tested(tmp_path, monkeypatch):
     import json
     from dataclasses import replace
     from pathlib import Path
 
+    from synthgen.assets import importer
     from synthgen.assets.importer import import_mesh
     from synthgen.dataset.pipeline import run_render
     from synthgen.scene.config import load_scene_config
 
     card = np.array([[0, 0, 0], [0.03, 0, 0], [0, 0.03, 0], [0.03, 0.03, 0]], dtype=np.float64)
     trimesh.Trimesh(card, [[0, 1, 2], [1, 3, 2]], process=False).export(tmp_path / "card.ply")
+    # `synthgen assets import` refuses a card now (no solid stand-in); an asset that never went
+    # through it (hand-written metadata, a BOP model) must still stop the render at once.
+    monkeypatch.setattr(importer, "_check_closed", lambda *args: None)
     import_mesh(tmp_path / "card.ply", "card", into=tmp_path / "user", clean=False, points=100)
     cfg = load_scene_config(Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml")
     cfg = replace(
