@@ -7,9 +7,10 @@ how many workers there are. Splits take whole shards (the first ones go to the f
 split). Each worker process owns one renderer (Blender's Python is not thread-safe).
 
 A shard is written under a temporary name and renamed when complete; the manifest
-(dataset.json) records it with its sha256 only after that. A killed run leaves at most
+(dataset.json) records it with its sha256 only after that. A killed run leaves
 temporary files, which the next identical command removes before it renders the
-missing shards. A lock file refuses a second concurrent run into the same folder.
+missing shards, and at most a shard per renderer renamed but not booked (Faults, below).
+A lock file refuses a second concurrent run into the same folder.
 A failed shard is retried (MAX_TRIES in all), except for errors that would recur on
 every try (NON_RETRYABLE: a class mesh that cannot be collision-tested), which stop the
 run at once.
@@ -19,12 +20,37 @@ the driver ends its renderer processes, books the complete shards, removes the p
 ones and marks the manifest "incomplete"; the same command resumes. A renderer process
 also dies with the driver when the driver is killed outright (SIGKILL, an out-of-memory
 kill: `exit_with_parent`), so no run leaves renderers behind.
+
+Faults (docs: "what happens when ..."):
+- A run killed outright (SIGKILL, a power cut) leaves temporary files, which the next run
+  removes, and perhaps a shard renamed into place that the manifest does not book yet. The
+  next run books such a shard only after reading it back whole (every sample decodes, the
+  keys are exactly the shard's) and only when it resumes this config's manifest; any other
+  shard file is rendered again and replaced. So no sample is lost or written twice.
+- A full disk (ENOSPC, EDQUOT, or EFBIG from a file size limit) stops the run at once with a
+  DiskFullError naming the file and the free bytes; the partial shard is removed and the
+  manifest stays the last whole one (written atomically); the same command resumes.
+- A renderer process that dies (a segfault, an out-of-memory kill) breaks the pool: a new one
+  is started. The shard the dead process was writing (found by the process id in its
+  temporary file name) counts a try; the other shards in flight run again without one.
+  A shard that fails MAX_TRIES times is named in the final error, the others are completed.
+
+Test hook: the environment variable SYNTHGEN_FAULT=ACTION:POINT:WHEN makes a renderer
+process fail at an exact point, for tests/test_faults.py; it is read once per process
+(`_worker_init`) and costs a dict lookup per sample when unset. ACTION is "kill" (SIGKILL
+the driver and this process: a run killed outright), "die" (SIGKILL this renderer process
+only) or "exit" (os._exit(70) of this renderer process). POINT is "render" (before a
+sample is rendered: the shard's temporary file holds the earlier samples), "write" (all
+samples added, before the shard is finished, fsynced and renamed) or "rename" (right after
+the rename, before the driver books the shard). WHEN is N (the Nth time this process
+reaches POINT) or sS (every time it reaches POINT in global shard S).
 """
 
 from __future__ import annotations
 
 import ctypes
 import dataclasses
+import errno
 import fcntl
 import hashlib
 import json
@@ -44,8 +70,9 @@ from pathlib import Path
 from typing import Any
 
 from synthgen.assets.measure import CollisionMeshError
-from synthgen.core.files import TEMP_GLOB
+from synthgen.core.files import TEMP_GLOB, write_json_atomic
 from synthgen.dataset.manifest import (
+    key_to_shard_path,
     manifest_path,
     new_manifest,
     read_manifest,
@@ -53,16 +80,19 @@ from synthgen.dataset.manifest import (
     shard_record,
     shard_relpath,
     write_key_to_shard,
-    write_manifest,
 )
 from synthgen.scene.config import SceneConfig
 
 __all__ = [
+    "DISK_FULL_ERRNOS",
+    "FAULT_ENV",
     "MAX_TRIES",
     "NON_RETRYABLE",
+    "DiskFullError",
     "RenderSummary",
     "ShardTask",
     "config_hash",
+    "disk_full_error",
     "exit_with_parent",
     "plan_shards",
     "render_sample",
@@ -76,8 +106,49 @@ MAX_TRIES = 3
 NON_RETRYABLE: tuple[type[BaseException], ...] = (CollisionMeshError,)  # they recur: the run stops at once
 
 
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)  # EFBIG: a file size limit (ulimit -f)
+FAULT_ENV = "SYNTHGEN_FAULT"  # the test hook (module docstring)
+
+
 class _StopRun(Exception):
     """A shard failed with a NON_RETRYABLE error: stop the run (the error is in summary.failed)."""
+
+
+class DiskFullError(RuntimeError):
+    """No space (or a file size limit) while writing a file of the run; the same command resumes."""
+
+
+class _RendererDied(RuntimeError):
+    """The renderer process writing a shard died (the driver's record of it, for summary.failed)."""
+
+
+def disk_full_error(path: str | Path, exc: OSError) -> DiskFullError:
+    """The DiskFullError for an OSError of DISK_FULL_ERRNOS while writing `path`: the file, free bytes, the way out."""
+    path = Path(path)
+    try:
+        stat = os.statvfs(path.parent)
+        free = f"{stat.f_bavail * stat.f_frsize} bytes free"
+    except OSError:
+        free = "free space unknown"
+    why = "a file size limit (ulimit -f) reached" if exc.errno == errno.EFBIG else exc.strerror or "no space"
+    return DiskFullError(f"disk full writing {path}: {free} ({why}); free space and rerun the same command to resume")
+
+
+@contextmanager
+def _disk_full_as_error(path: str | Path) -> Iterator[None]:
+    """Within the block an OSError of DISK_FULL_ERRNOS becomes the DiskFullError naming `path`."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in DISK_FULL_ERRNOS:
+            raise
+        raise disk_full_error(path, exc) from None
+
+
+def _write_json(path: Path, data: Any) -> None:
+    """write_json_atomic (the old file stays whole on failure), a full disk raised as DiskFullError."""
+    with _disk_full_as_error(path):
+        write_json_atomic(path, data)
 
 
 @dataclass(frozen=True)
@@ -102,11 +173,13 @@ class RenderSummary:
     skipped_backgrounds: int = 0
     retries: int = 0
     failed: list[str] = dataclasses.field(default_factory=list)
+    verified_shards: int = 0  # found whole on disk but not booked (a killed run's last shards), booked now
 
     def line(self) -> str:
         rate = self.images / self.seconds if self.seconds else 0.0
+        verified = f", {self.verified_shards} found whole on disk and booked" if self.verified_shards else ""
         return (
-            f"{self.images} images in {self.shards} shards ({self.skipped_shards} already done), "
+            f"{self.images} images in {self.shards} shards ({self.skipped_shards} already done{verified}), "
             f"{self.seconds:.1f} s, {rate:.2f} images/s, {self.skipped_backgrounds} skipped backgrounds, "
             f"{self.retries} retries" + (f", FAILED: {', '.join(self.failed)}" if self.failed else "")
         )
@@ -217,6 +290,51 @@ def _worker_init(config: SceneConfig) -> None:
     _WORKER["renderer"] = make_renderer(config.render.renderer)
     _WORKER["output"] = config.output
     _WORKER["config_hash"] = digest
+    _WORKER["fault"] = _parse_fault(os.environ.get(FAULT_ENV, ""))
+    _WORKER["fault_hits"] = 0
+
+
+_FAULT_ACTIONS, _FAULT_POINTS = ("kill", "die", "exit"), ("render", "write", "rename")
+
+
+def _parse_fault(spec: str) -> tuple[str, str, int | None, int | None] | None:
+    """SYNTHGEN_FAULT "ACTION:POINT:WHEN" as (action, point, nth, shard); None when unset.
+
+    Raises:
+        ValueError: naming the variable, for a malformed value.
+    """
+    if not spec:
+        return None
+    action, _, rest = spec.partition(":")
+    point, _, when = rest.partition(":")
+    nth = int(when) if when.isdigit() and int(when) > 0 else None
+    shard = int(when[1:]) if when[:1] == "s" and when[1:].isdigit() else None
+    if action not in _FAULT_ACTIONS or point not in _FAULT_POINTS or (nth is None and shard is None):
+        raise ValueError(
+            f"{FAULT_ENV}={spec!r}: expected ACTION:POINT:WHEN with ACTION one of {_FAULT_ACTIONS}, "
+            f"POINT one of {_FAULT_POINTS}, WHEN N (the Nth time) or sS (in shard S), e.g. kill:rename:2"
+        )
+    return action, point, nth, shard
+
+
+def _fault_point(point: str, shard: int) -> None:
+    """The test hook (module docstring): fail here when SYNTHGEN_FAULT names this point."""
+    fault = _WORKER.get("fault")
+    if fault is None or fault[1] != point:
+        return
+    action, _, nth, at_shard = fault
+    if nth is not None:
+        _WORKER["fault_hits"] += 1
+        if _WORKER["fault_hits"] != nth:
+            return
+    elif shard != at_shard:
+        return
+    if action == "exit":
+        os._exit(70)
+    parent = multiprocessing.parent_process()
+    if action == "kill" and parent is not None:
+        os.kill(parent.pid, signal.SIGKILL)
+    os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _render_shard_in(config: SceneConfig, task: ShardTask, out_dir: str):
@@ -263,15 +381,74 @@ def _render_shard(task: ShardTask, out_dir: str) -> tuple[ShardTask, Any, list[s
     sampler, renderer, output = _WORKER["sampler"], _WORKER["renderer"], _WORKER["output"]
     folder = Path(out_dir) / task.split if task.split else Path(out_dir)
     keys, skipped, info = [], 0, {}
-    with ShardWriter(folder / task.name) as writer:
+    with _disk_full_as_error(folder / task.name), ShardWriter(folder / task.name) as writer:
         for j in range(task.samples):
+            _fault_point("render", task.shard)
             key, members, sample = render_sample(sampler, renderer, output, task.shard, j)
             writer.add(key, members)
             keys.append(key)
             skipped += int(sample.background_skipped)
             info = sample.render_info
+        _fault_point("write", task.shard)
         record = writer.close()
+    _fault_point("rename", task.shard)
     return task, record, keys, skipped, info
+
+
+def _verified_shard(out: Path, task: ShardTask) -> dict[str, Any] | None:
+    """The manifest record of `task`'s shard file, if it reads back whole with exactly its samples; else None.
+
+    For a shard a killed run renamed into place but did not book: every sample must decode
+    and the keys must be the shard's own, in order.
+    """
+    from synthgen.dataset.shards import ShardError, ShardRecord, decode_sample, iter_shard, sha256_file
+
+    path = out / shard_relpath(task.split, task.name)
+    if not path.is_file():
+        return None
+    keys = []
+    try:
+        for key, members in iter_shard(path):
+            decode_sample(members, source=f"{path}:{key}", key=key)
+            keys.append(key)
+        digest, size = sha256_file(path), path.stat().st_size
+    except (ShardError, OSError, ValueError):
+        return None
+    if keys != [sample_key(task.shard, j) for j in range(task.samples)]:
+        return None
+    return shard_record(ShardRecord(task.name, len(keys), size, digest), task.shard, task.split, keys)
+
+
+def _exit_reason(exitcode: int | None) -> str:
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exit code {exitcode}"
+
+
+def _crashed_shards(out: Path, processes: dict[int, Any], in_flight: list[ShardTask]) -> dict[ShardTask, str]:
+    """The shards in flight whose renderer process died on its own, with how it died.
+
+    After a pool breaks, ProcessPoolExecutor SIGTERMs its other processes; the one that died
+    first has another exit code. Its shard is the one whose temporary file carries its pid
+    (synthgen.core.files.temp_path: .NAME.tmp-PID-TOKEN). Empty when no shard is known (a
+    process died between shards, or was itself ended by SIGTERM).
+    """
+    dead = {
+        pid: _exit_reason(p.exitcode) for pid, p in processes.items() if p.exitcode not in (None, 0, -signal.SIGTERM)
+    }
+    by_file = {(t.split, t.name): t for t in in_flight}
+    found: dict[ShardTask, str] = {}
+    for tmp in out.rglob(TEMP_GLOB):
+        name, _, owner = tmp.name[1:].partition(".tmp-")
+        pid = owner.split("-", 1)[0]
+        split = "" if tmp.parent == out else tmp.parent.relative_to(out).as_posix()
+        task = by_file.get((split, name))
+        if task is not None and pid.isdigit() and int(pid) in dead:
+            found[task] = dead[int(pid)]
+    return found
 
 
 # ----------------------------------------------------------------------------- driver
@@ -397,13 +574,15 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
     from synthgen.dataset.bop_io import write_models_folder
     from synthgen.dataset.shards import sha256_file
 
+    _parse_fault(os.environ.get(FAULT_ENV, ""))  # a malformed test hook fails here, not in every renderer
     out.mkdir(parents=True, exist_ok=True)
     summary = RenderSummary()
     start = time.time()
     with _Lock(out):
         digest = config_hash(config)
         tasks = plan_shards(config.output.images, config.output.shard_size, config.output.splits)
-        if manifest_path(out).exists():
+        resuming = manifest_path(out).exists()
+        if resuming:
             manifest = read_manifest(out)
             if manifest.get("config_hash") != digest:
                 theirs = str(manifest.get("config_hash", "?"))[:12]
@@ -435,15 +614,24 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
                 summary.skipped_shards += 1
                 continue
             done.pop(rel, None)
+            # A shard file the manifest does not book: a killed run renamed it and died before booking
+            # it. Booked only once read back whole, and only into this config's own manifest (the
+            # manifest is written before any shard); anything else is rendered again and replaced.
+            verified = _verified_shard(out, task) if resuming and record is None else None
+            if verified is not None:
+                done[rel] = verified
+                summary.verified_shards += 1
+                continue
             todo.append(task)
         for split in {t.split for t in tasks}:
             (out / split).mkdir(parents=True, exist_ok=True)
         if not (out / "models" / "models_info.json").exists():
             from synthgen.assets.registry import load_registry
 
-            write_models_folder(out, load_registry(config.objects.asset_dirs), list(config.objects.classes))
+            with _disk_full_as_error(out / "models"):
+                write_models_folder(out, load_registry(config.objects.asset_dirs), list(config.objects.classes))
         manifest["state"] = "running"
-        write_manifest(out, manifest)
+        _write_json(manifest_path(out), manifest)
         tries: dict[int, int] = {}
         bar = None
         if progress:
@@ -452,23 +640,28 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
             bar = tqdm(total=sum(t.samples for t in tasks), initial=sum(t.samples for t in tasks) - sum(
                 t.samples for t in todo), unit="img", desc=f"render {out.name}", dynamic_ncols=True)  # fmt: skip
         interrupted = stopped = False
+        disk_full: DiskFullError | None = None
 
         def record_result(task: ShardTask, result: Any) -> bool:
             """Book one finished task; False when it failed and should run again."""
+            rel = shard_relpath(task.split, task.name)
+            if isinstance(result, DiskFullError):
+                raise result  # it recurs until space is freed: stop now
             if isinstance(result, NON_RETRYABLE):
-                summary.failed.append(f"{task.name}: {type(result).__name__}: {result} (not retried: it recurs)")
+                summary.failed.append(f"{rel}: {type(result).__name__}: {result} (not retried: it recurs)")
                 raise _StopRun
             if isinstance(result, BaseException):
                 tries[task.shard] = tries.get(task.shard, 0) + 1
                 if tries[task.shard] < MAX_TRIES:
                     summary.retries += 1
                     return False
-                summary.failed.append(f"{task.name}: {type(result).__name__}: {result}")
+                why = str(result) if isinstance(result, _RendererDied) else f"{type(result).__name__}: {result}"
+                summary.failed.append(f"{rel}: {why}")
                 return True
             task, record, keys, skipped, info = result
-            done[shard_relpath(task.split, task.name)] = shard_record(record, task.shard, task.split, keys)
+            done[rel] = shard_record(record, task.shard, task.split, keys)
             manifest["render_info"] = info
-            write_manifest(out, manifest)
+            _write_json(manifest_path(out), manifest)
             summary.images += task.samples
             summary.shards += 1
             summary.skipped_backgrounds += skipped
@@ -476,7 +669,7 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
                 bar.update(task.samples)
             return True
 
-        pool_restarts = 0
+        unknown_deaths = 0  # pool breaks that no shard could be blamed for
         try:
             pending = list(todo)
             while pending:
@@ -491,49 +684,67 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
                     initializer=_worker_init,
                     initargs=(config,),
                 )
+                in_flight: list[ShardTask] = []  # set when a renderer process died: the pool is broken
                 try:
                     futures = {pool.submit(_render_shard, t, str(out)): t for t in pending}
                     pending = []
-                    while futures:
+                    while futures and not in_flight:
                         finished, _ = wait(futures, return_when=FIRST_COMPLETED)
                         for future in finished:
                             task = futures.pop(future)
                             try:
                                 result = future.result()
-                            except BrokenProcessPool as exc:  # a worker died: new pool, same shards
-                                pending += [task, *futures.values()]
-                                futures = {}
-                                summary.retries += 1
-                                pool_restarts += 1
-                                if pool_restarts > MAX_TRIES * len(tasks):
-                                    raise RuntimeError(f"renderer processes keep dying: {exc}") from exc
+                            except BrokenProcessPool:
+                                in_flight = [task, *futures.values()]
                                 break
                             except Exception as exc:  # the shard's render raised
                                 result = exc
                             if not record_result(task, result):
-                                futures[pool.submit(_render_shard, task, str(out))] = task
+                                try:
+                                    futures[pool.submit(_render_shard, task, str(out))] = task
+                                except BrokenProcessPool:
+                                    in_flight = [task, *futures.values()]
+                                    break
                 except BaseException:
                     # Ctrl-C, SIGTERM or an error that recurs: workers ignore SIGINT and would go on
                     # with their queued shards, so end them here rather than wait for them.
                     _stop_pool(pool)
                     raise
-                pool.shutdown()
+                processes = dict(getattr(pool, "_processes", None) or {})
+                pool.shutdown()  # a broken pool: returns once its other processes are ended
+                if in_flight:
+                    pending, blamed = _after_pool_broke(out, processes, in_flight, record_result, summary)
+                    unknown_deaths = 0 if blamed else unknown_deaths + 1
+                    if unknown_deaths >= MAX_TRIES:
+                        codes = ", ".join(sorted({_exit_reason(p.exitcode) for p in processes.values()}))
+                        raise RuntimeError(f"renderer processes keep dying outside any shard ({codes})")
         except KeyboardInterrupt:
             interrupted = True
         except _StopRun:
             stopped = True
+        except DiskFullError as exc:
+            disk_full = exc
         finally:
             if bar is not None:
                 bar.close()
-        if (interrupted or stopped) and not ray_address:  # our workers are ended: their partial shards go now
+        if (interrupted or stopped or disk_full) and not ray_address:  # our workers are ended: partial shards go
             for stale in out.rglob(TEMP_GLOB):
                 stale.unlink(missing_ok=True)
-        for split in {t.split for t in tasks}:
-            write_key_to_shard(out, split, done)
         complete = len(done) == len(tasks)
         manifest["state"] = "complete" if complete else "incomplete"
-        write_manifest(out, manifest)
+        try:
+            for split in {t.split for t in tasks}:
+                with _disk_full_as_error(key_to_shard_path(out, split)):
+                    write_key_to_shard(out, split, done)
+            _write_json(manifest_path(out), manifest)
+        except DiskFullError:
+            if disk_full is None:
+                raise
+            # Still full: the manifest on disk is the last whole one; a shard it does not book yet
+            # is read back and booked by the next run.
     summary.seconds = time.time() - start
+    if disk_full is not None:
+        raise disk_full
     if interrupted:
         raise KeyboardInterrupt(
             f"stopped: {len(done)} of {len(tasks)} shards complete; rerun the same command to resume"
@@ -542,6 +753,32 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
         raise RuntimeError(f"render stopped: {'; '.join(summary.failed)}")
     if summary.failed:
         raise RuntimeError(
-            f"{len(summary.failed)} shard(s) failed after {MAX_TRIES} tries: " + "; ".join(summary.failed)
+            f"{len(summary.failed)} shard(s) failed after {MAX_TRIES} tries: "
+            + "; ".join(summary.failed)
+            + "; the other shards are complete: rerun the same command to retry these"
         )
     return summary
+
+
+def _after_pool_broke(
+    out: Path, processes: dict[int, Any], in_flight: list[ShardTask], record_result: Any, summary: RenderSummary
+) -> tuple[list[ShardTask], bool]:
+    """The shards to run again after a renderer process died, and whether a shard was blamed.
+
+    The dead process's shard counts a try (record_result); the others in flight run again as they were.
+
+    Every process of the pool is ended by now, so every temporary file is a dead one.
+    """
+    crashed = _crashed_shards(out, processes, in_flight)
+    for stale in out.rglob(TEMP_GLOB):
+        stale.unlink(missing_ok=True)
+    again = []
+    for task in in_flight:
+        if task in crashed:
+            if not record_result(task, _RendererDied(f"its renderer process died ({crashed[task]}) while writing it")):
+                again.append(task)
+        else:
+            again.append(task)
+    if not crashed:
+        summary.retries += 1
+    return again, bool(crashed)
