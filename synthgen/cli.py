@@ -106,6 +106,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     from synthgen.inspect.qa import check_dataset
 
+    if not Path(args.dir).is_dir():  # bad input (exit 2), not a dataset that fails its checks (exit 1)
+        raise FileNotFoundError(f"{args.dir}: no such folder (expected a dataset folder written by synthgen render)")
     report = check_dataset(args.dir, max_samples=args.max_samples, min_in_view=args.min_in_view)
     print(json.dumps(report.to_dict(), indent=1) if args.json else report.text())
     return 0 if report.ok else 1

@@ -193,12 +193,22 @@ def read_run_json(run_dir: str | Path) -> dict[str, Any]:
     """RUN/run.json, in the current layout (module docstring; an older one is converted on read).
 
     Raises:
-        RunError: no run.json, or one that names no method; the message says what to do.
+        RunError: no run.json, one that is not a JSON object, or one that names no method; the
+            message says what to do.
     """
     path = Path(run_dir) / RUN_JSON
     if not path.exists():
         raise RunError(f"{path}: missing; is {Path(run_dir)} a folder written by `python -m train ppn`?")
-    meta = json.loads(path.read_text())
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RunError(
+            f"{path}: not valid JSON ({exc}); the run folder is damaged: restore run.json or give a new --out"
+        ) from None
+    if not isinstance(meta, dict):
+        raise RunError(
+            f"{path}: expected a JSON object, got {type(meta).__name__}; not a run.json written by `python -m train`"
+        )
     if "method" not in meta:
         if "ppn_config" not in meta:
             raise RunError(f"{path}: neither 'method' nor 'ppn_config'; not a run.json written by `python -m train`")
