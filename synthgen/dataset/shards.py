@@ -392,10 +392,13 @@ class ShardWriter:
         except OSError:
             pass  # the file is being dropped anyway (e.g. the disk is full)
         finally:
-            if not self._fh.closed:
-                self._fh.close()
-        if self.tmp_path.exists():
-            self.tmp_path.unlink()
+            try:
+                if not self._fh.closed:
+                    self._fh.close()  # its flush raises again on a full disk
+            except OSError:
+                pass
+            finally:
+                self.tmp_path.unlink(missing_ok=True)
 
     def __enter__(self) -> ShardWriter:
         return self
