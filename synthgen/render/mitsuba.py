@@ -273,6 +273,11 @@ def _base_color_linear(data: _MeshData, m: MaterialSpec) -> np.ndarray:
     return np.take(jittered, data.palette_index, axis=0).reshape(data.color_shape)
 
 
+def _empty_ids_depth(cam: CameraSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) uint16 ids and float32 depth, all 0 (no object)."""
+    return np.zeros((cam.height, cam.width), dtype=np.uint16), np.zeros((cam.height, cam.width), dtype=np.float32)
+
+
 def posed_normals(normals: np.ndarray, R: np.ndarray, world: np.ndarray) -> np.ndarray:
     """Model-frame normals (n, 3) rotated by R into the (diagonal) world: the inverse
     transpose of A = world R, which on row vectors is n @ A^-1 = n @ R^T world^-1."""
@@ -529,7 +534,6 @@ class MitsubaRenderer:
         """The JIT path: kept mesh copies posed through mi.traverse (_MeshPool), one scene of
         them and the image's lights, and one kept sensor pair per film size whose
         intrinsics are updated per image. Both passes run on that scene."""
-        mi = self._mi
         cam = spec.camera
         world = geo.world_from_opencv
         lights = [self._light(light, cam, world) for light in spec.lights]
@@ -539,31 +543,36 @@ class MitsubaRenderer:
         scene, shape_ids = self._pool.scene(spec, datas, world, lights)
         rgb_sensor, exact_sensor = self._kept_sensors(cam, geo)
         self._timings["scene_update_seconds"] = time.perf_counter() - t0
-        path, aov = self._integrator_pair()
-        seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
-        t0 = time.perf_counter()
-        rgba = np.array(mi.render(scene, sensor=rgb_sensor, integrator=path, spp=spp, seed=seed), np.float32)
-        render_s = time.perf_counter() - t0
-        h, w = cam.height, cam.width
-        ids = np.zeros((h, w), dtype=np.uint16)
-        depth = np.zeros((h, w), dtype=np.float32)
+        rgba, render_s = self._rgb_pass(scene, rgb_sensor, spec, spp)
         if not datas:
-            return rgba, ids, depth, render_s
-        t0 = time.perf_counter()
-        out = np.array(mi.render(scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
-        self._timings["id_pass_seconds"] = time.perf_counter() - t0
-        render_s += time.perf_counter() - t0
-        if out.shape != (h, w, 4):
-            raise RuntimeError(f"id pass gave shape {out.shape}, expected ({h}, {w}, 4)")
-        z, index = out[..., 2], np.rint(out[..., 3]).astype(np.int64)
-        hit = z > 0  # a miss reads as position 0; every hit lies beyond the near clip
+            return rgba, *_empty_ids_depth(cam), render_s
+        z, index, hit, id_s = self._id_pass(scene, exact_sensor, cam)
+        self._timings["id_pass_seconds"] = id_s
+        render_s += id_s
         # Shape id -> instance id through a lookup table (registry ids are small integers).
         lookup = np.zeros(max(shape_ids) + 2, dtype=np.uint16)
         lookup[shape_ids] = np.arange(1, len(shape_ids) + 1)
         ids = np.where(hit, lookup[np.clip(index, 0, len(lookup) - 1)], 0).astype(np.uint16)
-        seen = ids > 0
-        depth[seen] = z[seen]
-        return rgba, ids, depth, render_s
+        return rgba, ids, np.where(ids > 0, z, 0).astype(np.float32), render_s
+
+    def _rgb_pass(self, scene: Any, sensor: Any, spec: SceneSpec, spp: int) -> tuple[np.ndarray, float]:
+        """(H, W, 4) float32 RGBA of the path tracer, seeded by the spec's seed path, and its seconds."""
+        path, _ = self._integrator_pair()
+        seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
+        t0 = time.perf_counter()
+        rgba = np.array(self._mi.render(scene, sensor=sensor, integrator=path, spp=spp, seed=seed), np.float32)
+        return rgba, time.perf_counter() - t0
+
+    def _id_pass(self, scene: Any, sensor: Any, cam: CameraSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The exact pass: z (H, W), the id AOV as integers (H, W), which pixels hit, seconds."""
+        _, aov = self._integrator_pair()
+        t0 = time.perf_counter()
+        out = np.array(self._mi.render(scene, sensor=sensor, integrator=aov, spp=1), np.float32)
+        seconds = time.perf_counter() - t0
+        if out.shape != (cam.height, cam.width, 4):
+            raise RuntimeError(f"id pass gave shape {out.shape}, expected ({cam.height}, {cam.width}, 4)")
+        z, index = out[..., 2], np.rint(out[..., 3]).astype(np.int64)
+        return z, index, z > 0, seconds  # a miss reads as position 0; every hit lies beyond the near clip
 
     def _kept_sensors(self, cam: CameraSpec, geo: CameraGeometry) -> tuple[Any, Any]:
         """The (RGB, exact) sensor pair for this film size, its intrinsics set to `geo`
@@ -586,7 +595,6 @@ class MitsubaRenderer:
         cam = spec.camera
         world = geo.world_from_opencv
         rgb_sensor, exact_sensor = self._sensor_pair(cam, geo, (cam.width, cam.height, tuple(cam.K)))
-        path, aov = self._integrator_pair()
         scene: dict[str, Any] = {"type": "scene"}
         if spec.ambient > 0:
             scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(spec.ambient)}}
@@ -596,14 +604,8 @@ class MitsubaRenderer:
         for k, (obj, data) in enumerate(zip(spec.objects, datas, strict=True)):
             positions.append(data.vertices @ (world @ obj.R_array).T + world @ obj.t_array)
             scene[f"object_{k}"] = self._object_mesh(k + 1, obj, data, world, positions[-1])
-        rgb_scene = mi.load_dict(scene)
-        seed = int(np.random.SeedSequence(list(spec.seed_path)).generate_state(1)[0])
-        t0 = time.perf_counter()
-        rgba = np.array(mi.render(rgb_scene, sensor=rgb_sensor, integrator=path, spp=spp, seed=seed), np.float32)
-        render_s = time.perf_counter() - t0
-        h, w = cam.height, cam.width
-        ids = np.zeros((h, w), dtype=np.uint16)
-        depth = np.zeros((h, w), dtype=np.float32)
+        rgba, render_s = self._rgb_pass(mi.load_dict(scene), rgb_sensor, spec, spp)
+        ids, depth = _empty_ids_depth(cam)
         if not datas:
             return rgba, ids, depth, render_s
         starts = np.cumsum([0] + [len(d.vertices) for d in datas[:-1]], dtype=np.uint32)
@@ -615,13 +617,8 @@ class MitsubaRenderer:
         )  # fmt: skip
         id_scene = mi.load_dict({"type": "scene", "objects": merged})
         face_to_instance = np.repeat(np.arange(1, len(datas) + 1, dtype=np.uint16), [len(d.faces) for d in datas])
-        t0 = time.perf_counter()
-        out = np.array(mi.render(id_scene, sensor=exact_sensor, integrator=aov, spp=1), np.float32)
-        render_s += time.perf_counter() - t0
-        if out.shape != (h, w, 4):
-            raise RuntimeError(f"id pass gave shape {out.shape}, expected ({h}, {w}, 4)")
-        z, index = out[..., 2], np.rint(out[..., 3]).astype(np.int64)
-        hit = z > 0
+        z, index, hit, id_s = self._id_pass(id_scene, exact_sensor, cam)
+        render_s += id_s
         ids[hit] = face_to_instance[np.clip(index[hit], 0, len(face_to_instance) - 1)]
         seen = ids > 0
         depth[seen] = z[seen]
