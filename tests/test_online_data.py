@@ -62,9 +62,8 @@ render:
   samples: 1
 """
 # Mitsuba's LLVM render repeats only to float rounding (the metered exposure differs in the 8th digit
-# between two processes), so its timings and metering are left out and the image may move by 1 level;
-# every annotation, the camera, the depth and the spec are exact.
-NOT_EXACT = ("render_seconds", "total_seconds")
+# between two processes), so its timings (every "*_seconds" entry) and metering are left out and the
+# image may move by 1 level; every annotation, the camera, the depth and the spec are exact.
 
 
 @pytest.fixture(scope="module")
@@ -79,10 +78,9 @@ def _keys(epoch: int, images: int, first: int = ONLINE_FIRST_SHARD, size: int = 
 
 
 def _exact_part(data: bytes) -> dict:
-    """KEY.synthgen.json without what is not a function of the key (NOT_EXACT, the exposure's metering)."""
+    """KEY.synthgen.json without what is not a function of the key (timings, the exposure's metering)."""
     ours = json.loads(data)
-    for name in NOT_EXACT:
-        ours["render"].pop(name)
+    ours["render"] = {k: v for k, v in ours["render"].items() if not k.endswith("_seconds")}
     exposure = ours["render"].pop("exposure")
     ours["render"]["exposure_settings"] = {k: v for k, v in exposure.items() if not k.startswith(("metered", "gain"))}
     return ours
