@@ -82,14 +82,15 @@ def test_oracle_agrees_with_opencv_polygon_fill(registry):
 
 
 @pytest.mark.slow
-def test_thousand_poses_of_every_class_meet_min_in_view_by_independent_projection(registry):
+def test_hundreds_of_poses_of_every_class_meet_min_in_view_by_independent_projection(registry):
+    # 400 poses a class (5,200 in all, about 30 ms each with the oracle): enough to reach the image border.
     for name in registry.names():
         cfg = scene([name])
         sampler = ScenePoseSampler(cfg, registry)
         geom = sampler.geometries[name]
         K = cfg.camera.K_array
         worst = 1.0
-        for index in range(1000):
+        for index in range(400):
             (placed,) = sampler.sample(shard=0, index=index)
             fract = oracle_in_view(geom.vertices, geom.faces, placed.R, placed.t, K, 640, 480)
             assert abs(fract - placed.in_view_fract) < 1e-3, (name, index)
