@@ -238,7 +238,8 @@ def compare(count: tuple[int, int], images: int, warmup: int = 2) -> dict:
         rows["rebuilt"].append(t_rebuilt)
     ours.close()
     out = {k: float(np.median(v)) for k, v in rows.items()}
-    out["ratio"] = float(np.sum(rows["ours"]) / np.sum(rows["floor"]))
+    out["ratio"] = float(np.sum(rows["ours"]) / np.sum(rows["floor"]))  # compiles of new layouts included
+    out["median_ratio"] = out["ours"] / out["floor"]
     out["rebuilt_ratio"] = float(np.sum(rows["rebuilt"]) / np.sum(rows["floor"]))
     out["compiled_per_image"] = {k: v / images for k, v in compiled.items()}
     out["count"], out["images"], out["variant"] = count, images, ours.variant
@@ -314,14 +315,15 @@ def main() -> None:
         "- **ours**: `MitsubaRenderer.render()`, the whole call: material jitter, checks, ids and depth included.",
         "- **rebuilt**: our backend with the scene built from a dict for each image (what it did before).",
         "",
-        "| dice | floor s | ours s | ours / floor | scene update s | RGB pass s | id pass s | rebuilt s "
-        "| rebuilt / floor | kernels compiled per image (ours / rebuilt) |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| dice | floor s | ours s | ours / floor, medians | ours / floor, sums | scene update s | RGB pass s "
+        "| id pass s | rebuilt s | rebuilt / floor, sums | kernels compiled per image (ours / rebuilt) |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for r in rows:
         c = r["compiled_per_image"]
         lines.append(
-            f"| {r['count'][0]} | {r['floor']:.3f} | {r['ours']:.3f} | {r['ratio']:.2f}x | {r['update']:.3f} "
+            f"| {r['count'][0]} | {r['floor']:.3f} | {r['ours']:.3f} | {r['median_ratio']:.2f}x | {r['ratio']:.2f}x "
+            f"| {r['update']:.3f} "
             f"| {r['rgb']:.3f} | {r['id']:.3f} | {r['rebuilt']:.3f} | {r['rebuilt_ratio']:.2f}x "
             f"| {c['ours']:.1f} / {c['rebuilt']:.1f} |"
         )
