@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from synthgen.scene.config import ConfigError, load_scene_config, parse_scene_config
 from synthgen.scene.poses import check_scene_feasible
@@ -203,8 +205,8 @@ def test_render_of_an_infeasible_scene_exits_2_before_writing_anything(tmp_path)
 
 
 # ----------------------------------------------------------------------------- property
-# hypothesis is not among the project's dependencies, so the property tests draw their
-# inputs from a seeded generator: the same few hundred mappings on every run.
+# hypothesis drives the mutations through the Random it hands each example (st.randoms), so a
+# failure is reproduced and shrunk like any hypothesis input.
 
 LEAVES = [None, True, False, 0, 1, -1, 2**70, 0.5, -0.0, 1e308, float("nan"), float("inf"), -float("inf"),
           "", "auto", "die", "builtin", "frustum", "box", ".", "0.5", "a\x00b", "\u00e9"]  # fmt: skip
@@ -269,32 +271,32 @@ def within(seconds: float, fn, *args):
         signal.signal(signal.SIGALRM, previous)
 
 
-def test_no_mapping_makes_the_parser_hang_or_raise_anything_but_config_error():
-    rng = random.Random(14)
-    for _ in range(250):
-        data = mutated_scene(rng)
-        try:
-            within(5.0, parse_scene_config, data, "scenes/fuzz.yaml", ["die"])
-        except ConfigError as exc:
-            assert str(exc).startswith("scenes/fuzz.yaml: "), exc
-            assert "\n" not in str(exc) and len(str(exc)) < 2000, exc
+@settings(max_examples=250, deadline=None)
+@given(rng=st.randoms(use_true_random=False))
+def test_no_mapping_makes_the_parser_hang_or_raise_anything_but_config_error(rng):
+    data = mutated_scene(rng)
+    try:
+        within(5.0, parse_scene_config, data, "scenes/fuzz.yaml", ["die"])
+    except ConfigError as exc:
+        assert str(exc).startswith("scenes/fuzz.yaml: "), exc
+        assert "\n" not in str(exc) and len(str(exc)) < 2000, exc
 
 
-def test_no_file_makes_the_loader_hang_or_raise_anything_but_config_error(tmp_path):
-    rng = random.Random(15)
-    path = tmp_path / "fuzz.yaml"
+@settings(max_examples=90, deadline=None)
+@given(rng=st.randoms(use_true_random=False), spliced=st.booleans())
+def test_no_file_makes_the_loader_hang_or_raise_anything_but_config_error(tmp_path_factory, rng, spliced):
+    path = tmp_path_factory.mktemp("fuzz") / "fuzz.yaml"
     smoke_text = (REPO / "scenes" / "smoke.yaml").read_text()
-    for i in range(90):
-        if i % 3 == 0:  # the file's text cut or spliced at random: YAML syntax errors, odd scalars
-            a, b = sorted(rng.randrange(len(smoke_text)) for _ in range(2))
-            text = smoke_text[:a] + rng.choice(["", ":", "[", "- ", "!!", "&a", "*a", "\t", "{"]) + smoke_text[b:]
-        else:
-            text = yaml.safe_dump(mutated_scene(rng), allow_unicode=True)
-        path.write_text(text)
-        try:
-            within(5.0, load_scene_config, path, False)
-        except ConfigError as exc:
-            assert str(exc).startswith(f"{path}: "), exc
+    if spliced:  # the file's text cut or spliced at random: YAML syntax errors, odd scalars
+        a, b = sorted(rng.randrange(len(smoke_text)) for _ in range(2))
+        text = smoke_text[:a] + rng.choice(["", ":", "[", "- ", "!!", "&a", "*a", "\t", "{"]) + smoke_text[b:]
+    else:
+        text = yaml.safe_dump(mutated_scene(rng), allow_unicode=True)
+    path.write_text(text)
+    try:
+        within(5.0, load_scene_config, path, False)
+    except ConfigError as exc:
+        assert str(exc).startswith(f"{path}: "), exc
 
 
 @pytest.mark.slow
