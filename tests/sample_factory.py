@@ -64,3 +64,35 @@ def sample_from_masks(
         spec=spec,
         **sample_fields,
     )
+
+
+TINY_SCENE = """\
+name: {name}
+seed: {seed}
+camera:
+  width: 64
+  height: 48
+  K: [[80.0, 0.0, 31.5], [0.0, 80.0, 23.5], [0.0, 0.0, 1.0]]
+objects:
+  classes: [die]
+  count: [1, 2]
+pose:
+  mode: frustum
+  z: [0.08, 0.16]
+  min_in_view: 0.8
+lighting:
+  count: [1, 1]
+output:
+  images: {images}
+  shard_size: 2
+  image_format: png
+render:
+  renderer: mitsuba
+  preset: fast
+  samples: 1
+"""
+
+
+def tiny_scene_yaml(name: str, seed: int, images: int) -> str:
+    """A 64x48, 1-spp Mitsuba scene of one or two dice, shards of 2: the smallest real render run."""
+    return TINY_SCENE.format(name=name, seed=seed, images=images)

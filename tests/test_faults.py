@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from sample_factory import tiny_scene_yaml
 from test_pipeline import keys_in_shards
 
 from synthgen.dataset.shards import sha256_file
@@ -27,31 +28,7 @@ from synthgen.qa import check_dataset
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = """\
-name: tiny_faults
-seed: 7
-camera:
-  width: 64
-  height: 48
-  K: [[80.0, 0.0, 31.5], [0.0, 80.0, 23.5], [0.0, 0.0, 1.0]]
-objects:
-  classes: [die]
-  count: [1, 2]
-pose:
-  mode: frustum
-  z: [0.08, 0.16]
-  min_in_view: 0.8
-lighting:
-  count: [1, 1]
-output:
-  images: 6
-  shard_size: 2
-  image_format: png
-render:
-  renderer: mitsuba
-  preset: fast
-  samples: 1
-"""
+TINY = tiny_scene_yaml("tiny_faults", seed=7, images=6)
 SHARDS = ["shard-000000.tar", "shard-000001.tar", "shard-000002.tar"]
 
 

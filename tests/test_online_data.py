@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from sample_factory import tiny_scene_yaml
 
 from synthgen.dataset.online import (
     ONLINE_FIRST_SHARD,
@@ -36,31 +37,7 @@ from train.run_folder import TrainSettings
 
 pytestmark = pytest.mark.slow
 
-TINY = """\
-name: tiny_online
-seed: 3
-camera:
-  width: 64
-  height: 48
-  K: [[80.0, 0.0, 31.5], [0.0, 80.0, 23.5], [0.0, 0.0, 1.0]]
-objects:
-  classes: [die]
-  count: [1, 2]
-pose:
-  mode: frustum
-  z: [0.08, 0.16]
-  min_in_view: 0.8
-lighting:
-  count: [1, 1]
-output:
-  images: 4
-  shard_size: 2
-  image_format: png
-render:
-  renderer: mitsuba
-  preset: fast
-  samples: 1
-"""
+TINY = tiny_scene_yaml("tiny_online", seed=3, images=4)
 # Mitsuba's LLVM render repeats only to float rounding (the metered exposure differs in the 8th digit
 # between two processes), so its timings (every "*_seconds" entry) and metering are left out and the
 # image may move by 1 level; every annotation, the camera, the depth and the spec are exact.

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from sample_factory import tiny_scene_yaml
 from test_pipeline import keys_in_shards, processes, wait_for_a_complete_shard
 
 from synthgen.dataset.pipeline import run_render
@@ -33,31 +34,7 @@ pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 MARK = "SYNTHGEN_TEST_RUN"
-TINY = """\
-name: tiny_signals
-seed: 5
-camera:
-  width: 64
-  height: 48
-  K: [[80.0, 0.0, 31.5], [0.0, 80.0, 23.5], [0.0, 0.0, 1.0]]
-objects:
-  classes: [die]
-  count: [1, 2]
-pose:
-  mode: frustum
-  z: [0.08, 0.16]
-  min_in_view: 0.8
-lighting:
-  count: [1, 1]
-output:
-  images: 8
-  shard_size: 2
-  image_format: png
-render:
-  renderer: mitsuba
-  preset: fast
-  samples: 1
-"""
+TINY = tiny_scene_yaml("tiny_signals", seed=5, images=8)
 TRAIN = ("--input-size 64 --epochs 1000 --batch-size 2 --workers 2 --val-every 0 --checkpoint-every 100000 "
          "--no-progress --device cpu").split()  # fmt: skip
 
