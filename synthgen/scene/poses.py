@@ -208,15 +208,9 @@ def _feasible_z_from(geom: ObjectGeometry, K: np.ndarray, size: tuple[int, int],
     """Smallest centred depth at which some probe rotation meets min_in_view (bisection)."""
     hi = _d_zmin(geom, K, *size)
     lo = geom.radius + NEAR_PLANE
-    if _probe_in_view(geom, np.array([0, 0, lo]), K, size, min_in_view) >= min_in_view:
+    if _meets_at(geom, K, size, min_in_view, lo):
         return lo
-    for _ in range(_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        if _probe_in_view(geom, np.array([0, 0, mid]), K, size, min_in_view) >= min_in_view:
-            hi = mid
-        else:
-            lo = mid
-    return hi
+    return _edge(lambda z: _meets_at(geom, K, size, min_in_view, z), ok=hi, bad=lo)
 
 
 def _feasible_z_to(
@@ -229,18 +223,28 @@ def _feasible_z_to(
     """
     lo, hi = z_ok, 2.0 * z_ok
     for _ in range(40):
-        if _probe_in_view(geom, np.array([0, 0, hi]), K, size, min_in_view) < min_in_view:
+        if not _meets_at(geom, K, size, min_in_view, hi):
             break
         lo, hi = hi, 2.0 * hi
     else:
         return hi
+    return _edge(lambda z: _meets_at(geom, K, size, min_in_view, z), ok=lo, bad=hi)
+
+
+def _meets_at(geom: ObjectGeometry, K: np.ndarray, size: tuple[int, int], min_in_view: float, z: float) -> bool:
+    """Whether some probe rotation of the object centred at depth z meets min_in_view."""
+    return _probe_in_view(geom, np.array([0, 0, z]), K, size, min_in_view) >= min_in_view
+
+
+def _edge(meets, ok: float, bad: float) -> float:
+    """Bisect between a depth that `meets` and one that does not (_BISECTIONS halvings); the last depth that meets."""
     for _ in range(_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        if _probe_in_view(geom, np.array([0, 0, mid]), K, size, min_in_view) >= min_in_view:
-            lo = mid
+        mid = 0.5 * (ok + bad)
+        if meets(mid):
+            ok = mid
         else:
-            hi = mid
-    return lo
+            bad = mid
+    return ok
 
 
 def _raise_out_of_view_box(source: str, geom: ObjectGeometry, bounds: TranslationBounds, z: float) -> None:
