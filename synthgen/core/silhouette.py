@@ -114,12 +114,12 @@ def silhouette(
     w, h = int(u1 - u0 + 1), int(v1 - v0 + 1)
     if w * h > MAX_CANVAS_PIXELS:
         raise ValueError(f"silhouette canvas {w}x{h} px exceeds {MAX_CANVAS_PIXELS} px (object too close)")
-    if closed:
-        corners = cam[faces]
-        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-        faces = faces[np.einsum("ij,ij->i", normals, corners[:, 0]) < 0]
+    # A closed mesh is drawn by its camera-facing triangles only: those whose projection
+    # has a negative signed area with v down (for z > 0 the sign of the projected area is
+    # the sign of n . a, the 3D facing test), or a positive one under a reflection.
+    facing = (-1 if np.linalg.det(R) > 0 else 1) if closed else 0
     tri = (uv - [u0, v0])[faces]
-    return Silhouette(coverage_mask(tri, (h, w)), (int(u0), int(v0)), tuple(image_size))
+    return Silhouette(coverage_mask(tri, (h, w), facing), (int(u0), int(v0)), tuple(image_size))
 
 
 def in_view_fraction(
