@@ -219,24 +219,33 @@ def _rasterise_ids_depth(
         cam = transform_points(vertices, R2, t2)
         if cam[:, 2].min() <= 0:
             raise ValueError(f"meshes[{k}] (instance {instance_id}): the object crosses the camera plane")
-        corners = cam[faces]
+        tri = project_points(cam, K_new)[faces]
         if closed:  # the silhouette's culling (synthgen.core.silhouette): camera-facing triangles only
-            normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-            facing = np.einsum("ij,ij->i", normals, corners[:, 0])
-            front = facing > 0 if mirrored else facing < 0  # a flip turns the winding over
-            faces, corners = faces[front], corners[front]
-        tris.append(project_points(cam, K_new)[faces])
-        tri_z.append(corners[..., 2])
+            a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+            area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+            front = area > 0 if mirrored else area < 0  # a flip turns the winding over
+            faces, tri = faces[front], tri[front]
+        tris.append(tri)
+        tri_z.append(cam[:, 2][faces])
         owner.append(np.full(len(faces), instance_id, dtype=np.int64))
     ids = np.zeros((h, w), dtype=id_dtype)
     depth = np.zeros((h, w), dtype=np.float32)
     if not tris:
         return ids, depth
-    tri_z_all = np.concatenate(tri_z)
-    face, bary = zbuffer(np.concatenate(tris), tri_z_all, (h, w))
-    hit = (face >= 0) & seen
-    ids[hit] = np.concatenate(owner)[face[hit]]
-    depth[hit] = 1.0 / np.einsum("kj,kj->k", bary[hit], 1.0 / tri_z_all[face[hit]])
+    tri_z_all, tri_all = np.concatenate(tri_z), np.concatenate(tris)
+    # Rasterise only the window the triangles span (clipped to the image): the z-buffer's
+    # per-pixel arrays then cost the objects' area, not the image's.
+    if not len(tri_all):
+        return ids, depth
+    u0, v0 = np.maximum(np.ceil(tri_all.reshape(-1, 2).min(axis=0)).astype(int), 0)
+    u1, v1 = np.minimum(np.floor(tri_all.reshape(-1, 2).max(axis=0)).astype(int), [w - 1, h - 1])
+    if u1 < u0 or v1 < v0:
+        return ids, depth
+    window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
+    face, bary = zbuffer(tri_all - [u0, v0], tri_z_all, (v1 - v0 + 1, u1 - u0 + 1))
+    hit = (face >= 0) & seen[window]
+    ids[window][hit] = np.concatenate(owner)[face[hit]]
+    depth[window][hit] = 1.0 / np.einsum("kj,kj->k", bary[hit], 1.0 / tri_z_all[face[hit]])
     return ids, depth
 
 
@@ -329,6 +338,23 @@ def warp_render(
 # --------------------------------------------------------------------------- colour
 
 
+def _luma(srgb: np.ndarray) -> np.ndarray:
+    """(H, W) Rec. 709 luma of (H, W, 3) float32 (one OpenCV pass; numpy's matmul is slower)."""
+    return cv2.transform(np.ascontiguousarray(srgb, dtype=np.float32), _LUMA[None, :])
+
+
+def _gaussian_noise(shape: tuple[int, ...], std: float, seed: int) -> np.ndarray:
+    """float32 N(0, std^2) of `shape`, reproducible from `seed`.
+
+    OpenCV's generator (seeded per call; its state is per thread), about 3x faster than
+    numpy's float32 standard_normal on a 640x480x3 image.
+    """
+    out = np.empty(shape, dtype=np.float32)
+    cv2.setRNGSeed(int(seed) % 2**31)
+    cv2.randn(out.reshape(shape[0], -1), 0.0, float(std))  # one channel: a scalar std applies to it all
+    return out
+
+
 def augment_colour(linear_rgb: np.ndarray, aug: AugmentSpec) -> np.ndarray:
     """Photometric augmentation of a composited linear image, ending in the one sRGB encode.
 
@@ -361,16 +387,21 @@ def augment_colour(linear_rgb: np.ndarray, aug: AugmentSpec) -> np.ndarray:
         x = x * np.float32(2.0**aug.exposure_stops)
     if aug.blur_sigma_px > 0:
         x = cv2.GaussianBlur(x, (0, 0), sigmaX=float(aug.blur_sigma_px), borderType=cv2.BORDER_REFLECT_101)
-    s = linear_to_srgb(x)
+    s = linear_to_srgb(x)  # a new array: the steps below work in place
     if aug.contrast != 1.0:
-        grey = np.float32((s @ _LUMA).mean())
-        s = np.clip(grey + np.float32(aug.contrast) * (s - grey), 0.0, 1.0)
+        grey = np.float32(cv2.mean(_luma(s))[0])
+        s -= grey
+        s *= np.float32(aug.contrast)
+        s += grey
+        np.clip(s, 0.0, 1.0, out=s)
     if aug.saturation != 1.0:  # luma blend
-        luma = (s @ _LUMA)[..., None]
-        s = np.clip(luma + np.float32(aug.saturation) * (s - luma), 0.0, 1.0)
+        luma = _luma(s)[..., None]
+        s -= luma
+        s *= np.float32(aug.saturation)
+        s += luma
+        np.clip(s, 0.0, 1.0, out=s)
     if aug.hue % 1.0:
         s = adjust_hsv(s, hue_shift=aug.hue)
     if aug.noise_std > 0:
-        rng = np.random.default_rng(aug.noise_seed)
-        s = s + np.float32(aug.noise_std) * rng.standard_normal(s.shape, dtype=np.float32)
+        s += _gaussian_noise(s.shape, aug.noise_std, aug.noise_seed)
     return quantise(s)
