@@ -6,9 +6,12 @@ Each backend runs in its own process (one renderer per process, as the pipeline'
 workers do) and renders `--images` tiny images (64x48, 1 spp) alternating 1-5 dice and
 1-3 animal toys, so pools grow, shrink and swap, with the full per-sample path
 (render, warp, annotation, compositing). The resident set size is read every 100
-images. A renderer that levels off has a flat second half: the report gives the growth
-over the whole run and over its second half, and draws the curves
-(bench/results/soak_memory.png).
+images, with where it is (synthgen.core.memory.heap_usage: glibc's heap in use, free
+space inside the heap, and everything outside the heap). A renderer that levels off has
+a flat second half: the report gives the growth over the whole run and over its second
+half, and draws the curves (bench/results/soak_memory.png). `--blender-default-heap`
+adds a Blender run with glibc's default allocator settings (without
+synthgen.core.memory.steady_heap), for the comparison.
 """
 
 from __future__ import annotations
@@ -31,8 +34,23 @@ def rss_mb() -> float:
     raise RuntimeError("no VmRSS in /proc/self/status")
 
 
-def soak(renderer_name: str, images: int, every: int = 100) -> dict:
-    """Render `images` samples with one renderer; RSS every `every` images."""
+def _reading(images: int) -> dict:
+    from synthgen.core.memory import heap_usage
+
+    rss = rss_mb()
+    heap = heap_usage() or {}
+    outside = rss - heap["heap_mb"] - heap["mmapped_mb"] if heap else float("nan")
+    return {"images": images, "rss_mb": rss, **heap, "outside_heap_mb": outside}
+
+
+def soak(renderer_name: str, images: int, every: int = 100, default_heap: bool = False) -> dict:
+    """Render `images` samples with one renderer; memory every `every` images."""
+    import gc
+
+    if default_heap:  # the renderer's steady_heap call becomes a no-op
+        import synthgen.render.blender as blender_backend
+
+        blender_backend.steady_heap = lambda: False
     from synthgen.finish.produce import produce_sample
     from synthgen.render.factory import make_renderer
     from synthgen.scene.config import parse_scene_config
@@ -48,16 +66,23 @@ def soak(renderer_name: str, images: int, every: int = 100) -> dict:
                                          "render": render}, "toys.yaml")),
     ]  # fmt: skip
     renderer = make_renderer(renderer_name)
+    label = f"{renderer_name} (glibc defaults)" if default_heap else renderer_name
     readings = [(0, rss_mb())]
+    details = []
     start = time.time()
     for i in range(images):
         sampler = samplers[i % 2]
         produce_sample(sampler.sample(0, i), renderer, sampler.backgrounds, sampler.poses.geometries)
         if (i + 1) % every == 0:
-            readings.append((i + 1, rss_mb()))
-            print(f"{renderer_name}: {i + 1:>6} images  RSS {readings[-1][1]:.1f} MB", flush=True)
+            gc.collect()
+            details.append(_reading(i + 1))
+            readings.append((i + 1, details[-1]["rss_mb"]))
+            d = details[-1]
+            print(f"{label}: {i + 1:>6} images  RSS {d['rss_mb']:.1f} MB  heap in use {d.get('in_use_mb', 0):.1f} "
+                  f"free {d.get('free_mb', 0):.1f}  outside heap {d['outside_heap_mb']:.1f}", flush=True)  # fmt: skip
     renderer.close()
-    return {"renderer": renderer_name, "images": images, "seconds": time.time() - start, "readings": readings}
+    return {"renderer": label, "images": images, "seconds": time.time() - start, "readings": readings,
+            "details": details}  # fmt: skip
 
 
 COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44))
@@ -110,9 +135,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--renderers", nargs="+", default=["blender", "mitsuba"], choices=["blender", "mitsuba"])
     parser.add_argument("--images", type=int, default=2000)
+    parser.add_argument("--blender-default-heap", action="store_true",
+                        help="also run Blender without synthgen.core.memory.steady_heap")  # fmt: skip
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
     args = parser.parse_args()
-    results = [run_in_fresh_process(soak, name, args.images) for name in args.renderers]
+    runs = [(name, False) for name in args.renderers]
+    if args.blender_default_heap:
+        runs.insert(0, ("blender", True))
+    results = [run_in_fresh_process(soak, name, args.images, 100, default) for name, default in runs]
     _picture(results, PICTURE)
     heading = "## Soak: memory over thousands of renders (bench/soak.py)"
     lines = [
@@ -123,14 +153,20 @@ def main() -> None:
         "render, warp, annotation, compositing). RSS in MB; the second half is images "
         f"{args.images // 2}-{args.images}.",
         "",
-        "| renderer | after 100 | after half | at the end | growth, whole run | growth, second half | s |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| renderer | after 100 | after half | at the end | growth, whole run | growth, second half "
+        "| second half: heap in use | heap free | outside the heap | s |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in results:
         rss = dict(r["readings"])
         first, half, last = rss[100], rss[(args.images // 2) // 100 * 100], rss[args.images // 100 * 100]
+        by_n = {d["images"]: d for d in r["details"]}
+        h0, h1 = by_n[(args.images // 2) // 100 * 100], by_n[args.images // 100 * 100]
+        growth = {k: h1.get(k, float("nan")) - h0.get(k, float("nan")) for k in ("in_use_mb", "free_mb",
+                                                                                   "outside_heap_mb")}  # fmt: skip
         lines.append(f"| {r['renderer']} | {first:.1f} | {half:.1f} | {last:.1f} | {last - first:+.1f} "
-                     f"| {last - half:+.1f} | {r['seconds']:.0f} |")  # fmt: skip
+                     f"| {last - half:+.1f} | {growth['in_use_mb']:+.1f} | {growth['free_mb']:+.1f} "
+                     f"| {growth['outside_heap_mb']:+.1f} | {r['seconds']:.0f} |")  # fmt: skip
     lines += ["", f"![RSS over the soak]({PICTURE.relative_to(REPO)})", ""]
     for r in results:
         lines.append(f"{r['renderer']}: " + " ".join(f"{n}: {mb:.0f}" for n, mb in r["readings"][1:]) + " (images: MB)")
