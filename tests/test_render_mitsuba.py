@@ -6,6 +6,7 @@ test writes the rendered mask, the reference and their difference under tmp_path
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -172,6 +173,43 @@ def test_variant_from_environment_overrides_the_automatic_choice(monkeypatch):
     monkeypatch.setenv(VARIANT_ENV, "no_such_variant")
     with pytest.raises(RenderError, match="no_such_variant"):
         choose_variant()
+
+
+def test_probes_of_all_candidates_start_at_once_and_children_inherit_the_verdicts(monkeypatch):
+    import synthgen.render.mitsuba as backend
+
+    started, waited = [], []
+
+    class FakeProbe:
+        def __init__(self, cmd, **kwargs):
+            self.variant = cmd[-1].split("set_variant(")[1].split(")")[0].strip("'")
+            started.append(self.variant)
+            self.returncode = 0 if self.variant == "llvm_ad_rgb" else 1
+
+        def communicate(self, timeout=None):
+            waited.append((self.variant, list(started)))
+            return ("variant-ok" if self.returncode == 0 else "", "" if self.returncode == 0 else "no GPU")
+
+    monkeypatch.setattr(backend, "_probe_results", {})
+    monkeypatch.setenv(backend.PROBED_ENV, "")  # restored afterwards: the verdicts below are fakes
+    monkeypatch.delenv(VARIANT_ENV, raising=False)
+    monkeypatch.setattr(backend.subprocess, "Popen", FakeProbe)
+    monkeypatch.setattr("mitsuba.variants", lambda: ["scalar_rgb", "llvm_ad_rgb", "cuda_ad_rgb"])
+    assert choose_variant() == "llvm_ad_rgb"
+    # Both probes were running before the first verdict was waited for.
+    assert waited[0] == ("cuda_ad_rgb", ["cuda_ad_rgb", "llvm_ad_rgb"])
+    assert backend.settle_variant_probes() == {"cuda_ad_rgb": False, "llvm_ad_rgb": True}
+    assert os.environ[backend.PROBED_ENV] == "cuda_ad_rgb=0,llvm_ad_rgb=1"
+
+    # A child process (same environment, nothing probed yet) takes the verdicts without probing.
+    monkeypatch.setattr(backend, "_probe_results", {})
+
+    class NoProbe:
+        def __init__(self, *args, **kwargs):
+            pytest.fail("probed again")
+
+    monkeypatch.setattr(backend.subprocess, "Popen", NoProbe)
+    assert choose_variant() == "llvm_ad_rgb"
 
 
 # ------------------------------------------------------------------- rendering

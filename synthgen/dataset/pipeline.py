@@ -575,6 +575,10 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
     from synthgen.dataset.shards import sha256_file
 
     _parse_fault(os.environ.get(FAULT_ENV, ""))  # a malformed test hook fails here, not in every renderer
+    if config.render.renderer == "mitsuba" and not ray_address:
+        from synthgen.render.mitsuba import start_variant_probes
+
+        start_variant_probes()  # settled before the workers start, which then inherit the verdicts
     out.mkdir(parents=True, exist_ok=True)
     summary = RenderSummary()
     start = time.time()
@@ -678,6 +682,10 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
                              if not record_result(t, r)]  # fmt: skip
                     pending = retry
                     continue
+                if config.render.renderer == "mitsuba":
+                    from synthgen.render.mitsuba import settle_variant_probes
+
+                    settle_variant_probes()  # $SYNTHGEN_MITSUBA_PROBED: the workers need not probe again
                 pool = ProcessPoolExecutor(
                     max(1, min(workers, len(pending))),
                     mp_context=multiprocessing.get_context("spawn"),

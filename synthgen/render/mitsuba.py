@@ -45,6 +45,7 @@ from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec,
 
 __all__ = [
     "AUTO_VARIANTS",
+    "PROBED_ENV",
     "VARIANT_ENV",
     "CameraGeometry",
     "MitsubaRenderer",
@@ -52,7 +53,9 @@ __all__ = [
     "choose_variant",
     "mesh_arrays",
     "perspective_sensor",
+    "settle_variant_probes",
     "smooth_normals",
+    "start_variant_probes",
 ]
 
 VARIANT_ENV = "SYNTHGEN_MITSUBA_VARIANT"
@@ -60,30 +63,71 @@ AUTO_VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")  # tried in this or
 NEAR_CLIP = 1e-3  # metres, as synthgen.core.silhouette.NEAR_PLANE
 MAX_DEPTH = 6  # path length; deeper bounces add little to small objects in open space
 _PROBE_TIMEOUT_S = 180
+PROBED_ENV = "SYNTHGEN_MITSUBA_PROBED"  # verdicts a parent process found: "llvm_ad_rgb=1,cuda_ad_rgb=0"
 # A JIT variant that cannot start (no GPU, an LLVM that crashes drjit) may kill the
-# process, so each is first tried in a child process; the verdict is kept per process.
+# process, so each is first tried in a child process. The probes of all candidates run
+# at once; the verdicts are kept per process and handed to child processes through
+# $SYNTHGEN_MITSUBA_PROBED, so a run's renderer workers do not probe again.
 _PROBE_CODE = (
     "import mitsuba as mi; mi.set_variant({variant!r}); "
     "s = mi.load_dict({{'type': 'scene', 'integrator': {{'type': 'path'}}, 'shape': {{'type': 'sphere'}}, "
     "'sensor': {{'type': 'perspective', 'film': {{'type': 'hdrfilm', 'width': 4, 'height': 4}}}}}}); "
     "mi.render(s, spp=1).numpy(); print('variant-ok')"
 )
-_probe_results: dict[str, tuple[bool, str]] = {}
+_probe_results: dict[str, tuple[bool, str] | subprocess.Popen] = {}
+
+
+def _inherited_verdicts() -> dict[str, bool]:
+    verdicts = {}
+    for item in os.environ.get(PROBED_ENV, "").split(","):
+        name, _, ok = item.partition("=")
+        if name and ok in ("0", "1"):
+            verdicts[name] = ok == "1"
+    return verdicts
+
+
+def start_variant_probes(variants: tuple[str, ...] = AUTO_VARIANTS) -> None:
+    """Start the probe of each JIT variant not yet judged, in child processes, without waiting.
+
+    Call it early (the render driver does, before it builds the sampler and the
+    background library) and the verdicts are ready by the time a renderer needs them.
+    """
+    inherited = _inherited_verdicts()
+    for variant in variants:
+        if variant.startswith("scalar_") or variant in _probe_results:
+            continue
+        if variant in inherited:
+            why = "" if inherited[variant] else f"the probe of a parent process failed (${PROBED_ENV})"
+            _probe_results[variant] = (inherited[variant], why)
+            continue
+        cmd = [sys.executable, "-c", _PROBE_CODE.format(variant=variant)]
+        _probe_results[variant] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _probe_variant(variant: str) -> tuple[bool, str]:
     """Whether `variant` renders in a child process, and why not; cached per process."""
-    if variant not in _probe_results:
-        cmd = [sys.executable, "-c", _PROBE_CODE.format(variant=variant)]
+    start_variant_probes((variant,))
+    verdict = _probe_results[variant]
+    if isinstance(verdict, subprocess.Popen):
         try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=_PROBE_TIMEOUT_S)
+            stdout, stderr = verdict.communicate(timeout=_PROBE_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            _probe_results[variant] = (False, f"probe timed out after {_PROBE_TIMEOUT_S} s")
+            verdict.kill()
+            verdict.communicate()
+            result = (False, f"probe timed out after {_PROBE_TIMEOUT_S} s")
         else:
-            ok = proc.returncode == 0 and "variant-ok" in proc.stdout
-            tail = (proc.stderr.strip().splitlines() or [""])[-1]
-            _probe_results[variant] = (ok, "" if ok else f"probe exited with status {proc.returncode}: {tail}")
-    return _probe_results[variant]
+            ok = verdict.returncode == 0 and "variant-ok" in stdout
+            tail = (stderr.strip().splitlines() or [""])[-1]
+            result = (ok, "" if ok else f"probe exited with status {verdict.returncode}: {tail}")
+        _probe_results[variant] = verdict = result
+        inherited = {**_inherited_verdicts(), variant: result[0]}
+        os.environ[PROBED_ENV] = ",".join(f"{k}={int(v)}" for k, v in sorted(inherited.items()))
+    return verdict
+
+
+def settle_variant_probes() -> dict[str, bool]:
+    """Wait for the probes started so far; their verdicts (also in $SYNTHGEN_MITSUBA_PROBED)."""
+    return {name: _probe_variant(name)[0] for name in list(_probe_results)}
 
 
 def choose_variant(requested: str | None = None) -> str:
@@ -107,6 +151,7 @@ def choose_variant(requested: str | None = None) -> str:
             if not ok:
                 raise RenderError(f"mitsuba: variant {name!r} ({source}) does not work here: {why}")
         return name
+    start_variant_probes(tuple(v for v in AUTO_VARIANTS if v in available))  # all at once
     for variant in AUTO_VARIANTS:
         if variant in available and (variant.startswith("scalar_") or _probe_variant(variant)[0]):
             return variant
