@@ -8,6 +8,8 @@ nothing is cut off, and in_view_fract = pixels inside the image / all pixels.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -83,6 +85,20 @@ def mask_bbox(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple[int, 
     return (x, y, int(cols[-1] - cols[0]) + 1, int(rows[-1] - rows[0]) + 1)
 
 
+_RECENT: OrderedDict[bytes, Silhouette] = OrderedDict()  # the last few silhouettes, by content
+_RECENT_SIZE = 16
+
+
+def _key(vertices, faces, R, t, K, image_size, closed) -> bytes:
+    h = hashlib.blake2b(digest_size=20)
+    for a in (vertices, faces, R, t, K):
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    h.update(repr((tuple(image_size), bool(closed))).encode())
+    return h.digest()
+
+
 def silhouette(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -101,10 +117,28 @@ def silhouette(
         closed: the mesh is watertight with outward normals; then only camera-facing
             triangles are drawn (every covered ray enters through one), about half the work.
 
+    The last few silhouettes are kept by the content of their arguments (mesh, pose, K,
+    size), and their masks are read-only: the sampler's final min_in_view check and the
+    annotation of the same image ask for the same silhouette, bit for bit, and the second
+    costs a hash.
+
     Raises:
         ValueError: when a vertex lies behind the near plane (z < NEAR_PLANE), or the
             silhouette's canvas would exceed MAX_CANVAS_PIXELS (object at the lens).
     """
+    key = _key(vertices, faces, R, t, K, image_size, closed)
+    if (known := _RECENT.get(key)) is not None:
+        _RECENT.move_to_end(key)
+        return known
+    sil = _silhouette(vertices, faces, R, t, K, image_size, closed)
+    sil.mask.flags.writeable = False
+    _RECENT[key] = sil
+    while len(_RECENT) > _RECENT_SIZE:
+        _RECENT.popitem(last=False)
+    return sil
+
+
+def _silhouette(vertices, faces, R, t, K, image_size, closed) -> Silhouette:
     cam = transform_points(vertices, R, t)
     if cam[:, 2].min() < NEAR_PLANE:
         raise ValueError(f"object crosses the camera plane (min z {cam[:, 2].min():.4f} m < {NEAR_PLANE} m)")
