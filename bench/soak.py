@@ -9,9 +9,11 @@ workers do) and renders `--images` tiny images (64x48, 1 spp) alternating 1-5 di
 images, with where it is (synthgen.core.memory.heap_usage: glibc's heap in use, free
 space inside the heap, and everything outside the heap). A renderer that levels off has
 a flat second half: the report gives the growth over the whole run and over its second
-half, and draws the curves (bench/results/soak_memory.png). `--blender-default-heap`
-adds a Blender run with glibc's default allocator settings (without
-synthgen.core.memory.steady_heap), for the comparison.
+half, and draws the curves (bench/results/soak_memory.png).
+
+`--isolate` adds three Blender runs of the render call alone, each varying one thing of a
+fixed 3-dice scene: nothing (the same scene every image), the material values only, the
+poses only. They tell which change of scene the growth follows.
 """
 
 from __future__ import annotations
@@ -43,49 +45,85 @@ def _reading(images: int) -> dict:
     return {"images": images, "rss_mb": rss, **heap, "outside_heap_mb": outside}
 
 
-def soak(renderer_name: str, images: int, every: int = 100, default_heap: bool = False) -> dict:
-    """Render `images` samples with one renderer; memory every `every` images."""
-    import gc
+VARIATIONS = {
+    "full": "full path, dice and toys alternating",
+    "same": "render only, the same scene",
+    "materials": "render only, new material values",
+    "poses": "render only, new poses",
+}
 
-    if default_heap:  # the renderer's steady_heap call becomes a no-op
-        import synthgen.render.blender as blender_backend
 
-        blender_backend.steady_heap = lambda: False
-    from synthgen.finish.produce import produce_sample
-    from synthgen.render.factory import make_renderer
+def _samplers(renderer_name: str) -> list:
     from synthgen.scene.config import parse_scene_config
     from synthgen.scene.sampler import SceneSampler
 
     camera = {"width": 64, "height": 48, "K": [80.0, 80.0, 31.5, 23.5]}
     render = {"renderer": renderer_name, "samples": 1}
-    samplers = [
+    return [
         SceneSampler(parse_scene_config({"camera": camera, "objects": {"classes": ["die"], "count": [1, 5]},
                                          "pose": {"z": [0.05, 0.2]}, "render": render}, "dice.yaml")),
         SceneSampler(parse_scene_config({"camera": camera, "objects": {"classes": ["zebra_parent", "lion_child",
                                          "rhino_parent"], "count": [1, 3]}, "pose": {"z": [0.4, 1.5]},
                                          "render": render}, "toys.yaml")),
     ]  # fmt: skip
+
+
+def _varied_specs(sampler, images: int, vary: str):
+    """The specs of a render-only run: one 3-dice scene, changed in `vary` only."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    base = next(s for k in range(100) if len((s := sampler.sample(0, k)).objects) == 3)
+    for i in range(images):
+        if vary == "same":
+            yield base
+        elif vary == "materials":
+            rng = np.random.default_rng(i)
+            yield replace(base, objects=tuple(
+                replace(o, material=replace(o.material, hue_shift=float(rng.uniform(-0.02, 0.02)),
+                                            roughness=float(rng.uniform(0.2, 0.8))))
+                for o in base.objects))  # fmt: skip
+        else:  # poses: those of a fresh 3-dice draw, objects and materials unchanged
+            other = next(s for k in range(100) if len((s := sampler.sample(1 + i, k)).objects) == 3)
+            yield replace(
+                base, objects=tuple(replace(o, R=p.R, t=p.t) for o, p in zip(base.objects, other.objects, strict=True))
+            )
+
+
+def soak(renderer_name: str, images: int, every: int = 100, vary: str = "full") -> dict:
+    """Render `images` samples with one renderer; memory every `every` images."""
+    import gc
+
+    from synthgen.finish.produce import produce_sample
+    from synthgen.render.factory import make_renderer
+
+    samplers = _samplers(renderer_name)
     renderer = make_renderer(renderer_name)
-    label = f"{renderer_name} (glibc defaults)" if default_heap else renderer_name
+    label = renderer_name if vary == "full" else f"{renderer_name}, {VARIATIONS[vary]}"
     readings = [(0, rss_mb())]
     details = []
     start = time.time()
+    varied = None if vary == "full" else _varied_specs(samplers[0], images, vary)
     for i in range(images):
-        sampler = samplers[i % 2]
-        produce_sample(sampler.sample(0, i), renderer, sampler.backgrounds, sampler.poses.geometries)
+        if varied is None:
+            sampler = samplers[i % 2]
+            produce_sample(sampler.sample(0, i), renderer, sampler.backgrounds, sampler.poses.geometries)
+        else:
+            renderer.render(next(varied))
         if (i + 1) % every == 0:
             gc.collect()
             details.append(_reading(i + 1))
             readings.append((i + 1, details[-1]["rss_mb"]))
             d = details[-1]
-            print(f"{label}: {i + 1:>6} images  RSS {d['rss_mb']:.1f} MB  heap in use {d.get('in_use_mb', 0):.1f} "
+            print(f"{label}: {i + 1:>6} images  RSS {d['rss_mb']:.1f} MB  heap in use {d.get('in_use_mb', 0):.2f} "
                   f"free {d.get('free_mb', 0):.1f}  outside heap {d['outside_heap_mb']:.1f}", flush=True)  # fmt: skip
     renderer.close()
     return {"renderer": label, "images": images, "seconds": time.time() - start, "readings": readings,
             "details": details}  # fmt: skip
 
 
-COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44))
+COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (140, 86, 75))
 
 
 def _picture(results: list[dict], path: Path, size: tuple[int, int] = (760, 380)) -> None:
@@ -135,14 +173,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--renderers", nargs="+", default=["blender", "mitsuba"], choices=["blender", "mitsuba"])
     parser.add_argument("--images", type=int, default=2000)
-    parser.add_argument("--blender-default-heap", action="store_true",
-                        help="also run Blender without synthgen.core.memory.steady_heap")  # fmt: skip
+    isolate_help = "also run Blender's render call alone, varying nothing, the materials or the poses"
+    parser.add_argument("--isolate", action="store_true", help=isolate_help)
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
     args = parser.parse_args()
-    runs = [(name, False) for name in args.renderers]
-    if args.blender_default_heap:
-        runs.insert(0, ("blender", True))
-    results = [run_in_fresh_process(soak, name, args.images, 100, default) for name, default in runs]
+    runs = [(name, "full") for name in args.renderers]
+    if args.isolate:
+        runs += [("blender", vary) for vary in ("same", "materials", "poses")]
+    results = [run_in_fresh_process(soak, name, args.images, 100, vary) for name, vary in runs]
     _picture(results, PICTURE)
     heading = "## Soak: memory over thousands of renders (bench/soak.py)"
     lines = [
@@ -150,8 +188,9 @@ def main() -> None:
         "",
         f"`{' '.join([Path(sys.executable).name, *sys.argv])}`, {time.strftime('%Y-%m-%d')}: one persistent "
         f"renderer per backend, {args.images} samples each (64x48, 1 spp, 1-5 dice and 1-3 toys alternating; "
-        "render, warp, annotation, compositing). RSS in MB; the second half is images "
-        f"{args.images // 2}-{args.images}.",
+        "render, warp, annotation, compositing; the render-only rows: the render call on one 3-dice scene, "
+        "varied in one thing). RSS in MB; the heap columns are glibc's (synthgen.core.memory.heap_usage), "
+        f"'outside the heap' is the rest of the RSS; the second half is images {args.images // 2}-{args.images}.",
         "",
         "| renderer | after 100 | after half | at the end | growth, whole run | growth, second half "
         "| second half: heap in use | heap free | outside the heap | s |",
@@ -169,8 +208,10 @@ def main() -> None:
                      f"| {growth['outside_heap_mb']:+.1f} | {r['seconds']:.0f} |")  # fmt: skip
     lines += ["", f"![RSS over the soak]({PICTURE.relative_to(REPO)})", ""]
     for r in results:
-        lines.append(f"{r['renderer']}: " + " ".join(f"{n}: {mb:.0f}" for n, mb in r["readings"][1:]) + " (images: MB)")
-        lines.append("")
+        series = " ".join(
+            f"{d['images']}: {d['rss_mb']:.0f}/{d.get('in_use_mb', float('nan')):.2f}" for d in r["details"]
+        )
+        lines += [f"{r['renderer']} (images: RSS / heap in use, MB): {series}", ""]
     section = "\n".join(lines)
     update_section(args.out, heading, section)
     print(section)

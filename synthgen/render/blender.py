@@ -63,7 +63,6 @@ from typing import Any
 import numpy as np
 
 from synthgen.assets.mesh import read_ply
-from synthgen.core.memory import steady_heap
 from synthgen.render.base import RenderError
 from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
 
@@ -276,7 +275,6 @@ class BlenderRenderer:
         except ImportError as exc:
             raise RenderError(f"blender: cannot import bpy ({exc}); install the bpy wheel") from exc
         self._bpy = bpy
-        steady_heap()  # a persistent scene that changes every image fragments glibc's heap otherwise
         self._device_request = device
         self._tmp = Path(tempfile.mkdtemp(prefix="synthgen-blender-"))
         self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, ignore_errors=True)
