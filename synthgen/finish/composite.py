@@ -105,7 +105,10 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background_srgb: np.ndarray) -
         raise ValueError(f"alpha must be {rgb.shape[:2]}, got {alpha.shape}")
     if background_srgb.shape != rgb.shape or background_srgb.dtype != np.uint8:
         raise ValueError(f"background must be uint8 {rgb.shape}, got {background_srgb.dtype} {background_srgb.shape}")
-    return rgb + (1.0 - np.clip(alpha, 0.0, 1.0))[..., None] * srgb_to_linear(background_srgb)
+    out = srgb_to_linear(background_srgb)  # a new array: the rest works in place
+    out *= (1.0 - np.clip(alpha, 0.0, 1.0))[..., None]
+    out += rgb
+    return out
 
 
 # --------------------------------------------------------------------------- poses
@@ -190,16 +193,30 @@ def _remap_nearest(a: np.ndarray, near_x: np.ndarray, near_y: np.ndarray) -> np.
     return out
 
 
+def _source_positions(inv: np.ndarray, us: np.ndarray, vs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Source position (map_x, map_y) of the output pixel centres us x vs: p_old = M^-1 p_new
+    (M is affine: Rz keeps the optical axis, so the last row of K Rz K^-1 is [0, 0, 1])."""
+    u, v = us.astype(np.float64)[None, :], vs.astype(np.float64)[:, None]
+    return inv[0, 0] * u + (inv[0, 1] * v + inv[0, 2]), inv[1, 0] * u + (inv[1, 1] * v + inv[1, 2])
+
+
 def _rasterise_ids_depth(
-    meshes: Sequence[WarpMesh], camera_map: np.ndarray, K_new: np.ndarray, seen: np.ndarray, id_dtype: np.dtype
+    meshes: Sequence[WarpMesh],
+    camera_map: np.ndarray,
+    K_new: np.ndarray,
+    inv: np.ndarray,
+    shape: tuple[int, int],
+    id_dtype: np.dtype,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Exact ids and z of the posed meshes in the warped camera, on the pixels in `seen`.
+    """Exact ids and z of the posed meshes in the warped camera, on the pixels the render saw.
 
     Args:
         meshes: WarpMesh per object, poses in the render's camera.
         camera_map: (3, 3) render camera -> warped camera (Rz, or Rz F after a flip).
         K_new: (3, 3) intrinsics of the warped image.
-        seen: (H, W) bool, output pixels whose nearest source pixel is inside the render.
+        inv: (3, 3) the inverse of the warp M (output pixel -> source pixel); an output
+            pixel counts when its nearest source pixel is inside the render.
+        shape: (H, W) of the image (the render's and the output's).
         id_dtype: dtype of the id map (the render's).
 
     Returns:
@@ -208,7 +225,7 @@ def _rasterise_ids_depth(
     Raises:
         ValueError: an object crosses the camera plane, or a mesh's arrays are malformed.
     """
-    h, w = seen.shape
+    h, w = shape
     mirrored = np.linalg.det(camera_map) < 0
     tris, tri_z, owner = [], [], []
     for k, (instance_id, vertices, faces, closed, R, t) in enumerate(meshes):
@@ -243,7 +260,12 @@ def _rasterise_ids_depth(
         return ids, depth
     window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
     face, bary = zbuffer(tri_all - [u0, v0], tri_z_all, (v1 - v0 + 1, u1 - u0 + 1))
-    hit = (face >= 0) & seen[window]
+    # Seen: the nearest source pixel, floor(map + 0.5), lies in the render; on the window only.
+    map_x, map_y = _source_positions(inv, np.arange(u0, u1 + 1), np.arange(v0, v1 + 1))
+    map_x += 0.5
+    map_y += 0.5
+    seen = (map_x >= 0) & (map_x < w) & (map_y >= 0) & (map_y < h)
+    hit = (face >= 0) & seen
     ids[window][hit] = np.concatenate(owner)[face[hit]]
     depth[window][hit] = 1.0 / np.einsum("kj,kj->k", bary[hit], 1.0 / tri_z_all[face[hit]])
     return ids, depth
@@ -304,26 +326,25 @@ def warp_render(
             arrays = tuple(a[:, ::-1] for a in arrays)
         rgb, alpha, ids, depth = (np.ascontiguousarray(_shift_array(a, dx, dy)) for a in arrays)
     else:
-        # Source position of every output pixel centre, p_old = M^-1 p_new; M is affine
-        # (Rz keeps the optical axis, so the last row of K Rz K^-1 is [0, 0, 1]).
         inv = np.linalg.inv(M)
-        u, v = np.arange(w, dtype=np.float64)[None, :], np.arange(h, dtype=np.float64)[:, None]
-        map_x = inv[0, 0] * u + (inv[0, 1] * v + inv[0, 2])
-        map_y = inv[1, 0] * u + (inv[1, 1] * v + inv[1, 2])
-        rgba = np.dstack([result.rgb, result.alpha]).astype(np.float32)
-        rgba = cv2.warpAffine(
-            rgba, M[:2], (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0,) * 4
-        )  # samples src at M^-1 p, the same points as map_x, map_y
-        rgb, alpha = rgba[..., :3], np.clip(rgba[..., 3], 0.0, 1.0)
-        # Nearest source pixel, rounded here (exact integer-valued maps), so OpenCV's own
-        # rounding never matters; samples outside the source read the constant 0.
-        near_x, near_y = np.floor(map_x + 0.5).astype(np.float32), np.floor(map_y + 0.5).astype(np.float32)
+        # Colour and alpha apart (the same sample points, M^-1 p): no stacked copy to make or split.
+        rgb, alpha = (
+            cv2.warpAffine(
+                np.ascontiguousarray(a, dtype=np.float32), M[:2], (w, h), flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=(0.0,) * 4,
+            )
+            for a in (result.rgb, result.alpha)
+        )  # fmt: skip
+        alpha = np.clip(alpha, 0.0, 1.0)
         if meshes is None:
+            # Nearest source pixel, rounded here (exact integer-valued maps), so OpenCV's own
+            # rounding never matters; samples outside the source read the constant 0.
+            map_x, map_y = _source_positions(inv, np.arange(w), np.arange(h))
+            near_x, near_y = np.floor(map_x + 0.5).astype(np.float32), np.floor(map_y + 0.5).astype(np.float32)
             ids, depth = (_remap_nearest(a, near_x, near_y) for a in (result.instance_ids, result.depth))
         else:
-            seen = (near_x >= 0) & (near_x <= w - 1) & (near_y >= 0) & (near_y <= h - 1)
             camera_map = Rz @ MIRROR_F if aug.flip else Rz
-            ids, depth = _rasterise_ids_depth(meshes, camera_map, K_new, seen, result.instance_ids.dtype)
+            ids, depth = _rasterise_ids_depth(meshes, camera_map, K_new, inv, (h, w), result.instance_ids.dtype)
     warped = RenderResult(
         rgb=np.ascontiguousarray(rgb, dtype=np.float32),
         alpha=np.ascontiguousarray(alpha, dtype=np.float32),
