@@ -19,6 +19,7 @@ poses only. They tell which change of scene the growth follows.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -123,6 +124,45 @@ def soak(renderer_name: str, images: int, every: int = 100, vary: str = "full") 
             "details": details}  # fmt: skip
 
 
+def sampler_soak(samples: int, every: int = 250) -> list[dict]:
+    """Draw `samples` 3-dice scenes (as the pose variation does) with no renderer; memory every `every`."""
+    import gc
+
+    sampler = _samplers("blender")[0]
+    details = []
+    for i in range(samples):
+        sampler.sample(1 + i, 0)
+        if (i + 1) % every == 0:
+            gc.collect()
+            details.append(_reading(i + 1))
+            print(f"sampler: {i + 1:>6} scenes  heap in use {details[-1].get('in_use_mb', 0):.3f} MB", flush=True)
+    return details
+
+
+def _sampler_section(samples: int, out: str) -> None:
+    from bench.report import update_section
+
+    details = sampler_soak(samples)
+    heading = "## Soak: the scene sampler alone (bench/soak.py --sampler-only)"
+    steps = " ".join(f"{b['images']}: {b['in_use_mb'] - a['in_use_mb']:+.3f}" for a, b in itertools.pairwise(details))
+    lines = [
+        heading,
+        "",
+        f"`{' '.join([Path(sys.executable).name, *sys.argv])}`, {time.strftime('%Y-%m-%d')}: the dice sampler of "
+        f"the soak draws {samples} scenes (poses, collision tests, min_in_view silhouettes), no renderer. glibc's "
+        f"heap in use, MB: {details[0]['in_use_mb']:.3f} after {details[0]['images']} scenes, "
+        f"{details[-1]['in_use_mb']:.3f} after {details[-1]['images']}; RSS {details[0]['rss_mb']:.1f} -> "
+        f"{details[-1]['rss_mb']:.1f} MB; outside the heap {details[0]['outside_heap_mb']:.1f} -> "
+        f"{details[-1]['outside_heap_mb']:.1f} MB.",
+        "",
+        f"Growth of the heap in use per {details[1]['images'] - details[0]['images']} scenes (scenes: MB): {steps}",
+        "",
+    ]
+    section = "\n".join(lines)
+    update_section(out, heading, section)
+    print(section)
+
+
 COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (140, 86, 75))
 
 
@@ -175,8 +215,13 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=2000)
     isolate_help = "also run Blender's render call alone, varying nothing, the materials or the poses"
     parser.add_argument("--isolate", action="store_true", help=isolate_help)
+    parser.add_argument("--sampler-only", type=int, metavar="SCENES", default=0,
+                        help="instead: draw SCENES scenes with no renderer (the sampler's own memory)")  # fmt: skip
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
     args = parser.parse_args()
+    if args.sampler_only:
+        _sampler_section(args.sampler_only, args.out)
+        return
     runs = [(name, "full") for name in args.renderers]
     if args.isolate:
         runs += [("blender", vary) for vary in ("same", "materials", "poses")]
