@@ -166,7 +166,7 @@ def _sampler_section(samples: int, out: str) -> None:
 COLOURS = ((31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (140, 86, 75))
 
 
-def _picture(results: list[dict], path: Path, size: tuple[int, int] = (760, 380)) -> None:
+def _picture(results: list[dict], path: Path, size: tuple[int, int] = (900, 400)) -> None:
     """RSS against images rendered, one line per backend, drawn with Pillow."""
     from PIL import Image, ImageDraw
 
@@ -196,12 +196,12 @@ def _picture(results: list[dict], path: Path, size: tuple[int, int] = (760, 380)
         x = xy(n, lo)[0]
         draw.text((x - 15, bottom + 6), f"{n:.0f}", fill="black", font=font)
     draw.text(((left + right) / 2 - 50, bottom + 24), "images rendered", fill="black", font=font)
-    draw.text((left, 8), "Resident set size, one persistent renderer (64x48, dice and toys)", fill="black", font=font)
+    draw.text((left, 8), "Resident set size, one persistent renderer (64x48)", fill="black", font=font)
     for i, r in enumerate(results):
         colour = COLOURS[i % len(COLOURS)]
         line = [xy(n, mb) for n, mb in r["readings"][1:]]
         draw.line(line, fill=colour, width=2)
-        draw.text((right - 150, top + 8 + 18 * i), f"{r['renderer']} ({r['seconds']:.0f} s)", fill=colour, font=font)
+        draw.text((right - 360, top + 8 + 18 * i), f"{r['renderer']} ({r['seconds']:.0f} s)", fill=colour, font=font)
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
 
