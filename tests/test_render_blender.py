@@ -252,6 +252,27 @@ def test_rendering_specs_in_a_row_reuses_the_scene(renderer, registry):
 
 
 @pytest.mark.slow
+def test_unused_lights_stay_in_the_scene_at_zero_power_and_add_nothing(renderer, registry):
+    # Cycles leaks memory each time a light leaves and re-enters its scene (hide_render), so an
+    # unused pool light stays in at zero power; it must then contribute nothing to the image.
+    objects = _three_objects(registry)[:1]
+    one = (LightSpec(position=(0.2, -0.3, 0.0), power_w=8.0),)
+    three = one + (
+        LightSpec(position=(-0.2, 0.3, 0.0), power_w=30.0),
+        LightSpec(position=(0.0, 0.4, 0.1), power_w=30.0),
+    )
+    before = renderer.render(_spec(objects, lights=one, seed=3))
+    renderer.render(_spec(objects, lights=three, seed=4))
+    after = renderer.render(_spec(objects, lights=one, seed=3))
+    lights = [o for o in renderer._scene.objects if o.type == "LIGHT"]
+    assert len(lights) >= 3
+    assert not any(o.hide_render for o in lights)
+    assert sorted(o.data.energy for o in lights)[:-1] == [0.0] * (len(lights) - 1)
+    np.testing.assert_allclose(after.rgb, before.rgb, atol=1e-6)
+    np.testing.assert_array_equal(after.instance_ids, before.instance_ids)
+
+
+@pytest.mark.slow
 def test_memory_stays_flat_over_a_hundred_renders(renderer, registry):
     objects = _three_objects(registry)
     rng = np.random.default_rng(0)

@@ -537,17 +537,19 @@ class BlenderRenderer:
             self._hide(obj)
 
     def _hide(self, obj: Any) -> None:
-        """Take an unused pool object out of the image.
+        """Take an unused pool object out of the image, leaving it in the scene.
 
-        Meshes are hidden with their ray-visibility flags, not hide_render: with persistent
-        data, Cycles leaks memory every time an object leaves and re-enters its scene
-        (measured about 150 MB over 1000 renders alternating classes), while an object
-        that stays in the scene but is invisible to every ray costs nothing and leaks
-        nothing. Lights are simply excluded.
+        Cycles leaks memory every time an object leaves and re-enters its scene
+        (hide_render): measured about 150 MB over 1000 renders alternating classes for
+        meshes, and for lights about 1.2 kB per image (bench/soak.py --vary classes: the
+        heap in use rose 2.3 MB over 2,000 renders of a 1-light and a 3-light scene taking
+        turns, and stayed within 0.02 MB once unused lights stayed in at zero power).
+        So meshes are hidden with their ray-visibility flags and lights by a power of
+        zero (Cycles leaves a light without contribution out of its light sampling).
         """
         if obj.type == "LIGHT":
-            if not obj.hide_render:
-                obj.hide_render = True
+            if obj.data.energy != 0.0:
+                obj.data.energy = 0.0
             return
         obj.pass_index = 0
         for flag in _RAY_VISIBILITY:
