@@ -51,6 +51,8 @@ VARIATIONS = {
     "same": "render only, the same scene",
     "materials": "render only, new material values",
     "poses": "render only, new poses",
+    "counts": "render only, 1-5 dice as drawn",
+    "classes": "render only, a 2-dice and a 2-toy scene alternating",
 }
 
 
@@ -69,12 +71,22 @@ def _samplers(renderer_name: str) -> list:
     ]  # fmt: skip
 
 
-def _varied_specs(sampler, images: int, vary: str):
-    """The specs of a render-only run: one 3-dice scene, changed in `vary` only."""
+def _varied_specs(samplers: list, images: int, vary: str):
+    """The specs of a render-only run: one 3-dice scene changed in `vary` only ("same",
+    "materials", "poses"); the dice sampler's scenes as drawn ("counts"); or two fixed
+    scenes of other meshes, 2 dice and 2 toys, taking turns ("classes")."""
     from dataclasses import replace
 
     import numpy as np
 
+    sampler = samplers[0]
+    if vary == "counts":
+        yield from (sampler.sample(1 + i, 0) for i in range(images))
+        return
+    if vary == "classes":
+        pair = [next(s for k in range(100) if len((s := smp.sample(0, k)).objects) == 2) for smp in samplers]
+        yield from (pair[i % 2] for i in range(images))
+        return
     base = next(s for k in range(100) if len((s := sampler.sample(0, k)).objects) == 3)
     for i in range(images):
         if vary == "same":
@@ -105,7 +117,7 @@ def soak(renderer_name: str, images: int, every: int = 100, vary: str = "full") 
     readings = [(0, rss_mb())]
     details = []
     start = time.time()
-    varied = None if vary == "full" else _varied_specs(samplers[0], images, vary)
+    varied = None if vary == "full" else _varied_specs(samplers, images, vary)
     for i in range(images):
         if varied is None:
             sampler = samplers[i % 2]
@@ -211,10 +223,16 @@ def main() -> None:
     from synthgen.render.factory import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--renderers", nargs="+", default=["blender", "mitsuba"], choices=["blender", "mitsuba"])
+    parser.add_argument("--renderers", nargs="*", default=None, choices=["blender", "mitsuba"],
+                        help="full-path soaks (default: both, unless --vary or --isolate alone is given)")  # fmt: skip
     parser.add_argument("--images", type=int, default=2000)
-    isolate_help = "also run Blender's render call alone, varying nothing, the materials or the poses"
+    isolate_help = (
+        "also run Blender's render call alone: one scene varied in nothing, its materials or its poses; "
+        "1-5 dice as drawn; two scenes of other meshes taking turns"
+    )
     parser.add_argument("--isolate", action="store_true", help=isolate_help)
+    parser.add_argument("--vary", nargs="+", default=[], choices=[v for v in VARIATIONS if v != "full"],
+                        help="Blender render-only runs of these variations (--isolate: all)")  # fmt: skip
     parser.add_argument("--sampler-only", type=int, metavar="SCENES", default=0,
                         help="instead: draw SCENES scenes with no renderer (the sampler's own memory)")  # fmt: skip
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
@@ -222,12 +240,16 @@ def main() -> None:
     if args.sampler_only:
         _sampler_section(args.sampler_only, args.out)
         return
-    runs = [(name, "full") for name in args.renderers]
-    if args.isolate:
-        runs += [("blender", vary) for vary in ("same", "materials", "poses")]
+    variations = [v for v in VARIATIONS if v != "full"] if args.isolate else args.vary
+    renderers = args.renderers if args.renderers is not None else ([] if variations else ["blender", "mitsuba"])
+    runs = [(name, "full") for name in renderers] + [("blender", vary) for vary in variations]
     results = [run_in_fresh_process(soak, name, args.images, 100, vary) for name, vary in runs]
-    _picture(results, PICTURE)
-    heading = "## Soak: memory over thousands of renders (bench/soak.py)"
+    if renderers:
+        picture, heading = PICTURE, "## Soak: memory over thousands of renders (bench/soak.py)"
+    else:
+        picture = PICTURE.with_name("soak_variations.png")
+        heading = "## Soak: what Blender's growth follows (bench/soak.py --vary)"
+    _picture(results, picture)
     lines = [
         heading,
         "",
@@ -251,7 +273,7 @@ def main() -> None:
         lines.append(f"| {r['renderer']} | {first:.1f} | {half:.1f} | {last:.1f} | {last - first:+.1f} "
                      f"| {last - half:+.1f} | {growth['in_use_mb']:+.1f} | {growth['free_mb']:+.1f} "
                      f"| {growth['outside_heap_mb']:+.1f} | {r['seconds']:.0f} |")  # fmt: skip
-    lines += ["", f"![RSS over the soak]({PICTURE.relative_to(REPO)})", ""]
+    lines += ["", f"![RSS over the soak]({picture.relative_to(REPO)})", ""]
     for r in results:
         series = " ".join(
             f"{d['images']}: {d['rss_mb']:.0f}/{d.get('in_use_mb', float('nan')):.2f}" for d in r["details"]
