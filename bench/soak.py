@@ -250,14 +250,20 @@ def main() -> None:
         picture = PICTURE.with_name("soak_variations.png")
         heading = "## Soak: what Blender's growth follows (bench/soak.py --vary)"
     _picture(results, picture)
+    what = (
+        f"one persistent renderer per backend, {args.images} samples each (64x48, 1 spp, 1-5 dice and 1-3 toys "
+        "alternating; render, warp, annotation, compositing)"
+        if renderers
+        else f"one persistent Blender renderer per row, {args.images} renders of the render call alone (64x48, 1 spp)"
+    )
+    if variations:
+        what += "; render-only rows: " + "; ".join(VARIATIONS[v].removeprefix("render only, ") for v in variations)
     lines = [
         heading,
         "",
-        f"`{' '.join([Path(sys.executable).name, *sys.argv])}`, {time.strftime('%Y-%m-%d')}: one persistent "
-        f"renderer per backend, {args.images} samples each (64x48, 1 spp, 1-5 dice and 1-3 toys alternating; "
-        "render, warp, annotation, compositing; the render-only rows: the render call on one 3-dice scene, "
-        "varied in one thing). RSS in MB; the heap columns are glibc's (synthgen.core.memory.heap_usage), "
-        f"'outside the heap' is the rest of the RSS; the second half is images {args.images // 2}-{args.images}.",
+        f"`{' '.join([Path(sys.executable).name, *sys.argv])}`, {time.strftime('%Y-%m-%d')}: {what}. RSS in MB; "
+        "the heap columns are glibc's (synthgen.core.memory.heap_usage), 'outside the heap' is the rest of the "
+        f"RSS; the second half is images {args.images // 2}-{args.images}.",
         "",
         "| renderer | after 100 | after half | at the end | growth, whole run | growth, second half "
         "| second half: heap in use | heap free | outside the heap | s |",
