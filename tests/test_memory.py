@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import ctypes
+import subprocess
+import sys
+import textwrap
 
 import pytest
 
@@ -34,10 +37,22 @@ def test_small_blocks_count_as_heap_in_use_until_freed():
 
 
 def test_a_large_block_is_mmapped_outside_the_heap():
-    libc = _libc()
-    before = heap_usage()
-    block = libc.malloc(64 << 20)  # 64 MB: above any mmap threshold glibc sets itself (32 MB at most)
-    during = heap_usage()
-    libc.free(block)
-    assert during["mmapped_mb"] - before["mmapped_mb"] >= 63.9
-    assert abs(during["in_use_mb"] - before["in_use_mb"]) < 1.0
+    # In a fresh interpreter: libraries loaded by other tests (Blender's among them) may
+    # change this process's allocator settings.
+    probe = textwrap.dedent(
+        """
+        import ctypes
+        from synthgen.core.memory import heap_usage
+        libc = ctypes.CDLL("libc.so.6")
+        libc.malloc.restype = ctypes.c_void_p
+        libc.malloc.argtypes = (ctypes.c_size_t,)
+        before = heap_usage()
+        block = libc.malloc(64 << 20)  # above any mmap threshold glibc sets itself (32 MB at most)
+        during = heap_usage()
+        print(during["mmapped_mb"] - before["mmapped_mb"], during["in_use_mb"] - before["in_use_mb"])
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    mmapped, in_use = map(float, out.split())
+    assert mmapped >= 63.9
+    assert abs(in_use) < 1.0

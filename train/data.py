@@ -640,11 +640,10 @@ def make_loader(
     if isinstance(source, OnlineSource):  # drawn fresh: nothing to split or shuffle
         for unused in ("split", "shuffle_shards", "shuffle_buffer"):
             kw.pop(unused, None)
-        if source.renderer == "mitsuba" and num_workers > 0:
-            from synthgen.render.mitsuba import settle_variant_probes, start_variant_probes
+        if num_workers > 0:
+            from synthgen.dataset.online import settle_renderer_probes
 
-            start_variant_probes()
-            settle_variant_probes()  # the spawned workers inherit the verdicts: each need not probe
+            settle_renderer_probes(source.renderer)  # the spawned workers inherit the verdicts
         dataset: ShardStream | OnlineStream = OnlineStream(**source.stream_kwargs(), **kw)
     else:
         dataset = ShardStream(source, **kw)

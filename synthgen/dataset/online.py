@@ -63,6 +63,7 @@ __all__ = [
     "load_online_config",
     "online_seed_path",
     "prepare_cache",
+    "settle_renderer_probes",
     "spec_instances",
     "write_models",
 ]
@@ -70,6 +71,19 @@ __all__ = [
 ONLINE_FIRST_SHARD = 1_000_000
 _PENDING_PREFIX = ".online-"  # a finished cache shard waiting for its number: .online-PID-TOKEN.tar
 _PID_RE = re.compile(r"(?:\.tmp-|^\.online-)(\d+)-")
+
+
+def settle_renderer_probes(renderer: str) -> None:
+    """Before online workers are spawned: probe Mitsuba's JIT variants once, in this process.
+
+    The verdicts go into $SYNTHGEN_MITSUBA_PROBED, which the spawned workers inherit, so
+    each worker's renderer starts without probing again. Nothing to do for Blender.
+    """
+    if renderer == "mitsuba":
+        from synthgen.render.mitsuba import settle_variant_probes, start_variant_probes
+
+        start_variant_probes()
+        settle_variant_probes()
 
 
 def load_online_config(scene: str | Path | SceneConfig, renderer: str | None = "mitsuba") -> SceneConfig:
