@@ -9,6 +9,7 @@ nothing is cut off, and in_view_fract = pixels inside the image / all pixels.
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
@@ -87,6 +88,7 @@ def mask_bbox(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple[int, 
 
 _RECENT: OrderedDict[bytes, Silhouette] = OrderedDict()  # the last few silhouettes, by content
 _RECENT_SIZE = 16
+_RECENT_LOCK = threading.Lock()
 
 
 def _key(vertices, faces, R, t, K, image_size, closed) -> bytes:
@@ -127,14 +129,16 @@ def silhouette(
             silhouette's canvas would exceed MAX_CANVAS_PIXELS (object at the lens).
     """
     key = _key(vertices, faces, R, t, K, image_size, closed)
-    if (known := _RECENT.get(key)) is not None:
-        _RECENT.move_to_end(key)
-        return known
+    with _RECENT_LOCK:
+        if (known := _RECENT.get(key)) is not None:
+            _RECENT.move_to_end(key)
+            return known
     sil = _silhouette(vertices, faces, R, t, K, image_size, closed)
     sil.mask.flags.writeable = False
-    _RECENT[key] = sil
-    while len(_RECENT) > _RECENT_SIZE:
-        _RECENT.popitem(last=False)
+    with _RECENT_LOCK:
+        _RECENT[key] = sil
+        while len(_RECENT) > _RECENT_SIZE:
+            _RECENT.popitem(last=False)
     return sil
 
 
