@@ -78,11 +78,14 @@ def test_a_repeated_silhouette_is_reused_by_content_and_read_only(K_vga):
     die = build_die()
     v, f = die.welded()
     R = random_rotations(np.random.default_rng(9))
-    first = silhouette(v, f, R, [0.0, 0.0, 0.08], K_vga, (640, 480), closed=True)
-    again = silhouette(v.copy(), f.copy(), R.copy(), np.array([0.0, 0.0, 0.08]), K_vga.copy(), (640, 480), closed=True)
+    first = silhouette(v, f, R, [0.0, 0.0, 0.08], K_vga, (640, 480), closed=True, keep=True)
+    copies = (v.copy(), f.copy(), R.copy(), np.array([0.0, 0.0, 0.08]), K_vga.copy())
+    again = silhouette(*copies, (640, 480), closed=True, keep=True)
     assert again is first  # equal arguments, other arrays: the kept silhouette
     assert not first.mask.flags.writeable
-    moved = silhouette(v, f, R, [0.0, 0.0, 0.0801], K_vga, (640, 480), closed=True)
+    moved = silhouette(v, f, R, [0.0, 0.0, 0.0801], K_vga, (640, 480), closed=True, keep=True)
     assert moved is not first and moved.px_count_all < first.px_count_all
-    other_size = silhouette(v, f, R, [0.0, 0.0, 0.08], K_vga, (320, 240), closed=True)
+    other_size = silhouette(v, f, R, [0.0, 0.0, 0.08], K_vga, (320, 240), closed=True, keep=True)
     assert other_size is not first and other_size.image_size == (320, 240)
+    unkept = silhouette(v, f, R, [0.0, 0.0, 0.08], K_vga, (640, 480), closed=True)
+    assert unkept is not first and np.array_equal(unkept.mask, first.mask) and unkept.mask.flags.writeable

@@ -19,9 +19,25 @@ from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["coverage_mask", "covered_pixels", "zbuffer"]
+__all__ = ["coverage_mask", "covered_pixels", "signed_areas", "zbuffer"]
 
 _CHUNK_PIXELS = 2_000_000  # covered pixels yielded per chunk by covered_pixels
+
+
+def _doubled_areas(u: list[np.ndarray], v: list[np.ndarray]) -> np.ndarray:
+    """(b - a) x (c - a) of triangles given as corner coordinates u[j], v[j], j = a, b, c."""
+    (au, bu, cu), (av, bv, cv) = u, v
+    return (bu - au) * (cv - av) - (bv - av) * (cu - au)
+
+
+def signed_areas(tri_uv: np.ndarray) -> np.ndarray:
+    """(m,) twice the signed area (b - a) x (c - a) of each (3, 2) triangle in (u, v).
+
+    With v pointing down, a camera-facing triangle of a mesh with outward normals has a
+    negative area (a positive one seen in a mirror): the facing test of `coverage_mask`.
+    """
+    tri_uv = np.asarray(tri_uv, dtype=np.float64)
+    return _doubled_areas([tri_uv[:, j, 0] for j in range(3)], [tri_uv[:, j, 1] for j in range(3)])
 
 
 class _Triangles:
@@ -38,7 +54,7 @@ class _Triangles:
         self.u = [np.ascontiguousarray(tri_uv[:, j, 0]) for j in range(3)]
         self.v = [np.ascontiguousarray(tri_uv[:, j, 1]) for j in range(3)]
         (au, bu, cu), (av, bv, cv) = self.u, self.v
-        self.area = (bu - au) * (cv - av) - (bv - av) * (cu - au)
+        self.area = _doubled_areas(self.u, self.v)
         self.lo_u = np.maximum(np.ceil(np.minimum(np.minimum(au, bu), cu)), 0.0)
         self.lo_v = np.maximum(np.ceil(np.minimum(np.minimum(av, bv), cv)), 0.0)
         hi_u = np.minimum(np.floor(np.maximum(np.maximum(au, bu), cu)), w - 1.0)

@@ -109,6 +109,7 @@ def silhouette(
     K: np.ndarray,
     image_size: tuple[int, int],
     closed: bool = False,
+    keep: bool = False,
 ) -> Silhouette:
     """Rasterise the posed mesh on its own unbounded canvas.
 
@@ -118,16 +119,19 @@ def silhouette(
         image_size: (width, height) of the image, for the clipped counts.
         closed: the mesh is watertight with outward normals; then only camera-facing
             triangles are drawn (every covered ray enters through one), about half the work.
-
-    The last few silhouettes are kept by the content of their arguments (mesh, pose, K,
-    size), and their masks are read-only: the sampler's final min_in_view check and the
-    annotation of the same image ask for the same silhouette, bit for bit, and the second
-    costs a hash.
+        keep: look the silhouette up among the last few kept ones, by the content of the
+            arguments (mesh, pose, K, size), and keep it there with a read-only mask. The
+            sampler's final min_in_view check and the annotation of the same image ask for
+            the same silhouette, bit for bit, so the second costs a hash. Off by default:
+            the hash costs about a quarter of a rasterisation, wasted on a silhouette no
+            one asks for again (the sampler's pose attempts).
 
     Raises:
         ValueError: when a vertex lies behind the near plane (z < NEAR_PLANE), or the
             silhouette's canvas would exceed MAX_CANVAS_PIXELS (object at the lens).
     """
+    if not keep:
+        return _silhouette(vertices, faces, R, t, K, image_size, closed)
     key = _key(vertices, faces, R, t, K, image_size, closed)
     with _RECENT_LOCK:
         if (known := _RECENT.get(key)) is not None:

@@ -72,7 +72,8 @@ def annotate_instances(
     height, width = instance_ids.shape
     out = []
     for instance_id, vertices, faces, closed, R, t in objects:
-        sil = silhouette(vertices, faces, R, t, K, (width, height), closed)
+        # Kept: the sampler's final min_in_view check drew the same silhouette (synthgen.scene.sampler).
+        sil = silhouette(vertices, faces, R, t, K, (width, height), closed, keep=True)
         mask = sil.image_mask()
         visible = (instance_ids == instance_id) & mask
         px_all = sil.px_count_all

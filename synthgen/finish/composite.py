@@ -55,7 +55,7 @@ import numpy as np
 
 from synthgen.core.colour import adjust_hsv, linear_to_srgb, quantise, srgb_to_linear
 from synthgen.core.geometry import MIRROR_F, augmented_camera, project_points, rotate_poses, transform_points
-from synthgen.core.raster import zbuffer
+from synthgen.core.raster import signed_areas, zbuffer
 from synthgen.scene.spec import AugmentSpec, RenderResult
 
 __all__ = [
@@ -238,8 +238,7 @@ def _rasterise_ids_depth(
             raise ValueError(f"meshes[{k}] (instance {instance_id}): the object crosses the camera plane")
         tri = project_points(cam, K_new)[faces]
         if closed:  # the silhouette's culling (synthgen.core.silhouette): camera-facing triangles only
-            a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-            area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+            area = signed_areas(tri)
             front = area > 0 if mirrored else area < 0  # a flip turns the winding over
             faces, tri = faces[front], tri[front]
         tris.append(tri)

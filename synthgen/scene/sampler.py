@@ -187,7 +187,8 @@ class SceneSampler:
         K_new, poses = augmented_camera_and_poses(K, [(p.R, p.t) for p in placed], aug)
         for p, (R, t) in zip(placed, poses, strict=True):
             g = self.poses.geometries[p.name]
-            sil = silhouette(g.vertices, g.faces, R, t, K_new, (cam.width, cam.height), g.closed)
+            # Kept: the annotation of this image asks for the same silhouettes (synthgen.finish.annotate).
+            sil = silhouette(g.vertices, g.faces, R, t, K_new, (cam.width, cam.height), g.closed, keep=True)
             if sil.in_view_fract < self.config.pose.min_in_view:
                 return False
         return True
