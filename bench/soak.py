@@ -1,6 +1,8 @@
 """Soak: memory over thousands of renders with one persistent renderer per backend.
 
     .venv/bin/python bench/soak.py [--renderers blender mitsuba] [--images 2000] [--out BENCHMARKS.md]
+    .venv/bin/python bench/soak.py --vary counts classes [--images 2000]     (or --isolate: all variations)
+    .venv/bin/python bench/soak.py --sampler-only 3000
 
 Each backend runs in its own process (one renderer per process, as the pipeline's
 workers do) and renders `--images` tiny images (64x48, 1 spp) alternating 1-5 dice and
@@ -11,9 +13,12 @@ space inside the heap, and everything outside the heap). A renderer that levels 
 a flat second half: the report gives the growth over the whole run and over its second
 half, and draws the curves (bench/results/soak_memory.png).
 
-`--isolate` adds three Blender runs of the render call alone, each varying one thing of a
-fixed 3-dice scene: nothing (the same scene every image), the material values only, the
-poses only. They tell which change of scene the growth follows.
+`--vary` runs Blender's render call alone, one run per variation: a fixed 3-dice scene
+changed in nothing, its material values only or its poses only ("same", "materials",
+"poses"); the dice sampler's 1-5 dice as drawn ("counts"); a 2-dice and a 2-toy scene taking
+turns ("classes"). `--isolate` runs them all. They tell which change of scene the growth
+follows (section and picture of their own: bench/results/soak_variations.png).
+`--sampler-only N` draws N scenes with no renderer: the sampler's own memory.
 """
 
 from __future__ import annotations
@@ -71,6 +76,11 @@ def _samplers(renderer_name: str) -> list:
     ]  # fmt: skip
 
 
+def _first_with(sampler, shard: int, count: int):
+    """The first scene of `shard` (index 0, 1, ...) that holds `count` objects."""
+    return next(s for k in range(100) if len((s := sampler.sample(shard, k)).objects) == count)
+
+
 def _varied_specs(samplers: list, images: int, vary: str):
     """The specs of a render-only run: one 3-dice scene changed in `vary` only ("same",
     "materials", "poses"); the dice sampler's scenes as drawn ("counts"); or two fixed
@@ -84,10 +94,10 @@ def _varied_specs(samplers: list, images: int, vary: str):
         yield from (sampler.sample(1 + i, 0) for i in range(images))
         return
     if vary == "classes":
-        pair = [next(s for k in range(100) if len((s := smp.sample(0, k)).objects) == 2) for smp in samplers]
+        pair = [_first_with(smp, 0, 2) for smp in samplers]
         yield from (pair[i % 2] for i in range(images))
         return
-    base = next(s for k in range(100) if len((s := sampler.sample(0, k)).objects) == 3)
+    base = _first_with(sampler, 0, 3)
     for i in range(images):
         if vary == "same":
             yield base
@@ -98,7 +108,7 @@ def _varied_specs(samplers: list, images: int, vary: str):
                                             roughness=float(rng.uniform(0.2, 0.8))))
                 for o in base.objects))  # fmt: skip
         else:  # poses: those of a fresh 3-dice draw, objects and materials unchanged
-            other = next(s for k in range(100) if len((s := sampler.sample(1 + i, k)).objects) == 3)
+            other = _first_with(sampler, 1 + i, 3)
             yield replace(
                 base, objects=tuple(replace(o, R=p.R, t=p.t) for o, p in zip(base.objects, other.objects, strict=True))
             )
@@ -114,7 +124,7 @@ def soak(renderer_name: str, images: int, every: int = 100, vary: str = "full") 
     samplers = _samplers(renderer_name)
     renderer = make_renderer(renderer_name)
     label = renderer_name if vary == "full" else f"{renderer_name}, {VARIATIONS[vary]}"
-    readings = [(0, rss_mb())]
+    rss_at_start = rss_mb()
     details = []
     start = time.time()
     varied = None if vary == "full" else _varied_specs(samplers, images, vary)
@@ -126,18 +136,17 @@ def soak(renderer_name: str, images: int, every: int = 100, vary: str = "full") 
             renderer.render(next(varied))
         if (i + 1) % every == 0:
             gc.collect()
-            details.append(_reading(i + 1))
-            readings.append((i + 1, details[-1]["rss_mb"]))
-            d = details[-1]
+            details.append(d := _reading(i + 1))
             print(f"{label}: {i + 1:>6} images  RSS {d['rss_mb']:.1f} MB  heap in use {d.get('in_use_mb', 0):.2f} "
                   f"free {d.get('free_mb', 0):.1f}  outside heap {d['outside_heap_mb']:.1f}", flush=True)  # fmt: skip
     renderer.close()
+    readings = [(0, rss_at_start)] + [(d["images"], d["rss_mb"]) for d in details]
     return {"renderer": label, "images": images, "seconds": time.time() - start, "readings": readings,
             "details": details}  # fmt: skip
 
 
 def sampler_soak(samples: int, every: int = 250) -> list[dict]:
-    """Draw `samples` 3-dice scenes (as the pose variation does) with no renderer; memory every `every`."""
+    """Draw `samples` scenes of the soak's dice sampler (1-5 dice, as drawn) with no renderer; memory every `every`."""
     import gc
 
     sampler = _samplers("blender")[0]
