@@ -196,7 +196,8 @@ def _picture(results: list[dict], path: Path, size: tuple[int, int] = (900, 400)
     font = load_font(13)
     img = Image.new("RGB", size, "white")
     draw = ImageDraw.Draw(img)
-    left, top, right, bottom = 70, 30, size[0] - 20, size[1] - 45
+    # The legend goes above the plot, one line per run, so it never lies over a curve.
+    left, top, right, bottom = 70, 34 + 18 * len(results), size[0] - 20, size[1] - 45
     points = [(n, mb) for r in results for n, mb in r["readings"][1:]]
     n_max = max(n for n, _ in points)
     lo, hi = min(mb for _, mb in points), max(mb for _, mb in points)
@@ -222,7 +223,7 @@ def _picture(results: list[dict], path: Path, size: tuple[int, int] = (900, 400)
         colour = COLOURS[i % len(COLOURS)]
         line = [xy(n, mb) for n, mb in r["readings"][1:]]
         draw.line(line, fill=colour, width=2)
-        draw.text((right - 360, top + 8 + 18 * i), f"{r['renderer']} ({r['seconds']:.0f} s)", fill=colour, font=font)
+        draw.text((left + 10, 28 + 18 * i), f"{r['renderer']} ({r['seconds']:.0f} s)", fill=colour, font=font)
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
 
