@@ -188,8 +188,6 @@ def collision_proxy(vertices: np.ndarray, faces: np.ndarray, name: str) -> Colli
     Raises:
         CollisionMeshError: not even the convex hull is a solid (a flat or degenerate mesh).
     """
-    import trimesh
-
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces)
     manifold = _as_manifold(vertices, faces)
@@ -203,6 +201,8 @@ def collision_proxy(vertices: np.ndarray, faces: np.ndarray, name: str) -> Colli
     if manifold is not None:
         log.warning("class %r: mesh is not manifold (or inside out); exact collisions use its repaired mesh", name)
         return CollisionProxy("repaired", np.asarray(tm.vertices), np.asarray(tm.faces), manifold)
+    import trimesh  # only for meshes manifold3d refuses: a closed mesh's proxy needs no trimesh
+
     try:
         with np.errstate(invalid="ignore", divide="ignore"):  # the hull of a flat mesh has volume 0
             hull = trimesh.convex.convex_hull(vertices)

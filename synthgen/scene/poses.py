@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synthgen.assets.measure import CollisionMeshError, CollisionProxy, collision_proxy
+from synthgen.assets.facts_cache import cached_fact
+from synthgen.assets.measure import CollisionMeshError, CollisionProxy, collision_proxy, mesh_diameter
 from synthgen.core.geometry import random_rotations
 from synthgen.core.silhouette import NEAR_PLANE, silhouette
 from synthgen.scene.config import CameraConfig, ConfigError, PoseConfig
@@ -91,28 +92,38 @@ class ObjectGeometry:
         """
         cached = self.__dict__.get("_inner_radius")
         if cached is None:
-            import trimesh
-
-            proxy = self.collision_proxy()
-            mesh = trimesh.Trimesh(proxy.vertices, proxy.faces, process=False)
-            cached = max(0.0, float(trimesh.proximity.signed_distance(mesh, np.zeros((1, 3)))[0]))
+            cached = float(cached_fact(self.vertices, self.faces, "inner_radius", self._measure_inner_radius))
             self.__dict__["_inner_radius"] = cached
         return cached
 
+    def _measure_inner_radius(self) -> float:
+        import trimesh
+
+        proxy = self.collision_proxy()
+        mesh = trimesh.Trimesh(proxy.vertices, proxy.faces, process=False)
+        return max(0.0, float(trimesh.proximity.signed_distance(mesh, np.zeros((1, 3)))[0]))
+
 
 def object_geometry(registry, name: str) -> ObjectGeometry:
-    """ObjectGeometry of a registry class (mesh built or loaded on first use)."""
+    """ObjectGeometry of a registry class (mesh built or loaded on first use).
+
+    Whether the mesh is a closed volume and its diameter are measured with trimesh once
+    per mesh content, then read from the facts cache (synthgen.assets.facts_cache), so a
+    fresh worker process does not import trimesh.
+    """
+    vertices, faces = registry.mesh(name).welded()
+    closed = bool(cached_fact(vertices, faces, "is_volume", lambda: _is_volume(vertices, faces)))
+    diameter = float(cached_fact(vertices, faces, "diameter", lambda: mesh_diameter(vertices)))
+    radius = float(np.linalg.norm(vertices, axis=1).max())
+    # The metadata diameter is checked against the mesh by `synthgen assets build`.
+    return ObjectGeometry(name, vertices, faces, radius, diameter, closed)
+
+
+def _is_volume(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """trimesh's is_volume: watertight, consistently wound, positive volume (outward normals)."""
     import trimesh
 
-    info = registry.get(name)
-    vertices, faces = registry.mesh(name).welded()
-    # is_volume: watertight, consistently wound, positive volume (outward normals)
-    closed = bool(trimesh.Trimesh(vertices, faces, process=False).is_volume)
-    radius = float(np.linalg.norm(vertices, axis=1).max())
-    from synthgen.assets.measure import mesh_diameter
-
-    del info  # the metadata diameter is checked against the mesh by `synthgen assets build`
-    return ObjectGeometry(name, vertices, faces, radius, mesh_diameter(vertices), closed)
+    return bool(trimesh.Trimesh(vertices, faces, process=False).is_volume)
 
 
 @dataclass(frozen=True)
