@@ -25,6 +25,7 @@ from synthgen.render.factory import make_renderer
 from synthgen.render.mitsuba import (
     VARIANT_ENV,
     MitsubaRenderer,
+    _palette,
     _sphere_may_be_seen,
     camera_geometry,
     choose_variant,
@@ -434,3 +435,17 @@ def test_mesh_copies_are_made_once_and_reused(registry):
         assert r._pool.copies[die][0] is first[die][0]  # the first die's copy kept
     finally:
         r.close()
+
+
+@pytest.mark.parametrize("levels", [256, 3])
+def test_the_material_palette_is_np_unique_of_the_colour_rows(levels):
+    """The packed-code palette equals np.unique(axis=0): the same colours, order and index."""
+    rng = np.random.default_rng(levels)
+    colors = (rng.integers(0, levels, (20_000, 3)) * (255 // (levels - 1))).astype(np.uint8)
+    colors[:3] = [[255, 0, 0], [0, 0, 255], [0, 255, 0]]  # one channel each at its maximum
+    palette, index = _palette(colors)
+    want, want_index = np.unique(colors, axis=0, return_inverse=True)
+    assert palette.dtype == np.uint8
+    np.testing.assert_array_equal(palette, want)
+    np.testing.assert_array_equal(index, want_index.reshape(-1))
+    np.testing.assert_array_equal(palette[index], colors)

@@ -291,8 +291,7 @@ def _load_mesh(folder: str, where: str) -> _MeshData:
             colors = mesh.vertex_colors
         else:
             colors = np.full((len(mesh.vertices), 3), _GREY_SRGB, dtype=np.uint8)
-        palette, index = np.unique(colors.reshape(-1, 3), axis=0, return_inverse=True)
-        index = index.reshape(-1)
+        palette, index = _palette(colors.reshape(-1, 3))
         _mesh_cache[path] = _MeshData(
             path=path,
             vertices=mesh.vertices,
@@ -306,6 +305,19 @@ def _load_mesh(folder: str, where: str) -> _MeshData:
             color_linear=srgb_to_linear(palette / 255.0)[index].reshape(colors.shape),
         )
     return _mesh_cache[path]
+
+
+def _palette(colors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(palette, index) of (n, 3) uint8 colours: the distinct colours in lexicographic order
+    and each colour's row in it, as np.unique(axis=0, return_inverse=True) gives them.
+
+    Each colour is packed into one uint32 first: np.unique on rows sorts a structured view,
+    about 1 s for a die's 768x512 texture here, against 0.02 s for the packed codes.
+    """
+    c = colors.astype(np.uint32)
+    codes, index = np.unique((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2], return_inverse=True)
+    palette = np.stack([codes >> 16, (codes >> 8) & 255, codes & 255], axis=1).astype(colors.dtype)
+    return palette, index.reshape(-1)
 
 
 def _base_color_linear(data: _MeshData, m: MaterialSpec) -> np.ndarray:
