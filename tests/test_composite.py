@@ -295,6 +295,21 @@ def test_hue_shift_of_a_third_turn_maps_red_to_green():
     assert np.abs(out - expected).max() <= 1
 
 
+@pytest.mark.parametrize("turns", [0.02, 0.5, 0.999, -0.02, 7.25])
+def test_hue_shift_wraps_exactly_as_the_float32_remainder(turns):
+    """adjust_hsv's in-place wrap (one subtraction of 360) is bit for bit OpenCV's HSV with
+    (h + 360 * shift) % 360, hues next to 360 degrees included."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    rgb = rng.random((64, 64, 3), dtype=np.float32)
+    rgb[0, :3] = [[1.0, 0.0, 1e-4], [1.0, 1e-6, 0.5], [0.2, 0.0, 0.2 - 1e-7]]  # hues just under 360
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    hsv[..., 0] = (hsv[..., 0] + np.float32(360.0 * (turns % 1.0))) % np.float32(360.0)
+    expected = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0.0, 1.0)
+    np.testing.assert_array_equal(adjust_hsv(rgb, hue_shift=turns), expected)
+
+
 def test_hue_augmentation_is_the_one_hsv_jitter_and_leaves_luma_blend_apart():
     linear = linear_image(10)
     s = linear_to_srgb(linear)

@@ -129,7 +129,11 @@ def adjust_hsv(
         return np.clip(rgb.astype(np.float32), 0.0, 1.0)
     hsv = cv2.cvtColor(_as_image(rgb), cv2.COLOR_RGB2HSV)  # H in degrees [0, 360), S, V in [0, 1]
     if shift:
-        hsv[..., 0] = (hsv[..., 0] + np.float32(360.0 * shift)) % np.float32(360.0)
+        # h + shift lies in [0, 720): one subtraction of 360 is exactly the float32 remainder
+        # (Sterbenz), in place and without numpy's slower fmod.
+        hue = hsv[..., 0]
+        hue += np.float32(360.0 * shift)
+        hue[hue >= np.float32(360.0)] -= np.float32(360.0)
     if saturation_scale != 1.0:
         hsv[..., 1] = np.clip(hsv[..., 1] * np.float32(saturation_scale), 0.0, 1.0)
     if value_scale != 1.0:
