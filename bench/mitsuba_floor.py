@@ -55,7 +55,8 @@ def _mesh(mi, name: str, mesh, bsdf):
     params.update()
     if mesh.texture is None and mesh.vertex_colors is not None:
         linear = (mesh.vertex_colors / 255.0) ** 2.2
-        out.add_attribute("vertex_color", 3, mi.Float(linear.astype(np.float32).ravel()))
+        # numpy, not mi.Float: add_attribute copies a JIT array one element per kernel
+        out.add_attribute("vertex_color", 3, linear.astype(np.float32).ravel())
     return out
 
 

@@ -328,6 +328,19 @@ def test_die_texture_is_upright_and_decoded_from_srgb(renderer, registry):
     assert r > g > b_, "die should look like light wood"
 
 
+def test_a_new_mesh_holds_the_vertex_colours_it_was_given(renderer):
+    """new_mesh hands add_attribute a numpy buffer (a JIT Float is copied per element):
+    the attribute must still hold exactly the colours, in vertex order."""
+    colors = np.random.default_rng(4).random((7, 3)).astype(np.float32)
+    arrays = {
+        "vertex_positions": np.random.default_rng(5).random(21).astype(np.float32),
+        "faces": np.array([0, 1, 2, 2, 3, 4], dtype=np.uint32),
+    }
+    mesh = renderer.new_mesh("colours", arrays, vertex_color=colors.astype(np.float64))
+    held = np.array(renderer.mi.traverse(mesh)["vertex_color"], dtype=np.float32)
+    np.testing.assert_array_equal(held, colors.ravel())
+
+
 @pytest.mark.slow
 def test_vertex_colours_render_in_linear_light_with_dark_and_light_stripes(renderer, registry):
     cam = _camera()

@@ -432,7 +432,9 @@ class MitsubaRenderer:
             params[key] = (uints if key == "faces" else floats)(value)
         params.update()
         if vertex_color is not None:
-            mesh.add_attribute("vertex_color", 3, floats(vertex_color.astype(np.float32).ravel()))
+            # A numpy buffer, not a drjit Float: add_attribute copies a JIT array one element
+            # per kernel (30,000 memcpy kernels, 0.2 s, for a toy's 10,002 vertices).
+            mesh.add_attribute("vertex_color", 3, np.ascontiguousarray(vertex_color, dtype=np.float32).ravel())
         return mesh
 
     def object_bsdf(self, data: _MeshData, color: np.ndarray, material: MaterialSpec) -> Any:
