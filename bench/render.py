@@ -58,13 +58,14 @@ def measure_backend(renderer_name: str, presets: list[str], counts: list[int], i
                 specs = [sampler.sample(0, i) for i in range(images + 1)]
                 sampling = (time.perf_counter() - start) / (images + 1)
                 produce_sample(specs[0], renderer, sampler.backgrounds, sampler.poses.geometries)  # warm-up
-                wall = render = 0.0
+                wall = call = passes = 0.0
                 info = {}
                 for spec in specs[1:]:
                     start = time.perf_counter()
                     sample = produce_sample(spec, renderer, sampler.backgrounds, sampler.poses.geometries)
                     wall += time.perf_counter() - start
-                    render += sample.render_info["render_seconds"]
+                    call += sample.timings["render"]  # renderer.render(), the whole call
+                    passes += sample.render_info["render_seconds"]  # the backend's render passes alone
                     info = sample.render_info
                 rows.append(
                     {
@@ -72,9 +73,11 @@ def measure_backend(renderer_name: str, presets: list[str], counts: list[int], i
                         "preset": preset,
                         "objects": count,
                         "s_per_image": wall / images,
-                        "outside_share": 1 - render / wall,
+                        "render_call_s": call / images,
+                        "outside_share": 1 - call / wall,
+                        "outside_passes_share": 1 - passes / wall,
                         "sampling_s": sampling,
-                        "outside_share_with_sampling": 1 - render / (wall + sampling * images),
+                        "outside_share_with_sampling": 1 - call / (wall + sampling * images),
                         "variant": info.get("variant", info.get("device", "")),
                         "samples": info.get("samples"),
                     }
@@ -124,19 +127,25 @@ def main() -> None:
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, no GPU; "
         f"{time.strftime('%Y-%m-%d')}; `{' '.join([Path(sys.executable).name, *sys.argv])}`. 640x480, "
         f"{args.images} timed images per row after one warm-up; per image: render, warp, annotate, "
-        "composite, colour augmentation.",
+        "composite, colour augmentation. The render call is `renderer.render()` as a whole (scene update, "
+        "material jitter and pass read-back included); the render passes are the backend's own render "
+        "calls alone (Mitsuba's two `mi.render`, Blender's render operator).",
         "",
-        "| backend | preset | objects | s / image | outside render call | SceneSpec draw s | outside, draw included "
-        "| variant / device | samples |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
+        "| backend | preset | objects | s / image | render call s | outside render call | outside render passes "
+        "| SceneSpec draw s | outside render call, draw included | variant / device | samples |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |",
     ]
+
+    def share(r: dict, key: str) -> str:
+        return f"{100 * r[key]:.1f}%" if key in r else "-"
+
     for r in rows:
-        outside = f"{100 * r['outside_share']:.1f}%" if "outside_share" in r else "-"
+        call = f"{r['render_call_s']:.3f}" if "render_call_s" in r else "-"
         draw = f"{r['sampling_s']:.3f}" if "sampling_s" in r else "-"
-        with_draw = f"{100 * r['outside_share_with_sampling']:.1f}%" if "sampling_s" in r else "-"
         lines.append(
-            f"| {r['backend']} | {r['preset']} | {r['objects']} | {r['s_per_image']:.3f} | {outside} | {draw} | "
-            f"{with_draw} | {r.get('variant', '')} | {r.get('samples', '') or ''} |"
+            f"| {r['backend']} | {r['preset']} | {r['objects']} | {r['s_per_image']:.3f} | {call} | "
+            f"{share(r, 'outside_share')} | {share(r, 'outside_passes_share')} | {draw} | "
+            f"{share(r, 'outside_share_with_sampling')} | {r.get('variant', '')} | {r.get('samples', '') or ''} |"
         )
     lines += ["", "Naive baseline / persistent Blender (fast), same specs, same run:", ""]
     lines += [f"- {n} objects: {naive[n] / fast[n]:.2f}x ({naive[n]:.3f} s vs {fast[n]:.3f} s)" for n in counts]
