@@ -49,12 +49,12 @@ def test_a_fact_is_measured_once_and_read_back_bit_for_bit_by_a_new_process(cach
     v, f = _tetrahedron()
     value = 0.1 + 0.2  # not a short decimal: the round trip must be exact
     measure = Counter(value)
-    assert cached_fact(v, f, "diameter", measure) == value
-    assert cached_fact(v, f, "diameter", measure) == value
+    assert cached_fact(mesh_digest(v, f), "diameter", measure) == value
+    assert cached_fact(mesh_digest(v, f), "diameter", measure) == value
     assert measure.calls == 1
     facts_cache._READ.clear()  # as a fresh process: only the file is left
     again = Counter(-1.0)
-    assert cached_fact(v, f, "diameter", again) == value
+    assert cached_fact(mesh_digest(v, f), "diameter", again) == value
     assert again.calls == 0
     files = list((cache / "mesh_facts").glob("*.json"))
     assert [p.stem for p in files] == [mesh_digest(v, f)]
@@ -63,8 +63,8 @@ def test_a_fact_is_measured_once_and_read_back_bit_for_bit_by_a_new_process(cach
 
 def test_facts_of_one_mesh_share_its_file_and_another_mesh_is_measured_anew(cache):
     v, f = _tetrahedron()
-    cached_fact(v, f, "diameter", Counter(1.5))
-    cached_fact(v, f, "is_volume", Counter(True))
+    cached_fact(mesh_digest(v, f), "diameter", Counter(1.5))
+    cached_fact(mesh_digest(v, f), "is_volume", Counter(True))
     facts_cache._READ.clear()
     assert json.loads((cache / "mesh_facts" / f"{mesh_digest(v, f)}.json").read_text()) == {
         "diameter": 1.5,
@@ -73,10 +73,10 @@ def test_facts_of_one_mesh_share_its_file_and_another_mesh_is_measured_anew(cach
     moved = v.copy()
     moved[3, 2] += 1e-12  # any change of content is another mesh
     other = Counter(2.5)
-    assert cached_fact(moved, f, "diameter", other) == 2.5 and other.calls == 1
+    assert cached_fact(mesh_digest(moved, f), "diameter", other) == 2.5 and other.calls == 1
     assert mesh_digest(moved, f) != mesh_digest(v, f)
     flipped = Counter(False)
-    assert cached_fact(v, f[:, ::-1], "is_volume", flipped) is False and flipped.calls == 1
+    assert cached_fact(mesh_digest(v, f[:, ::-1]), "is_volume", flipped) is False and flipped.calls == 1
     # Same content in other dtypes is the same mesh.
     assert mesh_digest(v.astype(np.float32).astype(np.float64), f.astype(np.int32)) == mesh_digest(v, f)
 
@@ -88,7 +88,7 @@ def test_an_unreadable_facts_file_is_measured_again_and_rewritten(cache, caplog)
     path.write_text('{"diameter": 1.')  # a torn write
     measure = Counter(1.25)
     with caplog.at_level(logging.WARNING, logger="synthgen.assets.facts_cache"):
-        assert cached_fact(v, f, "diameter", measure) == 1.25
+        assert cached_fact(mesh_digest(v, f), "diameter", measure) == 1.25
     assert measure.calls == 1
     assert str(path) in caplog.text and "measured again" in caplog.text
     assert json.loads(path.read_text()) == {"diameter": 1.25}
@@ -99,7 +99,7 @@ def test_a_cache_that_cannot_be_written_still_gives_the_measured_value(tmp_path,
     blocker.write_text("")
     _facts_under(monkeypatch, blocker)  # mesh_facts/ cannot be made under a file
     v, f = _tetrahedron()
-    assert cached_fact(v, f, "diameter", Counter(3.0)) == 3.0
+    assert cached_fact(mesh_digest(v, f), "diameter", Counter(3.0)) == 3.0
 
 
 def test_sampler_geometry_takes_the_cached_facts_equal_to_measuring(cache):

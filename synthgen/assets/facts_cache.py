@@ -70,16 +70,16 @@ def _read(path: Path) -> dict[str, Any]:
     return facts
 
 
-def cached_fact(vertices: np.ndarray, faces: np.ndarray, name: str, measure: Callable[[], Any]) -> Any:
+def cached_fact(digest: str, name: str, measure: Callable[[], Any]) -> Any:
     """The fact `name` of a mesh: read from its facts file, or `measure()` and stored there.
 
     Args:
-        vertices, faces: the mesh the fact is about (only their content is used).
+        digest: the mesh's `mesh_digest` (computed once by a caller asking several facts).
         name: the fact's key in the file ("is_volume", "diameter", "inner_radius").
         measure: computes the fact; its value must be JSON (a bool, int or float: floats
             come back bit for bit, as JSON writes their shortest exact repr).
     """
-    path = _facts_path(mesh_digest(vertices, faces))
+    path = _facts_path(digest)
     with _LOCK:
         facts = _read(path)
         if name in facts:

@@ -312,7 +312,7 @@ def _palette(colors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     and each colour's row in it, as np.unique(axis=0, return_inverse=True) gives them.
 
     Each colour is packed into one uint32 first: np.unique on rows sorts a structured view,
-    about 1 s for a die's 768x512 texture here, against 0.02 s for the packed codes.
+    0.86 s for a die's 768x512 texture here, against 0.07 s for the packed codes.
     """
     c = colors.astype(np.uint32)
     codes, index = np.unique((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2], return_inverse=True)

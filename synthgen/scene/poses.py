@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from synthgen.assets.facts_cache import cached_fact
+from synthgen.assets.facts_cache import cached_fact, mesh_digest
 from synthgen.assets.measure import CollisionMeshError, CollisionProxy, collision_proxy, mesh_diameter
 from synthgen.core.geometry import random_rotations
 from synthgen.core.silhouette import NEAR_PLANE, silhouette
@@ -92,7 +92,8 @@ class ObjectGeometry:
         """
         cached = self.__dict__.get("_inner_radius")
         if cached is None:
-            cached = float(cached_fact(self.vertices, self.faces, "inner_radius", self._measure_inner_radius))
+            digest = mesh_digest(self.vertices, self.faces)
+            cached = float(cached_fact(digest, "inner_radius", self._measure_inner_radius))
             self.__dict__["_inner_radius"] = cached
         return cached
 
@@ -112,8 +113,9 @@ def object_geometry(registry, name: str) -> ObjectGeometry:
     fresh worker process does not import trimesh.
     """
     vertices, faces = registry.mesh(name).welded()
-    closed = bool(cached_fact(vertices, faces, "is_volume", lambda: _is_volume(vertices, faces)))
-    diameter = float(cached_fact(vertices, faces, "diameter", lambda: mesh_diameter(vertices)))
+    digest = mesh_digest(vertices, faces)
+    closed = bool(cached_fact(digest, "is_volume", lambda: _is_volume(vertices, faces)))
+    diameter = float(cached_fact(digest, "diameter", lambda: mesh_diameter(vertices)))
     radius = float(np.linalg.norm(vertices, axis=1).max())
     # The metadata diameter is checked against the mesh by `synthgen assets build`.
     return ObjectGeometry(name, vertices, faces, radius, diameter, closed)
