@@ -211,6 +211,20 @@ def test_procedural_textures_are_deterministic_and_not_flat(kind):
     assert a.astype(float).std() > 4.0
 
 
+def test_texture_blends_equal_the_broadcast_formulas():
+    """The OpenCV routes of the texture helpers compute c0 + (c1 - c0) t and img * shade."""
+    from synthgen.scene.backgrounds import _lerp, _shaded
+
+    rng = np.random.default_rng(3)
+    t = rng.random((17, 23), dtype=np.float32)
+    c0, c1 = rng.random(3, dtype=np.float32), rng.random(3, dtype=np.float32)
+    img = rng.random((17, 23, 3), dtype=np.float32)
+    np.testing.assert_allclose(_lerp(c0, c1, t), c0 + (c1 - c0) * t[..., None], atol=1e-6)
+    np.testing.assert_allclose(_lerp(img, c1, t), img + (c1 - img) * t[..., None], atol=1e-6)
+    np.testing.assert_allclose(_shaded(img.copy(), t), img * t[..., None], atol=1e-7)
+    assert _lerp(c0, c1, t).shape == _lerp(img, c1, t).shape == (17, 23, 3)
+
+
 def test_procedural_spec_draws_its_kind_from_the_seed():
     library = BackgroundLibrary("builtin")
     images = [library.load(BackgroundSpec("procedural", None, s), 32, 32) for s in range(12)]

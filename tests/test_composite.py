@@ -9,7 +9,14 @@ import pytest
 import trimesh
 
 from synthgen.assets.die import build_die
-from synthgen.core.colour import adjust_hsv, linear_to_srgb, linear_to_srgb_u8, quantise, srgb_to_linear
+from synthgen.core.colour import (
+    adjust_hsv,
+    linear_to_srgb,
+    linear_to_srgb_u8,
+    quantise,
+    spread_channels,
+    srgb_to_linear,
+)
 from synthgen.core.geometry import project_points, random_rotations
 from synthgen.core.silhouette import silhouette
 from synthgen.finish.composite import (
@@ -285,6 +292,45 @@ def test_zero_saturation_gives_grey_and_zero_contrast_a_flat_image():
     assert flat.max() - flat.min() <= 1
     more = augment_colour(linear, AugmentSpec(contrast=1.5)).astype(float)
     assert more.std() > augment_colour(linear, AugmentSpec()).astype(float).std()
+
+
+def test_luma_blend_is_y_plus_s_times_x_minus_y_per_pixel():
+    """The one-transform luma blend computes clip(y + s (x - y)), y the pixel's Rec. 709 luma."""
+    linear = linear_image(4)
+    s = linear_to_srgb(linear).astype(np.float64)
+    y = s @ np.array([0.2126, 0.7152, 0.0722])
+    for k in (0.0, 0.6, 1.7):
+        expected = np.clip(y[..., None] + k * (s - y[..., None]), 0.0, 1.0)
+        got = augment_colour(linear, AugmentSpec(saturation=k)).astype(float)
+        assert np.abs(got - np.rint(expected * 255)).max() <= 1
+        assert np.mean(got == np.rint(expected * 255)) > 0.99
+
+
+def test_quantise_of_float32_is_the_numpy_rounding_bit_for_bit():
+    """quantise's OpenCV route gives np.clip(np.rint(x * 255)) exactly: ties, their float32
+    neighbours, values outside [0, 1] and non-finite values included."""
+    rng = np.random.default_rng(5)
+    halves = np.arange(511, dtype=np.float32) / np.float32(510)  # k / 510: the ties, x * 255 = k / 2
+    x = np.concatenate([
+        rng.uniform(-0.2, 1.2, 5000).astype(np.float32), halves,
+        np.nextafter(halves, np.float32(2)), np.nextafter(halves, np.float32(-1)),
+        np.float32([np.inf, -np.inf, 0.0, 1.0, -0.0]),
+    ])  # fmt: skip
+    with np.errstate(invalid="ignore"):
+        expected = np.clip(np.rint(x * np.float32(255.0)), 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(quantise(x), expected)
+    np.testing.assert_array_equal(quantise(x[:4800].reshape(40, 40, 3)), expected[:4800].reshape(40, 40, 3))
+    assert quantise(np.float64(0.5)) == 128 and quantise(np.zeros((0, 3), np.float32)).shape == (0, 3)
+
+
+def test_spread_channels_multiplies_like_broadcasting_bit_for_bit():
+    rng = np.random.default_rng(6)
+    image, w = rng.random((31, 17, 3), dtype=np.float32), rng.random((31, 17), dtype=np.float32)
+    out = image.copy()
+    out *= spread_channels(w)
+    np.testing.assert_array_equal(out, image * w[..., None])
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        spread_channels(image)
 
 
 def test_hue_shift_of_a_third_turn_maps_red_to_green():

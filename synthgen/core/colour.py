@@ -19,7 +19,15 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["adjust_hsv", "hsv_to_rgb", "linear_to_srgb", "linear_to_srgb_u8", "quantise", "srgb_to_linear"]
+__all__ = [
+    "adjust_hsv",
+    "hsv_to_rgb",
+    "linear_to_srgb",
+    "linear_to_srgb_u8",
+    "quantise",
+    "spread_channels",
+    "srgb_to_linear",
+]
 
 
 def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
@@ -65,8 +73,30 @@ def linear_to_srgb_u8(linear: np.ndarray) -> np.ndarray:
 
 
 def quantise(srgb: np.ndarray) -> np.ndarray:
-    """sRGB floats in [0, 1] -> uint8: scale by 255, round to nearest, clip."""
-    return np.clip(np.rint(srgb * 255.0), 0, 255).astype(np.uint8)
+    """sRGB floats in [0, 1] -> uint8: scale by 255, round to nearest (ties to even), clip.
+
+    float32 arrays take one OpenCV pass after the clip (its saturating conversion rounds
+    as np.rint does, on the same float32 product): the same bytes as the numpy route,
+    which other dtypes take.
+    """
+    srgb = np.asarray(srgb)
+    if srgb.dtype != np.float32 or srgb.size == 0:
+        return np.clip(np.rint(srgb * 255.0), 0, 255).astype(np.uint8)
+    clipped = np.clip(srgb, np.float32(0.0), np.float32(1.0))
+    return cv2.convertScaleAbs(clipped.reshape(-1, 1), alpha=255.0).reshape(srgb.shape)
+
+
+def spread_channels(plane: np.ndarray) -> np.ndarray:
+    """(H, W) -> (H, W, 3) float32, the value repeated in each channel (one OpenCV merge).
+
+    For per-pixel factors on an image: `image *= spread_channels(w)` gives image * w[..., None]
+    bit for bit, several times faster, as numpy's broadcasting over a last axis of 3 runs
+    its inner loop three elements at a time.
+    """
+    plane = np.ascontiguousarray(plane, dtype=np.float32)
+    if plane.ndim != 2:
+        raise ValueError(f"plane must be (H, W), got {plane.shape}")
+    return cv2.merge([plane, plane, plane])
 
 
 def _as_image(values: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from synthgen.core.colour import adjust_hsv, linear_to_srgb, quantise, srgb_to_linear
+from synthgen.core.colour import adjust_hsv, linear_to_srgb, quantise, spread_channels, srgb_to_linear
 from synthgen.core.geometry import MIRROR_F, augmented_camera, project_points, rotate_poses, transform_points
 from synthgen.core.raster import signed_areas, zbuffer
 from synthgen.scene.spec import AugmentSpec, RenderResult
@@ -106,7 +106,7 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background_srgb: np.ndarray) -
     if background_srgb.shape != rgb.shape or background_srgb.dtype != np.uint8:
         raise ValueError(f"background must be uint8 {rgb.shape}, got {background_srgb.dtype} {background_srgb.shape}")
     out = srgb_to_linear(background_srgb)  # a new array: the rest works in place
-    out *= (1.0 - np.clip(alpha, 0.0, 1.0))[..., None]
+    out *= spread_channels(1.0 - np.clip(alpha, 0.0, 1.0))
     out += rgb
     return out
 
@@ -414,11 +414,10 @@ def augment_colour(linear_rgb: np.ndarray, aug: AugmentSpec) -> np.ndarray:
         s *= np.float32(aug.contrast)
         s += grey
         np.clip(s, 0.0, 1.0, out=s)
-    if aug.saturation != 1.0:  # luma blend
-        luma = _luma(s)[..., None]
-        s -= luma
-        s *= np.float32(aug.saturation)
-        s += luma
+    if aug.saturation != 1.0:  # luma blend y + k (x - y) = (k I + (1 - k) 1 w^T) x: one 3x3 transform
+        k = np.float32(aug.saturation)
+        blend = k * np.eye(3, dtype=np.float32) + (np.float32(1.0) - k) * _LUMA[None, :]
+        s = cv2.transform(s, blend)
         np.clip(s, 0.0, 1.0, out=s)
     if aug.hue % 1.0:
         s = adjust_hsv(s, hue_shift=aug.hue)

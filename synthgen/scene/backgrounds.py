@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from synthgen.core.colour import hsv_to_rgb
+from synthgen.core.colour import hsv_to_rgb, quantise, spread_channels
 from synthgen.scene.spec import BackgroundSpec
 
 _DECODED_CACHE_SIZE = 32  # decoded photos kept per library (first in, first out) ...
@@ -403,7 +403,20 @@ def _rotated(rng: np.random.Generator, height: int, width: int) -> tuple[np.ndar
 
 
 def _lerp(c0: np.ndarray, c1: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return c0 + (c1 - c0) * t[..., None]
+    """c0 + (c1 - c0) t per pixel: c0 a (3,) colour or an (H, W, 3) image, c1 a (3,) colour, t (H, W)."""
+    c0, c1 = np.asarray(c0, dtype=np.float32), np.asarray(c1, dtype=np.float32)
+    if c0.ndim == 1:  # two colours: one affine transform of t
+        return cv2.transform(np.ascontiguousarray(t, dtype=np.float32)[..., None], np.stack([c1 - c0, c0], axis=1))
+    out = c1 - c0
+    out *= spread_channels(t)
+    out += c0
+    return out
+
+
+def _shaded(img: np.ndarray, shade: np.ndarray) -> np.ndarray:
+    """img (H, W, 3) times shade (H, W), in place."""
+    img *= spread_channels(shade)
+    return img
 
 
 def _texture_noise(rng, height, width):
@@ -421,7 +434,7 @@ def _texture_stripes(rng, height, width):
     index = np.floor(along / period + rng.uniform(0, k)).astype(np.int64) % k
     img = cv2.GaussianBlur(colours[index], (0, 0), 0.6)
     shade = 0.8 + 0.4 * _fbm(rng, height, width, rng.uniform(1.0, 4.0))
-    return img * shade[..., None]
+    return _shaded(img, shade)
 
 
 def _texture_checker(rng, height, width):
@@ -431,7 +444,7 @@ def _texture_checker(rng, height, width):
     index = (np.floor(along / cell).astype(np.int64) + np.floor(across / cell).astype(np.int64)) % 2
     img = cv2.GaussianBlur(colours[index], (0, 0), 0.6)
     shade = 0.75 + 0.5 * _fbm(rng, height, width, rng.uniform(1.0, 3.0))
-    return img * shade[..., None]
+    return _shaded(img, shade)
 
 
 def _texture_clutter(rng, height, width):
@@ -465,13 +478,14 @@ def _texture_wood(rng, height, width):
     along, across = dx * np.cos(a) + dy * np.sin(a), -dx * np.sin(a) + dy * np.cos(a)
     r = np.sqrt((along * squash) ** 2 + across**2)
     r = r + 0.06 * (_fbm(rng, height, width, rng.uniform(2.0, 5.0)) - 0.5)
-    rings = (r / rng.uniform(0.03, 0.09)) % 1.0
-    profile = rings ** rng.uniform(2.0, 5.0)
+    rings = r / np.float32(rng.uniform(0.03, 0.09))
+    rings -= np.floor(rings)  # the fractional part: x mod 1, without numpy's slower float remainder
+    profile = cv2.pow(rings, rng.uniform(2.0, 5.0))
     light = _random_colours(rng, 1, sat=(0.35, 0.6), val=(0.6, 0.9), hue=(0.06, 0.11))[0]
     dark = light * rng.uniform(0.45, 0.7)
     img = _lerp(light, dark, profile)
     grain = _fbm(rng, height, width, rng.uniform(20.0, 40.0), octaves=2)
-    return img * (0.92 + 0.16 * grain)[..., None]
+    return _shaded(img, 0.92 + 0.16 * grain)
 
 
 def _texture_marble(rng, height, width):
@@ -479,11 +493,11 @@ def _texture_marble(rng, height, width):
     along, _ = _rotated(rng, height, width)
     turb = _fbm(rng, height, width, rng.uniform(1.5, 4.0))
     v = np.abs(np.sin((along * rng.uniform(1.0, 3.0) + turb * rng.uniform(2.0, 4.0)) * np.pi))
-    veins = (1.0 - v) ** rng.uniform(4.0, 12.0)
+    veins = cv2.pow(np.float32(1.0) - v, rng.uniform(4.0, 12.0))
     base = _random_colours(rng, 1, sat=(0.0, 0.25), val=(0.7, 0.97))[0]
     vein = _random_colours(rng, 1, sat=(0.0, 0.5), val=(0.1, 0.45))[0]
     cloud = _fbm(rng, height, width, rng.uniform(2.0, 6.0))
-    return _lerp(base * (0.88 + 0.12 * cloud)[..., None], vein, veins * rng.uniform(0.6, 1.0))
+    return _lerp(_lerp(np.zeros(3), base, 0.88 + 0.12 * cloud), vein, veins * np.float32(rng.uniform(0.6, 1.0)))
 
 
 _TEXTURES = {
@@ -514,8 +528,12 @@ def procedural_texture(seed: int, width: int, height: int, kind: str | None = No
     rng = np.random.default_rng(seed)
     drawn = PROCEDURAL_KINDS[int(rng.integers(len(PROCEDURAL_KINDS)))]
     img = _TEXTURES[kind or drawn](rng, height, width)
-    img = img + np.float32(0.008) * rng.standard_normal(img.shape, dtype=np.float32)  # sensor-like grain
-    return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+    grain = np.empty(img.shape, np.float32)  # sensor-like grain, N(0, 0.008^2), from OpenCV's generator
+    cv2.setRNGSeed(int(rng.integers(2**31)))
+    cv2.randn(grain.reshape(height, -1), 0.0, 0.008)
+    img = np.ascontiguousarray(img, dtype=np.float32)
+    img += grain
+    return quantise(img)
 
 
 # --------------------------------------------------------------------------- library
