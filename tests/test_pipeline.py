@@ -75,6 +75,42 @@ def members_by_key(folder: Path) -> dict[str, dict[str, bytes]]:
     return out
 
 
+def _worker_state() -> tuple[str | None, str, bool]:
+    """In a renderer process: the verdicts it holds, its renderer's variant, whether it has a sampler."""
+    from synthgen.dataset import pipeline
+    from synthgen.render.mitsuba import PROBED_ENV
+
+    return os.environ.get(PROBED_ENV), pipeline._WORKER["renderer"].variant, "sampler" in pipeline._WORKER
+
+
+def test_a_mitsuba_pool_starts_before_the_probes_settle_and_takes_their_verdicts(monkeypatch):
+    """The renderer processes start while the driver's variant probes still run; each waits
+    for the verdicts (_send_verdicts) and builds its renderer with them, probing nothing itself."""
+    import synthgen.render.mitsuba as backend
+    from synthgen.dataset.pipeline import _send_verdicts, _start_pool
+
+    monkeypatch.setattr(backend, "_probe_results", {})
+    monkeypatch.delenv(backend.PROBED_ENV, raising=False)
+    backend.start_variant_probes()
+    if backend.probes_settled():
+        pytest.skip("this Mitsuba build has no JIT variant to probe")
+    pool, verdicts = _start_pool(smoke_config(), 1)
+    try:
+        assert verdicts is not None  # unsettled probes: the workers wait on the queue
+        waiting = pool.submit(_worker_state)
+        # A mark the worker cannot have inherited (it started before): it must come through the queue.
+        monkeypatch.setenv(backend.PROBED_ENV, "marker_variant=0")
+        _send_verdicts(verdicts, 1)
+        held, variant, has_sampler = waiting.result(timeout=240)
+    finally:
+        pool.shutdown()
+    assert held == os.environ[backend.PROBED_ENV] and "marker_variant=0" in held  # the driver's, sent after the start
+    assert variant == backend.choose_variant() and has_sampler
+    settled_pool, none = _start_pool(smoke_config(), 1)  # verdicts settled: inherited, no queue
+    settled_pool.shutdown()
+    assert none is None
+
+
 def test_plan_assigns_whole_shards_to_splits():
     tasks = plan_shards(10, 3, (("train", 0.5), ("val", 0.5)))
     assert [t.samples for t in tasks] == [3, 3, 3, 1]

@@ -273,8 +273,18 @@ def _stop_pool(pool: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(config: SceneConfig) -> None:
-    """Build this process's sampler and its one renderer (kept for every later shard)."""
+_VERDICT_WAIT_S = 600.0  # seconds a worker waits for the driver's Mitsuba probe verdicts
+
+
+def _worker_init(config: SceneConfig, verdicts: Any = None) -> None:
+    """Build this process's sampler and its one renderer (kept for every later shard).
+
+    Args:
+        verdicts: for a pool started while the driver's Mitsuba variant probes still run, a
+            queue that brings their verdicts ($SYNTHGEN_MITSUBA_PROBED) once settled: the
+            sampler is built meanwhile, the renderer after them, so this process does not
+            probe again. None: the verdicts, if any, are in the inherited environment.
+    """
     from synthgen.render.factory import make_renderer
     from synthgen.scene.sampler import SceneSampler
 
@@ -287,6 +297,15 @@ def _worker_init(config: SceneConfig) -> None:
     if "renderer" in _WORKER:
         _WORKER.pop("renderer").close()
     _WORKER["sampler"] = SceneSampler(config)
+    if verdicts is not None:
+        import queue
+
+        from synthgen.render.mitsuba import PROBED_ENV
+
+        try:
+            os.environ[PROBED_ENV] = verdicts.get(timeout=_VERDICT_WAIT_S)
+        except queue.Empty:
+            raise RuntimeError(f"no Mitsuba variant verdicts from the driver in {_VERDICT_WAIT_S:.0f} s") from None
     _WORKER["renderer"] = make_renderer(config.render.renderer)
     _WORKER["output"] = config.output
     _WORKER["config_hash"] = digest
@@ -578,7 +597,7 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
     if config.render.renderer == "mitsuba" and not ray_address:
         from synthgen.render.mitsuba import start_variant_probes
 
-        start_variant_probes()  # settled before the workers start, which then inherit the verdicts
+        start_variant_probes()  # the workers start meanwhile and take the verdicts once settled (_start_pool)
     out.mkdir(parents=True, exist_ok=True)
     summary = RenderSummary()
     start = time.time()
@@ -627,15 +646,26 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
                 summary.verified_shards += 1
                 continue
             todo.append(task)
-        for split in {t.split for t in tasks}:
-            (out / split).mkdir(parents=True, exist_ok=True)
-        if not (out / "models" / "models_info.json").exists():
-            from synthgen.assets.registry import load_registry
+        # The renderer processes start now and build their samplers (and, but for Mitsuba's
+        # probe verdicts, their renderers) while this process writes the models folder and
+        # the manifest; no shard task is submitted before the manifest is on disk.
+        pool, verdicts = (None, None) if ray_address or not todo else _start_pool(config, min(workers, len(todo)))
+        try:
+            for split in {t.split for t in tasks}:
+                (out / split).mkdir(parents=True, exist_ok=True)
+            if not (out / "models" / "models_info.json").exists():
+                from synthgen.assets.registry import load_registry
 
-            with _disk_full_as_error(out / "models"):
-                write_models_folder(out, load_registry(config.objects.asset_dirs), list(config.objects.classes))
-        manifest["state"] = "running"
-        _write_json(manifest_path(out), manifest)
+                with _disk_full_as_error(out / "models"):
+                    write_models_folder(out, load_registry(config.objects.asset_dirs), list(config.objects.classes))
+            manifest["state"] = "running"
+            _write_json(manifest_path(out), manifest)
+            if verdicts is not None:
+                _send_verdicts(verdicts, min(workers, len(todo)))
+        except BaseException:
+            if pool is not None:
+                _stop_pool(pool)
+            raise
         tries: dict[int, int] = {}
         bar = None
         if progress:
@@ -682,16 +712,8 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
                              if not record_result(t, r)]  # fmt: skip
                     pending = retry
                     continue
-                if config.render.renderer == "mitsuba":
-                    from synthgen.render.mitsuba import settle_variant_probes
-
-                    settle_variant_probes()  # $SYNTHGEN_MITSUBA_PROBED: the workers need not probe again
-                pool = ProcessPoolExecutor(
-                    max(1, min(workers, len(pending))),
-                    mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_worker_init,
-                    initargs=(config,),
-                )
+                if pool is None:  # a pool after a broken one: the verdicts are settled, in the environment
+                    pool, _ = _start_pool(config, min(workers, len(pending)))
                 in_flight: list[ShardTask] = []  # set when a renderer process died: the pool is broken
                 try:
                     futures = {pool.submit(_render_shard, t, str(out)): t for t in pending}
@@ -720,6 +742,7 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
                     raise
                 processes = dict(getattr(pool, "_processes", None) or {})
                 pool.shutdown()  # a broken pool: returns once its other processes are ended
+                pool = None
                 if in_flight:
                     pending, blamed = _after_pool_broke(out, processes, in_flight, record_result, summary)
                     unknown_deaths = 0 if blamed else unknown_deaths + 1
@@ -766,6 +789,36 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
             + "; the other shards are complete: rerun the same command to retry these"
         )
     return summary
+
+
+def _start_pool(config: SceneConfig, workers: int) -> tuple[ProcessPoolExecutor, Any]:
+    """A pool of `workers` renderer processes, started now (not at the first shard task).
+
+    Returns:
+        (pool, verdicts): for Mitsuba with its variant probes still unsettled, `verdicts` is
+        the queue the workers wait on before building their renderers (_send_verdicts
+        fills it); else None, and the workers inherit whatever verdicts there are.
+    """
+    context = multiprocessing.get_context("spawn")
+    verdicts = None
+    if config.render.renderer == "mitsuba":
+        from synthgen.render.mitsuba import probes_settled
+
+        verdicts = None if probes_settled() else context.Queue()
+    workers = max(1, workers)
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(config, verdicts))
+    for _ in range(workers):  # a spawning pool starts a process per submission it cannot hand to an idle one
+        pool.submit(os.getpid)
+    return pool, verdicts
+
+
+def _send_verdicts(verdicts: Any, workers: int) -> None:
+    """Settle the Mitsuba probes and hand their verdicts to each of `workers` waiting processes."""
+    from synthgen.render.mitsuba import PROBED_ENV, settle_variant_probes
+
+    settle_variant_probes()  # also sets $SYNTHGEN_MITSUBA_PROBED here, for pools started later
+    for _ in range(max(1, workers)):
+        verdicts.put(os.environ.get(PROBED_ENV, ""))
 
 
 def _after_pool_broke(

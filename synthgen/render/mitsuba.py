@@ -125,6 +125,11 @@ def _probe_variant(variant: str) -> tuple[bool, str]:
     return verdict
 
 
+def probes_settled() -> bool:
+    """Whether no variant probe of this process is still running (none started counts as settled)."""
+    return not any(isinstance(v, subprocess.Popen) for v in _probe_results.values())
+
+
 def settle_variant_probes() -> dict[str, bool]:
     """Wait for the probes started so far; their verdicts (also in $SYNTHGEN_MITSUBA_PROBED)."""
     return {name: _probe_variant(name)[0] for name in list(_probe_results)}
