@@ -33,11 +33,13 @@ def _config(renderer: str, images: int):
 
 def stage_costs(renderer_name: str, images: int) -> dict[str, float]:
     """Seconds per image of each stage in one process (one renderer): render vs annotation vs shard writing."""
+    from synthgen.core.memory import keep_freed_pages
     from synthgen.dataset.shards import ShardWriter, sample_members
     from synthgen.finish.produce import produce_sample
     from synthgen.render.factory import make_renderer
     from synthgen.scene.sampler import SceneSampler
 
+    keep_freed_pages()  # as synthgen render's renderer processes do (synthgen.core.memory)
     sampler = SceneSampler(_config(renderer_name, images))
     renderer = make_renderer(renderer_name)
     totals = {"render": 0.0, "warp": 0.0, "annotate": 0.0, "finish": 0.0, "write": 0.0}

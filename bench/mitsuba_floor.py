@@ -169,7 +169,14 @@ class BareKeptScene:
 
 
 def floor_seconds(specs: list, variant: str = "llvm_ad_rgb", warmup: int = 1) -> list[float]:
-    """Seconds per image (update + both renders + read-back) for `specs[warmup:]`."""
+    """Seconds per image (update + both renders + read-back) for `specs[warmup:]`.
+
+    The process's allocator is set as synthgen render's workers set theirs (core.memory),
+    so both sides of a comparison run under the same malloc settings.
+    """
+    from synthgen.core.memory import keep_freed_pages
+
+    keep_freed_pages()
     floor = BareKeptScene(specs, variant)
     times = []
     for n, spec in enumerate(specs):
@@ -209,8 +216,10 @@ def compare(count: tuple[int, int], images: int, warmup: int = 2) -> dict:
     image (so a drift in machine load hits all three alike); medians over `images`."""
     import drjit as dr
 
+    from synthgen.core.memory import keep_freed_pages
     from synthgen.render.mitsuba import MitsubaRenderer
 
+    keep_freed_pages()  # as synthgen render's workers (core.memory): floor and ours share the process
     specs = dice_specs(images + warmup, count)
     floor, ours = BareKeptScene(specs), MitsubaRenderer()
     rows: dict[str, list[float]] = {k: [] for k in ("floor", "ours", "update", "rgb", "id", "rebuilt")}

@@ -44,10 +44,12 @@ def scene_config(count: int, preset: str, renderer: str):
 
 
 def measure_backend(renderer_name: str, presets: list[str], counts: list[int], images: int) -> list[dict]:
+    from synthgen.core.memory import keep_freed_pages
     from synthgen.finish.produce import produce_sample
     from synthgen.render.factory import make_renderer
     from synthgen.scene.sampler import SceneSampler
 
+    keep_freed_pages()  # as synthgen render's renderer processes do (synthgen.core.memory)
     renderer = make_renderer(renderer_name)
     rows = []
     try:

@@ -56,3 +56,41 @@ def test_a_large_block_is_mmapped_outside_the_heap():
     mmapped, in_use = map(float, out.split())
     assert mmapped >= 63.9
     assert abs(in_use) < 1.0
+
+
+_REUSE_PROBE = textwrap.dedent(
+    """
+    import resource, sys
+    import numpy as np
+    from synthgen.core.memory import heap_usage, keep_freed_pages
+    applied = keep_freed_pages() if sys.argv[1] == "keep" else None
+    faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    rng = np.random.default_rng(0)
+    x = rng.random((480, 640, 3), dtype=np.float32)  # 3.7 MB: an image's float32 array
+    def image_step():  # four image-sized arrays alive at once, then all freed, as a finishing step does
+        arrays = [x * np.float32(k) for k in range(4)]
+        return sum(float(a[0, 0, 0]) for a in arrays)
+    for _ in range(3):  # warm up: the heap reaches its size
+        image_step()
+    before, mmapped = faults(), heap_usage()["mmapped_mb"]
+    for _ in range(10):
+        image_step()
+    print(applied, faults() - before, heap_usage()["mmapped_mb"] - mmapped)
+    """
+)
+
+
+def test_keep_freed_pages_lets_image_temporaries_reuse_their_pages():
+    """Without it, glibc hands freed MB-sized blocks back and faults their pages in again on
+    the next allocation (about 900 faults per 3.7 MB); with it, they stay in the heap."""
+
+    def run(mode: str) -> tuple[str, int]:
+        out = subprocess.run([sys.executable, "-c", _REUSE_PROBE, mode], capture_output=True, text=True, check=True)
+        applied, faults, _ = out.stdout.split()
+        return applied, int(faults)
+
+    applied, kept = run("keep")
+    _, default = run("default")
+    assert applied == "True"
+    assert kept < 200  # 40 arrays of 3.7 MB: 36,000 page faults if each were fresh
+    assert default > 10 * max(kept, 100)  # the default really does fault them in again

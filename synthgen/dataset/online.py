@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from synthgen.core.files import TEMP_GLOB, fsync_dir
+from synthgen.core.memory import keep_freed_pages
 from synthgen.dataset.manifest import (
     manifest_path,
     new_manifest,
@@ -121,6 +122,7 @@ class OnlineRenderer:
         from synthgen.render.factory import make_renderer
         from synthgen.scene.sampler import SceneSampler
 
+        keep_freed_pages()  # a renderer process: its per-image arrays reuse their pages (core.memory)
         self.config = config
         self.sampler = SceneSampler(config)
         self.renderer: Any = make_renderer(config.render.renderer)

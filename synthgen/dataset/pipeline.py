@@ -71,6 +71,7 @@ from typing import Any
 
 from synthgen.assets.measure import CollisionMeshError
 from synthgen.core.files import TEMP_GLOB, write_json_atomic
+from synthgen.core.memory import keep_freed_pages
 from synthgen.dataset.manifest import (
     key_to_shard_path,
     manifest_path,
@@ -294,6 +295,7 @@ def _worker_init(config: SceneConfig, verdicts: Any = None) -> None:
     if multiprocessing.parent_process() is not None:
         exit_with_parent()
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's to handle
+    keep_freed_pages()  # a renderer process: its per-image arrays reuse their pages (core.memory)
     if "renderer" in _WORKER:
         _WORKER.pop("renderer").close()
     _WORKER["sampler"] = SceneSampler(config)
