@@ -8,8 +8,6 @@ as a share of the render time.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -59,7 +57,7 @@ def stage_costs(renderer_name: str, images: int) -> dict[str, float]:
 
 
 def main() -> None:
-    from bench.report import update_section
+    from bench.report import machine_description, update_section
     from synthgen.dataset.pipeline import run_render
     from synthgen.render.factory import run_in_fresh_process
 
@@ -84,7 +82,7 @@ def main() -> None:
     lines = [
         "## Generation (bench/generate.py)",
         "",
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; {time.strftime('%Y-%m-%d')}; "
+        f"Machine: {machine_description()}, no GPU; {time.strftime('%Y-%m-%d')}; "
         f"`{' '.join([Path(sys.executable).name, *sys.argv])}`; scenes/dice.yaml (640x480, 1-5 dice, fast preset), "
         f"{rows[0][3]} images per shard. `synthgen render` end to end (start-up included), then each stage per "
         "image in one process (12 images after a warm-up).",

@@ -294,10 +294,8 @@ def _floor_of_config(keys: list[str]) -> float:
 
 
 def main() -> None:
-    import os
-    import platform
 
-    from bench.report import update_section
+    from bench.report import machine_description, update_section
     from synthgen.render.factory import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -314,7 +312,7 @@ def main() -> None:
     lines = [
         heading,
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, no GPU; "
+        f"Machine: {machine_description()}, no GPU; "
         f"{time.strftime('%Y-%m-%d')}; `{' '.join([Path(sys.executable).name, *sys.argv])}`; variant "
         f"{rows[0]['variant']}. 640x480, scenes/dice.yaml specs (fast preset, 8 spp) with 1, 3 and 5 dice; "
         f"{args.images} timed images per row after 2 warm-ups, the three measurements interleaved per image; "

@@ -20,8 +20,6 @@ better choice.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -95,7 +93,7 @@ def shard_consumption(scene: str, images: int, batch: int, steps: int) -> dict:
 def main() -> None:
     import torch
 
-    from bench.report import update_section
+    from bench.report import machine_description, update_section
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default=str(REPO / "scenes" / "dice.yaml"))
@@ -123,7 +121,7 @@ def main() -> None:
     lines = [
         heading,
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, no GPU; torch "
+        f"Machine: {machine_description()}, no GPU; torch "
         f"{torch.__version__}, 2 threads; {time.strftime('%Y-%m-%d')}; "
         f"`{' '.join([Path(sys.executable).name, *sys.argv])}`; scene {Path(args.scene).name} (640x480, fast "
         "preset), images resized to the tiny PPN's input.",

@@ -15,8 +15,6 @@ second render, as hand-written scripts and BlenderProc's segmentation pass do.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -109,7 +107,7 @@ def measure_naive(counts: list[int], images: int) -> list[dict]:
 
 
 def main() -> None:
-    from bench.report import update_section
+    from bench.report import machine_description, update_section
     from synthgen.render.factory import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -126,7 +124,7 @@ def main() -> None:
     lines = [
         "## Rendering (bench/render.py)",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, no GPU; "
+        f"Machine: {machine_description()}, no GPU; "
         f"{time.strftime('%Y-%m-%d')}; `{' '.join([Path(sys.executable).name, *sys.argv])}`. 640x480, "
         f"{args.images} timed images per row after one warm-up; per image: render, warp, annotate, "
         "composite, colour augmentation. The render call is `renderer.render()` as a whole (scene update, "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from bench.report import update_section
 
 
@@ -18,3 +20,18 @@ def test_a_missing_section_is_appended(tmp_path):
     path = tmp_path / "BENCHMARKS.md"
     update_section(path, "## C", "## C\n\nc\n")
     assert path.read_text() == "# Benchmarks\n\n## C\n\nc\n"
+
+
+def test_machine_description_names_the_cpu_model_architecture_and_cores():
+    import os
+    import platform
+
+    from bench.report import machine_description
+
+    text = machine_description()
+    assert text.endswith(f"{os.cpu_count()} cores") and platform.machine() in text
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        models = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
+                  if line.startswith("model name")]  # fmt: skip
+        assert not models or text.startswith(models[0])
