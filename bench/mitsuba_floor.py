@@ -18,8 +18,12 @@ instance), per-instance roughness and specular, per-image intrinsics, point ligh
 lights the camera could see, instance ids from shape ids, error checks. Same meshes,
 same textures, same BSDF type, same resolution, spp and object count as the backend.
 
-bench/render.py and bench/online.py import `floor_seconds` to measure the floor in the
-same run as the backend.
+`compare` measures the floor and our backend interleaved, image by image, on dice
+specs; `end_to_end` times a whole `synthgen render` run against `floor_seconds` on the
+same specs. The floor is a floor for one class: it parks every copy it will ever need in
+the one scene, and Mitsuba rebuilds the BVH of every shape in a scene on any change, so
+on bench/render.py's seven-class scene its parked toy copies would make it slower than
+the backend it bounds. That benchmark therefore reports shares, not floor ratios.
 """
 
 from __future__ import annotations
