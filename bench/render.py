@@ -54,13 +54,15 @@ def measure_backend(renderer_name: str, presets: list[str], counts: list[int], i
         for preset in presets:
             for count in counts:
                 sampler = SceneSampler(scene_config(count, preset, renderer_name))
-                start = time.perf_counter()
-                specs = [sampler.sample(0, i) for i in range(images + 1)]
-                sampling = (time.perf_counter() - start) / (images + 1)
-                produce_sample(specs[0], renderer, sampler.backgrounds, sampler.poses.geometries)  # warm-up
-                wall = call = passes = 0.0
+                produce_sample(sampler.sample(0, 0), renderer, sampler.backgrounds, sampler.poses.geometries)  # warm-up
+                wall = call = passes = drawing = 0.0
                 info = {}
-                for spec in specs[1:]:
+                for i in range(1, images + 1):
+                    # Drawn just before it is produced, as render_sample does: the annotation then
+                    # finds the sampler's final silhouettes in their cache (synthgen.core.silhouette).
+                    start = time.perf_counter()
+                    spec = sampler.sample(0, i)
+                    drawing += time.perf_counter() - start
                     start = time.perf_counter()
                     sample = produce_sample(spec, renderer, sampler.backgrounds, sampler.poses.geometries)
                     wall += time.perf_counter() - start
@@ -76,8 +78,8 @@ def measure_backend(renderer_name: str, presets: list[str], counts: list[int], i
                         "render_call_s": call / images,
                         "outside_share": 1 - call / wall,
                         "outside_passes_share": 1 - passes / wall,
-                        "sampling_s": sampling,
-                        "outside_share_with_sampling": 1 - call / (wall + sampling * images),
+                        "sampling_s": drawing / images,
+                        "outside_share_with_sampling": 1 - call / (wall + drawing),
                         "variant": info.get("variant", info.get("device", "")),
                         "samples": info.get("samples"),
                     }

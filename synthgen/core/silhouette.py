@@ -151,8 +151,9 @@ def _silhouette(vertices, faces, R, t, K, image_size, closed) -> Silhouette:
     if cam[:, 2].min() < NEAR_PLANE:
         raise ValueError(f"object crosses the camera plane (min z {cam[:, 2].min():.4f} m < {NEAR_PLANE} m)")
     uv = project_points(cam, K)
-    u0, v0 = np.floor(uv.min(axis=0)).astype(np.int64)
-    u1, v1 = np.ceil(uv.max(axis=0)).astype(np.int64)
+    # Per column: numpy's reduction over axis 0 of an (n, 2) array runs 2 elements at a time.
+    u0, v0 = (int(np.floor(uv[:, c].min())) for c in (0, 1))
+    u1, v1 = (int(np.ceil(uv[:, c].max())) for c in (0, 1))
     w, h = int(u1 - u0 + 1), int(v1 - v0 + 1)
     if w * h > MAX_CANVAS_PIXELS:
         raise ValueError(f"silhouette canvas {w}x{h} px exceeds {MAX_CANVAS_PIXELS} px (object too close)")

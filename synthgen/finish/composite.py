@@ -253,8 +253,9 @@ def _rasterise_ids_depth(
     # per-pixel arrays then cost the objects' area, not the image's.
     if not len(tri_all):
         return ids, depth
-    u0, v0 = np.maximum(np.ceil(tri_all.reshape(-1, 2).min(axis=0)).astype(int), 0)
-    u1, v1 = np.minimum(np.floor(tri_all.reshape(-1, 2).max(axis=0)).astype(int), [w - 1, h - 1])
+    # Per coordinate (reducing an (n, 2) array over axis 0 runs 2 elements at a time: 35x slower).
+    u0, v0 = (max(int(np.ceil(tri_all[..., c].min())), 0) for c in (0, 1))
+    u1, v1 = (min(int(np.floor(tri_all[..., c].max())), limit) for c, limit in ((0, w - 1), (1, h - 1)))
     if u1 < u0 or v1 < v0:
         return ids, depth
     window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
