@@ -118,9 +118,11 @@ def soak(renderer_name: str, images: int, every: int = 100, vary: str = "full") 
     """Render `images` samples with one renderer; memory every `every` images."""
     import gc
 
+    from synthgen.core.memory import keep_freed_pages
     from synthgen.finish.produce import produce_sample
     from synthgen.render.factory import make_renderer
 
+    keep_freed_pages()  # as synthgen render's renderer processes (synthgen.core.memory)
     samplers = _samplers(renderer_name)
     renderer = make_renderer(renderer_name)
     label = renderer_name if vary == "full" else f"{renderer_name}, {VARIATIONS[vary]}"
