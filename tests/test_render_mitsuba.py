@@ -432,6 +432,61 @@ def test_kept_meshes_render_a_small_spec_after_a_big_one_as_a_fresh_renderer_doe
         assert 0.95 < ratio < 1.05, f"channel {c}: kept / fresh {ratio:.3f}: a stale colour or light"
 
 
+# Light mixes of one spec's objects: spheres only, a point and a sphere, points only, none
+# besides the ambient; with ambient or without. (A sphere light out of view stays a sphere.)
+_SPHERE_A, _SPHERE_B = (
+    LightSpec((0.3, -0.5, 0.0), 30.0, radius_m=0.05),
+    LightSpec((-0.4, 0.2, -0.1), 20.0, radius_m=0.03),
+)
+_POINT_A, _POINT_B = LightSpec((-0.2, -0.3, 0.1), 10.0, radius_m=0.0), LightSpec((0.1, 0.3, 0.05), 15.0, radius_m=0.0)
+_LIGHT_MIXES = [((_SPHERE_A, _SPHERE_B), 0.2), ((_POINT_A, _SPHERE_A), 0.0), ((_POINT_A, _POINT_B), 0.3),
+                ((_SPHERE_B,), 0.0), ((_POINT_B, _POINT_A, _SPHERE_B), 0.1)]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_every_mix_of_lights_renders_with_one_compiled_kernel_layout(registry):
+    """The kept scene's emitters have a fixed layout (dormant slots), so a new mix of point
+    and sphere lights, or an image without ambient, compiles no new kernel."""
+    import drjit as dr
+
+    r = MitsubaRenderer()
+    objects = [_object(registry, 1, "die", (0.0, 0.0, 0.12), (30, 40, 10))]
+    try:
+        r.render(_spec(_camera(), objects, samples=2, lights=_LIGHT_MIXES[0][0], ambient=_LIGHT_MIXES[0][1]))
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()
+        compiled = []
+        for lights, ambient in _LIGHT_MIXES[1:]:
+            r.render(_spec(_camera(), objects, samples=2, lights=lights, ambient=ambient))
+            compiled.append(sum(not k.get("cache_hit", True) for k in dr.kernel_history()))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+        r.close()
+    assert compiled == [0] * len(compiled)
+
+
+@pytest.mark.slow
+def test_dormant_emitters_leave_the_image_as_the_spec_lights_it(renderer, registry):
+    """The kept path (the spec's lights plus dormant ones) against the rebuilt path (the
+    spec's lights alone): the same ids, depth and, to the noise, brightness."""
+    from synthgen.render.mitsuba import _load_mesh
+
+    cam = _camera()
+    objects = [_object(registry, 1, "die", (0.0, 0.005, 0.11), (20, 50, 10), MaterialSpec(hue_shift=0.1))]
+    for lights, ambient in (_LIGHT_MIXES[1], _LIGHT_MIXES[3]):
+        spec = _spec(cam, objects, samples=32, lights=lights, ambient=ambient)
+        kept = renderer.render(spec)
+        rgba, ids, depth, _ = renderer._render_rebuilt(
+            spec, [_load_mesh(o.mesh_folder, "test") for o in objects], camera_geometry(cam), 32
+        )
+        assert np.array_equal(kept.instance_ids, ids) and np.array_equal(kept.depth, depth)
+        inside = ids == 1
+        assert inside.sum() > 1000
+        for c in range(3):
+            ratio = kept.rgb[inside][:, c].mean() / rgba[..., c][inside].mean()
+            assert 0.95 < ratio < 1.05, f"lights {lights}, ambient {ambient}, channel {c}: kept / rebuilt {ratio:.3f}"
+
+
 @pytest.mark.slow
 def test_mesh_copies_are_made_once_and_reused(registry):
     r = MitsubaRenderer()

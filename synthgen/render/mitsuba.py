@@ -361,13 +361,32 @@ def _sphere_may_be_seen(center: np.ndarray, radius: float, camera: CameraSpec) -
     return bool(np.all(planes @ center >= -radius))
 
 
+def _light_parameters(light: LightSpec, camera: CameraSpec, world: np.ndarray) -> tuple[str, dict[str, Any]]:
+    """("point", {position, intensity}) or ("sphere", {center, radius, radiance}), world frame.
+
+    A sphere emitter when the sphere cannot be seen by the camera, else a point light (a
+    seen emitter would enter the image and its alpha; Blender's lights are unseen). Both
+    emit the light's power: a point's intensity P / 4 pi (W/sr), a sphere's radiance
+    P / (4 pi * pi r^2).
+    """
+    center = np.asarray(light.position, dtype=np.float64)
+    intensity = light.power_w / (4.0 * math.pi) * np.asarray(light.color, dtype=np.float64)  # W/sr
+    position = (world @ center).tolist()
+    r = float(light.radius_m)
+    if r > 0 and not _sphere_may_be_seen(center, r, camera):
+        return "sphere", {"center": position, "radius": r, "radiance": (intensity / (math.pi * r * r)).tolist()}
+    return "point", {"position": position, "intensity": intensity.tolist()}
+
+
 class MitsubaRenderer:
     """Render SceneSpecs with Mitsuba 3 (see the module docstring for what comes out).
 
     One per process: Mitsuba's variant is process-wide, and meshes are cached per process.
     In JIT variants the meshes are kept across images (_MeshPool: per mesh file, copies
     with their own BSDF and texture, posed through mi.traverse) and the scene is assembled
-    from the copies an image uses; drjit reuses the compiled kernels from image to image,
+    from the copies an image uses and kept emitters in a fixed layout; drjit reuses the
+    compiled kernels from image to image and, their code being the same, from process to
+    process through its disk cache,
     and what remains per image is the upload of what changed and Mitsuba's BVH build of
     the shapes in view. Scalar variants build every mesh anew per image. Sensors and
     integrators are built once.
@@ -473,23 +492,18 @@ class MitsubaRenderer:
         return self.new_mesh(f"object_{k}", arrays, bsdf, vertex_color=None if data.textured else color)
 
     def _light(self, light: LightSpec, camera: CameraSpec, world: np.ndarray) -> dict[str, Any]:
-        """A point light, or a sphere emitter when the sphere cannot be seen by the camera
-        (a seen emitter would enter the image and its alpha; Blender's lights are unseen)."""
-        center = np.asarray(light.position, dtype=np.float64)
-        color = np.asarray(light.color, dtype=np.float64)
-        intensity = light.power_w / (4.0 * math.pi) * color  # W/sr
-        position = (world @ center).tolist()
-        r = float(light.radius_m)
-        if r > 0 and not _sphere_may_be_seen(center, r, camera):
-            radiance = intensity / (math.pi * r * r)  # same power: P = L * pi * 4 pi r^2
+        """The light as a Mitsuba dict (the rebuilt path): _light_parameters' point or sphere."""
+        kind, values = _light_parameters(light, camera, world)
+        if kind == "sphere":
             return {
                 "type": "sphere",
-                "center": position,
-                "radius": r,
-                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": radiance.tolist()}},
+                "center": values["center"],
+                "radius": values["radius"],
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": values["radiance"]}},
                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
             }
-        return {"type": "point", "position": position, "intensity": {"type": "rgb", "value": intensity.tolist()}}
+        intensity = {"type": "rgb", "value": values["intensity"]}
+        return {"type": "point", "position": values["position"], "intensity": intensity}
 
     def _sensor_pair(self, cam: CameraSpec, geo: CameraGeometry, key: tuple[Any, ...]) -> tuple[Any, Any]:
         """(RGB sensor, exact sensor) for a camera, built once per `key`: the RGB one
@@ -600,7 +614,7 @@ class MitsubaRenderer:
         intrinsics are updated per image. Both passes run on that scene."""
         cam = spec.camera
         world = geo.world_from_opencv
-        lights = [self._light(light, cam, world) for light in spec.lights]
+        lights = [_light_parameters(light, cam, world) for light in spec.lights]
         t0 = time.perf_counter()
         if self._pool is None:
             self._pool = _MeshPool(self)
@@ -698,22 +712,43 @@ class MitsubaRenderer:
         return shape_id
 
 
+_DORMANT_AT = (0.0, 0.0, -10.0)  # OpenCV camera frame: 10 m behind the camera, where no camera ray goes
+_DORMANT_RADIUS = 1e-3  # metres: a sphere slot no image uses
+_EMITTER_SLOTS = 3  # point and sphere slots each to start with: lighting.count's default maximum
+
+
+def _dormant_light(kind: str, position: list[float]) -> dict[str, Any]:
+    """A light of `kind` ("point" or "sphere") that emits nothing and is never sampled."""
+    if kind == "point":
+        return {"type": "point", "position": position, "sampling_weight": 0.0,
+                "intensity": {"type": "rgb", "value": 0.0}}  # fmt: skip
+    return {
+        "type": "sphere", "center": position, "radius": _DORMANT_RADIUS,
+        "emitter": {"type": "area", "sampling_weight": 0.0, "radiance": {"type": "rgb", "value": 0.0}},
+        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
+    }  # fmt: skip
+
+
 class _MeshPool:
     """Posed meshes kept across images: per mesh file, as many copies as one image has needed.
 
     A copy is a Mitsuba mesh with its own principled BSDF and texture, made once. Per image
     each object takes a copy of its mesh and updates it through mi.traverse: vertex
     positions and normals, the colour (re-uploaded only when its jitter changed), roughness
-    and specular. The scene is then assembled from the copies this image uses and its
-    lights: Mitsuba rebuilds the whole BVH (Embree, high quality) whenever any shape
-    changes, so copies left in the scene, even parked out of view, would cost BVH time
-    on every image (a measured 0.1-0.2 s per image for three unused toy meshes).
+    and specular. The scene is then assembled from the copies this image uses and the kept
+    emitters (`_emitters`: the ambient and fixed point and sphere slots, set through
+    mi.traverse, the unused ones dormant): Mitsuba rebuilds the whole BVH (Embree, high
+    quality) whenever any shape changes, so copies left in the scene, even parked out of
+    view, would cost BVH time on every image (a measured 0.1-0.2 s per image for three
+    unused toy meshes), while a dormant sphere costs one primitive.
     """
 
     def __init__(self, renderer: MitsubaRenderer):
         self._renderer = renderer
         self._mi = renderer.mi
         self.copies: dict[Path, list[tuple[Any, Any, int]]] = {}  # path -> [(mesh, params, registry id)]
+        self._light_slots: dict[str, list[tuple[Any, Any]]] = {"point": [], "sphere": []}  # kind -> [(emitter, params)]
+        self._ambient: tuple[Any, Any] | None = None
         self._held: dict[int, Any] = {}  # id(mesh) -> (jitter, roughness, specular) it holds
 
     def capacity(self) -> dict[Path, int]:
@@ -734,14 +769,10 @@ class _MeshPool:
         return copies[j]
 
     def scene(self, spec: SceneSpec, datas: list[_MeshData], world: np.ndarray,
-              lights: list[dict[str, Any]]) -> tuple[Any, list[int]]:  # fmt: skip
+              lights: list[tuple[str, dict[str, Any]]]) -> tuple[Any, list[int]]:  # fmt: skip
         """The scene of `spec` (its objects posed in their copies, its lights and ambient)
         and each object's shape registry id (what the id pass reports)."""
-        scene: dict[str, Any] = {"type": "scene"}
-        if spec.ambient > 0:
-            scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(spec.ambient)}}
-        for i, light in enumerate(lights):
-            scene[f"light_{i}"] = light
+        scene: dict[str, Any] = {"type": "scene", **self._emitters(spec.ambient, lights, world)}
         taken: dict[Path, int] = {}
         shape_ids = []
         for k, (obj, data) in enumerate(zip(spec.objects, datas, strict=True)):
@@ -752,6 +783,55 @@ class _MeshPool:
             scene[f"object_{k}"] = mesh
             shape_ids.append(shape_id)
         return self._mi.load_dict(scene), shape_ids
+
+    def _emitters(self, ambient: float, lights: list[tuple[str, dict[str, Any]]], world: np.ndarray) -> dict[str, Any]:
+        """The image's emitters: kept objects in a fixed layout, set through mi.traverse.
+
+        The ambient, then the point-light slots, then the sphere-light slots; a slot the
+        image does not use is dormant (sampling weight 0, so the emitter choice never
+        takes it, and nothing emitted; a dormant sphere is parked behind the camera).
+        drjit's path kernel depends on which emitter objects a scene holds: built anew per
+        image, each new mix of lights (two points and a sphere, no ambient, ...) and each
+        shift of the emitters' registry ids was a new kernel, compiled in about 0.5 s
+        (four or five of the first twelve dice images of a process, whatever drjit's disk
+        cache held). Kept, they are one layout. A kind's slots grow when an image needs
+        more (one new layout then); they start at _EMITTER_SLOTS.
+        """
+        mi = self._mi
+        by_kind: dict[str, list[dict[str, Any]]] = {"point": [], "sphere": []}
+        for kind, values in lights:
+            by_kind[kind].append(values)
+        if self._ambient is None:
+            self._ambient = self._kept({"type": "constant", "radiance": {"type": "rgb", "value": 0.0}})
+        emitter, params = self._ambient
+        params["radiance.value"] = mi.Color3f(float(max(ambient, 0.0)))
+        params["sampling_weight"] = 1.0 if ambient > 0 else 0.0
+        params.update()
+        out: dict[str, Any] = {"ambient": emitter}
+        behind = (world @ np.array(_DORMANT_AT)).tolist()
+        for kind, used in by_kind.items():
+            slots = self._light_slots[kind]
+            while len(slots) < max(_EMITTER_SLOTS, len(used)):
+                slots.append(self._kept(_dormant_light(kind, behind)))
+            for j, (emitter, params) in enumerate(slots):
+                values = used[j] if j < len(used) else None
+                if kind == "point":
+                    params["position"] = mi.Point3f(values["position"] if values else behind)
+                    params["intensity.value"] = mi.Color3f(values["intensity"] if values else 0.0)
+                    params["sampling_weight"] = 1.0 if values else 0.0
+                else:
+                    center, radius = (values["center"], values["radius"]) if values else (behind, _DORMANT_RADIUS)
+                    params["to_world"] = mi.ScalarTransform4f().translate(center).scale(radius)
+                    params["emitter.radiance.value"] = mi.Color3f(values["radiance"] if values else 0.0)
+                    params["emitter.sampling_weight"] = 1.0 if values else 0.0
+                params.update()
+                out[f"{kind}_light_{j}"] = emitter
+        return out
+
+    def _kept(self, description: dict[str, Any]) -> tuple[Any, Any]:
+        """A Mitsuba object kept across images, and its parameters (mi.traverse)."""
+        obj = self._mi.load_dict(description)
+        return obj, self._mi.traverse(obj)
 
     def _pose(self, mesh: Any, params: Any, obj: ObjectSpec, data: _MeshData, world: np.ndarray) -> None:
         floats = type(params["vertex_positions"])
