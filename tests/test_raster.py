@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from synthgen.core import raster
-from synthgen.core.raster import coverage_mask, covered_pixels, zbuffer
+from synthgen.core.raster import coverage_mask, covered_pixels, nearest_depth, zbuffer
 
 
 def _reference_pixels(tri_uv: np.ndarray, shape: tuple[int, int], scale: str) -> dict[int, set[tuple[int, int]]]:
@@ -133,3 +133,8 @@ def test_zbuffer_agrees_with_a_per_pixel_depth_test(monkeypatch, chunk):
             if z < best[v, u] - 1e-9:
                 best[v, u], expected[v, u] = z, f
     assert np.array_equal(face, expected)
+    # nearest_depth: the same faces, and the depth of the nearest surface at each pixel centre.
+    near_face, near_z = nearest_depth(tri, depth, (20, 20))
+    assert np.array_equal(near_face, expected)
+    assert np.array_equal(np.isinf(near_z), expected < 0)
+    np.testing.assert_allclose(near_z[expected >= 0], best[expected >= 0], rtol=1e-12)

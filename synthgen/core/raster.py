@@ -19,7 +19,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["coverage_mask", "covered_pixels", "signed_areas", "zbuffer"]
+__all__ = ["coverage_mask", "covered_pixels", "nearest_depth", "signed_areas", "zbuffer"]
 
 _CHUNK_PIXELS = 2_000_000  # covered pixels yielded per chunk by covered_pixels
 
@@ -191,11 +191,30 @@ def zbuffer(tri_uv: np.ndarray, tri_depth: np.ndarray, shape: tuple[int, int]) -
         face: (height, width) int64, index of the nearest triangle or -1.
         bary: (height, width, 3) float64 barycentric weights in that triangle.
     """
+    face, _, bary = _nearest(tri_uv, tri_depth, shape, keep_bary=True)
+    return face, bary
+
+
+def nearest_depth(tri_uv: np.ndarray, tri_depth: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest triangle per pixel and its perspective-correct depth (zbuffer without the weights).
+
+    Returns:
+        face: (height, width) int64, index of the nearest triangle or -1.
+        z: (height, width) float64, that triangle's depth at the pixel centre (the z the
+            z-buffer compared), inf where no triangle covers the pixel.
+    """
+    face, z, _ = _nearest(tri_uv, tri_depth, shape, keep_bary=False)
+    return face, z
+
+
+def _nearest(
+    tri_uv: np.ndarray, tri_depth: np.ndarray, shape: tuple[int, int], keep_bary: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     h, w = shape
     none = np.iinfo(np.int64).max
     best = np.full(h * w, np.inf)
     face_map = np.full(h * w, none, dtype=np.int64)
-    bary_map = np.zeros((h * w, 3))
+    bary_map = np.zeros((h * w, 3)) if keep_bary else None
     inv_depth = 1.0 / np.asarray(tri_depth, dtype=np.float64)
     for face, u, v, bary in covered_pixels(tri_uv, shape):
         # Perspective-correct depth: interpolate 1/z linearly in screen space.
@@ -209,7 +228,8 @@ def zbuffer(tri_uv: np.ndarray, tri_depth: np.ndarray, shape: tuple[int, int]) -
         tied = z == best[pix]
         face_map[pix[tied & (z < before)]] = none  # a nearer surface than earlier chunks'
         np.minimum.at(face_map, pix[tied], face[tied])
-        sel = np.flatnonzero(tied)[face[tied] == face_map[pix[tied]]]
-        bary_map[pix[sel]] = bary[sel]
+        if bary_map is not None:
+            sel = np.flatnonzero(tied)[face[tied] == face_map[pix[tied]]]
+            bary_map[pix[sel]] = bary[sel]
     face_map[face_map == none] = -1
-    return face_map.reshape(h, w), bary_map.reshape(h, w, 3)
+    return face_map.reshape(h, w), best.reshape(h, w), None if bary_map is None else bary_map.reshape(h, w, 3)

@@ -41,7 +41,7 @@ takes, for each output pixel centre, the id of the nearest source pixel centre, 
 every silhouette edge it drops about as many of the exact silhouette's pixels as it adds
 (measured on the dice scene: 16-26 pixels per die, all four sides, visib_fract 0.987-0.993
 for a die alone in view). Given the posed meshes (`meshes`), warp_render therefore
-rasterises ids and depth afresh in the warped camera (synthgen.core.raster.zbuffer: the
+rasterises ids and depth afresh in the warped camera (synthgen.core.raster.nearest_depth: the
 triangles, pixel-centre rule and front-face culling of synthgen.core.silhouette), so the
 visible mask of an unoccluded object is its silhouette, as with an unwarped render.
 """
@@ -55,7 +55,7 @@ import numpy as np
 
 from synthgen.core.colour import adjust_hsv, linear_to_srgb, quantise, spread_channels, srgb_to_linear
 from synthgen.core.geometry import MIRROR_F, augmented_camera, project_points, rotate_poses, transform_points
-from synthgen.core.raster import signed_areas, zbuffer
+from synthgen.core.raster import nearest_depth, signed_areas
 from synthgen.scene.spec import AugmentSpec, RenderResult
 
 __all__ = [
@@ -259,7 +259,7 @@ def _rasterise_ids_depth(
     if u1 < u0 or v1 < v0:
         return ids, depth
     window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
-    face, bary = zbuffer(tri_all - [u0, v0], tri_z_all, (v1 - v0 + 1, u1 - u0 + 1))
+    face, z = nearest_depth(tri_all - [u0, v0], tri_z_all, (v1 - v0 + 1, u1 - u0 + 1))
     # Seen: the nearest source pixel, floor(map + 0.5), lies in the render; on the window only.
     map_x, map_y = _source_positions(inv, np.arange(u0, u1 + 1), np.arange(v0, v1 + 1))
     map_x += 0.5
@@ -267,7 +267,7 @@ def _rasterise_ids_depth(
     seen = (map_x >= 0) & (map_x < w) & (map_y >= 0) & (map_y < h)
     hit = (face >= 0) & seen
     ids[window][hit] = np.concatenate(owner)[face[hit]]
-    depth[window][hit] = 1.0 / np.einsum("kj,kj->k", bary[hit], 1.0 / tri_z_all[face[hit]])
+    depth[window][hit] = z[hit]  # the perspective-correct z the z-buffer kept
     return ids, depth
 
 
