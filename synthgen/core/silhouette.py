@@ -161,7 +161,7 @@ def _silhouette(vertices, faces, R, t, K, image_size, closed) -> Silhouette:
     # has a negative signed area with v down (for z > 0 the sign of the projected area is
     # the sign of n . a, the 3D facing test), or a positive one under a reflection.
     facing = (-1 if np.linalg.det(R) > 0 else 1) if closed else 0
-    tri = (uv - [u0, v0])[faces]
+    tri = np.take(uv - [u0, v0], faces, axis=0)  # (m, 3, 2): numpy's uv[faces] is 9x slower
     return Silhouette(coverage_mask(tri, (h, w), facing), (int(u0), int(v0)), tuple(image_size))
 
 
