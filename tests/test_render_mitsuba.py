@@ -439,14 +439,15 @@ _SPHERE_A, _SPHERE_B = (
     LightSpec((-0.4, 0.2, -0.1), 20.0, radius_m=0.03),
 )
 _POINT_A, _POINT_B = LightSpec((-0.2, -0.3, 0.1), 10.0, radius_m=0.0), LightSpec((0.1, 0.3, 0.05), 15.0, radius_m=0.0)
-_LIGHT_MIXES = [((_SPHERE_A, _SPHERE_B), 0.2), ((_POINT_A, _SPHERE_A), 0.0), ((_POINT_A, _POINT_B), 0.3),
+_LIGHT_MIXES = [((_POINT_A, _SPHERE_A), 0.2), ((_SPHERE_A, _SPHERE_B), 0.0), ((_POINT_A, _POINT_B), 0.3),
                 ((_SPHERE_B,), 0.0), ((_POINT_B, _POINT_A, _SPHERE_B), 0.1)]  # fmt: skip
 
 
 @pytest.mark.slow
 def test_every_mix_of_lights_renders_with_one_compiled_kernel_layout(registry):
-    """The kept scene's emitters have a fixed layout (dormant slots), so a new mix of point
-    and sphere lights, or an image without ambient, compiles no new kernel."""
+    """The kept scene's emitters have a fixed layout (dormant slots): once both kinds have
+    been seen, a new mix of point and sphere lights, or an image without ambient, compiles
+    no new kernel."""
     import drjit as dr
 
     r = MitsubaRenderer()
@@ -473,7 +474,7 @@ def test_dormant_emitters_leave_the_image_as_the_spec_lights_it(renderer, regist
 
     cam = _camera()
     objects = [_object(registry, 1, "die", (0.0, 0.005, 0.11), (20, 50, 10), MaterialSpec(hue_shift=0.1))]
-    for lights, ambient in (_LIGHT_MIXES[1], _LIGHT_MIXES[3]):
+    for lights, ambient in (_LIGHT_MIXES[0], _LIGHT_MIXES[3]):
         spec = _spec(cam, objects, samples=32, lights=lights, ambient=ambient)
         kept = renderer.render(spec)
         rgba, ids, depth, _ = renderer._render_rebuilt(

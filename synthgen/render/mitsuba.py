@@ -789,13 +789,15 @@ class _MeshPool:
 
         The ambient, then the point-light slots, then the sphere-light slots; a slot the
         image does not use is dormant (sampling weight 0, so the emitter choice never
-        takes it, and nothing emitted; a dormant sphere is parked behind the camera).
+        takes it, and nothing emitted; a dormant sphere is parked behind the camera). A
+        kind's slots are made when an image first uses that kind.
         drjit's path kernel depends on which emitter objects a scene holds: built anew per
         image, each new mix of lights (two points and a sphere, no ambient, ...) and each
         shift of the emitters' registry ids was a new kernel, compiled in about 0.5 s
         (four or five of the first twelve dice images of a process, whatever drjit's disk
-        cache held). Kept, they are one layout. A kind's slots grow when an image needs
-        more (one new layout then); they start at _EMITTER_SLOTS.
+        cache held). Kept, they are one layout per set of kinds seen (a new kind, or a
+        kind needing more slots than it has, is one new layout); a kind starts with
+        _EMITTER_SLOTS slots.
         """
         mi = self._mi
         by_kind: dict[str, list[dict[str, Any]]] = {"point": [], "sphere": []}
@@ -811,7 +813,10 @@ class _MeshPool:
         behind = (world @ np.array(_DORMANT_AT)).tolist()
         for kind, used in by_kind.items():
             slots = self._light_slots[kind]
-            while len(slots) < max(_EMITTER_SLOTS, len(used)):
+            # A kind gets its slots when an image first uses it: a kind's code enters the
+            # path kernel (about 3% more operations for point lights beside spheres), so a
+            # scene whose lights are all spheres never carries point-light slots.
+            while (used or slots) and len(slots) < max(_EMITTER_SLOTS, len(used)):
                 slots.append(self._kept(_dormant_light(kind, behind)))
             for j, (emitter, params) in enumerate(slots):
                 values = used[j] if j < len(used) else None
