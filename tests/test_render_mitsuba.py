@@ -474,7 +474,8 @@ def test_dormant_emitters_leave_the_image_as_the_spec_lights_it(renderer, regist
 
     cam = _camera()
     objects = [_object(registry, 1, "die", (0.0, 0.005, 0.11), (20, 50, 10), MaterialSpec(hue_shift=0.1))]
-    for lights, ambient in (_LIGHT_MIXES[0], _LIGHT_MIXES[3]):
+    four_points = tuple(LightSpec((0.1 * k - 0.15, -0.3, 0.05 * k), 8.0, radius_m=0.0) for k in range(4))
+    for lights, ambient in (_LIGHT_MIXES[0], _LIGHT_MIXES[3], (four_points, 0.1)):  # four: a kind's slots grow
         spec = _spec(cam, objects, samples=32, lights=lights, ambient=ambient)
         kept = renderer.render(spec)
         rgba, ids, depth, _ = renderer._render_rebuilt(
@@ -486,6 +487,7 @@ def test_dormant_emitters_leave_the_image_as_the_spec_lights_it(renderer, regist
         for c in range(3):
             ratio = kept.rgb[inside][:, c].mean() / rgba[..., c][inside].mean()
             assert 0.95 < ratio < 1.05, f"lights {lights}, ambient {ambient}, channel {c}: kept / rebuilt {ratio:.3f}"
+    assert len(renderer._pool._light_slots["point"]) == 4  # grown from 3 for the four points
 
 
 @pytest.mark.slow
