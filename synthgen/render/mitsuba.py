@@ -378,6 +378,21 @@ def _light_parameters(light: LightSpec, camera: CameraSpec, world: np.ndarray) -
     return "point", {"position": position, "intensity": intensity.tolist()}
 
 
+def _light_dict(kind: str, values: dict[str, Any], sampling_weight: float = 1.0) -> dict[str, Any]:
+    """The Mitsuba dict of a light from `_light_parameters` (or `_dormant_values`)."""
+    if kind == "sphere":
+        return {
+            "type": "sphere",
+            "center": values["center"],
+            "radius": values["radius"],
+            "emitter": {"type": "area", "sampling_weight": sampling_weight,
+                        "radiance": {"type": "rgb", "value": values["radiance"]}},
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
+        }  # fmt: skip
+    return {"type": "point", "position": values["position"], "sampling_weight": sampling_weight,
+            "intensity": {"type": "rgb", "value": values["intensity"]}}  # fmt: skip
+
+
 class MitsubaRenderer:
     """Render SceneSpecs with Mitsuba 3 (see the module docstring for what comes out).
 
@@ -490,20 +505,6 @@ class MitsubaRenderer:
         bsdf = self.object_bsdf(data, color, obj.material)
         arrays = mesh_arrays(positions, data.faces, posed_normals(data.normals, obj.R_array, world), data.texcoords)
         return self.new_mesh(f"object_{k}", arrays, bsdf, vertex_color=None if data.textured else color)
-
-    def _light(self, light: LightSpec, camera: CameraSpec, world: np.ndarray) -> dict[str, Any]:
-        """The light as a Mitsuba dict (the rebuilt path): _light_parameters' point or sphere."""
-        kind, values = _light_parameters(light, camera, world)
-        if kind == "sphere":
-            return {
-                "type": "sphere",
-                "center": values["center"],
-                "radius": values["radius"],
-                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": values["radiance"]}},
-                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
-            }
-        intensity = {"type": "rgb", "value": values["intensity"]}
-        return {"type": "point", "position": values["position"], "intensity": intensity}
 
     def _sensor_pair(self, cam: CameraSpec, geo: CameraGeometry, key: tuple[Any, ...]) -> tuple[Any, Any]:
         """(RGB sensor, exact sensor) for a camera, built once per `key`: the RGB one
@@ -677,7 +678,7 @@ class MitsubaRenderer:
         if spec.ambient > 0:
             scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(spec.ambient)}}
         for i, light in enumerate(spec.lights):
-            scene[f"light_{i}"] = self._light(light, cam, world)
+            scene[f"light_{i}"] = _light_dict(*_light_parameters(light, cam, world))
         positions = []
         for k, (obj, data) in enumerate(zip(spec.objects, datas, strict=True)):
             positions.append(data.vertices @ (world @ obj.R_array).T + world @ obj.t_array)
@@ -717,16 +718,11 @@ _DORMANT_RADIUS = 1e-3  # metres: a sphere slot no image uses
 _EMITTER_SLOTS = 3  # point and sphere slots each to start with: lighting.count's default maximum
 
 
-def _dormant_light(kind: str, position: list[float]) -> dict[str, Any]:
-    """A light of `kind` ("point" or "sphere") that emits nothing and is never sampled."""
+def _dormant_values(kind: str, position: list[float]) -> dict[str, Any]:
+    """`_light_parameters`' values of a light of `kind` that emits nothing, at `position`."""
     if kind == "point":
-        return {"type": "point", "position": position, "sampling_weight": 0.0,
-                "intensity": {"type": "rgb", "value": 0.0}}  # fmt: skip
-    return {
-        "type": "sphere", "center": position, "radius": _DORMANT_RADIUS,
-        "emitter": {"type": "area", "sampling_weight": 0.0, "radiance": {"type": "rgb", "value": 0.0}},
-        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
-    }  # fmt: skip
+        return {"position": position, "intensity": 0.0}
+    return {"center": position, "radius": _DORMANT_RADIUS, "radiance": 0.0}
 
 
 class _MeshPool:
@@ -813,22 +809,22 @@ class _MeshPool:
         behind = (world @ np.array(_DORMANT_AT)).tolist()
         for kind, used in by_kind.items():
             slots = self._light_slots[kind]
+            dormant = _dormant_values(kind, behind)
             # A kind gets its slots when an image first uses it: a kind's code enters the
             # path kernel (about 3% more operations for point lights beside spheres), so a
             # scene whose lights are all spheres never carries point-light slots.
             while (used or slots) and len(slots) < max(_EMITTER_SLOTS, len(used)):
-                slots.append(self._kept(_dormant_light(kind, behind)))
+                slots.append(self._kept(_light_dict(kind, dormant, sampling_weight=0.0)))
             for j, (emitter, params) in enumerate(slots):
-                values = used[j] if j < len(used) else None
+                values, weight = (used[j], 1.0) if j < len(used) else (dormant, 0.0)
                 if kind == "point":
-                    params["position"] = mi.Point3f(values["position"] if values else behind)
-                    params["intensity.value"] = mi.Color3f(values["intensity"] if values else 0.0)
-                    params["sampling_weight"] = 1.0 if values else 0.0
+                    params["position"] = mi.Point3f(values["position"])
+                    params["intensity.value"] = mi.Color3f(values["intensity"])
+                    params["sampling_weight"] = weight
                 else:
-                    center, radius = (values["center"], values["radius"]) if values else (behind, _DORMANT_RADIUS)
-                    params["to_world"] = mi.ScalarTransform4f().translate(center).scale(radius)
-                    params["emitter.radiance.value"] = mi.Color3f(values["radiance"] if values else 0.0)
-                    params["emitter.sampling_weight"] = 1.0 if values else 0.0
+                    params["to_world"] = mi.ScalarTransform4f().translate(values["center"]).scale(values["radius"])
+                    params["emitter.radiance.value"] = mi.Color3f(values["radiance"])
+                    params["emitter.sampling_weight"] = weight
                 params.update()
                 out[f"{kind}_light_{j}"] = emitter
         return out
