@@ -68,8 +68,8 @@ def keep_freed_pages(mmap_threshold_mb: int = 32, trim_threshold_mb: int = 256) 
     `trim_threshold_mb` of free memory at the heap's top stays there. The cost is a
     resident set that holds its high-water mark of image arrays; the gain is that
     numpy and OpenCV temporaries stop paying a zero-filled page fault per 4 kB (measured
-    in BENCHMARKS.md, "Finishing and glibc's page reuse": the colour augmentation of a
-    640x480 image 25 -> 12 ms). Setting both also stops glibc's dynamic adjustment of
+    in BENCHMARKS.md, "Rendering": the colour augmentation of a 640x480 image
+    23.6 -> 11.3 ms). Setting both also stops glibc's dynamic adjustment of
     the thresholds.
 
     Returns:

@@ -651,7 +651,8 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
         # The renderer processes start now and build their samplers (and, but for Mitsuba's
         # probe verdicts, their renderers) while this process writes the models folder and
         # the manifest; no shard task is submitted before the manifest is on disk.
-        pool, verdicts = (None, None) if ray_address or not todo else _start_pool(config, min(workers, len(todo)))
+        first_workers = min(workers, len(todo))
+        pool, verdicts = (None, None) if ray_address or not todo else _start_pool(config, first_workers)
         try:
             for split in {t.split for t in tasks}:
                 (out / split).mkdir(parents=True, exist_ok=True)
@@ -663,7 +664,7 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
             manifest["state"] = "running"
             _write_json(manifest_path(out), manifest)
             if verdicts is not None:
-                _send_verdicts(verdicts, min(workers, len(todo)))
+                _send_verdicts(verdicts, first_workers)  # one per process of the pool
         except BaseException:
             if pool is not None:
                 _stop_pool(pool)
