@@ -298,7 +298,6 @@ def _floor_of_config(keys: list[str]) -> float:
 
 
 def main() -> None:
-
     from bench.report import machine_description, update_section
     from synthgen.render.factory import run_in_fresh_process
 
