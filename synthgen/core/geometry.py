@@ -17,6 +17,7 @@ __all__ = [
     "augmented_camera",
     "box_corners",
     "check_intrinsics",
+    "nearest_rotation",
     "project_points",
     "project_segments",
     "quaternion_to_rotation_matrix",
@@ -236,3 +237,24 @@ def project_segments(points_cam: np.ndarray, pairs: Sequence[tuple[int, int]], K
         seg = _clip_rect(uv[0], uv[1], size[0] - 1, size[1] - 1)
         out.append(None if seg is None else (tuple(seg[0]), tuple(seg[1])))
     return out
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The proper rotation nearest to a 3x3 matrix in the Frobenius norm (orthogonal Procrustes).
+
+    With M = U S V^T (SVD), the nearest rotation is U diag(1, 1, det(U V^T)) V^T; the sign
+    keeps det +1, so a near-rotation is corrected and never mirrored.
+
+    Args:
+        M: (3, 3) or (n, 3, 3) float, e.g. a rotation whose entries were rounded.
+
+    Returns:
+        float64 of M's shape, orthonormal with det +1.
+    """
+    M = np.asarray(M, dtype=np.float64)
+    if M.shape[-2:] != (3, 3):
+        raise ValueError(f"M must be (..., 3, 3), got {M.shape}")
+    U, _, Vt = np.linalg.svd(M)
+    D = np.ones(M.shape[:-1])
+    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt

@@ -37,7 +37,7 @@ import numpy as np
 from synthgen.core.files import write_bytes_atomic, write_json_atomic
 from synthgen.core.silhouette import mask_bbox
 from synthgen.dataset.manifest import dataset_shards, instance_class_names, load_models_info
-from synthgen.dataset.shards import ShardError, decode_sample, iter_shard
+from synthgen.dataset.shards import IMAGE_MEMBERS, ShardError, decode_sample, iter_shard
 
 __all__ = ["CocoSummary", "export_coco", "images_dir_for", "mask_to_coco_rle"]
 
@@ -136,7 +136,7 @@ def export_coco(dataset_dir: str | Path, out: str | Path, split: str | None = No
                     f"{source}: mask_visib.json: missing; COCO segmentations need the visible masks "
                     "(re-render, or import the BOP split with its mask_visib folder)"
                 )
-            rgb = "rgb.jpg" if "rgb.jpg" in fields else "rgb.png"
+            rgb = next(m for m in IMAGE_MEMBERS if m in fields)  # decode_sample found one
             image_path = images_dir / f"{key}.{rgb.rpartition('.')[2]}"
             write_bytes_atomic(image_path, bytes(fields[rgb]), fsync=False)
             height, width = sample["image"].shape[:2]

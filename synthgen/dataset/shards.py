@@ -3,7 +3,8 @@
 The format is the BOP toolkit's (bop_toolkit_lib/dataset/bop_webdataset.py; docs/architecture.md,
 "Dataset on disk"). Members of sample KEY, in this order:
 
-    KEY.rgb.jpg | KEY.rgb.png   uint8 sRGB image
+    KEY.rgb.jpg | KEY.rgb.png   uint8 sRGB image (KEY.gray.tiff: an 8-bit gray image imported
+                                from BOP's gray cameras, ITODD; decoded as 3 equal channels)
     KEY.depth.png               uint16, depth_mm / depth_scale (optional)
     KEY.camera.json             {"cam_K": [9], "depth_scale": float}
     KEY.gt.json                 [{"obj_id", "cam_R_m2c": [9], "cam_t_m2c": [3] (mm)}, ...]
@@ -45,6 +46,7 @@ from synthgen.dataset import bop_io
 
 __all__ = [
     "DEFAULT_MAX_MEMBER_MB",
+    "IMAGE_MEMBERS",
     "MEMBER_ORDER",
     "ON_ERROR",
     "ROTATION_ATOL",
@@ -62,13 +64,22 @@ __all__ = [
 ]
 
 MEMBER_ORDER = (
-    "rgb.jpg", "rgb.png", "depth.png", "camera.json", "gt.json", "gt_info.json",
+    "rgb.jpg", "rgb.png", "gray.tiff", "depth.png", "camera.json", "gt.json", "gt_info.json",
     "mask.json", "mask_visib.json", "synthgen.json",
 )  # fmt: skip
+IMAGE_MEMBERS = ("rgb.jpg", "rgb.png", "gray.tiff")  # the image of a sample; gray.tiff: BOP's gray cameras (ITODD)
 _KEY_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 _BLOCK = tarfile.BLOCKSIZE
 DEFAULT_MAX_MEMBER_MB = 256  # one member's cap unless SYNTHGEN_MAX_MEMBER_MB says otherwise
-ROTATION_ATOL = 1e-4  # |R R^T - I| and |det R - 1| a stored cam_R_m2c may have (float32 round trips pass)
+# How far a stored cam_R_m2c may be from a rotation: max |R R^T - I| and |det R - 1|. A matrix whose
+# entries are each off by at most e has max |R R^T - I| <= 2 sqrt(3) e + 3 e^2 and |det R - 1| <=
+# 3 sqrt(3) e + O(e^2) (first order: tr(R^T E), each row of R summing to <= sqrt(3) in |.|). BOP
+# publishes rotations to 6 decimals (e = 5e-7: <= 2.6e-6), but some splits carry more than their
+# rounding from their source annotations (LM-O: up to 2.2e-4, det 1.00031). So the bound says
+# "clearly not a rotation": 1e-2 accepts entries off by up to 1e-2 / (3 sqrt(3)) = 1.9e-3, 3,800
+# times BOP's 6-decimal rounding and 30 times LM-O's largest, and refuses every layout or unit
+# mistake (a reflection: det -1; a scaled matrix; numbers of a 3x4 or 4x4 read as 3x3: off by >= 0.1).
+ROTATION_ATOL = 1e-2
 ON_ERROR = ("raise", "skip")
 
 
@@ -623,17 +634,22 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
     return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
 
 
-def pose_problem(R: np.ndarray, t: np.ndarray, atol: float = ROTATION_ATOL) -> str | None:
+def pose_problem(
+    R: np.ndarray, t: np.ndarray, atol: float = ROTATION_ATOL, names=("cam_R_m2c", "cam_t_m2c")
+) -> str | None:
     """Why (R (3, 3), t (3,)) is no rigid pose, or None: non-finite values, or R not a rotation
-    (R R^T = I and det R = +1, each to `atol`)."""
+    (R R^T = I and det R = +1, each to `atol`; ROTATION_ATOL says why 1e-2). `names` name R and t
+    in the message."""
+    r_name, t_name = names
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-        return f"cam_R_m2c or cam_t_m2c has non-finite values (R {R.reshape(-1).tolist()}, t {t.tolist()})"
+        return f"{r_name} or {t_name} has non-finite values (R {R.reshape(-1).tolist()}, t {t.tolist()})"
     error = float(np.abs(R @ R.T - np.eye(3)).max())
     det = float(np.linalg.det(R))
     if error > atol or abs(det - 1.0) > atol:
         return (
-            f"cam_R_m2c {np.round(R.reshape(-1), 6).tolist()} is not a rotation "
-            f"(max |R R^T - I| {error:.2g}, det {det:.6g}; expected orthonormal with det +1 to {atol:g})"
+            f"{r_name} {np.round(R.reshape(-1), 6).tolist()} is not a rotation "
+            f"(max |R R^T - I| {error:.2g}, det {det:.6g}; expected orthonormal with det +1 to {atol:g}, "
+            "which BOP's 6-decimal rotations meet by far: give R as 9 floats, 3x3 row-major, det +1)"
         )
     return None
 
@@ -692,9 +708,9 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
             raise fail(member, f"expected a JSON {names}, got {type(value).__name__}")
         return value
 
-    rgb = "rgb.jpg" if "rgb.jpg" in members else "rgb.png"
+    rgb = next((m for m in IMAGE_MEMBERS if m in members), "rgb.jpg")
     if rgb not in members:
-        raise fail("rgb.jpg", "missing member (neither rgb.jpg nor rgb.png)")
+        raise fail("rgb.jpg", "missing member (none of rgb.jpg, rgb.png, gray.tiff)")
     try:
         image = _decode_image(members[rgb])
     except Exception as exc:  # PIL raises many types for a corrupt image
