@@ -4,21 +4,33 @@ bop-scenewise (bop_toolkit docs/bop_datasets_format.md; bop_toolkit_lib/dataset/
 bop_scenewise.py) is how BOP datasets are downloaded:
 
     SPLIT/NNNNNN/scene_gt.json        {"im_id": [{"obj_id", "cam_R_m2c", "cam_t_m2c"}, ...]}
-    SPLIT/NNNNNN/scene_camera.json    {"im_id": {"cam_K", "depth_scale", ...}}
+    SPLIT/NNNNNN/scene_camera.json    {"im_id": {"cam_K", "depth_scale", ["cam_R_w2c", "cam_t_w2c"], ...}}
     SPLIT/NNNNNN/scene_gt_info.json   {"im_id": [{"bbox_obj", "bbox_visib", ...}, ...]} (optional)
-    SPLIT/NNNNNN/rgb/IIIIII.png|jpg
-    SPLIT/NNNNNN/depth/IIIIII.png     uint16, mm / depth_scale (optional)
+    SPLIT/NNNNNN/rgb/IIIIII.png|jpg   (gray cameras, ITODD: gray/IIIIII.tif, 8-bit)
+    SPLIT/NNNNNN/depth/IIIIII.png     uint16, mm / depth_scale (optional; ITODD: .tif)
     SPLIT/NNNNNN/mask/IIIIII_GGGGGG.png, mask_visib/IIIIII_GGGGGG.png
                                       0/255 per instance GGGGGG of scene_gt (optional)
-    MODELS/models_info.json, obj_XXXXXX.ply
+    MODELS/models_info.json, obj_XXXXXX.ply   (and often MODELS/../models_eval/, the same
+                                      objects resampled for BOP's pose errors)
 
 synthgen's layout is docs/architecture.md, "Dataset on disk" (members KEY.rgb.png,
 KEY.gt.json, ...; the manifest dataset.json; key_to_shard.json; models/; names and
-files through synthgen.dataset.manifest). Both sides are in BOP units, so poses,
+files through synthgen.dataset.manifest). Both sides are in BOP units, so translations,
 cameras, gt_info and depth PNGs are copied value for value and image bytes are never
-re-encoded; only masks change form (PNG <-> COCO RLE via synthgen.dataset.bop_io; an
-import writes the mask files as {"0": RLE, ...}, an export also reads the bare lists of
-format_version 1).
+re-encoded; masks change form (PNG <-> COCO RLE via synthgen.dataset.bop_io; an import
+writes the mask files as {"0": RLE, ...}, an export also reads the bare lists of
+format_version 1). What an import changes, and why:
+
+- rotations (cam_R_m2c, and cam_R_w2c where scene_camera has it): BOP publishes them to
+  6 decimals, from sources that were sometimes less precise (LM-O's are orthonormal only
+  to ~3e-4), so each is stored as its nearest proper rotation (SVD); one that is clearly no
+  rotation (shards.ROTATION_ATOL) is refused. The count and the largest change max |R* - R|
+  (with the file, image and instance) go to dataset.json "import_bop" and to stderr.
+- a gray image (gray/IIIIII.tif) becomes member KEY.gray.tiff, BOP webdataset's name, bytes
+  unchanged; a depth TIFF becomes KEY.depth.png with the same uint16 values (listed in
+  KEY.synthgen.json "converted"). Export writes gray.tiff back to gray/IIIIII.tif.
+- a models_eval/ folder beside the given models/ is copied to OUT/models_eval/ (recorded
+  as dataset.json "models_eval"; `python -m train eval --models DIR/models_eval` scores on it).
 
 `import_bop` keys sample (scene, image) as f"{scene_id:06d}_{im_id:06d}" (the BOP
 toolkit's webdataset key) and records both ids in KEY.synthgen.json as
@@ -45,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from synthgen.core.files import TEMP_GLOB, temp_path, write_bytes_atomic
+from synthgen.core.geometry import nearest_rotation
 from synthgen.dataset import bop_io
 from synthgen.dataset.manifest import (
     manifest_path,
@@ -57,12 +70,14 @@ from synthgen.dataset.manifest import (
     write_manifest,
 )
 from synthgen.dataset.shards import (
+    IMAGE_MEMBERS,
     SampleError,
     ShardWriter,
     SkippedSamples,
     _json_bytes,
     decode_sample,
     iter_shard,
+    pose_problem,
     sha256_file,
 )
 
@@ -71,6 +86,10 @@ __all__ = ["BopFormatError", "export_bop", "import_bop"]
 _SCENE_RE = re.compile(r"^\d+$")
 _MASK_RE = re.compile(r"^(\d+)_(\d+)\.png$")
 _RGB_EXTS = (".png", ".jpg", ".jpeg")
+_GRAY_EXTS = (".tif", ".tiff", ".png")  # ITODD: gray/IIIIII.tif (8-bit)
+_DEPTH_EXTS = (".png", ".tif", ".tiff")  # ITODD: depth/IIIIII.tif (16-bit)
+_IMAGE_MODES = ("L", "RGB")  # 8-bit gray or colour: what decode_sample turns into (H, W, 3) uint8
+_FLOAT_NOISE = 1e-12  # max |R R^T - I| of a rotation stored at float64 precision: kept as it is
 
 
 class BopFormatError(ValueError):
@@ -150,6 +169,57 @@ def _mask_png(mask: np.ndarray) -> bytes:
 # ----------------------------------------------------------------------------- import
 
 
+class _Corrections:
+    """The rotations an import re-orthonormalised: how many, and the largest change (max |R* - R|)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.largest = 0.0
+        self.where = ""
+
+    def add(self, change: float, where: str) -> None:
+        self.count += 1
+        if change > self.largest:
+            self.largest, self.where = change, where
+
+    def record(self) -> dict[str, Any]:
+        return {"rotations_corrected": self.count, "max_rotation_correction": self.largest,
+                "max_rotation_correction_at": self.where}  # fmt: skip
+
+
+def _proper_rotation(
+    values: Any, names: tuple[str, str], t_values: Any, where: str, fixes: _Corrections
+) -> list[float]:
+    """A stored 3x3 rotation (9 numbers, row-major) as the nearest proper rotation (SVD).
+
+    BOP writes rotations to 6 decimals, so they are orthonormal only to about 1e-6 (and some
+    splits, e.g. LM-O, to 3e-4 from their sources); the nearest rotation is stored instead and
+    the change (max |R* - R|) counted in `fixes`. A matrix already orthonormal to float64
+    precision is kept as it is, so an import then export gives back the same numbers.
+
+    Raises:
+        BopFormatError: not 9 / 3 finite numbers, or clearly not a rotation (shards.ROTATION_ATOL).
+    """
+    try:
+        R = np.asarray(values, dtype=np.float64)
+        t = np.asarray(t_values, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BopFormatError(f"{where}: {names[0]} / {names[1]}: not numbers ({exc})") from exc
+    if R.size != 9 or t.size != 3:
+        raise BopFormatError(
+            f"{where}: {names[0]} has {R.size} numbers, {names[1]} {t.size} (expected 9: 3x3 row-major, and 3: mm)"
+        )
+    R = R.reshape(3, 3)
+    problem = pose_problem(R, t.reshape(3), names=names)
+    if problem:
+        raise BopFormatError(f"{where}: {problem}")
+    if float(np.abs(R @ R.T - np.eye(3)).max()) <= _FLOAT_NOISE:
+        return [float(v) for v in R.reshape(-1)]
+    fixed = nearest_rotation(R)
+    fixes.add(float(np.abs(fixed - R).max()), where)
+    return [float(v) for v in fixed.reshape(-1)]
+
+
 def _models_classes(models_dir: Path) -> list[int]:
     """Object ids of a BOP models folder, checked against its PLY files."""
     info_path = models_dir / "models_info.json"
@@ -164,7 +234,7 @@ def _models_classes(models_dir: Path) -> list[int]:
     return sorted(info)
 
 
-def _scene_images(scene_dir: Path, obj_ids: set[int]) -> list[tuple[int, dict[str, Any]]]:
+def _scene_images(scene_dir: Path, obj_ids: set[int], fixes: _Corrections) -> list[tuple[int, dict[str, Any]]]:
     """Check one scene folder; return [(im_id, {"gt", "camera", "gt_info", "rgb", ...}), ...]."""
     gt_path, cam_path, info_path = (scene_dir / n for n in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"))
     scene_gt = _by_image_id(gt_path, _load_json(gt_path, dict))
@@ -173,10 +243,12 @@ def _scene_images(scene_dir: Path, obj_ids: set[int]) -> list[tuple[int, dict[st
     extra = sorted(set(scene_camera) - set(scene_gt))
     if extra:
         raise BopFormatError(f"{cam_path}: images {extra[:5]} have no entry in {gt_path.name} (expected the same ids)")
-    rgb_dir = scene_dir / "rgb"
-    if not rgb_dir.is_dir():
-        hint = " (gray/ images are not supported)" if (scene_dir / "gray").is_dir() else ""
-        raise BopFormatError(f"{rgb_dir}: missing{hint}")
+    image_dir = scene_dir / "rgb"
+    exts = _RGB_EXTS
+    if not image_dir.is_dir() and (scene_dir / "gray").is_dir():  # ITODD: gray images only
+        image_dir, exts = scene_dir / "gray", _GRAY_EXTS
+    if not image_dir.is_dir():
+        raise BopFormatError(f"{image_dir}: missing (expected rgb/ or, for gray cameras such as ITODD's, gray/)")
     has_depth = (scene_dir / "depth").is_dir()
     mask_files: dict[str, dict[int, list[int]]] = {}
     for kind in ("mask", "mask_visib"):
@@ -196,14 +268,19 @@ def _scene_images(scene_dir: Path, obj_ids: set[int]) -> list[tuple[int, dict[st
             raise BopFormatError(f"{where}: expected a list of instances, got {type(gt).__name__}")
         records = []
         for i, rec in enumerate(gt):
+            if not isinstance(rec, dict) or not {"obj_id", "cam_R_m2c", "cam_t_m2c"} <= set(rec):
+                got = sorted(rec) if isinstance(rec, dict) else type(rec).__name__
+                raise BopFormatError(f"{where}: instance {i}: got {got} (expected obj_id, cam_R_m2c, cam_t_m2c)")
+            R = _proper_rotation(
+                rec["cam_R_m2c"], ("cam_R_m2c", "cam_t_m2c"), rec["cam_t_m2c"], f"{where}: instance {i}", fixes
+            )
             try:
-                bop_io.pose_from_bop(rec["cam_R_m2c"], rec["cam_t_m2c"])  # shapes only; values copied as is
                 obj_id = int(rec["obj_id"])
-            except (KeyError, TypeError, ValueError) as exc:
-                raise BopFormatError(f"{where}: instance {i}: {exc!r} (expected obj_id, cam_R_m2c, cam_t_m2c)") from exc
+            except (TypeError, ValueError) as exc:
+                raise BopFormatError(f"{where}: instance {i}: obj_id {rec['obj_id']!r} is not an integer") from exc
             if obj_id not in obj_ids:
                 raise BopFormatError(f"{where}: instance {i}: obj_id {obj_id} is not in models_info.json")
-            records.append({"obj_id": obj_id, "cam_R_m2c": rec["cam_R_m2c"], "cam_t_m2c": rec["cam_t_m2c"]})
+            records.append({"obj_id": obj_id, "cam_R_m2c": R, "cam_t_m2c": rec["cam_t_m2c"]})
             records[-1].update({k: v for k, v in rec.items() if k not in records[-1]})
         if im_id not in scene_camera:
             raise BopFormatError(f"{cam_path}: no camera for image {im_id} (listed in {gt_path.name})")
@@ -212,6 +289,18 @@ def _scene_images(scene_dir: Path, obj_ids: set[int]) -> list[tuple[int, dict[st
             bop_io.camera_from_bop(camera)
         except (TypeError, ValueError, AttributeError) as exc:
             raise BopFormatError(f"{cam_path}: image {im_id}: {exc}") from exc
+        if "cam_R_w2c" in camera or "cam_t_w2c" in camera:  # real scenes carry the camera pose in the world
+            names = ("cam_R_w2c", "cam_t_w2c")
+            if not all(n in camera for n in names):
+                raise BopFormatError(
+                    f"{cam_path}: image {im_id}: has one of cam_R_w2c / cam_t_w2c (expected both or neither)"
+                )
+            camera = {
+                **camera,
+                "cam_R_w2c": _proper_rotation(
+                    camera["cam_R_w2c"], names, camera["cam_t_w2c"], f"{cam_path}: image {im_id}", fixes
+                ),
+            }
         item: dict[str, Any] = {"gt": records, "camera": camera, "omitted": []}
         if scene_gt_info is not None:
             if im_id not in scene_gt_info:
@@ -223,25 +312,35 @@ def _scene_images(scene_dir: Path, obj_ids: set[int]) -> list[tuple[int, dict[st
             item["gt_info"] = gt_info
         else:
             item["omitted"].append("gt_info.json")
-        rgb = [rgb_dir / f"{im_id:06d}{ext}" for ext in _RGB_EXTS if (rgb_dir / f"{im_id:06d}{ext}").is_file()]
-        if not rgb:
-            raise BopFormatError(f"{rgb_dir / f'{im_id:06d}.png'}: missing (image {im_id} is in {gt_path.name})")
-        if len(rgb) > 1:
-            raise BopFormatError(f"{rgb_dir}: image {im_id} is there twice ({', '.join(p.name for p in rgb)})")
-        item["rgb"] = rgb[0]
-        item["shape"], _ = _image_size(rgb[0], "rgb image")
+        found_images = [image_dir / f"{im_id:06d}{ext}" for ext in exts if (image_dir / f"{im_id:06d}{ext}").is_file()]
+        if not found_images:
+            raise BopFormatError(f"{image_dir / f'{im_id:06d}{exts[0]}'}: missing (image {im_id} is in {gt_path.name})")
+        if len(found_images) > 1:
+            names = ", ".join(p.name for p in found_images)
+            raise BopFormatError(f"{image_dir}: image {im_id} is there twice ({names})")
+        item["rgb"] = found_images[0]
+        item["shape"], mode = _image_size(found_images[0], f"{image_dir.name} image")
+        if mode not in _IMAGE_MODES:
+            raise BopFormatError(
+                f"{found_images[0]}: PIL mode {mode} (expected 8-bit gray or RGB, modes {', '.join(_IMAGE_MODES)})"
+            )
         if has_depth:
-            depth = scene_dir / "depth" / f"{im_id:06d}.png"
-            if not depth.is_file():
-                raise BopFormatError(f"{depth}: missing (depth/ exists and image {im_id} is in {gt_path.name})")
-            shape, mode = _image_size(depth, "depth PNG")
+            depths = [scene_dir / "depth" / f"{im_id:06d}{ext}" for ext in _DEPTH_EXTS]
+            depths = [d for d in depths if d.is_file()]
+            if not depths:
+                raise BopFormatError(
+                    f"{scene_dir / 'depth' / f'{im_id:06d}.png'}: missing (depth/ exists and image {im_id} is in "
+                    f"{gt_path.name})"
+                )
+            depth = depths[0]
+            shape, mode = _image_size(depth, "depth image")
             if mode not in ("I;16", "I;16B", "I;16L", "I"):
                 raise BopFormatError(f"{depth}: expected a single-channel 16-bit PNG, got PIL mode {mode}")
             if shape != item["shape"]:
                 height, width = item["shape"]
-                raise BopFormatError(f"{depth}: depth is {shape[1]}x{shape[0]}, the rgb image is {width}x{height}")
+                raise BopFormatError(f"{depth}: depth is {shape[1]}x{shape[0]}, the image is {width}x{height}")
             if "depth_scale" not in camera:
-                raise BopFormatError(f"{cam_path}: image {im_id} has a depth PNG but no depth_scale (mm per unit)")
+                raise BopFormatError(f"{cam_path}: image {im_id} has a depth image but no depth_scale (mm per unit)")
             item["depth"] = depth
         for kind in ("mask", "mask_visib"):
             if kind not in mask_files:
@@ -258,13 +357,35 @@ def _scene_images(scene_dir: Path, obj_ids: set[int]) -> list[tuple[int, dict[st
     return images
 
 
+def _depth_png_from_tiff(path: Path) -> bytes:
+    import cv2
+
+    values = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if values is None or values.dtype != np.uint16 or values.ndim != 2:
+        got = "unreadable" if values is None else f"{values.dtype} {values.shape}"
+        raise BopFormatError(f"{path}: expected a single-channel 16-bit depth TIFF, got {got}")
+    ok, buf = cv2.imencode(".png", values)
+    if not ok:
+        raise BopFormatError(f"{path}: OpenCV could not write its values as a 16-bit PNG")
+    return buf.tobytes()
+
+
 def _import_members(key: str, scene_id: int, im_id: int, item: dict[str, Any]) -> dict[str, bytes]:
     """The tar members of one BOP image, in synthgen's member names and JSON layout."""
-    rgb: Path = item["rgb"]
-    ext = "png" if rgb.suffix == ".png" else "jpg"
-    members = {f"{key}.rgb.{ext}": rgb.read_bytes()}
+    image: Path = item["rgb"]
+    if image.parent.name == "gray" and image.suffix in (".tif", ".tiff"):
+        member = "gray.tiff"  # BOP's webdataset member of gray images (bop_webdataset.decode_sample)
+    else:
+        member = "rgb.png" if image.suffix == ".png" else "rgb.jpg"
+    members = {f"{key}.{member}": image.read_bytes()}
+    converted: list[str] = []
     if "depth" in item:
-        members[f"{key}.depth.png"] = item["depth"].read_bytes()
+        depth: Path = item["depth"]
+        if depth.suffix == ".png":
+            members[f"{key}.depth.png"] = depth.read_bytes()
+        else:  # a 16-bit TIFF (ITODD): the same uint16 values as the PNG BOP's webdataset expects
+            members[f"{key}.depth.png"] = _depth_png_from_tiff(depth)
+            converted.append(f"{depth.parent.name}/{depth.name} -> depth.png (the same uint16 values)")
     members[f"{key}.camera.json"] = _json_bytes(item["camera"], f"{key}.camera.json")
     members[f"{key}.gt.json"] = _json_bytes(item["gt"], f"{key}.gt.json")
     if "gt_info" in item:
@@ -273,7 +394,9 @@ def _import_members(key: str, scene_id: int, im_id: int, item: dict[str, Any]) -
         if kind in item:
             rles = [bop_io.mask_to_rle(_read_mask(p, item["shape"])) for p in item[kind]]
             members[f"{key}.{kind}.json"] = _json_bytes(bop_io.rles_to_bop(rles), f"{key}.{kind}.json")
-    ours = {"source": "bop", "scene_id": scene_id, "im_id": im_id, "omitted": item["omitted"]}
+    ours: dict[str, Any] = {"source": "bop", "scene_id": scene_id, "im_id": im_id, "omitted": item["omitted"]}
+    if converted:
+        ours["converted"] = converted
     members[f"{key}.synthgen.json"] = _json_bytes(ours, f"{key}.synthgen.json")
     return members
 
@@ -290,11 +413,15 @@ def import_bop(
     Every scene folder (a name of digits) and every image of its scene_gt.json becomes
     one sample keyed f"{scene_id:06d}_{im_id:06d}", in (scene, image) order, cut into
     shards of `shard_size` (OUT[/split]/shard-NNNNNN.tar, each written atomically).
-    Values stay in BOP units and image / depth bytes are copied unchanged; mask PNGs
-    become COCO RLE. Members the split lacks (scene_gt_info.json, mask/, mask_visib/)
-    are left out and listed in KEY.synthgen.json "omitted". dataset.json is written
-    last (source "import-bop", config null, classes "obj_XXXXXX", state "complete"), so
-    a folder without it is not a dataset; models_dir is copied to OUT/models/.
+    Values stay in BOP units and image / depth bytes are copied unchanged, except the
+    rotations, each stored as its nearest proper rotation (module docstring), and a depth
+    TIFF, stored as a PNG of the same values; mask PNGs become COCO RLE. Members the split
+    lacks (scene_gt_info.json, mask/, mask_visib/) are left out and listed in
+    KEY.synthgen.json "omitted". Each image keeps its own size. dataset.json is written
+    last (source "import-bop", config null, classes "obj_XXXXXX", state "complete",
+    "import_bop": {rotations_corrected, max_rotation_correction, max_rotation_correction_at},
+    "models_eval"), so a folder without it is not a dataset; models_dir is copied to
+    OUT/models/, a models_eval/ beside it to OUT/models_eval/.
 
     Args:
         split_dir: the BOP split folder holding scene folders NNNNNN/.
@@ -309,8 +436,10 @@ def import_bop(
     Raises:
         BopFormatError: naming the file and the problem: a missing scene_gt.json /
             scene_camera.json / models_info.json, an image referenced but missing, an
-            obj_id without a model, instance counts of scene_gt, scene_gt_info and the
-            masks that disagree, sizes that disagree, an out_dir that holds a dataset.
+            obj_id without a model, a cam_R_m2c / cam_R_w2c that is clearly no rotation,
+            instance counts of scene_gt, scene_gt_info and the masks that disagree, sizes
+            that disagree, an image that is not 8-bit gray or RGB, a depth image that is not
+            16-bit, a models_eval/ with other objects, an out_dir that holds a dataset.
     """
     from synthgen import __version__
 
@@ -329,7 +458,9 @@ def import_bop(
     if not scene_dirs:
         raise BopFormatError(f"{split_dir}: no scene folders (expected NNNNNN/ with scene_gt.json, ...)")
     # check every scene before writing anything, so a bad split leaves no shards behind
-    samples = [(int(d.name), im_id, item) for d in scene_dirs for im_id, item in _scene_images(d, set(obj_ids))]
+    fixes = _Corrections()
+    samples = [(int(d.name), im_id, item) for d in scene_dirs for im_id, item in _scene_images(d, set(obj_ids), fixes)]
+    models_eval = _models_eval_folder(models_dir, obj_ids)
     keys = [f"{scene_id:06d}_{im_id:06d}" for scene_id, im_id, _ in samples]
     if len(set(keys)) != len(keys):
         raise BopFormatError(f"{split_dir}: two scene folders have the same scene id (e.g. 1/ and 000001/)")
@@ -352,16 +483,9 @@ def import_bop(
         shards[shard_relpath(split, name)] = shard_record(record, index, split, chunk_keys)
     write_key_to_shard(out, split, shards)
 
-    models_out = out / "models"
-    tmp_models = temp_path(models_out)
-    try:
-        shutil.copytree(models_dir, tmp_models)
-        if models_out.exists():
-            shutil.rmtree(models_out)
-        tmp_models.replace(models_out)
-    except BaseException:
-        shutil.rmtree(tmp_models, ignore_errors=True)
-        raise
+    _copy_folder(models_dir, out / "models")
+    if models_eval is not None:
+        _copy_folder(models_eval, out / "models_eval")
 
     manifest = new_manifest(
         {
@@ -370,6 +494,8 @@ def import_bop(
             "source": "import-bop",
             "source_dir": str(split_dir.resolve()),
             "models_dir": str(models_dir.resolve()),
+            "models_eval": "models_eval" if models_eval is not None else None,
+            "import_bop": fixes.record(),
             "seed": None,
             "versions": {"synthgen": __version__},
             "classes": [f"obj_{obj_id:06d}" for obj_id in obj_ids],
@@ -379,7 +505,41 @@ def import_bop(
         }
     )
     write_manifest(out, manifest)
+    if fixes.count:
+        print(
+            f"synthgen import-bop: {fixes.count} rotations re-orthonormalised (nearest proper rotation, SVD); "
+            f"largest change max |R* - R| = {fixes.largest:.2g} at {fixes.where}",
+            file=sys.stderr,
+        )
     return out
+
+
+def _copy_folder(src: Path, dst: Path) -> None:
+    """Copy a folder into place whole (a temporary sibling renamed), replacing what was there."""
+    tmp = temp_path(dst)
+    try:
+        shutil.copytree(src, tmp)
+        if dst.exists():
+            shutil.rmtree(dst)
+        tmp.replace(dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _models_eval_folder(models_dir: Path, obj_ids: list[int]) -> Path | None:
+    """BOP's evaluation models (a `models_eval/` beside `models/`: the same objects, resampled
+    uniformly for pose_error), checked to hold every object; None when there is none."""
+    folder = models_dir.parent / "models_eval"
+    if models_dir.name != "models" or not folder.is_dir():
+        return None
+    eval_ids = _models_classes(folder)
+    if eval_ids != obj_ids:
+        raise BopFormatError(
+            f"{folder / 'models_info.json'}: lists objects {eval_ids}, {models_dir / 'models_info.json'} {obj_ids} "
+            "(expected the same objects; remove the stale models_eval/ or pass --models to the folder to use)"
+        )
+    return folder
 
 
 # ----------------------------------------------------------------------------- export
@@ -429,9 +589,7 @@ def _export_sample(
         decode_sample(fields, source=source, key=key)
     except SampleError as exc:
         raise _BadSample(str(exc), exc.shard, exc.key, exc.member, exc.instance) from exc
-    rgb = "rgb.jpg" if "rgb.jpg" in fields else "rgb.png"
-    if rgb not in fields:
-        raise BopFormatError(f"{source}: rgb.jpg: missing member (neither rgb.jpg nor rgb.png)")
+    rgb = next(m for m in IMAGE_MEMBERS if m in fields)  # decode_sample found one
     ours = _sample_json(fields, "synthgen.json", source, dict) if "synthgen.json" in fields else {}
     if ours.get("source") == "bop":
         try:
@@ -456,7 +614,10 @@ def _export_sample(
         if len(gt_info) != len(gt):
             raise BopFormatError(f"{source}: gt_info.json has {len(gt_info)} instances, gt.json has {len(gt)}")
         scene.gt_info[im_id] = gt_info
-    _write_export_file(scene.folder / "rgb" / f"{im_id:06d}.{rgb.split('.')[1]}", fields[rgb])
+    if rgb == "gray.tiff":  # an imported gray camera's image goes back to gray/, as BOP names it
+        _write_export_file(scene.folder / "gray" / f"{im_id:06d}.tif", fields[rgb])
+    else:
+        _write_export_file(scene.folder / "rgb" / f"{im_id:06d}.{rgb.split('.')[1]}", fields[rgb])
     if "depth.png" in fields:
         _write_export_file(scene.folder / "depth" / f"{im_id:06d}.png", fields["depth.png"])
     for kind in ("mask", "mask_visib"):
