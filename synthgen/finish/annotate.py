@@ -8,6 +8,8 @@ bop_toolkit scripts/calc_gt_info.py defines, per GT instance:
     visib_fract     px_count_visib / px_count_all (occlusion and truncation together)
     bbox_obj        (x, y, w, h) of the full silhouette, not clipped to the image
     bbox_visib      (x, y, w, h) of the visible pixels
+                    both [-1, -1, -1, -1] when px_count_visib is 0 (calc_gt_info computes a
+                    box only "if px_count_visib > 0"), whatever the silhouette
 and masks: mask/ = the full silhouette clipped to the image, mask_visib/ = visible pixels.
 Here the full silhouette comes from synthgen.core.silhouette on the silhouette's own
 unbounded canvas (nothing is cut off, whatever the size), and visibility comes from the
@@ -25,6 +27,8 @@ import numpy as np
 from synthgen.core.silhouette import mask_bbox, silhouette
 
 __all__ = ["InstanceAnnotation", "annotate_instances"]
+
+_NO_BOX = (-1, -1, -1, -1)  # BOP's box of an instance with no visible pixel
 
 
 @dataclass(frozen=True)
@@ -86,7 +90,7 @@ def annotate_instances(
                 px_count_visib=px_visib,
                 visib_fract=px_visib / px_all if px_all else 0.0,
                 in_view_fract=sil.in_view_fract,
-                bbox_obj=mask_bbox(sil.mask, sil.origin),
+                bbox_obj=mask_bbox(sil.mask, sil.origin) if px_visib else _NO_BOX,
                 bbox_visib=mask_bbox(visible),
                 mask=mask,
                 mask_visib=visible,

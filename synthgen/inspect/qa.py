@@ -36,7 +36,9 @@ files are read through synthgen.dataset.manifest.
                   px_count_visib = mask_visib.sum(), bbox_visib from mask_visib,
                   px_count_all and bbox_obj from the recomputed full silhouette on its
                   unbounded canvas, visib_fract = px_count_visib / px_count_all (to 1e-9),
-                  px_count_valid = (mask & depth > 0).sum() when depth is stored.
+                  px_count_valid = (mask & depth > 0).sum() when depth is stored; an
+                  instance with px_count_visib 0 has bbox_obj = bbox_visib = [-1, -1, -1, -1]
+                  (calc_gt_info computes a box only when px_count_visib > 0).
 
 Without a scene config (a bop-webdataset from elsewhere: dataset.json with config null,
 as `synthgen import-bop` writes it, or no dataset.json at all, the shards then found by
@@ -47,17 +49,27 @@ without dataset.json, in_view without `min_in_view`, mask and gt_info when no sa
 those members), never as failures:
 
     decode        the sample decodes, the image is the size its camera.json states (when it
-                  states "width" and "height"; else BOP's DIR/camera.json, if any), cam_K,
-                  R and t are finite, R is a rotation (R^T R = I to 1e-6, det +1), every
+                  states "width" and "height"; else BOP's DIR/camera.json, if any; each
+                  image may have its own size), cam_K, R and t are finite, R is a rotation
+                  to shards.ROTATION_ATOL (1e-2 in |R R^T - I| and |det R - 1|: BOP's
+                  6-decimal rotations are within 2.6e-6 of one, LM-O's within 3.1e-4 from
+                  their sources; import-bop stores the nearest rotation anyway), every
                   obj_id has a readable model.
     in_view       in_view_fract >= `min_in_view` (`synthgen check --min-in-view`), only
                   when given; from the model, pose and K as above.
-    mask          mask_visib lies inside mask (exactly); mask matches our silhouette of the
-                  model to the tolerance below.
-    gt_info       px_count_visib = mask_visib.sum() and visib_fract = px_count_visib /
-                  px_count_all (to 1e-6) exactly, as BOP computes them; px_count_all,
-                  bbox_obj and bbox_visib to the tolerance below. px_count_valid is not
-                  checked (it depends on the other tool's depth).
+    mask          mask_visib lies inside mask (exactly: BOP's calc_gt_masks makes both from
+                  one render); mask matches our silhouette of the model to the tolerance below.
+    gt_info       what BOP's calc_gt_info defines, on the other tool's own render and depth
+                  test (visible = rendered distance within 15 mm of the sensor's, or no
+                  sensor depth), so not what an id map would give: visib_fract =
+                  px_count_visib / px_count_all to 1e-6 (BOP computes it from the two);
+                  px_count_visib against mask_visib.sum() and px_count_valid against the
+                  mask pixels with depth > 0 (when depth is stored), each to the count
+                  tolerance below of that mask (calc_gt_info and calc_gt_masks render
+                  separately, possibly with different renderers); px_count_all and bbox_obj
+                  against our silhouette, bbox_visib against mask_visib, to the tolerances
+                  below; when px_count_visib is 0, bbox_obj and bbox_visib must be
+                  [-1, -1, -1, -1], BOP's value, and no box is recomputed.
 
 The tolerance. Another renderer's masks differ from our pixel-centre silhouette at edge
 pixels: sub-pixel rasterisation and anti-aliased masks thresholded at some coverage flip
@@ -71,18 +83,23 @@ at most 1/6 of the silhouette's perimeter pixels (P, the silhouette pixels with 
 calc_2d_bbox writes w = x_max - x_min, ours x_max - x_min + 1, and the extreme pixel may
 flip). So:
 
-    mask          IoU >= FOREIGN_MASK_MIN_IOU (0.9), and every differing pixel lies in the
-                  1-px band on either side of our silhouette's edge (an 8-neighbour of
-                  the other value); a mask moved by 2 px or more fails the band test.
-    px_count_all  within max(FOREIGN_COUNT_REL_TOL (2 %) of ours,
+    mask          every differing pixel lies in the 1-px band on either side of our
+                  silhouette's edge (an 8-neighbour of the other value), and, for masks of
+                  FOREIGN_MASK_MIN_PIXELS (400, 20 x 20) or more, IoU >= FOREIGN_MASK_MIN_IOU
+                  (0.9); a mask moved by 2 px or more fails the band test. BOP's OpenGL
+                  renderer samples pixel i at u = i + 0.5 (renderer_vispy's projection puts
+                  u at window x = u, GL samples x + 0.5): a half-pixel shift, inside the band.
+    counts        px_count_all within max(FOREIGN_COUNT_REL_TOL (2 %) of ours,
                   FOREIGN_COUNT_EDGE_FRACTION (0.5) x P): half the perimeter is what a
                   renderer biased by half a pixel along the whole edge would add or lose,
-                  three times the worst case measured; 2 % covers large objects.
+                  three times the worst case measured; 2 % covers large objects. The same
+                  rule, with P of mask_visib or of mask, for px_count_visib and px_count_valid.
     bbox_obj      each of x, y, w, h within FOREIGN_BBOX_TOL_PX (2) of ours.
-    bbox_visib    each within 1 px of the box of mask_visib (the w, h convention).
+    bbox_visib    x, y within 1 px and w, h within 2 px of the box of mask_visib (one for
+                  BOP's w = x_max - x_min, one for an extreme pixel the other render flips).
 
-Objects under ~20 px across may miss IoU 0.9 from edge pixels alone; BOP's own splits
-keep instances that small out of evaluation, and the band test still applies.
+Objects under 20 px across may miss IoU 0.9 from edge pixels alone (BOP's own splits keep
+instances that small out of evaluation), so only the band test applies to them.
 
 The per-sample checks (decode .. gt_info) cost one silhouette per instance (a few ms);
 `max_samples` bounds them. The dataset-wide checks (manifest, checksum, key_to_shard)
@@ -132,7 +149,9 @@ __all__ = [
     "FOREIGN_COUNT_EDGE_FRACTION",
     "FOREIGN_COUNT_REL_TOL",
     "FOREIGN_MASK_MIN_IOU",
+    "FOREIGN_MASK_MIN_PIXELS",
     "MASK_MIN_IOU",
+    "NO_BOX",
     "CheckReport",
     "Failure",
     "check_dataset",
@@ -146,6 +165,8 @@ FOREIGN_MASK_MIN_IOU = 0.9
 FOREIGN_COUNT_REL_TOL = 0.02
 FOREIGN_BBOX_TOL_PX = 2
 FOREIGN_COUNT_EDGE_FRACTION = 0.5
+FOREIGN_MASK_MIN_PIXELS = 400  # IoU is required of masks of at least 20 x 20 px; the band test of all
+NO_BOX = (-1, -1, -1, -1)  # BOP's bbox_obj and bbox_visib of an instance with px_count_visib 0
 _BOUNDS_TOL_M = 1e-7  # 0.1 micrometre: float noise of mm on disk and of undoing Rz, nothing more
 _SPEC_TOL = 1e-9
 _SECTIONS: dict[str, type] = {
@@ -636,7 +657,7 @@ def _check_sample(
             report.add("mask", f"mask_visib.json has {outside} pixels outside mask.json", rel, key, i)
         px_visib = int(visib.sum())
         expected: dict[str, Any] = {
-            "bbox_obj": list(sil.bbox()),
+            "bbox_obj": list(sil.bbox()) if px_visib else list(NO_BOX),  # BOP: no box without a visible pixel
             "bbox_visib": list(mask_bbox(visib)),
             "px_count_all": sil.px_count_all,
             "px_count_visib": px_visib,
@@ -723,7 +744,7 @@ def _check_foreign_sample(
     dataset without them reports those checks as not applicable.
     """
     from synthgen.core.silhouette import mask_bbox, silhouette
-    from synthgen.dataset.shards import ShardError, decode_sample
+    from synthgen.dataset.shards import ShardError, decode_sample, pose_problem
 
     try:
         sample = decode_sample(members, source=f"{rel}:{key}", key=key)
@@ -746,12 +767,11 @@ def _check_foreign_sample(
         seen["mask"] += 1
     if infos is not None:
         seen["gt_info"] += 1
+    depth = sample["depth"]
     for i, (obj_id, (R, t)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-            report.add("decode", "cam_R_m2c or cam_t_m2c has non-finite values", rel, key, i)
-            continue
-        if not _is_rotation(R):
-            report.add("decode", f"cam_R_m2c {np.round(R.reshape(-1), 6).tolist()} is not a rotation", rel, key, i)
+        problem = pose_problem(R, t)  # decode_sample refused these already; kept for callers of other decoders
+        if problem:
+            report.add("decode", problem, rel, key, i)
             continue
         info = infos[i] if infos is not None else None
         stored = masks[i] if masks is not None else None
@@ -761,7 +781,7 @@ def _check_foreign_sample(
             if outside:
                 report.add("mask", f"mask_visib.json has {outside} pixels outside mask.json", rel, key, i)
         if info is not None:
-            _check_foreign_counts(report, rel, key, i, info, visib)
+            _check_foreign_counts(report, rel, key, i, info, visib, stored, depth)
         mesh = models.get(obj_id, rel, key, i)
         if mesh is None:
             continue
@@ -783,54 +803,83 @@ def _check_foreign_sample(
             ours = sil.image_mask()
             iou = _iou(stored, ours)
             off_edge = int(((stored ^ ours) & ~_edge_band(ours, border_is_edge=False)).sum())
-            if iou < FOREIGN_MASK_MIN_IOU or off_edge:
+            small = int(ours.sum()) < FOREIGN_MASK_MIN_PIXELS  # edge pixels alone may cost it IoU 0.9
+            if (iou < FOREIGN_MASK_MIN_IOU and not small) or off_edge:
                 report.add(
                     "mask",
-                    f"mask.json differs from the projected model: IoU {iou:.4f} (need >= {FOREIGN_MASK_MIN_IOU}), "
-                    f"{off_edge} differing pixels more than 1 px from the silhouette's edge (need 0); "
-                    f"{int(stored.sum())} stored vs {int(ours.sum())} projected pixels",
+                    f"mask.json differs from the projected model: IoU {iou:.4f} (need >= {FOREIGN_MASK_MIN_IOU} "
+                    f"for masks of {FOREIGN_MASK_MIN_PIXELS} px or more), {off_edge} differing pixels more than "
+                    f"1 px from the silhouette's edge (need 0); {int(stored.sum())} stored vs {int(ours.sum())} "
+                    "projected pixels",
                     rel,
                     key,
                     i,
                 )
         if info is not None and isinstance(info, dict):
             problems = []
-            perimeter = int((_edge_band(sil.mask, border_is_edge=True) & sil.mask).sum())
-            tol = max(FOREIGN_COUNT_REL_TOL * sil.px_count_all, FOREIGN_COUNT_EDGE_FRACTION * perimeter)
+            tol = _count_tolerance(sil.mask, border_is_edge=True)
             have = info.get("px_count_all")
             if not isinstance(have, int | float) or abs(have - sil.px_count_all) > tol:
                 problems.append(
                     f"px_count_all {have} (recomputed: {sil.px_count_all}, tolerance {tol:.0f} px: "
-                    f"max({FOREIGN_COUNT_REL_TOL:.0%}, {FOREIGN_COUNT_EDGE_FRACTION} x {perimeter} edge pixels))"
+                    f"max({FOREIGN_COUNT_REL_TOL:.0%}, {FOREIGN_COUNT_EDGE_FRACTION} x the edge pixels))"
                 )
-            want = list(sil.bbox())
             box = info.get("bbox_obj")
-            near = isinstance(box, list) and len(box) == 4
-            if near:
-                near = all(
-                    isinstance(v, int | float) and abs(v - w) <= FOREIGN_BBOX_TOL_PX
-                    for v, w in zip(box, want, strict=True)
-                )
-            if not near:
-                problems.append(f"bbox_obj {box} (recomputed: {want}, to {FOREIGN_BBOX_TOL_PX} px)")
-            if visib is not None and isinstance(info.get("bbox_visib"), list):
-                want_v = list(mask_bbox(visib))
-                box_v = info["bbox_visib"]
-                if len(box_v) != 4 or any(abs(v - w) > 1 for v, w in zip(box_v, want_v, strict=True)):
-                    problems.append(f"bbox_visib {box_v} (from mask_visib.json: {want_v}, to 1 px)")
+            if info.get("px_count_visib") == 0:  # BOP: no box without a visible pixel (calc_gt_info)
+                for name in ("bbox_obj", "bbox_visib"):
+                    if info.get(name) != list(NO_BOX):
+                        problems.append(
+                            f"{name} {info.get(name)} (px_count_visib is 0: BOP's calc_gt_info writes {list(NO_BOX)})"
+                        )
+            else:
+                want = list(sil.bbox())
+                if not _boxes_near(box, want, FOREIGN_BBOX_TOL_PX, FOREIGN_BBOX_TOL_PX):
+                    problems.append(f"bbox_obj {box} (recomputed: {want}, to {FOREIGN_BBOX_TOL_PX} px)")
+                if visib is not None and isinstance(info.get("bbox_visib"), list):
+                    want_v = list(mask_bbox(visib))
+                    if not _boxes_near(info["bbox_visib"], want_v, 1, 2):
+                        problems.append(
+                            f"bbox_visib {info['bbox_visib']} (from mask_visib.json: {want_v}; x, y to 1 px, w, h "
+                            "to 2: BOP's w = x_max - x_min is ours - 1, and another renderer may flip an extreme pixel)"
+                        )
             if problems:
                 report.add("gt_info", "; ".join(problems), rel, key, i)
 
 
-def _check_foreign_counts(report, rel, key, i, info: Any, visib: np.ndarray | None) -> None:
-    """gt_info's own counts agree with each other and with mask_visib (exactly, as BOP computes them)."""
+def _boxes_near(box: Any, want: list[int], xy_tol: float, wh_tol: float) -> bool:
+    """A stored (x, y, w, h) is 4 numbers within xy_tol of want's x, y and wh_tol of its w, h."""
+    if not (isinstance(box, list) and len(box) == 4 and all(isinstance(v, int | float) for v in box)):
+        return False
+    tols = (xy_tol, xy_tol, wh_tol, wh_tol)
+    return all(abs(v - w) <= tol for v, w, tol in zip(box, want, tols, strict=True))
+
+
+def _count_tolerance(mask: np.ndarray, border_is_edge: bool) -> float:
+    """How far another renderer's pixel count of this mask may be from it: max(FOREIGN_COUNT_REL_TOL
+    of the count, FOREIGN_COUNT_EDGE_FRACTION x its perimeter pixels) (module docstring)."""
+    perimeter = int((_edge_band(mask, border_is_edge=border_is_edge) & mask).sum())
+    return max(FOREIGN_COUNT_REL_TOL * int(mask.sum()), FOREIGN_COUNT_EDGE_FRACTION * perimeter)
+
+
+def _check_foreign_counts(
+    report, rel, key, i, info: Any, visib: np.ndarray | None, mask: np.ndarray | None, depth: np.ndarray | None
+) -> None:
+    """gt_info's own counts agree with each other (exactly) and with the stored masks and depth (to the
+    edge tolerance: BOP's calc_gt_info and calc_gt_masks render the model in separate runs)."""
     if not isinstance(info, dict):
         report.add("gt_info", f"expected a JSON object, got {type(info).__name__}", rel, key, i)
         return
     problems = []
     px_all, px_visib, fract = info.get("px_count_all"), info.get("px_count_visib"), info.get("visib_fract")
-    if visib is not None and px_visib != int(visib.sum()):
-        problems.append(f"px_count_visib {px_visib} (mask_visib.json has {int(visib.sum())} pixels)")
+    if visib is not None and isinstance(px_visib, int | float):
+        have, tol = int(visib.sum()), _count_tolerance(visib, border_is_edge=False)
+        if abs(px_visib - have) > tol:
+            problems.append(f"px_count_visib {px_visib} (mask_visib.json has {have} pixels, tolerance {tol:.0f})")
+    valid = info.get("px_count_valid")
+    if mask is not None and depth is not None and valid is not None:
+        have, tol = int((mask & (depth > 0)).sum()), _count_tolerance(mask, border_is_edge=False)
+        if not isinstance(valid, int | float) or abs(valid - have) > tol:
+            problems.append(f"px_count_valid {valid} (mask.json pixels with depth > 0: {have}, tolerance {tol:.0f})")
     if isinstance(px_all, int | float) and isinstance(px_visib, int | float) and isinstance(fract, int | float):
         want = px_visib / px_all if px_all else 0.0
         if abs(fract - want) > 1e-6:
