@@ -114,9 +114,9 @@ def _instance_brightness(members: dict[str, bytes], n: int, where: str) -> tuple
     """(median, clipped share) per instance of one sample; NaN without an image or masks."""
     from PIL import Image
 
-    from synthgen.dataset.shards import ShardError
+    from synthgen.dataset.shards import IMAGE_MEMBERS, ShardError
 
-    rgb = next((members[m] for m in ("rgb.jpg", "rgb.png", "rgb.jpeg") if m in members), None)
+    rgb = next((members[m] for m in (*IMAGE_MEMBERS, "rgb.jpeg") if m in members), None)
     raw = _json_member(members, "mask_visib.json", where, required=False)
     if rgb is None or raw is None:
         return [math.nan] * n, [math.nan] * n
