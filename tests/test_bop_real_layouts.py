@@ -245,6 +245,40 @@ def test_annotation_of_an_instance_without_visible_pixels_has_bop_no_box():
     assert front.bbox_obj != tuple(NO_BOX) and front.px_count_visib > 0
 
 
+def test_check_tolerances_cover_bop_s_half_pixel_opengl_sampling():
+    """Measure: BOP-style masks and boxes (tests/bop_real_fixture.py's render) against our silhouettes,
+    on 90 poses of the three LM-O-sized objects, 0.7-1.4 m, some over the image border."""
+    from bop_real_fixture import LMO_K, _random_rotation, bop_render_depth, calc_2d_bbox, meshes_mm
+
+    from synthgen.core.silhouette import silhouette
+    from synthgen.inspect.qa import FOREIGN_BBOX_TOL_PX, FOREIGN_MASK_MIN_IOU, _count_tolerance, _edge_band, _iou
+
+    rng = np.random.default_rng(0)
+    K, size = np.asarray(LMO_K).reshape(3, 3), (640, 480)
+    meshes = meshes_mm()
+    ious, layers, boxes, counts = [], [], [], []
+    for trial in range(90):
+        mesh = meshes[(1, 5, 10)[trial % 3]]
+        R = np.round(_random_rotation(rng) + rng.normal(0.0, 6e-5, (3, 3)), 6)
+        z = rng.uniform(700.0, 1400.0)
+        t = np.array([rng.uniform(-0.35, 0.35) * z, rng.uniform(-0.3, 0.3) * z, z])
+        theirs = bop_render_depth(mesh, R, t, K, size) > 0
+        large = bop_render_depth(mesh, R, t, K, size, canvas=3) > 0
+        if not theirs.any():
+            continue
+        sil = silhouette(np.asarray(mesh.vertices) / 1000.0, mesh.faces, nearest_rotation(R), t / 1000.0, K, size)
+        ours = sil.image_mask()
+        assert not ((theirs ^ ours) & ~_edge_band(ours, border_is_edge=False)).any()  # differences only at edges
+        ious.append(_iou(theirs, ours))
+        layers.append(int((theirs ^ ours).sum()) / int((_edge_band(ours, border_is_edge=False) & ours).sum()))
+        x, y, w, h = sil.bbox()
+        boxes.append(max(abs(a - b) for a, b in zip(calc_2d_bbox(large, size), (x, y, w - 1, h - 1), strict=True)))
+        counts.append(abs(int(large.sum()) - sil.px_count_all) / _count_tolerance(sil.mask, border_is_edge=True))
+    assert len(ious) > 80 and min(ious) < 0.99  # the half-pixel shift does show
+    assert all(iou >= FOREIGN_MASK_MIN_IOU or layer <= 1.0 for iou, layer in zip(ious, layers, strict=True))
+    assert max(layers) < 0.75 and max(boxes) <= FOREIGN_BBOX_TOL_PX - 1 and max(counts) < 0.5
+
+
 # ----------------------------------------------------------------------------- part 4: other datasets' layouts
 
 

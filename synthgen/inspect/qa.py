@@ -84,22 +84,23 @@ calc_2d_bbox writes w = x_max - x_min, ours x_max - x_min + 1, and the extreme p
 flip). So:
 
     mask          every differing pixel lies in the 1-px band on either side of our
-                  silhouette's edge (an 8-neighbour of the other value), and, for masks of
-                  FOREIGN_MASK_MIN_PIXELS (400, 20 x 20) or more, IoU >= FOREIGN_MASK_MIN_IOU
-                  (0.9); a mask moved by 2 px or more fails the band test. BOP's OpenGL
-                  renderer samples pixel i at u = i + 0.5 (renderer_vispy's projection puts
-                  u at window x = u, GL samples x + 0.5): a half-pixel shift, inside the band.
+                  silhouette's edge (an 8-neighbour of the other value), and IoU >=
+                  FOREIGN_MASK_MIN_IOU (0.9) unless the differing pixels are no more than P'
+                  (our in-image mask's edge pixels: one layer of them; a thin or small mask's
+                  IoU falls below 0.9 from edge pixels alone); a mask moved by 2 px or more
+                  fails the band test. BOP's OpenGL renderer samples pixel i at u = i + 0.5
+                  (renderer_vispy's projection puts u at window x = u, GL samples x + 0.5): a
+                  half-pixel shift, inside the band (tests/test_bop_real_layouts.py measures
+                  it on 150 poses: differing pixels <= 0.6 P', IoU >= 0.92, boxes within 1 px).
     counts        px_count_all within max(FOREIGN_COUNT_REL_TOL (2 %) of ours,
                   FOREIGN_COUNT_EDGE_FRACTION (0.5) x P): half the perimeter is what a
                   renderer biased by half a pixel along the whole edge would add or lose,
                   three times the worst case measured; 2 % covers large objects. The same
                   rule, with P of mask_visib or of mask, for px_count_visib and px_count_valid.
-    bbox_obj      each of x, y, w, h within FOREIGN_BBOX_TOL_PX (2) of ours.
-    bbox_visib    x, y within 1 px and w, h within 2 px of the box of mask_visib (one for
-                  BOP's w = x_max - x_min, one for an extreme pixel the other render flips).
-
-Objects under 20 px across may miss IoU 0.9 from edge pixels alone (BOP's own splits keep
-instances that small out of evaluation), so only the band test applies to them.
+    bbox_obj      each of x, y, w, h within FOREIGN_BBOX_TOL_PX (2) of our silhouette's box
+                  in BOP's convention (calc_2d_bbox: w = x_max - x_min; synthgen writes
+                  x_max - x_min + 1, 1 px off, also accepted).
+    bbox_visib    likewise against the box of mask_visib: x, y within 1 px, w, h within 2.
 
 The per-sample checks (decode .. gt_info) cost one silhouette per instance (a few ms);
 `max_samples` bounds them. The dataset-wide checks (manifest, checksum, key_to_shard)
@@ -149,7 +150,6 @@ __all__ = [
     "FOREIGN_COUNT_EDGE_FRACTION",
     "FOREIGN_COUNT_REL_TOL",
     "FOREIGN_MASK_MIN_IOU",
-    "FOREIGN_MASK_MIN_PIXELS",
     "MASK_MIN_IOU",
     "NO_BOX",
     "CheckReport",
@@ -165,7 +165,6 @@ FOREIGN_MASK_MIN_IOU = 0.9
 FOREIGN_COUNT_REL_TOL = 0.02
 FOREIGN_BBOX_TOL_PX = 2
 FOREIGN_COUNT_EDGE_FRACTION = 0.5
-FOREIGN_MASK_MIN_PIXELS = 400  # IoU is required of masks of at least 20 x 20 px; the band test of all
 NO_BOX = (-1, -1, -1, -1)  # BOP's bbox_obj and bbox_visib of an instance with px_count_visib 0
 _BOUNDS_TOL_M = 1e-7  # 0.1 micrometre: float noise of mm on disk and of undoing Rz, nothing more
 _SPEC_TOL = 1e-9
@@ -803,14 +802,15 @@ def _check_foreign_sample(
             ours = sil.image_mask()
             iou = _iou(stored, ours)
             off_edge = int(((stored ^ ours) & ~_edge_band(ours, border_is_edge=False)).sum())
-            small = int(ours.sum()) < FOREIGN_MASK_MIN_PIXELS  # edge pixels alone may cost it IoU 0.9
-            if (iou < FOREIGN_MASK_MIN_IOU and not small) or off_edge:
+            differing = int((stored ^ ours).sum())
+            layer = int((_edge_band(ours, border_is_edge=False) & ours).sum())  # one layer of edge pixels
+            if (iou < FOREIGN_MASK_MIN_IOU and differing > layer) or off_edge:
                 report.add(
                     "mask",
-                    f"mask.json differs from the projected model: IoU {iou:.4f} (need >= {FOREIGN_MASK_MIN_IOU} "
-                    f"for masks of {FOREIGN_MASK_MIN_PIXELS} px or more), {off_edge} differing pixels more than "
-                    f"1 px from the silhouette's edge (need 0); {int(stored.sum())} stored vs {int(ours.sum())} "
-                    "projected pixels",
+                    f"mask.json differs from the projected model: IoU {iou:.4f} with {differing} differing pixels "
+                    f"(need IoU >= {FOREIGN_MASK_MIN_IOU} or at most the {layer} edge pixels), {off_edge} differing "
+                    f"pixels more than 1 px from the silhouette's edge (need 0); {int(stored.sum())} stored vs "
+                    f"{int(ours.sum())} projected pixels",
                     rel,
                     key,
                     i,
@@ -832,18 +832,26 @@ def _check_foreign_sample(
                             f"{name} {info.get(name)} (px_count_visib is 0: BOP's calc_gt_info writes {list(NO_BOX)})"
                         )
             else:
-                want = list(sil.bbox())
+                want = _bop_box(sil.bbox())
                 if not _boxes_near(box, want, FOREIGN_BBOX_TOL_PX, FOREIGN_BBOX_TOL_PX):
-                    problems.append(f"bbox_obj {box} (recomputed: {want}, to {FOREIGN_BBOX_TOL_PX} px)")
+                    problems.append(
+                        f"bbox_obj {box} (recomputed: {want}, BOP's w = x_max - x_min, to {FOREIGN_BBOX_TOL_PX} px)"
+                    )
                 if visib is not None and isinstance(info.get("bbox_visib"), list):
-                    want_v = list(mask_bbox(visib))
+                    want_v = _bop_box(mask_bbox(visib))
                     if not _boxes_near(info["bbox_visib"], want_v, 1, 2):
                         problems.append(
-                            f"bbox_visib {info['bbox_visib']} (from mask_visib.json: {want_v}; x, y to 1 px, w, h "
-                            "to 2: BOP's w = x_max - x_min is ours - 1, and another renderer may flip an extreme pixel)"
+                            f"bbox_visib {info['bbox_visib']} (from mask_visib.json: {want_v}, BOP's w = x_max - "
+                            "x_min; x, y to 1 px, w, h to 2)"
                         )
             if problems:
                 report.add("gt_info", "; ".join(problems), rel, key, i)
+
+
+def _bop_box(box: tuple[int, int, int, int]) -> list[int]:
+    """synthgen's (x, y, w, h) with w = x_max - x_min + 1 in bop_toolkit calc_2d_bbox's w = x_max - x_min."""
+    x, y, w, h = box
+    return list(NO_BOX) if w < 0 else [x, y, w - 1, h - 1]
 
 
 def _boxes_near(box: Any, want: list[int], xy_tol: float, wh_tol: float) -> bool:
