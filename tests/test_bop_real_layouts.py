@@ -329,6 +329,15 @@ def test_scene_camera_w2c_pose_travels_re_orthonormalised(tmp_path):
     assert read_manifest(out)["import_bop"]["rotations_corrected"] == 3 + 2  # three objects, two cameras
     assert check_dataset(out).ok
 
+    def scale(cam):
+        cam["cam_R_w2c"] = [1.1 * v for v in cam["cam_R_w2c"]]
+        return cam
+
+    rewrite(out, "000001_000001", "camera.json", scale)
+    report = check_dataset(out)
+    assert {(f.check, f.key) for f in report.failures} == {("decode", "000001_000001")}, report.text()
+    assert "camera.json: cam_R_w2c [" in report.text() and "is not a rotation" in report.text()
+
     del scene_camera["1"]["cam_t_w2c"]
     cam_path.write_text(json.dumps(scene_camera))
     with pytest.raises(BopFormatError, match=r"scene_camera\.json: image 1: has one of cam_R_w2c / cam_t_w2c"):
@@ -368,9 +377,16 @@ def test_depth_must_be_a_16_bit_image_and_8_bit_is_named(tmp_path):
 
 
 def test_models_eval_beside_models_is_copied_and_must_hold_the_same_objects(lmo, lmo_imported, tmp_path):
+    import shutil
+
     assert read_manifest(lmo_imported)["models_eval"] == "models_eval"
     for name in ("models_info.json", "obj_000010.ply"):
         assert (lmo_imported / "models_eval" / name).read_bytes() == (lmo / "models_eval" / name).read_bytes()
+    stale = Path(shutil.copytree(lmo_imported, tmp_path / "stale"))
+    (stale / "models_eval" / "obj_000005.ply").unlink()
+    report = check_dataset(stale)
+    assert [f.check for f in report.failures] == ["decode"], report.text()
+    assert "models_eval: lists objects [1, 5, 10] (PLY missing for [5])" in report.text()
     write_split(tmp_path / "bop", {1: small_scene()})
     info_path = tmp_path / "bop" / "models_eval" / "models_info.json"
     text = info_path.read_text()

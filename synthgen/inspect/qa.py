@@ -55,6 +55,9 @@ those members), never as failures:
                   6-decimal rotations are within 2.6e-6 of one, LM-O's within 3.1e-4 from
                   their sources; import-bop stores the nearest rotation anyway), every
                   obj_id has a readable model.
+                  A camera.json with BOP's cam_R_w2c / cam_t_w2c has both, R a rotation
+                  likewise. A DIR/models_eval (BOP's evaluation meshes) lists the objects of
+                  DIR/models, each with its PLY; masks are checked against DIR/models.
     in_view       in_view_fract >= `min_in_view` (`synthgen check --min-in-view`), only
                   when given; from the model, pose and K as above.
     mask          mask_visib lies inside mask (exactly: BOP's calc_gt_masks makes both from
@@ -692,6 +695,28 @@ def _edge_band(mask: np.ndarray, border_is_edge: bool) -> np.ndarray:
     return any_in & any_out
 
 
+def _check_models_eval(root: Path, report: CheckReport) -> None:
+    """DIR/models_eval (BOP's evaluation meshes, as import-bop copies them), when there is one, holds a
+    PLY for every object of DIR/models/models_info.json and lists the same objects. Masks and gt_info
+    are checked against DIR/models, the meshes BOP rendered them from."""
+    folder = root / "models_eval"
+    if not folder.is_dir():
+        return
+    try:
+        ids = sorted(int(k) for k in json.loads((root / "models" / "models_info.json").read_text()))
+        eval_ids = sorted(int(k) for k in json.loads((folder / "models_info.json").read_text()))
+    except (OSError, ValueError, TypeError) as exc:
+        report.add("decode", f"{folder}: models_info.json of models/ or models_eval/ unreadable ({exc})")
+        return
+    missing = [i for i in eval_ids if not (folder / f"obj_{i:06d}.ply").is_file()]
+    if eval_ids != ids or missing:
+        report.add(
+            "decode",
+            f"{folder}: lists objects {eval_ids} (PLY missing for {missing}), models/ lists {ids} (expected the "
+            "same objects, each with its obj_XXXXXX.ply; remove a stale models_eval/)",
+        )
+
+
 class _Models:
     """The dataset's own BOP models (DIR/models/obj_XXXXXX.ply, mm), read once per obj_id, in metres."""
 
@@ -761,6 +786,15 @@ def _check_foreign_sample(
     if not np.all(np.isfinite(K)):
         report.add("decode", f"camera.json cam_K {K.reshape(-1).tolist()} has non-finite values", rel, key)
         return
+    if "cam_R_w2c" in camera or "cam_t_w2c" in camera:  # the camera's pose in the world (BOP's real scenes)
+        names = ("cam_R_w2c", "cam_t_w2c")
+        try:
+            R_w, t_w = (np.asarray(camera[n], dtype=np.float64) for n in names)
+            problem = pose_problem(R_w.reshape(3, 3), t_w.reshape(3), names=names)
+        except (KeyError, TypeError, ValueError) as exc:
+            problem = f"cam_R_w2c / cam_t_w2c: {exc!r} (expected both: 9 numbers, 3x3 row-major, and 3, mm)"
+        if problem:
+            report.add("decode", f"camera.json: {problem}", rel, key)
     masks, visibs, infos = sample["masks"], sample["masks_visib"], sample["gt_info"]
     if masks is not None or visibs is not None:
         seen["mask"] += 1
@@ -1042,6 +1076,7 @@ def check_dataset(path: str | Path, max_samples: int | None = None, min_in_view:
     models = None
     if not has_manifest or manifest.get("config") is None:
         models = _Models(root, report)
+        _check_models_eval(root, report)
         for check in ("spec", "bounds"):
             report.skip(check, "no scene config in dataset.json: only models, poses and cameras were checked")
         if min_in_view is None:
