@@ -683,6 +683,21 @@ def _edge_band(mask: np.ndarray, border_is_edge: bool) -> np.ndarray:
         border_is_edge: pad with False (a silhouette on its own canvas) rather than by
             replicating the border (a mask clipped to the image, whose border is no edge).
     """
+    band = np.zeros_like(mask)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return band
+    cols = np.flatnonzero(mask.any(axis=0))
+    # Only pixels within 1 px of a set pixel can be in the band: work on that window (a 640 x 480
+    # image holds an object of a few thousand pixels), whose margin rows and columns are unset
+    # unless they are the array's own border, so padding the window pads as the whole would.
+    r0, r1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, mask.shape[0])
+    c0, c1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, mask.shape[1])
+    band[r0:r1, c0:c1] = _window_band(mask[r0:r1, c0:c1], border_is_edge)
+    return band
+
+
+def _window_band(mask: np.ndarray, border_is_edge: bool) -> np.ndarray:
     p = np.pad(mask, 1, mode="constant") if border_is_edge else np.pad(mask, 1, mode="edge")
     h, w = mask.shape
     any_in = np.zeros_like(mask)
