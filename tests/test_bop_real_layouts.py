@@ -305,6 +305,13 @@ def test_itodd_gray_tiff_and_depth_tiff_import_decode_check_and_export(tmp_path)
     assert (back / "000001" / "gray" / "000000.tif").read_bytes() == (scene / "gray" / "000000.tif").read_bytes()
 
 
+def test_a_16_bit_gray_image_is_refused_naming_its_mode(tmp_path):
+    write_split(tmp_path / "bop", {1: small_scene(image="gray")}, models_eval=False)
+    cv2.imwrite(str(tmp_path / "bop" / "test" / "000001" / "gray" / "000001.tif"), np.full((120, 160), 900, np.uint16))
+    with pytest.raises(BopFormatError, match=r"gray/000001\.tif: PIL mode I;16 \(expected 8-bit gray or RGB"):
+        import_bop(tmp_path / "bop" / "test", tmp_path / "bop" / "models", tmp_path / "data")
+
+
 def test_tless_depth_scale_of_a_tenth_decodes_to_metres_and_checks(tmp_path):
     write_split(tmp_path / "bop", {1: small_scene(depth_scale=0.1)}, models_eval=False)
     scene = tmp_path / "bop" / "test" / "000001"

@@ -88,7 +88,7 @@ _MASK_RE = re.compile(r"^(\d+)_(\d+)\.png$")
 _RGB_EXTS = (".png", ".jpg", ".jpeg")
 _GRAY_EXTS = (".tif", ".tiff", ".png")  # ITODD: gray/IIIIII.tif (8-bit)
 _DEPTH_EXTS = (".png", ".tif", ".tiff")  # ITODD: depth/IIIIII.tif (16-bit)
-_IMAGE_MODES = ("L", "RGB")  # 8-bit gray or colour: what decode_sample turns into (H, W, 3) uint8
+_IMAGE_MODES = ("L", "LA", "P", "RGB", "RGBA")  # 8-bit images, which decode_sample turns into (H, W, 3) uint8
 _FLOAT_NOISE = 1e-12  # max |R R^T - I| of a rotation stored at float64 precision: kept as it is
 
 
