@@ -52,6 +52,7 @@ __all__ = [
     "format_report",
     "proj2d",
     "rotation_shares",
+    "write_iteration_reports",
     "write_report",
 ]
 
@@ -558,6 +559,15 @@ def format_method_tables(report: Mapping[str, Any], dataset: str = "this dataset
     )
 
 
+def _report_csv_fields() -> list[str]:
+    return ["class_name", "symmetric"] + [k for k, _ in REPORT_COLUMNS + ROTATION_COLUMNS]
+
+
+def _report_csv_rows(report: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    """The CSV rows of a :func:`build_report` result: one per class, then MEAN, then ALL."""
+    return [*report["per_class"], report["overall"]["class_mean"], report["overall"]["pooled"]]
+
+
 def write_report(report: Mapping[str, Any], json_path: str | Path, csv_path: str | Path) -> None:
     """Write a :func:`build_report` result as JSON (the whole dict) and CSV (one row per class, MEAN, ALL;
     the pose and the rotation columns).
@@ -569,10 +579,47 @@ def write_report(report: Mapping[str, Any], json_path: str | Path, csv_path: str
     json_path.parent.mkdir(parents=True, exist_ok=True)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(json_path, json.dumps(report, indent=2, allow_nan=False) + "\n")
-    fields = ["class_name", "symmetric"] + [k for k, _ in REPORT_COLUMNS + ROTATION_COLUMNS]
-    rows = [*report["per_class"], report["overall"]["class_mean"], report["overall"]["pooled"]]
+    fields = _report_csv_fields()
     with atomic_open(csv_path, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
-        for row in rows:
+        for row in _report_csv_rows(report):
             writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in fields})
+
+
+def write_iteration_reports(
+    reports: Sequence[Mapping[str, Any]],
+    json_path: str | Path,
+    csv_path: str | Path,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write one :func:`build_report` result per refinement iteration 0..K as JSON and CSV.
+
+    JSON: ``{"iterations": [{"iteration": k, **report_k}, ...], **extra}``, every report whole (the
+    same overall and per-class tables as :func:`write_report`'s). CSV: :func:`write_report`'s rows
+    (per class, MEAN, ALL) of each iteration in turn, each led by an ``iteration`` column. Missing
+    values are JSON ``null`` and empty CSV cells; parent folders are created, files written atomically.
+
+    Args:
+        reports: build_report results, reports[k] after k iterations (0: the poses before refinement).
+        extra: more top-level JSON fields (finite numbers, strings, lists; no NaN).
+
+    Returns:
+        The JSON document written.
+
+    Raises:
+        ValueError: a NaN or infinite number in `extra` or a report (JSON has none).
+    """
+    json_path, csv_path = Path(json_path), Path(csv_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    document = {"iterations": [{"iteration": k, **report} for k, report in enumerate(reports)], **(extra or {})}
+    write_text_atomic(json_path, json.dumps(document, indent=1, allow_nan=False) + "\n")
+    fields = ["iteration", *_report_csv_fields()]
+    with atomic_open(csv_path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        for k, report in enumerate(reports):
+            for row in _report_csv_rows(report):
+                writer.writerow({"iteration": k, **{c: ("" if row.get(c) is None else row[c]) for c in fields[1:]}})
+    return document
