@@ -12,6 +12,7 @@ python -m train marn --data DIR --val DIR --out RUN [--config tiny|full] [--vari
                      [--crop zoom|fixed] ...
 python -m train eval --run MARN_RUN --data DIR --refine K     (perturbed ground truth refined, iterations 0..K)
 python -m train eval --run PPN_RUN --marn MARN_RUN --data DIR --refine K    (PPN's detections refined)
+    (both take --json FILE: the report of every iteration 0..K, and --bop-results FILE.csv: the poses after K)
 python -m train predict --run RUN [--marn MARN_RUN --refine K] --camera CAMERA.json INPUT --out DIR
 
 Instead of --data, `--online SCENE.yaml` renders the training samples while training
@@ -257,17 +258,24 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--data", required=True, help="a dataset folder (its val split when it has one) or URLs")
     e.add_argument("--models", help="BOP models folder (default: DATA/models, else the run's recorded one)")
     e.add_argument("--split", help="the dataset split to evaluate (default: val if present, else all)")
-    e.add_argument("--json", help="also write the model's report as JSON here (and CSV beside it)")
+    e.add_argument("--json", metavar="FILE.json",
+                   help="also write the model's report as JSON here (and CSV beside it); with --refine the "
+                   "report of every iteration 0..K, each named by its \"iteration\" (refine_report.json's "
+                   "content; the CSV has an iteration column)")  # fmt: skip
     e.add_argument("--bop-results", metavar="FILE.csv",
-                   help="also write every detection as a BOP challenge results CSV (t in mm, s/image)")  # fmt: skip
+                   help="also write every detection as a BOP challenge results CSV (t in mm, s/image); with "
+                   "--refine the poses after the last iteration K (with --marn every detection, refined; on a "
+                   "MARN run alone every refined ground-truth instance, score 1)")  # fmt: skip
     e.add_argument("--marn", metavar="MARN_RUN",
                    help="with --refine and a PPN --run: refine PPN's detections with this MARN run")  # fmt: skip
     e.add_argument("--refine", type=int, metavar="K",
                    help="a MARN run: refine perturbed ground-truth poses K times and score every "
-                   "iteration 0..K")  # fmt: skip
-    e.add_argument("--checkpoint", choices=("best", "last"), default="best")
-    e.add_argument("--max-images", type=int)
-    e.add_argument("--device", default="cuda" if _cuda() else "cpu")
+                   "iteration 0..K (with --marn: PPN's detections)")  # fmt: skip
+    e.add_argument("--checkpoint", choices=("best", "last"), default="best",
+                   help="the checkpoint of --run (and of --marn) to evaluate; best falls back to last "
+                   "(default best)")  # fmt: skip
+    e.add_argument("--max-images", type=int, metavar="N", help="evaluate the first N images only")
+    e.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
     e.add_argument("--no-progress", action="store_true")
     r = sub.add_parser("predict", help="detect (and refine) objects in your own images, a folder or a video")
     r.add_argument("--run", required=True, help="a PPN run")
@@ -401,14 +409,15 @@ def main(argv: list[str] | None = None) -> int:
             evaluate_detections_refined(
                 args.run, args.marn, args.data, args.refine, args.split, device=args.device,
                 checkpoint=args.checkpoint, max_images=args.max_images, progress=not args.no_progress,
-                models=args.models,
+                models=args.models, json_path=args.json, bop_results=args.bop_results,
             )  # fmt: skip
         elif args.refine is not None:
             from train.refine_eval import evaluate_refinement_run
 
             evaluate_refinement_run(
                 args.run, args.data, args.refine, args.split, device=args.device, checkpoint=args.checkpoint,
-                max_images=args.max_images, progress=not args.no_progress, models=args.models,
+                max_images=args.max_images, progress=not args.no_progress, models=args.models, json_path=args.json,
+                bop_results=args.bop_results,
             )  # fmt: skip
         else:
             from train.evaluate import evaluate_run

@@ -7,9 +7,17 @@ poses), MARN refines each K times (train.refiner.refine), and each iteration's p
 like any estimate (train.evaluate.instance_records, train.metrics.build_report): iteration 0 is
 the perturbed input, the baseline every later row must beat.
 
-Written to RUN/eval/ (or out_dir): refine_report.json ({"iterations": [report per iteration],
-"fps": ...}), refine_tables.md (the overall table by iteration and the per-class table of the
-last), and the frames per second of the refinement (crops, renders and MARN; per image).
+Written to RUN/eval/ (or out_dir): refine_report.json ({"iterations": [{"iteration": k, **report}
+per iteration 0..K], "refine_iterations": K, "fps": ...}; train.metrics.write_iteration_reports) with
+refine_report.csv beside it (write_report's rows of every iteration, led by an iteration column),
+refine_tables.md (the overall table by iteration and the per-class table of the last), and the
+frames per second of the refinement (crops, renders and MARN; per image). `--json FILE` writes the
+same JSON (and CSV beside it) there too.
+
+`--bop-results FILE.csv` (both commands) writes the poses after the last iteration, K, as BOP
+challenge results (train.evaluate.write_bop_results; one method per file, so one iteration: the
+refined run's answer). Here each row is a refined ground-truth instance (score 1: the instances are
+given, not detected) and time is the refinement's seconds per image of its batch.
 
 `python -m train eval --run PPN_RUN --marn MARN_RUN --data DIR --refine K` (`evaluate_detections_refined`)
 refines PPN's own detections instead: PPN reads the resized input as always, MARN the image as
@@ -17,13 +25,15 @@ stored (a second loader over the same samples in the same order, so its crops ke
 resolution and square pixels). Every detection is refined; each ground-truth instance keeps the
 detection PPN's matching gave it at iteration 0 (train.evaluate.match_detections), so iteration k
 scores the same detections after k steps. Frames per second are measured for PPN alone and for
-PPN + K iterations. Written to PPN_RUN/eval/refined/ (or out_dir), with refined_predictions.png: the
-first images with the true boxes and each iteration's.
+PPN + K iterations. Written to PPN_RUN/eval/refined/ (or out_dir), the same files, with
+refined_predictions.png: the first images with the true boxes and each iteration's. Its BOP results
+are every detection (after PPN's threshold and NMS) after K iterations, score = PPN's confidence,
+time = PPN's and the refinement's seconds per image of its batch.
 """
 
 from __future__ import annotations
 
-import json
+import math
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -35,9 +45,10 @@ import torch
 
 from synthgen.core.files import write_text_atomic
 from train.data import make_loader
-from train.evaluate import batch_instances, instance_records, match_detections
+from train.decode import Detection
+from train.evaluate import batch_instances, bop_result_rows, instance_records, match_detections, write_bop_results
 from train.loop import method_loader_kwargs
-from train.metrics import build_report
+from train.metrics import build_report, write_iteration_reports
 from train.refine_samples import process_renderer
 from train.refiner import RefineCrops
 from train.run_folder import RunError, load_run, resolve_split
@@ -71,6 +82,7 @@ def refine_records(
     render_many: Callable[..., Any],
     max_images: int | None = None,
     progress: bool = True,
+    bop_results: list[dict[str, Any]] | None = None,
 ) -> tuple[list[list[dict[str, Any]]], float, int]:
     """Per iteration 0..K the records of every refined instance, the refinement's seconds and the images.
 
@@ -78,6 +90,9 @@ def refine_records(
         method: a train.methods.marn.MARNMethod, its model in eval mode.
         loader: batches with its sample hook's ref_* rows (perturbed poses).
         iterations: K. render_many: a crop renderer's render_many. max_images: stop after this many.
+        bop_results: when a list, each refined instance's pose after iteration K is appended to it as
+            a BOP result (train.evaluate.bop_result_rows; score 1, time = the batch's refinement
+            seconds per image).
     """
     from tqdm import tqdm
 
@@ -98,7 +113,8 @@ def refine_records(
             batch["image"], rows["image_index"].cpu(), rows["K"].cpu(), rows["ref_class"].cpu(),
             rows["ref_R0"].cpu(), rows["ref_t0"].cpu(), iterations, render_many, first=first,
         )  # fmt: skip
-        seconds += time.perf_counter() - start
+        batch_seconds = time.perf_counter() - start
+        seconds += batch_seconds
         for j in range(len(rows["ref_class"])):
             b = int(rows["image_index"][j])
             obj_id = method.objects.obj_ids[int(rows["ref_class"][j])]
@@ -107,6 +123,11 @@ def refine_records(
             for k, (R_k, t_k) in enumerate(poses):
                 estimate = (R_k[j].double().numpy(), t_k[j].double().numpy())
                 per_iteration[k] += instance_records(method.objects, K, [obj_id], gt, [estimate], None, batch["key"][b])
+            if bop_results is not None:
+                R_K, t_K = poses[-1]
+                final = Detection(int(rows["ref_class"][j]), 1.0, R_K[j], t_K[j], (0, 0))
+                per_image_s = batch_seconds / max(n_images, 1)
+                bop_results += bop_result_rows(batch["key"][b], [final], method.objects, per_image_s)
         seen += n_images
         bar.update(n_images)
         if max_images is not None and seen >= max_images:
@@ -136,6 +157,31 @@ def _per_class(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _finite(value: float) -> float | None:
+    """A rate for the JSON report: None where it is NaN or infinite (nothing timed)."""
+    return value if math.isfinite(value) else None
+
+
+def _write_outputs(
+    reports: Sequence[dict[str, Any]],
+    extra: dict[str, Any],
+    out: Path,
+    json_path: str | Path | None,
+    bop_rows: list[dict[str, Any]] | None,
+    bop_results: str | Path | None,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
+    """refine_report.{json,csv} in `out`, the same at --json (CSV beside it), and the BOP results CSV."""
+    document = write_iteration_reports(reports, out / "refine_report.json", out / "refine_report.csv", extra)
+    if json_path is not None:
+        write_iteration_reports(reports, json_path, Path(json_path).with_suffix(".csv"), extra)
+        log(f"report by iteration -> {json_path} (and {Path(json_path).with_suffix('.csv')})")
+    if bop_results is not None:
+        write_bop_results(bop_rows or [], bop_results)
+        log(f"BOP results after iteration {extra['refine_iterations']}: {len(bop_rows or [])} poses -> {bop_results}")
+    return document
+
+
 def evaluate_refinement_run(
     run_dir: str | Path,
     data: str,
@@ -148,12 +194,20 @@ def evaluate_refinement_run(
     progress: bool = True,
     log: Callable[[str], None] = print,
     models: str | Path | None = None,
+    json_path: str | Path | None = None,
+    bop_results: str | Path | None = None,
 ) -> dict[str, Any]:
     """Refine a dataset's perturbed ground truth with a MARN run K times; print and write the tables.
 
+    Args:
+        json_path: also write the report by iteration here (refine_report.json's content; CSV beside it).
+        bop_results: also write the poses after iteration K here as a BOP challenge results CSV
+            (module docstring).
+
     Returns:
-        {"iterations": [build_report per iteration 0..K], "fps": images per second of the
-        refinement, "images": the images scored}.
+        refine_report.json's content: {"iterations": [{"iteration": k, **build_report} per iteration
+        0..K], "refine_iterations": K, "fps": images per second of the refinement (None when
+        untimed), "images": the images scored, "median_add_mm": per iteration}.
 
     Raises:
         train.run_folder.RunError: not a MARN run, K < 0, or what load_run raises.
@@ -173,8 +227,9 @@ def evaluate_refinement_run(
         **method_loader_kwargs(method, run.settings, train=False),
     )  # fmt: skip
     renderer = process_renderer(None, method.options.spp)
+    bop_rows: list[dict[str, Any]] | None = [] if bop_results is not None else None
     per_iteration, seconds, images = refine_records(
-        method, loader, iterations, renderer.render_many, max_images, progress
+        method, loader, iterations, renderer.render_many, max_images, progress, bop_results=bop_rows
     )
     if not per_iteration[0]:
         raise RunError(f"{data} [{split}]: no instance at least {method.options.min_visib} visible to refine")
@@ -192,8 +247,8 @@ def evaluate_refinement_run(
     speed = f"refinement: {fps:.2f} images/s, {iterations} iterations ({device}; crops, renders and MARN)"
     text = f"{table}\n\n{medians}\n{speed}\n\nPer class after iteration {iterations}:\n\n{_per_class(reports[-1])}\n"
     write_text_atomic(out / "refine_tables.md", text)
-    result = {"iterations": reports, "fps": fps, "images": images, "median_add_mm": errors}
-    write_text_atomic(out / "refine_report.json", json.dumps(result, indent=1, default=str))
+    extra = {"refine_iterations": iterations, "fps": _finite(fps), "images": images, "median_add_mm": errors}
+    result = _write_outputs(reports, extra, out, json_path, bop_rows, bop_results, log)
     log(text)
     return result
 
@@ -208,6 +263,7 @@ def detection_records(
     progress: bool = True,
     sheet: list[dict[str, Any]] | None = None,
     sheet_images: int = SHEET_IMAGES,
+    bop_results: list[dict[str, Any]] | None = None,
 ) -> tuple[list[list[dict[str, Any]]], dict[str, float], int]:
     """Per iteration 0..K the records of every ground-truth instance (None pose when undetected).
 
@@ -218,6 +274,9 @@ def detection_records(
         sheet: when a list, the first `sheet_images` images are appended to it for `draw_refinement_sheet`
             ({"key", "image" (H, W, 3) uint8, "K", "gt": [(obj_id, R, t)], "estimates": per iteration
             [(obj_id, R, t)] of the matched detections}).
+        bop_results: when a list, every image's detections after iteration K are appended to it as
+            BOP results (train.evaluate.bop_result_rows; time = the batch's PPN and refinement seconds
+            per image), images without ground truth included.
 
     Returns:
         (records per iteration, {"ppn_s": seconds in PPN, "refine_s": seconds refining}, images).
@@ -233,15 +292,20 @@ def detection_records(
             raise RunError(f"the two loaders disagree on the samples: {small['key'][:2]} vs {full['key'][:2]}")
         start = time.perf_counter()
         prediction = ppn.predict(small["image"], small["K"])
-        seconds["ppn_s"] += time.perf_counter() - start
+        ppn_s = time.perf_counter() - start
         start = time.perf_counter()
         refined = marn.refine_detections(full["image"], full["K"], prediction.detections, iterations, render_many)
-        seconds["refine_s"] += time.perf_counter() - start
+        refine_s = time.perf_counter() - start
+        seconds["ppn_s"] += ppn_s
+        seconds["refine_s"] += refine_s
+        seconds_per_image = (ppn_s + refine_s) / max(len(small["key"]), 1)
         for b, ids, gt in batch_instances(small):
             if max_images is not None and seen >= max_images:
                 break
             seen += 1
             bar.update(1)
+            if bop_results is not None:
+                bop_results += bop_result_rows(small["key"][b], refined[-1][b], ppn.objects, seconds_per_image)
             if not ids:
                 continue
             classes = [ppn.objects.index_of(i) for i in ids]
@@ -333,11 +397,18 @@ def evaluate_detections_refined(
     progress: bool = True,
     log: Callable[[str], None] = print,
     models: str | Path | None = None,
+    json_path: str | Path | None = None,
+    bop_results: str | Path | None = None,
 ) -> dict[str, Any]:
     """PPN's detections refined K times by a MARN run (module docstring); print and write the tables.
 
+    Args:
+        json_path: also write the report by iteration here (refine_report.json's content; CSV beside it).
+        bop_results: also write every detection after iteration K here as a BOP challenge results CSV.
+
     Returns:
-        {"iterations": [build_report per iteration 0..K], "fps_ppn", "fps_ppn_marn", "images"}.
+        refine_report.json's content: {"iterations": [{"iteration": k, **build_report} per iteration
+        0..K], "refine_iterations": K, "fps_ppn", "fps_ppn_marn" (None when untimed), "images"}.
 
     Raises:
         train.run_folder.RunError: the runs are not a PPN and a MARN run of the same classes, K < 0.
@@ -365,8 +436,9 @@ def evaluate_detections_refined(
     )
     renderer = process_renderer(None, marn.options.spp)
     items: list[dict[str, Any]] = []
+    bop_rows: list[dict[str, Any]] | None = [] if bop_results is not None else None
     per_iteration, seconds, images = detection_records(
-        ppn, marn, loaders, iterations, renderer.render_many, max_images, progress, sheet=items
+        ppn, marn, loaders, iterations, renderer.render_many, max_images, progress, sheet=items, bop_results=bop_rows
     )
     if not per_iteration[0]:
         raise RunError(f"{data} [{split}]: no ground-truth instance to score")
@@ -399,7 +471,8 @@ def evaluate_detections_refined(
     write_text_atomic(out / "refine_tables.md", text)
     sheet = draw_refinement_sheet(items, ppn.objects, out / "refined_predictions.png", f"{ppn.label} + {marn.label}")
     log(f"each iteration's boxes drawn in {sheet}")
-    result = {"iterations": reports, "fps_ppn": fps_ppn, "fps_ppn_marn": fps_both, "images": images}
-    write_text_atomic(out / "refine_report.json", json.dumps(result, indent=1, default=str))
+    extra = {"refine_iterations": iterations, "fps_ppn": _finite(fps_ppn), "fps_ppn_marn": _finite(fps_both),
+             "images": images}  # fmt: skip
+    result = _write_outputs(reports, extra, out, json_path, bop_rows, bop_results, log)
     log(text)
     return result
