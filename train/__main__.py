@@ -29,6 +29,11 @@ The PPN options (--input-size, --rotation, --rot-loss-weight, --pose-weights, --
 stored in RUN/run.json's "method_config" (train.methods.ppn); their defaults are the network and
 loss without them. Resuming a run with other values is an error naming them.
 
+Every option either does what its help says or is refused (exit 2, naming the options): e.g.
+--val-every N > 0 without --val, --pose-loss or --val-every N > 0 with marn, the PPN crop head's
+--crop-size / --crop-schedule without --rotation-head crop, --on-error with --online and no --val,
+e2e's --weights with --from-ppn and --config with both --from-ppn and --from-marn.
+
 Library entry points (for scripts): train.workflow.train_and_evaluate (what `python -m train ppn` does),
 train.evaluate.evaluate_run (what `eval` does), train.visualize.draw_predictions (`show`).
 """
@@ -44,6 +49,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["main"]
+
+PPN_CROP_SIZE = 64  # the PPN crop head's default input side (--crop-size)
 
 
 def _pose_weights(text: str) -> tuple[float, float]:
@@ -124,15 +131,17 @@ def _add_ppn_options(t: argparse.ArgumentParser) -> None:
         "--crop-schedule",
         choices=("constant", "run"),
         default=None,
-        help="the crop head's learning rate: the base --lr throughout (a new run's default; the head only "
-        "starts to learn after a few hundred steps) or the run's cosine decay; a resumed run keeps its own",
+        help="with --rotation-head crop: the crop head's learning rate, the base --lr throughout (a new run's "
+        "default; the head only starts to learn after a few hundred steps) or the run's cosine decay; a resumed "
+        "run keeps its own",
     )
     t.add_argument(
         "--crop-size",
         type=int,
-        default=64,
+        default=None,
         metavar="N",
-        help="the crop head's input side in pixels, a multiple of 16 (default 64)",
+        help=f"with --rotation-head crop: the crop head's input side in pixels, a multiple of 16 "
+        f"(default {PPN_CROP_SIZE})",
     )
 
 
@@ -177,7 +186,7 @@ def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
         "pose_weights": list(args.pose_weights),
         "sym_early": args.sym_early,
         "rotation_head": args.rotation_head,
-        "crop_size": args.crop_size,
+        "crop_size": PPN_CROP_SIZE if args.crop_size is None else args.crop_size,
         "crop_schedule": args.crop_schedule,
     }
 
@@ -222,8 +231,10 @@ def _parser() -> argparse.ArgumentParser:
                        "`synthgen check` passes (partial shards are dropped when a worker stops)")  # fmt: skip
         t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
         t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
-        t.add_argument("--config", choices=spec.configs, default=defaults.config,
-                       help=f"network size (default {defaults.config})")  # fmt: skip
+        t.add_argument("--config", choices=spec.configs, default=None,
+                       help=f"network size (default {defaults.config}"
+                       + ("; not used with both --from-ppn and --from-marn, whose runs give both parts' configs)"
+                          if spec.name == "e2e" else ")"))  # fmt: skip
         t.add_argument("--epochs", type=int, default=defaults.epochs)
         t.add_argument("--max-minutes", type=float, default=None,
                        help="wall-clock budget; the schedule is fitted to it")  # fmt: skip
@@ -237,19 +248,22 @@ def _parser() -> argparse.ArgumentParser:
         t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
         t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
         t.add_argument("--no-augment", action="store_true", help="no online augmentation")
-        t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=defaults.pose_loss,
-                       help="L_pose: rotation and translation parts apart (default) or Eq. 3.8 as written")  # fmt: skip
+        t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=None,
+                       help="PPN's L_pose (ppn, e2e; refused for marn, whose loss is L_ref): rotation and "
+                       f"translation parts apart ({defaults.pose_loss}, the default) or Eq. 3.8 as written "
+                       "(coupled)")  # fmt: skip
         t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
-        t.add_argument("--val-every", type=int, default=defaults.val_every, help="epochs (0: only at the end)")
+        t.add_argument("--val-every", type=int, default=None, metavar="E",
+                       help=f"with --val: validate every E epochs (default {defaults.val_every}; 0: only the final "
+                       "evaluation); a marn run takes only 0: a refiner is scored once, after training")  # fmt: skip
         t.add_argument("--no-progress", action="store_true")
         if spec.name == "ppn":
             _add_ppn_options(t)
         if spec.name == "marn":
             _add_marn_options(t)
         if spec.name == "e2e":
-            t.add_argument(
-                "--from-ppn", metavar="PPN_RUN", help="start PPN from this run (its config and last weights)"
-            )
+            t.add_argument("--from-ppn", metavar="PPN_RUN",
+                           help="start PPN from this run (its config and last weights; so no --weights)")  # fmt: skip
             t.add_argument("--from-marn", metavar="MARN_RUN", help="start MARN from this run")
             t.add_argument("--refine-iterations", type=int, default=None, metavar="K",
                            help="MARN iterations at prediction and evaluation (default 2)")  # fmt: skip
@@ -295,11 +309,51 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--n", type=int, default=8)
     s.add_argument("--split")
     s.add_argument("--device", default="cpu")
+    p.command_parsers = dict(sub.choices)  # type: ignore[attr-defined]  # main's usage errors name the command
     return p
 
 
+def _flag_conflicts(args: argparse.Namespace) -> str | None:
+    """The message for options a command would accept and then drop in this combination, else None."""
+    from train.methods import METHODS
+
+    if args.command in METHODS:
+        if args.val_every is not None and args.val_every > 0:
+            if args.command == "marn":
+                return (f"--val-every {args.val_every} is not used with marn: a refiner is not validated while it "
+                        "trains; --val scores it once, after training (leave --val-every out or give 0)")  # fmt: skip
+            if args.val is None:
+                return (f"--val-every {args.val_every} is not used without --val: give --val DIR|URL to "
+                        "validate, or leave --val-every out")  # fmt: skip
+        if args.command == "marn" and args.pose_loss is not None:
+            return "--pose-loss is not used with marn: it is PPN's L_pose (ppn, e2e); MARN's loss is L_ref"
+        if args.command == "ppn" and args.rotation_head != "crop":
+            given = [flag for flag, value in (("--crop-size", args.crop_size), ("--crop-schedule", args.crop_schedule))
+                     if value is not None]  # fmt: skip
+            if given:
+                return (f"{' and '.join(given)} {'is' if len(given) == 1 else 'are'} not used with --rotation-head "
+                        f"{args.rotation_head}: {'it sets' if len(given) == 1 else 'they set'} the crop head; "
+                        "give --rotation-head crop")  # fmt: skip
+        if args.command == "e2e" and args.from_ppn is not None:
+            if args.weights is not None:
+                return (f"--weights is not used with e2e --from-ppn: the PPN part starts from {args.from_ppn}'s "
+                        "last checkpoint (leave one of them out)")  # fmt: skip
+            if args.from_marn is not None and args.config is not None:
+                return ("--config is not used with e2e --from-ppn and --from-marn: each part takes its source "
+                        "run's config (leave --config out)")  # fmt: skip
+        if args.online is not None and args.on_error is not None and args.val is None:
+            return ("--on-error is not used with --online and no --val: it applies to shards read from --data "
+                    "or --val, and the online samples are rendered, not read")  # fmt: skip
+    if args.command == "eval" and args.marn is not None and args.refine is None:
+        return "--marn needs --refine K, the number of refinement iterations"
+    return None
+
+
 def _check_resume_options(out: str, options: dict[str, Any], method: str = "ppn") -> None:
-    """Raise RunError when RUN/run.json exists with a PPN (or MARN) method_config other than these options."""
+    """Raise RunError when RUN/run.json exists with a PPN (MARN, e2e) method_config other than these options.
+
+    For e2e only the options given are compared (a resumed run need not repeat --from-ppn and the like).
+    """
     from train.methods import marn, ppn
     from train.run_folder import RUN_JSON, RunError, read_run_json
 
@@ -308,12 +362,31 @@ def _check_resume_options(out: str, options: dict[str, Any], method: str = "ppn"
     meta = read_run_json(out)
     if meta["method"] != method:
         return  # the loop names the method mismatch
-    changes = {"ppn": ppn.config_changes, "marn": marn.config_changes}[method](meta["method_config"], options)
+    if method == "e2e":
+        changes = _e2e_changes(meta["method_config"], options)
+    else:
+        changes = {"ppn": ppn.config_changes, "marn": marn.config_changes}[method](meta["method_config"], options)
     if changes:
         raise RunError(
             f"{Path(out) / RUN_JSON}: this run was started with other {method.upper()} options "
             f"({'; '.join(changes)}); resume with the same options or give a new --out"
         )
+
+
+def _e2e_changes(config: dict[str, Any], options: dict[str, Any]) -> list[str]:
+    """The given e2e options (--from-ppn, --from-marn, --refine-iterations) a stored method_config differs from."""
+    init = config.get("init") or {}
+    stored = {"from_ppn": init.get("ppn"), "from_marn": init.get("marn"),
+              "refine_iterations": config.get("refine_iterations")}  # fmt: skip
+    changes = []
+    for key, value in options.items():
+        if key == "refine_iterations":
+            same = stored[key] is not None and int(stored[key]) == int(value)
+        else:  # a run folder: the same folder however it is spelt
+            same = stored[key] is not None and Path(stored[key]).resolve() == Path(value).resolve()
+        if not same:
+            changes.append(f"{key}: {stored[key]!r} -> {value!r}")
+    return changes
 
 
 def _training_data(args: argparse.Namespace) -> Any:
@@ -355,16 +428,22 @@ def _cuda() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI (module docstring); returns the exit status (0, 2 on a usage error, 130 when interrupted)."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    parsers = parser.command_parsers  # type: ignore[attr-defined]
+    args = parser.parse_args(argv)
     from train.methods import METHODS
     from train.run_folder import RunError, TrainSettings
     from train.workflow import train_and_evaluate
 
+    defaults = TrainSettings()
+    conflict = _flag_conflicts(args)
+    if conflict is not None:
+        parsers[args.command].error(conflict)  # argparse's usage line and exit status 2
     try:
         if args.command in METHODS:
             settings = dataclasses.replace(
-                TrainSettings(),
-                config=args.config,
+                defaults,
+                config=defaults.config if args.config is None else args.config,
                 epochs=args.epochs,
                 max_minutes=args.max_minutes,
                 batch_size=args.batch_size,
@@ -373,9 +452,9 @@ def main(argv: list[str] | None = None) -> int:
                 num_workers=args.workers,
                 weights=args.weights,
                 augment=not args.no_augment,
-                pose_loss=args.pose_loss,
+                pose_loss=defaults.pose_loss if args.pose_loss is None else args.pose_loss,
                 checkpoint_every=args.checkpoint_every,
-                val_every=args.val_every,
+                val_every=defaults.val_every if args.val_every is None else args.val_every,
             )
             if args.command == "ppn":
                 options = _ppn_options(args)
@@ -388,7 +467,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.command == "e2e":
                 options = {"from_ppn": args.from_ppn, "from_marn": args.from_marn,
                            "refine_iterations": args.refine_iterations}  # fmt: skip
-                settings = _with_method_options(settings, {k: v for k, v in options.items() if v is not None})
+                options = {k: v for k, v in options.items() if v is not None}
+                _check_resume_options(args.out, options, "e2e")  # a resumed run keeps its own: refuse others
+                settings = _with_method_options(settings, options)
             train_and_evaluate(
                     _training_data(args), args.val, args.out, settings, args.device, args.models, not args.no_progress,
                     method=args.command,
@@ -404,8 +485,6 @@ def main(argv: list[str] | None = None) -> int:
         elif args.marn is not None:
             from train.refine_eval import evaluate_detections_refined
 
-            if args.refine is None:
-                raise RunError("--marn needs --refine K, the number of refinement iterations")
             evaluate_detections_refined(
                 args.run, args.marn, args.data, args.refine, args.split, device=args.device,
                 checkpoint=args.checkpoint, max_images=args.max_images, progress=not args.no_progress,
