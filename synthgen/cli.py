@@ -185,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("names", nargs="+", help="class names, or 'all', or 'toys'")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--views", type=int, default=6, help="turntable views per asset (default 6)")
-    p.add_argument("--top-and-bottom", action="store_true", help="add views from above and below")
+    p.add_argument("--top-and-bottom", action="store_true",
+                   help="add views from above and below (always added when every asset is a die)")  # fmt: skip
     p.add_argument("--asset-dir", action="append", default=[], help="extra metadata folder (imported assets)")
     p.set_defaults(func=_cmd_assets_show)
     p = asub.add_parser("import", help="import a mesh (OBJ, PLY, GLB/glTF, USD/USDZ) as a new class")
@@ -220,7 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--images", type=int, default=None, help="override output.images")
     p.add_argument("--shard-size", type=int, default=None, help="override output.shard_size")
     p.add_argument("--renderer", choices=["blender", "mitsuba"], default=None, help="override render.renderer")
-    p.add_argument("--workers", type=int, default=1, help="renderer processes (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="renderer processes (default 1); with --ray, shard tasks run at once "
+                   "(0: the cluster's CPUs)")  # fmt: skip
     p.add_argument("--seed", type=int, default=None, help="override the scene's seed")
     p.add_argument(
         "--ray", default=None, metavar="ADDRESS",
@@ -240,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.add_argument("--n", type=int, default=16, help="samples to show (default 16)")
-    p.add_argument("--split", default=None, help="split to show (default: the first)")
+    p.add_argument("--split", default=None, help="split to show (default: every split, samples spread over them)")
     _add_on_error(p)
     p.set_defaults(func=_cmd_preview)
 
