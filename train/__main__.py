@@ -235,19 +235,26 @@ def _parser() -> argparse.ArgumentParser:
                        help=f"network size (default {defaults.config}"
                        + ("; not used with both --from-ppn and --from-marn, whose runs give both parts' configs)"
                           if spec.name == "e2e" else ")"))  # fmt: skip
-        t.add_argument("--epochs", type=int, default=defaults.epochs)
+        t.add_argument("--epochs", type=int, default=defaults.epochs,
+                       help=f"passes over the training data planned (default {defaults.epochs})")  # fmt: skip
         t.add_argument("--max-minutes", type=float, default=None,
                        help="wall-clock budget; the schedule is fitted to it")  # fmt: skip
         t.add_argument("--device", default="cuda" if _cuda() else "cpu",
                        help="cpu or cuda (default: cuda when present)")  # fmt: skip
-        t.add_argument("--batch-size", type=int, default=defaults.batch_size)
-        t.add_argument("--lr", type=float, default=defaults.lr)
-        t.add_argument("--seed", type=int, default=defaults.seed)
+        t.add_argument("--batch-size", type=int, default=defaults.batch_size,
+                       help=f"images per step (and rank) (default {defaults.batch_size})")  # fmt: skip
+        t.add_argument("--lr", type=float, default=defaults.lr,
+                       help=f"Adam's base learning rate, decayed by a cosine (default {defaults.lr:g})")  # fmt: skip
+        t.add_argument("--seed", type=int, default=defaults.seed,
+                       help=f"initialisation, shard order, shuffling and augmentation "
+                       f"(default {defaults.seed})")  # fmt: skip
         t.add_argument("--workers", type=int, default=defaults.num_workers,
                        help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
         t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
         t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
-        t.add_argument("--no-augment", action="store_true", help="no online augmentation")
+        t.add_argument("--no-augment", action="store_true",
+                       help="no online augmentation of the training images (ppn; marn and e2e read the images "
+                       "as stored and never augment them)")  # fmt: skip
         t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=None,
                        help="PPN's L_pose (ppn, e2e; refused for marn, whose loss is L_ref): rotation and "
                        f"translation parts apart ({defaults.pose_loss}, the default) or Eq. 3.8 as written "
@@ -256,7 +263,7 @@ def _parser() -> argparse.ArgumentParser:
         t.add_argument("--val-every", type=int, default=None, metavar="E",
                        help=f"with --val: validate every E epochs (default {defaults.val_every}; 0: only the final "
                        "evaluation); a marn run takes only 0: a refiner is scored once, after training")  # fmt: skip
-        t.add_argument("--no-progress", action="store_true")
+        t.add_argument("--no-progress", action="store_true", help="no progress bar")
         if spec.name == "ppn":
             _add_ppn_options(t)
         if spec.name == "marn":
@@ -268,7 +275,8 @@ def _parser() -> argparse.ArgumentParser:
             t.add_argument("--refine-iterations", type=int, default=None, metavar="K",
                            help="MARN iterations at prediction and evaluation (default 2)")  # fmt: skip
     e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
-    e.add_argument("--run", required=True, help="a folder written by `python -m train ppn`")
+    e.add_argument("--run", required=True,
+                   help="a run folder: a PPN run (or e2e), or a MARN run with --refine K")  # fmt: skip
     e.add_argument("--data", required=True, help="a dataset folder (its val split when it has one) or URLs")
     e.add_argument("--models", help="BOP models folder (default: DATA/models, else the run's recorded one)")
     e.add_argument("--split", help="the dataset split to evaluate (default: val if present, else all)")
@@ -290,7 +298,7 @@ def _parser() -> argparse.ArgumentParser:
                    "(default best)")  # fmt: skip
     e.add_argument("--max-images", type=int, metavar="N", help="evaluate the first N images only")
     e.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
-    e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = sub.add_parser("predict", help="detect (and refine) objects in your own images, a folder or a video")
     r.add_argument("--run", required=True, help="a PPN run")
     r.add_argument("--marn", metavar="MARN_RUN", help="refine the detections with this MARN run (with --refine)")
@@ -300,15 +308,15 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("input", help="an image, a folder of images or a video file")
     r.add_argument("--out", required=True, help="folder for poses/, overlays/, results.csv and summary.json")
     r.add_argument("--models", help="BOP models folder (default: the run's recorded one)")
-    r.add_argument("--device", default="cuda" if _cuda() else "cpu")
+    r.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
     s = sub.add_parser("show", help="draw a run's predictions (cyan) and the ground truth (red) on dataset images")
-    s.add_argument("--run", required=True)
-    s.add_argument("--data", required=True)
+    s.add_argument("--run", required=True, help="a run that detects (ppn, e2e)")
+    s.add_argument("--data", required=True, help="a dataset folder or URLs")
     s.add_argument("--out", required=True, help="PNG to write")
     s.add_argument("--models", help="BOP models folder (default: DATA/models, else the run's recorded one)")
-    s.add_argument("--n", type=int, default=8)
-    s.add_argument("--split")
-    s.add_argument("--device", default="cpu")
+    s.add_argument("--n", type=int, default=8, help="the first N samples are drawn (default 8)")
+    s.add_argument("--split", help="the dataset split to draw from (default: val if present, else all)")
+    s.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.command_parsers = dict(sub.choices)  # type: ignore[attr-defined]  # main's usage errors name the command
     return p
 
