@@ -17,7 +17,7 @@ from synthgen.core.colour import (
     spread_channels,
     srgb_to_linear,
 )
-from synthgen.core.geometry import project_points, random_rotations
+from synthgen.core.geometry import augmented_camera, project_points, random_rotations
 from synthgen.core.silhouette import silhouette
 from synthgen.finish.composite import (
     MIRROR_XZ,
@@ -405,3 +405,83 @@ def test_int32_ids_are_warped_like_uint16_ids():
     a, _, _ = warp_render(result, K_ANISO, aug)
     b, _, _ = warp_render(dataclasses.replace(result, instance_ids=ids.astype(np.int32)), K_ANISO, aug)
     assert b.instance_ids.dtype == np.int32 and np.array_equal(a.instance_ids, b.instance_ids)
+
+
+# --------------------------------------------------------------------------- render window
+
+
+def window_render(camera, scene_colour) -> RenderResult:
+    """A fake render through `camera` whose colour is a smooth function of the ray (the
+    normalised image point), so renders of one scene through different cameras agree."""
+    Ki = np.linalg.inv(camera.K_array)
+    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
+    x, y = Ki[0, 0] * u + Ki[0, 2], Ki[1, 1] * v + Ki[1, 2]
+    rgb = np.stack([scene_colour(x, y), scene_colour(y, x), np.full_like(x, 0.5)], axis=-1).astype(np.float32)
+    alpha = np.ones(x.shape, np.float32)  # covered everywhere: rgb is premultiplied by 1
+    return RenderResult(rgb, alpha, np.ones(x.shape, np.uint16), np.full(x.shape, 0.3, np.float32), "test")
+
+
+def random_augmentations(count: int, seed: int):
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        fx = rng.uniform(150.0, 900.0)
+        K = np.array([[fx, 0.0, rng.uniform(0, W)], [0.0, fx * rng.uniform(0.8, 1.25), rng.uniform(0, H)], [0, 0, 1]])
+        shift = tuple(int(s) for s in rng.integers(-40, 41, 2))
+        angle = float(rng.uniform(-40.0, 40.0)) if rng.uniform() < 0.8 else 0.0
+        yield K, AugmentSpec(shift_px=shift, rotate_deg=angle)
+
+
+def test_render_window_covers_the_augmented_images_preimage_with_the_bilinear_footprint():
+    """A render that covers its whole window (alpha 1 everywhere) warps to an image with
+    alpha 1 at every pixel: every sample the warp reads lies inside the window."""
+    from synthgen.finish.composite import render_camera
+    from synthgen.scene.spec import CameraSpec
+
+    for K, aug in random_augmentations(60, seed=25):
+        camera = CameraSpec(W, H, tuple(K.reshape(-1)))
+        render_cam, window = render_camera(camera, aug)
+        result = window_render(render_cam, lambda x, y: 0.5 + 0.2 * np.sin(9 * x) * np.cos(7 * y))
+        warped, _, _ = warp_render(result, K, aug, window=window)
+        assert warped.alpha.shape == (H, W)
+        assert warped.alpha.min() >= 1.0 - 1e-6, (aug, window)
+        assert (warped.instance_ids == 1).all() and (warped.depth == np.float32(0.3)).all()
+
+
+def test_render_window_keeps_k_new_and_the_warped_colour_of_the_unwidened_render():
+    """K_new is the one computed from the spec's K alone, bit for bit; where the old render
+    (the image's own frame) covered a pixel, the window render gives it the same colour."""
+    from synthgen.finish.composite import render_camera
+    from synthgen.scene.spec import CameraSpec
+
+    def colour(x, y):
+        return 0.5 + 0.2 * np.sin(9 * x) * np.cos(7 * y)
+
+    for K, aug in random_augmentations(30, seed=26):
+        camera = CameraSpec(W, H, tuple(K.reshape(-1)))
+        render_cam, window = render_camera(camera, aug)
+        new, K_new, Rz = warp_render(window_render(render_cam, colour), K, aug, window=window)
+        old, K_old, Rz_old = warp_render(window_render(camera, colour), K, aug)
+        _, K_expected, _ = augmented_camera(K, aug.rotate_deg, aug.shift_px)
+        assert np.array_equal(K_new, K_old) and np.array_equal(K_new, K_expected) and np.array_equal(Rz, Rz_old)
+        # The window camera is a translation of the pixel grid: only cx, cy move, by integers.
+        Kr = render_cam.K_array
+        assert (Kr[0, 0], Kr[1, 1], Kr[0, 1]) == (K[0, 0], K[1, 1], 0.0)
+        assert Kr[0, 2] - K[0, 2] == pytest.approx(-window[0], abs=1e-9)
+        assert Kr[1, 2] - K[1, 2] == pytest.approx(-window[1], abs=1e-9)
+        inside = old.alpha >= 1.0 - 1e-6
+        assert inside.mean() > 0.3
+        np.testing.assert_allclose(new.rgb[inside], old.rgb[inside], atol=2e-3)
+
+
+def test_an_integer_shift_renders_an_image_sized_window_and_warps_by_copying():
+    from synthgen.finish.composite import render_camera
+    from synthgen.scene.spec import CameraSpec
+
+    camera = CameraSpec(W, H, tuple(K_ANISO.reshape(-1)))
+    aug = AugmentSpec(shift_px=(23, -17))
+    render_cam, window = render_camera(camera, aug)
+    assert (render_cam.width, render_cam.height) == (W, H) and window == (-23, 17, W, H)
+    result = window_render(render_cam, lambda x, y: np.cos(5 * x + 3 * y))
+    warped, K_new, _ = warp_render(result, K_ANISO, aug, window=window)
+    assert np.array_equal(warped.rgb, result.rgb) and np.array_equal(warped.alpha, result.alpha)
+    assert np.array_equal(K_new, render_cam.K_array)  # the render camera is the final camera

@@ -21,6 +21,7 @@ __all__ = [
     "project_segments",
     "quaternion_to_rotation_matrix",
     "random_rotations",
+    "render_window",
     "rotate_poses",
     "rotation_about_optical_axis",
     "rotation_matrix_to_quaternion",
@@ -34,6 +35,12 @@ BOX_EDGES: tuple[tuple[int, int], ...] = tuple(
 )
 NEAR_M = 1e-3  # segments are cut at z = 1 mm in front of the camera
 MIRROR_F = np.diag([-1.0, 1.0, 1.0])  # the image flip u -> -u seen in the camera frame
+# A resampled render window grows in steps of this many pixels beyond the image (render_window):
+# Mitsuba compiles its kernels once per film size (0.7 s a size, measured), so the sizes a
+# scene's rotations ask for stay a handful (at most 4 per axis for 640x480 and 15 degrees).
+WINDOW_STEP_PX = 32
+# The bilinear footprint's slack: OpenCV's warpAffine rounds source positions to 1/32 px.
+_FOOTPRINT_SLACK_PX = 1.0 / 64.0
 
 
 def random_rotations(rng: np.random.Generator, count: int | None = None) -> np.ndarray:
@@ -169,6 +176,58 @@ def augmented_camera(
     T = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy], [0.0, 0.0, 1.0]])
     M = T @ K_f @ Rz @ np.linalg.inv(K_f) @ Fl
     return M, T @ K_f, Rz
+
+
+def render_window(
+    K: np.ndarray,
+    size: tuple[int, int],
+    rotate_deg: float = 0.0,
+    shift_px: tuple[int, int] = (0, 0),
+    flip: bool = False,
+    step: int = WINDOW_STEP_PX,
+) -> tuple[int, int, int, int]:
+    """The pixels a render must cover so that the augmented image has colour everywhere.
+
+    The final image's pixel centres (0..W-1, 0..H-1) are mapped back by the inverse of
+    augmented_camera's content map M. Without a rotation they land on integer pixels of a
+    W x H window moved by the shift (flipped with the flip): rendered there, the warp is a
+    copy and the render costs what the unaugmented image costs. With a rotation the warp
+    samples bilinearly, so the window is the bounding box of the preimage plus the one
+    pixel right of and below each sample it reads, grown by whole `step`s beyond
+    (W, H) (centred on the preimage), so that a scene asks for few distinct sizes.
+
+    Args:
+        K: (3, 3) intrinsics of the unaugmented image. size: (W, H) of the image.
+        rotate_deg, shift_px, flip: the augmentation, as augmented_camera takes them.
+        step: pixels by which a resampled window's width and height differ from W and H.
+
+    Returns:
+        (x0, y0, width, height): the window's top-left pixel in the unaugmented image's
+        pixel grid and its size. A camera with K's principal point moved by (-x0, -y0)
+        and that size sees exactly those pixels (a translation of the pixel grid).
+
+    Raises:
+        ValueError: as augmented_camera; a step < 1.
+    """
+    if step < 1:
+        raise ValueError(f"render_window: step must be >= 1, got {step}")
+    w, h = int(size[0]), int(size[1])
+    M, _, _ = augmented_camera(K, rotate_deg, shift_px, flip, w)
+    corners = np.array([[0.0, w - 1.0, 0.0, w - 1.0], [0.0, 0.0, h - 1.0, h - 1.0], [1.0, 1.0, 1.0, 1.0]])
+    source = np.linalg.solve(M, corners)
+    source = source[:2] / source[2]  # M is affine (last row 0, 0, 1): a division by 1
+    if not rotate_deg:  # integer preimage (M is a pixel move); rint takes off K K^-1's rounding
+        x0, y0 = (int(np.rint(source[c].min())) for c in (0, 1))
+        return x0, y0, w, h
+    lo = np.floor(source.min(axis=1) - _FOOTPRINT_SLACK_PX).astype(int)
+    hi = np.floor(source.max(axis=1) + _FOOTPRINT_SLACK_PX).astype(int) + 1  # bilinear reads floor(p) + 1
+    out = []
+    for c, full in ((0, w), (1, h)):
+        need = int(hi[c] - lo[c] + 1)
+        span = full + step * int(np.ceil((need - full) / step))
+        out.append((int(lo[c]) - (span - need) // 2, span))
+    (x0, width), (y0, height) = out
+    return x0, y0, width, height
 
 
 def rotate_poses(Rz: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

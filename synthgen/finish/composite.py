@@ -54,9 +54,16 @@ import cv2
 import numpy as np
 
 from synthgen.core.colour import adjust_hsv, linear_to_srgb, quantise, spread_channels, srgb_to_linear
-from synthgen.core.geometry import MIRROR_F, augmented_camera, project_points, rotate_poses, transform_points
+from synthgen.core.geometry import (
+    MIRROR_F,
+    augmented_camera,
+    project_points,
+    render_window,
+    rotate_poses,
+    transform_points,
+)
 from synthgen.core.raster import nearest_depth, signed_areas
-from synthgen.scene.spec import AugmentSpec, RenderResult
+from synthgen.scene.spec import AugmentSpec, CameraSpec, RenderResult
 
 __all__ = [
     "MIRROR_F",
@@ -65,6 +72,7 @@ __all__ = [
     "augment_colour",
     "composite",
     "flip_pose",
+    "render_camera",
     "warp_matrix",
     "warp_pose",
     "warp_render",
@@ -169,15 +177,41 @@ def warp_matrix(K: np.ndarray, size: tuple[int, int], aug: AugmentSpec) -> tuple
     return augmented_camera(K, aug.rotate_deg, aug.shift_px, aug.flip, size[0])
 
 
-def _shift_array(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """Content moved by (dx, dy) pixels; uncovered pixels are 0. Exact (slicing)."""
-    out = np.zeros_like(a)
-    h, w = a.shape[:2]
-    if abs(dx) >= w or abs(dy) >= h:
-        return out
-    out[max(dy, 0) : h + min(dy, 0), max(dx, 0) : w + min(dx, 0)] = a[
-        max(-dy, 0) : h - max(dy, 0), max(-dx, 0) : w - max(dx, 0)
-    ]
+def render_camera(camera: CameraSpec, aug: AugmentSpec) -> tuple[CameraSpec, tuple[int, int, int, int]]:
+    """The camera to render so that the augmented image has colour at every pixel.
+
+    The window is core.geometry.render_window's (the final image's preimage under the
+    warp, with the bilinear footprint); its camera is `camera` with the principal point
+    moved by (-x0, -y0) and the window's size: the same rays through the same pixel
+    centres, a translation of the pixel grid, so nothing else of K changes, and the K
+    recorded with the sample (warp_render's K_new) is the one computed from `camera`.
+
+    Args:
+        camera: the spec's camera (the unaugmented image). aug: shift_px, rotate_deg, flip.
+
+    Returns:
+        (render camera, window): window = (x0, y0, W, H) as warp_render takes it, W x H
+        the output size (camera.width, camera.height).
+    """
+    K = camera.K_array
+    x0, y0, width, height = render_window(K, (camera.width, camera.height), aug.rotate_deg, aug.shift_px, aug.flip)
+    K_window = K.copy()
+    K_window[0, 2] -= x0
+    K_window[1, 2] -= y0
+    return (
+        CameraSpec(width, height, tuple(float(x) for x in K_window.reshape(-1))),
+        (x0, y0, camera.width, camera.height),
+    )
+
+
+def _move_array(a: np.ndarray, dx: int, dy: int, shape: tuple[int, int]) -> np.ndarray:
+    """out[v, u] = a[v - dy, u - dx] on an (H, W) = `shape` canvas; uncovered pixels are 0. Exact (slicing)."""
+    h, w = shape
+    out = np.zeros((h, w, *a.shape[2:]), dtype=a.dtype)
+    hs, ws = a.shape[:2]
+    v0, v1, u0, u1 = max(dy, 0), min(h, hs + dy), max(dx, 0), min(w, ws + dx)
+    if v1 > v0 and u1 > u0:
+        out[v0:v1, u0:u1] = a[v0 - dy : v1 - dy, u0 - dx : u1 - dx]
     return out
 
 
@@ -206,6 +240,7 @@ def _rasterise_ids_depth(
     K_new: np.ndarray,
     inv: np.ndarray,
     shape: tuple[int, int],
+    source_shape: tuple[int, int],
     id_dtype: np.dtype,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact ids and z of the posed meshes in the warped camera, on the pixels the render saw.
@@ -214,9 +249,10 @@ def _rasterise_ids_depth(
         meshes: WarpMesh per object, poses in the render's camera.
         camera_map: (3, 3) render camera -> warped camera (Rz, or Rz F after a flip).
         K_new: (3, 3) intrinsics of the warped image.
-        inv: (3, 3) the inverse of the warp M (output pixel -> source pixel); an output
-            pixel counts when its nearest source pixel is inside the render.
-        shape: (H, W) of the image (the render's and the output's).
+        inv: (3, 3) the inverse of the warp (output pixel -> render pixel); an output
+            pixel counts when its nearest render pixel is inside the render.
+        shape: (H, W) of the output image.
+        source_shape: (H, W) of the render.
         id_dtype: dtype of the id map (the render's).
 
     Returns:
@@ -226,6 +262,7 @@ def _rasterise_ids_depth(
         ValueError: an object crosses the camera plane, or a mesh's arrays are malformed.
     """
     h, w = shape
+    hs, ws = source_shape
     mirrored = np.linalg.det(camera_map) < 0
     tris, tri_z, owner = [], [], []
     for k, (instance_id, vertices, faces, closed, R, t) in enumerate(meshes):
@@ -260,11 +297,11 @@ def _rasterise_ids_depth(
         return ids, depth
     window = (slice(v0, v1 + 1), slice(u0, u1 + 1))
     face, z = nearest_depth(tri_all - [u0, v0], tri_z_all, (v1 - v0 + 1, u1 - u0 + 1))
-    # Seen: the nearest source pixel, floor(map + 0.5), lies in the render; on the window only.
+    # Seen: the nearest render pixel, floor(map + 0.5), lies in the render; on the window only.
     map_x, map_y = _source_positions(inv, np.arange(u0, u1 + 1), np.arange(v0, v1 + 1))
     map_x += 0.5
     map_y += 0.5
-    seen = (map_x >= 0) & (map_x < w) & (map_y >= 0) & (map_y < h)
+    seen = (map_x >= 0) & (map_x < ws) & (map_y >= 0) & (map_y < hs)
     hit = (face >= 0) & seen
     ids[window][hit] = np.concatenate(owner)[face[hit]]
     depth[window][hit] = z[hit]  # the perspective-correct z the z-buffer kept
@@ -277,6 +314,7 @@ def warp_render(
     aug: AugmentSpec,
     mirror_symmetric: bool = False,
     meshes: Sequence[WarpMesh] | None = None,
+    window: tuple[int, int, int, int] | None = None,
 ) -> tuple[RenderResult, np.ndarray, np.ndarray]:
     """Apply the flip, in-plane rotation and shift of `aug` to a render, pose-exactly.
 
@@ -288,23 +326,27 @@ def warp_render(
     (exact: the object seen at each output pixel centre, and its z), or, without
     `meshes`, take the source pixel nearest each output pixel centre (never blended, but
     about one pixel off along every edge; module docstring). Output pixels whose nearest
-    source pixel lies outside the source image get rgb 0, alpha 0, id 0, depth 0 either
-    way (the render saw nothing there).
+    source pixel lies outside the render get rgb 0, alpha 0, id 0, depth 0 either way
+    (the render saw nothing there); a render of `render_camera`'s window has none.
 
     Args:
-        result: the render (rgb (H, W, 3) float32 premultiplied linear, alpha (H, W),
-            instance_ids (H, W) uint16, depth (H, W) float32 metres).
-        K: (3, 3) intrinsics the render was made with.
+        result: the render (rgb (h, w, 3) float32 premultiplied linear, alpha (h, w),
+            instance_ids (h, w) uint16, depth (h, w) float32 metres).
+        K: (3, 3) intrinsics of the unaugmented image (the spec's camera).
         aug: shift_px, rotate_deg and flip are used; colour fields are ignored here.
         mirror_symmetric: the caller's word that every object in the image is
             mirror-symmetric; required for aug.flip.
         meshes: every object of the render (WarpMesh: instance_id, vertices, faces,
             closed, R, t in the render's camera); used only for a rotation.
+        window: (x0, y0, W, H): the render covers pixels x0..x0+w-1, y0..y0+h-1 of the
+            unaugmented image's pixel grid (render_camera), and the output is W x H;
+            None: the render is the unaugmented image itself, (0, 0, w, h).
 
     Returns:
-        (warped, K_new, Rz): the warped RenderResult, the (3, 3) intrinsics of the warped
-        image, and the camera-frame rotation; update poses with warp_pose
-        (R' = Rz R, t' = Rz t, with the flip first when aug.flip).
+        (warped, K_new, Rz): the warped RenderResult (W x H), the (3, 3) intrinsics of the
+        warped image (from K alone: the window never changes it), and the camera-frame
+        rotation; update poses with warp_pose (R' = Rz R, t' = Rz t, with the flip first
+        when aug.flip).
 
     Raises:
         ValueError: aug.flip without mirror_symmetric; a non-integer shift; bad shapes; an
@@ -312,19 +354,23 @@ def warp_render(
     """
     if aug.flip and not mirror_symmetric:
         raise ValueError("aug.flip on an image whose objects are not all mirror-symmetric (pass mirror_symmetric=True)")
-    h, w = result.alpha.shape
-    if result.rgb.shape != (h, w, 3) or result.instance_ids.shape != (h, w) or result.depth.shape != (h, w):
+    hs, ws = result.alpha.shape
+    if result.rgb.shape != (hs, ws, 3) or result.instance_ids.shape != (hs, ws) or result.depth.shape != (hs, ws):
         raise ValueError(
             f"render arrays disagree: rgb {result.rgb.shape}, alpha {result.alpha.shape}, "
             f"instance_ids {result.instance_ids.shape}, depth {result.depth.shape}"
         )
+    x0, y0, w, h = window if window is not None else (0, 0, ws, hs)
     M, K_new, Rz = warp_matrix(K, (w, h), aug)
+    # Render pixel -> output pixel: the window's pixel (i, j) is the image's (x0 + i, y0 + j).
+    M = M @ np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
     arrays = (result.rgb, result.alpha, result.instance_ids, result.depth)
     if not aug.rotate_deg:
-        dx, dy = int(aug.shift_px[0]), int(aug.shift_px[1])  # integers: checked by warp_matrix
-        if aug.flip:
+        if aug.flip:  # the mirrored render, whose pixel i is the render's ws - 1 - i
             arrays = tuple(a[:, ::-1] for a in arrays)
-        rgb, alpha, ids, depth = (np.ascontiguousarray(_shift_array(a, dx, dy)) for a in arrays)
+            M = M @ np.array([[-1.0, 0.0, ws - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        dx, dy = int(np.rint(M[0, 2])), int(np.rint(M[1, 2]))  # integers: checked by warp_matrix
+        rgb, alpha, ids, depth = (np.ascontiguousarray(_move_array(a, dx, dy, (h, w))) for a in arrays)
     else:
         inv = np.linalg.inv(M)
         # Colour and alpha apart (the same sample points, M^-1 p): no stacked copy to make or split.
@@ -344,7 +390,9 @@ def warp_render(
             ids, depth = (_remap_nearest(a, near_x, near_y) for a in (result.instance_ids, result.depth))
         else:
             camera_map = Rz @ MIRROR_F if aug.flip else Rz
-            ids, depth = _rasterise_ids_depth(meshes, camera_map, K_new, inv, (h, w), result.instance_ids.dtype)
+            ids, depth = _rasterise_ids_depth(
+                meshes, camera_map, K_new, inv, (h, w), (hs, ws), result.instance_ids.dtype
+            )
     warped = RenderResult(
         rgb=np.ascontiguousarray(rgb, dtype=np.float32),
         alpha=np.ascontiguousarray(alpha, dtype=np.float32),

@@ -1,7 +1,10 @@
 """One sample from a SceneSpec: render -> pose-exact 2D warp -> annotate -> expose -> composite -> colour.
 
-Annotations are computed after the geometric augmentation, from the updated K, R, t
-and the warped instance map, so they describe the final image exactly. The exposure
+The render covers the final image's preimage under the warp (composite.render_camera:
+the spec's camera with its pixel grid moved and, for a rotation, widened), so the warped
+image has rendered colour at every pixel and an object is cut only where the final
+frame cuts it. Annotations are computed after the geometric augmentation, from the
+updated K, R, t and the warped instance map, so they describe the final image exactly. The exposure
 (synthgen.finish.exposure: the rendered objects metered in the final framing and scaled
 to the spec's target, before the photographic background goes behind them) and the
 colour part of the augmentation run last and change rgb only, never an annotation.
@@ -10,7 +13,7 @@ colour part of the augmentation run last and change rgb only, never an annotatio
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -57,7 +60,7 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         backgrounds: a synthgen.scene.backgrounds.BackgroundLibrary.
         geometries: class name -> synthgen.scene.poses.ObjectGeometry (welded meshes).
     """
-    from synthgen.finish.composite import augment_colour, composite, warp_pose, warp_render
+    from synthgen.finish.composite import augment_colour, composite, render_camera, warp_pose, warp_render
     from synthgen.finish.exposure import expose_render
 
     clock = [time.perf_counter()]
@@ -66,7 +69,9 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         clock.append(time.perf_counter())
         return clock[-1] - clock[-2]
 
-    result: RenderResult = renderer.render(spec)
+    # The renderer sees the spec with the window's camera; the sample keeps the spec itself.
+    camera, window = render_camera(spec.camera, spec.augmentation)
+    result: RenderResult = renderer.render(replace(spec, camera=camera))
     timings = {"render": lap()}
     K = spec.camera.K_array
     # K_new and Rz come from core.geometry.augmented_camera, as in the sampler's min_in_view
@@ -74,7 +79,7 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
     # With the meshes, a rotation's ids and depth are rasterised exactly in the final camera.
     posed = [(o, geometries[o.class_name]) for o in spec.objects]
     meshes = [(o.instance_id, g.vertices, g.faces, g.closed, o.R_array, o.t_array) for o, g in posed]
-    warped, K_new, Rz = warp_render(result, K, spec.augmentation, meshes=meshes)
+    warped, K_new, Rz = warp_render(result, K, spec.augmentation, meshes=meshes, window=window)
     objects = [
         PosedInstance(o.instance_id, o.class_name, o.class_id, *warp_pose(o.R_array, o.t_array, Rz))
         for o in spec.objects
@@ -105,7 +110,11 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         objects=objects,
         annotations=annotations,
         spec=spec,
-        render_info={**result.info, "exposure": exposure_info},
+        render_info={
+            **result.info,
+            "render_window": list(window[:2]) + [camera.width, camera.height],
+            "exposure": exposure_info,
+        },
         background_skipped=bool(skipped),
         timings=timings,
     )

@@ -26,7 +26,16 @@ class Renderer(Protocol):
     name: str
 
     def render(self, spec: SceneSpec) -> RenderResult:
-        """Render one image. Raises RenderError on failure (never returns a black image)."""
+        """Render one image through spec.camera exactly: its K (fx, fy, cx, cy, any principal
+        point, inside the image or not) and its size. Every array of the result is
+        (spec.camera.height, spec.camera.width), pixel (u, v) the ray through K^-1 (u, v, 1).
+
+        The finish stage renders through a window camera (synthgen.finish.composite.
+        render_camera: the sample's camera with its pixel grid moved and widened to cover
+        the augmented image's preimage), so a backend must take any such camera, not only
+        the sample's own; tests/test_render_cross.py checks both backends on one.
+
+        Raises RenderError on failure (never returns a black image)."""
         ...
 
     def close(self) -> None:

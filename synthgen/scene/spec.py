@@ -220,7 +220,10 @@ class SceneSpec:
 
 @dataclass
 class RenderResult:
-    """What a backend returns for one SceneSpec.
+    """What a backend returns for one SceneSpec: every array is the spec camera's
+    (height, width), pixel (u, v) seen through that camera's K. The finish stage renders
+    a window camera (synthgen.finish.composite.render_camera), so the arrays of its render
+    may be larger than the final image; warp_render maps them to it.
 
     Attributes:
         rgb: (H, W, 3) float32 linear light, premultiplied by alpha (black background).
