@@ -176,3 +176,116 @@ def test_smoke_scene_renders_for_real_with_exact_annotations(name):
             assert 0.0 <= ann.visib_fract <= 1.0
         objects = sample.depth[sample.instance_ids > 0]
         assert objects.size and np.all((objects > 0.05) & (objects < 0.3))  # smoke dice sit at 8-20 cm
+
+
+# --------------------------------------------------------------------------- overscan (issue 25)
+
+
+def test_both_backends_render_a_window_camera_as_the_same_rays_and_colour_covers_the_ids(scene, renders):
+    """Each backend honours a render window (synthgen.finish.composite.render_camera): its
+    id map, on the pixels it shares with the frame render, is the frame render's; and
+    after the warp the colour's coverage is the exact id map's, to the anti-aliased edge."""
+    from synthgen.finish.composite import render_camera, warp_render
+
+    spec, geometries = scene
+    aug = AugmentSpec(shift_px=(25, -20), rotate_deg=12.0)
+    camera, window = render_camera(spec.camera, aug)
+    assert camera.width > W and camera.height > H
+    x0, y0 = window[:2]
+    meshes = [
+        (o.instance_id, *geometries[o.class_name], True, o.R_array, o.t_array) for o in spec.objects
+    ]  # the die and zebra meshes are closed volumes
+    for name in ("blender", "mitsuba"):
+        result = render_in_own_process(name, [SceneSpec(camera, spec.objects, spec.lights, spec.ambient,
+                                                        render=spec.render)])[0]  # fmt: skip
+        assert result.alpha.shape == (camera.height, camera.width), name
+        # Frame pixels (u, v) are window pixels (u - x0, v - y0): compare where both exist.
+        us, vs = slice(max(x0, 0), min(x0 + camera.width, W)), slice(max(y0, 0), min(y0 + camera.height, H))
+        shared = result.instance_ids[vs.start - y0 : vs.stop - y0, us.start - x0 : us.stop - x0]
+        frame = renders[name].instance_ids[vs, us]
+        assert (shared != frame).sum() <= 3, name  # the same rays; a float tie may flip an edge pixel
+        warped, _, _ = warp_render(result, spec.camera.K_array, aug, meshes=meshes, window=window)
+        assert iou(warped.alpha > 0.5, warped.instance_ids > 0) >= 0.97, name
+        assert all((warped.instance_ids == k).sum() > 300 for k in (1, 2)), name
+
+
+OVERSCAN_W, OVERSCAN_H = 128, 96
+
+
+def overscan_scene_config(rotate_deg: float):
+    """Small images, a strong shift (and rotation), dice up to the frame's edges: an image
+    cut at the render's border shows here in nearly every image."""
+    from synthgen.scene.config import parse_scene_config
+
+    return parse_scene_config(
+        {
+            "seed": 25,
+            "camera": {"width": OVERSCAN_W, "height": OVERSCAN_H,
+                       "K": [[160.0, 0.0, 63.5], [0.0, 160.0, 47.5], [0.0, 0.0, 1.0]]},
+            "objects": {"classes": ["die"], "count": [1, 2]},
+            "pose": {"z": [0.1, 0.16], "min_in_view": 0.8},
+            "lighting": {"count": [1, 1]},
+            "augmentation": {"shift_px": 24, "rotate_deg": rotate_deg},
+            "render": {"preset": "fast", "samples": 2},
+        },
+        "overscan.yaml",
+    )  # fmt: skip
+
+
+def _produce_overscan(name: str, count: int, rotate_deg: float):
+    from synthgen.finish.produce import produce_sample
+    from synthgen.render.factory import make_renderer
+    from synthgen.scene.sampler import SceneSampler
+
+    sampler = SceneSampler(overscan_scene_config(rotate_deg))
+    renderer = make_renderer(name)
+    try:
+        return [
+            produce_sample(sampler.sample(0, i), renderer, sampler.backgrounds, sampler.poses.geometries)
+            for i in range(count)
+        ]
+    finally:
+        renderer.close()
+
+
+def unoccluded_instances_inside_the_frame(sample, geometry):
+    """Annotations of the instances whose full silhouette (independent rasteriser, final K
+    and pose) lies inside the image and meets no other instance's silhouette."""
+    size = (sample.image.shape[1], sample.image.shape[0])
+    silhouettes = {
+        o.instance_id: silhouette(geometry.vertices, geometry.faces, o.R, o.t, sample.K, size, geometry.closed)
+        for o in sample.objects
+    }
+    masks = {k: s.image_mask() for k, s in silhouettes.items()}
+    for ann in sample.annotations:
+        k = ann.instance_id
+        if silhouettes[k].in_view_fract < 1.0 or silhouettes[k].px_count_all < 100:
+            continue
+        if any((masks[k] & masks[j]).any() for j in masks if j != k):
+            continue
+        yield ann
+
+
+@pytest.mark.parametrize("rotate_deg", [20.0, 0.0], ids=["shift+rotation", "shift"])
+@pytest.mark.parametrize("name", ["blender", "mitsuba"])
+def test_no_unoccluded_instance_inside_the_frame_loses_visibility_to_the_shift_or_rotation(name, rotate_deg, registry):
+    """Issue 25: the 2D augmentation cut objects at the edge of the render. An instance that
+    nothing occludes and whose whole silhouette lies in the final frame is seen whole (the
+    rotation's ids are rasterised in the final camera, the shift's are the renderer's)."""
+    from synthgen.scene.poses import object_geometry
+
+    geometry = object_geometry(registry, "die")
+    samples = run_in_fresh_process(_produce_overscan, name, 8, rotate_deg, timeout=600)
+    checked, near_edge, low = 0, 0, []
+    for i, sample in enumerate(samples):
+        aug = sample.spec.augmentation
+        assert aug.shift_px != (0, 0) and (aug.rotate_deg != 0.0) == bool(rotate_deg), i  # it was drawn
+        assert sample.image.shape == (OVERSCAN_H, OVERSCAN_W, 3)
+        for ann in unoccluded_instances_inside_the_frame(sample, geometry):
+            checked += 1
+            x, y, w, h = ann.bbox_obj
+            near_edge += min(x, y, OVERSCAN_W - x - w, OVERSCAN_H - y - h) < 24
+            if ann.visib_fract < 0.99 or ann.px_count_valid != ann.px_count_all:
+                low.append((i, ann.instance_id, round(ann.visib_fract, 3), ann.px_count_valid, ann.px_count_all))
+    assert checked >= 4 and near_edge >= 2, (checked, near_edge)  # the test saw what it is about
+    assert not low, low
