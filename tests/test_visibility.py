@@ -13,7 +13,6 @@ import pytest
 
 from synthgen.core.geometry import project_points, transform_points
 from synthgen.core.raster import zbuffer
-from synthgen.core.silhouette import silhouette
 from synthgen.finish.annotate import annotate_instances
 from synthgen.finish.composite import MIRROR_XZ, warp_pose, warp_render
 from synthgen.render.factory import run_in_fresh_process
@@ -137,8 +136,9 @@ def test_occluder_is_fully_visible_and_the_occluded_die_loses_only_the_covered_p
 
 
 def test_pixels_the_render_never_saw_stay_empty(die):
-    """A rotation brings image corners in from outside the render: no id or depth there, even
-    where the mesh projects (the image shows nothing of the object there)."""
+    """A rotation brings image corners in from outside a render of the unaugmented frame
+    alone: no id or depth there, even where the mesh projects (the image shows nothing of
+    the object there). produce_sample renders a window that covers them (test_composite)."""
     v, f = die
     objects = [(1, v, f, np.eye(3), np.array([0.0412, -0.0595, 0.15]))]  # across the top edge, right
     warped, _, (ann,), _ = warp_and_annotate(objects, K_ANISO, AugmentSpec(rotate_deg=30.0))
@@ -185,7 +185,7 @@ def _produce_smoke(name: str, count: int):
             for aug in SMOKE_AUGMENTATIONS:
                 s = replace(spec, augmentation=aug)
                 out.append(produce_sample(s, renderer, sampler.backgrounds, sampler.poses.geometries))
-        return out, sampler.poses.geometries
+        return out
     finally:
         renderer.close()
 
@@ -193,17 +193,17 @@ def _produce_smoke(name: str, count: int):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["blender", "mitsuba"])
 def test_unoccluded_instances_wholly_in_view_are_fully_visible_in_real_renders(name):
-    samples, geometries = run_in_fresh_process(_produce_smoke, name, 6, timeout=900)
+    samples = run_in_fresh_process(_produce_smoke, name, 6, timeout=900)
     checked = 0
     for sample in samples:
-        W_, H_ = sample.spec.camera.width, sample.spec.camera.height
         masks = {a.instance_id: a.mask for a in sample.annotations}
-        for ann, obj, src in zip(sample.annotations, sample.objects, sample.spec.objects, strict=True):
-            g = geometries[obj.class_name]
-            in_source = silhouette(g.vertices, g.faces, src.R_array, src.t_array, sample.spec.camera.K_array, (W_, H_))
+        for ann in sample.annotations:
+            # Wholly in the final frame suffices: the render covers the augmented image's
+            # preimage (synthgen.finish.composite.render_camera), wherever the unaugmented
+            # frame would have cut the object.
             others = [m for k, m in masks.items() if k != ann.instance_id]
             occluded = any((ann.mask & m).any() for m in others)
-            if occluded or ann.in_view_fract < 1.0 or in_source.in_view_fract < 1.0:
+            if occluded or ann.in_view_fract < 1.0:
                 continue
             checked += 1
             where = (name, sample.spec.seed_path, sample.spec.augmentation.rotate_deg, ann.instance_id)
