@@ -14,6 +14,7 @@ __all__ = [
     "BOX_EDGES",
     "MIRROR_F",
     "NEAR_M",
+    "WINDOW_STEP_PX",
     "augmented_camera",
     "box_corners",
     "check_intrinsics",
@@ -37,7 +38,7 @@ NEAR_M = 1e-3  # segments are cut at z = 1 mm in front of the camera
 MIRROR_F = np.diag([-1.0, 1.0, 1.0])  # the image flip u -> -u seen in the camera frame
 # A resampled render window grows in steps of this many pixels beyond the image (render_window):
 # Mitsuba compiles its kernels once per film size (0.7 s a size, measured), so the sizes a
-# scene's rotations ask for stay a handful (at most 4 per axis for 640x480 and 15 degrees).
+# scene's rotations ask for stay few (8 for the dice scene: 640x480, up to 15 degrees).
 WINDOW_STEP_PX = 32
 # The bilinear footprint's slack: OpenCV's warpAffine rounds source positions to 1/32 px.
 _FOOTPRINT_SLACK_PX = 1.0 / 64.0

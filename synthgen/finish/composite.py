@@ -3,7 +3,9 @@
 Order of operations for one sample (docs/architecture.md, "Conventions": renderers work
 in linear light, the conversion to sRGB happens once):
 
-    result, K_new, Rz = warp_render(result, K, aug)        # geometry: rgb, alpha, ids, depth
+    camera, window = render_camera(spec.camera, aug)       # the render covers the final preimage
+    result = renderer.render(replace(spec, camera=camera))
+    result, K_new, Rz = warp_render(result, K, aug, meshes=meshes, window=window)  # rgb, alpha, ids, depth
     R_new, t_new = warp_pose(R, t, Rz)                     # per object: R' = Rz R, t' = Rz t
     result, _ = expose_render(result, spec.exposure)       # synthgen.finish.exposure: rgb only
     linear = composite(result.rgb, result.alpha, background_srgb)
@@ -35,6 +37,13 @@ Geometry (OpenCV camera, pixel centres at integer coordinates, x_cam = R x + t):
 
 Applied in that order (flip, rotate about the flipped principal point, shift), the image
 map is T H Fl and the camera-frame map Rz F; the rgb/alpha are resampled once.
+
+Render window (docs/architecture.md, "Render window"): the final image's pixels come from
+pixels of the unaugmented camera's grid that may lie outside its W x H frame. render_camera
+gives the camera that sees them all (K with the principal point moved into the window, the
+window's size: a translation of the pixel grid); warp_render takes that render with its
+window and maps window pixel (i, j), the unaugmented image's (x0 + i, y0 + j), through
+T H Fl. K_new depends on K and the augmentation alone.
 
 Ids and depth under a rotation: no resampling of an id map is exact. Nearest-neighbour
 takes, for each output pixel centre, the id of the nearest source pixel centre, so along
