@@ -421,33 +421,35 @@ def window_render(camera, scene_colour) -> RenderResult:
     return RenderResult(rgb, alpha, np.ones(x.shape, np.uint16), np.full(x.shape, 0.3, np.float32), "test")
 
 
-def random_augmentations(count: int, seed: int):
+def random_augmentations(count: int, seed: int, flip: bool = False):
     rng = np.random.default_rng(seed)
     for _ in range(count):
         fx = rng.uniform(150.0, 900.0)
         K = np.array([[fx, 0.0, rng.uniform(0, W)], [0.0, fx * rng.uniform(0.8, 1.25), rng.uniform(0, H)], [0, 0, 1]])
         shift = tuple(int(s) for s in rng.integers(-40, 41, 2))
         angle = float(rng.uniform(-40.0, 40.0)) if rng.uniform() < 0.8 else 0.0
-        yield K, AugmentSpec(shift_px=shift, rotate_deg=angle)
+        yield K, AugmentSpec(shift_px=shift, rotate_deg=angle, flip=flip)
 
 
-def test_render_window_covers_the_augmented_images_preimage_with_the_bilinear_footprint():
+@pytest.mark.parametrize("flip", [False, True], ids=["", "flipped"])
+def test_render_window_covers_the_augmented_images_preimage_with_the_bilinear_footprint(flip):
     """A render that covers its whole window (alpha 1 everywhere) warps to an image with
     alpha 1 at every pixel: every sample the warp reads lies inside the window."""
     from synthgen.finish.composite import render_camera
     from synthgen.scene.spec import CameraSpec
 
-    for K, aug in random_augmentations(60, seed=25):
+    for K, aug in random_augmentations(60, seed=25, flip=flip):
         camera = CameraSpec(W, H, tuple(K.reshape(-1)))
         render_cam, window = render_camera(camera, aug)
         result = window_render(render_cam, lambda x, y: 0.5 + 0.2 * np.sin(9 * x) * np.cos(7 * y))
-        warped, _, _ = warp_render(result, K, aug, window=window)
+        warped, _, _ = warp_render(result, K, aug, mirror_symmetric=flip, window=window)
         assert warped.alpha.shape == (H, W)
         assert warped.alpha.min() >= 1.0 - 1e-6, (aug, window)
         assert (warped.instance_ids == 1).all() and (warped.depth == np.float32(0.3)).all()
 
 
-def test_render_window_keeps_k_new_and_the_warped_colour_of_the_unwidened_render():
+@pytest.mark.parametrize("flip", [False, True], ids=["", "flipped"])
+def test_render_window_keeps_k_new_and_the_warped_colour_of_the_unwidened_render(flip):
     """K_new is the one computed from the spec's K alone, bit for bit; where the old render
     (the image's own frame) covered a pixel, the window render gives it the same colour."""
     from synthgen.finish.composite import render_camera
@@ -456,12 +458,12 @@ def test_render_window_keeps_k_new_and_the_warped_colour_of_the_unwidened_render
     def colour(x, y):
         return 0.5 + 0.2 * np.sin(9 * x) * np.cos(7 * y)
 
-    for K, aug in random_augmentations(30, seed=26):
+    for K, aug in random_augmentations(30, seed=26, flip=flip):
         camera = CameraSpec(W, H, tuple(K.reshape(-1)))
         render_cam, window = render_camera(camera, aug)
-        new, K_new, Rz = warp_render(window_render(render_cam, colour), K, aug, window=window)
-        old, K_old, Rz_old = warp_render(window_render(camera, colour), K, aug)
-        _, K_expected, _ = augmented_camera(K, aug.rotate_deg, aug.shift_px)
+        new, K_new, Rz = warp_render(window_render(render_cam, colour), K, aug, mirror_symmetric=flip, window=window)
+        old, K_old, Rz_old = warp_render(window_render(camera, colour), K, aug, mirror_symmetric=flip)
+        _, K_expected, _ = augmented_camera(K, aug.rotate_deg, aug.shift_px, flip, W)
         assert np.array_equal(K_new, K_old) and np.array_equal(K_new, K_expected) and np.array_equal(Rz, Rz_old)
         # The window camera is a translation of the pixel grid: only cx, cy move, by integers.
         Kr = render_cam.K_array
