@@ -133,8 +133,15 @@ class OnlineRenderer:
         return key, members
 
     def close(self) -> None:
-        """Release the renderer (idempotent)."""
+        """Release the renderer and the sampler (idempotent); `members` cannot be called after it.
+
+        A DataLoader worker closes it on its way out, before the interpreter's exit handlers run:
+        torch keeps the worker's dataset (and so this object) referenced until the modules are torn
+        down, after those handlers, so whatever is still held then outlives its library's shutdown
+        (nanobind reports the sampler's cached manifold3d collision meshes as leaked, on stderr).
+        """
         renderer, self.renderer = self.renderer, None
+        self.sampler = None
         if renderer is not None:
             renderer.close()
 
