@@ -42,8 +42,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import multiprocessing
+import multiprocessing.context
 import multiprocessing.util
 import os
+import signal
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -649,8 +651,9 @@ def make_loader(
         dataset = ShardStream(source, **kw)
     workers = num_workers > 0
     # Online workers render: spawned, not forked, so a renderer never inherits the parent's CUDA
-    # context (torch on the GPU) or a half-initialised renderer library; each starts clean.
-    context = multiprocessing.get_context("spawn") if workers and isinstance(dataset, OnlineStream) else None
+    # context (torch on the GPU) or a half-initialised renderer library; each starts clean, and
+    # deaf to Ctrl-C (_RendererContext).
+    context = _RendererContext() if workers and isinstance(dataset, OnlineStream) else None
     return DataLoader(
         dataset,
         multiprocessing_context=context,
@@ -663,6 +666,38 @@ def make_loader(
         prefetch_factor=prefetch_factor if workers else None,
         worker_init_fn=_worker_started if workers else None,
     )
+
+
+class _RendererProcess(multiprocessing.context.SpawnProcess):
+    """A spawned online DataLoader worker that never takes a SIGINT: the trainer stops it.
+
+    Ctrl-C sends SIGINT to the terminal's whole process group, so also to every worker. There the
+    KeyboardInterrupt lands inside whatever library call is running: a C++ module's initialisation
+    (torch's or drjit's while a worker starts: "terminate called after throwing an instance of
+    'pybind11::error_already_set'", nanobind aborts, tracebacks), Mitsuba's render (which catches
+    SIGINT itself, cancels the render and warns), Blender's. torch's worker loop swallows it and the
+    worker exits through the half-done library. The trainer, interrupted too, saves its checkpoint
+    and ends its workers in order (the DataLoader's shutdown: each finishes its sample, closes its
+    renderer and exits normally).
+
+    The worker is started with SIGINT blocked in the starting thread: the child keeps the mask
+    across exec and hands it to every thread it starts (drjit's and Blender's pools too), so no
+    thread of it ever receives SIGINT (what CPython does for its resource tracker). The trainer's
+    own SIGINT is held back for that moment (or taken by another of its threads), never lost.
+    """
+
+    def start(self) -> None:
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            super().start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+class _RendererContext(multiprocessing.context.SpawnContext):
+    """The spawn context whose processes are _RendererProcess (the online DataLoader workers)."""
+
+    Process = _RendererProcess
 
 
 def _worker_started(worker_id: int) -> None:
