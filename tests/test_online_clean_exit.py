@@ -1,0 +1,108 @@
+"""An online training run (`python -m train ppn --online`) ends with nothing on stderr, also when Ctrl-C stops it.
+
+The renderers live in the DataLoader workers (spawned processes, one renderer each). Whatever a
+worker leaves to its interpreter's teardown, or a signal lands in the middle of, shows up on
+the shared stderr: nanobind's leak report for the sampler's manifold3d meshes, and, when Ctrl-C
+(SIGINT to the terminal's whole process group) reached the workers, "terminate called ..." from
+a C++ library interrupted in its initialisation, worker tracebacks, and Mitsuba's warning that it
+cancelled a render. So every run here is a real trainer in a subprocess with its own process group,
+interrupted as a terminal interrupts it: os.killpg(SIGINT).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from sample_factory import tiny_scene_yaml
+from test_signals import MARK, children, end_marked, left_behind, wait_until
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = tiny_scene_yaml("tiny_clean_exit", seed=11, images=4)
+TRAIN = ("--input-size 64 --batch-size 2 --workers 2 --val-every 0 --checkpoint-every 100000 --no-progress "
+         "--device cpu").split()  # fmt: skip
+RENDERERS = ["mitsuba", "blender"]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("scene") / "tiny_clean_exit.yaml"
+    path.write_text(TINY)
+    return path
+
+
+def _as_from_a_terminal() -> None:
+    """In the child before exec: SIGINT handled as in a shell's foreground job, whatever the test runner set."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def start_trainer(scene: Path, renderer: str, run: Path, epochs: int, tmp: Path, marker: str) -> subprocess.Popen:
+    """The online trainer in its own session (a process group, as a terminal's job), stdout and stderr in files."""
+    cmd = [sys.executable, "-m", "train", "ppn", "--online", str(scene), "--online-renderer", renderer,
+           "--online-images", "4", "--epochs", str(epochs), "--out", str(run), *TRAIN]  # fmt: skip
+    with (tmp / "stdout.txt").open("w") as out, (tmp / "stderr.txt").open("w") as err:
+        return subprocess.Popen(
+            cmd, cwd=REPO, env={**os.environ, MARK: marker}, stdout=out, stderr=err,
+            start_new_session=True, preexec_fn=_as_from_a_terminal,
+        )  # fmt: skip
+
+
+def stderr_lines(tmp: Path) -> list[str]:
+    """What the run and its workers wrote to stderr, one non-blank line each (an online run writes none)."""
+    return [line for line in (tmp / "stderr.txt").read_text().splitlines() if line.strip()]
+
+
+@pytest.mark.parametrize("renderer", RENDERERS)
+def test_an_online_run_that_ends_writes_nothing_to_stderr(renderer, scene, tmp_path):
+    marker = secrets.token_hex(8)
+    proc = start_trainer(scene, renderer, tmp_path / "run", 2, tmp_path, marker)
+    try:
+        proc.wait(timeout=300)
+        left = left_behind(marker)
+    finally:
+        proc.kill()
+        end_marked(marker)
+    assert proc.returncode == 0, (tmp_path / "stdout.txt").read_text() + "\n".join(stderr_lines(tmp_path))
+    assert stderr_lines(tmp_path) == [], "\n".join(stderr_lines(tmp_path))
+    assert not left, f"processes of the finished run still running: {left}"
+
+
+def _workers_starting(proc: subprocess.Popen, run: Path) -> None:
+    wait_until(lambda: len(children(proc.pid, "spawn_main")) == 2, "two online workers")
+    time.sleep(0.5)  # the workers are importing torch and their renderer (seconds), the trainer waits for them
+
+
+def _workers_rendering(proc: subprocess.Popen, run: Path) -> None:
+    log = run / "log.csv"
+    wait_until(lambda: log.exists() and "\ntrain," in log.read_text(), "the first log row (step 10)", timeout=240)
+
+
+@pytest.mark.parametrize("renderer", RENDERERS)
+@pytest.mark.parametrize("when", [_workers_starting, _workers_rendering], ids=["workers_starting", "workers_rendering"])
+def test_ctrl_c_stops_an_online_run_with_a_checkpoint_and_nothing_on_stderr(renderer, when, scene, tmp_path):
+    run, marker = tmp_path / "run", secrets.token_hex(8)
+    proc = start_trainer(scene, renderer, run, 1000, tmp_path, marker)
+    try:
+        when(proc, run)
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C: the trainer and its workers all get it
+        proc.wait(timeout=120)
+        left = left_behind(marker)
+    finally:
+        proc.kill()
+        end_marked(marker)
+    stdout = (tmp_path / "stdout.txt").read_text()
+    assert proc.returncode == 130, stdout + "\n".join(stderr_lines(tmp_path))
+    assert stderr_lines(tmp_path) == [], "\n".join(stderr_lines(tmp_path))
+    assert "checkpoint saved, run the same command to resume" in stdout, stdout
+    assert "Received interrupt signal" not in stdout, "Mitsuba cancelled a render in a worker:\n" + stdout
+    assert (run / "checkpoints" / "last.pt").exists()
+    assert not left, f"processes of the interrupted run still running: {left}"
