@@ -16,7 +16,6 @@ import secrets
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -76,9 +75,18 @@ def test_an_online_run_that_ends_writes_nothing_to_stderr(renderer, scene, tmp_p
     assert not left, f"processes of the finished run still running: {left}"
 
 
+def _maps(pid: int, library: str) -> bool:
+    try:
+        return library in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:  # gone
+        return False
+
+
 def _workers_starting(proc: subprocess.Popen, run: Path) -> None:
-    wait_until(lambda: len(children(proc.pid, "spawn_main")) == 2, "two online workers")
-    time.sleep(0.5)  # the workers are importing torch and their renderer (seconds), the trainer waits for them
+    """Once a worker has loaded torch's C++ library: it is importing torch (a second or more), not yet serving."""
+    wait_until(
+        lambda: any(_maps(pid, "libtorch_cpu") for pid in children(proc.pid, "spawn_main")), "a worker importing torch"
+    )
 
 
 def _workers_rendering(proc: subprocess.Popen, run: Path) -> None:
