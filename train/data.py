@@ -46,6 +46,8 @@ import multiprocessing.context
 import multiprocessing.util
 import os
 import signal
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -668,8 +670,12 @@ def make_loader(
     )
 
 
+_FEEDER_WAIT_S = 10.0  # at most this long a stopping online worker waits for its last batch to be sent
+
+
 class _RendererProcess(multiprocessing.context.SpawnProcess):
-    """A spawned online DataLoader worker that never takes a SIGINT: the trainer stops it.
+    """A spawned online DataLoader worker: it never takes a SIGINT (the trainer stops it), and it
+    ends only once its last batch has left (`run`).
 
     Ctrl-C sends SIGINT to the terminal's whole process group, so also to every worker. There the
     KeyboardInterrupt lands inside whatever library call is running: a C++ module's initialisation
@@ -692,6 +698,27 @@ class _RendererProcess(multiprocessing.context.SpawnProcess):
             super().start()
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+    def run(self) -> None:
+        """torch's worker loop, then a wait for the feeder thread of the worker's result queue.
+
+        A stopping worker's loop ends with data_queue.cancel_join_thread() and close(): nothing
+        joins the queue's feeder thread, which may still be pickling the last batch, inside torch's
+        C++ storage sharing (THPStorage_shareFd) with the GIL released. If the interpreter finalizes
+        meanwhile, Python ends that thread with pthread_exit as it takes the GIL back, and the forced
+        unwind through torch's noexcept frame is std::terminate: "terminate called without an active
+        exception", the worker killed by SIGABRT (seen in a core dump of a worker stopped just as it
+        finished a render). close() has queued the feeder's sentinel, so it ends once the batch is
+        written. The wait is bounded: the trainer ends a worker still alive 5 s after asking
+        (SIGTERM, which torch's worker handler turns into _exit, no finalization).
+        """
+        try:
+            super().run()
+        finally:
+            deadline = time.monotonic() + _FEEDER_WAIT_S
+            for thread in threading.enumerate():
+                if thread.name == "QueueFeederThread":  # multiprocessing.queues.Queue's feeder
+                    thread.join(max(0.0, deadline - time.monotonic()))
 
 
 class _RendererContext(multiprocessing.context.SpawnContext):
