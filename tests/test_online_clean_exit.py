@@ -16,6 +16,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -114,3 +115,34 @@ def test_ctrl_c_stops_an_online_run_with_a_checkpoint_and_nothing_on_stderr(rend
     assert "Received interrupt signal" not in stdout, "Mitsuba cancelled a render in a worker:\n" + stdout
     assert (run / "checkpoints" / "last.pt").exists()
     assert not left, f"processes of the interrupted run still running: {left}"
+
+
+def put_a_batch_and_stop() -> None:
+    """What a DataLoader worker does as it stops: put a batch (its tensors are shared through file
+    descriptors by the queue's feeder thread, in torch's C++), cancel_join_thread(), close(), return."""
+    import multiprocessing
+
+    import torch
+    import torch.multiprocessing  # torch's tensor reductions for the queue's pickler
+
+    queue = multiprocessing.get_context("spawn").Queue()
+    queue.put({"image": torch.ones(64, 1024, 1024)})  # 256 MiB: copying it to shared memory takes a while
+    time.sleep(0.05)  # the feeder thread takes the GIL, pickles, and is copying (GIL released) when we return
+    queue.cancel_join_thread()
+    queue.close()
+
+
+def test_an_online_worker_that_stops_while_its_last_batch_is_sent_exits_cleanly():
+    code = (
+        "from train.data import _RendererContext\n"
+        "from test_online_clean_exit import put_a_batch_and_stop\n"
+        "worker = _RendererContext().Process(target=put_a_batch_and_stop)\n"
+        "worker.start()\n"
+        "worker.join()\n"
+        "print(worker.exitcode)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")])}
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["0"], f"the worker exited with {done.stdout.strip()}:\n{done.stderr}"
+    assert done.stderr == "", done.stderr
