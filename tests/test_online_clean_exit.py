@@ -1,12 +1,15 @@
 """An online training run (`python -m train ppn --online`) ends with nothing on stderr, also when Ctrl-C stops it.
 
-The renderers live in the DataLoader workers (spawned processes, one renderer each). Whatever a
-worker leaves to its interpreter's teardown, or a signal lands in the middle of, shows up on
-the shared stderr: nanobind's leak report for the sampler's manifold3d meshes, and, when Ctrl-C
-(SIGINT to the terminal's whole process group) reached the workers, "terminate called ..." from
-a C++ library interrupted in its initialisation, worker tracebacks, and Mitsuba's warning that it
-cancelled a render. So every run here is a real trainer in a subprocess with its own process group,
-interrupted as a terminal interrupts it: os.killpg(SIGINT).
+The renderers live in the DataLoader workers (spawned processes, one renderer each), which share
+the trainer's stderr. What showed there: nanobind's leak report for the sampler's manifold3d
+meshes, still held when a worker's interpreter exited; "terminate called without an active
+exception" from a worker stopped just as it finished a batch (its queue's feeder thread still
+sharing the tensors, in torch's C++, when the interpreter finalized); and, when Ctrl-C (SIGINT to
+the terminal's whole process group) reached the workers, "terminate called after throwing ..."
+from a C++ module interrupted in its initialisation, worker tracebacks, and Mitsuba cancelling a
+render. So the runs here are real trainers in a subprocess with their own process group,
+interrupted as a terminal interrupts them: os.killpg(SIGINT); the feeder race, which needs a
+batch in flight at the moment a worker stops, is also made certain in a worker of its own.
 """
 
 from __future__ import annotations
