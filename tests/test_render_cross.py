@@ -143,15 +143,12 @@ def test_augmented_sample_keeps_the_projection_on_the_object(scene, registry):
         assert sample.image.shape == (H, W, 3) and sample.image.dtype == np.uint8
 
 
-def _produce_smoke(name: str, count: int):
-    from pathlib import Path
-
+def _produce_samples(config, name: str, count: int):
+    """`count` finished samples of shard 0 of `config`, rendered by backend `name` (run in a fresh process)."""
     from synthgen.finish.produce import produce_sample
     from synthgen.render.factory import make_renderer
-    from synthgen.scene.config import load_scene_config
     from synthgen.scene.sampler import SceneSampler
 
-    config = load_scene_config(Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml")
     sampler = SceneSampler(config)
     renderer = make_renderer(name)
     try:
@@ -161,6 +158,15 @@ def _produce_smoke(name: str, count: int):
         ]
     finally:
         renderer.close()
+
+
+def _produce_smoke(name: str, count: int):
+    from pathlib import Path
+
+    from synthgen.scene.config import load_scene_config
+
+    config = load_scene_config(Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml")
+    return _produce_samples(config, name, count)
 
 
 @pytest.mark.parametrize("name", ["blender", "mitsuba"])
@@ -233,19 +239,7 @@ def overscan_scene_config(rotate_deg: float):
 
 
 def _produce_overscan(name: str, count: int, rotate_deg: float):
-    from synthgen.finish.produce import produce_sample
-    from synthgen.render.factory import make_renderer
-    from synthgen.scene.sampler import SceneSampler
-
-    sampler = SceneSampler(overscan_scene_config(rotate_deg))
-    renderer = make_renderer(name)
-    try:
-        return [
-            produce_sample(sampler.sample(0, i), renderer, sampler.backgrounds, sampler.poses.geometries)
-            for i in range(count)
-        ]
-    finally:
-        renderer.close()
+    return _produce_samples(overscan_scene_config(rotate_deg), name, count)
 
 
 def unoccluded_instances_inside_the_frame(sample, geometry):
