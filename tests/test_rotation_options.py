@@ -362,3 +362,63 @@ def test_resuming_a_checkpoint_with_other_parameter_groups_is_an_error_naming_th
         _load_optimiser(two, one.state_dict(), tmp_path / "last.pt")
     _load_optimiser(one, one.state_dict(), tmp_path / "last.pt")
     assert [(g["name"], g["schedule"]) for g in one.param_groups] == [("ppn", "cosine")]
+
+
+def _step_grads(method: PPNMethod, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict]:
+    terms = method.loss_terms(batch, method.targets(batch), StepInfo(0, 100, False))
+    method.model.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    return terms, {n: p.grad for n, p in method.model.named_parameters()}
+
+
+def test_a_zero_weight_grid_rotation_is_not_run_and_the_loss_and_other_gradients_are_unchanged():
+    config = dataclasses.replace(ppn_config("tiny", 1), input_size=64)
+    options = PPNLossOptions(pose_weights=(0.0, 1.0))  # the grid rotation has weight 0 in the total
+    batch = one_cube_batch(64)
+    torch.manual_seed(0)
+    skipped = PPNMethod(config, context(), PPN(config), options)
+    full = PPNMethod(config, context(), PPN(config), options)
+    full.model.load_state_dict(skipped.model.state_dict())
+    full._skip_grid_rotation = False  # what every step did before: block A run, its result times 0
+    full.model.rotation.requires_grad_(True)
+    calls = []
+    skipped.model.rotation.register_forward_hook(lambda *a: calls.append(1))
+    terms, grads = _step_grads(skipped, batch)
+    old_terms, old_grads = _step_grads(full, batch)
+    assert not calls
+    assert {k: float(v.detach()) for k, v in terms.items()} == pytest.approx(
+        {k: float(v.detach()) for k, v in old_terms.items()}
+    )
+    for name, grad in grads.items():
+        if name.startswith("rotation."):
+            assert grad is None, name
+        else:
+            torch.testing.assert_close(grad, old_grads[name], rtol=1e-5, atol=1e-8, msg=name)
+    assert sum(p.requires_grad for p in skipped.model.rotation.parameters()) == 0
+
+
+def test_the_grid_rotation_decoder_runs_whenever_it_has_loss_weight():
+    config = dataclasses.replace(ppn_config("tiny", 1), input_size=64)
+    for options, pose_loss in ((PPNLossOptions(), "disentangled"), (PPNLossOptions(pose_weights=(0.0, 1.0),
+                               rot_loss_weight=0.5), "disentangled"), (PPNLossOptions(), "coupled")):  # fmt: skip
+        method = PPNMethod(config, context(TrainSettings(loss_points=400, pose_loss=pose_loss)), PPN(config), options)
+        _, grads = _step_grads(method, one_cube_batch(64))
+        assert all(grads[n] is not None for n in grads if n.startswith("rotation.")), (options, pose_loss)
+
+
+def test_a_crop_head_run_with_a_zero_weight_grid_rotation_predicts_without_running_it():
+    config = dataclasses.replace(ppn_config("tiny", 1), input_size=64, rotation_head="crop")
+    symmetries = [np.eye(3)[None]]
+    grid = dataclasses.replace(config, rotation_head="grid")
+    calls = []
+    for cfg, options, runs in ((config, PPNLossOptions(pose_weights=(0.0, 1.0)), False),
+                               (grid, PPNLossOptions(pose_weights=(0.0, 1.0)), True),
+                               (config, PPNLossOptions(), True)):  # fmt: skip
+        model = PPN(cfg, rotation_symmetries=symmetries if cfg.rotation_head == "crop" else None)
+        method = PPNMethod(cfg, context(), model, options)
+        model.rotation.register_forward_hook(lambda *a: calls.append(1))
+        model.eval()
+        calls.clear()
+        prediction = method.predict(one_cube_batch(64)["image"], one_cube_batch(64)["K"])
+        assert bool(calls) == runs, (cfg.rotation_head, options)
+        assert prediction.raw.R.shape[-2:] == (3, 3)

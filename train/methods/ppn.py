@@ -55,6 +55,7 @@ __all__ = [
     "box_corners",
     "class_symmetry_rotations",
     "config_changes",
+    "grid_rotation_trained",
     "predicted_classes_at_centres",
     "split_config",
     "sym_early_active",
@@ -115,6 +116,18 @@ def _with_identity(symmetries: np.ndarray) -> np.ndarray:
     """(1 + S, 3, 3): the identity, then the rotation parts of (S, 4, 4) model-frame symmetries."""
     listed = np.asarray(symmetries, np.float64).reshape(-1, 4, 4)[:, :3, :3]
     return np.concatenate([np.eye(3)[None], listed])
+
+
+def grid_rotation_trained(options: PPNLossOptions, pose_loss: str) -> bool:
+    """Whether the loss gives the grid rotation output any weight (else its decoder is skipped).
+
+    False for the disentangled L_pose with w_R = 0 and no direct rotation term: the rotation part
+    then enters the total times 0, so the grid rotation decoder (block A) gets no gradient and the
+    method skips it in training (PPN.forward's `rotation`; the loss values are the same) and, with
+    the crop head giving the detections' rotation, in prediction (NMS then projects the boxes with
+    the identity rotation, where the untrained decoder gave a near-identity one).
+    """
+    return pose_loss == "coupled" or options.pose_weights[0] > 0 or options.rot_loss_weight > 0
 
 
 def sym_early_active(step: StepInfo, fraction: float) -> bool:
@@ -205,6 +218,12 @@ class PPNMethod:
             model = PPN(config, rotation_symmetries=symmetries)
         self.model = model.to(self.device)
         self._bare_model = self.model
+        # A PPN whose grid rotation has loss weight 0 skips its rotation decoder (grid_rotation_trained);
+        # frozen, it gets no gradient, no Adam update and is not one of DDP's parameters.
+        trained = grid_rotation_trained(options, self.settings.pose_loss)
+        self._skip_grid_rotation = isinstance(model, PPN) and not trained
+        if self._skip_grid_rotation:
+            model.rotation.requires_grad_(False)
         self._diameters = torch.tensor([c.diameter for c in self.objects.classes], dtype=torch.float32)
         self.loss_weights = PPNLossWeights()
         self.conf_threshold = float(self.settings.conf_threshold)
@@ -263,9 +282,9 @@ class PPNMethod:
         K = batch["K"].to(self.device)
         if self.crop:
             crops, classes, R_allo, weight = self._training_crops(images, K, batch)
-            outputs = self.model(images, crops=crops, crop_classes=classes)
+            outputs = self.model(images, crops=crops, crop_classes=classes, **self._rotation_kwargs(True))
         else:
-            outputs = self.model(images)
+            outputs = self.model(images, **self._rotation_kwargs(True))
         poses = decode_poses(outputs, K, self.input_size, self.stats.depth_ref, self.stats.focal_ref)
         points, symmetric = self._loss_points
         options = self.loss_options
@@ -285,6 +304,16 @@ class PPNMethod:
             terms["crop_rot"] = weight * self._crop_head.loss_from_logits(outputs["crop_logits"], classes, R_allo)
             terms["total"] = terms["total"] + terms["crop_rot"]
         return terms
+
+    def _rotation_kwargs(self, training: bool) -> dict[str, bool]:
+        """The model's `rotation=False` where its grid rotation decoder is skipped (grid_rotation_trained).
+
+        In training whenever its loss weight is 0; in prediction only when the crop head gives the
+        detections' rotation (a grid head's detections still read the grid rotation, trained or not).
+        """
+        if self._skip_grid_rotation and (training or self.crop):
+            return {"rotation": False}
+        return {}
 
     @property
     def _crop_head(self) -> Any:
@@ -358,7 +387,7 @@ class PPNMethod:
             images: (B, 3, N, N) at the input size. K: (B, 3, 3) of the input.
         """
         size = images.shape[-1]
-        out = self.model(images.to(self.device))
+        out = self.model(images.to(self.device), **self._rotation_kwargs(False))
         poses = decode_poses(out, K.to(self.device), size, self.stats.depth_ref, self.stats.focal_ref)
         poses = PPNPoses(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
         detections = detect(poses, K, self._corners, self.conf_threshold)

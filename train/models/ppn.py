@@ -194,6 +194,7 @@ class PPN(nn.Module):
         c, d, w = config.num_classes, config.embed_dim, config.decoder_width
         self.encoder = Darknet19Encoder(config.width, config.embed_dim)
         self._rotation_key, identity = ROTATIONS[config.rotation]
+        self._identity = identity
         self.rotation = _decoder(d, _POSE_DECODER, w, len(identity) * c)
         self.translation = _decoder(d, _POSE_DECODER, w, 3 * c)
         self.confidence = _decoder(d, _CONF_DECODER, w, c)
@@ -212,7 +213,11 @@ class PPN(nn.Module):
             self.crop_rotation = CropRotationHead(list(rotation_symmetries), size=config.crop_size)
 
     def forward(
-        self, images: torch.Tensor, crops: torch.Tensor | None = None, crop_classes: torch.Tensor | None = None
+        self,
+        images: torch.Tensor,
+        crops: torch.Tensor | None = None,
+        crop_classes: torch.Tensor | None = None,
+        rotation: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Raw per-cell, per-class outputs for a batch of images (and the crop head's, given crops).
 
@@ -222,6 +227,9 @@ class PPN(nn.Module):
                 class indices (train.crop_rotation.crop_instances); the result then also has
                 "crop_logits" (M, anchors). In the forward pass so that DistributedDataParallel
                 sees the crop head's parameters used.
+            rotation: False skips block A (the grid rotation decoder): its output is then the identity
+                rotation's raw value in every cell, a constant without gradient. For a training whose
+                loss gives the grid rotation weight 0 (train.methods.ppn), where running it is wasted.
 
         Returns:
             A dict with, for C classes and S = config.grid:
@@ -245,8 +253,13 @@ class PPN(nn.Module):
         features = self.encoder(images)
         b, c, s = images.shape[0], self.config.num_classes, self.config.grid
         translation = self.translation(features).view(b, c, 3, s, s)
+        if rotation:
+            raw_rotation = self.rotation(features).view(b, c, -1, s, s)
+        else:
+            identity = torch.tensor(self._identity, dtype=features.dtype, device=features.device)
+            raw_rotation = identity.view(1, 1, -1, 1, 1).expand(b, c, -1, s, s)
         out = {
-            self._rotation_key: self.rotation(features).view(b, c, -1, s, s),
+            self._rotation_key: raw_rotation,
             "offset": translation[:, :, :2],
             "depth": translation[:, :, 2],
             "conf": self.confidence(features).view(b, c, s, s),
