@@ -19,6 +19,10 @@ Instead of --data, `--online SCENE.yaml` renders the training samples while trai
 (train.data.OnlineStream; --online-renderer, --online-reuse R, --online-images N, --cache DIR;
 --workers N renderer processes); validation still reads --val shards.
 
+`python -m train` runs itself again once with OMP_WAIT_POLICY=PASSIVE when that is not set, so
+that OpenMP's threads sleep rather than spin while they wait (train.threads); --threads N sets
+torch's threads for training (recorded in RUN/run.json "threads").
+
 A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png) when it has
 --val. The BOP models folder is DATA/models for a dataset folder; with shard URLs give --models
 once when training: it is recorded in RUN/run.json, so `eval` and `show` find it (their
@@ -70,6 +74,16 @@ def _fraction(text: str) -> float:
         value = math.nan
     if not 0.0 <= value <= 1.0:
         raise argparse.ArgumentTypeError(f"expected a fraction of the planned steps in [0, 1], got {text!r}")
+    return value
+
+
+def _threads(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a thread count >= 1, got {text!r}")
     return value
 
 
@@ -250,6 +264,11 @@ def _parser() -> argparse.ArgumentParser:
                        f"(default {defaults.seed})")  # fmt: skip
         t.add_argument("--workers", type=int, default=defaults.num_workers,
                        help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
+        t.add_argument("--threads", type=_threads, default=None, metavar="N",
+                       help="torch's CPU threads for the training step (default: the cores this process may "
+                       "use, less one per --online renderer worker, at least 1; train.threads). OpenMP waits "
+                       "passively (OMP_WAIT_POLICY=PASSIVE, set by re-running the command once) unless "
+                       "OMP_WAIT_POLICY is already set")  # fmt: skip
         t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
         t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
         t.add_argument("--no-augment", action="store_true",
@@ -449,6 +468,11 @@ def main(argv: list[str] | None = None) -> int:
         parsers[args.command].error(conflict)  # argparse's usage line and exit status 2
     try:
         if args.command in METHODS:
+            from train.threads import apply_threads, default_threads
+
+            apply_threads(
+                default_threads(args.workers, args.online is not None) if args.threads is None else args.threads
+            )
             settings = dataclasses.replace(
                 defaults,
                 config=defaults.config if args.config is None else args.config,
@@ -523,4 +547,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from train.threads import reexec_with_passive_wait
+
+    reexec_with_passive_wait("train")  # before torch is imported (train.threads)
     sys.exit(main())

@@ -68,7 +68,15 @@ from synthgen.dataset.pipeline import exit_with_parent
 from synthgen.dataset.shards import ON_ERROR, SampleError, SkippedSamples, decode_sample, iter_shard
 from train.transforms import InputResize, OnlineAugment
 
-__all__ = ["OnlineSource", "OnlineStream", "ShardStream", "collate_samples", "make_loader", "sample_to_tensors"]
+__all__ = [
+    "OnlineSource",
+    "OnlineStream",
+    "ShardStream",
+    "collate_samples",
+    "make_loader",
+    "sample_to_tensors",
+    "single_threaded_worker",
+]
 
 
 def sample_to_tensors(
@@ -669,3 +677,16 @@ def _worker_started(worker_id: int) -> None:
     # A trainer stopped by a signal ends its workers itself; one killed outright (SIGKILL, out of
     # memory) would leave them rendering or reading as orphans: the kernel ends them with it.
     exit_with_parent()
+    single_threaded_worker()
+
+
+def single_threaded_worker() -> None:
+    """One thread for OpenCV and torch in this process: what a DataLoader worker runs at its start.
+
+    A worker decodes and augments one sample at a time beside the training step's threads
+    (train.threads); cv2's and torch's own pools there would only compete with them for the cores.
+    """
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)

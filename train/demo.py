@@ -39,11 +39,13 @@ def _train_and_evaluate(data: Path, run: Path, train_minutes: float) -> None:
     import torch
 
     from train.run_folder import TrainSettings
+    from train.threads import apply_threads, default_threads
     from train.workflow import train_and_evaluate
 
     settings = dataclasses.replace(
         TrainSettings(), config="tiny", epochs=400, max_minutes=train_minutes, batch_size=8, val_every=0
     )
+    apply_threads(default_threads(settings.num_workers, renders=False))
     device = "cuda" if torch.cuda.is_available() else "cpu"
     train_and_evaluate(str(data), str(data), run, settings, device)
 
@@ -174,4 +176,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from train.threads import reexec_with_passive_wait
+
+    reexec_with_passive_wait("train.demo")  # OpenMP waits passively: set before torch is imported (train.threads)
     sys.exit(main())
