@@ -622,6 +622,8 @@ def make_loader(
 ) -> DataLoader:
     """A DataLoader over `ShardStream(source, **kw)` (an OnlineSource: `OnlineStream`) batched with `collate_samples`.
 
+    With workers, this process's cv2 runs on one thread from here on, and so does each worker's
+    cv2 and torch (single_threaded_worker): the training step's threads have the cores.
     Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before each
     `iter(loader)`; an OnlineStream's are spawned processes); each prefetches `prefetch_factor`
     batches, and dies with the process that made the loader, also one killed outright
@@ -656,6 +658,10 @@ def make_loader(
     else:
         dataset = ShardStream(source, **kw)
     workers = num_workers > 0
+    if workers:
+        import cv2
+
+        cv2.setNumThreads(1)  # forked workers inherit it (single_threaded_worker); the trainer's cv2 is light
     # Online workers render: spawned, not forked, so a renderer never inherits the parent's CUDA
     # context (torch on the GPU) or a half-initialised renderer library; each starts clean.
     context = multiprocessing.get_context("spawn") if workers and isinstance(dataset, OnlineStream) else None
@@ -685,8 +691,12 @@ def single_threaded_worker() -> None:
 
     A worker decodes and augments one sample at a time beside the training step's threads
     (train.threads); cv2's and torch's own pools there would only compete with them for the cores.
+    cv2 is changed only where it is not at 1 already: in a forked worker whose parent had started
+    cv2's thread pool, cv2.setNumThreads hangs (it waits on the parent's pool threads, which the
+    child does not have), so make_loader sets the parent's to 1 before it forks.
     """
     import cv2
 
-    cv2.setNumThreads(1)
+    if cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
     torch.set_num_threads(1)
