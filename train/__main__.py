@@ -454,7 +454,15 @@ def _cuda() -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI (module docstring); returns the exit status (0, 2 on a usage error, 130 when interrupted)."""
+    """Run the CLI (module docstring); returns the exit status (0, 2 on a usage error, 130 when interrupted).
+
+    Called as a program (argv None: `python -m train`, `synthgen-train`) it first runs itself again
+    once with OMP_WAIT_POLICY=PASSIVE unless that is set (train.threads.reexec_with_passive_wait).
+    """
+    if argv is None:
+        from train.threads import reexec_with_passive_wait
+
+        reexec_with_passive_wait("train")  # before torch is imported
     parser = _parser()
     parsers = parser.command_parsers  # type: ignore[attr-defined]
     args = parser.parse_args(argv)
@@ -547,7 +555,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from train.threads import reexec_with_passive_wait
-
-    reexec_with_passive_wait("train")  # before torch is imported (train.threads)
     sys.exit(main())

@@ -157,7 +157,15 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of `python -m train.demo`; 0 on success, 2 on a user-fixable error, 130 on Ctrl-C."""
+    """Entry point of `python -m train.demo`; 0 on success, 2 on a user-fixable error, 130 on Ctrl-C.
+
+    Called as a program (argv None) it first runs itself again once with OMP_WAIT_POLICY=PASSIVE
+    unless that is set (train.threads.reexec_with_passive_wait), so OpenMP's threads sleep while waiting.
+    """
+    if argv is None:
+        from train.threads import reexec_with_passive_wait
+
+        reexec_with_passive_wait("train.demo")  # before torch is imported
     args = _parser().parse_args(argv)
     from synthgen.render.base import RenderError
     from synthgen.scene.config import ConfigError
@@ -176,7 +184,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from train.threads import reexec_with_passive_wait
-
-    reexec_with_passive_wait("train.demo")  # OpenMP waits passively: set before torch is imported (train.threads)
     sys.exit(main())

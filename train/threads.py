@@ -6,9 +6,10 @@ busy process (a loader worker, a renderer, another job) the spinning threads tak
 others need, and a step with 2 threads ran 4.8x slower than with 1 (BENCHMARKS.md, "Training step").
 `OMP_WAIT_POLICY=PASSIVE` makes them sleep at once. libgomp reads it when it is loaded (with torch),
 so it must be in the environment before the process imports torch: the CLI entry points
-(`python -m train`, `python -m train.demo`) run `reexec_with_passive_wait` first, which starts the
-same command again once with it set, unless the caller set OMP_WAIT_POLICY already (any value is
-kept: `OMP_WAIT_POLICY=ACTIVE python -m train ...` measures the spinning). Nothing here writes
+(`python -m train`, `synthgen-train`, `python -m train.demo`: their main() called without argv) run
+`reexec_with_passive_wait` first, which starts the same command again once with it set, unless
+the caller set OMP_WAIT_POLICY already (any value is kept: `OMP_WAIT_POLICY=ACTIVE python -m
+train ...` measures the spinning). Nothing here writes
 os.environ; the DataLoader workers inherit the variable from the process environment.
 
 The thread count is set explicitly (`apply_threads`): `default_threads` is the cores this process
@@ -71,8 +72,8 @@ def reexec_with_passive_wait(module: str, argv: Sequence[str] | None = None) -> 
     """Run `python -m module argv` again in this process with OMP_WAIT_POLICY=PASSIVE, unless it is set.
 
     Returns without doing anything when the environment has OMP_WAIT_POLICY (any value, so the
-    re-run happens once); otherwise it does not return (os.execve). Call it from a command's
-    `if __name__ == "__main__":` block, before anything imports torch.
+    re-run happens once); otherwise it does not return (os.execve). Call it where a command starts
+    as a program, before anything imports torch.
     """
     if WAIT_POLICY_ENV in os.environ:
         return
