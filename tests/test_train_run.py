@@ -127,6 +127,23 @@ def test_cli_trains_and_evaluates_writing_the_json_report(dataset, tmp_path, cap
     assert Image.open(sheet).size[0] == 3 * 320
 
 
+def test_run_json_records_the_threads_and_this_sessions_step_time_and_data_wait(dataset, tmp_path):
+    run = tmp_path / "run"
+    before = torch.get_num_threads()
+    try:
+        args = ["ppn", "--data", str(dataset), "--out", str(run), "--epochs", "2", "--batch-size", "4",
+                "--workers", "1", "--no-progress", "--threads", "1", "--val-every", "0"]  # fmt: skip
+        assert main(args) == 0
+    finally:
+        torch.set_num_threads(before)
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["threads"] == 1
+    timing = meta["step_timing"]
+    assert timing["steps"] == 2 * 3 - 1  # 12 images in batches of 4, two epochs; the first step left out
+    assert 0 < timing["seconds_per_step_median"] and 0 < timing["seconds_per_step_mean"]
+    assert 0 <= timing["data_wait_share"] <= 1
+
+
 def test_cli_names_a_missing_run_folder(tmp_path, capsys):
     assert main(["eval", "--run", str(tmp_path / "nope"), "--data", str(tmp_path)]) == 2
     assert "run.json: missing" in capsys.readouterr().err

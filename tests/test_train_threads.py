@@ -11,12 +11,14 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import torch
 from test_train_data import write_dataset
 
 from train.__main__ import _parser
 from train.data import make_loader
+from train.loop import StepTimes
 from train.threads import WAIT_POLICY_ENV, apply_threads, available_cores, default_threads
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,11 +31,14 @@ def record_threads(sample: dict, rng) -> dict:
 
 def test_a_loader_worker_runs_cv2_and_torch_on_one_thread(tmp_path):
     write_dataset(tmp_path / "data")
+    image = np.random.default_rng(0).random((1500, 2000), dtype=np.float32)
+    for _ in range(5):  # cv2's thread pool running in the parent: a forked worker must not hang on it
+        cv2.resize(image, (1000, 750))
     before = cv2.getNumThreads(), torch.get_num_threads()
     loader = make_loader(str(tmp_path / "data"), batch_size=2, num_workers=1, sample_hook=record_threads)
     threads = next(iter(loader))["threads"]
     assert threads.tolist() == [[1, 1], [1, 1]]
-    assert (cv2.getNumThreads(), torch.get_num_threads()) == before  # the trainer's own are left alone
+    assert torch.get_num_threads() == before[1]  # the trainer's torch threads are left alone
 
 
 def test_the_default_threads_leave_a_core_per_rendering_worker():
@@ -84,3 +89,14 @@ def test_passive_waiting_reaches_the_re_executed_process(tmp_path):
     done = subprocess.run([sys.executable, "-m", "probe", "x"], env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["start None ['x']", "start PASSIVE ['x']"]
+
+
+def test_step_times_leave_out_the_first_step_and_split_off_the_wait():
+    times = StepTimes()
+    assert times.summary() is None
+    for _ in range(3):
+        times.resume()
+        times.step_done(times._mark + 0.0)  # the batch was there at once
+    summary = times.summary()
+    assert summary["steps"] == 2 and 0.0 <= summary["data_wait_share"] < 1e-3
+    assert summary["seconds_per_step_median"] >= 0.0

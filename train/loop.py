@@ -22,6 +22,12 @@ full batches, the --max-minutes plan and the stop are rank 0's decisions, and ra
 writes run.json, the checkpoints and log.csv and validates while the others wait. A resume
 needs the same number of ranks (run.json "world_size"); all ranks load the same checkpoint.
 
+run.json records the process's torch threads ("threads", train.threads) and "step_timing", this
+session's steps after its first (worker start-up): "seconds_per_step_mean" and
+"seconds_per_step_median", from asking the loader for a batch to the end of the optimiser step
+(logging, checkpoints and validation left out), and "data_wait_share", the part of that time spent
+waiting for the batch; rewritten with every checkpoint.
+
 RUN/log.csv columns: kind ("train" or "val"), step, epoch, elapsed_s, images, loss (the total),
 then the method's log_fields (PPN: pose_mm, conf), lr, late, then the validation metrics
 (add_s_10pct, add_s_auc, add_auc, proj2d_5px, class_acc; percent).
@@ -70,7 +76,7 @@ from train.run_folder import (
 )
 from train.transforms import InputResize
 
-__all__ = ["VAL_FIELDS", "log_fields", "method_loader_kwargs", "sigterm_as_interrupt", "train_run"]
+__all__ = ["VAL_FIELDS", "StepTimes", "log_fields", "method_loader_kwargs", "sigterm_as_interrupt", "train_run"]
 
 TRAIN_HEAD = ("kind", "step", "epoch", "elapsed_s", "images", "loss")
 SCHEDULE_FIELDS = ("lr", "late")
@@ -230,6 +236,39 @@ def _lr_at(step: int, planned: int, settings: TrainSettings) -> float:
     progress = min(1.0, step / max(planned, 1))
     floor = settings.lr_final_fraction
     return settings.lr * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+class StepTimes:
+    """Wall time of each training step and the part of it spent waiting for its batch (module docstring)."""
+
+    def __init__(self) -> None:
+        self.steps: list[float] = []
+        self.waits: list[float] = []
+        self._mark = time.perf_counter()
+        self._first = True
+
+    def resume(self) -> None:
+        """From now on the next batch is being waited for (before asking the loader)."""
+        self._mark = time.perf_counter()
+
+    def step_done(self, arrived: float) -> None:
+        """A step whose batch arrived at `arrived` (time.perf_counter) ended now; the first one is left out."""
+        if self._first:
+            self._first = False
+            return
+        self.steps.append(time.perf_counter() - self._mark)
+        self.waits.append(arrived - self._mark)
+
+    def summary(self) -> dict[str, float | int] | None:
+        """run.json's "step_timing" (module docstring); None before two steps."""
+        if not self.steps:
+            return None
+        return {
+            "steps": len(self.steps),
+            "seconds_per_step_mean": float(np.mean(self.steps)),
+            "seconds_per_step_median": float(np.median(self.steps)),
+            "data_wait_share": float(sum(self.waits) / max(sum(self.steps), 1e-12)),
+        }
 
 
 @dataclass
@@ -432,6 +471,8 @@ def _train_run(
             log(started)
         state.planned_steps = settings.epochs * steps_per_epoch
     run.barrier()  # every rank has read the run folder before rank 0 writes to it
+    meta["threads"] = torch.get_num_threads()
+    meta.pop("step_timing", None)  # a resumed run's is this session's
     fields = log_fields(net)
     log_path = out / "log.csv"
     if run.is_main:
@@ -450,11 +491,16 @@ def _train_run(
     start = time.monotonic() - state.elapsed_s
     window: list[dict[str, float]] = list(ckpt.get("log_window", []))
     interrupted = False
+    times = StepTimes()
 
     def save(path: Path = last_path) -> None:
         state.elapsed_s = time.monotonic() - start
         if not run.is_main:
             return
+        timing = times.summary()
+        if timing is not None:
+            meta["step_timing"] = timing
+            write_run_json(out, meta)
         trace.saved(state.step, path)
         save_checkpoint(
             path,
@@ -503,10 +549,13 @@ def _train_run(
                 # them by index arithmetic, without rendering them (seen counts them either way).
                 skip = loader.dataset.skip_batches(state.batch_in_epoch, settings.batch_size, loader.num_workers)
                 seen = state.batch_in_epoch - skip
+                times.resume()
                 for batch in batches_on_every_rank(loader, run):
+                    arrived = time.perf_counter()
                     seen += 1
                     if skip:
                         skip -= 1
+                        times.resume()
                         continue
                     if state.step >= state.planned_steps:
                         break
@@ -523,6 +572,7 @@ def _train_run(
                     optimiser.zero_grad(set_to_none=True)
                     terms["total"].backward()
                     optimiser.step()
+                    times.step_done(arrived)
                     state.step += 1
                     state.batch_in_epoch += 1
                     bar.update(1)
@@ -565,6 +615,7 @@ def _train_run(
                     if budget_s is not None and run.any_rank(time.monotonic() - start > budget_s):
                         log(f"--max-minutes {settings.max_minutes} reached at step {state.step}")
                         raise _Stop
+                    times.resume()
                 else:
                     if not seen:
                         raise RunError(
