@@ -422,3 +422,25 @@ def test_a_crop_head_run_with_a_zero_weight_grid_rotation_predicts_without_runni
         prediction = method.predict(one_cube_batch(64)["image"], one_cube_batch(64)["K"])
         assert bool(calls) == runs, (cfg.rotation_head, options)
         assert prediction.raw.R.shape[-2:] == (3, 3)
+
+
+def test_on_the_cpu_the_network_runs_channels_last_with_the_loss_of_the_standard_layout(monkeypatch):
+    import train.methods.ppn as ppn_method
+
+    config = dataclasses.replace(ppn_config("tiny", 1), input_size=64)
+    batch = one_cube_batch(64)
+    torch.manual_seed(0)
+    nhwc = PPNMethod(config, context(), PPN(config))
+    monkeypatch.setattr(ppn_method, "CPU_CHANNELS_LAST", False)
+    nchw = PPNMethod(config, context(), PPN(config))
+    nchw.model.load_state_dict(nhwc.model.state_dict())
+    weight = nhwc.model.encoder.state_dict()[next(k for k, v in nhwc.model.encoder.state_dict().items() if v.ndim == 4)]
+    assert weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
+    a, _ = _step_grads(nhwc, batch)
+    b, _ = _step_grads(nchw, batch)
+    for key in a:  # a layout change alone: the same loss up to float rounding
+        torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
+    prediction = nhwc.predict(batch["image"], batch["K"])
+    torch.testing.assert_close(
+        prediction.raw.conf, nchw.predict(batch["image"], batch["K"]).raw.conf, rtol=1e-4, atol=1e-5
+    )

@@ -72,6 +72,10 @@ OPTION_KEYS = (
 )
 CROP_JITTER = 0.15  # training crops: centre moved by up to 15% of the side, side scaled by up to +-15%
 MIN_CROP_VISIB = 0.1  # training crops: instances less visible than this are left out
+# On a CPU the network and its input are in channels_last (NHWC): about 0.8x of the step time on
+# AVX2 (BENCHMARKS.md, "Training step"); a pure layout change, the floats differ in the last bits.
+# The GPU path is as it was. bench/train_step.py turns it off to measure against.
+CPU_CHANNELS_LAST = True
 # A new run's crop head keeps the base learning rate (PPNConfig.crop_schedule); a stored
 # method_config without the key is a run from before it, on the run's schedule ("run").
 NEW_RUN_CROP_SCHEDULE = "constant"
@@ -217,6 +221,9 @@ class PPNMethod:
             symmetries = [_with_identity(c.symmetries) for c in self.objects.classes] if self.crop else None
             model = PPN(config, rotation_symmetries=symmetries)
         self.model = model.to(self.device)
+        self.channels_last = CPU_CHANNELS_LAST and self.device.type == "cpu" and isinstance(model, PPN)
+        if self.channels_last:
+            self.model.to(memory_format=torch.channels_last)
         self._bare_model = self.model
         # A PPN whose grid rotation has loss weight 0 skips its rotation decoder (grid_rotation_trained);
         # frozen, it gets no gradient, no Adam update and is not one of DDP's parameters.
@@ -278,7 +285,7 @@ class PPNMethod:
         The crop head runs inside the model's forward (PPN.forward's crops), so under
         DistributedDataParallel its gradients are reduced with the rest.
         """
-        images = batch["image"].to(self.device, non_blocking=True)
+        images = self._layout(batch["image"].to(self.device, non_blocking=True))
         K = batch["K"].to(self.device)
         if self.crop:
             crops, classes, R_allo, weight = self._training_crops(images, K, batch)
@@ -304,6 +311,10 @@ class PPNMethod:
             terms["crop_rot"] = weight * self._crop_head.loss_from_logits(outputs["crop_logits"], classes, R_allo)
             terms["total"] = terms["total"] + terms["crop_rot"]
         return terms
+
+    def _layout(self, images: torch.Tensor) -> torch.Tensor:
+        """The network input in the model's memory layout (CPU_CHANNELS_LAST)."""
+        return images.contiguous(memory_format=torch.channels_last) if self.channels_last else images
 
     def _rotation_kwargs(self, training: bool) -> dict[str, bool]:
         """The model's `rotation=False` where its grid rotation decoder is skipped (grid_rotation_trained).
@@ -387,7 +398,7 @@ class PPNMethod:
             images: (B, 3, N, N) at the input size. K: (B, 3, 3) of the input.
         """
         size = images.shape[-1]
-        out = self.model(images.to(self.device), **self._rotation_kwargs(False))
+        out = self.model(self._layout(images.to(self.device)), **self._rotation_kwargs(False))
         poses = decode_poses(out, K.to(self.device), size, self.stats.depth_ref, self.stats.focal_ref)
         poses = PPNPoses(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
         detections = detect(poses, K, self._corners, self.conf_threshold)
