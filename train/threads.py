@@ -3,7 +3,8 @@
 On a CPU, torch's intra-op threads are OpenMP threads (libgomp). With the default wait policy a
 thread that finishes its share spins for a while before it sleeps; on 2 cores shared with another
 busy process (a loader worker, a renderer, another job) the spinning threads take the cores the
-others need, and a step with 2 threads ran 4.8x slower than with 1 (BENCHMARKS.md, "Training step").
+others need: beside another job, a training step with 2 threads took 6.5x as long with the
+default waiting as with passive waiting (BENCHMARKS.md, "Training step").
 `OMP_WAIT_POLICY=PASSIVE` makes them sleep at once. libgomp reads it when it is loaded (with torch),
 so it must be in the environment before the process imports torch: the CLI entry points
 (`python -m train`, `synthgen-train`, `python -m train.demo`: their main() called without argv) run
