@@ -39,11 +39,13 @@ def _train_and_evaluate(data: Path, run: Path, train_minutes: float) -> None:
     import torch
 
     from train.run_folder import TrainSettings
+    from train.threads import apply_threads, default_threads
     from train.workflow import train_and_evaluate
 
     settings = dataclasses.replace(
         TrainSettings(), config="tiny", epochs=400, max_minutes=train_minutes, batch_size=8, val_every=0
     )
+    apply_threads(default_threads(settings.num_workers, renders=False))
     device = "cuda" if torch.cuda.is_available() else "cpu"
     train_and_evaluate(str(data), str(data), run, settings, device)
 
@@ -155,7 +157,15 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of `python -m train.demo`; 0 on success, 2 on a user-fixable error, 130 on Ctrl-C."""
+    """Entry point of `python -m train.demo`; 0 on success, 2 on a user-fixable error, 130 on Ctrl-C.
+
+    Called as a program (argv None) it first runs itself again once with OMP_WAIT_POLICY=PASSIVE
+    unless that is set (train.threads.reexec_with_passive_wait), so OpenMP's threads sleep while waiting.
+    """
+    if argv is None:
+        from train.threads import reexec_with_passive_wait
+
+        reexec_with_passive_wait("train.demo")  # before torch is imported
     args = _parser().parse_args(argv)
     from synthgen.render.base import RenderError
     from synthgen.scene.config import ConfigError

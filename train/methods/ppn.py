@@ -55,6 +55,7 @@ __all__ = [
     "box_corners",
     "class_symmetry_rotations",
     "config_changes",
+    "grid_rotation_trained",
     "predicted_classes_at_centres",
     "split_config",
     "sym_early_active",
@@ -71,6 +72,10 @@ OPTION_KEYS = (
 )
 CROP_JITTER = 0.15  # training crops: centre moved by up to 15% of the side, side scaled by up to +-15%
 MIN_CROP_VISIB = 0.1  # training crops: instances less visible than this are left out
+# On a CPU the network and its input are in channels_last (NHWC): about 0.8x of the step time on
+# AVX2 (BENCHMARKS.md, "Training step"); a pure layout change, the floats differ in the last bits.
+# The GPU path is as it was. bench/train_step.py turns it off to measure against.
+CPU_CHANNELS_LAST = True
 # A new run's crop head keeps the base learning rate (PPNConfig.crop_schedule); a stored
 # method_config without the key is a run from before it, on the run's schedule ("run").
 NEW_RUN_CROP_SCHEDULE = "constant"
@@ -115,6 +120,18 @@ def _with_identity(symmetries: np.ndarray) -> np.ndarray:
     """(1 + S, 3, 3): the identity, then the rotation parts of (S, 4, 4) model-frame symmetries."""
     listed = np.asarray(symmetries, np.float64).reshape(-1, 4, 4)[:, :3, :3]
     return np.concatenate([np.eye(3)[None], listed])
+
+
+def grid_rotation_trained(options: PPNLossOptions, pose_loss: str) -> bool:
+    """Whether the loss gives the grid rotation output any weight (else its decoder is skipped).
+
+    False for the disentangled L_pose with w_R = 0 and no direct rotation term: the rotation part
+    then enters the total times 0, so the grid rotation decoder (block A) gets no gradient and the
+    method skips it in training (PPN.forward's `rotation`; the loss values are the same) and, with
+    the crop head giving the detections' rotation, in prediction (NMS then projects the boxes with
+    the identity rotation, where the untrained decoder gave a near-identity one).
+    """
+    return pose_loss == "coupled" or options.pose_weights[0] > 0 or options.rot_loss_weight > 0
 
 
 def sym_early_active(step: StepInfo, fraction: float) -> bool:
@@ -204,7 +221,16 @@ class PPNMethod:
             symmetries = [_with_identity(c.symmetries) for c in self.objects.classes] if self.crop else None
             model = PPN(config, rotation_symmetries=symmetries)
         self.model = model.to(self.device)
+        self.channels_last = CPU_CHANNELS_LAST and self.device.type == "cpu" and isinstance(model, PPN)
+        if self.channels_last:
+            self.model.to(memory_format=torch.channels_last)
         self._bare_model = self.model
+        # A PPN whose grid rotation has loss weight 0 skips its rotation decoder (grid_rotation_trained);
+        # frozen, it gets no gradient, no Adam update and is not one of DDP's parameters.
+        trained = grid_rotation_trained(options, self.settings.pose_loss)
+        self._skip_grid_rotation = isinstance(model, PPN) and not trained
+        if self._skip_grid_rotation:
+            model.rotation.requires_grad_(False)
         self._diameters = torch.tensor([c.diameter for c in self.objects.classes], dtype=torch.float32)
         self.loss_weights = PPNLossWeights()
         self.conf_threshold = float(self.settings.conf_threshold)
@@ -259,13 +285,13 @@ class PPNMethod:
         The crop head runs inside the model's forward (PPN.forward's crops), so under
         DistributedDataParallel its gradients are reduced with the rest.
         """
-        images = batch["image"].to(self.device, non_blocking=True)
+        images = self._layout(batch["image"].to(self.device, non_blocking=True))
         K = batch["K"].to(self.device)
         if self.crop:
             crops, classes, R_allo, weight = self._training_crops(images, K, batch)
-            outputs = self.model(images, crops=crops, crop_classes=classes)
+            outputs = self.model(images, crops=crops, crop_classes=classes, **self._rotation_kwargs(True))
         else:
-            outputs = self.model(images)
+            outputs = self.model(images, **self._rotation_kwargs(True))
         poses = decode_poses(outputs, K, self.input_size, self.stats.depth_ref, self.stats.focal_ref)
         points, symmetric = self._loss_points
         options = self.loss_options
@@ -285,6 +311,20 @@ class PPNMethod:
             terms["crop_rot"] = weight * self._crop_head.loss_from_logits(outputs["crop_logits"], classes, R_allo)
             terms["total"] = terms["total"] + terms["crop_rot"]
         return terms
+
+    def _layout(self, images: torch.Tensor) -> torch.Tensor:
+        """The network input in the model's memory layout (CPU_CHANNELS_LAST)."""
+        return images.contiguous(memory_format=torch.channels_last) if self.channels_last else images
+
+    def _rotation_kwargs(self, training: bool) -> dict[str, bool]:
+        """The model's `rotation=False` where its grid rotation decoder is skipped (grid_rotation_trained).
+
+        In training whenever its loss weight is 0; in prediction only when the crop head gives the
+        detections' rotation (a grid head's detections still read the grid rotation, trained or not).
+        """
+        if self._skip_grid_rotation and (training or self.crop):
+            return {"rotation": False}
+        return {}
 
     @property
     def _crop_head(self) -> Any:
@@ -358,7 +398,7 @@ class PPNMethod:
             images: (B, 3, N, N) at the input size. K: (B, 3, 3) of the input.
         """
         size = images.shape[-1]
-        out = self.model(images.to(self.device))
+        out = self.model(self._layout(images.to(self.device)), **self._rotation_kwargs(False))
         poses = decode_poses(out, K.to(self.device), size, self.stats.depth_ref, self.stats.focal_ref)
         poses = PPNPoses(*(v.float().cpu() for v in (poses.conf, poses.R, poses.t, poses.centre)))
         detections = detect(poses, K, self._corners, self.conf_threshold)
