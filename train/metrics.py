@@ -568,6 +568,11 @@ def _report_csv_rows(report: Mapping[str, Any]) -> list[Mapping[str, Any]]:
     return [*report["per_class"], report["overall"]["class_mean"], report["overall"]["pooled"]]
 
 
+def _csv_cells(row: Mapping[str, Any], fields: Sequence[str]) -> dict[str, Any]:
+    """A report row's CSV cells for `fields`: missing values (None) as empty cells."""
+    return {k: ("" if row.get(k) is None else row[k]) for k in fields}
+
+
 def write_report(report: Mapping[str, Any], json_path: str | Path, csv_path: str | Path) -> None:
     """Write a :func:`build_report` result as JSON (the whole dict) and CSV (one row per class, MEAN, ALL;
     the pose and the rotation columns).
@@ -584,7 +589,7 @@ def write_report(report: Mapping[str, Any], json_path: str | Path, csv_path: str
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
         for row in _report_csv_rows(report):
-            writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in fields})
+            writer.writerow(_csv_cells(row, fields))
 
 
 def write_iteration_reports(
@@ -621,5 +626,5 @@ def write_iteration_reports(
         writer.writeheader()
         for k, report in enumerate(reports):
             for row in _report_csv_rows(report):
-                writer.writerow({"iteration": k, **{c: ("" if row.get(c) is None else row[c]) for c in fields[1:]}})
+                writer.writerow({"iteration": k, **_csv_cells(row, fields[1:])})
     return document
