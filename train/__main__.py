@@ -192,6 +192,20 @@ def _marn_options(args: argparse.Namespace) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def default_size(command: str, device: str) -> str:
+    """The network size a new run gets without --size: for ppn the two-stage "cpu" on a CPU and the
+    paper's "full" on a GPU; for marn and e2e TrainSettings' default ("tiny")."""
+    from train.run_folder import TrainSettings
+
+    if command == "ppn":
+        return "cpu" if str(device).startswith("cpu") else "full"
+    return TrainSettings().config
+
+
+def _default_size_text(command: str) -> str:
+    return "cpu without a GPU, full on one" if command == "ppn" else default_size(command, "cpu")
+
+
 def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "input_size": args.input_size,
@@ -245,8 +259,8 @@ def _parser() -> argparse.ArgumentParser:
                        "`synthgen check` passes (partial shards are dropped when a worker stops)")  # fmt: skip
         t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
         t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
-        t.add_argument("--config", choices=spec.configs, default=None,
-                       help=f"network size (default {defaults.config}"
+        t.add_argument("--size", "--config", dest="config", choices=spec.configs, default=None,
+                       help=f"network size (default {_default_size_text(spec.name)}"
                        + ("; not used with both --from-ppn and --from-marn, whose runs give both parts' configs)"
                           if spec.name == "e2e" else ")"))  # fmt: skip
         t.add_argument("--epochs", type=int, default=defaults.epochs,
@@ -483,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             settings = dataclasses.replace(
                 defaults,
-                config=defaults.config if args.config is None else args.config,
+                config=default_size(args.command, args.device) if args.config is None else args.config,
                 epochs=args.epochs,
                 max_minutes=args.max_minutes,
                 batch_size=args.batch_size,

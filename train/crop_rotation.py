@@ -36,6 +36,7 @@ __all__ = [
     "CropRotationHead",
     "CropRotationNet",
     "allocentric_to_egocentric",
+    "crop_around",
     "crop_instances",
     "egocentric_to_allocentric",
     "ray_rotation",
@@ -107,7 +108,6 @@ def crop_instances(
         crops (B, 3, size, size) float in [0, 1], and R_ray (B, 3, 3) of each crop's (jittered) centre.
     """
     B = len(image_index)
-    H, W = images.shape[-2:]
     z = t[:, 2].clamp_min(1e-3)
     uvw = (K @ t.unsqueeze(-1)).squeeze(-1)
     uv = uvw[:, :2] / z[:, None]
@@ -118,17 +118,37 @@ def crop_instances(
         r = torch.rand(B, 3, generator=generator, dtype=t.dtype, device=t.device) * 2 - 1
         uv = uv + jitter * side_m[:, None] * torch.stack([K[:, 0, 0], K[:, 1, 1]], dim=1) * r[:, :2]
         side_m = side_m * (1 + jitter * r[:, 2])
+    return crop_around(images, image_index, K, uv, side_m, size)
+
+
+def crop_around(
+    images: torch.Tensor, image_index: torch.Tensor, K: torch.Tensor, uv: torch.Tensor, side: torch.Tensor, size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Square crops centred on pixels uv, and the ray rotation of each centre.
+
+    Args:
+        images: (N, 3, H, W) uint8 (0..255) or float (0..1). image_index: (B,) the image of each crop.
+        K: (B, 3, 3) intrinsics. uv: (B, 2) crop centres, pixels.
+        side: (B,) the side in normalised camera units (pixels / focal length), so that the crop is
+            square in the scene also where f_x != f_y (a resized input).
+        size: the crop side in pixels.
+
+    Returns:
+        crops (B, 3, size, size) float in [0, 1] (outside the image: black), R_ray (B, 3, 3).
+    """
+    B = len(image_index)
+    H, W = images.shape[-2:]
     # affine grid: output (-1..1) -> input normalised coordinates around uv, half-width side / 2
-    theta = torch.zeros(B, 2, 3, dtype=t.dtype, device=t.device)
-    theta[:, 0, 0] = side_m * K[:, 0, 0] / W
-    theta[:, 1, 1] = side_m * K[:, 1, 1] / H
+    theta = torch.zeros(B, 2, 3, dtype=uv.dtype, device=uv.device)
+    theta[:, 0, 0] = side * K[:, 0, 0] / W
+    theta[:, 1, 1] = side * K[:, 1, 1] / H
     theta[:, 0, 2] = (2 * uv[:, 0] + 1) / W - 1
     theta[:, 1, 2] = (2 * uv[:, 1] + 1) / H - 1
     src = images[image_index]
     src = src.float() / 255.0 if src.dtype == torch.uint8 else src.float()
     grid = F.affine_grid(theta.float(), [B, 3, size, size], align_corners=False)
     crops = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    return crops, ray_rotation(K.to(t.dtype), uv)
+    return crops, ray_rotation(K.to(uv.dtype), uv)
 
 
 class _Block(nn.Module):

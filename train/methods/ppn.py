@@ -42,6 +42,7 @@ import torch
 
 from train.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.decode import PPNPoses, decode_poses, detect
+from train.methods import two_stage
 from train.losses import PPNLossOptions, PPNLossWeights, class_loss_points, ppn_loss
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo, changed_options
 from train.models.ppn import PPN, PPN_CONFIGS, PPNConfig, ppn_config
@@ -70,6 +71,18 @@ OPTION_KEYS = (
     "crop_schedule",
     *(f.name for f in dataclasses.fields(PPNLossOptions)),
 )
+TWO_STAGE_SIZE = "cpu"  # the --size of the two-stage PPN (train.methods.two_stage), the default without a GPU
+# The grid PPN's options as `python -m train ppn` leaves them (crop_size, always filled in, is not one of
+# them); the size "cpu" refuses any other value.
+GRID_OPTION_DEFAULTS = {
+    "input_size": None,
+    "rotation": "quat",
+    "rot_loss_weight": 0.0,
+    "pose_weights": [1.0, 1.0],
+    "sym_early": 0.0,
+    "rotation_head": "grid",
+    "crop_schedule": None,
+}
 CROP_JITTER = 0.15  # training crops: centre moved by up to 15% of the side, side scaled by up to +-15%
 MIN_CROP_VISIB = 0.1  # training crops: instances less visible than this are left out
 # On a CPU the network and its input are in channels_last (NHWC): about 0.8x of the step time on
@@ -424,13 +437,19 @@ class PPNMethod:
 def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
     """The named size's config with the settings' `method_options` (module docstring) applied.
 
+    The size "cpu" is the two-stage PPN (train.methods.two_stage), which takes none of the options.
+
     Raises:
-        ValueError: an option key not in OPTION_KEYS, or a bad value.
+        ValueError: an option key not in OPTION_KEYS, or a bad value; an option of the grid PPN with
+            the size "cpu".
     """
     options = dict(getattr(settings, "method_options", None) or {})
     unknown = sorted(set(options) - set(OPTION_KEYS))
     if unknown:
         raise ValueError(f"PPN options: unknown {unknown}; known: {list(OPTION_KEYS)}")
+    if settings.config == TWO_STAGE_SIZE:
+        _refuse_grid_options(options)
+        return two_stage.new_config(settings, num_classes)
     if options.get("input_size") is None:
         options.pop("input_size", None)
     if options.get("crop_schedule") is None:  # a new run's default; stored configs without it: "run"
@@ -439,11 +458,35 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
     return _config_dict(*split_config(config))
 
 
+def _refuse_grid_options(options: Mapping[str, Any]) -> None:
+    """ValueError naming the grid PPN's options that were set to other than the CLI's defaults."""
+    changed = sorted(k for k, v in options.items() if k in GRID_OPTION_DEFAULTS and _plain(v) != GRID_OPTION_DEFAULTS[k])
+    if changed:
+        flags = ", ".join("--" + k.replace("_", "-") for k in changed)
+        raise ValueError(
+            f"{flags}: options of the grid PPN (--size tiny or full); the size {TWO_STAGE_SIZE!r} is the two-stage "
+            "PPN, which has none of them"
+        )
+
+
+def _plain(value: Any) -> Any:
+    return [float(v) for v in value] if isinstance(value, list | tuple) else value
+
+
+def is_two_stage(config: Mapping[str, Any]) -> bool:
+    """Whether a stored method_config is the two-stage PPN's (train.models.two_stage)."""
+    return config.get("design") == "two_stage"
+
+
 def _input_size(config: Mapping[str, Any]) -> int:
+    if is_two_stage(config):
+        return two_stage.read_config(config).input_size
     return split_config(config)[0].input_size
 
 
-def _build(config: Mapping[str, Any], context: MethodContext) -> PPNMethod:
+def _build(config: Mapping[str, Any], context: MethodContext) -> Any:
+    if is_two_stage(config):
+        return two_stage.TwoStageMethod(two_stage.read_config(config), context)
     arch, options = split_config(config)
     return PPNMethod(arch, context, options=options)
 
@@ -451,7 +494,7 @@ def _build(config: Mapping[str, Any], context: MethodContext) -> PPNMethod:
 SPEC = MethodSpec(
     name="ppn",
     summary="train (or resume) a Pose Proposal Network",
-    configs=tuple(PPN_CONFIGS),
+    configs=(TWO_STAGE_SIZE, *PPN_CONFIGS),
     new_config=_new_config,
     input_size=_input_size,
     build=_build,
