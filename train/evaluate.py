@@ -6,6 +6,13 @@ increasing distance between the projected centres, each detection used once; an 
 without a detection is a failure in every metric (error = inf). Errors are measured in the image
 as stored (2D-Proj in its pixels, with its K), not at the network's input size.
 
+Detection rates (train.matching.detected_flags; the report's detected_pct and detected_any_class_pct):
+per instance, ``detected`` says its matched detection's projected centre lies within half the
+instance's apparent size of its own projected centre, distance <= 0.5 * sqrt(fx * fy) * diameter / t_z
+pixels, in the network input's K (the matching's); a match farther away keeps its pose errors but is
+not a detection. ``detected_any_class`` applies the same gate to the same greedy matching with the
+classes ignored (each detection used once): whether the method found something there at all.
+
 Classification accuracy (several classes only): the class the method predicts at the instance
 (train.methods.base.Method.predicted_classes; PPN: the class with the highest confidence at the
 instance's centre cell). The same prediction fills the confusion matrix (train.confusion; written as
@@ -56,7 +63,7 @@ from synthgen.dataset.bop_io import pose_to_bop
 from train import metrics
 from train.data import make_loader
 from train.decode import Detection
-from train.matching import batch_instances, match_detections, matched_estimates
+from train.matching import batch_instances, detected_flags, match_detections, matched_estimates
 from train.methods.base import Method
 from train.objects import ObjectSet
 from train.pose_stats import PoseStatistics, pose_statistics
@@ -118,6 +125,7 @@ def instance_records(
     estimates: Sequence[tuple[np.ndarray, np.ndarray] | None],
     predicted_classes: Sequence[int | None] | None = None,
     key: str = "",
+    detected: tuple[Sequence[bool], Sequence[bool]] | None = None,
 ) -> list[dict[str, Any]]:
     """train.metrics.build_report records for one image's instances.
 
@@ -129,12 +137,15 @@ def instance_records(
         predicted_classes: optional predicted class index per instance (classification accuracy,
             the confusion matrix).
         key: the sample key, kept in the record.
+        detected: optional (detected, detected_any_class) per instance, as
+            train.matching.detected_flags gives them (module docstring); None: the fields are absent.
 
     Returns:
         One dict per instance: key, obj_id, class_name, symmetric, diameter; add_m, adds_m, proj2d_px,
         t_err_m, z_err_m, rot_err_deg, rotation_error_deg, rotation_error_sym_deg (None when undetected);
         face_correct for a cube-like class (None when undetected); with several classes and
-        `predicted_classes`, class_correct and predicted_class (the predicted class's name, or None).
+        `predicted_classes`, class_correct and predicted_class (the predicted class's name, or None);
+        with `detected`, detected and detected_any_class (bool).
     """
     records = []
     for i, (obj_id, (R_gt, t_gt)) in enumerate(zip(gt_obj_ids, gt_poses, strict=True)):
@@ -161,6 +172,8 @@ def instance_records(
             pred = predicted_classes[i]
             rec["class_correct"] = pred is not None and pred == objects.index_of(int(obj_id))
             rec["predicted_class"] = None if pred is None else objects.classes[int(pred)].name
+        if detected is not None:
+            rec["detected"], rec["detected_any_class"] = bool(detected[0][i]), bool(detected[1][i])
         records.append(rec)
     return records
 
@@ -262,6 +275,8 @@ def evaluate_model(
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Records of a method (and of the mean-pose baseline) over a loader of resized samples.
 
+    The model's records carry detected and detected_any_class (module docstring); the baseline's do not.
+
     Args:
         method: a train.methods.base.Method with its model in eval mode (its predict and
             predicted_classes are used; its detection threshold is its own).
@@ -300,11 +315,14 @@ def evaluate_model(
             classes = [objects.index_of(i) for i in ids]
             translations = [t for _, t in gt]
             K_input = batch["K"][b]
-            estimates = matched_estimates(classes, translations, prediction.detections[b], K_input.double().numpy())
+            K_np = K_input.double().numpy()
+            estimates = matched_estimates(classes, translations, prediction.detections[b], K_np)
+            diameters = [objects.classes[k].diameter for k in classes]
+            flags = detected_flags(classes, translations, diameters, prediction.detections[b], K_np)
             predicted = method.predicted_classes(prediction, b, K_input, translations)
             Ks = K_source[b].double().numpy()
             key = batch["key"][b]
-            records += instance_records(objects, Ks, ids, gt, estimates, predicted, key)
+            records += instance_records(objects, Ks, ids, gt, estimates, predicted, key, flags)
             if baseline:
                 base_records += instance_records(objects, Ks, ids, gt, [base.estimate(i) for i in ids], None, key)
         if max_images is not None and seen >= max_images:
@@ -403,11 +421,12 @@ def evaluate_run(
 
 RECORD_FIELDS = ("key", "class_name", "symmetric", "diameter", "add_m", "adds_m", "proj2d_px", "t_err_m", "z_err_m",
                  "rot_err_deg", "class_correct", "obj_id", "rotation_error_deg", "rotation_error_sym_deg",
-                 "face_correct", "predicted_class")  # fmt: skip
+                 "face_correct", "predicted_class", "detected", "detected_any_class")  # fmt: skip
 
 
 def write_records(records: Sequence[dict[str, Any]], path: str | Path) -> None:
-    """Per-instance records as CSV (errors in metres, pixels, degrees; empty = not detected), atomically."""
+    """Per-instance records as CSV, atomically: errors in metres, pixels, degrees (empty = no matched
+    detection); detected, detected_any_class the radius-gated flags (module docstring; empty when absent)."""
     with atomic_open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=RECORD_FIELDS, extrasaction="ignore")
         writer.writeheader()
