@@ -1,4 +1,4 @@
-"""6D pose metrics and the per-class / overall report (ADD, ADD-S, ADD(-S) AUC, 2D-Proj, accuracy, rotation).
+"""6D pose metrics and the per-class / overall report (ADD(-S), its AUC, 2D-Proj, detected, accuracy, rotation).
 
 Conventions: a pose (R, t) maps model to camera coordinates, ``x_cam = R @ x + t``; R is (3, 3) float,
 t is (3,) float in metres; model points are (M, 3) float in metres; K is the (3, 3) OpenCV pinhole
@@ -8,7 +8,9 @@ Definitions follow bop_toolkit ``bop_toolkit_lib/pose_error.py`` (``add``, ``adi
 YCB-Video toolbox (``evaluate_poses_keyframe.m``, ``VOCap``) for the AUC, as used in the method's
 chapter 3 (section 3.4.2, Tables 3.9 and 3.10). The rotation diagnostics of the report (geodesic
 errors, true and modulo the class's rotation symmetries, the die's face toward the camera) are ours,
-computed per instance by train.evaluate with train.symmetry; the confusion matrix is train.confusion's.
+computed per instance by train.evaluate with train.symmetry; the confusion matrix is train.confusion's; the
+detection rates count the instances train.matching.detected_flags marks detected (within half their apparent
+size, by their own class and by any class).
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ REPORT_COLUMNS: tuple[tuple[str, str], ...] = (
     ("add_s_auc", "ADD(-S) AUC"),
     ("add_auc", "ADD AUC"),
     ("proj2d_5px", "2D-Proj"),
+    ("detected_pct", "Detected"),
+    ("detected_any_class_pct", "Det(any)"),
     ("class_acc", "Accuracy"),
 )
 
@@ -377,6 +381,12 @@ def _error(rec: Mapping[str, Any], key: str) -> float:
     return math.inf if v is None else float(v)
 
 
+def _percent_true(recs: list[Mapping[str, Any]], key: str) -> float | None:
+    """Percent of the records whose boolean `key` is true, over those that have it; None when none has it."""
+    vals = [bool(r[key]) for r in recs if r.get(key) is not None]
+    return 100.0 * float(np.mean(vals)) if vals else None
+
+
 def _metrics_row(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
     sym = np.array([bool(r["symmetric"]) for r in recs])
     add_e = np.array([_error(r, "add_m") for r in recs])
@@ -384,7 +394,6 @@ def _metrics_row(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
     addx = np.where(sym, adds_e, add_e)  # ADD(-S)
     diam = np.array([float(r["diameter"]) for r in recs])
     proj = np.array([_error(r, "proj2d_px") for r in recs])
-    cls = [bool(r["class_correct"]) for r in recs if r.get("class_correct") is not None]
     return {
         "n": len(recs),
         "add_s_10pct": 100.0 * float(np.mean(correct_add(addx, diam))),
@@ -392,7 +401,9 @@ def _metrics_row(recs: list[Mapping[str, Any]]) -> dict[str, Any]:
         "add_s_auc": 100.0 * auc_ycb(addx),
         "add_auc": 100.0 * auc_ycb(add_e),
         "proj2d_5px": 100.0 * float(np.mean(correct_proj2d(proj))),
-        "class_acc": 100.0 * float(np.mean(cls)) if cls else None,
+        "detected_pct": _percent_true(recs, "detected"),
+        "detected_any_class_pct": _percent_true(recs, "detected_any_class"),
+        "class_acc": _percent_true(recs, "class_correct"),
     }
 
 
@@ -418,10 +429,13 @@ def build_report(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Per-class and overall pose tables from per-instance records (Tables 3.9 / 3.10 of the method).
 
     Each record: ``class_name`` (str), ``symmetric`` (bool), ``diameter`` (metres), ``add_m``,
-    ``adds_m`` (metres), ``proj2d_px`` (pixels), optional ``class_correct`` (bool). A missing or None
+    ``adds_m`` (metres), ``proj2d_px`` (pixels), optional ``class_correct``, ``detected`` and
+    ``detected_any_class`` (bool; train.evaluate, train.matching.detected_flags). A missing or None
     error is a failed detection (inf). Per row, in percent: ADD(-S) < 10% diameter, ADD(-S) < 2 cm,
-    ADD(-S) AUC and ADD AUC over 0-10 cm (:func:`auc_ycb`), 2D-Proj < 5 px, classification accuracy
-    (None when no record of the row has ``class_correct``); ``n`` is the instance count.
+    ADD(-S) AUC and ADD AUC over 0-10 cm (:func:`auc_ycb`), 2D-Proj < 5 px, ``detected_pct`` and
+    ``detected_any_class_pct`` (instances detected within half their apparent size, by their own class
+    and by any class), classification accuracy; each of the last three over the row's records that have
+    the field, None when none has it. ``n`` is the instance count.
 
     Rotation diagnostics (:data:`ROTATION_COLUMNS`), over the detected instances only (``n_rot`` of them),
     from the optional record fields ``rotation_error_deg`` and ``rotation_error_sym_deg`` (degrees, true
@@ -519,7 +533,8 @@ def format_report(report: Mapping[str, Any]) -> str:
     th = report["thresholds"]
     note = (
         f"ADD(-S): < {th['add_fraction_of_diameter']:.0%} diameter; ADD(-S)<2cm: < {th['add_abs_m'] * 100:g} cm; "
-        f"AUC: 0-{th['auc_max_m'] * 100:g} cm (YCB-Video toolbox); 2D-Proj: < {th['proj2d_px']:g} px. All in %."
+        f"AUC: 0-{th['auc_max_m'] * 100:g} cm (YCB-Video toolbox); 2D-Proj: < {th['proj2d_px']:g} px; "
+        "Detected / Det(any): a detection of the class / of any class within half the apparent size. All in %."
     )
     overall = [report["overall"]["class_mean"], report["overall"]["pooled"]]
     per_class = [*report["per_class"], report["overall"]["class_mean"]]
