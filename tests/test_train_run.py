@@ -201,7 +201,7 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
     records, _ = evaluate_model(method, batches, objects, stats, progress=False, baseline=False)
     row = build_report(records)["overall"]["pooled"]
     assert row["n"] == sum(int(b["valid"].sum()) for b in batches) > 0
-    for key in ("add_s_10pct", "add_s_2cm", "proj2d_5px"):
+    for key in ("add_s_10pct", "add_s_2cm", "proj2d_5px", "detected_pct", "detected_any_class_pct"):
         assert row[key] == 100.0, (key, row)
     assert row["add_s_auc"] > 99.5
     assert max(r["add_m"] for r in records) < 1e-4
