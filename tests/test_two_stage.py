@@ -207,7 +207,8 @@ def test_both_stages_learn_a_tiny_overfit_set():
     method.model.eval()
     prediction = method.predict(batch["image"], batch["K"])
     found = sum(
-        any(d.class_index == int(batch["obj_ids"][b, 0]) - 1 for d in dets) for b, dets in enumerate(prediction.detections)
+        any(d.class_index == int(batch["obj_ids"][b, 0]) - 1 for d in dets)
+        for b, dets in enumerate(prediction.detections)
     )
     assert found >= 7  # of 8
     classes = [method.predicted_classes(prediction, b, batch["K"][b], [batch["t"][b, 0].numpy()])[0] for b in range(8)]

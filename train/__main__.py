@@ -202,6 +202,15 @@ def default_size(command: str, device: str) -> str:
     return TrainSettings().config
 
 
+# The schedule of the two-stage PPN (--size cpu): a warm-up, and a cosine that keeps a tenth of the rate.
+SIZE_SCHEDULES = {"cpu": {"lr_warmup_steps": 50, "lr_final_fraction": 0.1}}
+
+
+def size_schedule(size: str) -> dict[str, Any]:
+    """TrainSettings fields a network size sets for a new run (SIZE_SCHEDULES; none for the others)."""
+    return dict(SIZE_SCHEDULES.get(size, {}))
+
+
 def _default_size_text(command: str) -> str:
     return "cpu without a GPU, full on one" if command == "ppn" else default_size(command, "cpu")
 
@@ -510,6 +519,7 @@ def main(argv: list[str] | None = None) -> int:
                 checkpoint_every=args.checkpoint_every,
                 val_every=defaults.val_every if args.val_every is None else args.val_every,
             )
+            settings = dataclasses.replace(settings, **size_schedule(settings.config))
             if args.command == "ppn":
                 options = _ppn_options(args)
                 _check_resume_options(args.out, options)

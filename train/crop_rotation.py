@@ -193,9 +193,12 @@ class CropRotationNet(nn.Module):
                 self.head[-1].bias[:6] = torch.tensor([1.0, 0, 0, 0, 1.0, 0])
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(crops))
+
+    def features(self, crops: torch.Tensor) -> torch.Tensor:
+        """(B, 16 * width) the pooled features the head reads."""
         x = (crops - 0.45) / 0.25
-        x = self.stages(self.stem(x))
-        return self.head(x.mean(dim=(-1, -2)))
+        return self.stages(self.stem(x)).mean(dim=(-1, -2))
 
 
 class CropRotationHead(nn.Module):

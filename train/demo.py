@@ -6,7 +6,7 @@ Build and check the built-in assets, print the class table, draw their turntable
 sheets, sample Eq. 3.12 poses for the dice and animal-toy scenes and draw them, render
 a small dice dataset into shards, check it, draw its preview and statistics, render a
 few dice samples with each backend (masks drawn beside each image, one renderer per
-process), then train the tiny PPN on the dataset for a few minutes and print its
+process), then train the PPN (the two-stage one on a CPU) on the dataset for a few minutes and print its
 evaluation tables (and the mean-pose baseline's), train the tiny MARN on the dataset's perturbed
 ground truth for a minute or two and print its metrics after each refinement iteration, on
 perturbed ground truth and on the PPN's own detections. Every stage is a library call; the
@@ -38,15 +38,22 @@ def _train_and_evaluate(data: Path, run: Path, train_minutes: float) -> None:
 
     import torch
 
+    from train.__main__ import default_size, size_schedule
     from train.run_folder import TrainSettings
     from train.threads import apply_threads, default_threads
     from train.workflow import train_and_evaluate
 
-    settings = dataclasses.replace(
-        TrainSettings(), config="tiny", epochs=400, max_minutes=train_minutes, batch_size=8, val_every=0
-    )
-    apply_threads(default_threads(settings.num_workers, renders=False))
     device = "cuda" if torch.cuda.is_available() else "cpu"
+    settings = dataclasses.replace(
+        TrainSettings(),
+        config=default_size("ppn", device),
+        epochs=400,
+        max_minutes=train_minutes,
+        batch_size=8,
+        val_every=0,
+    )
+    settings = dataclasses.replace(settings, **size_schedule(settings.config))
+    apply_threads(default_threads(settings.num_workers, renders=False))
     train_and_evaluate(str(data), str(data), run, settings, device)
 
 
@@ -137,7 +144,7 @@ def run_demo(out: Path, train_minutes: float = 3.0, marn_minutes: float = 1.5) -
     for renderer in ("blender", "mitsuba"):
         path = run_in_fresh_process(write_render_preview, dice, str(out / f"render_{renderer}.png"), 3, renderer)
         print(f"wrote {path}")
-    print(f"== the tiny PPN trained (at most {train_minutes:g} minutes) on the dataset, evaluated on its val split")
+    print(f"== the PPN trained (at most {train_minutes:g} minutes) on the dataset, evaluated on its val split")
     run = out / "ppn_tiny_run"
     _train_and_evaluate(data, run, train_minutes)
     print(f"   run folder {run}/: log.csv, learning_curve.png, predictions.png, eval/ (JSON + CSV tables)")

@@ -211,8 +211,7 @@ def suppress(score: torch.Tensor, centre: torch.Tensor, size: torch.Tensor) -> l
     keep: list[int] = []
     for i in order:
         if all(
-            float((centre[i] - centre[j]).norm()) >= NMS_FRACTION * float(torch.maximum(size[i], size[j]))
-            for j in keep
+            float((centre[i] - centre[j]).norm()) >= NMS_FRACTION * float(torch.maximum(size[i], size[j])) for j in keep
         ):
             keep.append(i)
     return keep

@@ -460,7 +460,9 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
 
 def _refuse_grid_options(options: Mapping[str, Any]) -> None:
     """ValueError naming the grid PPN's options that were set to other than the CLI's defaults."""
-    changed = sorted(k for k, v in options.items() if k in GRID_OPTION_DEFAULTS and _plain(v) != GRID_OPTION_DEFAULTS[k])
+    changed = sorted(
+        k for k, v in options.items() if k in GRID_OPTION_DEFAULTS and _plain(v) != GRID_OPTION_DEFAULTS[k]
+    )
     if changed:
         flags = ", ".join("--" + k.replace("_", "-") for k in changed)
         raise ValueError(

@@ -1,25 +1,25 @@
 """The two-stage PPN (train.models.two_stage) as a training method: `python -m train ppn --size cpu`.
 
-    config   run.json "method_config" = the fields of train.models.two_stage.TwoStageConfig
-             (design "two_stage" tells it from the method's PPN, train.methods.ppn)
-    targets  train.objectness.objectness_targets: class-agnostic grid targets
-    loss     stage 1 (train.objectness.objectness_losses): "objectness" (focal, over the positives),
-             "offset" (cells), "size" (log); stage 2 on `crops_per_step` crops drawn from the pool
-             of recent images (train.crop_pool): "class" (cross-entropy), "rot" (the true class's
-             anchors against a soft target, train.crop_rotation.CropRotationHead), "residual" (L1 of
-             du, dv in crop sides and dlog s), each times its weight; "total" is their sum
-    crops    a drawn instance is cropped at its true centre and size moved by Gaussian noise whose
-             widths follow stage 1's measured errors (a running mean of its centre error over the
-             apparent size and of its log-size error at the instances' centre cells; `jitter`);
-             after `own_crops_after` of the planned steps, half of them sit at stage 1's own
-             prediction from the step that trained on the image instead (when it is within half a
-             crop of the truth)
-    predict  stage 1's proposals (train.objectness.proposals, threshold detection_threshold) ->
-             one crop each at its centre and size -> class, rotation and the corrected centre and
-             size -> t_z = f d_class / s; confidence = objectness x class probability
-    classify the crop network's class on a crop at the instance's true centre, of stage 1's size at
-             that cell (so that the class accuracy measures the classifier and the detection rates
-             the detector)
+config   run.json "method_config" = the fields of train.models.two_stage.TwoStageConfig
+         (design "two_stage" tells it from the method's PPN, train.methods.ppn)
+targets  train.objectness.objectness_targets: class-agnostic grid targets
+loss     stage 1 (train.objectness.objectness_losses): "objectness" (focal, over the positives),
+         "offset" (cells), "size" (log); stage 2 on `crops_per_step` crops drawn from the pool
+         of recent images (train.crop_pool): "class" (cross-entropy), "rot" (the true class's
+         anchors against a soft target, train.crop_rotation.CropRotationHead), "residual" (L1 of
+         du, dv in crop sides and dlog s), each times its weight; "total" is their sum
+crops    a drawn instance is cropped at its true centre and size moved by Gaussian noise whose
+         widths follow stage 1's measured errors (a running mean of its centre error over the
+         apparent size and of its log-size error at the instances' centre cells; `jitter`);
+         after `own_crops_after` of the planned steps, half of them sit at stage 1's own
+         prediction from the step that trained on the image instead (when it is within half a
+         crop of the truth)
+predict  stage 1's proposals (train.objectness.proposals, threshold detection_threshold) ->
+         one crop each at its centre and size -> class, rotation and the corrected centre and
+         size -> t_z = f d_class / s; confidence = objectness x class probability
+classify the crop network's class on a crop at the instance's true centre, of stage 1's size at
+         that cell (so that the class accuracy measures the classifier and the detection rates
+         the detector)
 """
 
 from __future__ import annotations
@@ -379,7 +379,9 @@ class TwoStageMethod:
         )
 
 
-def translation_from_centre(K: torch.Tensor, uv: torch.Tensor, size: torch.Tensor, diameter: torch.Tensor) -> torch.Tensor:
+def translation_from_centre(
+    K: torch.Tensor, uv: torch.Tensor, size: torch.Tensor, diameter: torch.Tensor
+) -> torch.Tensor:
     """(n, 3) metres: t_z = f d / s (f = sqrt(f_x f_y)), then t_x, t_y from the centre (Eq. 3.1, skew included)."""
     f = (K[:, 0, 0] * K[:, 1, 1]).sqrt()
     tz = f * diameter / size.clamp_min(1e-6)
@@ -387,4 +389,3 @@ def translation_from_centre(K: torch.Tensor, uv: torch.Tensor, size: torch.Tenso
     ty = (uv[:, 1] - py) * tz / fy
     tx = (uv[:, 0] - px - skew * ty / tz) * tz / fx
     return torch.stack([tx, ty, tz], dim=1)
-

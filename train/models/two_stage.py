@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from train.crop_rotation import CropRotationHead, CropRotationNet
+from train.crop_rotation import CropRotationHead
 from train.models.darknet import ConvBNLeaky, Darknet19Encoder, scale_channels
 
 __all__ = [
@@ -157,8 +157,9 @@ class GridDetector(nn.Module):
 class CropNet(CropRotationHead):
     """Stage 2: (M, 3, s, s) crops -> class logits, per-class rotation-anchor logits, translation residual.
 
-    A CropRotationHead (its anchors, soft rotation targets and decoding) whose network has
-    C + C * anchors + 3 outputs.
+    A CropRotationHead (its anchors, soft rotation targets and decoding; its network's head gives the
+    C * anchors rotation logits) with two more heads on the same pooled features: the class and the
+    residual. Apart, so that the many rotation logits do not crowd the class in one hidden layer.
 
     Args:
         symmetries: per class its (S_k, 3, 3) model-frame symmetry rotations, identity first.
@@ -168,20 +169,26 @@ class CropNet(CropRotationHead):
     def __init__(self, symmetries: Sequence[Any], size: int, width: int, anchors: int):
         super().__init__(list(symmetries), size=size, width=width, anchors=anchors)
         self.anchor_count = anchors
-        c = self.num_classes
-        self.net = CropRotationNet(width, outputs=c + c * anchors + 3)
-        with torch.no_grad():
-            self.net.head[-1].bias.zero_()
+        features = 16 * width
+        self.class_head = _mlp(features, features, self.num_classes)
+        self.residual_head = _mlp(features, features // 2, 3)
 
     def outputs(self, crops: torch.Tensor) -> dict[str, torch.Tensor]:
         """{"class_logits" (M, C), "rot_logits" (M, C, anchors), "residual" (M, 3): du, dv, dlog s}."""
-        out = self.net(crops)
-        c, a = self.num_classes, self.anchor_count
+        x = self.net.features(crops)
         return {
-            "class_logits": out[:, :c],
-            "rot_logits": out[:, c : c + c * a].reshape(len(crops), c, a),
-            "residual": out[:, c + c * a :],
+            "class_logits": self.class_head(x),
+            "rot_logits": self.net.head(x).view(len(crops), self.num_classes, self.anchor_count),
+            "residual": self.residual_head(x),
         }
+
+
+def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:
+    """Linear, ReLU, Linear; the last layer starts near zero (uniform logits, no residual)."""
+    mlp = nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, cout))
+    nn.init.normal_(mlp[-1].weight, std=1e-3)
+    nn.init.zeros_(mlp[-1].bias)
+    return mlp
 
 
 class TwoStagePPN(nn.Module):
