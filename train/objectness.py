@@ -186,7 +186,7 @@ class GridPoses:
 
 def decode_grid(grid_out: torch.Tensor, input_size: int) -> GridPoses:
     """Stage 1's raw output -> each cell's objectness, centre (pixels) and apparent size (pixels)."""
-    B, _, S, _ = grid_out.shape
+    S = grid_out.shape[-1]
     cell = input_size / S
     g = torch.arange(S, dtype=grid_out.dtype, device=grid_out.device) + 0.5
     gy, gx = torch.meshgrid(g, g, indexing="ij")
@@ -197,7 +197,10 @@ def decode_grid(grid_out: torch.Tensor, input_size: int) -> GridPoses:
 
 @dataclass
 class Proposals:
-    """One image's proposals, most confident first: score (P,), centre (P, 2) pixels, size (P,) pixels, cell (P,) flat."""
+    """One image's proposals, most confident first.
+
+    score (P,); centre (P, 2) and size (P,) in pixels; cell (P,) the flat cell index (g_y S + g_x).
+    """
 
     score: torch.Tensor
     centre: torch.Tensor
@@ -220,8 +223,7 @@ def suppress(score: torch.Tensor, centre: torch.Tensor, size: torch.Tensor) -> l
 def proposals(poses: GridPoses, threshold: float, max_proposals: int = 50) -> list[Proposals]:
     """Per image, the cells above `threshold` after the centre-distance NMS (module docstring)."""
     out = []
-    B, S, _ = poses.score.shape
-    for b in range(B):
+    for b in range(poses.score.shape[0]):
         score = poses.score[b].flatten()
         idx = (score > threshold).nonzero().flatten()
         centre = poses.centre[b].reshape(-1, 2)[idx]

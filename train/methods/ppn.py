@@ -42,8 +42,8 @@ import torch
 
 from train.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.decode import PPNPoses, decode_poses, detect
-from train.methods import two_stage
 from train.losses import PPNLossOptions, PPNLossWeights, class_loss_points, ppn_loss
+from train.methods import two_stage
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo, changed_options
 from train.models.ppn import PPN, PPN_CONFIGS, PPNConfig, ppn_config
 from train.objects import ObjectSet

@@ -99,7 +99,7 @@ def jitter_from_errors(centre_err: float, log_size_err: float) -> tuple[float, f
 
 @dataclass
 class CropSpec:
-    """Where stage 2's crops are cut: image_index (n,), K (n, 3, 3), centre uv (n, 2) and apparent size (n,) in pixels."""
+    """Where stage 2's crops are cut: image_index (n,), K (n, 3, 3), centre uv (n, 2) and apparent size (n,), pixels."""
 
     image_index: torch.Tensor
     K: torch.Tensor
