@@ -233,3 +233,14 @@ def test_model_and_method_shapes():
     assert len(method.pool) == 2
     poses = GridPoses(torch.zeros(1, S, S), torch.zeros(1, S, S, 2), torch.ones(1, S, S))
     assert len(proposals(poses, 0.5)[0].score) == 0
+
+
+def test_assignment_recall_ranks_centre_cells_against_the_empty_ones():
+    g = _targets([_t_at(47.5, 47.5, 0.2), _t_at(111.5, 111.5, 0.2)], [0.1, 0.1])
+    logits = torch.full((1, S, S), -3.0)
+    logits[0, 1, 1] = 2.0  # the first instance's centre cell: above the threshold and every empty cell
+    logits[0, 3, 3] = -3.5  # the second's: below the empty cells
+    from train.methods.two_stage import assignment_recall
+
+    out = assignment_recall(logits, g, 0.5)
+    assert out["recall_p99"].item() == 0.5 and out["recall_threshold"].item() == 0.5

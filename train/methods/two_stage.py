@@ -55,6 +55,7 @@ __all__ = [
     "CropSpec",
     "TwoStageMethod",
     "TwoStageRaw",
+    "assignment_recall",
     "jitter_from_errors",
     "new_config",
     "read_config",
@@ -147,7 +148,18 @@ class TwoStageMethod:
 
     name = "ppn"
     detects = True
-    log_fields = ("objectness", "offset", "size", "class", "rot", "residual", "jitter_centre", "jitter_size")
+    log_fields = (
+        "objectness",
+        "offset",
+        "size",
+        "class",
+        "rot",
+        "residual",
+        "recall_p99",
+        "recall_threshold",
+        "jitter_centre",
+        "jitter_size",
+    )
 
     def __init__(self, config: TwoStageConfig, context: MethodContext):
         from train.methods.ppn import _with_identity  # the rotation symmetries, as the PPN's crop head has them
@@ -267,6 +279,7 @@ class TwoStageMethod:
             + cfg.rot_weight * terms["rot"]
             + cfg.residual_weight * terms["residual"]
         )
+        terms.update(assignment_recall(outputs["grid"].detach()[:, 0].float().cpu(), targets, cfg.detection_threshold))
         self._after_step(batch, outputs["grid"].detach(), targets)
         terms["jitter_centre"], terms["jitter_size"] = (torch.tensor(v) for v in self.jitter)
         return terms
@@ -377,6 +390,29 @@ class TwoStageMethod:
             fix="It was probably trained with another --size or number of classes; pass the same ones",
             not_weights_hint="give a state dict saved with torch.save",
         )
+
+
+def assignment_recall(logits: torch.Tensor, targets: GridTargets, threshold: float) -> dict[str, torch.Tensor]:
+    """Stage 1 at the assignment level, from a batch's (B, S, S) objectness logits (no gradient).
+
+    "recall_p99": the share of the instances (those with a centre cell) whose centre cell scores
+    above the 99th percentile of the empty cells (neither positive nor ignored): whether the
+    detector ranks objects above background, whatever its calibration. "recall_threshold": the
+    share whose centre cell passes the detection threshold. Both NaN-free: 0 without instances.
+    """
+    score = logits.sigmoid()
+    B, S, _ = score.shape
+    empty = (targets.objectness < 0.5) & (targets.weight > 0)
+    cells = targets.centre_cell
+    mine = cells >= 0
+    if not bool(mine.any()):
+        return {"recall_p99": torch.tensor(0.0), "recall_threshold": torch.tensor(0.0)}
+    at_centre = score.reshape(B, S * S).gather(1, cells.clamp_min(0))[mine]
+    p99 = torch.quantile(score[empty], 0.99) if bool(empty.any()) else torch.tensor(0.0)
+    return {
+        "recall_p99": (at_centre > p99).float().mean(),
+        "recall_threshold": (at_centre > threshold).float().mean(),
+    }
 
 
 def translation_from_centre(
