@@ -233,10 +233,12 @@ def _load_optimiser(optimiser: torch.optim.Optimizer, state: dict[str, Any], pat
 
 
 def _lr_at(step: int, planned: int, settings: TrainSettings) -> float:
-    """The run's learning rate at a step: a linear warm-up, then a cosine down to lr * lr_final_fraction."""
+    """The learning rate at a step: a linear warm-up (see below), then a cosine down to lr * lr_final_fraction."""
     progress = min(1.0, step / max(planned, 1))
     floor = settings.lr_final_fraction
-    warmup = min(1.0, (step + 1) / settings.lr_warmup_steps) if settings.lr_warmup_steps > 0 else 1.0
+    # The warm-up lasts lr_warmup_steps, at most a tenth of the planned steps (a short run still trains).
+    length = min(settings.lr_warmup_steps, 0.1 * planned)
+    warmup = min(1.0, (step + 1) / length) if length >= 1 else 1.0
     return warmup * settings.lr * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 

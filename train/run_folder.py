@@ -81,8 +81,8 @@ class TrainSettings:
         batch_size: images per step and rank (under torchrun N ranks train on N * batch_size a step).
         lr, weight_decay: Adam's.
         lr_final_fraction: the learning rate decays (cosine) to lr * this at the last planned step.
-        lr_warmup_steps: the learning rate rises linearly from lr / lr_warmup_steps to lr over the
-            first this many steps (0: no warm-up; a run.json without the key had none).
+        lr_warmup_steps: the learning rate rises linearly to lr over the first this many steps, at
+            most a tenth of the planned steps (0: no warm-up; a run.json without the key had none).
         late_conf_fraction: the schedule's late phase starts after this fraction of the planned
             steps (PPN: lambda = 1 on every cell from then on).
         seed: initialisation, shard order, shuffle buffer and augmentation.

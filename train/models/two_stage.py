@@ -88,7 +88,7 @@ class TwoStageConfig:
     rot_weight: float = 0.25
     class_weight: float = 1.0
     residual_weight: float = 5.0
-    detection_threshold: float = 0.3
+    detection_threshold: float = 0.2
     design: str = "two_stage"
 
     def __post_init__(self) -> None:
