@@ -69,9 +69,14 @@ OWN_CROP_MAX = (0.5, 0.5)  # an own prediction is used when within half a crop s
 CPU_CHANNELS_LAST = True  # as train.methods.ppn: the CPU step in NHWC (BENCHMARKS.md, "Training step")
 
 
+CROPS_PER_IMAGE = 4  # a new run's crops_per_step = this x the batch size (64 at the default 16)
+
+
 def new_config(settings: Any, num_classes: int) -> dict[str, Any]:
-    """A new run's method_config: TwoStageConfig's defaults for the run's classes."""
-    return dataclasses.asdict(TwoStageConfig(num_classes=num_classes))
+    """A new run's method_config: TwoStageConfig's defaults for the run's classes, CROPS_PER_IMAGE
+    crops per image of the batch (stage 2's share of the step stays the same at any batch size)."""
+    crops = CROPS_PER_IMAGE * int(getattr(settings, "batch_size", 16))
+    return dataclasses.asdict(TwoStageConfig(num_classes=num_classes, crops_per_step=crops))
 
 
 def read_config(config: Mapping[str, Any]) -> TwoStageConfig:
