@@ -2,8 +2,8 @@
 
 What is checked, from the SYNTHGEN_TRAIN_TRACE records each rank writes (train.distributed):
 the ranks train on disjoint samples within every epoch, end with identical models, rank 0
-alone writes checkpoints, and a second launch resumes from the checkpoint and finishes. The
-shards are uneven on purpose (3 shards for 2 ranks), so the epoch end must agree.
+alone writes checkpoints and TensorBoard events, and a second launch resumes from the checkpoint
+and finishes. The shards are uneven on purpose (3 shards for 2 ranks), so the epoch end must agree.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 import test_train_run_folder
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from test_train_data import PER_SHARD, SHARDS
 
 from synthgen.core.files import TEMP_GLOB
@@ -49,7 +50,7 @@ data, out, batch = sys.argv[1], sys.argv[2], int(sys.argv[3])
 dist.init_process_group("gloo")
 for epochs in (1, 2):
     settings = TrainSettings(batch_size=batch, epochs=epochs, num_workers=0, augment=False, eval_points=200,
-                             loss_points=100, shuffle_buffer=0)
+                             loss_points=100, shuffle_buffer=0, log_every=1)
     # the crop rotation head too: its parameters must be reduced and stay identical across ranks
     settings = _with_method_options(settings, {"rotation_head": "crop", "crop_size": 32})
     train_and_evaluate(data, None, out, settings, "cpu", progress=False, log=lambda line: print(line, flush=True))
@@ -118,9 +119,14 @@ def test_two_ranks_train_disjoint_samples_to_identical_weights_and_resume(datase
     assert groups["crop_head"]["lr"] == TrainSettings().lr > groups["ppn"]["lr"]
     assert not list(run.rglob(TEMP_GLOB))
     assert json.loads((run / "run.json").read_text())["world_size"] == RANKS
+    # rank 0 alone writes TensorBoard events: one file per launch, each step once (train.tensorboard_log)
+    assert len(list((run / "tensorboard").glob("events.out.tfevents.*"))) == 2
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("train/loss")] == list(range(1, 2 * planned + 1))
 
     settings = TrainSettings(batch_size=BATCH, epochs=3, num_workers=0, augment=False, eval_points=200,
-                             loss_points=100, shuffle_buffer=0)  # fmt: skip
+                             loss_points=100, shuffle_buffer=0, log_every=1)  # fmt: skip
     with pytest.raises(RunError, match=rf"trained on {RANKS} process\(es\), not 1; resume it with"):
         train_run(str(dataset), None, run, settings, progress=False, log=lambda s: None)
 

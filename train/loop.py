@@ -30,7 +30,8 @@ waiting for the batch; rewritten with every checkpoint.
 
 RUN/log.csv columns: kind ("train" or "val"), step, epoch, elapsed_s, images, loss (the total),
 then the method's log_fields (PPN: pose_mm, conf), lr, late, then the validation metrics
-(add_s_10pct, add_s_auc, add_auc, proj2d_5px, class_acc; percent).
+(add_s_10pct, add_s_auc, add_auc, proj2d_5px, class_acc; percent). RUN/tensorboard/ has the same
+rows as TensorBoard scalars, with samples/s, and the learning curve as an image (train.tensorboard_log).
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ from train.run_folder import (
     save_checkpoint,
     write_run_json,
 )
+from train.tensorboard_log import RunEvents
 from train.transforms import InputResize
 
 __all__ = ["VAL_FIELDS", "StepTimes", "log_fields", "method_loader_kwargs", "sigterm_as_interrupt", "train_run"]
@@ -323,8 +325,10 @@ def train_run(
         ValueError: an unknown method, listing the known ones.
         KeyboardInterrupt: SIGINT or SIGTERM, after the checkpoint is saved.
     """
-    with session(device) as run:
-        return _train_run(data, val, out, settings, device, models, progress, stop_after_steps, log, method, run)
+    with session(device) as run, RunEvents(out, enabled=run.is_main) as events:  # closed on every exit
+        return _train_run(
+            data, val, out, settings, device, models, progress, stop_after_steps, log, method, run, events
+        )
 
 
 def _train_run(
@@ -339,6 +343,7 @@ def _train_run(
     log: Callable[[str], None],
     method: str,
     run: Session,
+    events: RunEvents,
 ) -> dict[str, Any]:
     spec = get_method(method)
     settings = TrainSettings() if settings is None else settings
@@ -473,6 +478,7 @@ def _train_run(
             log(started)
         state.planned_steps = settings.epochs * steps_per_epoch
     run.barrier()  # every rank has read the run folder before rank 0 writes to it
+    events.resume(state.step)  # TensorBoard drops an earlier session's events after the checkpoint
     meta["threads"] = torch.get_num_threads()
     meta.pop("step_timing", None)  # a resumed run's is this session's
     fields = log_fields(net)
@@ -494,6 +500,7 @@ def _train_run(
     window: list[dict[str, float]] = list(ckpt.get("log_window", []))
     interrupted = False
     times = StepTimes()
+    window_clock = {"since": time.monotonic(), "step": state.step}  # samples_per_s: validation time left out
 
     def save(path: Path = last_path) -> None:
         state.elapsed_s = time.monotonic() - start
@@ -520,6 +527,7 @@ def _train_run(
         if not run.is_main:
             run.barrier()  # rank 0 validates
             return
+        validation_from = time.monotonic()
         model.eval()
         records, _ = evaluate_model(
             net, val_loader, objects, stats, max_images=settings.max_val_images, progress=False, baseline=False
@@ -530,6 +538,7 @@ def _train_run(
             "kind": "val", "step": state.step, "epoch": state.epoch, "elapsed_s": round(time.monotonic() - start, 1),
             "images": "", **{k: row.get(k) for k in VAL_FIELDS},
         })  # fmt: skip
+        events.validation(state.step, {k: row.get(k) for k in VAL_FIELDS})
         log(
             f"val step {state.step}: ADD(-S) {row['add_s_10pct']:.1f}  AUC {row['add_s_auc']:.1f}  "
             f"2D-Proj {row['proj2d_5px']:.1f}"
@@ -537,6 +546,7 @@ def _train_run(
         if row["add_s_auc"] > state.best_auc:
             state.best_auc = row["add_s_auc"]
             save(checkpoint_path(out, "best"))
+        window_clock["since"] += time.monotonic() - validation_from
         run.barrier()
 
     model.train()
@@ -590,6 +600,11 @@ def _train_run(
                                 "images": state.step * settings.batch_size * run.world_size,
                                 "loss": mean["total"], **values, "lr": lr, "late": int(late),
                             })  # fmt: skip
+                            now = time.monotonic()
+                            images = (state.step - window_clock["step"]) * settings.batch_size * run.world_size
+                            per_s = images / max(now - window_clock["since"], 1e-9)
+                            events.train_row(state.step, {"loss": mean["total"], **values}, lr, per_s)
+                            window_clock.update(since=now, step=state.step)
                         bar.set_postfix(loss=f"{mean['total']:.3f}", **{k: f"{v:.4g}" for k, v in values.items()})
                     if budget_s is not None and not planned_fixed:
                         # Fix the planned steps from the step time measured after a warm-up.
@@ -657,6 +672,7 @@ def _train_run(
     run.barrier()
     if run.is_main and log_path.exists():  # no row yet when log_every exceeds the steps and no validation
         plot_learning_curve(log_path, out / "learning_curve.png")
+        events.image("learning_curve", out / "learning_curve.png", state.step)
     return {"step": state.step, "stopped": False}
 
 

@@ -42,7 +42,8 @@ def train_and_evaluate(
 
     Returns:
         train_run's {"step", "stopped"}; after a final evaluation also {"report", "baseline"}
-        (train.evaluate.evaluate_run), written to RUN/eval/, with the sheet RUN/predictions.png.
+        (train.evaluate.evaluate_run), written to RUN/eval/, with the sheet RUN/predictions.png
+        (also an image in RUN/tensorboard/, train.tensorboard_log).
 
     Raises:
         train.run_folder.RunError, ValueError, KeyboardInterrupt: as train.loop.train_run.
@@ -51,6 +52,7 @@ def train_and_evaluate(
     from train.evaluate import evaluate_run
     from train.loop import sigterm_as_interrupt, train_run
     from train.run_folder import TrainSettings
+    from train.tensorboard_log import RunEvents
     from train.visualize import draw_predictions
 
     settings = TrainSettings() if settings is None else settings
@@ -68,5 +70,7 @@ def train_and_evaluate(
             return result
         result.update(evaluate_run(out, val, device=device, progress=progress, log=log, models=models))
         sheet = draw_predictions(out, val, Path(out) / "predictions.png", device=device, models=models)
+        with RunEvents(out) as events:  # beside the loop's scalars in RUN/tensorboard/
+            events.image("predictions", sheet, result["step"])
     log(f"predictions drawn in {sheet}")
     return result
