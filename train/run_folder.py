@@ -12,6 +12,7 @@ A run is a folder (docs/architecture.md, "Trainer"):
     RUN/learning_curve.png  losses and validation metrics against the step (train.plot)
     RUN/predictions.png     validation images with ground-truth and predicted 3D boxes (train.visualize)
     RUN/eval/               the final evaluation tables of the model and of the mean-pose baseline (train.evaluate)
+    RUN/tensorboard/        TensorBoard events: log.csv's rows, samples/s, the two pictures (train.tensorboard_log)
 
 run.json's keys: "settings" (TrainSettings), "method" (a train.methods name, "ppn") and
 "method_config" (that method's JSON config), "obj_ids", "class_names", "pose_statistics"
