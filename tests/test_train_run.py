@@ -175,7 +175,11 @@ def test_a_signalled_training_run_saves_a_checkpoint_and_the_same_command_resume
     assert step >= 10  # the first log row is written at step 10
     assert b"checkpoint saved" in out
     messages: list[str] = []
-    settings = replace(TrainSettings(), epochs=50, batch_size=4, num_workers=0, checkpoint_every=100000)
+    from train.__main__ import default_size, size_schedule
+
+    size = default_size("ppn", "cpu")  # what the command chose, as on this CPU-only test machine
+    settings = replace(TrainSettings(), config=size, epochs=50, batch_size=4, num_workers=0, checkpoint_every=100000,
+                       **size_schedule(size))  # fmt: skip
     again = train_run(str(dataset), None, run, settings, progress=False, stop_after_steps=step + 1, log=messages.append)
     assert again == {"step": step + 1, "stopped": True}
     assert any(f"resuming {run} at step {step}" in m for m in messages)

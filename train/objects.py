@@ -21,7 +21,14 @@ import numpy as np
 
 from synthgen.dataset import bop_io
 
-__all__ = ["ObjectClass", "ObjectSet", "dataset_class_names", "load_object_set", "symmetry_transforms"]
+__all__ = [
+    "ObjectClass",
+    "ObjectSet",
+    "dataset_class_names",
+    "load_object_set",
+    "rotations_with_identity",
+    "symmetry_transforms",
+]
 
 CONTINUOUS_SYMMETRY_STEPS = 36  # discretisation of a continuous symmetry (10 degrees) for 2D-Proj
 
@@ -232,3 +239,9 @@ def load_object_set(
     if not classes:
         raise ValueError(f"{info_path}: no object classes")
     return ObjectSet(tuple(classes))
+
+
+def rotations_with_identity(symmetries: np.ndarray) -> np.ndarray:
+    """(1 + S, 3, 3): the identity, then the rotation parts of (S, 4, 4) model-frame symmetries."""
+    listed = np.asarray(symmetries, np.float64).reshape(-1, 4, 4)[:, :3, :3]
+    return np.concatenate([np.eye(3)[None], listed])

@@ -43,10 +43,11 @@ import torch
 from train.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.decode import PPNPoses, decode_poses, detect
 from train.losses import PPNLossOptions, PPNLossWeights, class_loss_points, ppn_loss
-from train.methods import two_stage
 from train.methods.base import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo, changed_options
+from train.methods.two_stage import TwoStageMethod, read_config
+from train.methods.two_stage import new_config as two_stage_config
 from train.models.ppn import PPN, PPN_CONFIGS, PPNConfig, ppn_config
-from train.objects import ObjectSet
+from train.objects import ObjectSet, rotations_with_identity
 from train.targets import build_ppn_targets, centre_cells
 
 __all__ = [
@@ -123,16 +124,10 @@ def class_symmetry_rotations(objects: ObjectSet) -> torch.Tensor:
     The rotation parts of train.objects.ObjectClass.symmetries (continuous symmetries discretised);
     a class without symmetries has the identity alone (and identities as padding).
     """
-    per_class = [_with_identity(c.symmetries) for c in objects.classes]
+    per_class = [rotations_with_identity(c.symmetries) for c in objects.classes]
     n = max(len(r) for r in per_class)
     padded = [np.concatenate([r, np.broadcast_to(np.eye(3), (n - len(r), 3, 3))]) for r in per_class]
     return torch.from_numpy(np.stack(padded).astype(np.float32))
-
-
-def _with_identity(symmetries: np.ndarray) -> np.ndarray:
-    """(1 + S, 3, 3): the identity, then the rotation parts of (S, 4, 4) model-frame symmetries."""
-    listed = np.asarray(symmetries, np.float64).reshape(-1, 4, 4)[:, :3, :3]
-    return np.concatenate([np.eye(3)[None], listed])
 
 
 def grid_rotation_trained(options: PPNLossOptions, pose_loss: str) -> bool:
@@ -231,7 +226,7 @@ class PPNMethod:
         self.stats = context.stats
         self.device = torch.device(context.device)
         if model is None:
-            symmetries = [_with_identity(c.symmetries) for c in self.objects.classes] if self.crop else None
+            symmetries = [rotations_with_identity(c.symmetries) for c in self.objects.classes] if self.crop else None
             model = PPN(config, rotation_symmetries=symmetries)
         self.model = model.to(self.device)
         self.channels_last = CPU_CHANNELS_LAST and self.device.type == "cpu" and isinstance(model, PPN)
@@ -449,7 +444,7 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
         raise ValueError(f"PPN options: unknown {unknown}; known: {list(OPTION_KEYS)}")
     if settings.config == TWO_STAGE_SIZE:
         _refuse_grid_options(options)
-        return two_stage.new_config(settings, num_classes)
+        return two_stage_config(settings, num_classes)
     if options.get("input_size") is None:
         options.pop("input_size", None)
     if options.get("crop_schedule") is None:  # a new run's default; stored configs without it: "run"
@@ -482,13 +477,13 @@ def is_two_stage(config: Mapping[str, Any]) -> bool:
 
 def _input_size(config: Mapping[str, Any]) -> int:
     if is_two_stage(config):
-        return two_stage.read_config(config).input_size
+        return read_config(config).input_size
     return split_config(config)[0].input_size
 
 
 def _build(config: Mapping[str, Any], context: MethodContext) -> Any:
     if is_two_stage(config):
-        return two_stage.TwoStageMethod(two_stage.read_config(config), context)
+        return TwoStageMethod(read_config(config), context)
     arch, options = split_config(config)
     return PPNMethod(arch, context, options=options)
 

@@ -49,6 +49,7 @@ from train.objectness import (
     objectness_targets,
     proposals,
 )
+from train.objects import rotations_with_identity
 
 __all__ = [
     "JITTER_RANGE",
@@ -167,14 +168,12 @@ class TwoStageMethod:
     )
 
     def __init__(self, config: TwoStageConfig, context: MethodContext):
-        from train.methods.ppn import _with_identity  # the rotation symmetries, as the PPN's crop head has them
-
         self.cfg = config
         self.settings = context.settings
         self.objects = context.objects
         self.stats = context.stats
         self.device = torch.device(context.device)
-        symmetries = [_with_identity(c.symmetries) for c in self.objects.classes]
+        symmetries = [rotations_with_identity(c.symmetries) for c in self.objects.classes]
         self.model = TwoStagePPN(config, symmetries).to(self.device)
         self.channels_last = CPU_CHANNELS_LAST and self.device.type == "cpu"
         if self.channels_last:
