@@ -391,6 +391,12 @@ class TwoStageMethod:
             not_weights_hint="give a state dict saved with torch.save",
         )
 
+    def diagnostics(self, loader: Any, max_images: int | None = None) -> dict[str, Any]:
+        """Evaluation diagnostics (train.two_stage_diagnostics.crop_diagnostics), for train.evaluate.evaluate_run."""
+        from train.two_stage_diagnostics import crop_diagnostics
+
+        return crop_diagnostics(self, loader, max_images)
+
 
 def assignment_recall(logits: torch.Tensor, targets: GridTargets, threshold: float) -> dict[str, torch.Tensor]:
     """Stage 1 at the assignment level, from a batch's (B, S, S) objectness logits (no gradient).
