@@ -48,6 +48,7 @@ network must beat to have learned anything from the image.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
 import time
@@ -92,6 +93,7 @@ __all__ = [
     "pose_statistics",
     "require_detector",
     "write_bop_results",
+    "write_diagnostics",
     "write_records",
 ]
 
@@ -363,7 +365,10 @@ def evaluate_run(
         split: the dataset split (default: "val" when the folder has one, else all shards).
         out_dir: where report.{json,csv}, baseline.{json,csv}, the per-instance records
             (records.csv, baseline_records.csv), the method's tables (method_tables.txt) and, with
-            several classes, the confusion matrix (confusion.png) go (default RUN/eval).
+            several classes, the confusion matrix (confusion.png) go (default RUN/eval); for a method
+            with `diagnostics` (a callable (loader, max_images) -> dict, read in a second pass over the
+            same images; the two-stage PPN's train.two_stage_diagnostics), also diagnostics.json and
+            depth.png (`write_diagnostics`).
         json_path: also write the model's report JSON here (and CSV beside it).
         checkpoint: "best" (falls back to "last") or "last".
         models: the BOP models folder (default: DATA/models for a dataset folder, else the one
@@ -372,7 +377,8 @@ def evaluate_run(
             (`write_bop_results`; module docstring for scene_id, im_id, units and time).
 
     Returns:
-        {"report": model report, "baseline": baseline report} (train.metrics.build_report dicts).
+        {"report": model report, "baseline": baseline report} (train.metrics.build_report dicts), and
+        "diagnostics" (the method's dict) when the method has them.
 
     Raises:
         train.run_folder.RunError: no run, checkpoint or models folder, naming what is missing.
@@ -384,13 +390,16 @@ def evaluate_run(
     method = run.method
     require_detector(method, run_dir)
     split = split if split is not None else resolve_split(data, "val")
-    loader = make_loader(
-        data, split=split, input_size=method.input_size, max_objects=int(run.meta["max_objects"]),
-        **run.settings.loader_kwargs(train=False),
-    )  # fmt: skip
+
+    def loader() -> Iterable[dict[str, Any]]:
+        return make_loader(
+            data, split=split, input_size=method.input_size, max_objects=int(run.meta["max_objects"]),
+            **run.settings.loader_kwargs(train=False),
+        )  # fmt: skip
+
     bop_rows: list[dict[str, Any]] | None = [] if bop_results is not None else None
     records, base_records = evaluate_model(
-        method, loader, run.objects, run.stats, max_images, progress, bop_results=bop_rows
+        method, loader(), run.objects, run.stats, max_images, progress, bop_results=bop_rows
     )
     report, baseline = build_report(records), build_report(base_records)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
@@ -399,6 +408,9 @@ def evaluate_run(
     write_report(baseline, out / "baseline.json", out / "baseline.csv")
     write_records(records, out / "records.csv")
     write_records(base_records, out / "baseline_records.csv")
+    diagnose = getattr(method, "diagnostics", None)  # a method's own diagnostics (the two-stage PPN's)
+    diagnostics = diagnose(loader(), max_images) if callable(diagnose) else None
+    diagnostic_lines = [] if diagnostics is None else write_diagnostics(diagnostics, out)
     if json_path is not None:
         write_report(report, json_path, Path(json_path).with_suffix(".csv"))
     dataset = Path(str(data).rstrip("/")).name or str(data)
@@ -416,7 +428,25 @@ def evaluate_run(
     log(format_report(report))
     log("Constant mean-pose baseline (each class's mean training pose):")
     log(format_report(baseline))
-    return {"report": report, "baseline": baseline}
+    for line in diagnostic_lines:
+        log(line)
+    result = {"report": report, "baseline": baseline}
+    if diagnostics is not None:
+        result["diagnostics"] = diagnostics
+    return result
+
+
+def write_diagnostics(diagnostics: dict[str, Any], out: Path) -> list[str]:
+    """A method's diagnostics (Method.diagnostics) -> OUT/diagnostics.json and, for the two-stage PPN's crop
+    diagnostics (they have "depth_pairs_mm"), OUT/depth.png; returns the lines to print."""
+    write_text_atomic(out / "diagnostics.json", json.dumps(diagnostics, indent=1, allow_nan=False) + "\n")
+    lines = [f"diagnostics -> {out / 'diagnostics.json'}"]
+    if "depth_pairs_mm" in diagnostics:
+        from train.two_stage_diagnostics import plot_depth, summary_lines
+
+        plot_depth(diagnostics["depth_pairs_mm"], out / "depth.png")
+        lines = summary_lines(diagnostics) + [f"diagnostics -> {out / 'diagnostics.json'}, {out / 'depth.png'}"]
+    return lines
 
 
 RECORD_FIELDS = ("key", "class_name", "symmetric", "diameter", "add_m", "adds_m", "proj2d_px", "t_err_m", "z_err_m",
