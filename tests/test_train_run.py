@@ -229,7 +229,7 @@ def test_a_run_on_shard_urls_only_reaches_its_final_evaluation_and_eval_finds_th
     assert "--models" in capsys.readouterr().err
     assert main([*args, "--models", str(models)]) == 0
     meta = json.loads((run / "run.json").read_text())
-    assert meta["method"] == "ppn" and meta["method_config"]["name"] == "tiny"
+    assert meta["method"] == "ppn" and meta["method_config"]["name"] == "cpu"  # the two-stage size, the CPU default
     assert meta["models"] == str(models.resolve())
     for name in ("report.json", "report.csv", "baseline.json", "baseline.csv", "records.csv"):
         assert (run / "eval" / name).exists(), name

@@ -14,8 +14,9 @@ import pytest
 import torch
 
 from train.crop_pool import CropPool
+from train.crop_spec import CropSpec, translation_from_centre
 from train.methods.base import MethodContext, StepInfo
-from train.methods.two_stage import CropSpec, TwoStageMethod, jitter_from_errors, translation_from_centre
+from train.methods.two_stage import TwoStageMethod, jitter_from_errors
 from train.models.two_stage import SIZE_REF_PX, TwoStageConfig, TwoStagePPN
 from train.objectness import (
     FOCAL_ALPHA,

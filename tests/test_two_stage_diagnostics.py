@@ -19,10 +19,10 @@ from PIL import Image
 from tests.test_train_run_folder import TOY, ToyMethod, dataset  # noqa: F401 (dataset: the fixture)
 from tests.test_two_stage import K, N, _method, _square_batch
 from train.crop_rotation import ray_rotation
+from train.crop_spec import CropSpec
 from train.evaluate import evaluate_run, write_diagnostics
 from train.loop import train_run
 from train.methods import METHODS
-from train.methods.two_stage import CropSpec
 from train.objectness import decode_grid
 from train.run_folder import TrainSettings
 from train.symmetry import geodesic_deg

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from train.crop_rotation import ray_rotation
-from train.methods.two_stage import CropSpec, translation_from_centre
+from train.crop_spec import CropSpec, translation_from_centre
 from train.objectness import decode_grid
 from train.symmetry import geodesic_deg, object_rotation_group, rotation_error_modulo
 

@@ -36,7 +36,8 @@ import torch
 import torch.nn.functional as F
 
 from train.crop_pool import CropPool
-from train.crop_rotation import CROP_MARGIN, crop_around, egocentric_to_allocentric, ray_rotation
+from train.crop_rotation import CROP_MARGIN, egocentric_to_allocentric, ray_rotation
+from train.crop_spec import CropSpec, translation_from_centre
 from train.decode import Detection
 from train.methods.base import MethodContext, ParameterGroup, Prediction, StepInfo
 from train.models.two_stage import TwoStageConfig, TwoStagePPN
@@ -53,14 +54,12 @@ from train.objects import rotations_with_identity
 
 __all__ = [
     "JITTER_RANGE",
-    "CropSpec",
     "TwoStageMethod",
     "TwoStageRaw",
     "assignment_recall",
     "jitter_from_errors",
     "new_config",
     "read_config",
-    "translation_from_centre",
 ]
 
 JITTER_START = 0.15  # noise widths before stage 1 has been measured
@@ -102,37 +101,6 @@ def jitter_from_errors(centre_err: float, log_size_err: float) -> tuple[float, f
     lo, hi = JITTER_RANGE
     scale = math.sqrt(math.pi / 2)
     return min(hi, max(lo, centre_err * scale)), min(hi, max(lo, log_size_err * scale))
-
-
-@dataclass
-class CropSpec:
-    """Where stage 2's crops are cut: image_index (n,), K (n, 3, 3), centre uv (n, 2) and apparent size (n,), pixels."""
-
-    image_index: torch.Tensor
-    K: torch.Tensor
-    uv: torch.Tensor
-    size: torch.Tensor
-
-    def cut(self, images: torch.Tensor, crop_size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(crops (n, 3, s, s), R_ray (n, 3, 3)): side CROP_MARGIN x the apparent size."""
-        f = (self.K[:, 0, 0] * self.K[:, 1, 1]).sqrt()
-        return crop_around(images, self.image_index, self.K, self.uv, CROP_MARGIN * self.size / f, crop_size)
-
-    def residual_targets(self, uv_true: torch.Tensor, size_true: torch.Tensor) -> torch.Tensor:
-        """(n, 3): du, dv in crop sides (x, y of the crop) and dlog s that take the crop to the truth."""
-        side_px = CROP_MARGIN * self.size[:, None] * self._axis_scale()
-        d_uv = (uv_true - self.uv) / side_px
-        return torch.cat([d_uv, (size_true / self.size).log()[:, None]], dim=1)
-
-    def apply_residual(self, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The corrected centre (n, 2) pixels and apparent size (n,) pixels."""
-        side_px = CROP_MARGIN * self.size[:, None] * self._axis_scale()
-        return self.uv + residual[:, :2] * side_px, self.size * residual[:, 2].clamp(-2, 2).exp()
-
-    def _axis_scale(self) -> torch.Tensor:
-        """(n, 2) f_x / f and f_y / f: a crop square in the scene is f_x : f_y in pixels."""
-        f = (self.K[:, 0, 0] * self.K[:, 1, 1]).sqrt()
-        return torch.stack([self.K[:, 0, 0] / f, self.K[:, 1, 1] / f], dim=1)
 
 
 @dataclass
@@ -324,7 +292,10 @@ class TwoStageMethod:
         return {k: terms[k] for k in self.log_fields}
 
     def _stage2(self, images: torch.Tensor, spec: CropSpec) -> dict[str, torch.Tensor]:
-        crops, _ = spec.cut(images, self.cfg.crop_size)
+        """CropNet.outputs (float32, on the CPU) of crops cut from `images` (on the model's device) at `spec` (CPU)."""
+        d = self.device
+        on_device = CropSpec(spec.image_index.to(d), spec.K.to(d), spec.uv.to(d), spec.size.to(d))
+        crops, _ = on_device.cut(images.to(d), self.cfg.crop_size)
         return {k: v.float().cpu() for k, v in self._crop_net.outputs(self._layout(crops)).items()}
 
     @torch.no_grad()
@@ -348,7 +319,8 @@ class TwoStageMethod:
             p_class = out["class_logits"].softmax(dim=1)
             conf, classes = p_class.max(dim=1)
             rot_logits = out["rot_logits"][torch.arange(len(flat)), classes]
-            R = ray_rotation(spec.K.double(), spec.uv.double()).float() @ self._crop_net.decode(rot_logits)
+            R_allo = self._crop_net.decode(rot_logits.to(self.device)).float().cpu()
+            R = ray_rotation(spec.K.double(), spec.uv.double()).float() @ R_allo
             uv, size = spec.apply_residual(out["residual"])
             t = translation_from_centre(spec.K, uv, size, self._diameters[classes])
             S = self.cfg.grid
@@ -423,15 +395,3 @@ def assignment_recall(logits: torch.Tensor, targets: GridTargets, threshold: flo
         "recall_p99": (at_centre > p99).float().mean(),
         "recall_threshold": (at_centre > threshold).float().mean(),
     }
-
-
-def translation_from_centre(
-    K: torch.Tensor, uv: torch.Tensor, size: torch.Tensor, diameter: torch.Tensor
-) -> torch.Tensor:
-    """(n, 3) metres: t_z = f d / s (f = sqrt(f_x f_y)), then t_x, t_y from the centre (Eq. 3.1, skew included)."""
-    f = (K[:, 0, 0] * K[:, 1, 1]).sqrt()
-    tz = f * diameter / size.clamp_min(1e-6)
-    fx, fy, px, py, skew = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 0, 1]
-    ty = (uv[:, 1] - py) * tz / fy
-    tx = (uv[:, 0] - px - skew * ty / tz) * tz / fx
-    return torch.stack([tx, ty, tz], dim=1)
