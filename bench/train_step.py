@@ -1,9 +1,11 @@
 """Training step time: the real loop against a bare step of the same network, threads, waiting, layout.
 
-    .venv/bin/python bench/train_step.py [--data DATASET_DIR] [--steps 16] [--batch 8] [--out BENCHMARKS.md]
+    .venv/bin/python bench/train_step.py [--data DATASET_DIR] [--size cpu|tiny] [--steps 16] [--batch 8]
+        [--out BENCHMARKS.md]
 
-Each variant runs in a fresh process (OMP_WAIT_POLICY is read when torch loads) on the tiny PPN at
-its CPU input (320x320, images resized from the dataset's): `python -m train ppn`'s loop
+Each variant runs in a fresh process (OMP_WAIT_POLICY is read when torch loads) on the PPN of
+--size (cpu: the two-stage PPN, the CPU default; tiny: the grid PPN) at its CPU input (320x320,
+images resized from the dataset's): `python -m train ppn`'s loop
 (train.loop.train_run, 1 DataLoader worker, online augmentation) for --steps steps, its seconds per
 step and data-wait share from run.json's "step_timing"; then, in the same process, the bare step:
 the same network (the method's model), one batch of the same loader, forward + PPN loss + backward
@@ -52,11 +54,13 @@ def _median_step(step, steps: int) -> float:
     return statistics.median(times)
 
 
-def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, shapes: bool) -> dict:
+def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, shapes: bool, size: str) -> dict:
     """One variant in this process (OMP_WAIT_POLICY already in its environment)."""
     import torch
 
     import train.methods.ppn
+    import train.methods.two_stage
+    from train.__main__ import size_schedule
     from train.loop import method_loader_kwargs, train_run
     from train.methods import MethodContext, StepInfo, get_method
     from train.objects import load_object_set
@@ -66,8 +70,9 @@ def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, 
 
     apply_threads(threads)
     train.methods.ppn.CPU_CHANNELS_LAST = channels_last  # the network and input layout on the CPU
-    settings = TrainSettings(config="tiny", batch_size=batch, num_workers=1, epochs=1000, val_every=0,
-                             checkpoint_every=10**6, log_every=10**6)  # fmt: skip
+    train.methods.two_stage.CPU_CHANNELS_LAST = channels_last
+    settings = TrainSettings(config=size, batch_size=batch, num_workers=1, epochs=1000, val_every=0,
+                             checkpoint_every=10**6, log_every=10**6, **size_schedule(size))  # fmt: skip
     result: dict = {"threads": torch.get_num_threads(), "wait_policy": os.environ.get("OMP_WAIT_POLICY")}
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
@@ -96,7 +101,7 @@ def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, 
         optimiser.step()
 
     result["bare_s"] = _median_step(bare, steps)
-    if shapes:
+    if shapes and size != "cpu":  # the grid PPN's decoders
         result["shapes"] = {f"{w}x{h}": _network_step(model, batch, h, w, steps, channels_last) for w, h in
                             ((320, 320), (320, 256))}  # fmt: skip
     return result
@@ -138,8 +143,8 @@ def _render(folder: Path) -> Path:
 def _run_variant(data: str, args: argparse.Namespace, threads: int, policy: str, cl: bool, shapes: bool) -> dict:
     env = {**os.environ, "OMP_WAIT_POLICY": policy, "PYTHONPATH": str(REPO)}
     command = [sys.executable, __file__, "--child", "--data", data, "--steps", str(args.steps), "--batch",
-               str(args.batch), "--threads", str(threads)] + (["--channels-last"] if cl else []) + (
-               ["--shapes"] if shapes else [])  # fmt: skip
+               str(args.batch), "--threads", str(threads), "--size", args.size]  # fmt: skip
+    command += (["--channels-last"] if cl else []) + (["--shapes"] if shapes else [])
     done = subprocess.run(command, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"variant threads={threads} {policy} channels_last={cl} failed:\n{done.stderr[-3000:]}")
@@ -151,6 +156,8 @@ def main() -> None:
     parser.add_argument("--data", help="a dataset folder with a train split (default: render 16 dice images)")
     parser.add_argument("--steps", type=int, default=16, help="timed steps per variant")
     parser.add_argument("--batch", type=int, default=8, help="images per step (the demo's 8)")
+    parser.add_argument("--size", choices=("cpu", "tiny"), default="cpu",
+                        help="the PPN: cpu (two-stage, the CPU default) or tiny (the grid PPN)")  # fmt: skip
     parser.add_argument("--out", help="also write the table into this markdown file (BENCHMARKS.md)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--threads", type=int, default=2, help=argparse.SUPPRESS)
@@ -158,7 +165,8 @@ def main() -> None:
     parser.add_argument("--shapes", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(child(args.data, args.steps, args.batch, args.threads, args.channels_last, args.shapes)))
+        print(json.dumps(child(args.data, args.steps, args.batch, args.threads, args.channels_last, args.shapes,
+                               args.size)))  # fmt: skip
         return
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data or str(_render(Path(tmp) / "dice"))
@@ -171,21 +179,25 @@ def main() -> None:
     if args.out:
         from bench.report import machine_description, update_section
 
-        update_section(args.out, HEADING, "\n".join(_report(rows, args, machine_description())) + "\n")
+        update_section(args.out, HEADINGS[args.size], "\n".join(_report(rows, args, machine_description())) + "\n")
 
 
-HEADING = "## Training step: the loop against a bare step (bench/train_step.py)"
+HEADINGS = {
+    "tiny": "## Training step: the loop against a bare step (bench/train_step.py)",
+    "cpu": "## Training step of the two-stage PPN (--size cpu): the loop against a bare step (bench/train_step.py)",
+}
 
 
 def _report(rows: list, args: argparse.Namespace, machine: str | None = None) -> list[str]:
     import torch
 
-    lines = [HEADING, ""]
+    lines = [HEADINGS[args.size], ""]
     if machine is not None:
-        cmd = "python bench/train_step.py" + (f" --data {args.data}" if args.data else "") + f" --steps {args.steps}"
+        cmd = "python bench/train_step.py" + (f" --data {args.data}" if args.data else "") + f" --size {args.size}"
+        cmd += f" --steps {args.steps}"
         lines += [f"Machine: {machine}, no GPU; torch {torch.__version__}; {time.strftime('%Y-%m-%d')}; `{cmd} "
-                  f"--batch {args.batch}`; Python {platform.python_version()}. Tiny PPN, 320x320 input, batch "
-                  f"{args.batch}, 1 DataLoader worker; medians of {args.steps} steps after a warm-up.", ""]  # fmt: skip
+                  f"--batch {args.batch}`; Python {platform.python_version()}. PPN --size {args.size}, 320x320 "
+                  f"input, batch {args.batch}, 1 DataLoader worker; medians of {args.steps} steps after a warm-up.", ""]  # fmt: skip
     lines += [
         "| threads | OpenMP wait | channels_last | loop s/step (median) | loop s/step (mean) | data wait | "
         "bare step s | loop / bare |",
