@@ -197,7 +197,8 @@ def _report(rows: list, args: argparse.Namespace, machine: str | None = None) ->
         cmd += f" --steps {args.steps}"
         lines += [f"Machine: {machine}, no GPU; torch {torch.__version__}; {time.strftime('%Y-%m-%d')}; `{cmd} "
                   f"--batch {args.batch}`; Python {platform.python_version()}. PPN --size {args.size}, 320x320 "
-                  f"input, batch {args.batch}, 1 DataLoader worker; medians of {args.steps} steps after a warm-up.", ""]  # fmt: skip
+                  f"input, batch {args.batch}, 1 DataLoader worker; medians of {args.steps} steps after a "
+                  "warm-up.", ""]  # fmt: skip
     lines += [
         "| threads | OpenMP wait | channels_last | loop s/step (median) | loop s/step (mean) | data wait | "
         "bare step s | loop / bare |",
