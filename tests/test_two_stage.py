@@ -245,3 +245,21 @@ def test_assignment_recall_ranks_centre_cells_against_the_empty_ones():
 
     out = assignment_recall(logits, g, 0.5)
     assert out["recall_p99"].item() == 0.5 and out["recall_threshold"].item() == 0.5
+
+
+def test_heads_figure_has_one_panel_per_logged_term(tmp_path):
+    from PIL import Image
+
+    from train.plot import plot_heads
+
+    log = tmp_path / "log.csv"
+    log.write_text(
+        "kind,step,epoch,elapsed_s,images,loss,class,rot,lr,late\n"
+        "train,10,0,1,16,3.0,2.5,6.0,0.001,0\ntrain,20,0,2,32,2.0,1.5,5.0,0.001,0\nval,20,0,3,,,,,,\n"
+    )
+    png = plot_heads(log, tmp_path / "heads.png", chance={"class": math.log(12)}, columns=2, panel=(100, 80))
+    assert Image.open(png).size == (200, 160)  # loss, class, rot: 3 panels in 2 columns
+    pixels = np.asarray(Image.open(png).convert("RGB"))
+    assert ((pixels == [214, 39, 40]).all(axis=-1)).any()  # the dashed chance line
+    png = plot_heads(log, tmp_path / "none.png", columns=2, panel=(100, 80))
+    assert not ((np.asarray(Image.open(png).convert("RGB")) == [214, 39, 40]).all(axis=-1)).any()

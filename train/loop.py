@@ -58,7 +58,7 @@ from train.evaluate import evaluate_model
 from train.methods import Method, MethodContext, StepInfo, get_method
 from train.metrics import build_report
 from train.objects import load_object_set
-from train.plot import plot_learning_curve
+from train.plot import plot_heads, plot_learning_curve
 from train.pose_stats import PoseStatistics, pose_statistics
 from train.run_folder import (
     RUN_JSON,
@@ -673,7 +673,9 @@ def _train_run(
     save()
     run.barrier()
     if run.is_main and log_path.exists():  # no row yet when log_every exceeds the steps and no validation
-        plot_learning_curve(log_path, out / "learning_curve.png")
+        chance = getattr(net, "chance_levels", None)
+        plot_learning_curve(log_path, out / "learning_curve.png", chance=chance)
+        plot_heads(log_path, out / "heads.png", chance=chance)
         events.image("learning_curve", out / "learning_curve.png", state.step)
     return {"step": state.step, "stopped": False}
 

@@ -166,6 +166,18 @@ class TwoStageMethod:
         return self.cfg.input_size
 
     @property
+    def chance_levels(self) -> dict[str, float]:
+        """The logged terms of a network that knows nothing (dashed in RUN/learning_curve.png).
+
+        "class": ln C (cross-entropy over C uniform classes; none for one class), "rot": ln(anchors)
+        (uniform logits against a soft target that sums to 1), "recall_p99": 0.01.
+        """
+        out = {"rot": math.log(self.cfg.anchor_count), "recall_p99": 0.01}
+        if self.cfg.num_classes > 1:
+            out["class"] = math.log(self.cfg.num_classes)
+        return out
+
+    @property
     def jitter(self) -> tuple[float, float]:
         """The training crops' noise widths (centre in apparent sizes, log size) from stage 1's errors."""
         return jitter_from_errors(*self.errors)
