@@ -218,7 +218,9 @@ class TwoStageMethod:
             return None
         n = len(sample.classes)
         sigma_c, sigma_s = self.jitter
-        noise = torch.randn(n, 3, generator=self._generator)
+        # Each crop's noise is scaled by a uniform draw in [0, 1]: crops from near the truth (what the
+        # class needs to be learned at all) up to stage 1's full measured error (what it meets at test).
+        noise = torch.randn(n, 3, generator=self._generator) * torch.rand(n, 1, generator=self._generator)
         uv = sample.uv + sigma_c * sample.size[:, None] * noise[:, :2]
         size = sample.size * (sigma_s * noise[:, 2]).exp()
         if step.step >= self.cfg.own_crops_after * step.planned_steps:

@@ -87,7 +87,7 @@ class TwoStageConfig:
     own_crops_after: float = 0.1
     rot_weight: float = 0.25
     class_weight: float = 1.0
-    residual_weight: float = 5.0
+    residual_weight: float = 1.0
     detection_threshold: float = 0.2
     design: str = "two_stage"
 
