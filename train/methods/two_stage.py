@@ -20,6 +20,11 @@ predict  stage 1's proposals (train.objectness.proposals, threshold detection_th
 classify the crop network's class on a crop at the instance's true centre, of stage 1's size at
          that cell (so that the class accuracy measures the classifier and the detection rates
          the detector)
+resume   the checkpoint holds the network (and the loop the optimiser, data position and RNG),
+         not the crop pool, the error means or the crop noise's generator: a resumed run refills
+         the pool from its next batches and restarts the noise widths, so from the resume on it
+         differs from an uninterrupted run (its weights and schedule do not). The pool is 256
+         images of 300 KB; keeping it would make every checkpoint 80 MB.
 """
 
 from __future__ import annotations
