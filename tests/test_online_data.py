@@ -148,7 +148,7 @@ def test_a_partial_cache_shard_is_dropped_and_dead_writers_temporaries_are_remov
 
 
 SETTINGS = replace(TrainSettings(), epochs=2, batch_size=2, num_workers=2, val_every=0)  # what the CLI below builds
-CLI = "--input-size 64 --epochs 2 --batch-size 2 --workers 2 --val-every 0 --no-progress".split()
+CLI = "--size tiny --input-size 64 --epochs 2 --batch-size 2 --workers 2 --val-every 0 --no-progress".split()
 
 
 @pytest.fixture(scope="module")

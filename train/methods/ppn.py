@@ -73,10 +73,9 @@ OPTION_KEYS = (
     *(f.name for f in dataclasses.fields(PPNLossOptions)),
 )
 TWO_STAGE_SIZE = "cpu"  # the --size of the two-stage PPN (train.methods.two_stage), the default without a GPU
-# The grid PPN's options as `python -m train ppn` leaves them (crop_size, always filled in, is not one of
-# them); the size "cpu" refuses any other value.
+# The grid PPN's options as `python -m train ppn` leaves them (crop_size, always filled in, and input_size,
+# which the two-stage PPN takes too, are not among them); the size "cpu" refuses any other value.
 GRID_OPTION_DEFAULTS = {
-    "input_size": None,
     "rotation": "quat",
     "rot_loss_weight": 0.0,
     "pose_weights": [1.0, 1.0],
@@ -432,7 +431,7 @@ class PPNMethod:
 def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
     """The named size's config with the settings' `method_options` (module docstring) applied.
 
-    The size "cpu" is the two-stage PPN (train.methods.two_stage), which takes none of the options.
+    The size "cpu" is the two-stage PPN (train.methods.two_stage), which takes only --input-size.
 
     Raises:
         ValueError: an option key not in OPTION_KEYS, or a bad value; an option of the grid PPN with
@@ -444,7 +443,7 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
         raise ValueError(f"PPN options: unknown {unknown}; known: {list(OPTION_KEYS)}")
     if settings.config == TWO_STAGE_SIZE:
         _refuse_grid_options(options)
-        return two_stage_config(settings, num_classes)
+        return two_stage_config(settings, num_classes, input_size=options.get("input_size"))
     if options.get("input_size") is None:
         options.pop("input_size", None)
     if options.get("crop_schedule") is None:  # a new run's default; stored configs without it: "run"
@@ -462,7 +461,7 @@ def _refuse_grid_options(options: Mapping[str, Any]) -> None:
         flags = ", ".join("--" + k.replace("_", "-") for k in changed)
         raise ValueError(
             f"{flags}: options of the grid PPN (--size tiny or full); the size {TWO_STAGE_SIZE!r} is the two-stage "
-            "PPN, which has none of them"
+            "PPN, which takes only --input-size of them"
         )
 
 

@@ -77,11 +77,13 @@ CPU_CHANNELS_LAST = True  # as train.methods.ppn: the CPU step in NHWC (BENCHMAR
 CROPS_PER_IMAGE = 4  # a new run's crops_per_step = this x the batch size (64 at the default 16)
 
 
-def new_config(settings: Any, num_classes: int) -> dict[str, Any]:
+def new_config(settings: Any, num_classes: int, input_size: int | None = None) -> dict[str, Any]:
     """A new run's method_config: TwoStageConfig's defaults for the run's classes, CROPS_PER_IMAGE
-    crops per image of the batch (stage 2's share of the step stays the same at any batch size)."""
+    crops per image of the batch (stage 2's share of the step stays the same at any batch size) and
+    the input side `input_size` (None: the default 320)."""
     crops = CROPS_PER_IMAGE * int(getattr(settings, "batch_size", 16))
-    return dataclasses.asdict(TwoStageConfig(num_classes=num_classes, crops_per_step=crops))
+    extra = {} if input_size is None else {"input_size": int(input_size)}
+    return dataclasses.asdict(TwoStageConfig(num_classes=num_classes, crops_per_step=crops, **extra))
 
 
 def read_config(config: Mapping[str, Any]) -> TwoStageConfig:
