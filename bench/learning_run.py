@@ -243,7 +243,9 @@ def chance_levels(method_config: Mapping[str, Any], num_classes: int) -> dict[st
     or 4096 for one class and 1024 for several when 0, train.models.two_stage.TwoStageConfig) and
     "recall_p99" 0.01 (the share of the true centre cells among the top 1% of cells when the
     scores say nothing)."""
-    anchors = int(method_config.get("anchors") or 0) or (4096 if num_classes == 1 else 1024)
+    from train.models.two_stage import TwoStageConfig
+
+    anchors = TwoStageConfig(num_classes=num_classes, anchors=int(method_config.get("anchors") or 0)).anchor_count
     return {"class": math.log(num_classes), "rot": math.log(anchors), "recall_p99": 0.01}
 
 
