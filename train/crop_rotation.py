@@ -23,6 +23,8 @@ grid_sample's normalised x (align_corners=False) is (2 u + 1) / W - 1.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -138,16 +140,26 @@ def crop_around(
     """
     B = len(image_index)
     H, W = images.shape[-2:]
-    # affine grid: output (-1..1) -> input normalised coordinates around uv, half-width side / 2
-    theta = torch.zeros(B, 2, 3, dtype=uv.dtype, device=uv.device)
-    theta[:, 0, 0] = side * K[:, 0, 0] / W
-    theta[:, 1, 1] = side * K[:, 1, 1] / H
-    theta[:, 0, 2] = (2 * uv[:, 0] + 1) / W - 1
-    theta[:, 1, 2] = (2 * uv[:, 1] + 1) / H - 1
-    src = images[image_index]
-    src = src.float() / 255.0 if src.dtype == torch.uint8 else src.float()
-    grid = F.affine_grid(theta.float(), [B, 3, size, size], align_corners=False)
-    crops = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    half_x = (side * K[:, 0, 0] / 2).tolist()  # half-widths in pixels
+    half_y = (side * K[:, 1, 1] / 2).tolist()
+    centres = uv.tolist()
+    index = image_index.tolist()
+    crops = images.new_zeros((B, images.shape[1], size, size), dtype=torch.float32)
+    for i in range(B):
+        # Only the window the crop samples (its footprint plus the bilinear neighbours) is read and
+        # converted to float: gathering whole images per crop cost more than the crop network at 32 px.
+        (u, v), hx, hy = centres[i], half_x[i], half_y[i]
+        x0, x1 = max(0, math.floor(u - hx) - 1), min(W, math.ceil(u + hx) + 2)
+        y0, y1 = max(0, math.floor(v - hy) - 1), min(H, math.ceil(v + hy) + 2)
+        if x1 <= x0 or y1 <= y0:
+            continue  # wholly outside the image: black
+        window = images[index[i], :, y0:y1, x0:x1]
+        window = window.float() / 255.0 if window.dtype == torch.uint8 else window.float()
+        w, h = x1 - x0, y1 - y0
+        # affine grid: output (-1..1) -> the window's normalised coordinates around uv
+        theta = torch.tensor([[2 * hx / w, 0.0, (2 * (u - x0) + 1) / w - 1], [0.0, 2 * hy / h, (2 * (v - y0) + 1) / h - 1]])
+        grid = F.affine_grid(theta[None], [1, window.shape[0], size, size], align_corners=False)
+        crops[i] = F.grid_sample(window[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
     return crops, ray_rotation(K.to(uv.dtype), uv)
 
 

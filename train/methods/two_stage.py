@@ -10,7 +10,8 @@ loss     stage 1 (train.objectness.objectness_losses): "objectness" (focal, over
          du, dv in crop sides and dlog s), each times its weight; "total" is their sum
 crops    a drawn instance is cropped at its true centre and size moved by Gaussian noise whose
          widths follow stage 1's measured errors (a running mean of its centre error over the
-         apparent size and of its log-size error at the instances' centre cells; `jitter`);
+         apparent size and of its log-size error at the centre cells of the instances at least
+         min_crop_visib visible, those stage 2 trains on; `jitter`);
          after `own_crops_after` of the planned steps, half of them sit at stage 1's own
          prediction from the step that trained on the image instead (when it is within half a
          crop of the truth)
@@ -74,7 +75,9 @@ OWN_CROP_MAX = (0.5, 0.5)  # an own prediction is used when within half a crop s
 CPU_CHANNELS_LAST = True  # as train.methods.ppn: the CPU step in NHWC (BENCHMARKS.md, "Training step")
 
 
-CROPS_PER_IMAGE = 4  # a new run's crops_per_step = this x the batch size (64 at the default 16)
+# A new run's crops_per_step = this x the batch size (128 at the default 16). At a 32 px crop stage 2
+# costs a quarter of a 64 px one, so it gets twice the crops (BENCHMARKS.md, "Stage 2 alone").
+CROPS_PER_IMAGE = 8
 
 
 def new_config(settings: Any, num_classes: int, input_size: int | None = None) -> dict[str, Any]:
@@ -289,9 +292,13 @@ class TwoStageMethod:
         pred_uv = poses.centre.reshape(B, S * S, 2).gather(1, cell[..., None].expand(-1, -1, 2))
         pred_size = poses.size.reshape(B, S * S).gather(1, cell)
         eligible = targets.centre_cell >= 0
-        if bool(eligible.any()):
-            centre_err = ((pred_uv - targets.uv).norm(dim=-1) / targets.size)[eligible].mean().item() / math.sqrt(2)
-            size_err = (pred_size / targets.size).log().abs()[eligible].mean().item()
+        # The noise widths are for the crops stage 2 trains on, so they are measured on those instances
+        # only: a mostly hidden one's errors (its centre cell sees little of it) are no crop's.
+        visib = batch["visib_fract"]
+        measured = eligible & (torch.isnan(visib) | (visib >= self.cfg.min_crop_visib))
+        if bool(measured.any()):
+            centre_err = ((pred_uv - targets.uv).norm(dim=-1) / targets.size)[measured].mean().item() / math.sqrt(2)
+            size_err = (pred_size / targets.size).log().abs()[measured].mean().item()
             m = ERROR_MOMENTUM
             self.errors = (m * self.errors[0] + (1 - m) * centre_err, m * self.errors[1] + (1 - m) * size_err)
         classes, _ = self._classes(batch)

@@ -78,10 +78,10 @@ class TwoStageConfig:
     input_size: int = 320
     width: float = 0.25
     embed_dim: int = 256
-    crop_size: int = 64
+    crop_size: int = 32
     crop_width: int = 16
     anchors: int = 0
-    crops_per_step: int = 64
+    crops_per_step: int = 128
     pool_images: int = 256
     min_crop_visib: float = 0.3
     own_crops_after: float = 0.1
