@@ -75,9 +75,10 @@ OWN_CROP_MAX = (0.5, 0.5)  # an own prediction is used when within half a crop s
 CPU_CHANNELS_LAST = True  # as train.methods.ppn: the CPU step in NHWC (BENCHMARKS.md, "Training step")
 
 
-# A new run's crops_per_step = this x the batch size (128 at the default 16). At a 32 px crop stage 2
-# costs a quarter of a 64 px one, so it gets twice the crops (BENCHMARKS.md, "Stage 2 alone").
-CROPS_PER_IMAGE = 8
+# A new run's crops_per_step = this x the batch size (256 at the default 16). Stage 1 holds most of
+# the step (1.3 s at batch 16 with 128 crops of 32 px, 1.4 s with 256; BENCHMARKS.md, "Stage 2
+# alone"), so stage 2's crops are cheap and many.
+CROPS_PER_IMAGE = 16
 
 
 def new_config(settings: Any, num_classes: int, input_size: int | None = None) -> dict[str, Any]:
