@@ -24,7 +24,7 @@ from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.pipeline import run_render
 from synthgen.scene.config import load_scene_config
 from train.__main__ import main
-from train.loop import train_run
+from train.loop import budget_plan, train_run
 from train.run_folder import RunError, TrainSettings
 from train.workflow import train_and_evaluate
 
@@ -266,3 +266,25 @@ def test_a_run_json_of_the_older_layout_still_loads_evaluates_and_resumes(datase
     rewritten = json.loads((run / "run.json").read_text())
     assert rewritten["method"] == "ppn" and rewritten["method_config"] == meta["ppn_config"]
     assert "ppn_config" not in rewritten and rewritten["models"] == str((dataset / "models").resolve())
+
+
+def test_budget_plan_fits_the_rest_of_the_budget_keeping_a_reserve():
+    # first plan: 15% kept for validations; 600 s budget, 30 s gone, 1.5 s a step -> (510 - 30) / 1.5 = 320 more
+    assert budget_plan(25, 1.5, 30.0, 600.0, first=True) == 25 + 320
+    # second plan: 3% kept; (582 - 120) / 1.4 = 330 more
+    assert budget_plan(100, 1.4, 120.0, 600.0, first=False) == 100 + 330
+    assert budget_plan(100, 2.0, 700.0, 600.0, first=False) == 101  # over budget: one more step
+
+
+def test_a_budgeted_run_plans_its_steps_twice_and_records_the_second_plan(dataset, tmp_path):
+    run = tmp_path / "run"
+    messages: list[str] = []
+    settings = replace(FAST, epochs=10_000, max_minutes=0.5)
+    train_run(str(dataset), None, run, settings, progress=False, log=messages.append)
+    plans = [m for m in messages if "s/step ->" in m]
+    assert len(plans) == 2, messages
+    planned = int(plans[-1].rsplit("->", 1)[1].split()[0])
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["planned_fixed_by_time"] == planned
+    last = int(log_rows(run)[-1]["step"]) if log_rows(run) else 0
+    assert last <= planned

@@ -78,10 +78,20 @@ from train.run_folder import (
 from train.tensorboard_log import RunEvents
 from train.transforms import InputResize
 
-__all__ = ["VAL_FIELDS", "StepTimes", "log_fields", "method_loader_kwargs", "sigterm_as_interrupt", "train_run"]
+__all__ = [
+    "REPLAN_AT",
+    "VAL_FIELDS",
+    "StepTimes",
+    "budget_plan",
+    "log_fields",
+    "method_loader_kwargs",
+    "sigterm_as_interrupt",
+    "train_run",
+]
 
 TRAIN_HEAD = ("kind", "step", "epoch", "elapsed_s", "images", "loss")
 SCHEDULE_FIELDS = ("lr", "late")
+REPLAN_AT = 0.2  # --max-minutes: the second plan of the steps, at this fraction of the budget
 VAL_FIELDS = ("add_s_10pct", "add_s_auc", "add_auc", "proj2d_5px", "class_acc")
 
 
@@ -191,6 +201,17 @@ def method_loader_kwargs(net: Method, settings: TrainSettings, train: bool) -> d
     kwargs = settings.loader_kwargs(train)
     kwargs["augment"] = kwargs["augment"] and net.input_size is not None
     return {**kwargs, "input_size": net.input_size, "sample_hook": net.sample_hook(train)}
+
+
+def budget_plan(step: int, per_step_s: float, elapsed_s: float, budget_s: float, first: bool) -> int:
+    """The steps a --max-minutes run plans: `step` plus what fits in the rest of the budget.
+
+    The first plan (from steps 5 to 25, no validation among them) keeps 15% of the budget for the
+    validations; the second (`first` False: its step time has the validations in it) keeps 3% for the
+    final checkpoint. At least one more step.
+    """
+    remaining = (0.85 if first else 0.97) * budget_s - elapsed_s
+    return step + max(1, int(remaining / max(per_step_s, 1e-9)))
 
 
 def _optimiser(net: Method, model: torch.nn.Module, settings: TrainSettings) -> torch.optim.Adam:
@@ -555,6 +576,7 @@ def _train_run(
     bar = tqdm(total=state.planned_steps, initial=state.step, desc=f"train {net.label}", unit="step",
                disable=not progress, dynamic_ncols=True)  # fmt: skip
     timing_from: tuple[int, float] | None = None
+    replans = 1  # the plan after REPLAN_AT of the budget
     try:
         with sigterm_as_interrupt():
             while state.step < state.planned_steps:
@@ -609,19 +631,29 @@ def _train_run(
                             window_clock.update(since=now, step=state.step)
                         bar.set_postfix(loss=f"{mean['total']:.3f}", **{k: f"{v:.4g}" for k, v in values.items()})
                     if budget_s is not None and not planned_fixed:
-                        # Fix the planned steps from the step time measured after a warm-up.
+                        # Plan the steps from the step time measured after a warm-up (steps 5 to 25,
+                        # keeping 15% of the budget for the validations), then once more when a fifth
+                        # of the budget is spent and 20 steps after the first plan, from the mean step
+                        # time since step 5 with the validations in it: the first steps run slower than
+                        # the steady state, and a plan from them alone left a quarter of a 15-minute
+                        # budget unused.
+                        elapsed = time.monotonic() - start
                         if state.step == 5:
                             timing_from = (state.step, time.monotonic())
-                        elif timing_from is not None and state.step == timing_from[0] + 20:
-                            per_step = (time.monotonic() - timing_from[1]) / 20
-                            remaining = 0.85 * budget_s - (time.monotonic() - start)  # 15% for validations
-                            planned = state.step + max(1, int(remaining / per_step))
+                        elif timing_from is not None and (
+                            state.step == timing_from[0] + 20
+                            or (replans and elapsed > REPLAN_AT * budget_s and state.step >= timing_from[0] + 40)
+                        ):
+                            first = state.step == timing_from[0] + 20
+                            per_step = (time.monotonic() - timing_from[1]) / (state.step - timing_from[0])
+                            planned = budget_plan(state.step, per_step, elapsed, budget_s, first)
                             # Rank 0's plan on every rank: the schedule must agree.
-                            state.planned_steps = run.broadcast_int(min(state.planned_steps, planned))
+                            state.planned_steps = run.broadcast_int(min(settings.epochs * steps_per_epoch, planned))
                             meta["planned_fixed_by_time"] = state.planned_steps
                             if run.is_main:
                                 write_run_json(out, meta)
-                            planned_fixed = True
+                            replans -= 0 if first else 1
+                            planned_fixed = replans == 0
                             bar.total = state.planned_steps
                             log(
                                 f"--max-minutes {settings.max_minutes}: {per_step:.2f} s/step "
