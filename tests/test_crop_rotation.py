@@ -5,12 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from synthgen.core.geometry import random_rotations
 from train.crop_rotation import (
     CROP_MARGIN,
     CropRotationHead,
     allocentric_to_egocentric,
+    crop_around,
     crop_instances,
     egocentric_to_allocentric,
     ray_rotation,
@@ -92,6 +94,30 @@ def test_jittered_crops_stay_within_the_jitter_and_uint8_images_are_scaled():
     # the centre moves by at most 10% of a side of 1.25 * f * 0.03 / 0.4 px
     limit = np.degrees(np.arctan(0.1 * CROP_MARGIN * 0.03 / 0.4 * np.sqrt(2)))
     assert 0 < angles.max() <= limit + 1e-3
+
+
+def test_a_crop_read_from_its_window_equals_grid_sampling_the_whole_image():
+    """crop_around reads each crop's window only; the crops are those of one grid_sample over the whole
+    image (zeros outside), also for crops over the border or wholly outside and for uint8 images."""
+    gen = torch.Generator().manual_seed(1)
+    images = torch.randint(0, 256, (3, 3, 240, 320), dtype=torch.uint8, generator=gen)
+    n = 40
+    index = torch.randint(0, 3, (n,), generator=gen)
+    Ks = K.expand(n, 3, 3)
+    uv = torch.rand(n, 2, generator=gen) * torch.tensor([420.0, 340.0]) - 50  # some over the border or outside
+    side = (torch.rand(n, generator=gen) * 150 + 5) / 400  # normalised camera units
+    uv[0] = torch.tensor([-200.0, -200.0])  # wholly outside: black
+    crops, R_ray = crop_around(images, index, Ks, uv, side, 24)
+    theta = torch.zeros(n, 2, 3)
+    theta[:, 0, 0] = side * Ks[:, 0, 0] / 320
+    theta[:, 1, 1] = side * Ks[:, 1, 1] / 240
+    theta[:, 0, 2] = (2 * uv[:, 0] + 1) / 320 - 1
+    theta[:, 1, 2] = (2 * uv[:, 1] + 1) / 240 - 1
+    grid = F.affine_grid(theta, [n, 3, 24, 24], align_corners=False)
+    expected = F.grid_sample(images[index].float() / 255, grid, mode="bilinear", align_corners=False)
+    torch.testing.assert_close(crops, expected, atol=2e-4, rtol=0)
+    assert float(crops[0].abs().max()) == 0.0 and float(crops.max()) > 0.9
+    torch.testing.assert_close(R_ray, ray_rotation(Ks, uv), atol=1e-6, rtol=0)
 
 
 def rotz(deg: float) -> torch.Tensor:
