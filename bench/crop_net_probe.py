@@ -18,7 +18,8 @@ many crops of which side that step should hold:
   three losses and weights (TwoStageConfig) and Adam at 1e-3. Every minute it scores VAL's
   instances on exact crops: class accuracy, the accuracy with each parent/child pair of classes
   merged (for the animal toys, whose parent and child differ in proportions only), and the median
-  rotation error of the true class's anchors (allocentric, against the truth's).
+  rotation error of the true class's output (allocentric, against the truth's). A variant ending
+  in `/6d` regresses rotation per class in 6D instead of classifying it over anchors.
 
 The images are those the trainer sees (train.data.make_loader at 320 px; TRAIN augmented as in
 training, once). Without a GPU nothing else should run beside it: the rows are wall-clock rates.
@@ -46,14 +47,16 @@ INPUT_SIZE = 320
 JITTER = 0.25  # train.methods.two_stage.JITTER_RANGE's cap
 
 
-def _variants(text: str) -> list[tuple[int, int]]:
-    """ "32x64,64x64" -> [(32, 64), (64, 64)] (crop side, crops)."""
+def _variants(text: str, rotations: bool = False) -> list[tuple]:
+    """Parse "32x64,64x64/6d" into [(32, 64), (64, 64)] (crop side, crops), with the rotation
+    output ("anchors", or "6d" after a slash) as a third item when `rotations`."""
     out = []
     for item in filter(None, (s.strip() for s in text.split(","))):
-        side, _, count = item.partition("x")
-        if not (side.isdigit() and count.isdigit()):
-            raise SystemExit(f"crop_net_probe: {item!r} is not SIDExCROPS (e.g. 32x256)")
-        out.append((int(side), int(count)))
+        shape, _, rotation = item.partition("/")
+        side, _, count = shape.partition("x")
+        if not (side.isdigit() and count.isdigit()) or rotation not in ("", "anchors", "6d"):
+            raise SystemExit(f"crop_net_probe: {item!r} is not SIDExCROPS[/6d] (e.g. 32x256 or 32x64/6d)")
+        out.append((int(side), int(count), rotation or "anchors") if rotations else (int(side), int(count)))
     return out
 
 
@@ -92,13 +95,20 @@ def load_instances(data: str, split: str, limit: int, augment: bool) -> dict:
     return result
 
 
-def learn(args: argparse.Namespace, side: int, crops: int) -> list[dict]:
-    """CropNet alone for args.minutes on one thread (module docstring): the validation curve."""
+def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> list[dict]:
+    """CropNet alone for args.minutes on one thread (module docstring): the validation curve.
+
+    rotation "anchors" is CropNet's per-class anchor classification; "6d" replaces it by a per-class
+    6D regression (Zhou et al. 2019; a head of CropNet's width, Gram-Schmidt, loss ||R - R*||^2 / 8
+    times the same weight) on the same features.
+    """
     import torch
     import torch.nn.functional as F
+    from torch import nn
 
     from train.crop_rotation import egocentric_to_allocentric, ray_rotation
     from train.crop_spec import CropSpec
+    from train.geometry import rotation_6d_to_matrix
     from train.models.two_stage import CropNet, TwoStageConfig
     from train.objects import load_object_set, rotations_with_identity
     from train.symmetry import geodesic_deg
@@ -112,7 +122,21 @@ def learn(args: argparse.Namespace, side: int, crops: int) -> list[dict]:
     config = TwoStageConfig(num_classes=len(names))
     net = CropNet([rotations_with_identity(c.symmetries) for c in objects.classes], side, config.crop_width,
                   config.anchor_count)  # fmt: skip
-    optimiser = torch.optim.Adam(net.parameters(), 1e-3)
+    features = 16 * config.crop_width
+    six_d = nn.Sequential(nn.Linear(features, features), nn.ReLU(), nn.Linear(features, 6 * len(names)))
+    with torch.no_grad():  # each class's output starts at the identity
+        six_d[-1].weight.mul_(1e-3)
+        six_d[-1].bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0]).repeat(len(names)))
+    params = [*net.parameters(), *(six_d.parameters() if rotation == "6d" else ())]
+    optimiser = torch.optim.Adam(params, 1e-3)
+
+    def rotation_of(x: torch.Tensor, classes: torch.Tensor, out: dict) -> torch.Tensor:
+        """(n, 3, 3) allocentric rotations of the crops' true classes (6d), or their anchor logits."""
+        if rotation == "6d":
+            d6 = six_d(net.net.features(x)).view(len(x), len(names), 6)[torch.arange(len(x)), classes]
+            return rotation_6d_to_matrix(d6)
+        return out["rot_logits"][torch.arange(len(x)), classes]
+
     # parent/child pairs merged: a class's "species" is its name without the suffix
     species = [n.rsplit("_", 1)[0] if n.endswith(("_parent", "_child")) else n for n in names]
     species_of = torch.tensor([sorted(set(species)).index(s) for s in species])
@@ -134,8 +158,9 @@ def learn(args: argparse.Namespace, side: int, crops: int) -> list[dict]:
                 out = net.outputs(val_crops)
                 predicted = out["class_logits"].argmax(1)
                 truth = val["classes"]
-                rot = out["rot_logits"][everything, truth]
-                error = geodesic_deg(net.decode(rot), val_R)
+                rot = rotation_of(val_crops, truth, out)
+                R = rot if rotation == "6d" else net.decode(rot)
+                error = geodesic_deg(R.double().numpy(), val_R.double().numpy())
             net.train()
             curve.append({
                 "minutes": round(elapsed / 60, 2), "steps": step,
@@ -143,7 +168,7 @@ def learn(args: argparse.Namespace, side: int, crops: int) -> list[dict]:
                 "species_pct": 100 * (species_of[predicted] == species_of[truth]).float().mean().item(),
                 "rot_median_deg": float(error.median()),
             })  # fmt: skip
-            print(f"{side}x{crops}: {json.dumps(curve[-1])}", file=sys.stderr, flush=True)
+            print(f"{side}x{crops}/{rotation}: {json.dumps(curve[-1])}", file=sys.stderr, flush=True)
             next_eval += 60
             if elapsed >= args.minutes * 60:
                 return curve
@@ -153,11 +178,15 @@ def learn(args: argparse.Namespace, side: int, crops: int) -> list[dict]:
         spec, x, R_allo = cut(train, pick, train["uv"][pick] + size[:, None] * noise[:, :2], size * noise[:, 2].exp())
         classes = train["classes"][pick]
         out = net.outputs(x)
-        rot = out["rot_logits"][torch.arange(crops), classes]
+        rot = rotation_of(x, classes, out)
+        if rotation == "6d":
+            rot_loss = (rot - R_allo).square().sum((1, 2)).mean() / 8
+        else:
+            rot_loss = net.loss_from_logits(rot, classes, R_allo)
         residual = (out["residual"] - spec.residual_targets(train["uv"][pick], size)).abs().sum(1).mean()
         loss = (
             config.class_weight * F.cross_entropy(out["class_logits"], classes)
-            + config.rot_weight * net.loss_from_logits(rot, classes, R_allo)
+            + config.rot_weight * rot_loss
             + config.residual_weight * residual
         )
         optimiser.zero_grad(set_to_none=True)
@@ -252,22 +281,22 @@ def main() -> None:
     ap.add_argument("--train-images", type=int, default=2500)
     ap.add_argument("--val-images", type=int, default=300)
     ap.add_argument("--minutes", type=float, default=6.0)
-    ap.add_argument("--learn", default="32x64,64x64", help="SIDExCROPS,... for CropNet alone ('' for none)")
+    ap.add_argument("--learn", default="32x64,64x64,32x64/6d",
+                    help="SIDExCROPS[/6d],... for CropNet alone ('' for none; /6d: 6D regression)")  # fmt: skip
     ap.add_argument("--cost", default="32x128,32x256,64x64", help="SIDExCROPS,... for the step ('' for none)")
     ap.add_argument("--notes", default=None, help="a markdown file added below the tables")
     ap.add_argument("--out", default=None, help="write the section into this markdown file (BENCHMARKS.md)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one learn variant, JSON to stdout
     args = ap.parse_args()
     if args.child:
-        side, crops = _variants(args.child)[0]
-        print(json.dumps(learn(args, side, crops)))
+        print(json.dumps(learn(args, *_variants(args.child, rotations=True)[0])))
         return
     costs = cost(args.data, _variants(args.cost)) if args.cost else {}
     curves: dict[str, list[dict]] = {}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
     passed = ["--data", args.data, "--val", args.val, "--val-split", args.val_split, "--minutes", str(args.minutes),
               "--train-images", str(args.train_images), "--val-images", str(args.val_images)]  # fmt: skip
-    pending = [f"{s}x{c}" for s, c in _variants(args.learn)]
+    pending = [f"{s}x{c}/{r}" for s, c, r in _variants(args.learn, rotations=True)]
     while pending:  # as many side by side as there are cores, one thread each
         now, pending = pending[: os.cpu_count() or 1], pending[os.cpu_count() or 1 :]
         command = [sys.executable, __file__, *passed, "--child"]
