@@ -40,6 +40,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # before bench/, whose train.py would shadow the train package
 
+import numpy as np  # noqa: E402  (after the sys.path line)
 from report import machine_description, update_section  # noqa: E402  (bench/report.py)
 
 HEADING = "## Stage 2's budget: crop side and crops per step (bench/crop_net_probe.py)"
@@ -166,7 +167,7 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
                 "minutes": round(elapsed / 60, 2), "steps": step,
                 "class_pct": 100 * (predicted == truth).float().mean().item(),
                 "species_pct": 100 * (species_of[predicted] == species_of[truth]).float().mean().item(),
-                "rot_median_deg": float(error.median()),
+                "rot_median_deg": float(np.median(error)),
             })  # fmt: skip
             print(f"{side}x{crops}/{rotation}: {json.dumps(curve[-1])}", file=sys.stderr, flush=True)
             next_eval += 60
