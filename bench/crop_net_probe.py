@@ -131,12 +131,15 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
     params = [*net.parameters(), *(six_d.parameters() if rotation == "6d" else ())]
     optimiser = torch.optim.Adam(params, 1e-3)
 
-    def rotation_of(x: torch.Tensor, classes: torch.Tensor, out: dict) -> torch.Tensor:
-        """(n, 3, 3) allocentric rotations of the crops' true classes (6d), or their anchor logits."""
+    def forward(x: torch.Tensor, classes: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        """CropNet's class and residual outputs, and the true classes' rotation output: (n, 3, 3)
+        allocentric rotations (6d) or (n, anchors) logits. One pass through the features."""
+        features_ = net.net.features(x)
+        out = {"class_logits": net.class_head(features_), "residual": net.residual_head(features_)}
+        rows = torch.arange(len(x))
         if rotation == "6d":
-            d6 = six_d(net.net.features(x)).view(len(x), len(names), 6)[torch.arange(len(x)), classes]
-            return rotation_6d_to_matrix(d6)
-        return out["rot_logits"][torch.arange(len(x)), classes]
+            return out, rotation_6d_to_matrix(six_d(features_).view(len(x), len(names), 6)[rows, classes])
+        return out, net.net.head(features_).view(len(x), len(names), -1)[rows, classes]
 
     # parent/child pairs merged: a class's "species" is its name without the suffix
     species = [n.rsplit("_", 1)[0] if n.endswith(("_parent", "_child")) else n for n in names]
@@ -156,10 +159,9 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
         if elapsed >= next_eval or elapsed >= args.minutes * 60:
             net.eval()
             with torch.no_grad():
-                out = net.outputs(val_crops)
-                predicted = out["class_logits"].argmax(1)
                 truth = val["classes"]
-                rot = rotation_of(val_crops, truth, out)
+                out, rot = forward(val_crops, truth)
+                predicted = out["class_logits"].argmax(1)
                 R = rot if rotation == "6d" else net.decode(rot)
                 error = geodesic_deg(R.double().numpy(), val_R.double().numpy())
             net.train()
@@ -178,8 +180,7 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
         size = train["size"][pick]
         spec, x, R_allo = cut(train, pick, train["uv"][pick] + size[:, None] * noise[:, :2], size * noise[:, 2].exp())
         classes = train["classes"][pick]
-        out = net.outputs(x)
-        rot = rotation_of(x, classes, out)
+        out, rot = forward(x, classes)
         if rotation == "6d":
             rot_loss = (rot - R_allo).square().sum((1, 2)).mean() / 8
         else:
