@@ -157,7 +157,9 @@ def crop_around(
         window = window.float() / 255.0 if window.dtype == torch.uint8 else window.float()
         w, h = x1 - x0, y1 - y0
         # affine grid: output (-1..1) -> the window's normalised coordinates around uv
-        theta = torch.tensor([[2 * hx / w, 0.0, (2 * (u - x0) + 1) / w - 1], [0.0, 2 * hy / h, (2 * (v - y0) + 1) / h - 1]])
+        theta = torch.tensor(
+            [[2 * hx / w, 0.0, (2 * (u - x0) + 1) / w - 1], [0.0, 2 * hy / h, (2 * (v - y0) + 1) / h - 1]]
+        )
         grid = F.affine_grid(theta[None], [1, window.shape[0], size, size], align_corners=False)
         crops[i] = F.grid_sample(window[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
     return crops, ray_rotation(K.to(uv.dtype), uv)
