@@ -145,3 +145,24 @@ def test_the_state_hash_changes_with_any_parameter_or_buffer():
     before = state_sha256(model)
     model[1].running_mean[0] += 1e-6
     assert state_sha256(model) != before
+
+
+class _SignalsItselfWhileStarting:
+    """An iterable whose iter() gets a Ctrl-C half-way, as a DataLoader starting its workers can."""
+
+    def __init__(self) -> None:
+        self.whole = False
+
+    def __iter__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        self.whole = True  # reached only if the interrupt waited
+        return iter([1, 2])
+
+
+def test_a_ctrl_c_while_the_loader_starts_waits_until_its_iterator_is_whole():
+    loader = _SignalsItselfWhileStarting()
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        next(batches_on_every_rank(loader, Session()))
+    assert loader.whole
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is given back

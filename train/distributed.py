@@ -30,6 +30,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
+import threading
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -198,12 +200,40 @@ def swapped_model(method: Any, model: torch.nn.Module | None) -> Iterator[None]:
 
 def batches_on_every_rank(loader: Iterable[Any], run: Session) -> Iterator[Any]:
     """The loader's batches while every rank still has one: an epoch ends for all ranks together."""
-    batches = iter(loader)
+    batches = _iterator_whole(loader)
     while True:
         batch = next(batches, None)
         if not run.every_rank(batch is not None):
             return
         yield batch
+
+
+def _iterator_whole(loader: Iterable[Any]) -> Iterator[Any]:
+    """iter(loader), with Ctrl-C and SIGTERM held until it returns, then handled as they would have been.
+
+    A DataLoader with workers starts them inside iter(). A KeyboardInterrupt raised there leaves torch
+    a half-built iterator whose __del__ prints an AttributeError traceback to stderr. The signal is
+    handled once the iterator is whole, and it then shuts its workers down cleanly.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return iter(loader)
+    held: list[tuple[int, Any]] = []
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {sig: h for sig, h in previous.items() if h is not None}  # None: not set from Python, left alone
+    for sig in previous:
+        signal.signal(sig, lambda signum, frame: held.append((signum, frame)))
+    try:
+        batches = iter(loader)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    for signum, frame in held[:1]:
+        handler = previous[signum]
+        if callable(handler):
+            handler(signum, frame)  # e.g. Python's default: KeyboardInterrupt
+        elif handler == signal.SIG_DFL:
+            signal.raise_signal(signum)
+    return batches
 
 
 def state_sha256(model: torch.nn.Module) -> str:
