@@ -75,10 +75,11 @@ OWN_CROP_MAX = (0.5, 0.5)  # an own prediction is used when within half a crop s
 CPU_CHANNELS_LAST = True  # as train.methods.ppn: the CPU step in NHWC (BENCHMARKS.md, "Training step")
 
 
-# A new run's crops_per_step = this x the batch size (256 at the default 16). Stage 1 holds most of
-# the step (1.3 s at batch 16 with 128 crops of 32 px, 1.4 s with 256; BENCHMARKS.md, "Stage 2
-# alone"), so stage 2's crops are cheap and many.
-CROPS_PER_IMAGE = 16
+# A new run's crops_per_step = this x the batch size (128 at the default 16). Stage 1 holds most of
+# the step; 256 crops of 32 px added a quarter to it, which cost stage 1 steps (the demo's 3-minute
+# PPN fell from 81% to 76% of the dice found) while the class it bought was limited by the data
+# (BENCHMARKS.md, "Learning run ... 60 min" and "Stage 2's budget").
+CROPS_PER_IMAGE = 8
 
 
 def new_config(settings: Any, num_classes: int, input_size: int | None = None) -> dict[str, Any]:

@@ -81,7 +81,7 @@ class TwoStageConfig:
     crop_size: int = 32
     crop_width: int = 16
     anchors: int = 0
-    crops_per_step: int = 256
+    crops_per_step: int = 128
     pool_images: int = 256
     min_crop_visib: float = 0.3
     own_crops_after: float = 0.1
