@@ -158,7 +158,8 @@ def crop_around(
         w, h = x1 - x0, y1 - y0
         # affine grid: output (-1..1) -> the window's normalised coordinates around uv
         theta = torch.tensor(
-            [[2 * hx / w, 0.0, (2 * (u - x0) + 1) / w - 1], [0.0, 2 * hy / h, (2 * (v - y0) + 1) / h - 1]]
+            [[2 * hx / w, 0.0, (2 * (u - x0) + 1) / w - 1], [0.0, 2 * hy / h, (2 * (v - y0) + 1) / h - 1]],
+            device=window.device,
         )
         grid = F.affine_grid(theta[None], [1, window.shape[0], size, size], align_corners=False)
         crops[i] = F.grid_sample(window[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]

@@ -76,9 +76,8 @@ CPU_CHANNELS_LAST = True  # as train.methods.ppn: the CPU step in NHWC (BENCHMAR
 
 
 # A new run's crops_per_step = this x the batch size (128 at the default 16). Stage 1 holds most of
-# the step; 256 crops of 32 px added a quarter to it, which cost stage 1 steps (the demo's 3-minute
-# PPN fell from 81% to 76% of the dice found) while the class it bought was limited by the data
-# (BENCHMARKS.md, "Learning run ... 60 min" and "Stage 2's budget").
+# the step; 256 crops of 32 px added a quarter to it, steps stage 1 lost, while the class they bought
+# was limited by the data (BENCHMARKS.md, "Learning run ... 60 min" and "Stage 2's budget").
 CROPS_PER_IMAGE = 8
 
 
