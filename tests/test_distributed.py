@@ -161,8 +161,12 @@ class _SignalsItselfWhileStarting:
 
 def test_a_ctrl_c_while_the_loader_starts_waits_until_its_iterator_is_whole():
     loader = _SignalsItselfWhileStarting()
-    before = signal.getsignal(signal.SIGINT)
-    with pytest.raises(KeyboardInterrupt):
-        next(batches_on_every_rank(loader, Session()))
-    assert loader.whole
-    assert signal.getsignal(signal.SIGINT) is before  # the handler is given back
+    # Python's own Ctrl-C handler, whatever an earlier test left installed (a renderer test ignores SIGINT)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            next(batches_on_every_rank(loader, Session()))
+        assert loader.whole
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is given back
+    finally:
+        signal.signal(signal.SIGINT, before)
