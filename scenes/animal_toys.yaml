@@ -12,6 +12,7 @@ objects:
 pose:
   mode: frustum
   z: auto                          # from "fully in view" to "diameter spans min_diameter_px"
+  z_far: shared                    # Eq. 3.12's one d_zmax: the child toys look smaller than their parents
   min_diameter_px: 64
   min_in_view: 0.8
   rotation: uniform

@@ -53,7 +53,7 @@ from synthgen.dataset.manifest import (
     write_key_to_shard,
     write_manifest,
 )
-from synthgen.dataset.pipeline import config_hash, render_sample, software_versions
+from synthgen.dataset.pipeline import config_hash, recorded_config, render_sample, software_versions
 from synthgen.scene.config import SceneConfig
 
 __all__ = [
@@ -328,7 +328,7 @@ class OnlineCache:
             config = _cache_config(self.config, n + 1)
             manifest = new_manifest(
                 {
-                    "config": dataclasses.asdict(config),
+                    "config": recorded_config(config),
                     "config_hash": config_hash(config),
                     "seed": config.seed,
                     "versions": software_versions(config.render.renderer),

@@ -206,9 +206,24 @@ def plan_shards(images: int, shard_size: int, splits: tuple[tuple[str, float], .
     return tasks
 
 
+# Fields added after datasets were first recorded, each with the value that renders what
+# the code did before it existed: at that value the field is left out of the record, so
+# the manifests written before it still match their config_hash and rebuild the same.
+_LATER_FIELDS = {("pose", "z_far"): "per_class"}
+
+
+def recorded_config(config: SceneConfig) -> dict:
+    """The resolved config as a manifest records it ("config"), and as config_hash hashes it."""
+    data = dataclasses.asdict(config)
+    for (section, field), legacy in _LATER_FIELDS.items():
+        if data[section].get(field) == legacy:
+            del data[section][field]
+    return data
+
+
 def config_hash(config: SceneConfig) -> str:
     """sha256 of the resolved config: what decides every pixel and annotation."""
-    return hashlib.sha256(json.dumps(dataclasses.asdict(config), sort_keys=True).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(recorded_config(config), sort_keys=True).encode()).hexdigest()
 
 
 # ----------------------------------------------------------------------------- processes
@@ -618,7 +633,7 @@ def _run_render(config: SceneConfig, out: Path, workers: int, progress: bool, ra
         else:
             manifest = new_manifest(
                 {
-                    "config": dataclasses.asdict(config),
+                    "config": recorded_config(config),
                     "config_hash": digest,
                     "seed": config.seed,
                     "versions": software_versions(config.render.renderer),

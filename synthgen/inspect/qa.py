@@ -341,7 +341,7 @@ def _build(cls: type, data: Any, where: str, sections: dict[str, type] | None = 
 
 
 def config_from_manifest(data: dict[str, Any]) -> SceneConfig:
-    """The SceneConfig whose `dataclasses.asdict` a manifest records as "config".
+    """The SceneConfig whose `pipeline.recorded_config` a manifest records as "config".
 
     The manifest holds the resolved, already validated config, so the dataclasses are
     rebuilt directly (lists become tuples again) rather than re-parsed from YAML;
@@ -419,17 +419,25 @@ class _Classes:
         """(TranslationBounds or None, error message or None) of a class for the config's camera."""
         if name not in self._bounds:
             from synthgen.scene.config import ConfigError
-            from synthgen.scene.poses import translation_bounds
+            from synthgen.scene.poses import shared_d_zmax, translation_bounds
 
             geom = self.geometry(name)
             if geom is None:
                 self._bounds[name] = (None, "no geometry")
-            else:
-                try:
-                    b = translation_bounds(self.config.pose, self.config.camera, geom, self.config.source)
-                    self._bounds[name] = (b, None)
-                except ConfigError as exc:
-                    self._bounds[name] = (None, str(exc))
+                return self._bounds[name]
+            pose, camera = self.config.pose, self.config.camera
+            d_zmax = None
+            if pose.z is None and pose.z_far == "shared":  # Eq. 3.12's one d_zmax comes from every class
+                geometries = {c: self.geometry(c) for c in self.config.objects.classes}
+                if any(g is None for g in geometries.values()):
+                    self._bounds[name] = (None, "no geometry of every class for the shared far depth")
+                    return self._bounds[name]
+                d_zmax = shared_d_zmax(pose, camera, geometries)
+            try:
+                b = translation_bounds(pose, camera, geom, self.config.source, d_zmax)
+                self._bounds[name] = (b, None)
+            except ConfigError as exc:
+                self._bounds[name] = (None, str(exc))
         return self._bounds[name]
 
 
@@ -981,11 +989,11 @@ def _load_manifest(root: Path, report: CheckReport) -> dict[str, Any] | None:
 
 def _rebuilt_hash(config: SceneConfig, recorded: dict[str, Any]) -> str:
     """pipeline.config_hash of a rebuilt config, without the sections the manifest predates."""
-    from synthgen.dataset.pipeline import config_hash
+    from synthgen.dataset.pipeline import config_hash, recorded_config
 
     if "exposure" in recorded:
         return config_hash(config)
-    data = dataclasses.asdict(config)
+    data = recorded_config(config)
     del data["exposure"]
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 

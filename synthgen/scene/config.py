@@ -85,10 +85,17 @@ class ObjectsConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """Eq. 3.12 sampling. z/x/y in metres; z None means derived from geometry ("auto")."""
+    """Eq. 3.12 sampling. z/x/y in metres; z None means derived from geometry ("auto").
+
+    z_far (with z auto): "per_class" gives each class the depth at which its own diameter
+    still spans min_diameter_px, so every class has the same apparent-size range;
+    "shared" gives all classes Eq. 3.12's single d_zmax, the nearest of those depths, so a
+    small class looks smaller than a large one, as in a real scene.
+    """
 
     mode: str = "frustum"
     z: tuple[float, float] | None = None
+    z_far: str = "per_class"
     x: tuple[float, float] | None = None
     y: tuple[float, float] | None = None
     min_in_view: float = 0.8
@@ -464,7 +471,11 @@ def _pose(sec: _Section) -> PoseConfig:
         rotation=sec.choice("rotation", "uniform", ("uniform", "identity")),
         max_attempts=sec.number("max_attempts", 200, lo=1, hi=100000, integer=True),
         collision=sec.choice("collision", "mesh", ("mesh", "sphere")),
+        z_far=sec.choice("z_far", "per_class", ("per_class", "shared")),
     )
+    if z is not None and sec.has("z_far"):
+        sec.fail(cfg.z_far, "no z_far when z is given (z_far chooses how z: auto ends; drop one of them)",
+                 sec.where("z_far"))  # fmt: skip
     sec.finish()
     return cfg
 

@@ -5,7 +5,8 @@ Eq. 3.12 bounds the translation t = (x, y, z) of p = [R|t]:
 `box` mode takes those bounds literally from the scene. `frustum` mode (the default)
 derives them from K, the image size and the object: z from d_zmin (the nearest depth at
 which the object, centred, is fully in view whatever its rotation) to d_zmax (the
-depth at which its diameter still spans `min_diameter_px` pixels) unless z is given,
+depth at which its diameter still spans `min_diameter_px` pixels; with z_far: shared,
+the nearest such depth of the scene's classes, Eq. 3.12's one d_zmax) unless z is given,
 and lateral bounds that grow with z: the model origin projects inside the image. In
 both modes the bounds only propose; a pose is accepted when its rasterised silhouette
 has in_view_fract >= min_in_view (docs/architecture.md, "Eq. 3.12").
@@ -35,6 +36,8 @@ __all__ = [
     "sample_in_view_pose",
     "sample_rng",
     "sample_scene_poses",
+    "scene_translation_bounds",
+    "shared_d_zmax",
     "translation_bounds",
 ]
 
@@ -271,10 +274,43 @@ def _raise_out_of_view_box(source: str, geom: ObjectGeometry, bounds: Translatio
     )
 
 
+def _own_d_zmax(pose: PoseConfig, camera: CameraConfig, geom: ObjectGeometry) -> float:
+    """The depth at which the class's diameter still spans pose.min_diameter_px pixels."""
+    K = camera.K_array
+    return 0.5 * (K[0, 0] + K[1, 1]) * geom.diameter / pose.min_diameter_px
+
+
+def shared_d_zmax(pose: PoseConfig, camera: CameraConfig, geometries: dict[str, ObjectGeometry]) -> float | None:
+    """Eq. 3.12's one d_zmax for every class (pose.z_far: shared), else None.
+
+    The nearest of the classes' own far depths, so every object still spans
+    min_diameter_px; None when pose.z is given or z_far is per_class.
+    """
+    if pose.z is not None or pose.z_far != "shared" or not geometries:
+        return None
+    return min(_own_d_zmax(pose, camera, g) for g in geometries.values())
+
+
+def scene_translation_bounds(
+    pose: PoseConfig, camera: CameraConfig, geometries: dict[str, ObjectGeometry], source: str = "<scene>"
+) -> dict[str, TranslationBounds]:
+    """Eq. 3.12 bounds of each class of a scene (`translation_bounds`, with z_far resolved)."""
+    d_zmax = shared_d_zmax(pose, camera, geometries)
+    return {n: translation_bounds(pose, camera, g, source, d_zmax) for n, g in geometries.items()}
+
+
 def translation_bounds(
-    pose: PoseConfig, camera: CameraConfig, geom: ObjectGeometry, source: str = "<scene>"
+    pose: PoseConfig,
+    camera: CameraConfig,
+    geom: ObjectGeometry,
+    source: str = "<scene>",
+    d_zmax_shared: float | None = None,
 ) -> TranslationBounds:
     """Eq. 3.12 bounds of one class, checked for feasibility before any work.
+
+    Args:
+        d_zmax_shared: the far depth of every class when pose.z_far is shared
+            (`shared_d_zmax`); None gives the class its own far depth.
 
     Raises:
         ConfigError: when no pose in the bounds can meet min_in_view; the message gives
@@ -284,8 +320,17 @@ def translation_bounds(
     size = (camera.width, camera.height)
     fx = 0.5 * (K[0, 0] + K[1, 1])
     d_zmin = _d_zmin(geom, K, *size)
-    if pose.z is None:
-        d_zmax = fx * geom.diameter / pose.min_diameter_px
+    if pose.z is None and d_zmax_shared is not None:
+        if d_zmax_shared < d_zmin:
+            raise ConfigError(
+                f"{source}: pose.z_far: shared leaves no depth for {geom.name!r}: it is fully in view from "
+                f"z >= {d_zmin:.4f} m, beyond the shared far depth {d_zmax_shared:.4f} m, where the scene's "
+                f"smallest class still spans min_diameter_px {pose.min_diameter_px} (expected a smaller "
+                f"pose.min_diameter_px, pose.z_far: per_class, or pose.z)"
+            )
+        z = (d_zmin, d_zmax_shared)
+    elif pose.z is None:
+        d_zmax = _own_d_zmax(pose, camera, geom)
         if d_zmax < d_zmin:
             raise ConfigError(
                 f"{source}: pose.min_diameter_px: {pose.min_diameter_px} leaves no depth for {geom.name!r}: "
@@ -485,9 +530,7 @@ class ScenePoseSampler:
         self.registry = registry if registry is not None else load_registry(config.objects.asset_dirs)
         self.registry.check_unique_ids(config.objects.classes, config.source)
         self.geometries = {n: object_geometry(self.registry, n) for n in config.objects.classes}
-        self.bounds = {
-            n: translation_bounds(config.pose, config.camera, g, config.source) for n, g in self.geometries.items()
-        }
+        self.bounds = scene_translation_bounds(config.pose, config.camera, self.geometries, config.source)
 
     def sample(self, shard: int, index: int, seed: int | None = None) -> list[PlacedObject]:
         """Poses of all objects of sample `index` of `shard`."""
