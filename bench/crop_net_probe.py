@@ -19,7 +19,11 @@ many crops of which side that step should hold:
   instances on exact crops: class accuracy, the accuracy with each parent/child pair of classes
   merged (for the animal toys, whose parent and child differ in proportions only), and the median
   rotation error of the true class's output (allocentric, against the truth's). A variant ending
-  in `/6d` regresses rotation per class in 6D instead of classifying it over anchors.
+  in `/shared` classifies over one set of anchors for every class (TwoStageConfig's
+  rotation_output "shared") instead of a set per class; one ending in `/6d` regresses rotation
+  per class in 6D instead of classifying it over anchors. `+roll` after either turns each training
+  crop by a uniform angle about its centre (TwoStageConfig's crop_roll_deg 180), its rotation and
+  residual targets turned with it (train.crop_spec.CropSpec).
 
 The images are those the trainer sees (train.data.make_loader at 320 px; TRAIN augmented as in
 training, once). Without a GPU nothing else should run beside it: the rows are wall-clock rates.
@@ -29,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -50,14 +55,21 @@ JITTER = 0.25  # train.methods.two_stage.JITTER_RANGE's cap
 
 def _variants(text: str, rotations: bool = False) -> list[tuple]:
     """Parse "32x64,64x64/6d" into [(32, 64), (64, 64)] (crop side, crops), with the rotation
-    output ("anchors", or "6d" after a slash) as a third item when `rotations`."""
+    output ("anchors", or "shared" or "6d" after a slash, each maybe with "+roll") as a third item
+    when `rotations`."""
     out = []
     for item in filter(None, (s.strip() for s in text.split(","))):
         shape, _, rotation = item.partition("/")
         side, _, count = shape.partition("x")
-        if not (side.isdigit() and count.isdigit()) or rotation not in ("", "anchors", "6d"):
-            raise SystemExit(f"crop_net_probe: {item!r} is not SIDExCROPS[/6d] (e.g. 32x256 or 32x64/6d)")
-        out.append((int(side), int(count), rotation or "anchors") if rotations else (int(side), int(count)))
+        output, _, roll = rotation.partition("+")
+        known = output in ("", "anchors", "shared", "6d") and roll in ("", "roll")
+        if not (side.isdigit() and count.isdigit() and known):
+            raise SystemExit(
+                f"crop_net_probe: {item!r} is not SIDExCROPS[/anchors|/shared|/6d][+roll] (e.g. 32x256, "
+                "32x64/shared or 32x64/shared+roll)"
+            )
+        rotation = (output or "anchors") + ("+roll" if roll else "")
+        out.append((int(side), int(count), rotation) if rotations else (int(side), int(count)))
     return out
 
 
@@ -107,13 +119,13 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
     import torch.nn.functional as F
     from torch import nn
 
-    from train.crop_rotation import egocentric_to_allocentric, ray_rotation
     from train.crop_spec import CropSpec
     from train.geometry import rotation_6d_to_matrix
     from train.models.two_stage import CropNet, TwoStageConfig
     from train.objects import load_object_set, rotations_with_identity
     from train.symmetry import geodesic_deg
 
+    rotation, _, roll = rotation.partition("+")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     train = load_instances(args.data, "train", args.train_images, augment=True)
@@ -122,7 +134,7 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
     names = objects.names
     config = TwoStageConfig(num_classes=len(names))
     net = CropNet([rotations_with_identity(c.symmetries) for c in objects.classes], side, config.crop_width,
-                  config.anchor_count)  # fmt: skip
+                  config.anchor_count, shared=rotation == "shared")  # fmt: skip
     features = 16 * config.crop_width
     six_d = nn.Sequential(nn.Linear(features, features), nn.ReLU(), nn.Linear(features, 6 * len(names)))
     with torch.no_grad():  # each class's output starts at the identity
@@ -139,17 +151,17 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
         rows = torch.arange(len(x))
         if rotation == "6d":
             return out, rotation_6d_to_matrix(six_d(features_).view(len(x), len(names), 6)[rows, classes])
-        return out, net.net.head(features_).view(len(x), len(names), -1)[rows, classes]
+        return out, net.per_class_logits(net.net.head(features_))[rows, classes]
 
     # parent/child pairs merged: a class's "species" is its name without the suffix
     species = [n.rsplit("_", 1)[0] if n.endswith(("_parent", "_child")) else n for n in names]
     species_of = torch.tensor([sorted(set(species)).index(s) for s in species])
 
-    def cut(data: dict, index: torch.Tensor, uv: torch.Tensor, size: torch.Tensor) -> tuple:
-        spec = CropSpec(data["index"][index], data["K"][index], uv, size)
+    def cut(data: dict, index: torch.Tensor, uv: torch.Tensor, size: torch.Tensor, turn: bool = False) -> tuple:
+        angle = (2 * torch.rand(len(index)) - 1) * math.pi if turn else None
+        spec = CropSpec(data["index"][index], data["K"][index], uv, size, angle)
         crops_, _ = spec.cut(data["images"], side)
-        R_allo = egocentric_to_allocentric(data["R"][index], ray_rotation(spec.K.double(), spec.uv.double()).float())
-        return spec, crops_, R_allo
+        return spec, crops_, spec.allocentric(data["R"][index])
 
     everything = torch.arange(len(val["classes"]))
     _, val_crops, val_R = cut(val, everything, val["uv"], val["size"])
@@ -171,14 +183,16 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
                 "species_pct": 100 * (species_of[predicted] == species_of[truth]).float().mean().item(),
                 "rot_median_deg": float(np.median(error)),
             })  # fmt: skip
-            print(f"{side}x{crops}/{rotation}: {json.dumps(curve[-1])}", file=sys.stderr, flush=True)
+            print(f"{side}x{crops}/{rotation}{'+' + roll if roll else ''}: {json.dumps(curve[-1])}", file=sys.stderr,
+                  flush=True)  # fmt: skip
             next_eval += 60
             if elapsed >= args.minutes * 60:
                 return curve
         pick = torch.randint(0, len(train["classes"]), (crops,))
         noise = torch.randn(crops, 3) * (JITTER * torch.rand(crops, 1))
         size = train["size"][pick]
-        spec, x, R_allo = cut(train, pick, train["uv"][pick] + size[:, None] * noise[:, :2], size * noise[:, 2].exp())
+        spec, x, R_allo = cut(train, pick, train["uv"][pick] + size[:, None] * noise[:, :2], size * noise[:, 2].exp(),
+                              turn=roll == "roll")  # fmt: skip
         classes = train["classes"][pick]
         out, rot = forward(x, classes)
         if rotation == "6d":
@@ -284,7 +298,8 @@ def main() -> None:
     ap.add_argument("--val-images", type=int, default=300)
     ap.add_argument("--minutes", type=float, default=6.0)
     ap.add_argument("--learn", default="32x64,64x64,32x64/6d",
-                    help="SIDExCROPS[/6d],... for CropNet alone ('' for none; /6d: 6D regression)")  # fmt: skip
+                    help="SIDExCROPS[/anchors|/shared|/6d][+roll],... for CropNet alone ('' for none; /shared: "
+                         "one set of anchors for every class; /6d: 6D regression; +roll: turned crops)")  # fmt: skip
     ap.add_argument("--cost", default="32x128,32x256,64x64", help="SIDExCROPS,... for the step ('' for none)")
     ap.add_argument("--notes", default=None, help="a markdown file added below the tables")
     ap.add_argument("--out", default=None, help="write the section into this markdown file (BENCHMARKS.md)")

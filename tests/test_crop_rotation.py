@@ -18,6 +18,7 @@ from train.crop_rotation import (
     ray_rotation,
     rotation_anchors,
 )
+from train.crop_spec import CropSpec
 from train.symmetry import geodesic_deg
 
 K = torch.tensor([[500.0, 0.0, 160.0], [0.0, 350.0, 120.0], [0.0, 0.0, 1.0]])  # f_x != f_y: a resized input
@@ -120,6 +121,44 @@ def test_a_crop_read_from_its_window_equals_grid_sampling_the_whole_image():
     torch.testing.assert_close(R_ray, ray_rotation(Ks, uv), atol=1e-6, rtol=0)
 
 
+def test_a_rolled_crop_shows_the_rolled_allocentric_pose_and_its_residual_along_its_own_axes():
+    """Three marked points of an object (its centre and two others), drawn where K projects them; a crop
+    turned by 0.7 rad, off the centre by a few pixels, must show each mark where the rolled camera
+    (CropSpec.allocentric: Rz(roll)^T R_ray^T R, the object on its axis) projects it, and its residual
+    targets must point at the centre mark along the crop's own axes. Wrong signs move the marks ~14 px."""
+    K_ = torch.tensor([[500.0, 0.0, 160.0], [0.0, 470.0, 120.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    R = torch.from_numpy(random_rotations(np.random.default_rng(5)))
+    t = torch.tensor([0.02, -0.01, 0.6], dtype=torch.float64)
+    points = torch.tensor([[0.0, 0.0, 0.0], [0.025, 0.0, 0.004], [0.0, -0.012, 0.02]], dtype=torch.float64)
+    cam = points @ R.T + t
+    uv = (cam @ K_.T)[:, :2] / cam[:, 2:3]
+    yy, xx = np.mgrid[0:240, 0:320]
+    image = torch.zeros(1, 3, 240, 320)
+    for c in range(3):  # mark c in channel c
+        image[0, c] = torch.from_numpy(((xx - float(uv[c, 0])) ** 2 + (yy - float(uv[c, 1])) ** 2 <= 9.0) * 1.0)
+    f = float((K_[0, 0] * K_[1, 1]).sqrt())
+    size = torch.tensor([f * 0.06 / 0.6])
+    for roll in (0.0, 0.7):
+        spec = CropSpec(torch.tensor([0]), K_[None].float(), (uv[:1] + torch.tensor([3.0, -2.0])).float(), size.float(),
+                        torch.tensor([roll]))  # fmt: skip
+        crops, _ = spec.cut(image, 64)
+        # where the rolled camera on the crop centre's ray, the object at distance |t| on its axis, puts each mark
+        R_allo = spec.allocentric(R[None].float()).double()[0]
+        seen = points @ R_allo.T + torch.tensor([0.0, 0.0, float(t.norm())], dtype=torch.float64)
+        off = spec.residual_targets(uv[:1].float(), size.float())[0, :2].double()  # the centre's, in crop sides
+        seen_centre = off * 64 + 31.5
+        half_side = CROP_MARGIN * float(size) / f / 2
+        expected = seen[:, :2] / seen[:, 2:3] / half_side * 32 + 31.5 + (seen_centre - 31.5)
+        rows, cols = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
+        for c in range(3):
+            w = crops[0, c].double()
+            found = torch.stack([(w * cols).sum() / w.sum(), (w * rows).sum() / w.sum()])
+            assert torch.allclose(found, expected[c], atol=0.75), (roll, c, found, expected[c])
+        back_uv, back_size = spec.apply_residual(spec.residual_targets(uv[:1].float(), size.float()))
+        torch.testing.assert_close(back_uv, uv[:1].float(), atol=1e-3, rtol=0)
+        torch.testing.assert_close(back_size, size.float())
+
+
 def rotz(deg: float) -> torch.Tensor:
     a = np.radians(deg)
     return torch.tensor(
@@ -198,6 +237,36 @@ def test_the_head_learns_the_in_plane_turn_of_an_asymmetric_pattern_in_a_few_ste
         decoded = head.decode(head(crops, classes[:4]))
     err = geodesic_deg(decoded.double().numpy(), R_allo.double().numpy())
     assert err.max() < 20.0, err
+
+
+def test_a_shared_output_teaches_every_class_the_turns_one_class_was_shown():
+    """Two classes that look alike and share a model frame (as a parent toy and its child do): class 1
+    is shown the L at 0 and 180 degrees only, class 0 at all four turns. With one shared set of
+    anchor logits class 1 reads 90 and 270 too; with a set per class it cannot."""
+    base = torch.zeros(3, 16, 16)
+    base[:, 2:14, 3:6] = 1.0
+    base[:, 11:14, 3:12] = 1.0
+    crops = torch.stack([torch.rot90(base, k=-k, dims=(1, 2)) for k in range(4)])
+    R_allo = torch.stack([rotz(a) for a in (0, 90, 180, 270)])
+    shown = torch.tensor([[0, 0], [1, 0], [2, 0], [3, 0], [0, 1], [2, 1]])  # (turn, class)
+    errors = {}
+    for shared in (True, False):
+        torch.manual_seed(0)
+        head = CropRotationHead([np.eye(3)[None]] * 2, size=16, width=4, anchors=512, shared=shared)
+        optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
+        for _ in range(60):
+            turn, classes = shown[torch.randint(len(shown), (16,))].T
+            loss = head.loss(crops[turn] + 0.05 * torch.randn(16, 3, 16, 16), classes, R_allo[turn])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        head.eval()
+        with torch.no_grad():
+            decoded = head.decode(head(crops[[1, 3]], torch.ones(2, dtype=torch.long)))  # class 1 at 90 and 270
+        errors[shared] = geodesic_deg(decoded.double().numpy(), R_allo[[1, 3]].double().numpy())
+    assert errors[True].max() < 20.0, errors
+    assert errors[False].max() > 45.0, errors
+    assert sum(p.numel() for p in head.net.head[-1].parameters()) == 2 * 512 * (head.net.head[-1].in_features + 1)
 
 
 def test_a_crop_head_ppn_gives_its_detections_the_crop_heads_rotation_at_their_own_translation():

@@ -7,6 +7,7 @@ each stage learns on a tiny overfit set.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -14,9 +15,10 @@ import pytest
 import torch
 
 from train.crop_pool import CropPool
+from train.crop_rotation import ray_rotation
 from train.crop_spec import CropSpec, translation_from_centre
 from train.methods.base import MethodContext, StepInfo
-from train.methods.two_stage import TwoStageMethod, jitter_from_errors
+from train.methods.two_stage import TwoStageMethod, jitter_from_errors, read_config
 from train.models.two_stage import SIZE_REF_PX, TwoStageConfig, TwoStagePPN
 from train.objectness import (
     FOCAL_ALPHA,
@@ -189,9 +191,10 @@ def _method(**options) -> TwoStageMethod:
     return TwoStageMethod(config, context)
 
 
-def test_both_stages_learn_a_tiny_overfit_set():
+@pytest.mark.parametrize("roll", [0.0, 180.0])
+def test_both_stages_learn_a_tiny_overfit_set(roll):
     torch.manual_seed(0)
-    method = _method()
+    method = _method(crop_roll_deg=roll)
     batch = _square_batch(1)
     targets = method.targets(batch)
     optimiser = torch.optim.Adam(method.model.parameters(), lr=2e-3)
@@ -234,6 +237,40 @@ def test_model_and_method_shapes():
     assert len(method.pool) == 2
     poses = GridPoses(torch.zeros(1, S, S), torch.zeros(1, S, S, 2), torch.ones(1, S, S))
     assert len(proposals(poses, 0.5)[0].score) == 0
+
+
+def test_turned_training_crops_carry_their_roll_into_the_rotation_target():
+    method = _method(crop_roll_deg=90.0)
+    batch = _square_batch(3, images=4)
+    method.loss_terms(batch, method.targets(batch), StepInfo(0, 10, False))  # fills the pool
+    _, sample, spec = method._training_crops(StepInfo(1, 10, False))
+    assert spec.roll is not None and float(spec.roll.abs().max()) <= math.pi / 2
+    assert float(spec.roll.abs().max()) > 0.1  # drawn, not all zero
+    R_ray = ray_rotation(spec.K.double(), spec.uv.double())
+    c, s = spec.roll.double().cos(), spec.roll.double().sin()
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    Rz = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=1).view(-1, 3, 3)
+    torch.testing.assert_close(spec.allocentric(sample.R).double(), Rz.transpose(1, 2) @ R_ray.transpose(1, 2)
+                               @ sample.R.double(), atol=1e-6, rtol=0)  # fmt: skip
+    plain = _method()
+    plain.loss_terms(batch, plain.targets(batch), StepInfo(0, 10, False))
+    assert plain._training_crops(StepInfo(1, 10, False))[2].roll is None
+    with pytest.raises(ValueError, match=r"crop_roll_deg must be a number in \[0, 180\], got 270"):
+        TwoStageConfig(crop_roll_deg=270)
+
+
+def test_a_shared_rotation_output_gives_every_class_the_same_logits_and_stored_runs_stay_per_class():
+    shared = _method(rotation_output="shared").model
+    out = shared(torch.zeros(1, 3, N, N), crops=torch.rand(5, 3, 64, 64))
+    assert out["rot_logits"].shape == (5, 2, 64)
+    torch.testing.assert_close(out["rot_logits"][:, 0], out["rot_logits"][:, 1])
+    assert shared.crop_net.net.head[-1].out_features == 64
+    assert _method().model.crop_net.net.head[-1].out_features == 2 * 64
+    config = dataclasses.asdict(TwoStageConfig(num_classes=2))
+    del config["rotation_output"]  # a run.json written before the option
+    assert read_config(config).rotation_output == "per_class"
+    with pytest.raises(ValueError, match=r"rotation_output must be one of \('per_class', 'shared'\), got 'both'"):
+        TwoStageConfig(rotation_output="both")
 
 
 def test_assignment_recall_ranks_centre_cells_against_the_empty_ones():

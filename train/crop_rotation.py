@@ -42,6 +42,7 @@ __all__ = [
     "crop_instances",
     "egocentric_to_allocentric",
     "ray_rotation",
+    "rolled_allocentric",
     "rotation_anchors",
 ]
 
@@ -81,6 +82,17 @@ def egocentric_to_allocentric(R: torch.Tensor, R_ray: torch.Tensor) -> torch.Ten
 def allocentric_to_egocentric(R_allo: torch.Tensor, R_ray: torch.Tensor) -> torch.Tensor:
     """R_ego = R_ray R_allo, the inverse of `egocentric_to_allocentric`."""
     return R_ray @ R_allo
+
+
+def rolled_allocentric(R_allo: torch.Tensor, roll: torch.Tensor) -> torch.Tensor:
+    """The allocentric rotation a crop turned by `roll` (radians, `crop_around`) shows: Rz(roll)^T R_allo.
+
+    The turned crop is the view of a camera rolled about the ray, whose axes are R_ray Rz(roll).
+    """
+    c, s = torch.cos(roll), torch.sin(roll)
+    zero, one = torch.zeros_like(roll), torch.ones_like(roll)
+    Rz = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=-1).view(*roll.shape, 3, 3)
+    return Rz.to(R_allo.dtype).transpose(-1, -2) @ R_allo
 
 
 def crop_instances(
@@ -124,7 +136,13 @@ def crop_instances(
 
 
 def crop_around(
-    images: torch.Tensor, image_index: torch.Tensor, K: torch.Tensor, uv: torch.Tensor, side: torch.Tensor, size: int
+    images: torch.Tensor,
+    image_index: torch.Tensor,
+    K: torch.Tensor,
+    uv: torch.Tensor,
+    side: torch.Tensor,
+    size: int,
+    roll: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Square crops centred on pixels uv, and the ray rotation of each centre.
 
@@ -134,6 +152,9 @@ def crop_around(
         side: (B,) the side in normalised camera units (pixels / focal length), so that the crop is
             square in the scene also where f_x != f_y (a resized input).
         size: the crop side in pixels.
+        roll: (B,) radians, or None for 0: each crop's axes turned by this angle about its centre
+            (the crop's x axis points along (cos, sin) in normalised camera units, y down), the view
+            of a camera rolled about the centre's ray (`rolled_allocentric`).
 
     Returns:
         crops (B, 3, size, size) float in [0, 1] (outside the image: black), R_ray (B, 3, 3).
@@ -142,23 +163,30 @@ def crop_around(
     H, W = images.shape[-2:]
     half_x = (side * K[:, 0, 0] / 2).tolist()  # half-widths in pixels
     half_y = (side * K[:, 1, 1] / 2).tolist()
+    cos = [1.0] * B if roll is None else torch.cos(roll).tolist()
+    sin = [0.0] * B if roll is None else torch.sin(roll).tolist()
     centres = uv.tolist()
     index = image_index.tolist()
     crops = images.new_zeros((B, images.shape[1], size, size), dtype=torch.float32)
     for i in range(B):
         # Only the window the crop samples (its footprint plus the bilinear neighbours) is read and
         # converted to float: gathering whole images per crop cost more than the crop network at 32 px.
-        (u, v), hx, hy = centres[i], half_x[i], half_y[i]
-        x0, x1 = max(0, math.floor(u - hx) - 1), min(W, math.ceil(u + hx) + 2)
-        y0, y1 = max(0, math.floor(v - hy) - 1), min(H, math.ceil(v + hy) + 2)
+        (u, v), hx, hy, c, s = centres[i], half_x[i], half_y[i], cos[i], sin[i]
+        ex, ey = hx * (abs(c) + abs(s)), hy * (abs(c) + abs(s))  # the turned square's half extents
+        x0, x1 = max(0, math.floor(u - ex) - 1), min(W, math.ceil(u + ex) + 2)
+        y0, y1 = max(0, math.floor(v - ey) - 1), min(H, math.ceil(v + ey) + 2)
         if x1 <= x0 or y1 <= y0:
             continue  # wholly outside the image: black
         window = images[index[i], :, y0:y1, x0:x1]
         window = window.float() / 255.0 if window.dtype == torch.uint8 else window.float()
         w, h = x1 - x0, y1 - y0
-        # affine grid: output (-1..1) -> the window's normalised coordinates around uv
+        # affine grid: output (-1..1) -> the window's normalised coordinates around uv, the output's
+        # (a, b) at the pixel offset (hx (c a - s b), hy (s a + c b))
         theta = torch.tensor(
-            [[2 * hx / w, 0.0, (2 * (u - x0) + 1) / w - 1], [0.0, 2 * hy / h, (2 * (v - y0) + 1) / h - 1]],
+            [
+                [2 * hx * c / w, -2 * hx * s / w, (2 * (u - x0) + 1) / w - 1],
+                [2 * hy * s / h, 2 * hy * c / h, (2 * (v - y0) + 1) / h - 1],
+            ],
             device=window.device,
         )
         grid = F.affine_grid(theta[None], [1, window.shape[0], size, size], align_corners=False)
@@ -239,12 +267,25 @@ class CropRotationHead(nn.Module):
             first ((1, 3, 3) identity for an asymmetric class).
         size: crop side in pixels. width: CropRotationNet's channel width.
         anchors: the number of rotation anchors. sigma_deg: the soft target's width.
+        shared: one set of anchor logits for every class instead of one per class. It suits
+            classes whose model frames agree (the animal toys: +z up, facing +x), so that each
+            logit learns from every crop and not from a C-th of them; the targets still use each
+            class's own symmetries.
     """
 
-    def __init__(self, symmetries: list, size: int = 64, width: int = 16, anchors: int = 4096, sigma_deg: float = 15.0):
+    def __init__(
+        self,
+        symmetries: list,
+        size: int = 64,
+        width: int = 16,
+        anchors: int = 4096,
+        sigma_deg: float = 15.0,
+        shared: bool = False,
+    ):
         super().__init__()
         self.size = int(size)
         self.num_classes = len(symmetries)
+        self.shared = bool(shared)
         self.sigma = float(np.radians(sigma_deg))
         count = max(len(g) for g in symmetries)
         padded = np.tile(np.eye(3), (self.num_classes, count, 1, 1))
@@ -256,14 +297,21 @@ class CropRotationHead(nn.Module):
         self.register_buffer("symmetries_valid", torch.from_numpy(valid))
         self.register_buffer("anchors", rotation_anchors(anchors))
         self.register_buffer("anchor_quats", _anchor_quaternions(anchors))
-        self.net = CropRotationNet(width, outputs=self.num_classes * anchors)
+        self.net = CropRotationNet(width, outputs=(1 if self.shared else self.num_classes) * anchors)
         with torch.no_grad():
             self.net.head[-1].bias.zero_()
 
     def forward(self, crops: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) crops of instances of (B,) classes -> (B, anchors) logits of their allocentric rotation."""
-        out = self.net(crops).view(len(crops), self.num_classes, -1)
+        out = self.per_class_logits(self.net(crops))
         return out[torch.arange(len(crops), device=crops.device), classes]
+
+    def per_class_logits(self, head_out: torch.Tensor) -> torch.Tensor:
+        """The network head's (B, outputs) -> (B, C, anchors) logits, each class's set (one set shared:
+        a view of it for every class)."""
+        if self.shared:
+            return head_out.view(len(head_out), 1, -1).expand(-1, self.num_classes, -1)
+        return head_out.view(len(head_out), self.num_classes, -1)
 
     def targets(self, R_allo: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
         """(B, anchors) soft targets (rows sum to 1) for true allocentric rotations R_allo (B, 3, 3)."""

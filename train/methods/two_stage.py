@@ -42,7 +42,7 @@ import torch
 import torch.nn.functional as F
 
 from train.crop_pool import CropPool
-from train.crop_rotation import CROP_MARGIN, egocentric_to_allocentric, ray_rotation
+from train.crop_rotation import CROP_MARGIN, ray_rotation
 from train.crop_spec import CropSpec, translation_from_centre
 from train.decode import Detection
 from train.methods.base import MethodContext, ParameterGroup, Prediction, StepInfo
@@ -242,7 +242,10 @@ class TwoStageMethod:
             own = near & (torch.rand(n, generator=self._generator) < 0.5)
             uv = torch.where(own[:, None], sample.pred_uv, uv)
             size = torch.where(own, sample.pred_size, size)
-        spec = CropSpec(sample.image_index, sample.K, uv, size)
+        roll = None
+        if self.cfg.crop_roll_deg > 0:
+            roll = (2 * torch.rand(n, generator=self._generator) - 1) * math.radians(self.cfg.crop_roll_deg)
+        spec = CropSpec(sample.image_index, sample.K, uv, size, roll)
         crops, _ = spec.cut(sample.images, self.cfg.crop_size)
         return crops.to(self.device), sample, spec
 
@@ -260,8 +263,7 @@ class TwoStageMethod:
         else:
             _, sample, spec = drawn
             classes = sample.classes.to(self.device)
-            R_ray = ray_rotation(spec.K.double(), spec.uv.double()).float()
-            R_allo = egocentric_to_allocentric(sample.R, R_ray).to(self.device)
+            R_allo = spec.allocentric(sample.R).to(self.device)
             terms["class"] = F.cross_entropy(outputs["class_logits"], classes)
             rot_logits = outputs["rot_logits"][torch.arange(len(classes), device=self.device), classes]
             terms["rot"] = self._crop_net.loss_from_logits(rot_logits, classes, R_allo)

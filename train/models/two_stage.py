@@ -37,6 +37,7 @@ from train.models.darknet import ConvBNLeaky, Darknet19Encoder, scale_channels
 
 __all__ = [
     "GRID_CHANNELS",
+    "ROTATION_OUTPUTS",
     "SIZE_REF_PX",
     "CropNet",
     "GridDetector",
@@ -49,6 +50,7 @@ SIZE_REF_PX = 64.0  # the apparent size the log-size channel's 0 stands for
 # the first steps.
 OBJECTNESS_PRIOR = 0.01
 GRID_CHANNELS = 4  # objectness logit, offset x, offset y (cells), log size
+ROTATION_OUTPUTS = ("per_class", "shared")
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,12 @@ class TwoStageConfig:
         crop_size: stage 2's crop side, pixels (a multiple of 16).
         crop_width: CropRotationNet's channel width.
         anchors: rotation anchors per class (0: 4096 for one class, 1024 for several).
+        rotation_output: "per_class" (a set of anchor logits per class) or "shared" (one set for
+            every class, for classes whose model frames agree; train.crop_rotation.CropRotationHead).
         crops_per_step: stage 2's crops in each training step, drawn from the image pool.
+        crop_roll_deg: each training crop is turned about its centre by a uniform angle within this
+            many degrees, its rotation and residual targets with it (train.crop_spec.CropSpec; the
+            view of a camera rolled about the ray, so the data's rotations stay uniform); 0: none.
         pool_images: how many recent training images the crop pool keeps.
         min_crop_visib: training crops are of instances at least this visible.
         own_crops_after: after this fraction of the planned steps, half the crops of the current
@@ -81,7 +88,9 @@ class TwoStageConfig:
     crop_size: int = 32
     crop_width: int = 16
     anchors: int = 0
+    rotation_output: str = "per_class"
     crops_per_step: int = 128
+    crop_roll_deg: float = 0.0
     pool_images: int = 256
     min_crop_visib: float = 0.3
     own_crops_after: float = 0.1
@@ -107,6 +116,12 @@ class TwoStageConfig:
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or not ok:
                 raise ValueError(f"{where}: {field} must be {what}, got {value!r}")
+        if (
+            isinstance(self.crop_roll_deg, bool)
+            or not isinstance(self.crop_roll_deg, int | float)
+            or not (0 <= self.crop_roll_deg <= 180)
+        ):
+            raise ValueError(f"{where}: crop_roll_deg must be a number in [0, 180], got {self.crop_roll_deg!r}")
         for field in ("width", "rot_weight", "class_weight", "residual_weight"):
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
@@ -115,6 +130,10 @@ class TwoStageConfig:
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= 1:
                 raise ValueError(f"{where}: {field} must be in [0, 1], got {value!r}")
+        if self.rotation_output not in ROTATION_OUTPUTS:
+            raise ValueError(
+                f"{where}: rotation_output must be one of {ROTATION_OUTPUTS}, got {self.rotation_output!r}"
+            )
         if self.design != "two_stage":
             raise ValueError(f"{where}: design must be 'two_stage', got {self.design!r}")
 
@@ -166,8 +185,8 @@ class CropNet(CropRotationHead):
         size, width, anchors: the crop side, the network width, the anchors per class.
     """
 
-    def __init__(self, symmetries: Sequence[Any], size: int, width: int, anchors: int):
-        super().__init__(list(symmetries), size=size, width=width, anchors=anchors)
+    def __init__(self, symmetries: Sequence[Any], size: int, width: int, anchors: int, shared: bool = False):
+        super().__init__(list(symmetries), size=size, width=width, anchors=anchors, shared=shared)
         self.anchor_count = anchors
         features = 16 * width
         self.class_head = _mlp(features, features, self.num_classes)
@@ -178,7 +197,7 @@ class CropNet(CropRotationHead):
         x = self.net.features(crops)
         return {
             "class_logits": self.class_head(x),
-            "rot_logits": self.net.head(x).view(len(crops), self.num_classes, self.anchor_count),
+            "rot_logits": self.per_class_logits(self.net.head(x)),
             "residual": self.residual_head(x),
         }
 
@@ -211,7 +230,9 @@ class TwoStagePPN(nn.Module):
             )
         self.config = config
         self.detector = GridDetector(config.width, config.embed_dim)
-        self.crop_net = CropNet(symmetries, config.crop_size, config.crop_width, config.anchor_count)
+        self.crop_net = CropNet(
+            symmetries, config.crop_size, config.crop_width, config.anchor_count, config.rotation_output == "shared"
+        )
 
     def forward(self, images: torch.Tensor, crops: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """{"grid": (B, 4, S, S)} for the images, and CropNet.outputs of the crops when given.
