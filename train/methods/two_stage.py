@@ -81,13 +81,29 @@ CPU_CHANNELS_LAST = True  # as train.methods.ppn: the CPU step in NHWC (BENCHMAR
 CROPS_PER_IMAGE = 8
 
 
+# A new run's training crops are turned by up to this much (TwoStageConfig.crop_roll_deg): the data's
+# rotations are uniform, so a roll of the crop is another view of the same distribution, and each
+# instance shows the crop network many; stored runs without the field trained without it.
+NEW_RUN_CROP_ROLL_DEG = 180.0
+
+
 def new_config(settings: Any, num_classes: int, input_size: int | None = None) -> dict[str, Any]:
     """A new run's method_config: TwoStageConfig's defaults for the run's classes, CROPS_PER_IMAGE
-    crops per image of the batch (stage 2's share of the step stays the same at any batch size) and
-    the input side `input_size` (None: the default 320)."""
+    crops per image of the batch (stage 2's share of the step stays the same at any batch size),
+    turned training crops (NEW_RUN_CROP_ROLL_DEG), one shared set of rotation anchors when there are
+    several classes (each anchor then learns from every crop; for the built-in toys, whose model
+    frames agree) and the input side `input_size` (None: the default 320)."""
     crops = CROPS_PER_IMAGE * int(getattr(settings, "batch_size", 16))
     extra = {} if input_size is None else {"input_size": int(input_size)}
-    return dataclasses.asdict(TwoStageConfig(num_classes=num_classes, crops_per_step=crops, **extra))
+    return dataclasses.asdict(
+        TwoStageConfig(
+            num_classes=num_classes,
+            crops_per_step=crops,
+            crop_roll_deg=NEW_RUN_CROP_ROLL_DEG,
+            rotation_output="shared" if num_classes > 1 else "per_class",
+            **extra,
+        )
+    )
 
 
 def read_config(config: Mapping[str, Any]) -> TwoStageConfig:
