@@ -18,7 +18,7 @@ from train.crop_pool import CropPool
 from train.crop_rotation import ray_rotation
 from train.crop_spec import CropSpec, translation_from_centre
 from train.methods.base import MethodContext, StepInfo
-from train.methods.two_stage import TwoStageMethod, jitter_from_errors, read_config
+from train.methods.two_stage import TwoStageMethod, jitter_from_errors, new_config, read_config
 from train.models.two_stage import SIZE_REF_PX, TwoStageConfig, TwoStagePPN
 from train.objectness import (
     FOCAL_ALPHA,
@@ -257,6 +257,14 @@ def test_turned_training_crops_carry_their_roll_into_the_rotation_target():
     assert plain._training_crops(StepInfo(1, 10, False))[2].roll is None
     with pytest.raises(ValueError, match=r"crop_roll_deg must be a number in \[0, 180\], got 270"):
         TwoStageConfig(crop_roll_deg=270)
+
+
+def test_a_new_run_turns_its_crops_and_shares_its_anchors_only_across_several_classes():
+    settings = TrainSettings()
+    several, one = read_config(new_config(settings, 12)), read_config(new_config(settings, 1))
+    assert several.crop_roll_deg == one.crop_roll_deg == 180.0
+    assert (several.rotation_output, one.rotation_output) == ("shared", "per_class")
+    assert several.crops_per_step == 8 * settings.batch_size
 
 
 def test_a_shared_rotation_output_gives_every_class_the_same_logits_and_stored_runs_stay_per_class():
