@@ -214,27 +214,35 @@ def test_decoding_refines_between_anchors_and_turns_the_rotation_into_the_camera
                                R_ray @ decoded, atol=1e-5, rtol=0)  # fmt: skip
 
 
-def test_the_head_learns_the_in_plane_turn_of_an_asymmetric_pattern_in_a_few_steps():
-    """Real training steps: an L-shaped mark turned by 0, 90, 180 or 270 degrees about the view axis."""
-    torch.manual_seed(0)
+def turned_l_crops() -> tuple[torch.Tensor, torch.Tensor]:
+    """(4, 3, 16, 16) an L-shaped mark turned by 0, 90, 180 and 270 degrees about the view axis, and the
+    allocentric rotations they show (clockwise on screen = +z, y down)."""
     base = torch.zeros(3, 16, 16)
     base[:, 2:14, 3:6] = 1.0  # the L's stem
     base[:, 11:14, 3:12] = 1.0  # its foot
-    turns = [0, 90, 180, 270]
-    crops = torch.stack([torch.rot90(base, k=-k, dims=(1, 2)) for k in range(4)])  # clockwise on screen = +z (y down)
-    R_allo = torch.stack([rotz(a) for a in turns])
-    head = CropRotationHead([np.eye(3)[None]], size=16, width=4, anchors=512)
+    crops = torch.stack([torch.rot90(base, k=-k, dims=(1, 2)) for k in range(4)])
+    return crops, torch.stack([rotz(a) for a in (0, 90, 180, 270)])
+
+
+def train_head(head: CropRotationHead, crops: torch.Tensor, R_allo: torch.Tensor, shown: torch.Tensor) -> None:
+    """60 real Adam steps of 16 noisy crops drawn from `shown`'s (turn, class) rows, then eval mode."""
     optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
-    classes = torch.zeros(16, dtype=torch.long)
     for _ in range(60):
-        pick = torch.randint(4, (16,))
-        loss = head.loss(crops[pick] + 0.05 * torch.randn(16, 3, 16, 16), classes, R_allo[pick])
+        turn, classes = shown[torch.randint(len(shown), (16,))].T
+        loss = head.loss(crops[turn] + 0.05 * torch.randn(16, 3, 16, 16), classes, R_allo[turn])
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
     head.eval()
+
+
+def test_the_head_learns_the_in_plane_turn_of_an_asymmetric_pattern_in_a_few_steps():
+    torch.manual_seed(0)
+    crops, R_allo = turned_l_crops()
+    head = CropRotationHead([np.eye(3)[None]], size=16, width=4, anchors=512)
+    train_head(head, crops, R_allo, torch.tensor([[k, 0] for k in range(4)]))
     with torch.no_grad():
-        decoded = head.decode(head(crops, classes[:4]))
+        decoded = head.decode(head(crops, torch.zeros(4, dtype=torch.long)))
     err = geodesic_deg(decoded.double().numpy(), R_allo.double().numpy())
     assert err.max() < 20.0, err
 
@@ -243,24 +251,13 @@ def test_a_shared_output_teaches_every_class_the_turns_one_class_was_shown():
     """Two classes that look alike and share a model frame (as a parent toy and its child do): class 1
     is shown the L at 0 and 180 degrees only, class 0 at all four turns. With one shared set of
     anchor logits class 1 reads 90 and 270 too; with a set per class it cannot."""
-    base = torch.zeros(3, 16, 16)
-    base[:, 2:14, 3:6] = 1.0
-    base[:, 11:14, 3:12] = 1.0
-    crops = torch.stack([torch.rot90(base, k=-k, dims=(1, 2)) for k in range(4)])
-    R_allo = torch.stack([rotz(a) for a in (0, 90, 180, 270)])
+    crops, R_allo = turned_l_crops()
     shown = torch.tensor([[0, 0], [1, 0], [2, 0], [3, 0], [0, 1], [2, 1]])  # (turn, class)
     errors = {}
     for shared in (True, False):
         torch.manual_seed(0)
         head = CropRotationHead([np.eye(3)[None]] * 2, size=16, width=4, anchors=512, shared=shared)
-        optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
-        for _ in range(60):
-            turn, classes = shown[torch.randint(len(shown), (16,))].T
-            loss = head.loss(crops[turn] + 0.05 * torch.randn(16, 3, 16, 16), classes, R_allo[turn])
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-        head.eval()
+        train_head(head, crops, R_allo, shown)
         with torch.no_grad():
             decoded = head.decode(head(crops[[1, 3]], torch.ones(2, dtype=torch.long)))  # class 1 at 90 and 270
         errors[shared] = geodesic_deg(decoded.double().numpy(), R_allo[[1, 3]].double().numpy())
