@@ -6,7 +6,6 @@ render (64x48) checks that the exposure changes pixels and nothing else.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -211,10 +210,10 @@ def test_the_exposure_draw_shifts_no_other_draw(smoke_config, registry):
 
 
 def test_a_manifest_from_before_the_exposure_model_rebuilds_with_exposure_off(smoke_config):
-    from synthgen.dataset.pipeline import config_hash
+    from synthgen.dataset.pipeline import config_hash, recorded_config
     from synthgen.inspect.qa import _rebuilt_hash, config_from_manifest
 
-    recorded = json.loads(json.dumps(dataclasses.asdict(smoke_config)))
+    recorded = json.loads(json.dumps(recorded_config(smoke_config)))  # as a manifest records it
     assert config_hash(config_from_manifest(recorded)) == config_hash(smoke_config)
     del recorded["exposure"]
     legacy = config_from_manifest(recorded)
