@@ -276,10 +276,20 @@ def test_budget_plan_fits_the_rest_of_the_budget_keeping_a_reserve():
     assert budget_plan(100, 2.0, 700.0, 600.0, first=False) == 101  # over budget: one more step
 
 
-def test_a_budgeted_run_plans_its_steps_twice_and_records_the_second_plan(dataset, tmp_path):
+def test_a_budgeted_run_plans_its_steps_twice_and_records_the_second_plan(dataset, tmp_path, monkeypatch):
+    """The loop's wiring of the two plans, whatever the machine's speed (budget_plan's own arithmetic is the
+    test above). The second plan comes 20 steps after the first, so the first is held to at least 50 steps,
+    and the second to 3 more than its step, so that the run ends there; the 2-minute budget only bounds it."""
+    import train.loop
+
+    def plan(step, per_step_s, elapsed_s, budget_s, first):
+        planned = budget_plan(step, per_step_s, elapsed_s, budget_s, first)
+        return max(planned, 50) if first else min(planned, step + 3)
+
+    monkeypatch.setattr(train.loop, "budget_plan", plan)
     run = tmp_path / "run"
     messages: list[str] = []
-    settings = replace(FAST, epochs=10_000, max_minutes=0.5)
+    settings = replace(FAST, epochs=10_000, max_minutes=2.0)
     train_run(str(dataset), None, run, settings, progress=False, log=messages.append)
     plans = [m for m in messages if "s/step ->" in m]
     assert len(plans) == 2, messages
