@@ -11,7 +11,8 @@ loss     stage 1 (train.objectness.objectness_losses): "objectness" (focal, over
 crops    a drawn instance is cropped at its true centre and size moved by Gaussian noise whose
          widths follow stage 1's measured errors (a running mean of its centre error over the
          apparent size and of its log-size error at the centre cells of the instances at least
-         min_crop_visib visible, those stage 2 trains on; `jitter`);
+         min_crop_visib visible, those stage 2 trains on; `jitter`), and turned about its centre by a
+         uniform roll within crop_roll_deg, its rotation and residual targets with it (CropSpec.roll);
          after `own_crops_after` of the planned steps, half of them sit at stage 1's own
          prediction from the step that trained on the image instead (when it is within half a
          crop of the truth)
