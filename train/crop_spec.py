@@ -47,24 +47,28 @@ class CropSpec:
         """(n, 3): du, dv in crop sides (along the crop's x, y) and dlog s that take the crop to the truth."""
         side_px = CROP_MARGIN * self.size[:, None] * self._axis_scale()
         d_uv = (uv_true - self.uv) / side_px  # along the image axes, in crop sides
-        if self.roll is not None:  # onto the turned crop's axes: R(-roll) d
-            c, s = torch.cos(self.roll), torch.sin(self.roll)
-            d_uv = torch.stack([c * d_uv[:, 0] + s * d_uv[:, 1], -s * d_uv[:, 0] + c * d_uv[:, 1]], dim=1)
+        if self.roll is not None:  # onto the turned crop's axes
+            d_uv = _turned(d_uv, -self.roll)
         return torch.cat([d_uv, (size_true / self.size).log()[:, None]], dim=1)
 
     def apply_residual(self, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The corrected centre (n, 2) pixels and apparent size (n,) pixels (the inverse of `residual_targets`)."""
         side_px = CROP_MARGIN * self.size[:, None] * self._axis_scale()
         d_uv = residual[:, :2]
-        if self.roll is not None:  # back from the turned crop's axes: R(roll) d
-            c, s = torch.cos(self.roll), torch.sin(self.roll)
-            d_uv = torch.stack([c * d_uv[:, 0] - s * d_uv[:, 1], s * d_uv[:, 0] + c * d_uv[:, 1]], dim=1)
+        if self.roll is not None:  # back from the turned crop's axes
+            d_uv = _turned(d_uv, self.roll)
         return self.uv + d_uv * side_px, self.size * residual[:, 2].clamp(-2, 2).exp()
 
     def _axis_scale(self) -> torch.Tensor:
         """(n, 2) f_x / f and f_y / f: a crop square in the scene is f_x : f_y in pixels."""
         f = (self.K[:, 0, 0] * self.K[:, 1, 1]).sqrt()
         return torch.stack([self.K[:, 0, 0] / f, self.K[:, 1, 1] / f], dim=1)
+
+
+def _turned(d: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """(n, 2) vectors d, each turned by its angle (radians): R(angle) d."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], dim=1)
 
 
 def translation_from_centre(
