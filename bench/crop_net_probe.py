@@ -3,11 +3,11 @@
     .venv/bin/python bench/crop_net_probe.py --data TRAIN --val VAL [--minutes 6] [--learn 32x64,64x64]
         [--cost 32x128,32x256,64x64] [--out BENCHMARKS.md]
 
-The two-stage PPN (`--size cpu`, train.models.two_stage) trains stage 1 on a batch of images and
+The two-stage PPN (`--size cpu`, train.ppn.two_stage_network) trains stage 1 on a batch of images and
 stage 2 (CropNet) on crops drawn from recent images in the same step. Two questions decide how
 many crops of which side that step should hold:
 
-- **cost** (`--cost SIDExCROPS,...`): the whole bare training step (train.methods.two_stage's
+- **cost** (`--cost SIDExCROPS,...`): the whole bare training step (train.ppn.two_stage's
   loss, backward, Adam; batch 16 at 320 px, 2 threads, passive waiting, 8 timed steps after 6 of
   warm-up, on the first 6 batches of TRAIN) for each crop side and crop count. What stage 2 adds
   is the difference between rows.
@@ -23,9 +23,9 @@ many crops of which side that step should hold:
   rotation_output "shared") instead of a set per class; one ending in `/6d` regresses rotation
   per class in 6D instead of classifying it over anchors. `+roll` after either turns each training
   crop by a uniform angle about its centre (TwoStageConfig's crop_roll_deg 180), its rotation and
-  residual targets turned with it (train.crop_spec.CropSpec).
+  residual targets turned with it (train.ppn.crop_spec.CropSpec).
 
-The images are those the trainer sees (train.data.make_loader at 320 px; TRAIN augmented as in
+The images are those the trainer sees (train.data.streams.make_loader at 320 px; TRAIN augmented as in
 training, once). Without a GPU nothing else should run beside it: the rows are wall-clock rates.
 """
 
@@ -50,7 +50,7 @@ from report import machine_description, update_section  # noqa: E402  (bench/rep
 
 HEADING = "## Stage 2's budget: crop side and crops per step (bench/crop_net_probe.py)"
 INPUT_SIZE = 320
-JITTER = 0.25  # train.methods.two_stage.JITTER_RANGE's cap
+JITTER = 0.25  # train.ppn.two_stage.JITTER_RANGE's cap
 
 
 def _variants(text: str, rotations: bool = False) -> list[tuple]:
@@ -77,9 +77,9 @@ def load_instances(data: str, split: str, limit: int, augment: bool) -> dict:
     """The first `limit` images of a split at the network input, and their crop-eligible instances."""
     import torch
 
-    from train.data import make_loader
-    from train.objectness import objectness_targets
-    from train.objects import load_object_set
+    from train.data.objects import load_object_set
+    from train.data.streams import make_loader
+    from train.ppn.objectness import objectness_targets
 
     objects = load_object_set(Path(data) / "models")
     table = torch.from_numpy(objects.lookup_table())
@@ -119,11 +119,11 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
     import torch.nn.functional as F
     from torch import nn
 
-    from train.crop_spec import CropSpec
-    from train.geometry import rotation_6d_to_matrix
-    from train.models.two_stage import CropNet, TwoStageConfig
-    from train.objects import load_object_set, rotations_with_identity
-    from train.symmetry import geodesic_deg
+    from train.data.objects import load_object_set, rotations_with_identity
+    from train.geometry.conversions import rotation_6d_to_matrix
+    from train.geometry.symmetry import geodesic_deg
+    from train.ppn.crop_spec import CropSpec
+    from train.ppn.two_stage_network import CropNet, TwoStageConfig
 
     rotation, _, roll = rotation.partition("+")
     torch.set_num_threads(1)
@@ -216,13 +216,14 @@ def cost(data: str, variants: list[tuple[int, int]]) -> dict[str, float]:
     import torch
 
     from train.__main__ import size_schedule
-    from train.data import make_loader
-    from train.loop import method_loader_kwargs, train_run
-    from train.methods import MethodContext, StepInfo, get_method
-    from train.objects import load_object_set
-    from train.pose_stats import PoseStatistics
-    from train.run_folder import TrainSettings, read_run_json
-    from train.threads import apply_threads
+    from train.data.objects import load_object_set
+    from train.data.pose_stats import PoseStatistics
+    from train.data.streams import make_loader
+    from train.method import MethodContext, StepInfo
+    from train.registry import get_method
+    from train.run.loop import method_loader_kwargs, train_run
+    from train.run.run_folder import TrainSettings, read_run_json
+    from train.run.threads import apply_threads
 
     apply_threads(2)
     settings = TrainSettings(config="cpu", batch_size=16, num_workers=1, epochs=1000, val_every=0,

@@ -1,7 +1,7 @@
-"""Crop render time per pose: the die at 64, 128, 256 px and 4 / 16 spp, Mitsuba (train.crop_render).
+"""Crop render time per pose: the die at 64, 128, 256 px and 4 / 16 spp, Mitsuba (train.marn.crop_render).
 
 Rows per size and spp, each the mean over the same random in-view poses (zoom windows of a 640 x 480
-camera, train.crop_window):
+camera, train.marn.crop_window):
 
 - rebuilt (baseline): CropRenderer(cache_scenes=False), the scene built again for every crop;
 - cached: CropRenderer, one scene per class, only the camera and light move;
@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script,
 from synthgen.assets.registry import load_registry
 from synthgen.core.geometry import random_rotations
 from synthgen.dataset.bop_io import box_corners_model, models_info_entry, write_models_folder
-from train.crop_render import CropRenderer, CropRenderPool, CropRequest
-from train.crop_window import crop_windows
+from train.marn.crop_render import CropRenderer, CropRenderPool, CropRequest
+from train.marn.crop_window import crop_windows
 
 SIZES = (64, 128, 256)
 SPPS = (4, 16)

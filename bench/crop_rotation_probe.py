@@ -26,16 +26,16 @@ import numpy as np  # noqa: E402  (after the sys.path line)
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from train.crop_rotation import (  # noqa: E402
+from train.data.streams import ShardStream  # noqa: E402
+from train.geometry.conversions import rotation_6d_to_matrix  # noqa: E402
+from train.geometry.symmetry import cube_rotations, face_toward_camera, geodesic_deg, rotation_error_modulo  # noqa: E402
+from train.ppn.crop_rotation import (  # noqa: E402
     CropRotationHead,
     CropRotationNet,
     allocentric_to_egocentric,
     crop_instances,
     egocentric_to_allocentric,
 )
-from train.data import ShardStream  # noqa: E402
-from train.geometry import rotation_6d_to_matrix  # noqa: E402
-from train.symmetry import cube_rotations, face_toward_camera, geodesic_deg, rotation_error_modulo  # noqa: E402
 
 
 def load_split(data: Path, split: str, limit: int | None) -> dict[str, torch.Tensor]:

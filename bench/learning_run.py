@@ -59,7 +59,7 @@ ROWS = (
 )
 
 # Issue 26's targets for the two-stage PPN, by (dataset, time budget in whole minutes): metric ->
-# (comparison, value), the metric as train.metrics reports it (percent; the rotation in degrees).
+# (comparison, value), the metric as train.evaluation.metrics reports it (percent; the rotation in degrees).
 # A budget of DEMO_MINUTES or less is the demo's (its key carries DEMO_MINUTES).
 DEMO_MINUTES = 3
 TARGETS: dict[tuple[str, int], dict[str, tuple[str, float]]] = {
@@ -139,8 +139,8 @@ def grid_section(run: Path, dataset: str, scene: str | None = None) -> tuple[str
     log = _read_log(run)
     train_rows = [r for r in log if r["kind"] == "train"]
     last = dict(train_rows[-1])
-    from train.methods.ppn import OPTION_KEYS
-    from train.run_folder import load_checkpoint
+    from train.ppn.method import OPTION_KEYS
+    from train.run.run_folder import load_checkpoint
 
     last["step"] = load_checkpoint(run / "checkpoints" / "last.pt")["state"]["step"]
     s = meta["settings"]
@@ -209,7 +209,7 @@ def grid_section(run: Path, dataset: str, scene: str | None = None) -> tuple[str
 
 
 def is_two_stage(meta: Mapping[str, Any]) -> bool:
-    """Whether a run.json is the two-stage PPN's (train.methods.two_stage)."""
+    """Whether a run.json is the two-stage PPN's (train.ppn.two_stage)."""
     return meta.get("method_config", {}).get("design") == "two_stage"
 
 
@@ -240,10 +240,10 @@ def target_cell(value: float | None, target: tuple[str, float] | None) -> str:
 def chance_levels(method_config: Mapping[str, Any], num_classes: int) -> dict[str, float]:
     """The logged terms' values of a network that knows nothing: "class" ln C (cross-entropy over C
     classes), "rot" ln(anchors) (cross-entropy over the rotation anchors: method_config "anchors",
-    or 4096 for one class and 1024 for several when 0, train.models.two_stage.TwoStageConfig) and
+    or 4096 for one class and 1024 for several when 0, train.ppn.two_stage_network.TwoStageConfig) and
     "recall_p99" 0.01 (the share of the true centre cells among the top 1% of cells when the
     scores say nothing)."""
-    from train.models.two_stage import TwoStageConfig
+    from train.ppn.two_stage_network import TwoStageConfig
 
     anchors = TwoStageConfig(num_classes=num_classes, anchors=int(method_config.get("anchors") or 0)).anchor_count
     return {"class": math.log(num_classes), "rot": math.log(anchors), "recall_p99": 0.01}
@@ -261,7 +261,7 @@ def command_line(meta: Mapping[str, Any]) -> str:
     """The `python -m train ppn` command of a run: its data, budget and the settings it set
     otherwise than the CPU defaults (size "cpu" and its schedule, train.__main__)."""
     from train.__main__ import size_schedule
-    from train.run_folder import TrainSettings
+    from train.run.run_folder import TrainSettings
 
     s = meta["settings"]
     defaults = {**vars(TrainSettings()), "config": "cpu"}
@@ -288,7 +288,7 @@ def _last_step(run: Path, log: Sequence[Mapping[str, str]]) -> int:
     """The run's steps: its last checkpoint's, else the last log row's."""
     checkpoint = run / "checkpoints" / "last.pt"
     if checkpoint.exists():
-        from train.run_folder import load_checkpoint
+        from train.run.run_folder import load_checkpoint
 
         return int(load_checkpoint(checkpoint)["state"]["step"])
     return max(int(r["step"]) for r in log)
@@ -378,7 +378,7 @@ def _diagnostic_lines(diagnostics: Mapping[str, Any] | None) -> list[str]:
 def two_stage_section(run: Path, dataset: str, scene: str | None = None) -> tuple[str, list[str]]:
     """The section of a two-stage PPN run (module docstring): (the key update_section finds it by, its lines)."""
     from bench.report import machine_description
-    from train.methods.two_stage import TwoStageMethod
+    from train.ppn.two_stage import TwoStageMethod
 
     meta = json.loads((run / "run.json").read_text())
     ev = run / "eval"

@@ -10,7 +10,7 @@ BENCHMARKS.md.
 
 DATA is a dataset folder with train and val splits (e.g. `synthgen render bench/scenes/dice_320x240.yaml`).
 Every variant is `python -m train marn --variant V` with the same seed, batch, budget and extra
-flags (after `--`); its final evaluation (train.refine_eval, 2 iterations on the val split's
+flags (after `--`); its final evaluation (train.run.refine_eval, 2 iterations on the val split's
 perturbed ground truth, the same draws for every variant) gives the rows. A variant whose
 RUNS/V/eval/refine_report.json exists is not trained again.
 """

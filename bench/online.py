@@ -33,9 +33,9 @@ def online_loader(scene: str, renderer: str, workers: int, batch: int, images: i
     """The loader `python -m train ppn --online SCENE` builds (tiny PPN input size, augmentation on)."""
     import dataclasses
 
-    from train.data import OnlineSource, make_loader
-    from train.models.ppn import ppn_config
-    from train.run_folder import TrainSettings
+    from train.data.streams import OnlineSource, make_loader
+    from train.ppn.network import ppn_config
+    from train.run.run_folder import TrainSettings
 
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
     source = OnlineSource(scene, epoch_images=images, renderer=renderer, reuse=reuse)

@@ -5,16 +5,16 @@
 
 Each figure beside the baseline of the same run, printed as markdown tables:
 
-1. Crop render per pose at the MARN crop size (train.crop_render, the die or the data's classes at
+1. Crop render per pose at the MARN crop size (train.marn.crop_render, the die or the data's classes at
    the dataset's true poses): the scene kept per class and moved (cached, what training uses)
    against the scene rebuilt per crop (the baseline).
 2. MARN forward and training step (forward, L_ref + L_orth, backward, Adam) per crop, for each
    ablation variant; v1 (features only) is the baseline the flow and attention add to.
 3. The share of a training step spent waiting for renders: MARN training steps from the real
-   loader (train.methods.marn's sample hook renders the perturbed crops) with 1 DataLoader worker
+   loader (train.marn.method's sample hook renders the perturbed crops) with 1 DataLoader worker
    (the renders overlap the step) against 0 workers (the baseline: the step waits for every render).
 4. Frames per second of PPN alone and of PPN + 2 MARN iterations on the val split, with --ppn
-   (train.refine_eval.detection_records; the MARN of --marn, else a fresh one: the cost does
+   (train.run.refine_eval.detection_records; the MARN of --marn, else a fresh one: the cost does
    not depend on the weights).
 
 Nothing here decides a test; it records what this machine does.
@@ -37,18 +37,18 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script, as bench/render.py
 
 from train.__main__ import _with_method_options
-from train.crop_render import CropRenderer
-from train.crop_window import crop_windows
-from train.data import make_loader
-from train.loop import method_loader_kwargs
-from train.methods.base import MethodContext, StepInfo
-from train.methods.marn import SPEC as MARN_SPEC
-from train.models.marn import VARIANTS
-from train.objects import load_object_set
-from train.refine_eval import detection_records
-from train.refine_samples import RefineSamples, process_renderer
-from train.refiner import render_crops
-from train.run_folder import TrainSettings, load_run, models_folder
+from train.data.objects import load_object_set
+from train.data.streams import make_loader
+from train.marn.crop_render import CropRenderer
+from train.marn.crop_window import crop_windows
+from train.marn.method import SPEC as MARN_SPEC
+from train.marn.network import VARIANTS
+from train.marn.refine_samples import RefineSamples, process_renderer
+from train.marn.refiner import render_crops
+from train.method import MethodContext, StepInfo
+from train.run.loop import method_loader_kwargs
+from train.run.refine_eval import detection_records
+from train.run.run_folder import TrainSettings, load_run, models_folder
 
 WARMUP = 2
 

@@ -7,7 +7,7 @@
 2. The data loader (ShardStream + online augmentation + resize, collated) in samples/s with 0, 1
    and 2 workers, against the samples/s the tiny PPN's training step consumes: the loader must
    keep ahead.
-3. ADD-S at M = 10,000 model points: train.metrics.adds (KD-tree) against a brute-force
+3. ADD-S at M = 10,000 model points: train.evaluation.metrics.adds (KD-tree) against a brute-force
    all-pairs minimum (chunked numpy, the baseline) on the same random poses; the two must agree.
 """
 
@@ -27,10 +27,10 @@ sys.path.insert(0, str(REPO))
 def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, float]:
     import torch
 
-    from train.decode import decode_poses
-    from train.losses import ppn_loss
-    from train.models.ppn import PPN, ppn_config
-    from train.targets import build_ppn_targets
+    from train.ppn.decode import decode_poses
+    from train.ppn.losses import ppn_loss
+    from train.ppn.network import PPN, ppn_config
+    from train.ppn.targets import build_ppn_targets
 
     cfg = ppn_config(name, 1)
     model = PPN(cfg).to(device)
@@ -84,9 +84,9 @@ def shard_loader(data: str, workers: int, batch: int):
     """The training loader `python -m train ppn --data DATA` builds (tiny PPN input size)."""
     import dataclasses
 
-    from train.data import make_loader
-    from train.models.ppn import ppn_config
-    from train.run_folder import TrainSettings, resolve_split
+    from train.data.streams import make_loader
+    from train.ppn.network import ppn_config
+    from train.run.run_folder import TrainSettings, resolve_split
 
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
     return make_loader(data, split=resolve_split(data, "train"), input_size=ppn_config("tiny", 1).input_size,
@@ -109,10 +109,10 @@ def loader_wait(loader, steps: int) -> tuple[float, float]:
     after a first batch that is not counted."""
     import torch
 
-    from train.decode import decode_poses
-    from train.losses import ppn_loss
-    from train.models.ppn import PPN, ppn_config
-    from train.targets import build_ppn_targets
+    from train.ppn.decode import decode_poses
+    from train.ppn.losses import ppn_loss
+    from train.ppn.network import PPN, ppn_config
+    from train.ppn.targets import build_ppn_targets
 
     cfg = ppn_config("tiny", 1)
     model = PPN(cfg)
@@ -140,7 +140,7 @@ def _adds_timing(n_points: int, poses: int) -> tuple[float, float, float]:
     import numpy as np
 
     from synthgen.core.geometry import random_rotations
-    from train.metrics import adds
+    from train.evaluation.metrics import adds
 
     rng = np.random.default_rng(0)
     pts = rng.uniform(-0.05, 0.05, (n_points, 3))
@@ -208,7 +208,7 @@ def main() -> None:
         "| PPN | input | batch | forward ms / image | train step ms / image (fwd + loss + bwd + Adam) |",
         "| --- | --- | ---: | ---: | ---: |",
     ]
-    from train.models.ppn import ppn_config
+    from train.ppn.network import ppn_config
 
     for name, batch, fwd, step in rows:
         size = ppn_config(name, 1).input_size
@@ -232,7 +232,7 @@ def main() -> None:
         "| ADD-S, 10,000 model points | ms / pose |",
         "| --- | ---: |",
         f"| brute force (all pairs, numpy, the baseline) | {t_slow * 1e3:.1f} |",
-        f"| train.metrics.adds (KD-tree) | {t_fast * 1e3:.1f} |",
+        f"| train.evaluation.metrics.adds (KD-tree) | {t_fast * 1e3:.1f} |",
         "",
         f"Speed-up {t_slow / t_fast:.0f}x; largest difference between the two {diff:.1e} m (the same nearest "
         "neighbours).",

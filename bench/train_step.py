@@ -6,12 +6,12 @@
 Each variant runs in a fresh process (OMP_WAIT_POLICY is read when torch loads) on the PPN of
 --size (cpu: the two-stage PPN, the CPU default; tiny: the grid PPN) at its CPU input (320x320,
 images resized from the dataset's): `python -m train ppn`'s loop
-(train.loop.train_run, 1 DataLoader worker, online augmentation) for --steps steps, its seconds per
+(train.run.loop.train_run, 1 DataLoader worker, online augmentation) for --steps steps, its seconds per
 step and data-wait share from run.json's "step_timing"; then, in the same process, the bare step:
 the same network (the method's model), one batch of the same loader, forward + PPN loss + backward
 + Adam, --steps times (median). Variants: torch threads 1 and 2, OpenMP waiting passive and active
 (the default), and channels_last (the network and input in NHWC on the CPU,
-train.methods.ppn.CPU_CHANNELS_LAST) on and off. The input-shape rows time the network alone (encoder and decoders,
+train.ppn.method.CPU_CHANNELS_LAST) on and off. The input-shape rows time the network alone (encoder and decoders,
 a squared-output loss, Adam) at 320x320 against 320x256: a 4:3 image padded at the bottom to a
 multiple of 32, rather than stretched to a square.
 
@@ -58,19 +58,20 @@ def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, 
     """One variant in this process (OMP_WAIT_POLICY already in its environment)."""
     import torch
 
-    import train.methods.ppn
-    import train.methods.two_stage
+    import train.ppn.method
+    import train.ppn.two_stage
     from train.__main__ import size_schedule
-    from train.loop import method_loader_kwargs, train_run
-    from train.methods import MethodContext, StepInfo, get_method
-    from train.objects import load_object_set
-    from train.pose_stats import PoseStatistics
-    from train.run_folder import TrainSettings, read_run_json
-    from train.threads import apply_threads
+    from train.data.objects import load_object_set
+    from train.data.pose_stats import PoseStatistics
+    from train.method import MethodContext, StepInfo
+    from train.registry import get_method
+    from train.run.loop import method_loader_kwargs, train_run
+    from train.run.run_folder import TrainSettings, read_run_json
+    from train.run.threads import apply_threads
 
     apply_threads(threads)
-    train.methods.ppn.CPU_CHANNELS_LAST = channels_last  # the network and input layout on the CPU
-    train.methods.two_stage.CPU_CHANNELS_LAST = channels_last
+    train.ppn.method.CPU_CHANNELS_LAST = channels_last  # the network and input layout on the CPU
+    train.ppn.two_stage.CPU_CHANNELS_LAST = channels_last
     settings = TrainSettings(config=size, batch_size=batch, num_workers=1, epochs=1000, val_every=0,
                              checkpoint_every=10**6, log_every=10**6, **size_schedule(size))  # fmt: skip
     result: dict = {"threads": torch.get_num_threads(), "wait_policy": os.environ.get("OMP_WAIT_POLICY")}
@@ -83,7 +84,7 @@ def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, 
         objects = load_object_set(meta["models"], meta["obj_ids"], settings.eval_points, settings.seed)
         stats = PoseStatistics.from_json(meta["pose_statistics"])
         net = spec.build(meta["method_config"], MethodContext(settings, objects, stats, torch.device("cpu")))
-        from train.data import make_loader
+        from train.data.streams import make_loader
 
         kwargs = method_loader_kwargs(net, settings, True)
         loader = make_loader(data, split="train", max_objects=int(meta["max_objects"]), **{**kwargs, "num_workers": 0})

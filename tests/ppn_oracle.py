@@ -21,13 +21,13 @@ def oracle_ppn(batches: list, dataset_models, n_points: int):
     Returns:
         (method, objects, stats): the method, its ObjectSet and the PoseStatistics the outputs assume.
     """
-    from train.evaluate import PoseStatistics
-    from train.methods import MethodContext
-    from train.methods.ppn import PPNMethod
-    from train.models.ppn import ppn_config
-    from train.objects import load_object_set
-    from train.run_folder import TrainSettings
-    from train.targets import build_ppn_targets
+    from train.data.objects import load_object_set
+    from train.data.pose_stats import PoseStatistics
+    from train.method import MethodContext
+    from train.ppn.method import PPNMethod
+    from train.ppn.network import ppn_config
+    from train.ppn.targets import build_ppn_targets
+    from train.run.run_folder import TrainSettings
 
     cfg = ppn_config("tiny", 1)
     K0 = batches[0]["K"][0]

@@ -16,7 +16,7 @@ from synthgen.cli import main
 from synthgen.dataset.bop_io import symmetries_to_bop
 from synthgen.dataset.bop_models import import_bop_models
 from synthgen.scene.config import ConfigError, load_scene_config
-from train.objects import dataset_class_names, load_object_set
+from train.data.objects import dataset_class_names, load_object_set
 
 FEW_POINTS = 200
 BOX_CENTRE_MM = np.array([5.0, 0.0, 0.0])

@@ -154,9 +154,9 @@ def test_no_two_objects_interpenetrate(rendered) -> None:
 
 
 def test_trainer_scores_the_cylinder_with_adds_and_the_box_with_add(rendered) -> None:
-    from train import metrics
-    from train.evaluate import instance_records
-    from train.objects import load_object_set
+    from train.data.objects import load_object_set
+    from train.evaluation import metrics
+    from train.evaluation.evaluate import instance_records
 
     out, _, _ = rendered
     objects = load_object_set(out / "models", n_points=500)

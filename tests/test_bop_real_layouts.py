@@ -417,8 +417,8 @@ def test_lmo_like_split_through_the_cli_check_and_train_eval(lmo, tmp_path, caps
     """synthgen import-bop, synthgen check, then python -m train eval (on DATA/models and on models_eval)."""
     from synthgen.cli import main as synthgen
     from train.__main__ import main as train
-    from train.loop import train_run
-    from train.run_folder import TrainSettings
+    from train.run.loop import train_run
+    from train.run.run_folder import TrainSettings
 
     data = tmp_path / "data"
     assert synthgen(["import-bop", str(lmo / "test"), "--models", str(lmo / "models"), "--out", str(data)]) == 0

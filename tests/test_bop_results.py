@@ -21,8 +21,8 @@ from smoke_dataset import render_smoke_dataset
 from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.shards import iter_shard
 from train.__main__ import main
-from train.decode import Detection
-from train.evaluate import bop_image_ids, bop_result_rows, write_bop_results
+from train.evaluation.evaluate import bop_image_ids, bop_result_rows, write_bop_results
+from train.method import Detection
 
 
 def load_bop_results(path: Path) -> list[dict]:
@@ -90,10 +90,10 @@ def dataset(tmp_path_factory) -> Path:
 def test_a_perfect_predictor_writes_every_detection_as_bop_results(dataset, tmp_path):
     from torch.utils.data import DataLoader
 
-    from train.data import ShardStream, collate_samples
-    from train.evaluate import evaluate_model
-    from train.models.ppn import ppn_config
-    from train.transforms import resize_to_input
+    from train.data.streams import ShardStream, collate_samples
+    from train.data.transforms import resize_to_input
+    from train.evaluation.evaluate import evaluate_model
+    from train.ppn.network import ppn_config
 
     cfg = ppn_config("tiny", 1)
     stream = ShardStream(str(dataset), split=None, shuffle_shards=False,
@@ -153,8 +153,8 @@ def test_a_perfect_predictor_writes_every_detection_as_bop_results(dataset, tmp_
 @pytest.mark.slow
 def test_the_eval_command_writes_the_bop_results_of_a_run(dataset, tmp_path, capsys):
     """`python -m train eval --bop-results` end to end, on a run of a single training step (cheap)."""
-    from train.loop import train_run
-    from train.run_folder import TrainSettings
+    from train.run.loop import train_run
+    from train.run.run_folder import TrainSettings
 
     run = tmp_path / "run"
     settings = TrainSettings(batch_size=4, num_workers=0, val_every=0, epochs=1, eval_points=200, loss_points=100,

@@ -16,8 +16,8 @@ from scipy.spatial.transform import Rotation
 
 from synthgen.assets.mesh import read_ply
 from synthgen.dataset.bop_io import MM_PER_M, box_corners_model, write_models_folder
-from train.crop_render import CropRenderer, CropRenderPool, CropRequest
-from train.crop_window import crop_windows
+from train.marn.crop_render import CropRenderer, CropRenderPool, CropRequest
+from train.marn.crop_window import crop_windows
 
 pytestmark = pytest.mark.slow
 

@@ -8,7 +8,8 @@ import torch
 import torch.nn.functional as F
 
 from synthgen.core.geometry import random_rotations
-from train.crop_rotation import (
+from train.geometry.symmetry import geodesic_deg
+from train.ppn.crop_rotation import (
     CROP_MARGIN,
     CropRotationHead,
     allocentric_to_egocentric,
@@ -18,8 +19,7 @@ from train.crop_rotation import (
     ray_rotation,
     rotation_anchors,
 )
-from train.crop_spec import CropSpec
-from train.symmetry import geodesic_deg
+from train.ppn.crop_spec import CropSpec
 
 K = torch.tensor([[500.0, 0.0, 160.0], [0.0, 350.0, 120.0], [0.0, 0.0, 1.0]])  # f_x != f_y: a resized input
 
@@ -269,8 +269,8 @@ def test_a_shared_output_teaches_every_class_the_turns_one_class_was_shown():
 def test_a_crop_head_ppn_gives_its_detections_the_crop_heads_rotation_at_their_own_translation():
     from tests.test_rotation_options import context, one_cube_batch
     from train.__main__ import _with_method_options
-    from train.methods.ppn import SPEC
-    from train.run_folder import TrainSettings
+    from train.ppn.method import SPEC
+    from train.run.run_folder import TrainSettings
 
     torch.manual_seed(0)
     settings = _with_method_options(TrainSettings(loss_points=200), {"input_size": 64, "rotation_head": "crop",

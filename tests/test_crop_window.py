@@ -8,7 +8,8 @@ import torch
 import torch.nn.functional as F
 
 from synthgen.core.geometry import random_rotations
-from train.crop_window import (
+from train.geometry.camera import project
+from train.marn.crop_window import (
     FIXED_SIDE_PX,
     MASK_PAD_PX,
     ZOOM_MARGIN,
@@ -18,7 +19,6 @@ from train.crop_window import (
     image_to_crop,
     mask_crops,
 )
-from train.geometry import project
 
 H, W = 240, 320
 K_SQUARE = torch.tensor([[400.0, 0.0, 159.5], [0.0, 400.0, 119.5], [0.0, 0.0, 1.0]], dtype=torch.float64)

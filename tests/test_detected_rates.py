@@ -1,4 +1,4 @@
-"""Detection rates: the radius gate (train.matching.detected_flags), its record fields and report columns."""
+"""Detection rates: the radius gate (train.evaluation.matching.detected_flags), its record fields and report columns."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from train import metrics as M
-from train.decode import Detection
-from train.evaluate import evaluate_model, instance_records
-from train.matching import apparent_radius_px, detected_flags, match_detections, within_radius
-from train.objects import ObjectClass, ObjectSet
-from train.pose_stats import pose_statistics
+from train.data.objects import ObjectClass, ObjectSet
+from train.data.pose_stats import pose_statistics
+from train.evaluation import metrics as M
+from train.evaluation.evaluate import evaluate_model, instance_records
+from train.evaluation.matching import apparent_radius_px, detected_flags, match_detections, within_radius
+from train.method import Detection
 
 # fx != fy: the radius uses sqrt(fx * fy) = 600 px, which neither fx nor fy alone gives.
 K = np.array([[400.0, 0.0, 320.0], [0.0, 900.0, 240.0], [0.0, 0.0, 1.0]])

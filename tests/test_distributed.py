@@ -1,6 +1,6 @@
 """Training under torchrun: 2 CPU processes (gloo) train the tiny PPN on generated shards, then resume.
 
-What is checked, from the SYNTHGEN_TRAIN_TRACE records each rank writes (train.distributed):
+What is checked, from the SYNTHGEN_TRAIN_TRACE records each rank writes (train.run.distributed):
 the ranks train on disjoint samples within every epoch, end with identical models, rank 0
 alone writes checkpoints and TensorBoard events, and a second launch resumes from the checkpoint
 and finishes. The shards are uneven on purpose (3 shards for 2 ranks), so the epoch end must agree.
@@ -22,9 +22,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from test_train_data import PER_SHARD, SHARDS
 
 from synthgen.core.files import TEMP_GLOB
-from train.distributed import TRACE_ENV, Session, batches_on_every_rank, state_sha256
-from train.loop import train_run
-from train.run_folder import RunError, TrainSettings, load_checkpoint
+from train.run.distributed import TRACE_ENV, Session, batches_on_every_rank, state_sha256
+from train.run.loop import train_run
+from train.run.run_folder import RunError, TrainSettings, load_checkpoint
 
 # 3 shards of 4 samples with DIR/models (a module-scoped fixture): 2 shards for one rank, 1 for the other.
 dataset = test_train_run_folder.dataset
@@ -37,14 +37,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Each rank trains --epochs 1, then the same run again with --epochs 2 (a resume), in one launch: the
 # imports (most of the time on a CPU) are paid once. The driver starts the process group itself, so both
-# runs use it (train.distributed.session leaves a caller's group running). The PPN has the crop rotation
-# head (train.crop_rotation), whose forward runs inside the DDP-wrapped model's.
+# runs use it (train.run.distributed.session leaves a caller's group running). The PPN has the crop rotation
+# head (train.ppn.crop_rotation), whose forward runs inside the DDP-wrapped model's.
 DRIVER = """
 import sys
 import torch.distributed as dist
 from train.__main__ import _with_method_options
-from train.run_folder import TrainSettings
-from train.workflow import train_and_evaluate
+from train.run.run_folder import TrainSettings
+from train.run.workflow import train_and_evaluate
 
 data, out, batch = sys.argv[1], sys.argv[2], int(sys.argv[3])
 dist.init_process_group("gloo")
@@ -119,7 +119,7 @@ def test_two_ranks_train_disjoint_samples_to_identical_weights_and_resume(datase
     assert groups["crop_head"]["lr"] == TrainSettings().lr > groups["ppn"]["lr"]
     assert not list(run.rglob(TEMP_GLOB))
     assert json.loads((run / "run.json").read_text())["world_size"] == RANKS
-    # rank 0 alone writes TensorBoard events: one file per launch, each step once (train.tensorboard_log)
+    # rank 0 alone writes TensorBoard events: one file per launch, each step once (train.run.tensorboard_log)
     assert len(list((run / "tensorboard").glob("events.out.tfevents.*"))) == 2
     events = EventAccumulator(str(run / "tensorboard"))
     events.Reload()

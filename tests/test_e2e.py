@@ -13,10 +13,10 @@ import test_marn_training
 import torch
 
 from train.__main__ import _with_method_options, main
-from train.loop import train_run
-from train.methods import get_method
-from train.methods.e2e import LOSS_WEIGHTS
-from train.run_folder import TrainSettings, checkpoint_path, load_checkpoint, load_run
+from train.e2e import LOSS_WEIGHTS
+from train.registry import get_method
+from train.run.loop import train_run
+from train.run.run_folder import TrainSettings, checkpoint_path, load_checkpoint, load_run
 
 dataset = test_marn_training.dataset
 
@@ -52,7 +52,7 @@ def test_a_new_e2e_run_takes_both_source_runs_configs_and_weights(dataset, sourc
     assert config["marn"] == json.loads((marn_run / "run.json").read_text())["method_config"]
     assert config["loss_weights"] == list(LOSS_WEIGHTS) == [0.1, 0.05, 0.1, 0.01]
     method = load_run(ppn_run, "cpu").method  # for its context
-    from train.methods.base import MethodContext
+    from train.method import MethodContext
 
     context = MethodContext(_settings(), method.objects, method.stats, torch.device("cpu"), str(dataset / "models"))
     e2e = spec.build(config, context)

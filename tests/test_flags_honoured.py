@@ -36,8 +36,8 @@ def dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def ppn_run(dataset, tmp_path_factory) -> Path:
     """A PPN run of one training step (its scores do not matter here, only what eval writes)."""
-    from train.loop import train_run
-    from train.run_folder import TrainSettings
+    from train.run.loop import train_run
+    from train.run.run_folder import TrainSettings
 
     run = tmp_path_factory.mktemp("flags_ppn") / "run"
     settings = TrainSettings(batch_size=4, num_workers=0, val_every=0, epochs=1, eval_points=200, loss_points=100,
@@ -58,11 +58,12 @@ def marn_run(dataset, tmp_path_factory) -> Path:
 
 @pytest.fixture
 def oracle_ppn_run(dataset, ppn_run, monkeypatch) -> Path:
-    """ppn_run, whose network eval (train.evaluate, train.refine_eval) loads as the perfect predictor."""
+    """ppn_run, whose network eval (train.evaluation.evaluate, train.run.refine_eval) loads as the perfect predictor."""
     from ppn_oracle import oracle_ppn
 
-    from train import evaluate, refine_eval
-    from train.data import make_loader
+    from train.data.streams import make_loader
+    from train.evaluation import evaluate
+    from train.run import refine_eval
 
     real_load_run = refine_eval.load_run
 
@@ -94,7 +95,7 @@ def _report_csv(path: Path) -> list[dict[str, str]]:
 
 
 def _check_report(report: dict) -> None:
-    """A train.metrics.build_report result: the overall and the per-class tables."""
+    """A train.evaluation.metrics.build_report result: the overall and the per-class tables."""
     assert set(report["overall"]) == {"class_mean", "pooled"} and report["per_class"]
     assert report["overall"]["class_mean"]["n"] >= 1
     assert [row["class_name"] for row in report["per_class"]] == ["die"]
@@ -219,7 +220,7 @@ def test_an_option_the_combination_uses_is_accepted(argv):
 
 def test_the_ppn_crop_size_default_and_the_settings_defaults_are_what_the_help_says():
     from train.__main__ import PPN_CROP_SIZE, _ppn_options
-    from train.run_folder import TrainSettings
+    from train.run.run_folder import TrainSettings
 
     args = _parser().parse_args(["ppn", "--data", "D", "--out", "R", "--rotation-head", "crop"])
     assert _ppn_options(args)["crop_size"] == PPN_CROP_SIZE == 64

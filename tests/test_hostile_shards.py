@@ -283,7 +283,7 @@ def break_first_sample(dataset: Path) -> str:
 
 
 def read_with_stream(dataset: Path, on_error: str) -> tuple[list[str], int]:
-    from train.data import ShardStream
+    from train.data.streams import ShardStream
 
     stream = ShardStream(dataset, shuffle_shards=False, rank=0, world_size=1, on_error=on_error)
     keys = [s["key"] for s in stream]
@@ -413,7 +413,7 @@ def test_random_bytes_raise_only_our_errors(tmp_path, blob):
 
 def test_train_on_error_option_reaches_the_shard_stream(dataset, monkeypatch):
     from train.__main__ import _parser, _training_data
-    from train.data import ON_ERROR_ENV, ShardStream
+    from train.data.streams import ON_ERROR_ENV, ShardStream
 
     monkeypatch.setenv(ON_ERROR_ENV, "raise")  # restored after the test, whatever the option sets
     args = _parser().parse_args(["ppn", "--data", str(dataset), "--out", "run", "--on-error", "skip"])

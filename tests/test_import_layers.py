@@ -33,13 +33,31 @@ ALLOWED: dict[str, set[str]] = {
     },
 }
 # The trainer reads datasets; it never draws with, samples from or renders through synthgen.
-# train.demo, the end-to-end job, is the one module that drives every stage. train.crop_render, the
+# train.demo, the end-to-end job, is the one module that drives every stage. train.marn.crop_render, the
 # refinement's renderer in the loop, is the one that renders: through synthgen's Mitsuba backend and
 # its scene specs (camera, material), so a refinement crop looks like the dataset's renders.
 TRAIN_ALLOWED = {"synthgen", "synthgen.core", "synthgen.assets", "synthgen.dataset"}
-TRAIN_RENDERER = "train.crop_render"
+TRAIN_RENDERER = "train.marn.crop_render"
 TRAIN_RENDERER_ALLOWED = TRAIN_ALLOWED | {"synthgen.render", "synthgen.scene"}
 TOP_LEVEL = {"synthgen.cli", "synthgen.qa"}  # entry points: may import any stage, imported by no stage
+
+# What each part of the trainer may import of the trainer, bottom to top (docs/architecture.md, "Module map").
+# Evaluation never imports the run (the loop, run folders): a run is scored through it, not the other way.
+_TRAIN_BASE = {"train.geometry", "train.backbones", "train.data", "train.method"}
+TRAIN_LAYERS: dict[str, set[str]] = {
+    "train": set(),
+    "train.geometry": set(),
+    "train.backbones": set(),
+    "train.data": {"train.geometry"},
+    "train.method": {"train.geometry", "train.data"},
+    "train.ppn": _TRAIN_BASE,
+    "train.marn": _TRAIN_BASE | {"train.ppn"},
+    "train.evaluation": {"train.geometry", "train.data", "train.method"},
+    "train.e2e": _TRAIN_BASE | {"train.ppn", "train.marn", "train.evaluation"},
+    "train.registry": {"train.method", "train.ppn", "train.marn", "train.e2e"},
+    "train.run": _TRAIN_BASE | {"train.ppn", "train.marn", "train.evaluation", "train.e2e", "train.registry"},
+}
+TRAIN_ENTRY_POINTS = {"train.__main__", "train.demo"}  # may import any part of the trainer
 
 
 def module_files() -> dict[str, Path]:
@@ -118,11 +136,8 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 
 def package_of(module: str) -> str:
-    """synthgen.scene.sampler -> synthgen.scene; synthgen.cli -> synthgen.cli; train.* -> train."""
-    parts = module.split(".")
-    if parts[0] == "train":
-        return "train"
-    return ".".join(parts[:2])
+    """synthgen.scene.sampler -> synthgen.scene; synthgen.cli -> synthgen.cli; train.ppn.decode -> train.ppn."""
+    return ".".join(module.split(".")[:2])
 
 
 def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
@@ -144,15 +159,19 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
             pb = package_of(b)
             if pa == pb or pb == "synthgen":
                 continue
-            if pa.startswith("synthgen") and pb == "train":
+            if pa.startswith("synthgen") and pb.startswith("train"):
                 bad.append(f"{a} -> {b} (synthgen never imports train)")
+            elif pa.startswith("train") and pb.startswith("train"):
+                if pa not in TRAIN_ENTRY_POINTS and pb not in TRAIN_LAYERS.get(pa, set()):
+                    allowed = sorted(TRAIN_LAYERS.get(pa, set())) or "nothing of train"
+                    bad.append(f"{a} -> {b} ({pa} may import only {allowed})")
             elif pa in ALLOWED and pb not in ALLOWED[pa]:
                 bad.append(f"{a} -> {b} ({pa} may import only {sorted(ALLOWED[pa]) or 'nothing'})")
-            elif pb in TOP_LEVEL and pa != "train":
+            elif pb in TOP_LEVEL and not pa.startswith("train"):
                 bad.append(f"{a} -> {b} ({pb} is an entry point; no stage imports it)")
-            elif pa == "train" and a == TRAIN_RENDERER and pb not in TRAIN_RENDERER_ALLOWED:
+            elif a == TRAIN_RENDERER and pb not in TRAIN_RENDERER_ALLOWED:
                 bad.append(f"{a} -> {b} (the trainer's renderer imports only {sorted(TRAIN_RENDERER_ALLOWED)})")
-            elif pa == "train" and a not in ("train.demo", TRAIN_RENDERER) and pb not in TRAIN_ALLOWED:
+            elif pa.startswith("train") and a not in ("train.demo", TRAIN_RENDERER) and pb not in TRAIN_ALLOWED:
                 bad.append(f"{a} -> {b} (the trainer imports only {sorted(TRAIN_ALLOWED)})")
     return bad
 
@@ -161,7 +180,7 @@ def test_the_graph_sees_lazy_and_relative_imports():
     graph = import_graph()
     # pipeline imports the renderer factory inside a function: it must still be an edge.
     assert "synthgen.render.factory" in graph["synthgen.dataset.pipeline"]
-    assert "synthgen.dataset.manifest" in graph["train.data"]
+    assert "synthgen.dataset.manifest" in graph["train.data.streams"]
 
 
 def test_no_import_cycle_between_modules():
@@ -179,12 +198,17 @@ def test_imports_run_from_cli_through_the_stages_to_core_and_from_train_to_synth
 def test_a_backwards_import_is_reported():
     graph = import_graph()
     graph["synthgen.core.geometry"] = graph["synthgen.core.geometry"] | {"synthgen.scene.spec"}
-    graph["synthgen.dataset.shards"] = graph["synthgen.dataset.shards"] | {"train.data"}
-    graph["train.loop"] = graph["train.loop"] | {"synthgen.inspect.preview"}
+    graph["synthgen.dataset.shards"] = graph["synthgen.dataset.shards"] | {"train.data.streams"}
+    graph["train.run.loop"] = graph["train.run.loop"] | {"synthgen.inspect.preview"}
     bad = layer_violations(graph)
     assert any(v.startswith("synthgen.core.geometry -> synthgen.scene.spec") for v in bad)
-    assert any(v.startswith("synthgen.dataset.shards -> train.data") for v in bad)
-    assert any(v.startswith("train.loop -> synthgen.inspect.preview") for v in bad)
+    assert any(v.startswith("synthgen.dataset.shards -> train.data.streams") for v in bad)
+    assert any(v.startswith("train.run.loop -> synthgen.inspect.preview") for v in bad)
+    graph["train.evaluation.evaluate"] = graph["train.evaluation.evaluate"] | {"train.run.loop"}
+    graph["train.geometry.camera"] = graph["train.geometry.camera"] | {"train.ppn.decode"}
+    bad = layer_violations(graph)
+    assert any(v.startswith("train.evaluation.evaluate -> train.run.loop") for v in bad)
+    assert any(v.startswith("train.geometry.camera -> train.ppn.decode") for v in bad)
     graph["synthgen.scene.spec"] = graph["synthgen.scene.spec"] | {"synthgen.core.geometry"}
     assert cycles(package_graph(graph)) != []
 

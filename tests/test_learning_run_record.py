@@ -142,7 +142,7 @@ def test_targets_by_dataset_and_budget():
     ("config", "classes", "anchors"), [({"anchors": 0}, 1, 4096), ({"anchors": 0}, 2, 1024), ({"anchors": 512}, 3, 512)]
 )
 def test_chance_levels(config, classes, anchors):
-    from train.models.two_stage import TwoStageConfig
+    from train.ppn.two_stage_network import TwoStageConfig
 
     levels = chance_levels(config, classes)
     assert levels == pytest.approx({"class": math.log(classes), "rot": math.log(anchors), "recall_p99": 0.01})

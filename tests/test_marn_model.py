@@ -1,4 +1,4 @@
-"""train.models.marn and its parts: ResNet-18, FlowNetS, the warp, the attention and the orthogonality loss."""
+"""train.marn.network and its parts: ResNet-18, FlowNetS, the warp, the attention and the orthogonality loss."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import pytest
 import torch
 from torch import nn
 
-from train.models.flownet import FlowNetS, load_flownets_weights
-from train.models.marn import MARN, MARNConfig, marn_config, orthogonality_loss, warp_by_flow
-from train.models.ppn import count_parameters
-from train.models.resnet import ResNet18, load_resnet18_weights
+from train.backbones.flownet import FlowNetS, load_flownets_weights
+from train.backbones.resnet import ResNet18, load_resnet18_weights
+from train.marn.network import MARN, MARNConfig, marn_config, orthogonality_loss, warp_by_flow
+from train.ppn.network import count_parameters
 
 BATCH = 2
 TINY_CROP = 64

@@ -1,7 +1,7 @@
 """MARN trained and scored: perturbed samples rendered in the loader, L_ref, the refinement loop, the CLI.
 
 The heavy path is real and small: 8 Mitsuba-rendered smoke images (dice), crops rendered by
-train.crop_render at 64 x 64, a tiny MARN trained for a few steps.
+train.marn.crop_render at 64 x 64, a tiny MARN trained for a few steps.
 """
 
 from __future__ import annotations
@@ -17,16 +17,16 @@ import torch
 from smoke_dataset import render_smoke_dataset
 
 from train.__main__ import _with_method_options, main
-from train.crop_window import crop_windows, cut_crops
-from train.data import make_loader
-from train.losses import model_point_distance
-from train.methods.base import MethodContext, StepInfo
-from train.methods.marn import SPEC, MARNOptions
-from train.objects import load_object_set
-from train.pose_update import pose_delta
-from train.refine_samples import RefineSamples, perturb_pose, process_renderer
-from train.refiner import RefineCrops, refine, render_crops
-from train.run_folder import TrainSettings
+from train.data.objects import load_object_set
+from train.data.streams import make_loader
+from train.marn.crop_window import crop_windows, cut_crops
+from train.marn.method import SPEC, MARNOptions
+from train.marn.pose_update import pose_delta
+from train.marn.refine_samples import RefineSamples, perturb_pose, process_renderer
+from train.marn.refiner import RefineCrops, refine, render_crops
+from train.method import MethodContext, StepInfo
+from train.ppn.losses import model_point_distance
+from train.run.run_folder import TrainSettings
 
 SIZE = 64
 
@@ -228,7 +228,7 @@ def test_ppn_detections_refined_keep_their_matches_and_a_fresh_marn_barely_moves
     every instance, and an untrained MARN (near-zero residual) moves the poses by well under a millimetre."""
     from ppn_oracle import oracle_ppn
 
-    from train.refine_eval import detection_records
+    from train.run.refine_eval import detection_records
 
     small = make_loader(dataset, batch_size=4, num_workers=0, split="val", shuffle_shards=False, input_size=320)
     full = make_loader(dataset, batch_size=4, num_workers=0, split="val", shuffle_shards=False)

@@ -1,4 +1,4 @@
-"""train.metrics: hand-computed ADD / ADD-S / 2D-Proj / AUC cases, brute-force checks, the report builder."""
+"""train.evaluation.metrics: hand-computed ADD / ADD-S / 2D-Proj / AUC cases, brute-force checks, the report builder."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from train import metrics as M
+from train.evaluation import metrics as M
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 580.0, 240.0], [0.0, 0.0, 1.0]])
 I3 = np.eye(3)

@@ -137,7 +137,7 @@ def put_a_batch_and_stop() -> None:
 
 def test_an_online_worker_that_stops_while_its_last_batch_is_sent_exits_cleanly():
     code = (
-        "from train.data import _RendererContext\n"
+        "from train.data.streams import _RendererContext\n"
         "from test_online_clean_exit import put_a_batch_and_stop\n"
         "worker = _RendererContext().Process(target=put_a_batch_and_stop)\n"
         "worker.start()\n"

@@ -1,4 +1,4 @@
-"""Online generation (train.data.OnlineStream, synthgen.dataset.online, `python -m train ppn --online`).
+"""Online generation (train.data.streams.OnlineStream, synthgen.dataset.online, `python -m train ppn --online`).
 
 Real Mitsuba renders of a tiny scene (64x48, 1 spp, one or two dice): the online path gives a
 render's annotations, masks, camera and depth byte for byte for the same key (the image to float
@@ -30,10 +30,10 @@ from synthgen.dataset.pipeline import run_render, sample_key
 from synthgen.dataset.shards import iter_shard
 from synthgen.qa import check_dataset
 from train.__main__ import main
-from train.data import OnlineSource, OnlineStream, ShardStream, make_loader
-from train.distributed import TRACE_ENV
-from train.loop import train_run
-from train.run_folder import TrainSettings
+from train.data.streams import OnlineSource, OnlineStream, ShardStream, make_loader
+from train.run.distributed import TRACE_ENV
+from train.run.loop import train_run
+from train.run.run_folder import TrainSettings
 
 pytestmark = pytest.mark.slow
 
@@ -153,7 +153,7 @@ CLI = "--size tiny --input-size 64 --epochs 2 --batch-size 2 --workers 2 --val-e
 
 @pytest.fixture(scope="module")
 def resumed_run(scene, tmp_path_factory) -> tuple[Path, list[dict]]:
-    """An online PPN run stopped after 1 of its 4 steps (train.loop), then resumed by the CLI; its trace."""
+    """An online PPN run stopped after 1 of its 4 steps (train.run.loop), then resumed by the CLI; its trace."""
     from train.__main__ import _with_method_options
 
     root = tmp_path_factory.mktemp("online_run")

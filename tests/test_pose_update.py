@@ -1,4 +1,4 @@
-"""train.pose_update: MARN's residual applied to a pose, and the residual between two poses."""
+"""train.marn.pose_update: MARN's residual applied to a pose, and the residual between two poses."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from train.geometry import quaternion_to_matrix
-from train.pose_update import POSE_UPDATE_MODES, apply_pose_delta, pose_delta
+from train.geometry.conversions import quaternion_to_matrix
+from train.marn.pose_update import POSE_UPDATE_MODES, apply_pose_delta, pose_delta
 
 # Non-square pixels and an off-centre principal point, so f_x / f_y and p_x / p_y mix-ups show.
 K = torch.tensor([[600.0, 0.0, 330.0], [0.0, 450.0, 250.0], [0.0, 0.0, 1.0]], dtype=torch.float64)

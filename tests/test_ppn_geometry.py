@@ -11,12 +11,15 @@ import torch
 from synthgen.assets.measure import sample_model_points
 from synthgen.assets.mesh import AssetMesh
 from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaternion
-from train.decode import Detection, box_iou, decode_poses, detect, projected_boxes, quaternion_to_matrix
-from train.evaluate import MeanPoseBaseline, match_detections, pose_statistics
-from train.losses import PPNLossWeights, model_point_distance, ppn_loss
-from train.objects import symmetry_transforms
-from train.targets import build_ppn_targets
-from train.transforms import OnlineAugment, crop_and_resize, object_centres_px, resize_to_input
+from train.data.objects import symmetry_transforms
+from train.data.pose_stats import pose_statistics
+from train.data.transforms import OnlineAugment, crop_and_resize, object_centres_px, resize_to_input
+from train.evaluation.evaluate import MeanPoseBaseline
+from train.evaluation.matching import match_detections
+from train.method import Detection
+from train.ppn.decode import box_iou, decode_poses, detect, projected_boxes, quaternion_to_matrix
+from train.ppn.losses import PPNLossWeights, model_point_distance, ppn_loss
+from train.ppn.targets import build_ppn_targets
 
 SIZE, GRID = 320, 10
 K_IN = torch.tensor([[300.0, 0.0, 159.5], [0.0, 310.0, 161.0], [0.0, 0.0, 1.0]])
@@ -171,7 +174,7 @@ def test_nms_keeps_one_of_two_overlapping_proposals_and_both_of_two_apart():
     conf[0, 0, 2, 2], t[0, 0, 2, 2] = 0.9, torch.tensor([0.0, 0.0, 0.3])
     conf[0, 0, 2, 3], t[0, 0, 2, 3] = 0.8, torch.tensor([0.002, 0.0, 0.3])  # same object, neighbour cell
     conf[0, 0, 8, 8], t[0, 0, 8, 8] = 0.7, torch.tensor([0.1, 0.1, 0.3])  # another object
-    from train.decode import PPNPoses
+    from train.ppn.decode import PPNPoses
 
     poses = PPNPoses(conf=conf, R=R, t=t, centre=torch.zeros(B, C, S, S, 2))
     corners = torch.as_tensor(CUBE, dtype=torch.float32)[None]
@@ -290,8 +293,8 @@ def test_the_same_appearance_under_twice_the_focal_length_decodes_twice_as_far()
 
 
 def _loss_of(R_pred, t_pred, R_gt, t_gt, mode: str, pts: torch.Tensor) -> torch.Tensor:
-    from train.decode import PPNPoses
-    from train.targets import PPNTargets
+    from train.ppn.decode import PPNPoses
+    from train.ppn.targets import PPNTargets
 
     shape = (1, 1, 1, 1)
     conf = torch.ones(shape)

@@ -1,4 +1,5 @@
-"""train.models: the Darknet-19 encoder, Darknet .weights I/O and the PPN's shapes, init and weight loading."""
+"""train.backbones.darknet and train.ppn.network: the Darknet-19 encoder, Darknet .weights I/O and the PPN's
+shapes, init and weight loading."""
 
 from __future__ import annotations
 
@@ -7,18 +8,14 @@ import pytest
 import torch
 from torch import nn
 
-from train.models import (
-    PPN,
-    PPN_CONFIGS,
+from train.backbones.darknet import (
     ConvBNLeaky,
     Darknet19Encoder,
-    PPNConfig,
-    count_parameters,
     darknet_reorg,
     load_darknet_weights,
-    ppn_config,
     save_darknet_weights,
 )
+from train.ppn.network import PPN, PPN_CONFIGS, PPNConfig, count_parameters, ppn_config
 
 HEADER_BYTES = 20  # int32 major, minor, revision + int64 seen
 

@@ -18,10 +18,10 @@ import test_marn_training
 from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.shards import decode_sample, iter_shard
 from train.__main__ import main
-from train.data import make_loader
-from train.loop import train_run
-from train.predict import read_camera
-from train.run_folder import RunError, TrainSettings, load_run
+from train.data.streams import make_loader
+from train.run.loop import train_run
+from train.run.predict import read_camera
+from train.run.run_folder import RunError, TrainSettings, load_run
 
 dataset = test_marn_training.dataset  # 8 Mitsuba-rendered smoke images, train and val
 
@@ -92,7 +92,7 @@ def test_bad_camera_files_and_inputs_are_errors_naming_them(tmp_path, ppn_run):
     good.write_text(json.dumps({"fx": 500, "fy": 500, "cx": 79.5, "cy": 59.5, "width": 640, "height": 480}))
     (tmp_path / "img").mkdir()
     cv2.imwrite(str(tmp_path / "img" / "a.png"), np.zeros((120, 160, 3), np.uint8))
-    from train.predict import predict
+    from train.run.predict import predict
 
     with pytest.raises(RunError, match=r"frame a is 160x120, the camera .* says 640x480"):
         predict(ppn_run, tmp_path / "img", good, tmp_path / "out")
@@ -111,7 +111,7 @@ def read_camera_k(cam: dict, folder) -> tuple:
 
 
 def test_a_video_is_read_frame_by_frame(tmp_path):
-    from train.predict import iter_frames
+    from train.run.predict import iter_frames
 
     path = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5, (64, 48))

@@ -1,4 +1,4 @@
-"""Rotation diagnostics (train.symmetry), their records and report fields, the confusion matrix: hand cases."""
+"""Rotation diagnostics (train.geometry.symmetry), their records and report fields, the confusion matrix: hand cases."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from train import metrics as M
-from train.confusion import class_order, confusion_matrix, confusion_summary, parent_child_pairs
-from train.evaluate import instance_records
-from train.objects import ObjectClass, ObjectSet
-from train.plot import plot_confusion
-from train.symmetry import (
+from train.data.objects import ObjectClass, ObjectSet
+from train.evaluation import metrics as M
+from train.evaluation.confusion import class_order, confusion_matrix, confusion_summary, parent_child_pairs
+from train.evaluation.evaluate import instance_records
+from train.evaluation.plot import plot_confusion
+from train.geometry.symmetry import (
     class_rotation_group,
     cube_rotations,
     face_toward_camera,

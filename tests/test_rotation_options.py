@@ -15,17 +15,17 @@ from synthgen.assets.measure import sample_model_points
 from synthgen.assets.mesh import AssetMesh
 from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaternion
 from train.__main__ import _check_resume_options, _parser, _with_method_options
-from train.decode import PPNPoses, decode_poses
-from train.geometry import matrix_to_quaternion, matrix_to_rotation_6d, rotation_6d_to_matrix
-from train.loop import _load_optimiser, _optimiser
-from train.losses import PPNLossOptions, ppn_loss, rotation_loss
-from train.methods.base import MethodContext, StepInfo
-from train.methods.ppn import SPEC, PPNMethod, class_symmetry_rotations, config_changes, split_config
-from train.models.ppn import PPN, ppn_config
-from train.objects import ObjectClass, ObjectSet
-from train.pose_stats import PoseStatistics
-from train.run_folder import RunError, TrainSettings
-from train.targets import PPNTargets
+from train.data.objects import ObjectClass, ObjectSet
+from train.data.pose_stats import PoseStatistics
+from train.geometry.conversions import matrix_to_quaternion, matrix_to_rotation_6d, rotation_6d_to_matrix
+from train.method import MethodContext, StepInfo
+from train.ppn.decode import PPNPoses, decode_poses
+from train.ppn.losses import PPNLossOptions, ppn_loss, rotation_loss
+from train.ppn.method import SPEC, PPNMethod, class_symmetry_rotations, config_changes, split_config
+from train.ppn.network import PPN, ppn_config
+from train.ppn.targets import PPNTargets
+from train.run.loop import _load_optimiser, _optimiser
+from train.run.run_folder import RunError, TrainSettings
 
 HALF = 0.008  # the 16 mm cube
 CORNERS = np.array([[x, y, z] for x in (-HALF, HALF) for y in (-HALF, HALF) for z in (-HALF, HALF)])
@@ -425,7 +425,7 @@ def test_a_crop_head_run_with_a_zero_weight_grid_rotation_predicts_without_runni
 
 
 def test_on_the_cpu_the_network_runs_channels_last_with_the_loss_of_the_standard_layout(monkeypatch):
-    import train.methods.ppn as ppn_method
+    import train.ppn.method as ppn_method
 
     config = dataclasses.replace(ppn_config("tiny", 1), input_size=64)
     batch = one_cube_batch(64)

@@ -1,4 +1,4 @@
-"""RUN/tensorboard/ (train.tensorboard_log): RunEvents alone, and a real short run read back beside log.csv."""
+"""RUN/tensorboard/ (train.run.tensorboard_log): RunEvents alone, and a real short run read back beside log.csv."""
 
 from __future__ import annotations
 
@@ -13,11 +13,11 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from test_train_data import write_dataset
 from test_train_run_folder import TOY, write_models
 
-from train.loop import VAL_FIELDS, train_run
-from train.methods import METHODS
-from train.run_folder import TrainSettings
-from train.tensorboard_log import RunEvents
-from train.workflow import train_and_evaluate
+from train.registry import METHODS
+from train.run.loop import VAL_FIELDS, train_run
+from train.run.run_folder import TrainSettings
+from train.run.tensorboard_log import RunEvents
+from train.run.workflow import train_and_evaluate
 
 
 def read_events(run: Path) -> EventAccumulator:

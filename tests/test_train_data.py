@@ -1,4 +1,4 @@
-"""train.data: ShardStream over tiny generated shards (no rendering), its tensors and its loader."""
+"""train.data.streams: ShardStream over tiny generated shards (no rendering), its tensors and its loader."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from sample_factory import sample_from_masks
 
 from synthgen.dataset.shards import ShardWriter, read_shard, sample_members
 from synthgen.finish.produce import Sample
-from train.data import ShardStream, collate_samples, make_loader
+from train.data.streams import ShardStream, collate_samples, make_loader
 
 H, W = 12, 16
 K = np.array([[20.0, 0.0, 7.5], [0.0, 20.0, 5.5], [0.0, 0.0, 1.0]])

@@ -24,9 +24,9 @@ from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.pipeline import run_render
 from synthgen.scene.config import load_scene_config
 from train.__main__ import main
-from train.loop import budget_plan, train_run
-from train.run_folder import RunError, TrainSettings
-from train.workflow import train_and_evaluate
+from train.run.loop import budget_plan, train_run
+from train.run.run_folder import RunError, TrainSettings
+from train.run.workflow import train_and_evaluate
 
 pytestmark = pytest.mark.slow
 
@@ -98,8 +98,8 @@ def test_resuming_with_other_settings_is_an_error_naming_the_setting(dataset, tm
 
 
 def test_resuming_from_a_last_checkpoint_of_another_architecture_names_it_and_lists_the_shapes(dataset, tmp_path):
-    from train.models.ppn import PPN, ppn_config
-    from train.run_folder import checkpoint_path, save_checkpoint
+    from train.ppn.network import PPN, ppn_config
+    from train.run.run_folder import checkpoint_path, save_checkpoint
 
     run = tmp_path / "run"
     train_run(str(dataset), None, run, replace(FAST, epochs=1), progress=False, log=lambda s: None)
@@ -191,11 +191,11 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
 
     from torch.utils.data import DataLoader
 
-    from train.data import ShardStream, collate_samples
-    from train.evaluate import evaluate_model
-    from train.metrics import build_report
-    from train.models.ppn import ppn_config
-    from train.transforms import resize_to_input
+    from train.data.streams import ShardStream, collate_samples
+    from train.data.transforms import resize_to_input
+    from train.evaluation.evaluate import evaluate_model
+    from train.evaluation.metrics import build_report
+    from train.ppn.network import ppn_config
 
     cfg = ppn_config("tiny", 1)
     stream = ShardStream(str(dataset), split="val", shuffle_shards=False,
@@ -280,13 +280,13 @@ def test_a_budgeted_run_plans_its_steps_twice_and_records_the_second_plan(datase
     """The loop's wiring of the two plans, whatever the machine's speed (budget_plan's own arithmetic is the
     test above). The second plan comes 20 steps after the first, so the first is held to at least 50 steps,
     and the second to 3 more than its step, so that the run ends there; the 2-minute budget only bounds it."""
-    import train.loop
+    import train.run.loop
 
     def plan(step, per_step_s, elapsed_s, budget_s, first):
         planned = budget_plan(step, per_step_s, elapsed_s, budget_s, first)
         return max(planned, 50) if first else min(planned, step + 3)
 
-    monkeypatch.setattr(train.loop, "budget_plan", plan)
+    monkeypatch.setattr(train.run.loop, "budget_plan", plan)
     run = tmp_path / "run"
     messages: list[str] = []
     settings = replace(FAST, epochs=10_000, max_minutes=2.0)

@@ -1,4 +1,4 @@
-"""train.run_folder and train.methods without rendering: run.json layouts, models folder, checkpoints,
+"""train.run.run_folder and train.registry without rendering: run.json layouts, models folder, checkpoints,
 the method registry, and a toy method trained, resumed-checked and evaluated by the generic loop."""
 
 from __future__ import annotations
@@ -15,14 +15,14 @@ from test_train_data import write_dataset
 
 from synthgen.assets.mesh import AssetMesh, write_ply
 from synthgen.core.files import TEMP_GLOB
-from train.evaluate import evaluate_run
-from train.loop import train_run
-from train.methods import METHODS, MethodContext, MethodSpec, Prediction, StepInfo, get_method
-from train.methods.base import ParameterGroup
-from train.methods.ppn import PPNMethod
-from train.models.ppn import PPN, ppn_config
-from train.pose_stats import PoseStatistics
-from train.run_folder import (
+from train.data.pose_stats import PoseStatistics
+from train.method import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
+from train.ppn.method import PPNMethod
+from train.ppn.network import PPN, ppn_config
+from train.registry import METHODS, get_method
+from train.run.evaluate_run import evaluate_run
+from train.run.loop import train_run
+from train.run.run_folder import (
     RunError,
     TrainSettings,
     checkpoint_path,

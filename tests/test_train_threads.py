@@ -17,9 +17,9 @@ import torch
 from test_train_data import write_dataset
 
 from train.__main__ import _parser
-from train.data import make_loader
-from train.loop import StepTimes
-from train.threads import WAIT_POLICY_ENV, apply_threads, available_cores, default_threads
+from train.data.streams import make_loader
+from train.run.loop import StepTimes
+from train.run.threads import WAIT_POLICY_ENV, apply_threads, available_cores, default_threads
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -80,7 +80,7 @@ def test_passive_waiting_reaches_the_re_executed_process(tmp_path):
     probe.mkdir()
     (probe / "__main__.py").write_text(
         "import os, sys\n"
-        "from train.threads import reexec_with_passive_wait\n"
+        "from train.run.threads import reexec_with_passive_wait\n"
         "print('start', os.environ.get('OMP_WAIT_POLICY'), sys.argv[1:])\n"
         "reexec_with_passive_wait('probe')\n"
     )

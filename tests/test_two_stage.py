@@ -1,4 +1,4 @@
-"""The two-stage PPN (train.models.two_stage, train.objectness, train.crop_pool, train.methods.two_stage).
+"""The two-stage PPN (train.ppn.two_stage_network, train.ppn.objectness, train.ppn.crop_pool, train.ppn.two_stage).
 
 Targets against hand-computed cells, decoding as their inverse, the crop residual and the
 translation as the inverses of their targets, the focal loss by hand, the pool's rules, and that
@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import torch
 
-from train.crop_pool import CropPool
-from train.crop_rotation import ray_rotation
-from train.crop_spec import CropSpec, translation_from_centre
-from train.methods.base import MethodContext, StepInfo
-from train.methods.two_stage import TwoStageMethod, jitter_from_errors, new_config, read_config
-from train.models.two_stage import SIZE_REF_PX, TwoStageConfig, TwoStagePPN
-from train.objectness import (
+from train.data.objects import ObjectClass, ObjectSet
+from train.data.pose_stats import PoseStatistics
+from train.method import MethodContext, StepInfo
+from train.ppn.crop_pool import CropPool
+from train.ppn.crop_rotation import ray_rotation
+from train.ppn.crop_spec import CropSpec, translation_from_centre
+from train.ppn.objectness import (
     FOCAL_ALPHA,
     GridPoses,
     decode_grid,
@@ -29,9 +29,9 @@ from train.objectness import (
     objectness_targets,
     proposals,
 )
-from train.objects import ObjectClass, ObjectSet
-from train.pose_stats import PoseStatistics
-from train.run_folder import TrainSettings
+from train.ppn.two_stage import TwoStageMethod, jitter_from_errors, new_config, read_config
+from train.ppn.two_stage_network import SIZE_REF_PX, TwoStageConfig, TwoStagePPN
+from train.run.run_folder import TrainSettings
 
 N, S = 128, 4  # input side and grid: 32 px cells
 K = torch.tensor([[100.0, 0, 63.5], [0, 100.0, 63.5], [0, 0, 1]])
@@ -286,7 +286,7 @@ def test_assignment_recall_ranks_centre_cells_against_the_empty_ones():
     logits = torch.full((1, S, S), -3.0)
     logits[0, 1, 1] = 2.0  # the first instance's centre cell: above the threshold and every empty cell
     logits[0, 3, 3] = -3.5  # the second's: below the empty cells
-    from train.methods.two_stage import assignment_recall
+    from train.ppn.two_stage import assignment_recall
 
     out = assignment_recall(logits, g, 0.5)
     assert out["recall_p99"].item() == 0.5 and out["recall_threshold"].item() == 0.5
@@ -295,7 +295,7 @@ def test_assignment_recall_ranks_centre_cells_against_the_empty_ones():
 def test_heads_figure_has_one_panel_per_logged_term(tmp_path):
     from PIL import Image
 
-    from train.plot import plot_heads
+    from train.evaluation.plot import plot_heads
 
     log = tmp_path / "log.csv"
     log.write_text(

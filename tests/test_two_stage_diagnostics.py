@@ -1,4 +1,5 @@
-"""The two-stage PPN's evaluation diagnostics (train.two_stage_diagnostics, train.evaluate.write_diagnostics).
+"""The two-stage PPN's evaluation diagnostics (train.ppn.two_stage_diagnostics; written by
+train.run.evaluate_run.write_diagnostics).
 
 On the two-class square images of tests/test_two_stage.py: which instances count, the dict's shape,
 and with an oracle crop network (logits peaked at the true anchor and class, the exact residual)
@@ -18,15 +19,15 @@ from PIL import Image
 
 from tests.test_train_run_folder import TOY, ToyMethod, dataset  # noqa: F401 (dataset: the fixture)
 from tests.test_two_stage import K, N, _method, _square_batch
-from train.crop_rotation import ray_rotation
-from train.crop_spec import CropSpec
-from train.evaluate import evaluate_run, write_diagnostics
-from train.loop import train_run
-from train.methods import METHODS
-from train.objectness import decode_grid
-from train.run_folder import TrainSettings
-from train.symmetry import geodesic_deg
-from train.two_stage_diagnostics import crop_diagnostics, plot_depth, summary_lines
+from train.geometry.symmetry import geodesic_deg
+from train.ppn.crop_rotation import ray_rotation
+from train.ppn.crop_spec import CropSpec
+from train.ppn.objectness import decode_grid
+from train.ppn.two_stage_diagnostics import crop_diagnostics, plot_depth, summary_lines
+from train.registry import METHODS
+from train.run.evaluate_run import evaluate_run, write_diagnostics
+from train.run.loop import train_run
+from train.run.run_folder import TrainSettings
 
 F = 100.0  # K's focal length, pixels
 

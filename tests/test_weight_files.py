@@ -19,10 +19,10 @@ from test_train_run_folder import write_models
 from torch import nn
 
 from train.__main__ import main
-from train.models.ppn import PPN, ppn_config
-from train.models.weights import WeightFileError, load_state_dict_file
-from train.pose_stats import PoseStatistics
-from train.run_folder import (
+from train.backbones.weights import WeightFileError, load_state_dict_file
+from train.data.pose_stats import PoseStatistics
+from train.ppn.network import PPN, ppn_config
+from train.run.run_folder import (
     TrainSettings,
     checkpoint_path,
     load_checkpoint,

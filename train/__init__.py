@@ -1,4 +1,4 @@
-"""The PyTorch trainer that streams synthgen shards: PPN today; further methods register in train/methods.
+"""The PyTorch trainer that streams synthgen shards: PPN today; further methods register in train/registry.py.
 
 Importing it needs no bpy. Module map (imports run one way, top to bottom; docs/architecture.md,
 "Trainer"):

@@ -1,5 +1,5 @@
-"""`python -m train`: train a network on synthgen shards (PPN today; further methods register in
-train/methods and get a command of their name), evaluate a run, or draw its predictions.
+"""`python -m train`: train a network on synthgen shards (PPN, MARN, e2e; further methods register in
+train/registry.py and get a command of their name), evaluate a run, or draw its predictions.
 
 python -m train ppn --data DIR|URL --val DIR|URL --out RUN [--config tiny|full] [--epochs E]
                     [--max-minutes M] [--device cpu|cuda] [--weights FILE] [--models DIR]
@@ -16,11 +16,11 @@ python -m train eval --run PPN_RUN --marn MARN_RUN --data DIR --refine K    (PPN
 python -m train predict --run RUN [--marn MARN_RUN --refine K] --camera CAMERA.json INPUT --out DIR
 
 Instead of --data, `--online SCENE.yaml` renders the training samples while training
-(train.data.OnlineStream; --online-renderer, --online-reuse R, --online-images N, --cache DIR;
+(train.data.streams.OnlineStream; --online-renderer, --online-reuse R, --online-images N, --cache DIR;
 --workers N renderer processes); validation still reads --val shards.
 
 `python -m train` runs itself again once with OMP_WAIT_POLICY=PASSIVE when that is not set, so
-that OpenMP's threads sleep rather than spin while they wait (train.threads); --threads N sets
+that OpenMP's threads sleep rather than spin while they wait (train.run.threads); --threads N sets
 torch's threads for training (recorded in RUN/run.json "threads").
 
 A finished training run is evaluated at the end (RUN/eval/, RUN/predictions.png) when it has
@@ -30,7 +30,7 @@ once when training: it is recorded in RUN/run.json, so `eval` and `show` find it
 
 The PPN options (--input-size, --rotation, --rot-loss-weight, --pose-weights, --sym-early,
 --rotation-head, --crop-size, --crop-schedule) are
-stored in RUN/run.json's "method_config" (train.methods.ppn); their defaults are the network and
+stored in RUN/run.json's "method_config" (train.ppn.method); their defaults are the network and
 loss without them. Resuming a run with other values is an error naming them.
 
 Every option either does what its help says or is refused (exit 2, naming the options): e.g.
@@ -38,8 +38,8 @@ Every option either does what its help says or is refused (exit 2, naming the op
 --crop-size / --crop-schedule without --rotation-head crop, --on-error with --online and no --val,
 e2e's --weights with --from-ppn and --config with both --from-ppn and --from-marn.
 
-Library entry points (for scripts): train.workflow.train_and_evaluate (what `python -m train ppn` does),
-train.evaluate.evaluate_run (what `eval` does), train.visualize.draw_predictions (`show`).
+Library entry points (for scripts): train.run.workflow.train_and_evaluate (what `python -m train ppn` does),
+train.run.evaluate_run.evaluate_run (what `eval` does), train.run.visualize.draw_predictions (`show`).
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def _input_size(text: str) -> int:
 
 
 def _add_ppn_options(t: argparse.ArgumentParser) -> None:
-    """The PPN's method_config options (train.methods.ppn, train.losses.PPNLossOptions)."""
+    """The PPN's method_config options (train.ppn.method, train.ppn.losses.PPNLossOptions)."""
     t.add_argument(
         "--input-size",
         type=_input_size,
@@ -160,10 +160,10 @@ def _add_ppn_options(t: argparse.ArgumentParser) -> None:
 
 
 def _add_marn_options(t: argparse.ArgumentParser) -> None:
-    from train.crop_window import WINDOWS
-    from train.methods.marn import MARNOptions
-    from train.models.marn import VARIANTS
-    from train.pose_update import POSE_UPDATE_MODES
+    from train.marn.crop_window import WINDOWS
+    from train.marn.method import MARNOptions
+    from train.marn.network import VARIANTS
+    from train.marn.pose_update import POSE_UPDATE_MODES
 
     d = MARNOptions()
     t.add_argument("--variant", choices=VARIANTS, default=None,
@@ -195,7 +195,7 @@ def _marn_options(args: argparse.Namespace) -> dict[str, Any]:
 def default_size(command: str, device: str) -> str:
     """The network size a new run gets without --size: for ppn the two-stage "cpu" on a CPU and the
     paper's "full" on a GPU; for marn and e2e TrainSettings' default ("tiny")."""
-    from train.run_folder import TrainSettings
+    from train.run.run_folder import TrainSettings
 
     if command == "ppn":
         return "cpu" if str(device).startswith("cpu") else "full"
@@ -232,7 +232,7 @@ def _with_method_options(settings: Any, options: dict[str, Any]) -> Any:
     """A copy of the settings carrying the method's options as the attribute `method_options`.
 
     Not a dataclass field, so run.json's "settings" and the resume check ignore it; the method's
-    new_config reads it (train.methods.ppn, module docstring) and stores the options in method_config.
+    new_config reads it (train.ppn.method, module docstring) and stores the options in method_config.
     """
     settings = dataclasses.replace(settings)
     object.__setattr__(settings, "method_options", options)
@@ -240,8 +240,8 @@ def _with_method_options(settings: Any, options: dict[str, Any]) -> Any:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from train.methods import METHODS
-    from train.run_folder import TrainSettings
+    from train.registry import METHODS
+    from train.run.run_folder import TrainSettings
 
     defaults = TrainSettings()
     p = argparse.ArgumentParser(prog="python -m train", description=__doc__.split("\n\n")[0])
@@ -289,7 +289,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
         t.add_argument("--threads", type=_threads, default=None, metavar="N",
                        help="torch's CPU threads for the training step (default: the cores this process may "
-                       "use, less one per --online renderer worker, at least 1; train.threads). OpenMP waits "
+                       "use, less one per --online renderer worker, at least 1; train.run.threads). OpenMP waits "
                        "passively (OMP_WAIT_POLICY=PASSIVE, set by re-running the command once) unless "
                        "OMP_WAIT_POLICY is already set")  # fmt: skip
         t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
@@ -365,7 +365,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _flag_conflicts(args: argparse.Namespace) -> str | None:
     """The message for options a command would accept and then drop in this combination, else None."""
-    from train.methods import METHODS
+    from train.registry import METHODS
 
     if args.command in METHODS:
         if args.val_every is not None and args.val_every > 0:
@@ -404,8 +404,9 @@ def _check_resume_options(out: str, options: dict[str, Any], method: str = "ppn"
 
     For e2e only the options given are compared (a resumed run need not repeat --from-ppn and the like).
     """
-    from train.methods import marn, ppn
-    from train.run_folder import RUN_JSON, RunError, read_run_json
+    from train.marn import method as marn
+    from train.ppn import method as ppn
+    from train.run.run_folder import RUN_JSON, RunError, read_run_json
 
     if not (Path(out) / RUN_JSON).exists():
         return
@@ -440,13 +441,13 @@ def _e2e_changes(config: dict[str, Any], options: dict[str, Any]) -> list[str]:
 
 
 def _training_data(args: argparse.Namespace) -> Any:
-    """--data as given, or with --online a train.data.OnlineSource of the --online-* options and --cache.
+    """--data as given, or with --online a train.data.streams.OnlineSource of the --online-* options and --cache.
 
     Raises:
         RunError: an --online-* option or --cache without --online, or a negative count.
     """
-    from train.data import ON_ERROR_ENV, OnlineSource
-    from train.run_folder import RunError
+    from train.data.streams import ON_ERROR_ENV, OnlineSource
+    from train.run.run_folder import RunError
 
     if args.on_error is not None:  # the environment reaches every ShardStream the run builds, workers included
         os.environ[ON_ERROR_ENV] = args.on_error
@@ -480,18 +481,18 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI (module docstring); returns the exit status (0, 2 on a usage error, 130 when interrupted).
 
     Called as a program (argv None: `python -m train`, `synthgen-train`) it first runs itself again
-    once with OMP_WAIT_POLICY=PASSIVE unless that is set (train.threads.reexec_with_passive_wait).
+    once with OMP_WAIT_POLICY=PASSIVE unless that is set (train.run.threads.reexec_with_passive_wait).
     """
     if argv is None:
-        from train.threads import reexec_with_passive_wait
+        from train.run.threads import reexec_with_passive_wait
 
         reexec_with_passive_wait("train")  # before torch is imported
     parser = _parser()
     parsers = parser.command_parsers  # type: ignore[attr-defined]
     args = parser.parse_args(argv)
-    from train.methods import METHODS
-    from train.run_folder import RunError, TrainSettings
-    from train.workflow import train_and_evaluate
+    from train.registry import METHODS
+    from train.run.run_folder import RunError, TrainSettings
+    from train.run.workflow import train_and_evaluate
 
     defaults = TrainSettings()
     conflict = _flag_conflicts(args)
@@ -499,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
         parsers[args.command].error(conflict)  # argparse's usage line and exit status 2
     try:
         if args.command in METHODS:
-            from train.threads import apply_threads, default_threads
+            from train.run.threads import apply_threads, default_threads
 
             apply_threads(
                 default_threads(args.workers, args.online is not None) if args.threads is None else args.threads
@@ -539,15 +540,15 @@ def main(argv: list[str] | None = None) -> int:
                     method=args.command,
                 )  # fmt: skip
         elif args.command == "predict":
-            from train.predict import predict
+            from train.run.predict import predict
 
             predict(args.run, args.input, args.camera, args.out, args.marn, args.refine, args.device, args.models)
         elif args.command == "show":
-            from train.visualize import draw_predictions
+            from train.run.visualize import draw_predictions
 
             print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device, models=args.models))
         elif args.marn is not None:
-            from train.refine_eval import evaluate_detections_refined
+            from train.run.refine_eval import evaluate_detections_refined
 
             evaluate_detections_refined(
                 args.run, args.marn, args.data, args.refine, args.split, device=args.device,
@@ -555,7 +556,7 @@ def main(argv: list[str] | None = None) -> int:
                 models=args.models, json_path=args.json, bop_results=args.bop_results,
             )  # fmt: skip
         elif args.refine is not None:
-            from train.refine_eval import evaluate_refinement_run
+            from train.run.refine_eval import evaluate_refinement_run
 
             evaluate_refinement_run(
                 args.run, args.data, args.refine, args.split, device=args.device, checkpoint=args.checkpoint,
@@ -563,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
                 bop_results=args.bop_results,
             )  # fmt: skip
         else:
-            from train.evaluate import evaluate_run
+            from train.run.evaluate_run import evaluate_run
 
             evaluate_run(
                 args.run, args.data, args.split, json_path=args.json, device=args.device, checkpoint=args.checkpoint,

@@ -39,9 +39,9 @@ def _train_and_evaluate(data: Path, run: Path, train_minutes: float) -> None:
     import torch
 
     from train.__main__ import default_size, size_schedule
-    from train.run_folder import TrainSettings
-    from train.threads import apply_threads, default_threads
-    from train.workflow import train_and_evaluate
+    from train.run.run_folder import TrainSettings
+    from train.run.threads import apply_threads, default_threads
+    from train.run.workflow import train_and_evaluate
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
     settings = dataclasses.replace(
@@ -66,9 +66,9 @@ def _train_and_refine(data: Path, ppn_run: Path, run: Path, marn_minutes: float)
     import torch
 
     from train.__main__ import _with_method_options
-    from train.refine_eval import evaluate_detections_refined
-    from train.run_folder import TrainSettings
-    from train.workflow import FINAL_REFINE_ITERATIONS, train_and_evaluate
+    from train.run.refine_eval import evaluate_detections_refined
+    from train.run.run_folder import TrainSettings
+    from train.run.workflow import FINAL_REFINE_ITERATIONS, train_and_evaluate
 
     settings = dataclasses.replace(
         TrainSettings(), config="tiny", epochs=400, max_minutes=marn_minutes, batch_size=4, val_every=0
@@ -167,10 +167,10 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of `python -m train.demo`; 0 on success, 2 on a user-fixable error, 130 on Ctrl-C.
 
     Called as a program (argv None) it first runs itself again once with OMP_WAIT_POLICY=PASSIVE
-    unless that is set (train.threads.reexec_with_passive_wait), so OpenMP's threads sleep while waiting.
+    unless that is set (train.run.threads.reexec_with_passive_wait), so OpenMP's threads sleep while waiting.
     """
     if argv is None:
-        from train.threads import reexec_with_passive_wait
+        from train.run.threads import reexec_with_passive_wait
 
         reexec_with_passive_wait("train.demo")  # before torch is imported
     args = _parser().parse_args(argv)

@@ -1,6 +1,6 @@
 """Online generation: samples drawn, rendered and encoded on demand, on the shard writer's own path.
 
-The trainer's `--online SCENE.yaml` (train.data.OnlineStream) reads no dataset: each DataLoader
+The trainer's `--online SCENE.yaml` (train.data.streams.OnlineStream) reads no dataset: each DataLoader
 worker owns one `OnlineRenderer` (a SceneSampler and one renderer, built in the worker, kept for
 every later epoch) and makes sample `index` of virtual shard `shard` with
 synthgen.dataset.pipeline.render_sample, the function every `synthgen render` shard task calls.

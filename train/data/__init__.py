@@ -1,0 +1,9 @@
+"""Datasets into PyTorch: shard and online streams, per-sample transforms, the object classes, pose statistics.
+
+    streams      ShardStream / OnlineStream over bop-webdataset shards, collate, make_loader
+    transforms   the network-input resize and online augmentation
+    objects      a BOP models folder -> model points, diameters, symmetries (ObjectSet)
+    pose_stats   training-set pose statistics of a run (mean pose per class, reference depth)
+
+Imports train.geometry only.
+"""
