@@ -174,7 +174,7 @@ def test_render_stops_at_once_on_a_mesh_that_cannot_be_collision_tested(tmp_path
     trimesh.Trimesh(card, [[0, 1, 2], [1, 3, 2]], process=False).export(tmp_path / "card.ply")
     # `synthgen assets import` refuses a card now (no solid stand-in); an asset that never went
     # through it (hand-written metadata, a BOP model) must still stop the render at once.
-    monkeypatch.setattr(importer, "_check_closed", lambda *args: None)
+    monkeypatch.setattr(importer, "check_closed", lambda *args: None)
     import_mesh(tmp_path / "card.ply", "card", into=tmp_path / "user", clean=False, points=100)
     cfg = load_scene_config(Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml")
     cfg = replace(

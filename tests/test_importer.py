@@ -1,4 +1,5 @@
-"""Tests for synthgen.assets.importer: every format round-trips, errors name the fix.
+"""Tests for synthgen.assets.importer and its readers (synthgen.assets.exchange): every format
+round-trips, errors name the fix.
 
 All inputs are tiny meshes generated into tmp_path; nothing is downloaded or checked in.
 """
@@ -16,7 +17,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
-from synthgen.assets.importer import SUPPORTED_SUFFIXES, import_mesh, read_mesh_file
+from synthgen.assets.exchange.formats import SUPPORTED_SUFFIXES
+from synthgen.assets.exchange.load import read_mesh_file
+from synthgen.assets.importer import import_mesh
 from synthgen.assets.mesh import AssetMesh, load_asset_mesh, save_asset_mesh
 from synthgen.assets.registry import load_registry, parse_metadata
 
@@ -470,7 +473,7 @@ def test_clean_keeps_texture_seams_and_closes_a_small_hole(tmp_path: Path, caplo
     Image.fromarray(_texture(10)).save(work / "tex.png")
     _author_usd(work / "prism.usda", texture_file="tex.png")
     raw = read_mesh_file(work / "prism.usda")
-    with caplog.at_level(logging.WARNING, logger="synthgen.assets.importer"):
+    with caplog.at_level(logging.WARNING, logger="synthgen.assets.import_checks"):
         cleaned = _imported(import_mesh(work / "prism.usda", "cleaned", into=tmp_path / "user", points=FEW_POINTS))
     assert len(cleaned.vertices) == len(raw.vertices) and len(cleaned.faces) == len(raw.faces)
     assert cleaned.texture is not None and cleaned.uv is not None
@@ -491,7 +494,7 @@ def test_open_mesh_is_imported_with_a_logged_warning(tmp_path: Path, caplog: pyt
     mesh = _ellipsoid()
     src = tmp_path / "open.ply"
     trimesh.Trimesh(mesh.vertices, mesh.faces[1:], process=False).export(src)
-    with caplog.at_level(logging.WARNING, logger="synthgen.assets.importer"):
+    with caplog.at_level(logging.WARNING, logger="synthgen.assets.import_checks"):
         meta = import_mesh(src, "open_scan", into=tmp_path / "user", clean=False, points=FEW_POINTS)
     assert meta.exists()
     assert "not watertight" in caplog.text and "open.ply" in caplog.text
