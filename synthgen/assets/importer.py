@@ -12,15 +12,15 @@
 
 Bad inputs: every problem with the file is a MeshInputError naming the file, what is
 wrong and the fix (missing file, unsupported suffix, content of another format, no
-faces, NaN/inf vertices, zero-area faces only, a size outside TABLETOP_DIAMETER_RANGE,
-which names the --units that fits). Repairs log a warning: small holes closed, duplicate
-and zero-area faces dropped (clean=True). A mesh left open or non-manifold is imported
-with a warning when the pipeline can use it, and refused when no solid collision
-stand-in exists (synthgen.assets.import_checks.check_closed says why). A missing or
-unreadable texture (PLY TextureFile, OBJ map_Kd, also a missing MTL) imports without the
-texture, with a warning naming the image: the geometry, which annotations and
-collisions depend on, is intact, and the class can be imported again once the image is
-restored.
+faces, NaN/inf vertices, zero-area faces only, a size outside
+import_checks.TABLETOP_DIAMETER_RANGE, which names the --units that fits). Repairs log a
+warning: small holes closed, duplicate and zero-area faces dropped (clean=True). A mesh
+left open or non-manifold is imported with a warning when the pipeline can use it, and
+refused when no solid collision stand-in exists (import_checks.check_closed says why).
+A missing or unreadable texture (PLY TextureFile, OBJ map_Kd, also a missing MTL)
+imports without the texture, with a warning naming the image: the geometry, which
+annotations and collisions depend on, is intact, and the class can be imported again
+once the image is restored.
 """
 
 from __future__ import annotations
