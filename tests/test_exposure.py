@@ -211,12 +211,13 @@ def test_the_exposure_draw_shifts_no_other_draw(smoke_config, registry):
 
 def test_a_manifest_from_before_the_exposure_model_rebuilds_with_exposure_off(smoke_config):
     from synthgen.dataset.pipeline import config_hash, recorded_config
-    from synthgen.inspect.qa import _rebuilt_hash, config_from_manifest
+    from synthgen.inspect.qa import _rebuilt_hash
+    from synthgen.scene.config import config_from_record
 
     recorded = json.loads(json.dumps(recorded_config(smoke_config)))  # as a manifest records it
-    assert config_hash(config_from_manifest(recorded)) == config_hash(smoke_config)
+    assert config_hash(config_from_record(recorded)) == config_hash(smoke_config)
     del recorded["exposure"]
-    legacy = config_from_manifest(recorded)
+    legacy = config_from_record(recorded)
     assert legacy.exposure.mode == "off"
     import hashlib
 

@@ -15,9 +15,9 @@ from synthgen.core.geometry import rotation_about_optical_axis
 from synthgen.dataset import bop_io
 from synthgen.dataset.pipeline import config_hash, run_render
 from synthgen.dataset.shards import ShardWriter, iter_shard
-from synthgen.inspect.qa import CHECKS, check_translation_bounds, config_from_manifest
+from synthgen.inspect.qa import CHECKS, check_translation_bounds
 from synthgen.qa import check_dataset  # the public name
-from synthgen.scene.config import load_scene_config
+from synthgen.scene.config import config_from_record, load_scene_config
 from synthgen.scene.poses import TranslationBounds
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
@@ -85,19 +85,19 @@ def first_key(root: Path, rel: str) -> str:
 # ----------------------------------------------------------------------------- fast
 
 
-def test_config_from_manifest_rebuilds_the_config_and_its_hash():
+def test_config_from_record_rebuilds_the_config_and_its_hash():
     cfg = smoke_config(output={"splits": (("train", 0.5), ("val", 0.5))})
     recorded = json.loads(json.dumps(dataclasses.asdict(cfg)))
-    rebuilt = config_from_manifest(recorded)
+    rebuilt = config_from_record(recorded)
     assert rebuilt == cfg
     assert config_hash(rebuilt) == config_hash(cfg)
 
 
-def test_config_from_manifest_names_an_unknown_field():
+def test_config_from_record_names_an_unknown_field():
     recorded = json.loads(json.dumps(dataclasses.asdict(smoke_config())))
     recorded["pose"]["wobble"] = 1
     with pytest.raises(ValueError, match=r"config\.pose.*wobble"):
-        config_from_manifest(recorded)
+        config_from_record(recorded)
 
 
 def test_folder_without_manifest_fails_the_manifest_check(tmp_path):

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from synthgen.dataset.pipeline import config_hash, recorded_config
-from synthgen.inspect.qa import CheckReport, _Classes, config_from_manifest
-from synthgen.scene.config import ConfigError, parse_scene_config
+from synthgen.inspect.qa import CheckReport, _Classes
+from synthgen.scene.config import ConfigError, config_from_record, parse_scene_config
 from synthgen.scene.poses import ScenePoseSampler
 
 CLASSES = ["die", "tiger_parent"]  # 28 mm against 168 mm: far depths six times apart
@@ -96,7 +96,7 @@ def test_the_default_is_recorded_and_hashed_as_before_the_field_existed_and_both
     assert recorded_config(shared)["pose"]["z_far"] == "shared"
     assert config_hash(shared) != config_hash(per_class)
     for config in (per_class, shared):
-        assert config_from_manifest(json.loads(json.dumps(recorded_config(config)))) == config
+        assert config_from_record(json.loads(json.dumps(recorded_config(config)))) == config
 
 
 def test_the_checker_bounds_each_class_as_the_sampler_did(registry, tmp_path):

@@ -133,19 +133,7 @@ from synthgen.dataset.manifest import (
     shard_index,
     shard_relpath,
 )
-from synthgen.scene.config import (
-    AugmentationConfig,
-    BackgroundConfig,
-    CameraConfig,
-    ExposureConfig,
-    LightingConfig,
-    MaterialsConfig,
-    ObjectsConfig,
-    OutputConfig,
-    PoseConfig,
-    RenderConfig,
-    SceneConfig,
-)
+from synthgen.scene.config import SceneConfig, config_from_record
 
 __all__ = [
     "CHECKS",
@@ -159,7 +147,6 @@ __all__ = [
     "Failure",
     "check_dataset",
     "check_translation_bounds",
-    "config_from_manifest",
 ]
 
 CHECKS = ("manifest", "checksum", "key_to_shard", "decode", "spec", "bounds", "in_view", "mask", "gt_info")
@@ -171,18 +158,6 @@ FOREIGN_COUNT_EDGE_FRACTION = 0.5
 NO_BOX = (-1, -1, -1, -1)  # BOP's bbox_obj and bbox_visib of an instance with px_count_visib 0
 _BOUNDS_TOL_M = 1e-7  # 0.1 micrometre: float noise of mm on disk and of undoing Rz, nothing more
 _SPEC_TOL = 1e-9
-_SECTIONS: dict[str, type] = {
-    "camera": CameraConfig,
-    "objects": ObjectsConfig,
-    "pose": PoseConfig,
-    "lighting": LightingConfig,
-    "materials": MaterialsConfig,
-    "background": BackgroundConfig,
-    "augmentation": AugmentationConfig,
-    "exposure": ExposureConfig,
-    "output": OutputConfig,
-    "render": RenderConfig,
-}
 
 
 # ----------------------------------------------------------------------------- report
@@ -302,64 +277,6 @@ class CheckReport:
         if len(shown) < len(self.failures):
             lines.append(f"  ... {len(self.failures) - len(shown)} more (synthgen check --json lists all)")
         return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------- config
-
-
-def _tuples(value: Any) -> Any:
-    """JSON lists back into the tuples the config dataclasses hold (recursively)."""
-    if isinstance(value, list):
-        return tuple(_tuples(v) for v in value)
-    return value
-
-
-def _build(cls: type, data: Any, where: str, sections: dict[str, type] | None = None) -> Any:
-    if not isinstance(data, dict):
-        raise ValueError(f"dataset.json: {where}: expected a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ValueError(
-            f"dataset.json: {where}: unknown field(s) {unknown} (expected only {sorted(fields)}; "
-            "written by a newer synthgen?)"
-        )
-    missing = [
-        name
-        for name, f in fields.items()
-        if name not in data and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-    ]
-    if missing:
-        raise ValueError(f"dataset.json: {where}: missing field(s) {missing}")
-    kwargs = {}
-    for name, value in data.items():
-        if sections and name in sections:
-            kwargs[name] = _build(sections[name], value, f"{where}.{name}")
-        else:
-            kwargs[name] = _tuples(value)
-    return cls(**kwargs)
-
-
-def config_from_manifest(data: dict[str, Any]) -> SceneConfig:
-    """The SceneConfig whose `pipeline.recorded_config` a manifest records as "config".
-
-    The manifest holds the resolved, already validated config, so the dataclasses are
-    rebuilt directly (lists become tuples again) rather than re-parsed from YAML;
-    `pipeline.config_hash` of the result equals the manifest's config_hash for a
-    faithful rebuild. A manifest written before the exposure model has no "exposure"
-    section: its images were not exposed, so it rebuilds with exposure mode "off".
-
-    Raises:
-        ValueError: naming the section and field that is unknown, missing or not a mapping.
-    """
-    config = _build(SceneConfig, data, "config", _SECTIONS)
-    if isinstance(data, dict) and "exposure" not in data:
-        config = dataclasses.replace(config, exposure=_LEGACY_EXPOSURE)
-    return config
-
-
-# What a manifest without an exposure section was rendered with: the render as it was.
-_LEGACY_EXPOSURE = ExposureConfig(mode="off", offset_stops=(0.0, 0.0), shoulder_knee=None)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -1002,7 +919,7 @@ def _check_config(manifest: dict[str, Any], report: CheckReport) -> SceneConfig 
     from synthgen.dataset.pipeline import plan_shards
 
     try:
-        config = config_from_manifest(manifest["config"])
+        config = config_from_record(manifest["config"])
     except (ValueError, TypeError) as exc:
         report.add("manifest", f"{exc}; only checksum and key_to_shard were checked")
         return None

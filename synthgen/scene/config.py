@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import reprlib
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ __all__ = [
     "PoseConfig",
     "RenderConfig",
     "SceneConfig",
+    "config_from_record",
     "load_scene_config",
     "parse_scene_config",
 ]
@@ -690,3 +691,75 @@ def load_scene_config(path: str | Path, check_classes: bool = True) -> SceneConf
 
         known = load_registry().names()
     return parse_scene_config(data, str(path), known)
+
+
+# ----------------------------------------------------------------------------- recorded config
+
+_RECORDED_SECTIONS: dict[str, type] = {
+    "camera": CameraConfig,
+    "objects": ObjectsConfig,
+    "pose": PoseConfig,
+    "lighting": LightingConfig,
+    "materials": MaterialsConfig,
+    "background": BackgroundConfig,
+    "augmentation": AugmentationConfig,
+    "exposure": ExposureConfig,
+    "output": OutputConfig,
+    "render": RenderConfig,
+}
+# What a recorded config without an exposure section was rendered with: the render as it was.
+_LEGACY_EXPOSURE = ExposureConfig(mode="off", offset_stops=(0.0, 0.0), shoulder_knee=None)
+
+
+def _tuples(value: Any) -> Any:
+    """JSON lists back into the tuples the config dataclasses hold (recursively)."""
+    if isinstance(value, list):
+        return tuple(_tuples(v) for v in value)
+    return value
+
+
+def _build_recorded(cls: type, data: Any, where: str, sections: dict[str, type] | None = None) -> Any:
+    """One dataclass from its recorded fields; `sections` names the fields that are dataclasses too."""
+    if not isinstance(data, dict):
+        raise ValueError(f"dataset.json: {where}: expected a mapping, got {type(data).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ValueError(
+            f"dataset.json: {where}: unknown field(s) {unknown} (expected only {sorted(known)}; "
+            "written by a newer synthgen?)"
+        )
+    missing = [
+        name for name, f in known.items() if name not in data and f.default is MISSING and f.default_factory is MISSING
+    ]
+    if missing:
+        raise ValueError(f"dataset.json: {where}: missing field(s) {missing}")
+    kwargs = {}
+    for name, value in data.items():
+        if sections and name in sections:
+            kwargs[name] = _build_recorded(sections[name], value, f"{where}.{name}")
+        else:
+            kwargs[name] = _tuples(value)
+    return cls(**kwargs)
+
+
+def config_from_record(data: dict[str, Any]) -> SceneConfig:
+    """The SceneConfig whose `recorded_config` a dataset's manifest records as "config".
+
+    The record holds the resolved, already validated config, so the dataclasses are
+    rebuilt directly (lists become tuples again) rather than re-parsed from YAML;
+    `config_hash` of the result equals the manifest's config_hash for a faithful
+    rebuild. A record written before the exposure model has no "exposure" section: its
+    images were not exposed, so it rebuilds with exposure mode "off".
+
+    Args:
+        data: the "config" of DIR/dataset.json, as parsed JSON.
+
+    Raises:
+        ValueError: naming the section and field (`dataset.json: config.pose: ...`) that
+            is unknown, missing or not a mapping.
+    """
+    config = _build_recorded(SceneConfig, data, "config", _RECORDED_SECTIONS)
+    if isinstance(data, dict) and "exposure" not in data:
+        config = replace(config, exposure=_LEGACY_EXPOSURE)
+    return config
