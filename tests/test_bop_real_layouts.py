@@ -251,7 +251,13 @@ def test_check_tolerances_cover_bop_s_half_pixel_opengl_sampling():
     from bop_real_fixture import LMO_K, _random_rotation, bop_render_depth, calc_2d_bbox, meshes_mm
 
     from synthgen.core.silhouette import silhouette
-    from synthgen.inspect.qa import FOREIGN_BBOX_TOL_PX, FOREIGN_MASK_MIN_IOU, _count_tolerance, _edge_band, _iou
+    from synthgen.inspect.checks.foreign_tolerance import (
+        FOREIGN_BBOX_TOL_PX,
+        FOREIGN_MASK_MIN_IOU,
+        count_tolerance,
+        edge_band,
+    )
+    from synthgen.inspect.checks.pixels import iou
 
     rng = np.random.default_rng(0)
     K, size = np.asarray(LMO_K).reshape(3, 3), (640, 480)
@@ -268,14 +274,14 @@ def test_check_tolerances_cover_bop_s_half_pixel_opengl_sampling():
             continue
         sil = silhouette(np.asarray(mesh.vertices) / 1000.0, mesh.faces, nearest_rotation(R), t / 1000.0, K, size)
         ours = sil.image_mask()
-        assert not ((theirs ^ ours) & ~_edge_band(ours, border_is_edge=False)).any()  # differences only at edges
-        ious.append(_iou(theirs, ours))
-        layers.append(int((theirs ^ ours).sum()) / int((_edge_band(ours, border_is_edge=False) & ours).sum()))
+        assert not ((theirs ^ ours) & ~edge_band(ours, border_is_edge=False)).any()  # differences only at edges
+        ious.append(iou(theirs, ours))
+        layers.append(int((theirs ^ ours).sum()) / int((edge_band(ours, border_is_edge=False) & ours).sum()))
         x, y, w, h = sil.bbox()
         boxes.append(max(abs(a - b) for a, b in zip(calc_2d_bbox(large, size), (x, y, w - 1, h - 1), strict=True)))
-        counts.append(abs(int(large.sum()) - sil.px_count_all) / _count_tolerance(sil.mask, border_is_edge=True))
+        counts.append(abs(int(large.sum()) - sil.px_count_all) / count_tolerance(sil.mask, border_is_edge=True))
     assert len(ious) > 80 and min(ious) < 0.99  # the half-pixel shift does show
-    assert all(iou >= FOREIGN_MASK_MIN_IOU or layer <= 1.0 for iou, layer in zip(ious, layers, strict=True))
+    assert all(overlap >= FOREIGN_MASK_MIN_IOU or layer <= 1.0 for overlap, layer in zip(ious, layers, strict=True))
     assert max(layers) < 0.75 and max(boxes) <= FOREIGN_BBOX_TOL_PX - 1 and max(counts) < 0.5
 
 

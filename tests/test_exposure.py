@@ -211,7 +211,7 @@ def test_the_exposure_draw_shifts_no_other_draw(smoke_config, registry):
 
 def test_a_manifest_from_before_the_exposure_model_rebuilds_with_exposure_off(smoke_config):
     from synthgen.dataset.pipeline import config_hash, recorded_config
-    from synthgen.inspect.qa import _rebuilt_hash
+    from synthgen.inspect.checks.manifest import rebuilt_config_hash
     from synthgen.scene.config import config_from_record
 
     recorded = json.loads(json.dumps(recorded_config(smoke_config)))  # as a manifest records it
@@ -222,7 +222,7 @@ def test_a_manifest_from_before_the_exposure_model_rebuilds_with_exposure_off(sm
     import hashlib
 
     raw = hashlib.sha256(json.dumps(recorded, sort_keys=True).encode()).hexdigest()
-    assert _rebuilt_hash(legacy, recorded) == raw
+    assert rebuilt_config_hash(legacy, recorded) == raw
 
 
 # ----------------------------------------------------------------------------- a real render

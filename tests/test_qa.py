@@ -15,7 +15,8 @@ from synthgen.core.geometry import rotation_about_optical_axis
 from synthgen.dataset import bop_io
 from synthgen.dataset.pipeline import config_hash, run_render
 from synthgen.dataset.shards import ShardWriter, iter_shard
-from synthgen.inspect.qa import CHECKS, check_translation_bounds
+from synthgen.inspect.checks.own_classes import check_translation_bounds
+from synthgen.inspect.checks.report import CHECKS
 from synthgen.qa import check_dataset  # the public name
 from synthgen.scene.config import config_from_record, load_scene_config
 from synthgen.scene.poses import TranslationBounds
@@ -417,14 +418,14 @@ def test_our_silhouette_meets_the_foreign_tolerances_on_supersampled_masks():
     import trimesh
 
     from synthgen.core.silhouette import silhouette
-    from synthgen.inspect.qa import (
+    from synthgen.inspect.checks.foreign_tolerance import (
         FOREIGN_BBOX_TOL_PX,
         FOREIGN_COUNT_EDGE_FRACTION,
         FOREIGN_COUNT_REL_TOL,
         FOREIGN_MASK_MIN_IOU,
-        _edge_band,
-        _iou,
+        edge_band,
     )
+    from synthgen.inspect.checks.pixels import iou
 
     mesh = trimesh.creation.box(extents=np.array(BOX_MM) / 1000.0)
     rng = np.random.default_rng(3)
@@ -435,9 +436,9 @@ def test_our_silhouette_meets_the_foreign_tolerances_on_supersampled_masks():
         sil = silhouette(mesh.vertices, mesh.faces, R, t, FOREIGN_K, FOREIGN_SIZE)
         ours = sil.image_mask()
         stored = clip_to_image(theirs, origin)
-        ious.append(_iou(stored, ours))
-        assert not ((stored ^ ours) & ~_edge_band(ours, border_is_edge=False)).any()  # differences only at edges
-        perimeter = int((_edge_band(sil.mask, border_is_edge=True) & sil.mask).sum())
+        ious.append(iou(stored, ours))
+        assert not ((stored ^ ours) & ~edge_band(ours, border_is_edge=False)).any()  # differences only at edges
+        perimeter = int((edge_band(sil.mask, border_is_edge=True) & sil.mask).sum())
         count_errors.append(abs(int(theirs.sum()) - sil.px_count_all) / perimeter)
         bbox_errors.append(max(abs(a - b) for a, b in zip(bop_bbox(theirs, origin), sil.bbox(), strict=True)))
     # measured (the numbers in synthgen/inspect/qa.py's docstring): IoU 0.971-0.999, count errors

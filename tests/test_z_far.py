@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from synthgen.dataset.pipeline import config_hash, recorded_config
-from synthgen.inspect.qa import CheckReport, _Classes
+from synthgen.inspect.checks.own_classes import ConfigClasses
+from synthgen.inspect.checks.report import CheckReport
 from synthgen.scene.config import ConfigError, config_from_record, parse_scene_config
 from synthgen.scene.poses import ScenePoseSampler
 
@@ -102,7 +103,7 @@ def test_the_default_is_recorded_and_hashed_as_before_the_field_existed_and_both
 def test_the_checker_bounds_each_class_as_the_sampler_did(registry, tmp_path):
     for config in (scene(), scene("shared")):
         sampler = ScenePoseSampler(config, registry)
-        classes = _Classes(config, CheckReport(path=tmp_path))
+        classes = ConfigClasses(config, CheckReport(path=tmp_path))
         for name in CLASSES:
             bounds, problem = classes.bounds(name)
             assert problem is None
