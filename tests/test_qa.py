@@ -15,9 +15,10 @@ from synthgen.core.geometry import rotation_about_optical_axis
 from synthgen.dataset import bop_io
 from synthgen.dataset.pipeline import config_hash, run_render
 from synthgen.dataset.shards import ShardWriter, iter_shard
-from synthgen.inspect.qa import CHECKS, check_translation_bounds, config_from_manifest
+from synthgen.inspect.checks.own_classes import check_translation_bounds
+from synthgen.inspect.checks.report import CHECKS
 from synthgen.qa import check_dataset  # the public name
-from synthgen.scene.config import load_scene_config
+from synthgen.scene.config import config_from_record, load_scene_config
 from synthgen.scene.poses import TranslationBounds
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"
@@ -85,19 +86,19 @@ def first_key(root: Path, rel: str) -> str:
 # ----------------------------------------------------------------------------- fast
 
 
-def test_config_from_manifest_rebuilds_the_config_and_its_hash():
+def test_config_from_record_rebuilds_the_config_and_its_hash():
     cfg = smoke_config(output={"splits": (("train", 0.5), ("val", 0.5))})
     recorded = json.loads(json.dumps(dataclasses.asdict(cfg)))
-    rebuilt = config_from_manifest(recorded)
+    rebuilt = config_from_record(recorded)
     assert rebuilt == cfg
     assert config_hash(rebuilt) == config_hash(cfg)
 
 
-def test_config_from_manifest_names_an_unknown_field():
+def test_config_from_record_names_an_unknown_field():
     recorded = json.loads(json.dumps(dataclasses.asdict(smoke_config())))
     recorded["pose"]["wobble"] = 1
     with pytest.raises(ValueError, match=r"config\.pose.*wobble"):
-        config_from_manifest(recorded)
+        config_from_record(recorded)
 
 
 def test_folder_without_manifest_fails_the_manifest_check(tmp_path):
@@ -417,14 +418,14 @@ def test_our_silhouette_meets_the_foreign_tolerances_on_supersampled_masks():
     import trimesh
 
     from synthgen.core.silhouette import silhouette
-    from synthgen.inspect.qa import (
+    from synthgen.inspect.checks.foreign_tolerance import (
         FOREIGN_BBOX_TOL_PX,
         FOREIGN_COUNT_EDGE_FRACTION,
         FOREIGN_COUNT_REL_TOL,
         FOREIGN_MASK_MIN_IOU,
-        _edge_band,
-        _iou,
+        edge_band,
     )
+    from synthgen.inspect.checks.pixels import iou
 
     mesh = trimesh.creation.box(extents=np.array(BOX_MM) / 1000.0)
     rng = np.random.default_rng(3)
@@ -435,9 +436,9 @@ def test_our_silhouette_meets_the_foreign_tolerances_on_supersampled_masks():
         sil = silhouette(mesh.vertices, mesh.faces, R, t, FOREIGN_K, FOREIGN_SIZE)
         ours = sil.image_mask()
         stored = clip_to_image(theirs, origin)
-        ious.append(_iou(stored, ours))
-        assert not ((stored ^ ours) & ~_edge_band(ours, border_is_edge=False)).any()  # differences only at edges
-        perimeter = int((_edge_band(sil.mask, border_is_edge=True) & sil.mask).sum())
+        ious.append(iou(stored, ours))
+        assert not ((stored ^ ours) & ~edge_band(ours, border_is_edge=False)).any()  # differences only at edges
+        perimeter = int((edge_band(sil.mask, border_is_edge=True) & sil.mask).sum())
         count_errors.append(abs(int(theirs.sum()) - sil.px_count_all) / perimeter)
         bbox_errors.append(max(abs(a - b) for a, b in zip(bop_bbox(theirs, origin), sil.bbox(), strict=True)))
     # measured (the numbers in synthgen/inspect/qa.py's docstring): IoU 0.971-0.999, count errors
