@@ -1,6 +1,6 @@
 """Stage 2's budget: what a crop of the two-stage PPN costs in the step, and how fast the crop network learns alone.
 
-    .venv/bin/python bench/crop_net_probe.py --data TRAIN --val VAL [--minutes 6] [--learn 32x64,64x64]
+    .venv/bin/python -m bench.crop_net_probe --data TRAIN --val VAL [--minutes 6] [--learn 32x64,64x64]
         [--cost 32x128,32x256,64x64] [--out BENCHMARKS.md]
 
 The two-stage PPN (`--size cpu`, train.ppn.two_stage_network) trains stage 1 on a batch of images and
@@ -42,12 +42,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from bench.report import machine_description, update_section
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # before bench/, whose train.py would shadow the train package
-
-import numpy as np  # noqa: E402  (after the sys.path line)
-from report import machine_description, update_section  # noqa: E402  (bench/report.py)
-
 HEADING = "## Stage 2's budget: crop side and crops per step (bench/crop_net_probe.py)"
 INPUT_SIZE = 320
 JITTER = 0.25  # train.ppn.two_stage.JITTER_RANGE's cap
@@ -267,7 +266,7 @@ def section(args: argparse.Namespace, costs: dict[str, float], curves: dict[str,
         "",
         f"Machine: {machine_description()}, no GPU; torch {torch.__version__}; {time.strftime('%Y-%m-%d')}. "
         f"Data: TRAIN `{args.data}` (first {args.train_images} images), VAL `{args.val}` (first {args.val_images} "
-        f"images of its {args.val_split} split). Command: `python bench/crop_net_probe.py --data TRAIN --val VAL "
+        f"images of its {args.val_split} split). Command: `python -m bench.crop_net_probe --data TRAIN --val VAL "
         f"--minutes {args.minutes:g} --learn {args.learn} --cost {args.cost}`.",
         "",
     ]
@@ -311,13 +310,13 @@ def main() -> None:
         return
     costs = cost(args.data, _variants(args.cost)) if args.cost else {}
     curves: dict[str, list[dict]] = {}
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(REPO)}
     passed = ["--data", args.data, "--val", args.val, "--val-split", args.val_split, "--minutes", str(args.minutes),
               "--train-images", str(args.train_images), "--val-images", str(args.val_images)]  # fmt: skip
     pending = [f"{s}x{c}/{r}" for s, c, r in _variants(args.learn, rotations=True)]
     while pending:  # as many side by side as there are cores, one thread each
         now, pending = pending[: os.cpu_count() or 1], pending[os.cpu_count() or 1 :]
-        command = [sys.executable, __file__, *passed, "--child"]
+        command = [sys.executable, "-m", "bench.crop_net_probe", *passed, "--child"]
         children = {n: subprocess.Popen([*command, n], stdout=subprocess.PIPE, env=env) for n in now}
         for name, child in children.items():
             stdout, _ = child.communicate()

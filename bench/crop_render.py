@@ -7,7 +7,7 @@ camera, train.marn.crop_window):
 - cached: CropRenderer, one scene per class, only the camera and light move;
 - pool xN: CropRenderPool with N workers (cached scenes), one submit of all poses, wall time / pose.
 
-Run: python bench/crop_render.py [--poses 20] [--workers 2] [--variant llvm_ad_rgb]. Prints a
+Run: python -m bench.crop_render [--poses 20] [--workers 2] [--variant llvm_ad_rgb]. Prints a
 markdown table; the die's models folder is written to a temporary folder as `synthgen render` does.
 """
 
@@ -15,15 +15,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script, as bench/render.py
 
 from synthgen.assets.registry import load_registry
 from synthgen.core.geometry import random_rotations

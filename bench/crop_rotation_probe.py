@@ -8,28 +8,24 @@ rotation (6D, Gram-Schmidt; the rotation relative to the ray through the crop ce
 what a crop's appearance fixes), turned back into the camera frame for the errors. If it learns
 here within minutes, the PPN's limit is where its rotation head looks, not the data.
 
-    python bench/crop_rotation_probe.py --data /work/data/dice320 --minutes 10
+    python -m bench.crop_rotation_probe --data /work/data/dice320 --minutes 10
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # before bench/, whose train.py would shadow the train package
+import numpy as np
+import torch
+import torch.nn.functional as F
 
-import numpy as np  # noqa: E402  (after the sys.path line)
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-
-from train.data.streams import ShardStream  # noqa: E402
-from train.geometry.conversions import rotation_6d_to_matrix  # noqa: E402
-from train.geometry.symmetry import cube_rotations, face_toward_camera, geodesic_deg, rotation_error_modulo  # noqa: E402
-from train.ppn.crop_rotation import (  # noqa: E402
+from train.data.streams import ShardStream
+from train.geometry.conversions import rotation_6d_to_matrix
+from train.geometry.symmetry import cube_rotations, face_toward_camera, geodesic_deg, rotation_error_modulo
+from train.ppn.crop_rotation import (
     CropRotationHead,
     CropRotationNet,
     allocentric_to_egocentric,

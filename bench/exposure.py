@@ -1,6 +1,6 @@
 """Exposure benchmark: object brightness and clipped share with the exposure model off and on.
 
-    .venv/bin/python bench/exposure.py [--images 16] [--renderers blender mitsuba]
+    .venv/bin/python -m bench.exposure [--images 16] [--renderers blender mitsuba]
         [--scenes scenes/dice.yaml scenes/animal_toys.yaml] [--variant NAME=KEY:VALUE,...]
 
 For every scene and renderer, N images are drawn from the scene (the shipped seed, shard
@@ -21,13 +21,11 @@ from __future__ import annotations
 
 import argparse
 import io
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 class _OnceRenderer:

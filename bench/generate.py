@@ -2,20 +2,18 @@
 processes (scaling efficiency), and what annotation and shard writing cost per image
 as a share of the render time.
 
-    .venv/bin/python bench/generate.py [--images 24] [--renderers blender mitsuba] [--out BENCHMARKS.md]
+    .venv/bin/python -m bench.generate [--images 24] [--renderers blender mitsuba] [--out BENCHMARKS.md]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def _config(renderer: str, images: int):
@@ -57,7 +55,7 @@ def stage_costs(renderer_name: str, images: int) -> dict[str, float]:
 
 
 def main() -> None:
-    from bench.report import machine_description, update_section
+    from bench.report import bench_command, machine_description, update_section
     from synthgen.dataset.pipeline import run_render
     from synthgen.render.factory import run_in_fresh_process
 
@@ -83,7 +81,7 @@ def main() -> None:
         "## Generation (bench/generate.py)",
         "",
         f"Machine: {machine_description()}, no GPU; {time.strftime('%Y-%m-%d')}; "
-        f"`{' '.join([Path(sys.executable).name, *sys.argv])}`; scenes/dice.yaml (640x480, 1-5 dice, fast preset), "
+        f"`{bench_command('bench.generate')}`; scenes/dice.yaml (640x480, 1-5 dice, fast preset), "
         f"{rows[0][3]} images per shard. `synthgen render` end to end (start-up included), then each stage per "
         "image in one process (12 images after a warm-up).",
         "",

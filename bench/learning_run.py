@@ -1,7 +1,7 @@
 """Record a finished PPN learning run in BENCHMARKS.md: the model against the mean-pose baseline
 and against the method's figures (Tables 3.9 and 3.10), with rotation and error diagnostics.
 
-    .venv/bin/python bench/learning_run.py --run RUN [--dataset dice|animal_toys] [--notes FILE]
+    .venv/bin/python -m bench.learning_run --run RUN [--dataset dice|animal_toys] [--notes FILE]
 
 Reads RUN/run.json, RUN/log.csv and RUN/eval/ (written by `python -m train ppn` or
 `python -m train eval --run RUN --data DIR`); trains nothing.
@@ -22,13 +22,11 @@ import math
 import os
 import platform
 import statistics
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 # The method's figures (Tables 3.9 and 3.10, full PPN + MARN, validation sets), in percent.
 SOURCE = {

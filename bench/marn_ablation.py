@@ -2,7 +2,7 @@
 and budget, then each refining the same perturbed val poses 0, 1 and 2 times; the table written to
 BENCHMARKS.md.
 
-    .venv/bin/python bench/marn_ablation.py --data DATA --root RUNS [--max-minutes M | --epochs E]
+    .venv/bin/python -m bench.marn_ablation --data DATA --root RUNS [--max-minutes M | --epochs E]
         [--parallel 2] [--threads 1] [--only v1,v4] [--config tiny] [--notes FILE] [-- MARN FLAGS]
 
     v1  visual features only            v3  + one attention map
@@ -21,14 +21,12 @@ import argparse
 import json
 import os
 import platform
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.variants import checkpoint_steps, train_once
 
-from bench.variants import checkpoint_steps, train_once  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 VARIANTS = {
     "v1": "visual features only",
@@ -87,7 +85,7 @@ def main() -> None:
         f"{args.threads} torch thread(s) each. Data: {Path(args.data).name}; training on its train split's "
         "ground truth perturbed by 5-45 degrees and 0-1 diameter (the method's ranges), scored on the val "
         "split's perturbed ground truth (the same draws for every variant; iteration 0 is the perturbed input). "
-        f"Command: `python bench/marn_ablation.py --data DATA --root RUNS {budget} --parallel {args.parallel} "
+        f"Command: `python -m bench.marn_ablation --data DATA --root RUNS {budget} --parallel {args.parallel} "
         f"--threads {args.threads} --config {args.config}{extra}`; batch {args.batch_size}, seed 0.",
         "",
         head + " | median ADD (mm) | steps | wall min |",

@@ -1,6 +1,6 @@
 """Bare kept-scene Mitsuba: the floor our Mitsuba backend is measured against.
 
-    .venv/bin/python bench/mitsuba_floor.py [--images 12] [--count 1 5]
+    .venv/bin/python -m bench.mitsuba_floor [--images 12] [--count 1 5]
 
 The least work Mitsuba needs for our images, written as plainly as it can be:
 
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import tarfile
 import time
 from pathlib import Path
@@ -38,7 +37,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 BEHIND = (0.0, 0.0, -10.0)
 
@@ -298,7 +296,7 @@ def _floor_of_config(keys: list[str]) -> float:
 
 
 def main() -> None:
-    from bench.report import machine_description, update_section
+    from bench.report import bench_command, machine_description, update_section
     from synthgen.render.factory import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -316,7 +314,7 @@ def main() -> None:
         heading,
         "",
         f"Machine: {machine_description()}, no GPU; "
-        f"{time.strftime('%Y-%m-%d')}; `{' '.join([Path(sys.executable).name, *sys.argv])}`; variant "
+        f"{time.strftime('%Y-%m-%d')}; `{bench_command('bench.mitsuba_floor')}`; variant "
         f"{rows[0]['variant']}. 640x480, scenes/dice.yaml specs (fast preset, 8 spp) with 1, 3 and 5 dice; "
         f"{args.images} timed images per row after 2 warm-ups, the three measurements interleaved per image; "
         "medians (ratios: sums).",

@@ -8,7 +8,7 @@ read the files back. No persistent data, nothing kept between images. It is writ
 be as fast as that approach allows (no artificial slowdowns): same samples and denoiser
 as the spec, the same EXR reader and camera conversion as the real backend.
 
-Import it with the repository root on sys.path: `from bench.naive_blender import naive_render`.
+Import it from the repository root: `from bench.naive_blender import naive_render`.
 """
 
 from __future__ import annotations

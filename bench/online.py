@@ -1,15 +1,15 @@
 """Online generation: does rendering while training keep up with the training step?
 
-    .venv/bin/python bench/online.py [--scene scenes/dice.yaml] [--images 16] [--steps 12] [--out BENCHMARKS.md]
+    .venv/bin/python -m bench.online [--scene scenes/dice.yaml] [--images 16] [--steps 12] [--out BENCHMARKS.md]
 
 1. Online images/s: `OnlineStream` (the trainer's `--online SCENE.yaml` data) through
    make_loader with 1 and 2 DataLoader workers, each owning a renderer, for Mitsuba and
    Blender; the tiny PPN's input resize included, like the trainer's. Counted after
    every worker has delivered its first batch (start-up is reported apart).
 2. What the tiny PPN's training step consumes on this machine (samples/s, forward,
-   loss, backward, Adam; bench/train.py's measurement), against the same step fed by
+   loss, backward, Adam; bench/trainer_speed.py's measurement), against the same step fed by
    a shard dataset.
-3. A real online training loop (bench/train.py's `loader_wait`: the tiny PPN trained
+3. A real online training loop (bench/trainer_speed.py's `loader_wait`: the tiny PPN trained
    on what the loader yields): the share of wall time spent waiting for data, with
    `--online-reuse` R = 0 and R = 3.
 
@@ -20,13 +20,11 @@ better choice.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def online_loader(scene: str, renderer: str, workers: int, batch: int, images: int, reuse: int = 0):
@@ -62,7 +60,7 @@ def online_rate(scene: str, renderer: str, workers: int, images: int) -> dict:
 
 def training_wait(scene: str, renderer: str, workers: int, steps: int, batch: int, reuse: int) -> dict:
     """Tiny-PPN training fed online: seconds waiting for data and in steps."""
-    from bench.train import loader_wait
+    from bench.trainer_speed import loader_wait
 
     images = (steps + 2) * batch // (reuse + 1) + workers * batch
     loader = online_loader(scene, renderer, workers, batch=batch, images=images, reuse=reuse)
@@ -76,11 +74,11 @@ def shard_consumption(scene: str, images: int, batch: int, steps: int) -> dict:
     """The tiny PPN's step on a shard dataset rendered from the same scene: samples/s consumed, wait share."""
     from dataclasses import replace
 
-    from bench.train import _ppn_timing, loader_wait, shard_loader
+    from bench.trainer_speed import loader_wait, ppn_timing, shard_loader
     from synthgen.dataset.pipeline import run_render
     from synthgen.scene.config import load_scene_config
 
-    _, step_s = _ppn_timing("tiny", batch, 3, "cpu")
+    _, step_s = ppn_timing("tiny", batch, 3, "cpu")
     base = load_scene_config(scene)
     config = replace(base, output=replace(base.output, images=images, shard_size=max(1, images // 4),
                                           splits=(("train", 1.0),)))  # fmt: skip
@@ -93,7 +91,7 @@ def shard_consumption(scene: str, images: int, batch: int, steps: int) -> dict:
 def main() -> None:
     import torch
 
-    from bench.report import machine_description, update_section
+    from bench.report import bench_command, machine_description, update_section
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default=str(REPO / "scenes" / "dice.yaml"))
@@ -123,7 +121,7 @@ def main() -> None:
         "",
         f"Machine: {machine_description()}, no GPU; torch "
         f"{torch.__version__}, 2 threads; {time.strftime('%Y-%m-%d')}; "
-        f"`{' '.join([Path(sys.executable).name, *sys.argv])}`; scene {Path(args.scene).name} (640x480, fast "
+        f"`{bench_command('bench.online')}`; scene {Path(args.scene).name} (640x480, fast "
         "preset), images resized to the tiny PPN's input.",
         "",
         "| renderer | DataLoader workers | fresh images/s | first image per worker, s |",

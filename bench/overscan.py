@@ -1,6 +1,6 @@
 """Overscan benchmark: what rendering the augmented image's preimage costs (issue 25).
 
-    .venv/bin/python bench/overscan.py [--images 8] [--repeats 2] [--scene scenes/dice.yaml]
+    .venv/bin/python -m bench.overscan [--images 8] [--repeats 2] [--scene scenes/dice.yaml]
         [--renderers blender mitsuba] [--out BENCHMARKS.md]
 
 The same drawn SceneSpecs (the scene's seed, shard 0) are rendered by one renderer per
@@ -27,13 +27,11 @@ frame render, with the meshes), the fastest of the passes likewise.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 CAMERAS = ("frame", "window", "fixed")
 
@@ -155,7 +153,7 @@ def main() -> None:
     text = table(
         rows,
         f"{heading}\n\nMachine: {machine_description()}; {time.strftime('%Y-%m-%d')}; "
-        f"`python bench/overscan.py --images {args.images} --repeats {args.repeats} --scene {Path(args.scene).name}`.",
+        f"`python -m bench.overscan --images {args.images} --repeats {args.repeats} --scene {Path(args.scene).name}`.",
     )
     print(text)
     if args.out:

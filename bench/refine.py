@@ -1,6 +1,6 @@
 """The refinement's costs: crop renders, MARN's forward and training step, waiting for renders, fps.
 
-    .venv/bin/python bench/refine.py --data DIR [--ppn PPN_RUN] [--marn MARN_RUN] [--config tiny]
+    .venv/bin/python -m bench.refine --data DIR [--ppn PPN_RUN] [--marn MARN_RUN] [--config tiny]
                                      [--steps 20] [--images 16] [--threads 2]
 
 Each figure beside the baseline of the same run, printed as markdown tables:
@@ -27,14 +27,11 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script, as bench/render.py
 
 from train.__main__ import _with_method_options
 from train.data.objects import load_object_set

@@ -2,7 +2,7 @@
 objects, the share of wall time outside the renderer's own render call, and a naive
 Blender baseline measured in the same run.
 
-    .venv/bin/python bench/render.py [--images 4] [--out BENCHMARKS.md]
+    .venv/bin/python -m bench.render [--images 4] [--out BENCHMARKS.md]
 
 Each backend runs in its own process (one renderer per process, as the pipeline's
 workers do). Per image the timed work is the whole sample: render, pose-exact warp,
@@ -15,12 +15,10 @@ second render, as hand-written scripts and BlenderProc's segmentation pass do.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 TOYS = ["giraffe_parent", "zebra_parent", "lion_parent", "elephant_parent", "tiger_parent", "rhino_parent"]
 
@@ -109,7 +107,7 @@ def measure_naive(counts: list[int], images: int) -> list[dict]:
 
 
 def main() -> None:
-    from bench.report import machine_description, update_section
+    from bench.report import bench_command, machine_description, update_section
     from synthgen.render.factory import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -127,7 +125,7 @@ def main() -> None:
         "## Rendering (bench/render.py)",
         "",
         f"Machine: {machine_description()}, no GPU; "
-        f"{time.strftime('%Y-%m-%d')}; `{' '.join([Path(sys.executable).name, *sys.argv])}`. 640x480, "
+        f"{time.strftime('%Y-%m-%d')}; `{bench_command('bench.render')}`. 640x480, "
         f"{args.images} timed images per row after one warm-up; per image: render, warp, annotate, "
         "composite, colour augmentation. The render call is `renderer.render()` as a whole (scene update, "
         "material jitter and pass read-back included); the render passes are the backend's own render "

@@ -4,11 +4,22 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
 from pathlib import Path
 
 from synthgen.core.files import write_text_atomic
 
-__all__ = ["machine_description", "update_section"]
+__all__ = ["bench_command", "machine_description", "update_section"]
+
+
+def bench_command(module: str) -> str:
+    """The command that ran this benchmark as a section records it, e.g. "python -m bench.render --images 6".
+
+    Args:
+        module: the benchmark's module name ("bench.render"); under `python -m`, sys.argv[0] is its
+            absolute file path, which says nothing to a reader on another machine.
+    """
+    return " ".join([Path(sys.executable).name, "-m", module, *sys.argv[1:]])
 
 
 def machine_description() -> str:

@@ -2,7 +2,7 @@
 same number of steps, one change at a time against the unchanged baseline; the rotation figures
 of each run written to BENCHMARKS.md.
 
-    .venv/bin/python bench/rotation_experiments.py --data DATA --root RUNS [--epochs 3]
+    .venv/bin/python -m bench.rotation_experiments --data DATA --root RUNS [--epochs 3]
         [--max-minutes M] [--parallel 2] [--threads 1] [--only base,rot6d,...] [--notes FILE]
 
 DATA is a dataset folder rendered by `synthgen render scenes/dice.yaml` (its train split trains,
@@ -19,14 +19,12 @@ import argparse
 import json
 import os
 import platform
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from bench.variants import checkpoint_steps, train_once
 
-from bench.variants import checkpoint_steps, train_once  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 # name -> (what changed, extra `python -m train ppn` flags); each differs from "base" in one thing.
 VARIANTS: dict[str, tuple[str, list[str]]] = {
@@ -107,7 +105,7 @@ def main() -> None:
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU; {args.parallel} runs at a time, "
         f"{args.threads} torch thread(s) each. Data: `{args.scene}` rendered ({Path(args.data).name}, "
-        f"exposure on), validation split. Command: `python bench/rotation_experiments.py --data DATA --root RUNS "
+        f"exposure on), validation split. Command: `python -m bench.rotation_experiments --data DATA --root RUNS "
         f"--epochs {args.epochs}{budget_flag} --parallel {args.parallel} --threads {args.threads}`. Every variant: "
         f"{budget}, batch {args.batch_size}, seed 0; each changes one thing against `base`. "
         "Rotation figures over the detected instances; 'mod 24' is the error modulo the die's computed "

@@ -1,8 +1,8 @@
 """Soak: memory over thousands of renders with one persistent renderer per backend.
 
-    .venv/bin/python bench/soak.py [--renderers blender mitsuba] [--images 2000] [--out BENCHMARKS.md]
-    .venv/bin/python bench/soak.py --vary counts classes [--images 2000]     (or --isolate: all variations)
-    .venv/bin/python bench/soak.py --sampler-only 3000
+    .venv/bin/python -m bench.soak [--renderers blender mitsuba] [--images 2000] [--out BENCHMARKS.md]
+    .venv/bin/python -m bench.soak --vary counts classes [--images 2000]     (or --isolate: all variations)
+    .venv/bin/python -m bench.soak --sampler-only 3000
 
 Each backend runs in its own process (one renderer per process, as the pipeline's
 workers do) and renders `--images` tiny images (64x48, 1 spp) alternating 1-5 dice and
@@ -25,12 +25,10 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 PICTURE = REPO / "bench" / "results" / "soak_memory.png"
 
 
@@ -163,7 +161,7 @@ def sampler_soak(samples: int, every: int = 250) -> list[dict]:
 
 
 def _sampler_section(samples: int, out: str) -> None:
-    from bench.report import update_section
+    from bench.report import bench_command, update_section
 
     details = sampler_soak(samples)
     heading = "## Soak: the scene sampler alone (bench/soak.py --sampler-only)"
@@ -171,7 +169,7 @@ def _sampler_section(samples: int, out: str) -> None:
     lines = [
         heading,
         "",
-        f"`{' '.join([Path(sys.executable).name, *sys.argv])}`, {time.strftime('%Y-%m-%d')}: the dice sampler of "
+        f"`{bench_command('bench.soak')}`, {time.strftime('%Y-%m-%d')}: the dice sampler of "
         f"the soak draws {samples} scenes (poses, collision tests, min_in_view silhouettes), no renderer. glibc's "
         f"heap in use, MB: {details[0]['in_use_mb']:.3f} after {details[0]['images']} scenes, "
         f"{details[-1]['in_use_mb']:.3f} after {details[-1]['images']}; RSS {details[0]['rss_mb']:.1f} -> "
@@ -231,7 +229,7 @@ def _picture(results: list[dict], path: Path, size: tuple[int, int] = (900, 400)
 
 
 def main() -> None:
-    from bench.report import update_section
+    from bench.report import bench_command, update_section
     from synthgen.render.factory import run_in_fresh_process
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -273,7 +271,7 @@ def main() -> None:
     lines = [
         heading,
         "",
-        f"`{' '.join([Path(sys.executable).name, *sys.argv])}`, {time.strftime('%Y-%m-%d')}: {what}. RSS in MB; "
+        f"`{bench_command('bench.soak')}`, {time.strftime('%Y-%m-%d')}: {what}. RSS in MB; "
         "the heap columns are glibc's (synthgen.core.memory.heap_usage), 'outside the heap' is the rest of the "
         f"RSS; the second half is images {args.images // 2}-{args.images}.",
         "",

@@ -1,6 +1,6 @@
 """Training step time: the real loop against a bare step of the same network, threads, waiting, layout.
 
-    .venv/bin/python bench/train_step.py [--data DATASET_DIR] [--size cpu|tiny] [--steps 16] [--batch 8]
+    .venv/bin/python -m bench.train_step [--data DATASET_DIR] [--size cpu|tiny] [--steps 16] [--batch 8]
         [--out BENCHMARKS.md]
 
 Each variant runs in a fresh process (OMP_WAIT_POLICY is read when torch loads) on the PPN of
@@ -32,7 +32,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 # (threads, OMP_WAIT_POLICY, channels_last)
 VARIANTS = (
@@ -143,8 +142,8 @@ def _render(folder: Path) -> Path:
 
 def _run_variant(data: str, args: argparse.Namespace, threads: int, policy: str, cl: bool, shapes: bool) -> dict:
     env = {**os.environ, "OMP_WAIT_POLICY": policy, "PYTHONPATH": str(REPO)}
-    command = [sys.executable, __file__, "--child", "--data", data, "--steps", str(args.steps), "--batch",
-               str(args.batch), "--threads", str(threads), "--size", args.size]  # fmt: skip
+    command = [sys.executable, "-m", "bench.train_step", "--child", "--data", data, "--steps", str(args.steps),
+               "--batch", str(args.batch), "--threads", str(threads), "--size", args.size]  # fmt: skip
     command += (["--channels-last"] if cl else []) + (["--shapes"] if shapes else [])
     done = subprocess.run(command, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
@@ -194,7 +193,7 @@ def _report(rows: list, args: argparse.Namespace, machine: str | None = None) ->
 
     lines = [HEADINGS[args.size], ""]
     if machine is not None:
-        cmd = "python bench/train_step.py" + (f" --data {args.data}" if args.data else "") + f" --size {args.size}"
+        cmd = "python -m bench.train_step" + (f" --data {args.data}" if args.data else "") + f" --size {args.size}"
         cmd += f" --steps {args.steps}"
         lines += [f"Machine: {machine}, no GPU; torch {torch.__version__}; {time.strftime('%Y-%m-%d')}; `{cmd} "
                   f"--batch {args.batch}`; Python {platform.python_version()}. PPN --size {args.size}, 320x320 "

@@ -454,13 +454,8 @@ def test_missing_texture_is_named_in_the_error(renderer, registry, tmp_path):
 
 @pytest.mark.slow
 def test_naive_baseline_agrees_and_the_renderer_recovers_after_its_reset(renderer, registry):
-    import sys
+    from bench.naive_blender import naive_render
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    try:
-        from bench.naive_blender import naive_render
-    finally:
-        sys.path.pop(0)
     spec = _spec(_three_objects(registry)[:2])
     rgb, ids, depth, seconds = naive_render(spec)  # resets Blender to factory settings
     assert seconds > 0 and rgb.shape == (H, W, 3)

@@ -1,6 +1,6 @@
 """Trainer speed: PPN forward / forward+backward per image, loader vs training step, ADD-S vs brute force.
 
-    .venv/bin/python bench/train.py --data DATASET_DIR [--device cpu|cuda] [--out BENCHMARKS.md]
+    .venv/bin/python -m bench.trainer_speed --data DATASET_DIR [--device cpu|cuda] [--out BENCHMARKS.md]
 
 1. PPN tiny and full: seconds per image of a forward pass (eval, no grad) and of a training
    step (forward, PPN loss, backward, Adam), after one warm-up batch.
@@ -16,15 +16,13 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
-def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, float]:
+def ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, float]:
     import torch
 
     from train.ppn.decode import decode_poses
@@ -180,7 +178,7 @@ def main() -> None:
 
     rows = []
     for name, batch in (("tiny", 16), ("full", 4)):
-        fwd, step = _ppn_timing(name, batch, args.iters, args.device)
+        fwd, step = ppn_timing(name, batch, args.iters, args.device)
         rows.append((name, batch, fwd, step))
         print(f"PPN {name}: forward {fwd * 1e3:.1f} ms/img, train step {step * 1e3:.1f} ms/img (batch {batch})")
     tiny_step = rows[0][3]
@@ -200,10 +198,11 @@ def main() -> None:
 
     device = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else f"CPU ({os.cpu_count()} cores)"
     lines = [
-        "## Trainer (bench/train.py)",
+        "## Trainer (bench/trainer_speed.py)",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores, device {device}; torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads; {time.strftime('%Y-%m-%d')}; `python bench/train.py --data {args.data}`.",
+        f"{torch.get_num_threads()} threads; {time.strftime('%Y-%m-%d')}; "
+        f"`python -m bench.trainer_speed --data {args.data}`.",
         "",
         "| PPN | input | batch | forward ms / image | train step ms / image (fwd + loss + bwd + Adam) |",
         "| --- | --- | ---: | ---: | ---: |",
@@ -238,7 +237,7 @@ def main() -> None:
         "neighbours).",
         "",
     ]
-    update_section(args.out, "## Trainer (bench/train.py)", "\n".join(lines))
+    update_section(args.out, "## Trainer (bench/trainer_speed.py)", "\n".join(lines))
     print(f"wrote the section to {args.out}")
 
 
