@@ -58,12 +58,11 @@ def marn_run(dataset, tmp_path_factory) -> Path:
 
 @pytest.fixture
 def oracle_ppn_run(dataset, ppn_run, monkeypatch) -> Path:
-    """ppn_run, whose network eval (train.evaluation.evaluate, train.run.refine_eval) loads as the perfect predictor."""
+    """ppn_run, whose network eval (train.run.evaluate_run, train.run.refine_eval) loads as the perfect predictor."""
     from ppn_oracle import oracle_ppn
 
     from train.data.streams import make_loader
-    from train.evaluation import evaluate
-    from train.run import refine_eval
+    from train.run import evaluate_run, refine_eval
 
     real_load_run = refine_eval.load_run
 
@@ -77,7 +76,7 @@ def oracle_ppn_run(dataset, ppn_run, monkeypatch) -> Path:
         method, _, _ = oracle_ppn(batches, dataset / "models", 200)  # eval's loader gives the same batches
         return dataclasses.replace(loaded, method=method)
 
-    monkeypatch.setattr(evaluate, "load_run", load_run)
+    monkeypatch.setattr(evaluate_run, "load_run", load_run)
     monkeypatch.setattr(refine_eval, "load_run", load_run)
     return ppn_run
 
