@@ -1,4 +1,5 @@
-"""Core: geometry, rasterisation, silhouettes, colour and file primitives every stage uses.
+"""Core: geometry, rasterisation, silhouettes, colour, file primitives, the folder lock and
+process lifecycle helpers every stage uses.
 
 Nothing here imports another synthgen package.
 """

@@ -690,3 +690,48 @@ def load_scene_config(path: str | Path, check_classes: bool = True) -> SceneConf
 
         known = load_registry().names()
     return parse_scene_config(data, str(path), known)
+
+
+# ----------------------------------------------------------------------------- what a manifest records
+
+__all__ += ["config_hash", "recorded_config", "software_versions"]
+
+# Fields added after datasets were first recorded, each with the value that renders what
+# the code did before it existed: at that value the field is left out of the record, so
+# the manifests written before it still match their config_hash and rebuild the same.
+_LATER_FIELDS = {("pose", "z_far"): "per_class"}
+
+
+def recorded_config(config: SceneConfig) -> dict:
+    """The resolved config as a manifest records it ("config"), and as config_hash hashes it."""
+    import dataclasses
+
+    data = dataclasses.asdict(config)
+    for (section, name), legacy in _LATER_FIELDS.items():
+        if data[section].get(name) == legacy:
+            del data[section][name]
+    return data
+
+
+def config_hash(config: SceneConfig) -> str:
+    """sha256 of the resolved config: what decides every pixel and annotation."""
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(recorded_config(config), sort_keys=True).encode()).hexdigest()
+
+
+def software_versions(renderer: str) -> dict[str, str]:
+    """The versions a manifest records: synthgen, bpy, mitsuba, numpy and the renderer used."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import synthgen
+
+    out = {"synthgen": synthgen.__version__}
+    for package in ("bpy", "mitsuba", "numpy"):
+        try:
+            out[package] = version(package)
+        except PackageNotFoundError:
+            out[package] = "not installed"
+    out["renderer"] = renderer
+    return out
