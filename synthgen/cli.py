@@ -89,9 +89,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from synthgen.scene.poses import check_scene_feasible
 
     if config.render.renderer == "mitsuba" and not args.ray:
-        from synthgen.render.mitsuba import start_variant_probes
+        from synthgen.render.mitsuba_variants import start_variant_probes
 
-        start_variant_probes()  # they run while the checks below do; the workers inherit the verdicts
+        start_variant_probes()  # a head start: they run while the checks below do (run_render takes them up)
     check_scene_feasible(config)  # an infeasible pose section or count fails here (exit 2), before any render
     # A background folder with no usable photo fails here too; skipped photos are counted once.
     if line := BackgroundLibrary.from_config(config.background).skip_summary():

@@ -18,7 +18,7 @@ import pytest
 import trimesh
 
 from synthgen.assets.measure import CollisionMeshError, collision_proxy, mesh_diameter
-from synthgen.dataset.pipeline import NON_RETRYABLE
+from synthgen.dataset.shard_task import NON_RETRYABLE
 from synthgen.scene.config import CameraConfig, PoseConfig
 from synthgen.scene.poses import (
     ObjectGeometry,

@@ -210,8 +210,8 @@ def test_the_exposure_draw_shifts_no_other_draw(smoke_config, registry):
 
 
 def test_a_manifest_from_before_the_exposure_model_rebuilds_with_exposure_off(smoke_config):
-    from synthgen.dataset.pipeline import config_hash, recorded_config
     from synthgen.inspect.qa import _rebuilt_hash, config_from_manifest
+    from synthgen.scene.config import config_hash, recorded_config
 
     recorded = json.loads(json.dumps(recorded_config(smoke_config)))  # as a manifest records it
     assert config_hash(config_from_manifest(recorded)) == config_hash(smoke_config)

@@ -1,7 +1,7 @@
 """Faults a render run must survive (issue 14, "Faults"): killed outright, a full disk, dying renderers.
 
-Each fault lands at an exact point through the SYNTHGEN_FAULT test hook of
-synthgen.dataset.pipeline (ACTION:POINT:WHEN, see its module docstring), or a file size
+Each fault lands at an exact point of a shard through the ShardHooks that run_render hands
+its renderer processes (tests/fault_hooks.py: ACTION:POINT:WHEN, see its docstring), or a file size
 limit (RLIMIT_FSIZE: write() then fails with EFBIG, as it fails with ENOSPC on a full
 disk). After each, the same command resumes: every sample exactly once, the manifest
 books every shard with its checksum, and `synthgen check` passes.
@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from fault_hooks import FaultAt
 from sample_factory import tiny_scene_yaml
 from test_pipeline import keys_in_shards
 
@@ -28,6 +29,8 @@ from synthgen.qa import check_dataset
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
+TESTS = REPO / "tests"
+FAULT_MAIN = "import sys, fault_hooks; sys.exit(fault_hooks.main(sys.argv[1:]))"
 TINY = tiny_scene_yaml("tiny_faults", seed=7, images=6)
 SHARDS = ["shard-000000.tar", "shard-000001.tar", "shard-000002.tar"]
 
@@ -51,16 +54,19 @@ def models(tmp_path_factory) -> Path:
 
 
 def render(scene: Path, out: Path, workers: int = 1, fault: str = "", max_file_bytes: int | None = None):
-    """`synthgen render` in a process of its own; returns the CompletedProcess (returncode -9: SIGKILLed)."""
+    """`synthgen render` in a process of its own, with `fault` (ACTION:POINT:WHEN) injected if given;
+    returns the CompletedProcess (returncode -9: SIGKILLed)."""
 
     def limit_file_size() -> None:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # write() fails with EFBIG instead of killing the process
         resource.setrlimit(resource.RLIMIT_FSIZE, (max_file_bytes, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 
-    env = {k: v for k, v in os.environ.items() if k != "SYNTHGEN_FAULT"}
-    if fault:
-        env["SYNTHGEN_FAULT"] = fault
-    cmd = [sys.executable, "-m", "synthgen.cli", "render", str(scene), "--out", str(out), "--workers", str(workers)]
+    env = dict(os.environ)
+    if fault:  # run_render with the fault's hooks, as `synthgen render` runs it (tests/fault_hooks.py)
+        env["PYTHONPATH"] = os.pathsep.join([str(TESTS), *filter(None, [env.get("PYTHONPATH")])])
+        cmd = [sys.executable, "-c", FAULT_MAIN, str(scene), str(out), str(workers), fault]
+    else:
+        cmd = [sys.executable, "-m", "synthgen.cli", "render", str(scene), "--out", str(out), "--workers", str(workers)]
     return subprocess.run(
         cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300, start_new_session=True,
         preexec_fn=limit_file_size if max_file_bytes else None,
@@ -188,8 +194,7 @@ def test_a_shard_whose_renderer_dies_three_times_is_named_and_the_other_shards_c
     assert not temporary_files(out) and not (out / "shard-000001.tar").exists()
 
 
-def test_a_malformed_fault_hook_is_refused_naming_the_variable(scene, tmp_path):
-    result = render(scene, tmp_path / "data", fault="kill:somewhere:2")
-    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
-    assert "SYNTHGEN_FAULT='kill:somewhere:2': expected ACTION:POINT:WHEN" in result.stderr
-    assert not (tmp_path / "data").exists()
+def test_a_malformed_fault_is_refused_naming_the_expected_form():
+    with pytest.raises(ValueError, match=r"fault kill:somewhere .*expected ACTION:POINT:WHEN"):
+        FaultAt.parse("kill:somewhere:2")
+    assert FaultAt.parse("die:render:s1") == FaultAt("die", "render", shard=1)

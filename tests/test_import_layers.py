@@ -159,8 +159,8 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
 
 def test_the_graph_sees_lazy_and_relative_imports():
     graph = import_graph()
-    # pipeline imports the renderer factory inside a function: it must still be an edge.
-    assert "synthgen.render.factory" in graph["synthgen.dataset.pipeline"]
+    # the sample maker imports the renderer factory inside a function: it must still be an edge.
+    assert "synthgen.render.factory" in graph["synthgen.dataset.sample_maker"]
     assert "synthgen.dataset.manifest" in graph["train.data"]
 
 

@@ -26,7 +26,8 @@ from synthgen.dataset.online import (
     online_seed_path,
     prepare_cache,
 )
-from synthgen.dataset.pipeline import run_render, sample_key
+from synthgen.dataset.pipeline import run_render
+from synthgen.dataset.sample_maker import sample_key
 from synthgen.dataset.shards import iter_shard
 from synthgen.qa import check_dataset
 from train.__main__ import main

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from synthgen.dataset.pipeline import _Lock, plan_shards, run_render
+from synthgen.core.folder_lock import FolderLock
+from synthgen.dataset.pipeline import plan_shards, run_render
 from synthgen.scene.config import load_scene_config
 
 pytestmark = pytest.mark.slow
@@ -75,38 +76,41 @@ def members_by_key(folder: Path) -> dict[str, dict[str, bytes]]:
     return out
 
 
-def _worker_state() -> tuple[str | None, str, bool]:
-    """In a renderer process: the verdicts it holds, its renderer's variant, whether it has a sampler."""
-    from synthgen.dataset import pipeline
-    from synthgen.render.mitsuba import PROBED_ENV
+def _worker_state() -> tuple[str, bool, list[str]]:
+    """In a renderer process: its renderer's variant, whether it has a sampler, the variants it probed itself."""
+    from synthgen.dataset import shard_task
+    from synthgen.render import mitsuba_variants
 
-    return os.environ.get(PROBED_ENV), pipeline._WORKER["renderer"].variant, "sampler" in pipeline._WORKER
+    maker = shard_task._worker.maker
+    return maker.renderer.variant, maker.sampler is not None, sorted(mitsuba_variants._probes)
 
 
 def test_a_mitsuba_pool_starts_before_the_probes_settle_and_takes_their_verdicts(monkeypatch):
     """The renderer processes start while the driver's variant probes still run; each waits
-    for the verdicts (_send_verdicts) and builds its renderer with them, probing nothing itself."""
-    import synthgen.render.mitsuba as backend
-    from synthgen.dataset.pipeline import _send_verdicts, _start_pool
+    for the verdicts (send_verdicts) and builds its renderer with them, probing nothing itself."""
+    import synthgen.render.mitsuba_variants as variants
+    from synthgen.dataset.render_pool import send_verdicts, start_pool
+    from synthgen.dataset.shard_task import RenderJob
 
-    monkeypatch.setattr(backend, "_probe_results", {})
-    monkeypatch.delenv(backend.PROBED_ENV, raising=False)
-    backend.start_variant_probes()
-    if backend.probes_settled():
+    monkeypatch.setattr(variants, "_probes", {})
+    variants.start_variant_probes()
+    if variants.probes_settled():
         pytest.skip("this Mitsuba build has no JIT variant to probe")
-    pool, verdicts = _start_pool(smoke_config(), 1)
+    job = RenderJob(smoke_config(), Path("unused"))
+    pool, waiting = start_pool(job, 1)
     try:
-        assert verdicts is not None  # unsettled probes: the workers wait on the queue
-        waiting = pool.submit(_worker_state)
-        # A mark the worker cannot have inherited (it started before): it must come through the queue.
-        monkeypatch.setenv(backend.PROBED_ENV, "marker_variant=0")
-        _send_verdicts(verdicts, 1)
-        held, variant, has_sampler = waiting.result(timeout=240)
+        assert waiting is not None  # unsettled probes: the workers wait on the queue
+        state = pool.submit(_worker_state)
+        # Verdicts the worker cannot have found itself (every JIT variant fails), sent after it started:
+        # its renderer must be scalar, and it must have probed nothing.
+        failed = tuple(variants.VariantVerdict(v, False, "marked") for v in variants.AUTO_VARIANTS[:2])
+        send_verdicts(waiting, variants.VariantVerdicts(failed), 1)
+        variant, has_sampler, probed = state.result(timeout=240)
     finally:
         pool.shutdown()
-    assert held == os.environ[backend.PROBED_ENV] and "marker_variant=0" in held  # the driver's, sent after the start
-    assert variant == backend.choose_variant() and has_sampler
-    settled_pool, none = _start_pool(smoke_config(), 1)  # verdicts settled: inherited, no queue
+    assert variant == "scalar_rgb" and has_sampler and probed == []
+    variants.settle_variant_probes()
+    settled_pool, none = start_pool(job, 1)  # verdicts settled: given to the workers, no queue
     settled_pool.shutdown()
     assert none is None
 
@@ -165,7 +169,7 @@ def test_killed_render_resumes_without_duplicate_samples(tmp_path):
 
 
 def test_a_second_run_into_the_same_folder_is_refused(tmp_path):
-    with _Lock(tmp_path):
+    with FolderLock(tmp_path):
         result = subprocess.run(
             [sys.executable, "-m", "synthgen.cli", "render", str(SMOKE), "--out", str(tmp_path), "--images", "2"],
             capture_output=True, text=True, timeout=120,

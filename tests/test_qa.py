@@ -13,11 +13,11 @@ import pytest
 
 from synthgen.core.geometry import rotation_about_optical_axis
 from synthgen.dataset import bop_io
-from synthgen.dataset.pipeline import config_hash, run_render
+from synthgen.dataset.pipeline import run_render
 from synthgen.dataset.shards import ShardWriter, iter_shard
 from synthgen.inspect.qa import CHECKS, check_translation_bounds, config_from_manifest
 from synthgen.qa import check_dataset  # the public name
-from synthgen.scene.config import load_scene_config
+from synthgen.scene.config import config_hash, load_scene_config
 from synthgen.scene.poses import TranslationBounds
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"

@@ -6,9 +6,9 @@ test writes the rendered mask, the reference and their difference under tmp_path
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,14 +22,8 @@ from synthgen.core.raster import zbuffer
 from synthgen.core.silhouette import silhouette
 from synthgen.render.base import RenderError
 from synthgen.render.factory import make_renderer
-from synthgen.render.mitsuba import (
-    VARIANT_ENV,
-    MitsubaRenderer,
-    _palette,
-    _sphere_may_be_seen,
-    camera_geometry,
-    choose_variant,
-)
+from synthgen.render.mitsuba import MitsubaRenderer, _palette, _sphere_may_be_seen, camera_geometry
+from synthgen.render.mitsuba_variants import VARIANT_ENV, VariantVerdicts, choose_variant
 from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderSettings, SceneSpec
 
 W, H = 160, 120
@@ -176,8 +170,8 @@ def test_variant_from_environment_overrides_the_automatic_choice(monkeypatch):
         choose_variant()
 
 
-def test_probes_of_all_candidates_start_at_once_and_children_inherit_the_verdicts(monkeypatch):
-    import synthgen.render.mitsuba as backend
+def test_probes_of_all_candidates_start_at_once_and_a_child_given_the_verdicts_does_not_probe(monkeypatch):
+    import synthgen.render.mitsuba_variants as variants
 
     started, waited = [], []
 
@@ -191,26 +185,30 @@ def test_probes_of_all_candidates_start_at_once_and_children_inherit_the_verdict
             waited.append((self.variant, list(started)))
             return ("variant-ok" if self.returncode == 0 else "", "" if self.returncode == 0 else "no GPU")
 
-    monkeypatch.setattr(backend, "_probe_results", {})
-    monkeypatch.setenv(backend.PROBED_ENV, "")  # restored afterwards: the verdicts below are fakes
+    monkeypatch.setattr(variants, "_probes", {})  # restored afterwards: the verdicts below are fakes
     monkeypatch.delenv(VARIANT_ENV, raising=False)
-    monkeypatch.setattr(backend.subprocess, "Popen", FakeProbe)
+    monkeypatch.setattr(variants.subprocess, "Popen", FakeProbe)
     monkeypatch.setattr("mitsuba.variants", lambda: ["scalar_rgb", "llvm_ad_rgb", "cuda_ad_rgb"])
     assert choose_variant() == "llvm_ad_rgb"
     # Both probes were running before the first verdict was waited for.
     assert waited[0] == ("cuda_ad_rgb", ["cuda_ad_rgb", "llvm_ad_rgb"])
-    assert backend.settle_variant_probes() == {"cuda_ad_rgb": False, "llvm_ad_rgb": True}
-    assert os.environ[backend.PROBED_ENV] == "cuda_ad_rgb=0,llvm_ad_rgb=1"
+    verdicts = variants.settle_variant_probes()
+    assert {v.variant: v.works for v in verdicts.verdicts} == {"cuda_ad_rgb": False, "llvm_ad_rgb": True}
+    assert "no GPU" in verdicts.of("cuda_ad_rgb").why
 
-    # A child process (same environment, nothing probed yet) takes the verdicts without probing.
-    monkeypatch.setattr(backend, "_probe_results", {})
+    # A child process (nothing probed yet) given the verdicts chooses by them without probing.
+    monkeypatch.setattr(variants, "_probes", {})
 
     class NoProbe:
         def __init__(self, *args, **kwargs):
             pytest.fail("probed again")
 
-    monkeypatch.setattr(backend.subprocess, "Popen", NoProbe)
-    assert choose_variant() == "llvm_ad_rgb"
+    monkeypatch.setattr(variants.subprocess, "Popen", NoProbe)
+    assert choose_variant(known=verdicts) == "llvm_ad_rgb"
+    no_llvm = VariantVerdicts((verdicts.of("cuda_ad_rgb"), replace(verdicts.of("llvm_ad_rgb"), works=False)))
+    assert choose_variant(known=no_llvm) == "scalar_rgb"
+    with pytest.raises(RenderError, match=r"llvm_ad_rgb.*does not work here: a reason"):
+        choose_variant("llvm_ad_rgb", VariantVerdicts((variants.VariantVerdict("llvm_ad_rgb", False, "a reason"),)))
 
 
 # ------------------------------------------------------------------- rendering

@@ -15,9 +15,8 @@ import json
 import numpy as np
 import pytest
 
-from synthgen.dataset.pipeline import config_hash, recorded_config
 from synthgen.inspect.qa import CheckReport, _Classes, config_from_manifest
-from synthgen.scene.config import ConfigError, parse_scene_config
+from synthgen.scene.config import ConfigError, config_hash, parse_scene_config, recorded_config
 from synthgen.scene.poses import ScenePoseSampler
 
 CLASSES = ["die", "tiger_parent"]  # 28 mm against 168 mm: far depths six times apart

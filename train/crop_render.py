@@ -376,7 +376,7 @@ class CropRenderPool:
     """
 
     def __init__(self, workers: int = 2, variant: str | None = None, spp: int = DEFAULT_SPP):
-        from synthgen.render.mitsuba import choose_variant
+        from synthgen.render.mitsuba_variants import choose_variant
 
         if int(workers) < 1:
             raise ValueError(f"workers must be >= 1 process, got {workers}")

@@ -58,17 +58,18 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from synthgen.core.processes import exit_with_parent
 from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.online import (
     ONLINE_FIRST_SHARD,
     OnlineCache,
-    OnlineRenderer,
     SceneConfig,
+    VariantVerdicts,
     load_online_config,
     online_seed_path,
     prepare_cache,
 )
-from synthgen.dataset.pipeline import exit_with_parent
+from synthgen.dataset.sample_maker import SampleMaker
 from synthgen.dataset.shards import ON_ERROR, SampleError, SkippedSamples, decode_sample, iter_shard
 from train.transforms import InputResize, OnlineAugment
 
@@ -452,6 +453,8 @@ class OnlineStream(_SampleStream):
             (synthgen.dataset.online.OnlineCache; `synthgen check` passes on it).
         seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook: as
             ShardStream's.
+        renderer_verdicts: Mitsuba's variant verdicts (synthgen.dataset.online.settle_renderer_probes),
+            so each worker's renderer starts without probing; None: each probes for itself.
 
     Raises:
         ValueError: a bad argument, a scene file that does not load, or a cache folder that
@@ -475,9 +478,11 @@ class OnlineStream(_SampleStream):
         world_size: int | None = None,
         transform: Transform | None = None,
         sample_hook: SampleHook | None = None,
+        renderer_verdicts: VariantVerdicts | None = None,
     ):
         super().__init__(seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook)
         self.config = load_online_config(scene, renderer)
+        self.renderer_verdicts = renderer_verdicts
         self.epoch_images = self.config.output.images if epoch_images is None else int(epoch_images)
         if self.epoch_images < 1:
             raise ValueError(f"epoch_images must be >= 1, got {epoch_images}")
@@ -495,7 +500,7 @@ class OnlineStream(_SampleStream):
         # like the epoch so that persistent workers see it.
         self._skip = multiprocessing.RawArray("q", 4)
         self._skip[0] = -1
-        self._maker: OnlineRenderer | None = None
+        self._maker: SampleMaker | None = None
         self._cache_writer: OnlineCache | None = None
         self._owner = -1
 
@@ -527,10 +532,10 @@ class OnlineStream(_SampleStream):
         yielded = (batches - worker_id + num_workers - 1) // num_workers * batch_size
         return -(-yielded // (self.reuse + 1))
 
-    def _worker_maker(self) -> OnlineRenderer:
+    def _worker_maker(self) -> SampleMaker:
         """This process's renderer (and cache writer), built on first use; a forked copy builds its own."""
         if self._maker is None or self._owner != os.getpid():
-            self._maker = OnlineRenderer(self.config)
+            self._maker = SampleMaker(self.config, self.renderer_verdicts)
             self._cache_writer = None
             if self.cache is not None:
                 self._cache_writer = OnlineCache(self.cache, self.config, self.first_shard)
@@ -559,7 +564,8 @@ class OnlineStream(_SampleStream):
         buffer: list[dict[str, Any]] = []
         for n in range(start, self.epoch_images, total):
             shard, index = online_seed_path(self.first_shard, epoch, n, self.epoch_images, size)
-            key, members = maker.members(shard, index)
+            made = maker.render_sample(shard, index)
+            key, members = made.key, made.members
             if self._cache_writer is not None:
                 self._cache_writer.add(key, members)
             fields = {name[len(key) + 1 :]: data for name, data in members.items()}
@@ -577,7 +583,7 @@ class OnlineStream(_SampleStream):
                 yield self._tensors(dict(again), f"online:{again['key']} (reused)", reuse_rng)
 
 
-def _close_online(maker: OnlineRenderer, cache: OnlineCache | None) -> None:
+def _close_online(maker: SampleMaker, cache: OnlineCache | None) -> None:
     if cache is not None:
         cache.close()
     maker.close()
@@ -631,7 +637,7 @@ def make_loader(
     Workers are persistent when num_workers > 0 (call `loader.dataset.set_epoch(e)` before each
     `iter(loader)`; an OnlineStream's are spawned processes); each prefetches `prefetch_factor`
     batches, and dies with the process that made the loader, also one killed outright
-    (synthgen.dataset.pipeline.exit_with_parent). pin_memory defaults to whether CUDA is available.
+    (synthgen.core.processes.exit_with_parent). pin_memory defaults to whether CUDA is available.
 
     Args:
         source, kw: as ShardStream (split, shuffle_shards, shuffle_buffer, seed, max_objects, ...); an
@@ -657,7 +663,7 @@ def make_loader(
         if num_workers > 0:
             from synthgen.dataset.online import settle_renderer_probes
 
-            settle_renderer_probes(source.renderer)  # the spawned workers inherit the verdicts
+            kw["renderer_verdicts"] = settle_renderer_probes(source.renderer)  # for the spawned workers' renderers
         dataset: ShardStream | OnlineStream = OnlineStream(**source.stream_kwargs(), **kw)
     else:
         dataset = ShardStream(source, **kw)

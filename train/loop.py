@@ -51,7 +51,7 @@ import torch
 from tqdm import tqdm
 
 from synthgen.core.files import atomic_open
-from synthgen.dataset.pipeline import sigterm_as_interrupt  # the one SIGTERM rule of render and train
+from synthgen.core.processes import sigterm_as_interrupt  # the one SIGTERM rule of render and train
 from train.data import OnlineSource, ShardStream, make_loader
 from train.distributed import Session, Trace, batches_on_every_rank, session, swapped_model
 from train.evaluate import evaluate_model
@@ -170,7 +170,7 @@ def online_record(online: OnlineSource, config: Any) -> dict[str, Any]:
 
     `config` is the source's scene config (synthgen.dataset.online.load_online_config).
     """
-    from synthgen.dataset.pipeline import config_hash
+    from synthgen.dataset.online import config_hash
 
     return {
         "scene": str(Path(online.scene).resolve()),

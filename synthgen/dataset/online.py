@@ -1,13 +1,14 @@
 """Online generation: samples drawn, rendered and encoded on demand, on the shard writer's own path.
 
 The trainer's `--online SCENE.yaml` (train.data.OnlineStream) reads no dataset: each DataLoader
-worker owns one `OnlineRenderer` (a SceneSampler and one renderer, built in the worker, kept for
-every later epoch) and makes sample `index` of virtual shard `shard` with
-synthgen.dataset.pipeline.render_sample, the function every `synthgen render` shard task calls.
-So an online sample is what a render of the same scene, seed and key writes (annotations, masks,
-camera and depth byte for byte; the render itself repeats to float rounding only, so the image may
-differ by a level and the metered exposure in the last digits), and decodes
-(synthgen.dataset.shards.decode_sample) to what the shard reader yields.
+worker owns one synthgen.dataset.sample_maker.SampleMaker (a SceneSampler and one renderer, built
+in the worker, kept for every later epoch) and makes sample `index` of virtual shard `shard` with
+it, as every `synthgen render` shard task does. So an online sample is what a render of the same
+scene, seed and key writes (annotations, masks, camera and depth byte for byte; the render itself
+repeats to float rounding only, so the image may differ by a level and the metered exposure in
+the last digits), and decodes (synthgen.dataset.shards.decode_sample) to what the shard reader
+yields. The workers' renderers take Mitsuba's variant verdicts from the trainer
+(`settle_renderer_probes`, before they are spawned) instead of probing again.
 
 Keys (docs/architecture.md, "Online generation"): an epoch of E images is cut into
 S = ceil(E / shard_size) virtual shards; image n of epoch e is sample j = n % shard_size of
@@ -18,10 +19,10 @@ and no two epochs share a key.
 
 `--cache DIR` (`OnlineCache`): every worker also appends what it rendered to DIR as complete
 shards of shard_size samples, numbered in the order they are finished (not by virtual shard).
-A shard is written under a temporary name; then, under an exclusive lock on DIR/.synthgen.lock,
-it takes the next number n, is renamed to shard-{n:06d}.tar, and dataset.json is rewritten: the
-scene's config with output.images = (n + 1) * shard_size and no splits (so it plans exactly the
-shards listed and `synthgen check DIR` passes), state "complete", and "online" recording the
+A shard is written under a temporary name; then, under the folder's lock (synthgen.core.folder_lock,
+waited for), it takes the next number n, is renamed to shard-{n:06d}.tar, and dataset.json is
+rewritten: the scene's config with output.images = (n + 1) * shard_size and no splits (so it plans
+exactly the shards listed and `synthgen check DIR` passes), state "complete", and "online" recording the
 first_shard, seed, scene file and renderer. A worker's partial shard is dropped when it stops
 (those samples were trained on but are not cached). A key already in the cache (e.g. rendered
 ahead of a checkpoint, then again after the resume) is not written twice.
@@ -30,20 +31,19 @@ ahead of a checkpoint, then again after the resume) is not written twice.
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import math
 import os
 import re
 import secrets
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from synthgen.core.files import TEMP_GLOB, fsync_dir
-from synthgen.core.memory import keep_freed_pages
+from synthgen.core.folder_lock import FolderLock
+from synthgen.core.processes import pid_alive
 from synthgen.dataset.manifest import (
     manifest_path,
     new_manifest,
@@ -53,14 +53,16 @@ from synthgen.dataset.manifest import (
     write_key_to_shard,
     write_manifest,
 )
-from synthgen.dataset.pipeline import config_hash, recorded_config, render_sample, software_versions
-from synthgen.scene.config import SceneConfig
+from synthgen.render.mitsuba_variants import VariantVerdicts
+from synthgen.scene.config import SceneConfig, config_hash, recorded_config, software_versions
 
+# SceneConfig, VariantVerdicts and config_hash are here for the trainer, which imports synthgen.dataset only.
 __all__ = [
     "ONLINE_FIRST_SHARD",
     "OnlineCache",
-    "OnlineRenderer",
     "SceneConfig",
+    "VariantVerdicts",
+    "config_hash",
     "load_online_config",
     "online_seed_path",
     "prepare_cache",
@@ -74,17 +76,19 @@ _PENDING_PREFIX = ".online-"  # a finished cache shard waiting for its number: .
 _PID_RE = re.compile(r"(?:\.tmp-|^\.online-)(\d+)-")
 
 
-def settle_renderer_probes(renderer: str) -> None:
+def settle_renderer_probes(renderer: str) -> VariantVerdicts | None:
     """Before online workers are spawned: probe Mitsuba's JIT variants once, in this process.
 
-    The verdicts go into $SYNTHGEN_MITSUBA_PROBED, which the spawned workers inherit, so
-    each worker's renderer starts without probing again. Nothing to do for Blender.
+    Returns:
+        The verdicts, for each worker's SampleMaker (synthgen.dataset.sample_maker), so that
+        its renderer starts without probing again; None for Blender (nothing to probe).
     """
-    if renderer == "mitsuba":
-        from synthgen.render.mitsuba import settle_variant_probes, start_variant_probes
+    if renderer != "mitsuba":
+        return None
+    from synthgen.render.mitsuba_variants import settle_variant_probes, start_variant_probes
 
-        start_variant_probes()
-        settle_variant_probes()
+    start_variant_probes()
+    return settle_variant_probes()
 
 
 def load_online_config(scene: str | Path | SceneConfig, renderer: str | None = "mitsuba") -> SceneConfig:
@@ -109,41 +113,6 @@ def online_seed_path(first_shard: int, epoch: int, n: int, epoch_images: int, sh
     """(virtual shard, index) of image n of `epoch` (module docstring): the seed path and key of the sample."""
     per_epoch = math.ceil(epoch_images / shard_size)
     return first_shard + epoch * per_epoch + n // shard_size, n % shard_size
-
-
-class OnlineRenderer:
-    """One process's sampler and renderer, making online samples as `synthgen render` makes them.
-
-    Build it in the process that renders (a DataLoader worker): Blender's Python holds one
-    renderer per process, and neither is picklable.
-    """
-
-    def __init__(self, config: SceneConfig):
-        from synthgen.render.factory import make_renderer
-        from synthgen.scene.sampler import SceneSampler
-
-        keep_freed_pages()  # a renderer process: its per-image arrays reuse their pages (core.memory)
-        self.config = config
-        self.sampler = SceneSampler(config)
-        self.renderer: Any = make_renderer(config.render.renderer)
-
-    def members(self, shard: int, index: int) -> tuple[str, dict[str, bytes]]:
-        """(key, the tar members {"KEY.EXT": bytes}) of sample `index` of `shard` (pipeline.render_sample)."""
-        key, members, _ = render_sample(self.sampler, self.renderer, self.config.output, shard, index)
-        return key, members
-
-    def close(self) -> None:
-        """Release the renderer and the sampler (idempotent); `members` cannot be called after it.
-
-        A DataLoader worker closes it on its way out, before the interpreter's exit handlers run:
-        torch keeps the worker's dataset (and so this object) referenced until the modules are torn
-        down, after those handlers, so whatever is still held then outlives its library's shutdown
-        (nanobind reports the sampler's cached manifold3d collision meshes as leaked, on stderr).
-        """
-        renderer, self.renderer = self.renderer, None
-        self.sampler = None
-        if renderer is not None:
-            renderer.close()
 
 
 def spec_instances(
@@ -194,28 +163,6 @@ def _cache_config(config: SceneConfig, shards: int) -> SceneConfig:
     return dataclasses.replace(config, output=output)
 
 
-@contextmanager
-def _cache_lock(folder: Path) -> Iterator[None]:
-    """An exclusive lock on FOLDER/.synthgen.lock, waited for (cache writers hold it for a rename and a
-    manifest write); `synthgen render` into the folder meanwhile is refused by the same lock."""
-    with open(folder / ".synthgen.lock", "a+") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process: alive
-        return True
-    return True
-
-
 def _check_cache_manifest(folder: Path, manifest: dict[str, Any], config: SceneConfig, first_shard: int) -> None:
     """Refuse a folder holding anything but an online cache of this scene, seed and first shard."""
     where = manifest_path(folder)
@@ -248,13 +195,13 @@ def prepare_cache(folder: str | Path, config: SceneConfig, first_shard: int) -> 
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    with _cache_lock(folder):
+    with FolderLock(folder, wait=True):
         if manifest_path(folder).exists():
             _check_cache_manifest(folder, read_manifest(folder), config, first_shard)
         stale = [*folder.glob(TEMP_GLOB), *folder.glob(f"{_PENDING_PREFIX}*.tar")]
         for path in stale:
             match = _PID_RE.search(path.name)
-            if match and not _alive(int(match.group(1))) and path.exists():
+            if match and not pid_alive(int(match.group(1))) and path.exists():
                 path.unlink()
         return write_models(folder, config)
 
@@ -275,7 +222,7 @@ class OnlineCache:
         self.shard_size = config.output.shard_size
         self._writer: Any = None
         self._keys: list[str] = []
-        with _cache_lock(self.folder):
+        with FolderLock(self.folder, wait=True):
             self.known = self._cached_keys()
 
     def _cached_keys(self) -> set[str]:
@@ -305,7 +252,7 @@ class OnlineCache:
         writer, keys, self._writer = self._writer, self._keys, None
         record = writer.close()
         pending = writer.final_path
-        with _cache_lock(self.folder):
+        with FolderLock(self.folder, wait=True):
             manifest = read_manifest(self.folder) if manifest_path(self.folder).exists() else None
             cached = self._cached_keys()
             self.known |= cached

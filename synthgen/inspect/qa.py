@@ -989,7 +989,7 @@ def _load_manifest(root: Path, report: CheckReport) -> dict[str, Any] | None:
 
 def _rebuilt_hash(config: SceneConfig, recorded: dict[str, Any]) -> str:
     """pipeline.config_hash of a rebuilt config, without the sections the manifest predates."""
-    from synthgen.dataset.pipeline import config_hash, recorded_config
+    from synthgen.scene.config import config_hash, recorded_config
 
     if "exposure" in recorded:
         return config_hash(config)

@@ -7,12 +7,20 @@ module imports the backends, lazily, so importing it loads neither bpy nor mitsu
 from __future__ import annotations
 
 from synthgen.render.base import Renderer
+from synthgen.render.mitsuba_variants import VariantVerdicts
 
 __all__ = ["make_renderer", "run_in_fresh_process"]
 
 
-def make_renderer(name: str) -> Renderer:
-    """A new renderer of the named backend ("blender" or "mitsuba")."""
+def make_renderer(name: str, verdicts: VariantVerdicts | None = None) -> Renderer:
+    """A new renderer of the named backend ("blender" or "mitsuba").
+
+    Args:
+        name: the backend.
+        verdicts: for Mitsuba, the variant probe verdicts the starting process found
+            (synthgen.render.mitsuba_variants.settle_variant_probes), so this process does
+            not probe again; None: it probes what it needs itself. Blender ignores them.
+    """
     if name == "blender":
         from synthgen.render.blender import BlenderRenderer
 
@@ -20,7 +28,7 @@ def make_renderer(name: str) -> Renderer:
     if name == "mitsuba":
         from synthgen.render.mitsuba import MitsubaRenderer
 
-        return MitsubaRenderer()
+        return MitsubaRenderer(verdicts=verdicts)
     raise ValueError(f"unknown renderer {name!r} (expected blender or mitsuba)")
 
 

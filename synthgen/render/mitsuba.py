@@ -22,15 +22,13 @@ RenderResult.info: renderer, mitsuba_version, variant, samples, render_seconds (
 both mi.render calls, JIT evaluation included), total_seconds (the whole render()) and,
 for JIT variants, scene_update_seconds (posing the kept meshes, uploads included, and
 assembling the scene with Mitsuba's BVH build) and id_pass_seconds (the id/depth pass, part of render_seconds).
+The variant (a GPU, LLVM or scalar one) is chosen by synthgen.render.mitsuba_variants.
 Mitsuba is imported inside functions only, never when this module is imported.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,126 +39,20 @@ import numpy as np
 from synthgen.assets.mesh import load_asset_mesh
 from synthgen.core.colour import adjust_hsv, srgb_to_linear
 from synthgen.render.base import RenderError
+from synthgen.render.mitsuba_variants import VariantVerdicts, choose_variant
 from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
 
 __all__ = [
-    "AUTO_VARIANTS",
-    "PROBED_ENV",
-    "VARIANT_ENV",
     "CameraGeometry",
     "MitsubaRenderer",
     "camera_geometry",
-    "choose_variant",
     "mesh_arrays",
     "perspective_sensor",
-    "settle_variant_probes",
     "smooth_normals",
-    "start_variant_probes",
 ]
 
-VARIANT_ENV = "SYNTHGEN_MITSUBA_VARIANT"
-AUTO_VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")  # tried in this order
 NEAR_CLIP = 1e-3  # metres, as synthgen.core.silhouette.NEAR_PLANE
 MAX_DEPTH = 6  # path length; deeper bounces add little to small objects in open space
-_PROBE_TIMEOUT_S = 180
-PROBED_ENV = "SYNTHGEN_MITSUBA_PROBED"  # verdicts a parent process found: "llvm_ad_rgb=1,cuda_ad_rgb=0"
-# A JIT variant that cannot start (no GPU, an LLVM that crashes drjit) may kill the
-# process, so each is first tried in a child process. The probes of all candidates run
-# at once; the verdicts are kept per process and handed to child processes through
-# $SYNTHGEN_MITSUBA_PROBED, so a run's renderer workers do not probe again.
-_PROBE_CODE = (
-    "import mitsuba as mi; mi.set_variant({variant!r}); "
-    "s = mi.load_dict({{'type': 'scene', 'integrator': {{'type': 'path'}}, 'shape': {{'type': 'sphere'}}, "
-    "'sensor': {{'type': 'perspective', 'film': {{'type': 'hdrfilm', 'width': 4, 'height': 4}}}}}}); "
-    "mi.render(s, spp=1).numpy(); print('variant-ok')"
-)
-_probe_results: dict[str, tuple[bool, str] | subprocess.Popen] = {}
-
-
-def _inherited_verdicts() -> dict[str, bool]:
-    verdicts = {}
-    for item in os.environ.get(PROBED_ENV, "").split(","):
-        name, _, ok = item.partition("=")
-        if name and ok in ("0", "1"):
-            verdicts[name] = ok == "1"
-    return verdicts
-
-
-def start_variant_probes(variants: tuple[str, ...] = AUTO_VARIANTS) -> None:
-    """Start the probe of each JIT variant not yet judged, in child processes, without waiting.
-
-    Call it early (the render driver does, before it builds the sampler and the
-    background library) and the verdicts are ready by the time a renderer needs them.
-    """
-    inherited = _inherited_verdicts()
-    for variant in variants:
-        if variant.startswith("scalar_") or variant in _probe_results:
-            continue
-        if variant in inherited:
-            why = "" if inherited[variant] else f"the probe of a parent process failed (${PROBED_ENV})"
-            _probe_results[variant] = (inherited[variant], why)
-            continue
-        cmd = [sys.executable, "-c", _PROBE_CODE.format(variant=variant)]
-        _probe_results[variant] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _probe_variant(variant: str) -> tuple[bool, str]:
-    """Whether `variant` renders in a child process, and why not; cached per process."""
-    start_variant_probes((variant,))
-    verdict = _probe_results[variant]
-    if isinstance(verdict, subprocess.Popen):
-        try:
-            stdout, stderr = verdict.communicate(timeout=_PROBE_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            verdict.kill()
-            verdict.communicate()
-            result = (False, f"probe timed out after {_PROBE_TIMEOUT_S} s")
-        else:
-            ok = verdict.returncode == 0 and "variant-ok" in stdout
-            tail = (stderr.strip().splitlines() or [""])[-1]
-            result = (ok, "" if ok else f"probe exited with status {verdict.returncode}: {tail}")
-        _probe_results[variant] = verdict = result
-        inherited = {**_inherited_verdicts(), variant: result[0]}
-        os.environ[PROBED_ENV] = ",".join(f"{k}={int(v)}" for k, v in sorted(inherited.items()))
-    return verdict
-
-
-def probes_settled() -> bool:
-    """Whether no variant probe of this process is still running (none started counts as settled)."""
-    return not any(isinstance(v, subprocess.Popen) for v in _probe_results.values())
-
-
-def settle_variant_probes() -> dict[str, bool]:
-    """Wait for the probes started so far; their verdicts (also in $SYNTHGEN_MITSUBA_PROBED)."""
-    return {name: _probe_variant(name)[0] for name in list(_probe_results)}
-
-
-def choose_variant(requested: str | None = None) -> str:
-    """The Mitsuba variant to use: `requested`, else $SYNTHGEN_MITSUBA_VARIANT, else the
-    first of AUTO_VARIANTS that renders (a GPU, then LLVM, then scalar).
-
-    Raises:
-        RenderError: when a variant asked for is not compiled into this Mitsuba or fails
-            its probe.
-    """
-    import mitsuba as mi
-
-    available = mi.variants()
-    source = "argument" if requested else f"${VARIANT_ENV}"
-    name = requested or os.environ.get(VARIANT_ENV) or None
-    if name:
-        if name not in available:
-            raise RenderError(f"mitsuba: variant {name!r} ({source}) is not available (expected one of {available})")
-        if not name.startswith("scalar_"):
-            ok, why = _probe_variant(name)
-            if not ok:
-                raise RenderError(f"mitsuba: variant {name!r} ({source}) does not work here: {why}")
-        return name
-    start_variant_probes(tuple(v for v in AUTO_VARIANTS if v in available))  # all at once
-    for variant in AUTO_VARIANTS:
-        if variant in available and (variant.startswith("scalar_") or _probe_variant(variant)[0]):
-            return variant
-    raise RenderError(f"mitsuba: none of {AUTO_VARIANTS} works here (available: {available})")
 
 
 @dataclass(frozen=True)
@@ -409,15 +301,20 @@ class MitsubaRenderer:
 
     name = "mitsuba"
 
-    def __init__(self, variant: str | None = None):
+    def __init__(self, variant: str | None = None, verdicts: VariantVerdicts | None = None):
         """Pick the variant (`variant`, $SYNTHGEN_MITSUBA_VARIANT, or the fastest that works).
+
+        Args:
+            variant: a Mitsuba variant name; None for the environment's or the automatic choice.
+            verdicts: the JIT variants' probe verdicts, found by the process that started this
+                one (synthgen.render.mitsuba_variants): those variants are not probed again.
 
         Raises:
             RenderError: when the variant asked for is not available or does not work.
         """
         import mitsuba as mi
 
-        self.variant = choose_variant(variant)
+        self.variant = choose_variant(variant, verdicts)
         try:
             mi.set_variant(self.variant)
         except Exception as exc:  # any failure here is the backend's
