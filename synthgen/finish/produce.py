@@ -13,15 +13,29 @@ colour part of the augmentation run last and change rgb only, never an annotatio
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from synthgen.finish.annotate import InstanceAnnotation, annotate_instances
 from synthgen.scene.spec import RenderResult, SceneSpec
 
-__all__ = ["PosedInstance", "Sample", "produce_sample"]
+if TYPE_CHECKING:  # types only: the sample's stages import their modules when they run
+    from synthgen.finish.composite import WarpMesh
+    from synthgen.scene.backgrounds import BackgroundLibrary
+    from synthgen.scene.poses import ObjectGeometry
+
+__all__ = ["PosedInstance", "Sample", "SpecRenderer", "produce_sample"]
+
+
+class SpecRenderer(Protocol):
+    """What produce_sample needs of a renderer (synthgen.render.base.Renderer is one)."""
+
+    def render(self, spec: SceneSpec) -> RenderResult:
+        """Render `spec` through spec.camera exactly (synthgen.render.base.Renderer.render)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -51,17 +65,21 @@ class Sample:
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage (render, warp, annotate, finish)
 
 
-def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> Sample:
+def produce_sample(
+    spec: SceneSpec,
+    renderer: SpecRenderer,
+    backgrounds: BackgroundLibrary,
+    geometries: Mapping[str, ObjectGeometry],
+) -> Sample:
     """Render and finish one sample.
 
     Args:
         spec: the drawn scene.
-        renderer: a synthgen.render.base.Renderer.
-        backgrounds: a synthgen.scene.backgrounds.BackgroundLibrary.
-        geometries: class name -> synthgen.scene.poses.ObjectGeometry (welded meshes).
+        renderer: this process's renderer (a synthgen.render.base.Renderer).
+        backgrounds: the scene's backgrounds (SceneSampler.backgrounds).
+        geometries: class name -> welded mesh of every class in the spec (SceneSampler.poses.geometries).
     """
-    from synthgen.finish.composite import augment_colour, composite, render_camera, warp_pose, warp_render
-    from synthgen.finish.exposure import expose_render
+    from synthgen.finish.composite import render_camera, warp_pose, warp_render
 
     clock = [time.perf_counter()]
 
@@ -73,34 +91,20 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
     camera, window = render_camera(spec.camera, spec.augmentation)
     result: RenderResult = renderer.render(replace(spec, camera=camera))
     timings = {"render": lap()}
-    K = spec.camera.K_array
     # K_new and Rz come from core.geometry.augmented_camera, as in the sampler's min_in_view
     # re-check: the poses annotated here are the poses the sampler accepted.
     # With the meshes, a rotation's ids and depth are rasterised exactly in the final camera.
-    posed = [(o, geometries[o.class_name]) for o in spec.objects]
-    meshes = [(o.instance_id, g.vertices, g.faces, g.closed, o.R_array, o.t_array) for o, g in posed]
-    warped, K_new, Rz = warp_render(result, K, spec.augmentation, meshes=meshes, window=window)
+    meshes = _posed_meshes(geometries, [(o.instance_id, o.class_name, o.R_array, o.t_array) for o in spec.objects])
+    warped, K_new, Rz = warp_render(result, spec.camera.K_array, spec.augmentation, meshes=meshes, window=window)
     objects = [
         PosedInstance(o.instance_id, o.class_name, o.class_id, *warp_pose(o.R_array, o.t_array, Rz))
         for o in spec.objects
     ]
     timings["warp"] = lap()
-    annotations = annotate_instances(
-        warped.instance_ids,
-        warped.depth,
-        [
-            (o.instance_id, geometries[o.class_name].vertices, geometries[o.class_name].faces,
-             geometries[o.class_name].closed, o.R, o.t)
-            for o in objects
-        ],
-        K_new,
-    )  # fmt: skip
+    final_meshes = _posed_meshes(geometries, [(o.instance_id, o.class_name, o.R, o.t) for o in objects])
+    annotations = annotate_instances(warped.instance_ids, warped.depth, final_meshes, K_new)
     timings["annotate"] = lap()
-    width, height = spec.camera.width, spec.camera.height
-    background, skipped = backgrounds.load_or_fallback(spec.background, width, height)
-    exposed, exposure_info = expose_render(warped, spec.exposure)
-    linear = composite(exposed.rgb, exposed.alpha, background)
-    image = augment_colour(linear, spec.augmentation)
+    image, skipped, exposure_info = _finished_image(spec, warped, backgrounds)
     timings["finish"] = lap()
     return Sample(
         image=image,
@@ -118,3 +122,32 @@ def produce_sample(spec: SceneSpec, renderer, backgrounds, geometries: dict) -> 
         background_skipped=bool(skipped),
         timings=timings,
     )
+
+
+def _posed_meshes(
+    geometries: Mapping[str, ObjectGeometry], posed: list[tuple[int, str, np.ndarray, np.ndarray]]
+) -> list[WarpMesh]:
+    """(instance_id, vertices, faces, closed, R, t) of each (instance_id, class name, R, t): what
+    warp_render and annotate_instances rasterise."""
+    out = []
+    for instance_id, name, R, t in posed:
+        g = geometries[name]
+        out.append((instance_id, g.vertices, g.faces, g.closed, R, t))
+    return out
+
+
+def _finished_image(
+    spec: SceneSpec, warped: RenderResult, backgrounds: BackgroundLibrary
+) -> tuple[np.ndarray, bool, dict]:
+    """The warped render exposed, composited over the spec's background and colour-augmented.
+
+    Returns:
+        ((H, W, 3) uint8 sRGB image, whether the background photo was skipped, the exposure's info).
+    """
+    from synthgen.finish.composite import augment_colour, composite
+    from synthgen.finish.exposure import expose_render
+
+    background, skipped = backgrounds.load_or_fallback(spec.background, spec.camera.width, spec.camera.height)
+    exposed, exposure_info = expose_render(warped, spec.exposure)
+    linear = composite(exposed.rgb, exposed.alpha, background)
+    return augment_colour(linear, spec.augmentation), skipped, exposure_info
