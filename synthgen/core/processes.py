@@ -18,6 +18,7 @@ import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
+from multiprocessing.process import BaseProcess
 from typing import Any
 
 __all__ = ["exit_reason", "exit_with_parent", "pid_alive", "pool_processes", "sigterm_as_interrupt", "stop_pool"]
@@ -61,7 +62,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def pool_processes(pool: ProcessPoolExecutor) -> dict[int, multiprocessing.Process]:
+def pool_processes(pool: ProcessPoolExecutor) -> dict[int, BaseProcess]:
     """pid -> process of a pool's worker processes now (a copy; empty once the pool has none)."""
     return dict(getattr(pool, "_processes", None) or {})
 

@@ -20,8 +20,9 @@ import queue
 import signal
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from multiprocessing.process import BaseProcess
+from multiprocessing.queues import Queue
 from pathlib import Path
-from typing import Any
 
 from synthgen.core.files import TEMP_GLOB
 from synthgen.core.processes import exit_reason, pool_processes, stop_pool
@@ -41,22 +42,27 @@ __all__ = ["run_on_pool", "send_verdicts", "start_pool"]
 _VERDICT_WAIT_S = 600.0  # seconds a worker waits for the driver's Mitsuba probe verdicts
 
 
-def _init_pool_worker(job: RenderJob, verdicts: VariantVerdicts | Any | None) -> None:
-    """The pool initializer: `init_worker`, the verdicts given or, from a queue, waited for."""
+def _init_pool_worker(job: RenderJob, verdicts: VariantVerdicts | Queue | None) -> None:
+    """The pool initializer: `init_worker`, with the verdicts given or, from a queue, waited for."""
     if verdicts is None or isinstance(verdicts, VariantVerdicts):
         init_worker(job.config, job.hooks, verdicts)
     else:
         init_worker(job.config, job.hooks, lambda: _receive_verdicts(verdicts))
 
 
-def _receive_verdicts(verdicts: Any) -> VariantVerdicts:
+def _receive_verdicts(verdicts: Queue) -> VariantVerdicts:
+    """The driver's verdicts from the pool's queue, once it sends them (send_verdicts).
+
+    Raises:
+        RuntimeError: none came in _VERDICT_WAIT_S seconds.
+    """
     try:
         return verdicts.get(timeout=_VERDICT_WAIT_S)
     except queue.Empty:
         raise RuntimeError(f"no Mitsuba variant verdicts from the driver in {_VERDICT_WAIT_S:.0f} s") from None
 
 
-def start_pool(job: RenderJob, workers: int) -> tuple[ProcessPoolExecutor, Any]:
+def start_pool(job: RenderJob, workers: int) -> tuple[ProcessPoolExecutor, Queue | None]:
     """A pool of `workers` renderer processes, started now (not at the first shard task).
 
     Returns:
@@ -83,7 +89,7 @@ def start_pool(job: RenderJob, workers: int) -> tuple[ProcessPoolExecutor, Any]:
     return pool, waiting
 
 
-def send_verdicts(waiting: Any, verdicts: VariantVerdicts, workers: int) -> None:
+def send_verdicts(waiting: Queue, verdicts: VariantVerdicts, workers: int) -> None:
     """Hand `verdicts` (settle_variant_probes) to each of `workers` processes waiting on the queue `waiting`."""
     for _ in range(max(1, workers)):
         waiting.put(verdicts)
@@ -148,7 +154,7 @@ def _run_until_broken(
 
 
 def _after_pool_broke(
-    out: Path, processes: dict[int, Any], in_flight: list[ShardTask], booking: Booking
+    out: Path, processes: dict[int, BaseProcess], in_flight: list[ShardTask], booking: Booking
 ) -> tuple[list[ShardTask], bool]:
     """The shards to run again after a renderer process died, and whether a shard was blamed.
 
@@ -170,7 +176,7 @@ def _after_pool_broke(
     return again, bool(crashed)
 
 
-def _crashed_shards(out: Path, processes: dict[int, Any], in_flight: list[ShardTask]) -> dict[ShardTask, str]:
+def _crashed_shards(out: Path, processes: dict[int, BaseProcess], in_flight: list[ShardTask]) -> dict[ShardTask, str]:
     """The shards in flight whose renderer process died on its own, with how it died.
 
     After a pool breaks, ProcessPoolExecutor SIGTERMs its other processes; the one that died
