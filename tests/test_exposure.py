@@ -210,9 +210,8 @@ def test_the_exposure_draw_shifts_no_other_draw(smoke_config, registry):
 
 
 def test_a_manifest_from_before_the_exposure_model_rebuilds_with_exposure_off(smoke_config):
-    from synthgen.dataset.pipeline import config_hash, recorded_config
     from synthgen.inspect.checks.manifest import rebuilt_config_hash
-    from synthgen.scene.config import config_from_record
+    from synthgen.scene.config import config_from_record, config_hash, recorded_config
 
     recorded = json.loads(json.dumps(recorded_config(smoke_config)))  # as a manifest records it
     assert config_hash(config_from_record(recorded)) == config_hash(smoke_config)

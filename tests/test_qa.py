@@ -13,12 +13,12 @@ import pytest
 
 from synthgen.core.geometry import rotation_about_optical_axis
 from synthgen.dataset import bop_io
-from synthgen.dataset.pipeline import config_hash, run_render
+from synthgen.dataset.pipeline import run_render
 from synthgen.dataset.shards import ShardWriter, iter_shard
 from synthgen.inspect.checks.own_classes import check_translation_bounds
 from synthgen.inspect.checks.report import CHECKS
 from synthgen.qa import check_dataset  # the public name
-from synthgen.scene.config import config_from_record, load_scene_config
+from synthgen.scene.config import config_from_record, config_hash, load_scene_config
 from synthgen.scene.poses import TranslationBounds
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenes" / "smoke.yaml"

@@ -15,10 +15,9 @@ import json
 import numpy as np
 import pytest
 
-from synthgen.dataset.pipeline import config_hash, recorded_config
 from synthgen.inspect.checks.own_classes import ConfigClasses
 from synthgen.inspect.checks.report import CheckReport
-from synthgen.scene.config import ConfigError, config_from_record, parse_scene_config
+from synthgen.scene.config import ConfigError, config_from_record, config_hash, parse_scene_config, recorded_config
 from synthgen.scene.poses import ScenePoseSampler
 
 CLASSES = ["die", "tiger_parent"]  # 28 mm against 168 mm: far depths six times apart

@@ -7,9 +7,11 @@ expected form, e.g. ``scenes/dice.yaml: pose.z: [0.9, 0.3] (expected [min, max] 
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import reprlib
-from dataclasses import MISSING, dataclass, field, fields, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,8 +34,11 @@ __all__ = [
     "RenderConfig",
     "SceneConfig",
     "config_from_record",
+    "config_hash",
     "load_scene_config",
     "parse_scene_config",
+    "recorded_config",
+    "software_versions",
 ]
 
 
@@ -693,7 +698,44 @@ def load_scene_config(path: str | Path, check_classes: bool = True) -> SceneConf
     return parse_scene_config(data, str(path), known)
 
 
-# ----------------------------------------------------------------------------- recorded config
+# ----------------------------------------------------------------------------- the recorded config
+# What a manifest records (recorded_config), its hash (config_hash), its rebuild (config_from_record).
+
+# Fields added after datasets were first recorded, each with the value that renders what
+# the code did before it existed: at that value the field is left out of the record, so
+# the manifests written before it still match their config_hash and rebuild the same.
+_LATER_FIELDS = {("pose", "z_far"): "per_class"}
+
+
+def recorded_config(config: SceneConfig) -> dict:
+    """The resolved config as a manifest records it ("config"), and as config_hash hashes it."""
+    data = asdict(config)
+    for (section, name), legacy in _LATER_FIELDS.items():
+        if data[section].get(name) == legacy:
+            del data[section][name]
+    return data
+
+
+def config_hash(config: SceneConfig) -> str:
+    """sha256 of the resolved config: what decides every pixel and annotation."""
+    return hashlib.sha256(json.dumps(recorded_config(config), sort_keys=True).encode()).hexdigest()
+
+
+def software_versions(renderer: str) -> dict[str, str]:
+    """The versions a manifest records: synthgen, bpy, mitsuba, numpy and the renderer used."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import synthgen
+
+    out = {"synthgen": synthgen.__version__}
+    for package in ("bpy", "mitsuba", "numpy"):
+        try:
+            out[package] = version(package)
+        except PackageNotFoundError:
+            out[package] = "not installed"
+    out["renderer"] = renderer
+    return out
+
 
 _RECORDED_SECTIONS: dict[str, type] = {
     "camera": CameraConfig,

@@ -145,7 +145,7 @@ class CropRenderer:
 
     Args:
         variant: a Mitsuba variant, else $SYNTHGEN_MITSUBA_VARIANT, else the fastest that works
-            (synthgen.render.mitsuba.choose_variant).
+            (synthgen.render.mitsuba_variants.choose_variant).
         spp: samples per pixel.
         cache_scenes: keep a scene per class and move the camera (True), or rebuild the scene
             for every crop (False: the baseline).
@@ -376,7 +376,7 @@ class CropRenderPool:
     """
 
     def __init__(self, workers: int = 2, variant: str | None = None, spp: int = DEFAULT_SPP):
-        from synthgen.render.mitsuba import choose_variant
+        from synthgen.render.mitsuba_variants import choose_variant
 
         if int(workers) < 1:
             raise ValueError(f"workers must be >= 1 process, got {workers}")

@@ -51,7 +51,7 @@ import torch
 from tqdm import tqdm
 
 from synthgen.core.files import atomic_open
-from synthgen.dataset.pipeline import sigterm_as_interrupt  # the one SIGTERM rule of render and train
+from synthgen.core.processes import sigterm_as_interrupt  # the one SIGTERM rule of render and train
 from train.data.objects import load_object_set
 from train.data.pose_stats import PoseStatistics, pose_statistics
 from train.data.streams import OnlineSource, ShardStream, make_loader
@@ -171,7 +171,7 @@ def online_record(online: OnlineSource, config: Any) -> dict[str, Any]:
 
     `config` is the source's scene config (synthgen.dataset.online.load_online_config).
     """
-    from synthgen.dataset.pipeline import config_hash
+    from synthgen.dataset.online import config_hash
 
     return {
         "scene": str(Path(online.scene).resolve()),

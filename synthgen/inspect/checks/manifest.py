@@ -12,7 +12,7 @@ from typing import Any
 
 from synthgen.dataset.manifest import FORMAT, FORMAT_VERSION, SHARD_GLOB, manifest_path, read_manifest, shard_relpath
 from synthgen.inspect.checks.report import CheckReport
-from synthgen.scene.config import SceneConfig, config_from_record
+from synthgen.scene.config import SceneConfig, config_from_record, config_hash, recorded_config
 
 __all__ = ["check_recorded_config", "check_stray_shards", "open_manifest", "rebuilt_config_hash"]
 
@@ -65,14 +65,12 @@ def _load_manifest(root: Path, report: CheckReport) -> dict[str, Any] | None:
 
 
 def rebuilt_config_hash(config: SceneConfig, recorded: dict[str, Any]) -> str:
-    """pipeline.config_hash of a rebuilt config, without the sections the manifest predates.
+    """scene.config.config_hash of a rebuilt config, without the sections the manifest predates.
 
     Args:
         config: the SceneConfig rebuilt from `recorded` (scene.config.config_from_record).
         recorded: the manifest's "config".
     """
-    from synthgen.dataset.pipeline import config_hash, recorded_config
-
     if "exposure" in recorded:
         return config_hash(config)
     data = recorded_config(config)
