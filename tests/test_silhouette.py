@@ -28,7 +28,7 @@ def test_sphere_silhouette_matches_the_analytic_disk(K_vga):
     assert abs(sil.px_count_all / (np.pi * radius_px**2) - 1) < 0.01
 
 
-def test_in_view_fraction_counts_the_part_outside_the_image(K_vga):
+def test_in_view_fract_counts_the_part_outside_the_image(K_vga):
     # A flat square facing the camera, centred on the left image edge: half of it is outside.
     half = 0.05
     v = np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]])

@@ -14,6 +14,8 @@ __all__ = [
     "BOX_EDGES",
     "MIRROR_F",
     "NEAR_M",
+    "NOT_ZERO_SKEW",
+    "PINHOLE_FORM",
     "WINDOW_STEP_PX",
     "augmented_camera",
     "box_corners",
@@ -112,13 +114,44 @@ def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return uvw[..., :2] / uvw[..., 2:3]
 
 
-def check_intrinsics(K: np.ndarray) -> np.ndarray:
-    """Validate a pinhole K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]; return it as float64."""
+PINHOLE_FORM = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (pixels)"
+NOT_ZERO_SKEW = "not a zero-skew pinhole matrix"
+
+
+def pinhole_problem(K: np.ndarray) -> str | None:
+    """What keeps K from being a zero-skew pinhole `PINHOLE_FORM`, or None when it is one.
+
+    The one intrinsics check: the scene config, both renderers and `check_intrinsics` use it.
+
+    Args:
+        K: (3, 3) intrinsics in pixels (anything np.asarray turns into an array).
+
+    Returns:
+        "shape (..), not 3x3", "non-finite values", `NOT_ZERO_SKEW` (a skew, K[1, 0] or a last
+        row other than [0, 0, 1]), "fx, fy must be > 0", or None.
+    """
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
-        raise ValueError(f"K must be 3x3, got {K.shape}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or np.any(K[2] != [0, 0, 1]):
-        raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+        return f"shape {K.shape}, not 3x3"
+    if not np.all(np.isfinite(K)):
+        return "non-finite values"
+    if K[0, 1] != 0 or K[1, 0] != 0 or np.any(K[2] != [0, 0, 1]):
+        return NOT_ZERO_SKEW
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        return "fx, fy must be > 0"
+    return None
+
+
+def check_intrinsics(K: np.ndarray, where: str = "K") -> np.ndarray:
+    """K as (3, 3) float64, after `pinhole_problem` finds nothing wrong with it.
+
+    Raises:
+        ValueError: f"{where}: {K}: {problem} (expected {PINHOLE_FORM})".
+    """
+    K = np.asarray(K, dtype=np.float64)
+    problem = pinhole_problem(K)
+    if problem is not None:
+        raise ValueError(f"{where}: {K.tolist()}: {problem} (expected {PINHOLE_FORM})")
     return K
 
 

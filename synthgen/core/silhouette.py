@@ -19,7 +19,7 @@ import numpy as np
 from synthgen.core.geometry import project_points, transform_points
 from synthgen.core.raster import coverage_mask
 
-__all__ = ["MAX_CANVAS_PIXELS", "NEAR_PLANE", "Silhouette", "in_view_fraction", "mask_bbox", "silhouette"]
+__all__ = ["MAX_CANVAS_PIXELS", "NEAR_PLANE", "Silhouette", "mask_bbox", "silhouette"]
 
 NEAR_PLANE = 1e-3  # metres; a vertex closer than this to the camera plane has no projection
 MAX_CANVAS_PIXELS = 50_000_000
@@ -163,14 +163,3 @@ def _silhouette(vertices, faces, R, t, K, image_size, closed) -> Silhouette:
     facing = (-1 if np.linalg.det(R) > 0 else 1) if closed else 0
     tri = np.take(uv - [u0, v0], faces, axis=0)  # (m, 3, 2): numpy's uv[faces] is 9x slower
     return Silhouette(coverage_mask(tri, (h, w), facing), (int(u0), int(v0)), tuple(image_size))
-
-
-def in_view_fraction(
-    vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray,
-    image_size: tuple[int, int], closed: bool = False,
-) -> float:  # fmt: skip
-    """in_view_fract of the posed mesh; 0.0 when it crosses the camera plane."""
-    try:
-        return silhouette(vertices, faces, R, t, K, image_size, closed).in_view_fract
-    except ValueError:
-        return 0.0

@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from synthgen.assets.mesh import read_ply
+from synthgen.core.geometry import check_intrinsics
 from synthgen.render.base import RenderError
 from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
 
@@ -132,9 +133,8 @@ def blender_camera_parameters(camera: CameraSpec) -> dict[str, Any]:
     width, height = int(camera.width), int(camera.height)
     if width <= 0 or height <= 0:
         raise ValueError(f"camera size must be positive, got {width}x{height}")
+    K = check_intrinsics(K, "camera.K")
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if fx <= 0 or fy <= 0 or K[0, 1] != 0 or K[1, 0] != 0 or np.any(K[2] != [0, 0, 1]):
-        raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
     ratio = fy / fx
     aspect_x, aspect_y = (ratio, 1.0) if ratio >= 1.0 else (1.0, 1.0 / ratio)
     # Vertical shift is measured in horizontal pixels, vertical pixels are aspect_y/aspect_x of those.

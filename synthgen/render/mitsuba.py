@@ -38,6 +38,7 @@ import numpy as np
 
 from synthgen.assets.mesh import load_asset_mesh
 from synthgen.core.colour import adjust_hsv, srgb_to_linear
+from synthgen.core.geometry import check_intrinsics
 from synthgen.render.base import RenderError
 from synthgen.render.mitsuba_variants import VariantVerdicts, choose_variant
 from synthgen.scene.spec import CameraSpec, LightSpec, MaterialSpec, ObjectSpec, RenderResult, SceneSpec
@@ -87,10 +88,8 @@ def camera_geometry(camera: CameraSpec) -> CameraGeometry:
     Raises:
         ValueError: when K is not a pinhole without skew.
     """
-    K = camera.K_array
-    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    if fx <= 0 or fy <= 0 or skew != 0 or K[1, 0] != 0 or np.any(K[2] != [0, 0, 1]):
-        raise ValueError(f"camera.K: {K.tolist()} (expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], fx, fy > 0)")
+    K = check_intrinsics(camera.K_array, "camera.K")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     w, h = camera.width, camera.height
     fov_x = math.degrees(2.0 * math.atan(w / (2.0 * fx)))
     offset = ((w / 2 - 0.5 - cx) / w, (h / 2 - 0.5 - cy) / h)

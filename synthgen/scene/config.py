@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from synthgen.core.geometry import NOT_ZERO_SKEW, pinhole_problem
+
 __all__ = [
     "CAMERA_PRESETS",
     "RENDER_PRESETS",
@@ -363,7 +365,7 @@ def _camera(sec: _Section) -> CameraConfig:
     width = sec.number("width", width0, lo=16, hi=8192, integer=True)
     height = sec.number("height", height0, lo=16, hi=8192, integer=True)
     K = sec.raw("K", None)
-    expected_K = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] or [fx, fy, cx, cy] with fx, fy > 0 (pixels)"
+    expected_K = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] or [fx, fy, cx, cy] with fx, fy > 0 (pixels)"  # PINHOLE_FORM
     if K is not None:
         is_num = _is_number
         flat = None
@@ -377,15 +379,17 @@ def _camera(sec: _Section) -> CameraConfig:
             flat = np.array(K, dtype=np.float64).reshape(-1)
         if flat is None:
             sec.fail(K, expected_K, sec.where("K"))
-        if flat.size == 4:
-            fx, fy, cx, cy = flat
-        else:
-            m = flat.reshape(3, 3)
-            if m[1, 0] != 0 or m[0, 1] != 0 or not np.array_equal(m[2], [0, 0, 1]):
-                sec.fail(K, expected_K, sec.where("K"), problem="not a zero-skew pinhole matrix")
-            fx, fy, cx, cy = m[0, 0], m[1, 1], m[0, 2], m[1, 2]
-        if fx <= 0 or fy <= 0:
+        m = (
+            flat.reshape(3, 3)
+            if flat.size == 9
+            else np.array([[flat[0], 0, flat[2]], [0, flat[1], flat[3]], [0, 0, 1]])
+        )
+        problem = pinhole_problem(m)
+        if problem == NOT_ZERO_SKEW:
+            sec.fail(K, expected_K, sec.where("K"), problem=problem)
+        if problem is not None:
             sec.fail(K, expected_K, sec.where("K"))
+        fx, fy, cx, cy = m[0, 0], m[1, 1], m[0, 2], m[1, 2]
     elif width != width0 or height != height0:
         # A preset resized: keep the field of view, scale K with the image.
         sx, sy = width / width0, height / height0
