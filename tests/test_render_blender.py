@@ -127,7 +127,7 @@ def renderer():
 def test_camera_parameters_reject_a_skewed_K():
     from synthgen.render.blender import blender_camera_parameters
 
-    with pytest.raises(ValueError, match="K must be"):
+    with pytest.raises(ValueError, match="camera.K: .*not a zero-skew pinhole matrix"):
         blender_camera_parameters(CameraSpec(W, H, (200.0, 1.0, 79.5, 0.0, 200.0, 59.5, 0.0, 0.0, 1.0)))
 
 
