@@ -166,8 +166,12 @@ def test_sigterm_to_the_trainer_saves_a_checkpoint_and_leaves_no_dataloader_work
     data = ["--data", str(dataset)] if source == "data" else ["--online", str(scene), "--online-images", "8"]
     proc = start([sys.executable, "-m", "train", "ppn", *data, "--out", str(run), *TRAIN], marker, log)
     try:
-        # Forked (shards) or spawned (online) DataLoader workers: the trainer's children either way.
-        wait_until(lambda: len(children(proc.pid)) >= 2, "two DataLoader workers")
+        # Forked (shards) or spawned (online) DataLoader workers: the trainer's children either way. Its
+        # Mitsuba variant probes (online, before the workers start) are children too, and are not counted.
+        def workers() -> list[int]:
+            return [pid for pid, ppid, cmdline in processes() if ppid == proc.pid and "set_variant" not in cmdline]
+
+        wait_until(lambda: len(workers()) >= 2, "two DataLoader workers")
         time.sleep(1.0)  # into the training loop (the workers start there)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=45)
