@@ -84,23 +84,23 @@ def load_instances(data: str, split: str, limit: int, augment: bool) -> dict:
     objects = load_object_set(Path(data) / "models")
     table = torch.from_numpy(objects.lookup_table())
     diameters = torch.tensor([c.diameter for c in objects.classes])
-    loader = make_loader(data, 16, 1, input_size=INPUT_SIZE, split=split, augment=augment, max_objects=8)
+    loader = make_loader(data, 16, 1, input_size=INPUT_SIZE, split=split, augment=augment)
     keys = ("K", "classes", "uv", "size", "index", "R")
     out: dict = {k: [] for k in (*keys, "images")}
     seen = 0
     for batch in loader:
-        valid = batch["valid"]
-        classes = table[torch.where(valid, batch["obj_ids"], 0)]
+        valid = batch.valid
+        classes = table[torch.where(valid, batch.obj_ids, 0)]
         grid = objectness_targets(
-            batch["K"], batch["t"], diameters[classes], valid, batch["visib_fract"], INPUT_SIZE, INPUT_SIZE // 32
+            batch.K, batch.t, diameters[classes], valid, batch.visib_fract, INPUT_SIZE, INPUT_SIZE // 32
         )
-        visible = torch.isnan(batch["visib_fract"]) | (batch["visib_fract"] >= 0.3)
+        visible = torch.isnan(batch.visib_fract) | (batch.visib_fract >= 0.3)
         b, m = ((grid.centre_cell >= 0) & visible).nonzero(as_tuple=True)
-        out["images"].append((batch["image"] * 255).round().to(torch.uint8))
-        values = (batch["K"][b], classes[b, m], grid.uv[b, m], grid.size[b, m], b + seen, batch["R"][b, m])
+        out["images"].append((batch.image * 255).round().to(torch.uint8))
+        values = (batch.K[b], classes[b, m], grid.uv[b, m], grid.size[b, m], b + seen, batch.R[b, m])
         for key, value in zip(keys, values, strict=True):
             out[key].append(value)
-        seen += len(batch["image"])
+        seen += len(batch.image)
         if seen >= limit:
             break
     result = {k: torch.cat(v) for k, v in out.items()}
@@ -221,6 +221,7 @@ def cost(data: str, variants: list[tuple[int, int]]) -> dict[str, float]:
     from train.data.streams import make_loader
     from train.method import MethodContext, StepInfo
     from train.registry import get_method
+    from train.run.jobs import TrainJob
     from train.run.loop import method_loader_kwargs, train_run
     from train.run.run_folder import TrainSettings, read_run_json
     from train.run.threads import apply_threads
@@ -230,13 +231,13 @@ def cost(data: str, variants: list[tuple[int, int]]) -> dict[str, float]:
                              checkpoint_every=10**6, log_every=10**6, **size_schedule("cpu"))  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
-        train_run(data, None, run, settings, progress=False, stop_after_steps=1, log=lambda s: None)
+        train_run(TrainJob(data, run, settings=settings), progress=False, stop_after_steps=1, log=lambda s: None)
         meta = read_run_json(run)
     objects = load_object_set(meta["models"], meta["obj_ids"], settings.eval_points, settings.seed)
     context = MethodContext(settings, objects, PoseStatistics.from_json(meta["pose_statistics"]), torch.device("cpu"))
     spec = get_method("ppn")
-    kwargs = method_loader_kwargs(spec.build(meta["method_config"], context), settings, True)
-    loader = make_loader(data, split="train", max_objects=int(meta["max_objects"]), **{**kwargs, "num_workers": 0})
+    kwargs = method_loader_kwargs(spec.build(meta["method_config"], context), settings, True, int(meta["max_objects"]))
+    loader = make_loader(data, split="train", **{**kwargs, "num_workers": 0})
     loader.dataset.set_epoch(0)
     batches = [b for _, b in zip(range(6), loader, strict=False)]
     result = {}

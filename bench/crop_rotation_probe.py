@@ -42,15 +42,15 @@ def load_split(data: Path, split: str, limit: int | None) -> dict[str, torch.Ten
     """All instances of a split: images (uint8, kept once), and per instance its image index, K, R, t."""
     images, Ks, idx, Rs, ts, vis = [], [], [], [], [], []
     for sample in ShardStream(data, split=split, shuffle_shards=False):
-        n = int(sample["valid"].sum())
+        n = int(sample.valid.sum())
         i = len(images)
-        images.append((sample["image"] * 255).round().to(torch.uint8))
+        images.append((sample.image * 255).round().to(torch.uint8))
         for j in range(n):
             idx.append(i)
-            Ks.append(sample["K"])
-            Rs.append(sample["R"][j])
-            ts.append(sample["t"][j])
-            vis.append(float(sample["visib_fract"][j]))
+            Ks.append(sample.K)
+            Rs.append(sample.R[j])
+            ts.append(sample.t[j])
+            vis.append(float(sample.visib_fract[j]))
         if limit and len(images) >= limit:
             break
     return {

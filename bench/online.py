@@ -39,8 +39,8 @@ def online_loader(scene: str, renderer: str, workers: int, batch: int, images: i
 
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
     source = OnlineSource(scene, epoch_images=images, renderer=renderer, reuse=reuse)
-    kwargs = settings.loader_kwargs(train=True)
-    return make_loader(source, input_size=ppn_config("tiny", 1).input_size, max_objects=8, **kwargs)
+    kwargs = settings.loader_kwargs(train=True, max_objects=8)
+    return make_loader(source, input_size=ppn_config("tiny", 1).input_size, **kwargs)
 
 
 def online_rate(scene: str, renderer: str, workers: int, images: int) -> dict:
@@ -55,7 +55,7 @@ def online_rate(scene: str, renderer: str, workers: int, images: int) -> dict:
     t0 = time.perf_counter()
     n = 0
     for batch in it:
-        n += len(batch["key"])
+        n += len(batch.key)
     rate = n / (time.perf_counter() - t0)
     return {"renderer": renderer, "workers": workers, "images_per_s": rate, "startup_s": first, "timed": n}
 

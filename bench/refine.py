@@ -36,9 +36,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script, as bench/render.py
 
-from train.__main__ import _with_method_options
 from train.data.objects import load_object_set
-from train.data.streams import make_loader
+from train.data.streams import StreamOptions, make_loader
 from train.marn.crop_render import CropRenderer
 from train.marn.crop_window import crop_windows
 from train.marn.method import SPEC as MARN_SPEC
@@ -57,8 +56,8 @@ def _marn(data: str, config: str, variant: str, batch_size: int, workers: int):
     models = models_folder(None, data)
     ids = sorted(int(k) for k in json.loads((Path(models) / "models_info.json").read_text()))
     objects = load_object_set(models, ids, 500, 0)
-    settings = TrainSettings(config=config, batch_size=batch_size, num_workers=workers, loss_points=200, augment=False)
-    settings = _with_method_options(settings, {"variant": variant, "flow_freeze_epochs": 0})
+    settings = TrainSettings(config=config, batch_size=batch_size, num_workers=workers, loss_points=200, augment=False,
+                             method_options={"variant": variant, "flow_freeze_epochs": 0})  # fmt: skip
     context = MethodContext(settings, objects, None, torch.device("cpu"), str(models))
     return MARN_SPEC.build(MARN_SPEC.new_config(settings, len(objects)), context), settings
 
@@ -69,8 +68,8 @@ def render_rows(method, data: str, n: int) -> list[str]:
     loader = make_loader(data, batch_size=1, num_workers=0, split="val", shuffle_shards=False)
     poses = []
     for sample in loader:
-        for i in np.flatnonzero(sample["valid"][0].numpy()):
-            poses.append((int(sample["obj_ids"][0, i]), sample["R"][0, i], sample["t"][0, i], sample["K"][0]))
+        for i in np.flatnonzero(sample.valid[0].numpy()):
+            poses.append((int(sample.obj_ids[0, i]), sample.R[0, i], sample.t[0, i], sample.K[0]))
         if len(poses) >= n + WARMUP:
             break
     rows = []
@@ -95,16 +94,16 @@ def marn_rows(data: str, config: str, batch: int) -> list[str]:
     base = None
     for variant in VARIANTS:
         method, settings = _marn(data, config, variant, 4, 0)
-        loader = make_loader(data, split="train", max_objects=8, **method_loader_kwargs(method, settings, False))
+        loader = make_loader(data, split="train", **method_loader_kwargs(method, settings, False, 8))
         batch_data = next(iter(loader))
         rows_in = method.rows(batch_data)
-        n = len(rows_in["ref_class"])
+        n = len(rows_in)
         optimiser = torch.optim.Adam(method.model.parameters(), 1e-3)
         fwd, step = [], []
         for k in range(WARMUP + 5):
             with torch.no_grad():
                 start = time.perf_counter()
-                method.model(rows_in["ref_image"], rows_in["ref_render"])
+                method.model(rows_in.image, rows_in.render)
                 fwd.append(time.perf_counter() - start)
             start = time.perf_counter()
             terms = method.loss_terms(batch_data, None, StepInfo(k, 10, False))
@@ -124,7 +123,7 @@ def wait_rows(data: str, config: str, batch: int, steps: int) -> list[str]:
     rows = []
     for workers, label in ((0, "0 (baseline: renders inline)"), (1, "1 (renders in the worker)")):
         method, settings = _marn(data, config, "v4", batch, workers)
-        loader = make_loader(data, split="train", max_objects=8, **method_loader_kwargs(method, settings, True))
+        loader = make_loader(data, split="train", **method_loader_kwargs(method, settings, True, 8))
         optimiser = torch.optim.Adam(method.model.parameters(), 1e-3)
         waiting = computing = 0.0
         it = iter(loader)
@@ -153,7 +152,7 @@ def fps_rows(data: str, ppn_run: str, marn_run: str | None, config: str, images:
     else:
         marn, _ = _marn(data, config, "v4", 4, 0)
     marn.model.eval()
-    kwargs = {"batch_size": 1, "num_workers": 0, "shuffle_shards": False, "seed": 0}
+    kwargs = {"batch_size": 1, "num_workers": 0, "shuffle_shards": False, "options": StreamOptions(seed=0)}
     small = make_loader(data, split="val", input_size=ppn.input_size, **kwargs)
     full = make_loader(data, split="val", **kwargs)
     renderer = process_renderer(None, marn.options.spp)

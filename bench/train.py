@@ -27,6 +27,7 @@ sys.path.insert(0, str(REPO))
 def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, float]:
     import torch
 
+    from train.data.batch import Batch
     from train.ppn.decode import decode_poses
     from train.ppn.losses import ppn_loss
     from train.ppn.network import PPN, ppn_config
@@ -37,13 +38,10 @@ def _ppn_timing(name: str, batch: int, iters: int, device: str) -> tuple[float, 
     images = torch.rand(batch, 3, cfg.input_size, cfg.input_size, device=device)
     c = cfg.input_size / 2 - 0.5
     K = torch.tensor([[cfg.input_size * 1.7, 0, c], [0, cfg.input_size * 2.2, c], [0, 0, 1.0]]).expand(batch, 3, 3)
-    gt = {
-        "K": K,
-        "obj_ids": torch.ones(batch, 1, dtype=torch.long),
-        "R": torch.eye(3).expand(batch, 1, 3, 3),
-        "t": torch.tensor([[[0.01, 0.0, 0.3]]]).expand(batch, 1, 3),
-        "valid": torch.ones(batch, 1, dtype=torch.bool),
-    }
+    unknown = float("nan")  # no visibility: build_ppn_targets does not read it
+    gt = Batch(images.cpu(), K, torch.ones(batch, 1, dtype=torch.long), torch.eye(3).expand(batch, 1, 3, 3),
+               torch.tensor([[[0.01, 0.0, 0.3]]]).expand(batch, 1, 3), torch.full((batch, 1), unknown),
+               torch.full((batch, 1, 4), unknown), torch.ones(batch, 1, dtype=torch.bool), [""] * batch)  # fmt: skip
     targets = build_ppn_targets(gt, torch.tensor([-1, 0]), 1, cfg.input_size, cfg.grid)
     points = torch.rand(1, 500, 3, device=device) * 0.016 - 0.008
     sym = torch.tensor([False], device=device)
@@ -90,7 +88,7 @@ def shard_loader(data: str, workers: int, batch: int):
 
     settings = dataclasses.replace(TrainSettings(), num_workers=workers, batch_size=batch)
     return make_loader(data, split=resolve_split(data, "train"), input_size=ppn_config("tiny", 1).input_size,
-                       max_objects=8, **settings.loader_kwargs(train=True))  # fmt: skip
+                       **settings.loader_kwargs(train=True, max_objects=8))  # fmt: skip
 
 
 def loader_rate(loader, batches: int) -> float:
@@ -100,7 +98,7 @@ def loader_rate(loader, batches: int) -> float:
     t0 = time.perf_counter()
     n = 0
     for _ in range(batches):
-        n += len(next(it)["key"])
+        n += len(next(it).key)
     return n / (time.perf_counter() - t0)
 
 
@@ -127,7 +125,7 @@ def loader_wait(loader, steps: int) -> tuple[float, float]:
         b = next(it)
         t1 = time.perf_counter()
         targets = build_ppn_targets(b, table, 1, cfg.input_size, cfg.grid)
-        loss = ppn_loss(decode_poses(model(b["image"]), b["K"], cfg.input_size, 0.3), targets, points,
+        loss = ppn_loss(decode_poses(model(b.image), b.K, cfg.input_size, 0.3), targets, points,
                         torch.tensor([False]))["total"]  # fmt: skip
         opt.zero_grad()
         loss.backward()

@@ -65,6 +65,7 @@ def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, 
     from train.data.pose_stats import PoseStatistics
     from train.method import MethodContext, StepInfo
     from train.registry import get_method
+    from train.run.jobs import TrainJob
     from train.run.loop import method_loader_kwargs, train_run
     from train.run.run_folder import TrainSettings, read_run_json
     from train.run.threads import apply_threads
@@ -77,7 +78,8 @@ def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, 
     result: dict = {"threads": torch.get_num_threads(), "wait_policy": os.environ.get("OMP_WAIT_POLICY")}
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
-        train_run(data, None, run, settings, progress=False, stop_after_steps=steps + 1, log=lambda s: None)
+        job = TrainJob(data, run, settings=settings)
+        train_run(job, progress=False, stop_after_steps=steps + 1, log=lambda s: None)
         result["loop"] = read_run_json(run)["step_timing"]
         meta = read_run_json(run)
         spec = get_method("ppn")
@@ -86,8 +88,8 @@ def child(data: str, steps: int, batch: int, threads: int, channels_last: bool, 
         net = spec.build(meta["method_config"], MethodContext(settings, objects, stats, torch.device("cpu")))
         from train.data.streams import make_loader
 
-        kwargs = method_loader_kwargs(net, settings, True)
-        loader = make_loader(data, split="train", max_objects=int(meta["max_objects"]), **{**kwargs, "num_workers": 0})
+        kwargs = method_loader_kwargs(net, settings, True, int(meta["max_objects"]))
+        loader = make_loader(data, split="train", **{**kwargs, "num_workers": 0})
         loader.dataset.set_epoch(0)
         batch_ = next(iter(loader))
     model = net.model

@@ -30,7 +30,7 @@ def oracle_ppn(batches: list, dataset_models, n_points: int):
     from train.run.run_folder import TrainSettings
 
     cfg = ppn_config("tiny", 1)
-    K0 = batches[0]["K"][0]
+    K0 = batches[0].K[0]
     stats = PoseStatistics({}, {}, {}, depth_ref=0.15, focal_ref=float((K0[0, 0] * K0[1, 1]).sqrt()) * 1.3)
 
     def oracle_outputs(batch):
@@ -42,7 +42,7 @@ def oracle_ppn(batches: list, dataset_models, n_points: int):
         for b, k, y, x in targets.object_cells.nonzero().tolist():
             quat[b, k, :, y, x] = torch.as_tensor(rotation_matrix_to_quaternion(targets.R[b, k, y, x].double().numpy()))
         off = targets.offset.clamp(1e-5, 1 - 1e-5)
-        f = (batch["K"][:, 0, 0] * batch["K"][:, 1, 1]).sqrt().view(B, 1, 1, 1)
+        f = (batch.K[:, 0, 0] * batch.K[:, 1, 1]).sqrt().view(B, 1, 1, 1)
         depth = torch.log(targets.t[..., 2].clamp_min(1e-6) / stats.depth_ref * stats.focal_ref / f)
         conf = torch.where(targets.object_cells, 8.0, -8.0)
         return {"quat": quat, "offset": torch.log(off / (1 - off)).permute(0, 1, 4, 2, 3), "depth": depth, "conf": conf}

@@ -417,6 +417,7 @@ def test_lmo_like_split_through_the_cli_check_and_train_eval(lmo, tmp_path, caps
     """synthgen import-bop, synthgen check, then python -m train eval (on DATA/models and on models_eval)."""
     from synthgen.cli import main as synthgen
     from train.__main__ import main as train
+    from train.run.jobs import TrainJob
     from train.run.loop import train_run
     from train.run.run_folder import TrainSettings
 
@@ -427,7 +428,8 @@ def test_lmo_like_split_through_the_cli_check_and_train_eval(lmo, tmp_path, caps
     run = tmp_path / "run"
     settings = TrainSettings(batch_size=2, num_workers=0, val_every=0, epochs=1, eval_points=200, loss_points=100,
                              augment=False)  # fmt: skip
-    train_run(str(data), None, run, settings, progress=False, log=lambda s: None)  # one step: a run folder to evaluate
+    # one step: a run folder to evaluate
+    train_run(TrainJob(str(data), run, settings=settings), progress=False, log=lambda s: None)
     assert train(["eval", "--run", str(run), "--data", str(data), "--no-progress"]) == 0
     report = json.loads((run / "eval" / "report.json").read_text())
     assert (run / "eval" / "method_tables.txt").is_file() and report

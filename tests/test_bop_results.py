@@ -23,6 +23,7 @@ from synthgen.dataset.shards import iter_shard
 from train.__main__ import main
 from train.evaluation.evaluate import bop_image_ids, bop_result_rows, write_bop_results
 from train.method import Detection
+from train.run.jobs import TrainJob
 
 
 def load_bop_results(path: Path) -> list[dict]:
@@ -90,14 +91,15 @@ def dataset(tmp_path_factory) -> Path:
 def test_a_perfect_predictor_writes_every_detection_as_bop_results(dataset, tmp_path):
     from torch.utils.data import DataLoader
 
-    from train.data.streams import ShardStream, collate_samples
+    from train.data.batch import collate_samples
+    from train.data.streams import ShardStream, StreamOptions
     from train.data.transforms import resize_to_input
     from train.evaluation.evaluate import evaluate_model
     from train.ppn.network import ppn_config
 
     cfg = ppn_config("tiny", 1)
-    stream = ShardStream(str(dataset), split=None, shuffle_shards=False,
-                         transform=lambda d, rng: resize_to_input(d, cfg.input_size))  # fmt: skip
+    options = StreamOptions(transform=lambda d, rng: resize_to_input(d, cfg.input_size))
+    stream = ShardStream(str(dataset), split=None, shuffle_shards=False, options=options)
     batches = list(DataLoader(stream, batch_size=3, collate_fn=collate_samples))  # 3 + 3 + 2 images, both splits
     method, objects, stats = oracle_ppn(batches, dataset / "models", n_points=500)
     seen: list = []  # the detections of each batch, as the evaluation got them
@@ -132,7 +134,7 @@ def test_a_perfect_predictor_writes_every_detection_as_bop_results(dataset, tmp_
         for position, (key, fields) in enumerate(iter_shard(entry.path)):
             gt_mm[key], ids[key] = json.loads(fields["gt.json"]), (entry.index, position)
     detections = [(key, det) for batch, dets in zip(batches, seen, strict=True)
-                  for key, image_dets in zip(batch["key"], dets, strict=True) for det in image_dets]  # fmt: skip
+                  for key, image_dets in zip(batch.key, dets, strict=True) for det in image_dets]  # fmt: skip
     assert len(parsed) == len(detections) == len(found)
     assert {(r["scene_id"], r["im_id"]) for r in parsed} == {ids[k] for k, _ in detections}
     assert {r["scene_id"] for r in parsed} == {0, 1}
@@ -159,7 +161,7 @@ def test_the_eval_command_writes_the_bop_results_of_a_run(dataset, tmp_path, cap
     run = tmp_path / "run"
     settings = TrainSettings(batch_size=4, num_workers=0, val_every=0, epochs=1, eval_points=200, loss_points=100,
                              augment=False)  # fmt: skip
-    train_run(str(dataset), None, run, settings, progress=False, log=lambda s: None)
+    train_run(TrainJob(str(dataset), run, settings=settings), progress=False, log=lambda s: None)
     out = tmp_path / "bop" / "res.csv"
     out.parent.mkdir()
     args = ["eval", "--run", str(run), "--data", str(dataset), "--no-progress", "--bop-results", str(out)]

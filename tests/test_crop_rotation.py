@@ -268,13 +268,13 @@ def test_a_shared_output_teaches_every_class_the_turns_one_class_was_shown():
 
 def test_a_crop_head_ppn_gives_its_detections_the_crop_heads_rotation_at_their_own_translation():
     from tests.test_rotation_options import context, one_cube_batch
-    from train.__main__ import _with_method_options
     from train.ppn.method import SPEC
     from train.run.run_folder import TrainSettings
 
     torch.manual_seed(0)
-    settings = _with_method_options(TrainSettings(loss_points=200), {"input_size": 64, "rotation_head": "crop",
-                                                                      "crop_size": 32})  # fmt: skip
+    settings = TrainSettings(
+        loss_points=200, method_options={"input_size": 64, "rotation_head": "crop", "crop_size": 32}
+    )
     method = SPEC.build(SPEC.new_config(settings, 1), context(settings))
     head = method.model.crop_rotation
     assert head is not None and method.log_fields[-1] == "crop_rot"
@@ -283,12 +283,12 @@ def test_a_crop_head_ppn_gives_its_detections_the_crop_heads_rotation_at_their_o
         head.net.head[-1].bias.copy_(torch.randn(head.net.head[-1].bias.shape) * 5)
     method.model.eval()
     batch = one_cube_batch(64)
-    prediction = method.predict(batch["image"], batch["K"])
+    prediction = method.predict(batch.image, batch.K)
     dets = prediction.detections[0]
     assert dets
     d = dets[0]
     diameter = method.objects.classes[0].diameter
-    crops, R_ray = crop_instances(batch["image"][:1], torch.tensor([0]), batch["K"][:1], d.t[None], diameter, 32)
+    crops, R_ray = crop_instances(batch.image[:1], torch.tensor([0]), batch.K[:1], d.t[None], diameter, 32)
     with torch.no_grad():
         expected = head.rotation(crops, torch.tensor([0]), R_ray)[0]
     torch.testing.assert_close(d.R, expected, atol=1e-5, rtol=0)

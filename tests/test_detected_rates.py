@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from batch_factory import instance_batch
 
 from train.data.objects import ObjectClass, ObjectSet
 from train.data.pose_stats import pose_statistics
@@ -107,16 +108,16 @@ class StubMethod:
 
 
 def test_evaluate_model_fills_the_flags_from_the_input_K():
-    batch = {
-        "image": torch.zeros(1, 3, 8, 8),
-        "K": torch.as_tensor(K)[None],
-        "K_source": torch.as_tensor(K)[None] * torch.tensor([2.0, 2.0, 1.0])[None, :, None],
-        "key": ["000000_000000"],
-        "obj_ids": torch.tensor([[1, 2]]),
-        "R": torch.eye(3).expand(1, 2, 3, 3).clone(),
-        "t": torch.as_tensor(np.stack([T_A, T_B]), dtype=torch.float32)[None],
-        "valid": torch.ones(1, 2, dtype=torch.bool),
-    }
+    batch = instance_batch(
+        torch.as_tensor(K)[None],
+        torch.tensor([[1, 2]]),
+        torch.eye(3).expand(1, 2, 3, 3).clone(),
+        torch.as_tensor(np.stack([T_A, T_B]), dtype=torch.float32)[None],
+        torch.ones(1, 2, dtype=torch.bool),
+        image=torch.zeros(1, 3, 8, 8),
+        key=["000000_000000"],
+        K_source=torch.as_tensor(K)[None] * torch.tensor([2.0, 2.0, 1.0])[None, :, None],
+    )
     stats = pose_statistics([(1, np.eye(3), T_A), (2, np.eye(3), T_B)])
     records, base = evaluate_model(StubMethod(DETS), [batch], objects(), stats, progress=False)
     assert [(r["detected"], r["detected_any_class"]) for r in records] == [(True, True), (False, True)]

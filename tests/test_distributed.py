@@ -23,6 +23,7 @@ from test_train_data import PER_SHARD, SHARDS
 
 from synthgen.core.files import TEMP_GLOB
 from train.run.distributed import TRACE_ENV, Session, batches_on_every_rank, state_sha256
+from train.run.jobs import TrainJob
 from train.run.loop import train_run
 from train.run.run_folder import RunError, TrainSettings, load_checkpoint
 
@@ -42,18 +43,19 @@ ROOT = Path(__file__).resolve().parents[1]
 DRIVER = """
 import sys
 import torch.distributed as dist
-from train.__main__ import _with_method_options
+from train.run.jobs import TrainJob
 from train.run.run_folder import TrainSettings
 from train.run.workflow import train_and_evaluate
 
 data, out, batch = sys.argv[1], sys.argv[2], int(sys.argv[3])
 dist.init_process_group("gloo")
 for epochs in (1, 2):
-    settings = TrainSettings(batch_size=batch, epochs=epochs, num_workers=0, augment=False, eval_points=200,
-                             loss_points=100, shuffle_buffer=0, log_every=1)
     # the crop rotation head too: its parameters must be reduced and stay identical across ranks
-    settings = _with_method_options(settings, {"rotation_head": "crop", "crop_size": 32})
-    train_and_evaluate(data, None, out, settings, "cpu", progress=False, log=lambda line: print(line, flush=True))
+    settings = TrainSettings(batch_size=batch, epochs=epochs, num_workers=0, augment=False, eval_points=200,
+                             loss_points=100, shuffle_buffer=0, log_every=1,
+                             method_options={"rotation_head": "crop", "crop_size": 32})
+    job = TrainJob(data, out, settings=settings, device="cpu")
+    train_and_evaluate(job, progress=False, log=lambda line: print(line, flush=True))
 dist.destroy_process_group()
 """
 
@@ -128,7 +130,7 @@ def test_two_ranks_train_disjoint_samples_to_identical_weights_and_resume(datase
     settings = TrainSettings(batch_size=BATCH, epochs=3, num_workers=0, augment=False, eval_points=200,
                              loss_points=100, shuffle_buffer=0, log_every=1)  # fmt: skip
     with pytest.raises(RunError, match=rf"trained on {RANKS} process\(es\), not 1; resume it with"):
-        train_run(str(dataset), None, run, settings, progress=False, log=lambda s: None)
+        train_run(TrainJob(str(dataset), run, settings=settings), progress=False, log=lambda s: None)
 
 
 def test_alone_every_rank_helper_is_a_no_op():

@@ -6,15 +6,17 @@ threshold is 0 (so that its detections, matched to the truth, feed MARN), a one-
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
 import test_marn_training
 import torch
 
-from train.__main__ import _with_method_options, main
+from train.__main__ import main
 from train.e2e import LOSS_WEIGHTS
 from train.registry import get_method
+from train.run.jobs import TrainJob
 from train.run.loop import train_run
 from train.run.run_folder import TrainSettings, checkpoint_path, load_checkpoint, load_run
 
@@ -26,21 +28,30 @@ pytestmark = pytest.mark.slow
 def _settings(**options) -> TrainSettings:
     settings = TrainSettings(batch_size=2, epochs=1, num_workers=0, augment=False, eval_points=500,
                              loss_points=100, conf_threshold=0.0)  # fmt: skip
-    return _with_method_options(settings, options)
+    return dataclasses.replace(settings, method_options=options)
 
 
 @pytest.fixture(scope="module")
 def source_runs(dataset, tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e_sources")
-    train_run(str(dataset), None, root / "ppn", _settings(), "cpu", None, False, 1, lambda s: None, "ppn")
+    train_run(
+        TrainJob(str(dataset), root / "ppn", settings=_settings()),
+        progress=False,
+        stop_after_steps=1,
+        log=lambda s: None,
+    )
     # A one-step PPN is not confident (sigmoid(-4) at every cell): raise its confidence bias so that
     # every cell passes the default threshold, as a trained PPN's object cells do
     path = checkpoint_path(root / "ppn", "last")
     ckpt = load_checkpoint(path)
     ckpt["model"]["confidence.6.bias"] += 6.0
     torch.save(ckpt, path)
-    train_run(str(dataset), None, root / "marn", _settings(flow_freeze_epochs=0), "cpu", None, False, 1,
-              lambda s: None, "marn")  # fmt: skip
+    train_run(
+        TrainJob(str(dataset), root / "marn", settings=_settings(flow_freeze_epochs=0), method="marn"),
+        progress=False,
+        stop_after_steps=1,
+        log=lambda s: None,
+    )
     return root / "ppn", root / "marn"
 
 

@@ -23,6 +23,7 @@ from test_bop_results import load_bop_results
 from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.shards import iter_shard
 from train.__main__ import _flag_conflicts, _parser, main
+from train.run.jobs import TrainJob
 
 BOP_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 VAL_SHARD = 1  # render_smoke_dataset: train = global shard 0, val = global shard 1 (the BOP scene_id)
@@ -42,7 +43,7 @@ def ppn_run(dataset, tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("flags_ppn") / "run"
     settings = TrainSettings(batch_size=4, num_workers=0, val_every=0, epochs=1, eval_points=200, loss_points=100,
                              augment=False)  # fmt: skip
-    train_run(str(dataset), None, run, settings, progress=False, log=lambda s: None)
+    train_run(TrainJob(str(dataset), run, settings=settings), progress=False, log=lambda s: None)
     return run
 
 
@@ -58,12 +59,11 @@ def marn_run(dataset, tmp_path_factory) -> Path:
 
 @pytest.fixture
 def oracle_ppn_run(dataset, ppn_run, monkeypatch) -> Path:
-    """ppn_run, whose network eval (train.evaluation.evaluate, train.run.refine_eval) loads as the perfect predictor."""
+    """ppn_run, whose network eval (train.run.evaluate_run, train.run.refine_eval) loads as the perfect predictor."""
     from ppn_oracle import oracle_ppn
 
     from train.data.streams import make_loader
-    from train.evaluation import evaluate
-    from train.run import refine_eval
+    from train.run import evaluate_run, refine_eval
 
     real_load_run = refine_eval.load_run
 
@@ -71,13 +71,12 @@ def oracle_ppn_run(dataset, ppn_run, monkeypatch) -> Path:
         loaded = real_load_run(run_dir, *args, **kwargs)
         if Path(run_dir) != ppn_run:
             return loaded
-        batches = list(make_loader(str(dataset), split="val", input_size=loaded.method.input_size,
-                                   max_objects=int(loaded.meta["max_objects"]),
-                                   **loaded.settings.loader_kwargs(train=False)))  # fmt: skip
+        kwargs = loaded.settings.loader_kwargs(train=False, max_objects=int(loaded.meta["max_objects"]))
+        batches = list(make_loader(str(dataset), split="val", input_size=loaded.method.input_size, **kwargs))
         method, _, _ = oracle_ppn(batches, dataset / "models", 200)  # eval's loader gives the same batches
         return dataclasses.replace(loaded, method=method)
 
-    monkeypatch.setattr(evaluate, "load_run", load_run)
+    monkeypatch.setattr(evaluate_run, "load_run", load_run)
     monkeypatch.setattr(refine_eval, "load_run", load_run)
     return ppn_run
 

@@ -283,10 +283,10 @@ def break_first_sample(dataset: Path) -> str:
 
 
 def read_with_stream(dataset: Path, on_error: str) -> tuple[list[str], int]:
-    from train.data.streams import ShardStream
+    from train.data.streams import ShardStream, StreamOptions
 
-    stream = ShardStream(dataset, shuffle_shards=False, rank=0, world_size=1, on_error=on_error)
-    keys = [s["key"] for s in stream]
+    stream = ShardStream(dataset, shuffle_shards=False, on_error=on_error, options=StreamOptions(rank=0, world_size=1))
+    keys = [s.key for s in stream]
     return keys, stream.skipped
 
 
@@ -411,11 +411,13 @@ def test_random_bytes_raise_only_our_errors(tmp_path, blob):
     read_everything(path)
 
 
-def test_train_on_error_option_reaches_the_shard_stream(dataset, monkeypatch):
-    from train.__main__ import _parser, _training_data
-    from train.data.streams import ON_ERROR_ENV, ShardStream
+def test_train_on_error_option_reaches_the_shard_stream(dataset, tmp_path):
+    from train.__main__ import _parser, _train_settings
+    from train.data.streams import make_loader
 
-    monkeypatch.setenv(ON_ERROR_ENV, "raise")  # restored after the test, whatever the option sets
-    args = _parser().parse_args(["ppn", "--data", str(dataset), "--out", "run", "--on-error", "skip"])
-    _training_data(args)
-    assert ShardStream(dataset, rank=0, world_size=1).on_error == "skip"
+    args = ["ppn", "--data", str(dataset), "--out", str(tmp_path / "run")]
+    settings = _train_settings(_parser().parse_args([*args, "--on-error", "skip"]))
+    for train in (True, False):  # the training and the validation loaders; their workers get the stream as it is
+        assert make_loader(dataset, input_size=64, **settings.loader_kwargs(train, 8)).dataset.on_error == "skip"
+    default = _train_settings(_parser().parse_args(args))
+    assert make_loader(dataset, input_size=64, **default.loader_kwargs(True, 8)).dataset.on_error == "raise"

@@ -16,9 +16,9 @@ import pytest
 import torch
 from smoke_dataset import render_smoke_dataset
 
-from train.__main__ import _with_method_options, main
+from train.__main__ import main
 from train.data.objects import load_object_set
-from train.data.streams import make_loader
+from train.data.streams import StreamOptions, make_loader
 from train.marn.crop_window import crop_windows, cut_crops
 from train.marn.method import SPEC, MARNOptions
 from train.marn.pose_update import pose_delta
@@ -123,17 +123,18 @@ def test_a_crop_rendered_at_the_true_pose_matches_the_images_object_better_than_
     objects = _objects(dataset)
     c = objects.classes[0]
     renderer = process_renderer(None, 4)
-    loader = make_loader(dataset, batch_size=4, num_workers=0, split=None, shuffle_shards=False, decode_masks=True)
+    options = StreamOptions(decode_masks=True)
+    loader = make_loader(dataset, batch_size=4, num_workers=0, split=None, shuffle_shards=False, options=options)
     rng = np.random.default_rng(3)
     checked = 0
     for batch in loader:
-        for b in range(len(batch["key"])):
-            for i in np.flatnonzero(batch["valid"][b].numpy()):
-                if batch["visib_fract"][b, i] < 0.9:
+        for b in range(len(batch.key)):
+            for i in np.flatnonzero(batch.valid[b].numpy()):
+                if batch.visib_fract[b, i] < 0.9:
                     continue
-                R, t, K = batch["R"][b, i][None].double(), batch["t"][b, i][None].double(), batch["K"][b][None]
+                R, t, K = batch.R[b, i][None].double(), batch.t[b, i][None].double(), batch.K[b][None]
                 windows = crop_windows(R, t, K.double(), torch.from_numpy(c.box_corners).double(), SIZE)
-                mask = cut_crops(batch["masks_visib"][b, i][None, None].float(), windows)[0, 0] > 0.5
+                mask = cut_crops(batch.masks_visib[b, i][None, None].float(), windows)[0, 0] > 0.5
                 R_p, t_p = perturb_pose(R[0].numpy(), t[0].numpy(), c.diameter, rng, (20.0, 20.0), (0.15, 0.15))
                 ious = []
                 for pose in ((R, t), (torch.from_numpy(R_p)[None], torch.from_numpy(t_p)[None])):
@@ -147,7 +148,7 @@ def test_a_crop_rendered_at_the_true_pose_matches_the_images_object_better_than_
 
 
 def _method(dataset: Path, **options):
-    settings = _with_method_options(TrainSettings(loss_points=200), {"flow_freeze_epochs": 0, **options})
+    settings = TrainSettings(loss_points=200, method_options={"flow_freeze_epochs": 0, **options})
     # MARN reads no pose statistics (PPN's reference depth and focal length)
     context = MethodContext(settings, _objects(dataset), None, torch.device("cpu"), str(dataset / "models"))
     return SPEC.build(SPEC.new_config(settings, 1), context)
@@ -158,9 +159,9 @@ def test_a_few_training_steps_reduce_l_ref_on_a_fixed_batch(dataset):
     torch.manual_seed(0)
     method = _method(dataset)
     loader = make_loader(dataset, batch_size=4, num_workers=0, split=None, shuffle_shards=False,
-                         sample_hook=method.sample_hook(True))  # fmt: skip
+                         options=StreamOptions(sample_hook=method.sample_hook(True)))  # fmt: skip
     batch = next(iter(loader))
-    assert batch["ref_valid"].any()
+    assert batch.extras["ref_valid"].any()
     optimiser = torch.optim.Adam(method.model.parameters(), lr=1e-3)
     method.model.train()
     losses = []
@@ -178,7 +179,7 @@ def test_flownet_is_frozen_for_the_first_epochs_then_trained(dataset, monkeypatc
     method = _method(dataset, flow_freeze_epochs=2)
     calls = []
     monkeypatch.setattr(method.model, "set_flow_trainable", calls.append)
-    monkeypatch.setattr(method, "rows", lambda batch: {"ref_valid": torch.zeros(0, dtype=torch.bool)})
+    monkeypatch.setattr(method, "rows", lambda batch: [])  # a batch without a crop row
     for epoch in (0, 1, 2, 3):
         method.loss_terms({}, None, StepInfo(0, 10, False, epoch=epoch))
     assert calls == [False, False, True, True]
@@ -193,7 +194,7 @@ def test_marn_options_are_checked_and_stored(dataset):
     with pytest.raises(ValueError, match="MARN update must be one of"):
         MARNOptions(update="sideways")
     with pytest.raises(ValueError, match="unknown \\['colour'\\]"):
-        SPEC.new_config(_with_method_options(TrainSettings(), {"colour": 1}), 1)
+        SPEC.new_config(TrainSettings(method_options={"colour": 1}), 1)
 
 
 @pytest.mark.slow
@@ -238,7 +239,7 @@ def test_ppn_detections_refined_keep_their_matches_and_a_fresh_marn_barely_moves
     renderer = process_renderer(None, 4)
     records, seconds, images = detection_records(ppn, marn, (small, full), 2, renderer.render_many, progress=False)
     assert images == 4 and len(records) == 3 and seconds["ppn_s"] > 0 and seconds["refine_s"] > 0
-    n = sum(int(b["valid"].sum()) for b in full)
+    n = sum(int(b.valid.sum()) for b in full)
     assert all(len(r) == n for r in records)
     detected = [r["add_m"] is not None for r in records[0]]  # NMS may drop a die hidden behind another
     assert sum(detected) >= n - 1 and all(r["add_m"] < 1e-6 for r in records[0] if r["add_m"] is not None)

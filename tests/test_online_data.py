@@ -9,6 +9,7 @@ a resume with other online settings is refused naming them.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -30,8 +31,9 @@ from synthgen.dataset.pipeline import run_render, sample_key
 from synthgen.dataset.shards import iter_shard
 from synthgen.qa import check_dataset
 from train.__main__ import main
-from train.data.streams import OnlineSource, OnlineStream, ShardStream, make_loader
+from train.data.streams import OnlineSource, OnlineStream, ShardStream, StreamOptions, make_loader
 from train.run.distributed import TRACE_ENV
+from train.run.jobs import TrainJob
 from train.run.loop import train_run
 from train.run.run_folder import TrainSettings
 
@@ -71,16 +73,18 @@ def test_the_online_path_gives_the_samples_synthgen_render_writes_for_the_same_k
     dataset = tmp_path / "rendered"
     run_render(load_online_config(scene), dataset, workers=1, progress=False)
     cache = tmp_path / "cache"
-    stream = OnlineStream(scene, first_shard=0, decode_masks=True, rank=0, world_size=1, cache=cache)
+    options = StreamOptions(decode_masks=True, rank=0, world_size=1)
+    stream = OnlineStream(OnlineSource(str(scene), first_shard=0, cache=str(cache)), options)
     online = list(stream)
     stream.close()
-    rendered = list(ShardStream(dataset, shuffle_shards=False, decode_masks=True, rank=0, world_size=1))
-    assert [s["key"] for s in online] == [s["key"] for s in rendered] == _keys(0, 4, first=0)
+    rendered = list(ShardStream(dataset, shuffle_shards=False, options=options))
+    assert [s.key for s in online] == [s.key for s in rendered] == _keys(0, 4, first=0)
     for a, b in zip(online, rendered, strict=True):
-        assert set(a) == set(b)
-        assert _same_image(a["image"], b["image"]), a["key"]
-        for name in set(a) - {"key", "image"}:
-            assert torch.equal(a[name], b[name]), (a["key"], name)
+        assert _same_image(a.image, b.image), a.key
+        for field in dataclasses.fields(a):
+            x, y = getattr(a, field.name), getattr(b, field.name)
+            if field.name != "image":
+                assert torch.equal(x, y) if isinstance(x, torch.Tensor) else x == y, (a.key, field.name)
     # One worker, in order, shards of shard_size: the cache holds the render's shards member for member.
     for name in ("shard-000000.tar", "shard-000001.tar"):
         ours, theirs = dict(iter_shard(cache / name)), dict(iter_shard(dataset / name))
@@ -105,7 +109,7 @@ def test_two_workers_and_two_epochs_never_make_the_same_key_and_the_cache_passes
     seen: list[str] = []
     for epoch in range(2):
         loader.dataset.set_epoch(epoch)
-        keys = [k for batch in loader for k in batch["key"]]
+        keys = [k for batch in loader for k in batch.key]
         # batch b comes from worker b % 2, and worker w renders images w, w + 2, ...: the epoch in order.
         assert keys == _keys(epoch, 3), (epoch, keys)
         seen += keys
@@ -114,13 +118,13 @@ def test_two_workers_and_two_epochs_never_make_the_same_key_and_the_cache_passes
     assert min(int(k.split("_")[0]) for k in seen) == ONLINE_FIRST_SHARD
     report = check_dataset(cache)
     assert report.ok, report.text()
-    back = [s["key"] for s in ShardStream(cache, shuffle_shards=False, rank=0, world_size=1)]
+    back = [s.key for s in ShardStream(cache, shuffle_shards=False, options=StreamOptions(rank=0, world_size=1))]
     assert sorted(back) == sorted(seen)  # each worker's 2 epochs filled whole shards of 2
     assert not [p.name for p in cache.iterdir() if p.name.startswith(".") and p.name != ".synthgen.lock"]
 
 
 def test_skip_arithmetic_counts_each_workers_batches_and_the_reused_samples(scene):
-    stream = OnlineStream(scene, reuse=1, rank=0, world_size=1)
+    stream = OnlineStream(OnlineSource(str(scene), reuse=1), StreamOptions(rank=0, world_size=1))
     stream.set_epoch(2)
     assert stream.skip_batches(3, 2, 2) == 0  # the loop reads nothing again
     # batches 0 and 2 came from worker 0 (4 samples, 2 of them fresh), batch 1 from worker 1 (2, 1 fresh)
@@ -154,15 +158,16 @@ CLI = "--size tiny --input-size 64 --epochs 2 --batch-size 2 --workers 2 --val-e
 @pytest.fixture(scope="module")
 def resumed_run(scene, tmp_path_factory) -> tuple[Path, list[dict]]:
     """An online PPN run stopped after 1 of its 4 steps (train.run.loop), then resumed by the CLI; its trace."""
-    from train.__main__ import _with_method_options
 
     root = tmp_path_factory.mktemp("online_run")
     run, trace = root / "run", root / "trace"
     source = OnlineSource(str(scene))  # 4 images: each of the 2 workers makes one batch of 2 per epoch
-    settings = _with_method_options(SETTINGS, {"input_size": 64})
+    settings = dataclasses.replace(SETTINGS, method_options={"input_size": 64})
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv(TRACE_ENV, str(trace))
-        stopped = train_run(source, None, run, settings, progress=False, stop_after_steps=1, log=lambda s: None)
+        stopped = train_run(
+            TrainJob(source, run, settings=settings), progress=False, stop_after_steps=1, log=lambda s: None
+        )
         assert stopped == {"step": 1, "stopped": True}
         assert main(["ppn", "--online", str(scene), "--out", str(run), *CLI]) == 0
     rows = [json.loads(line) for line in (trace / "rank-0.jsonl").read_text().splitlines()]
@@ -208,11 +213,15 @@ def test_online_options_without_online_and_both_sources_are_usage_errors(tmp_pat
 
 
 def test_an_online_run_stopped_mid_epoch_refuses_a_resume_with_other_workers(scene, tmp_path, capsys):
-    from train.__main__ import _with_method_options
 
     run = tmp_path / "run"
-    settings = _with_method_options(SETTINGS, {"input_size": 64})
-    train_run(OnlineSource(str(scene)), None, run, settings, progress=False, stop_after_steps=1, log=lambda s: None)
+    settings = dataclasses.replace(SETTINGS, method_options={"input_size": 64})
+    train_run(
+        TrainJob(OnlineSource(str(scene)), run, settings=settings),
+        progress=False,
+        stop_after_steps=1,
+        log=lambda s: None,
+    )
     one_worker = [a if a != "2" or CLI[i - 1] != "--workers" else "1" for i, a in enumerate(CLI)]
     assert main(["ppn", "--online", str(scene), "--out", str(run), *one_worker]) == 2
     err = capsys.readouterr().err

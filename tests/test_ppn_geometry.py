@@ -7,10 +7,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from batch_factory import instance_batch
 
 from synthgen.assets.measure import sample_model_points
 from synthgen.assets.mesh import AssetMesh
 from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaternion
+from train.data.batch import Batch
+from train.data.decoded import ArraySample
 from train.data.objects import symmetry_transforms
 from train.data.pose_stats import pose_statistics
 from train.data.transforms import OnlineAugment, crop_and_resize, object_centres_px, resize_to_input
@@ -26,22 +29,19 @@ K_IN = torch.tensor([[300.0, 0.0, 159.5], [0.0, 310.0, 161.0], [0.0, 0.0, 1.0]])
 CUBE = np.array([[x, y, z] for x in (-0.008, 0.008) for y in (-0.008, 0.008) for z in (-0.008, 0.008)])
 
 
-def batch_of(poses: list[list[tuple[int, np.ndarray, np.ndarray]]], max_objects: int = 4) -> dict[str, torch.Tensor]:
+def batch_of(poses: list[list[tuple[int, np.ndarray, np.ndarray]]], max_objects: int = 4) -> Batch:
     B = len(poses)
-    batch = {
-        "K": K_IN.expand(B, 3, 3).clone(),
-        "obj_ids": torch.zeros(B, max_objects, dtype=torch.long),
-        "R": torch.eye(3).expand(B, max_objects, 3, 3).clone(),
-        "t": torch.zeros(B, max_objects, 3),
-        "valid": torch.zeros(B, max_objects, dtype=torch.bool),
-    }
+    obj_ids = torch.zeros(B, max_objects, dtype=torch.long)
+    R_all = torch.eye(3).expand(B, max_objects, 3, 3).clone()
+    t_all = torch.zeros(B, max_objects, 3)
+    valid = torch.zeros(B, max_objects, dtype=torch.bool)
     for b, instances in enumerate(poses):
         for m, (obj_id, R, t) in enumerate(instances):
-            batch["obj_ids"][b, m] = obj_id
-            batch["R"][b, m] = torch.as_tensor(R, dtype=torch.float32)
-            batch["t"][b, m] = torch.as_tensor(t, dtype=torch.float32)
-            batch["valid"][b, m] = True
-    return batch
+            obj_ids[b, m] = obj_id
+            R_all[b, m] = torch.as_tensor(R, dtype=torch.float32)
+            t_all[b, m] = torch.as_tensor(t, dtype=torch.float32)
+            valid[b, m] = True
+    return instance_batch(K_IN.expand(B, 3, 3).clone(), obj_ids, R_all, t_all, valid)
 
 
 def outputs_from_targets(targets, depth_ref: float) -> dict[str, torch.Tensor]:
@@ -67,7 +67,7 @@ def test_decoding_the_targets_recovers_every_ground_truth_pose():
              for _ in range(2)]  # fmt: skip
     batch = batch_of(poses)
     targets = build_ppn_targets(batch, torch.tensor([-1, 0]), 1, SIZE, GRID)
-    decoded = decode_poses(outputs_from_targets(targets, 0.3), batch["K"], SIZE, 0.3)
+    decoded = decode_poses(outputs_from_targets(targets, 0.3), batch.K, SIZE, 0.3)
     cells = targets.object_cells
     assert int(cells.sum()) + targets.dropped == 6
     torch.testing.assert_close(decoded.t[cells], targets.t[cells], atol=2e-5, rtol=0)
@@ -144,7 +144,7 @@ def test_the_loss_of_a_perfect_prediction_is_zero_pose_and_near_zero_confidence(
     rng = np.random.default_rng(2)
     batch = batch_of([[(1, random_rotations(rng), np.array([0.01, 0.02, 0.3]))]])
     targets = build_ppn_targets(batch, torch.tensor([-1, 0]), 1, SIZE, GRID)
-    poses = decode_poses(outputs_from_targets(targets, 0.3), batch["K"], SIZE, 0.3)
+    poses = decode_poses(outputs_from_targets(targets, 0.3), batch.K, SIZE, 0.3)
     pts = torch.as_tensor(CUBE, dtype=torch.float32)[None]
     losses = ppn_loss(poses, targets, pts, torch.tensor([False]))
     assert float(losses["pose"]) < 0.05  # mm
@@ -156,7 +156,7 @@ def test_early_confidence_weights_object_cells_5_and_empty_cells_half_then_1_lat
     targets = build_ppn_targets(batch, torch.tensor([-1, 0]), 1, SIZE, GRID)
     raw = outputs_from_targets(targets, 0.3)
     raw["conf"] = torch.zeros_like(raw["conf"])  # sigmoid 0.5 everywhere: error 0.25 per cell
-    poses = decode_poses(raw, batch["K"], SIZE, 0.3)
+    poses = decode_poses(raw, batch.K, SIZE, 0.3)
     pts = torch.as_tensor(CUBE, dtype=torch.float32)[None]
     early = ppn_loss(poses, targets, pts, torch.tensor([False]), PPNLossWeights(), late=False)
     late = ppn_loss(poses, targets, pts, torch.tensor([False]), PPNLossWeights(), late=True)
@@ -227,13 +227,13 @@ def test_continuous_symmetry_is_discretised_about_its_axis():
 # ------------------------------------------------------------------------------------------ transforms
 
 
-def dot_image(K: np.ndarray, t: np.ndarray, size=(480, 640)) -> dict:
+def dot_image(K: np.ndarray, t: np.ndarray, size=(480, 640)) -> ArraySample:
     """A grey image with a 3x3 white square at the projection of t (its centre pixel exact)."""
     img = np.full((*size, 3), 60, np.uint8)
     u, v = object_centres_px(K, [(np.eye(3), t)])[0]
     ui, vi = round(u), round(v)
     img[vi - 1 : vi + 2, ui - 1 : ui + 2] = 255
-    return {"image": img, "K": K, "poses": [(np.eye(3), t)], "obj_ids": [1], "key": "k"}
+    return ArraySample("k", img, K, obj_ids=[1], poses=[(np.eye(3), t)])
 
 
 def brightest(img: np.ndarray) -> tuple[float, float]:
@@ -249,19 +249,19 @@ def test_the_updated_K_projects_the_object_centre_onto_its_pixels(window):
     K = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]])
     t = np.array([0.0, 0.0, 0.5])  # projects onto pixel (320, 240), inside every window
     out = crop_and_resize(dot_image(K, t), window, (320, 320))
-    u, v = object_centres_px(out["K"], [(np.eye(3), t)])[0]
-    bu, bv = brightest(out["image"])
+    u, v = object_centres_px(out.K, [(np.eye(3), t)])[0]
+    bu, bv = brightest(out.image)
     assert (bu, bv) == pytest.approx((u, v), abs=0.35)
-    np.testing.assert_array_equal(out["K_source"], K)
+    np.testing.assert_array_equal(out.K_source, K)
 
 
 def test_resize_to_input_scales_K_per_axis():
     K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
     out = resize_to_input(dot_image(K, np.array([0.03, -0.02, 0.4])), 416)
-    assert out["image"].shape == (416, 416, 3)
-    assert out["K"][0, 0] == pytest.approx(600 * 416 / 640)
-    assert out["K"][1, 1] == pytest.approx(600 * 416 / 480)
-    assert out["K"][0, 2] == pytest.approx(320 * 416 / 640 - 0.5)
+    assert out.image.shape == (416, 416, 3)
+    assert out.K[0, 0] == pytest.approx(600 * 416 / 640)
+    assert out.K[1, 1] == pytest.approx(600 * 416 / 480)
+    assert out.K[0, 2] == pytest.approx(320 * 416 / 640 - 0.5)
 
 
 def test_online_augmentation_keeps_every_object_centre_in_view_and_is_reproducible():
@@ -271,12 +271,12 @@ def test_online_augmentation_keeps_every_object_centre_in_view_and_is_reproducib
     augment = OnlineAugment(320, zoom=(0.5, 0.8), shift=0.3)
     for seed in range(20):
         out = augment(sample, np.random.default_rng(seed))
-        u, v = object_centres_px(out["K"], [(np.eye(3), t)])[0]
+        u, v = object_centres_px(out.K, [(np.eye(3), t)])[0]
         assert -0.5 <= u < 319.5 and -0.5 <= v < 319.5
     a = augment(sample, np.random.default_rng(3))
     b = augment(sample, np.random.default_rng(3))
-    np.testing.assert_array_equal(a["image"], b["image"])
-    np.testing.assert_array_equal(a["K"], b["K"])
+    np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(a.K, b.K)
 
 
 def test_the_same_appearance_under_twice_the_focal_length_decodes_twice_as_far():

@@ -19,6 +19,7 @@ from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.shards import decode_sample, iter_shard
 from train.__main__ import main
 from train.data.streams import make_loader
+from train.run.jobs import TrainJob
 from train.run.loop import train_run
 from train.run.predict import read_camera
 from train.run.run_folder import RunError, TrainSettings, load_run
@@ -30,7 +31,7 @@ dataset = test_marn_training.dataset  # 8 Mitsuba-rendered smoke images, train a
 def ppn_run(dataset, tmp_path_factory):
     run = tmp_path_factory.mktemp("ppn_run") / "run"
     settings = TrainSettings(batch_size=2, epochs=1, num_workers=0, augment=False, eval_points=500, loss_points=100)
-    train_run(str(dataset), None, run, settings, "cpu", None, False, 1, lambda s: None, "ppn")
+    train_run(TrainJob(str(dataset), run, settings=settings), progress=False, stop_after_steps=1, log=lambda s: None)
     meta = json.loads((run / "run.json").read_text())
     meta["settings"]["conf_threshold"] = 0.0  # an untrained PPN: keep every cell's best after NMS
     (run / "run.json").write_text(json.dumps(meta))
@@ -63,8 +64,8 @@ def test_predict_on_a_folder_of_rendered_images_gives_evals_poses(dataset, ppn_r
     loader = make_loader(dataset, batch_size=1, num_workers=0, split="val", shuffle_shards=False, input_size=320)
     compared = 0
     for batch in loader:
-        prediction = method.predict(batch["image"], batch["K"])
-        for key, dets in zip(batch["key"], prediction.detections, strict=True):
+        prediction = method.predict(batch.image, batch.K)
+        for key, dets in zip(batch.key, prediction.detections, strict=True):
             predicted = json.loads((out / "poses" / f"{key}.json").read_text())
             assert len(predicted) == len(dets) > 0
             for p, d in zip(predicted, dets, strict=True):

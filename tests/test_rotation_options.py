@@ -9,12 +9,14 @@ import math
 import numpy as np
 import pytest
 import torch
+from batch_factory import instance_batch
 from torch import nn
 
 from synthgen.assets.measure import sample_model_points
 from synthgen.assets.mesh import AssetMesh
 from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaternion
-from train.__main__ import _check_resume_options, _parser, _with_method_options
+from train.__main__ import _check_resume_options, _parser
+from train.data.batch import Batch
 from train.data.objects import ObjectClass, ObjectSet
 from train.data.pose_stats import PoseStatistics
 from train.geometry.conversions import matrix_to_quaternion, matrix_to_rotation_6d, rotation_6d_to_matrix
@@ -55,20 +57,20 @@ def context(settings: TrainSettings | None = None, objects: ObjectSet | None = N
     return MethodContext(settings, cube_objects() if objects is None else objects, stats, torch.device("cpu"))
 
 
-def one_cube_batch(size: int, R: torch.Tensor | None = None, batch: int = 2) -> dict[str, torch.Tensor]:
+def one_cube_batch(size: int, R: torch.Tensor | None = None, batch: int = 2) -> Batch:
     """`batch` random images at the input size, each with one cube at T (rotation R, default I), camera centred."""
     R = torch.eye(3) if R is None else R
     f = size * 1.2
     K = torch.tensor([[f, 0.0, (size - 1) / 2], [0.0, f, (size - 1) / 2], [0.0, 0.0, 1.0]])
     gen = torch.Generator().manual_seed(0)
-    return {
-        "image": torch.rand(batch, 3, size, size, generator=gen),
-        "K": K.expand(batch, 3, 3).clone(),
-        "obj_ids": torch.ones(batch, 1, dtype=torch.long),
-        "R": R.expand(batch, 1, 3, 3).clone(),
-        "t": T.expand(batch, 1, 3).clone(),
-        "valid": torch.ones(batch, 1, dtype=torch.bool),
-    }
+    return instance_batch(
+        K.expand(batch, 3, 3).clone(),
+        torch.ones(batch, 1, dtype=torch.long),
+        R.expand(batch, 1, 3, 3).clone(),
+        T.expand(batch, 1, 3).clone(),
+        torch.ones(batch, 1, dtype=torch.bool),
+        image=torch.rand(batch, 3, size, size, generator=gen),
+    )
 
 
 def poses_and_targets(R_pred: torch.Tensor, t_pred: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor):
@@ -251,7 +253,7 @@ OPTION_CASES = {
 @pytest.mark.parametrize("options", list(OPTION_CASES.values()), ids=list(OPTION_CASES))
 def test_one_training_step_and_a_prediction_run_with_each_option(options):
     torch.manual_seed(0)
-    settings = _with_method_options(TrainSettings(loss_points=200), {"input_size": 64, **options})
+    settings = TrainSettings(loss_points=200, method_options={"input_size": 64, **options})
     config = SPEC.new_config(settings, 1)
     json.dumps(config)  # stored in run.json
     method = SPEC.build(config, context(settings))
@@ -272,7 +274,7 @@ def test_one_training_step_and_a_prediction_run_with_each_option(options):
     assert ("crop_rot" in terms) == (options.get("rotation_head") == "crop")
     assert set(method.log_values({k: float(v.detach()) for k, v in terms.items()})) == set(method.log_fields)
     method.model.eval()
-    prediction = method.predict(batch["image"], batch["K"])
+    prediction = method.predict(batch.image, batch.K)
     R = prediction.raw.R.reshape(-1, 3, 3)
     torch.testing.assert_close(R.transpose(1, 2) @ R, torch.eye(3).expand_as(R), atol=1e-4, rtol=0)
     assert all(d.R.shape == (3, 3) for dets in prediction.detections for d in dets)
@@ -304,7 +306,7 @@ def test_unknown_or_bad_method_config_values_are_errors_naming_them():
     with pytest.raises(ValueError, match="sym_early"):
         PPNLossOptions(sym_early=1.5)
     with pytest.raises(ValueError, match="input_size must be a positive multiple of 32"):
-        SPEC.new_config(_with_method_options(TrainSettings(), {"input_size": 100}), 1)
+        SPEC.new_config(TrainSettings(method_options={"input_size": 100}), 1)
 
 
 def test_the_cli_flags_become_the_method_options_with_todays_defaults():
@@ -336,7 +338,7 @@ def test_resuming_with_other_ppn_options_is_an_error_naming_them(tmp_path):
 
 def test_the_crop_head_gets_its_own_parameter_group_only_with_the_constant_schedule():
     def groups(options):
-        method = SPEC.build(SPEC.new_config(_with_method_options(TrainSettings(), options), 1), context())
+        method = SPEC.build(SPEC.new_config(TrainSettings(method_options=options), 1), context())
         return method, method.parameter_groups()
 
     method, [one] = groups({"rotation_head": "crop", "crop_size": 32, "crop_schedule": "run"})
@@ -352,7 +354,7 @@ def test_the_crop_head_gets_its_own_parameter_group_only_with_the_constant_sched
 
 def test_resuming_a_checkpoint_with_other_parameter_groups_is_an_error_naming_them(tmp_path):
     def optimiser(options):
-        method = SPEC.build(SPEC.new_config(_with_method_options(TrainSettings(), options), 1), context())
+        method = SPEC.build(SPEC.new_config(TrainSettings(method_options=options), 1), context())
         return _optimiser(method, method.model, TrainSettings())
 
     two = optimiser({"rotation_head": "crop", "crop_size": 32})
@@ -419,7 +421,7 @@ def test_a_crop_head_run_with_a_zero_weight_grid_rotation_predicts_without_runni
         model.rotation.register_forward_hook(lambda *a: calls.append(1))
         model.eval()
         calls.clear()
-        prediction = method.predict(one_cube_batch(64)["image"], one_cube_batch(64)["K"])
+        prediction = method.predict(one_cube_batch(64).image, one_cube_batch(64).K)
         assert bool(calls) == runs, (cfg.rotation_head, options)
         assert prediction.raw.R.shape[-2:] == (3, 3)
 
@@ -440,7 +442,5 @@ def test_on_the_cpu_the_network_runs_channels_last_with_the_loss_of_the_standard
     b, _ = _step_grads(nchw, batch)
     for key in a:  # a layout change alone: the same loss up to float rounding
         torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
-    prediction = nhwc.predict(batch["image"], batch["K"])
-    torch.testing.assert_close(
-        prediction.raw.conf, nchw.predict(batch["image"], batch["K"]).raw.conf, rtol=1e-4, atol=1e-5
-    )
+    prediction = nhwc.predict(batch.image, batch.K)
+    torch.testing.assert_close(prediction.raw.conf, nchw.predict(batch.image, batch.K).raw.conf, rtol=1e-4, atol=1e-5)

@@ -14,6 +14,7 @@ from test_train_data import write_dataset
 from test_train_run_folder import TOY, write_models
 
 from train.registry import METHODS
+from train.run.jobs import TrainJob
 from train.run.loop import VAL_FIELDS, train_run
 from train.run.run_folder import TrainSettings
 from train.run.tensorboard_log import RunEvents
@@ -105,8 +106,11 @@ def log_rows(run: Path, kind: str) -> list[dict[str, str]]:
 def test_a_training_run_writes_log_csvs_rows_as_events_with_the_pictures(dataset, tmp_path, monkeypatch):
     monkeypatch.setitem(METHODS, "toy", TOY)
     run = tmp_path / "run"
-    result = train_and_evaluate(str(dataset), str(dataset), run, SETTINGS, progress=False, log=lambda s: None,
-                                method="toy")  # fmt: skip
+    result = train_and_evaluate(
+        TrainJob(str(dataset), run, val=str(dataset), settings=SETTINGS, method="toy"),
+        progress=False,
+        log=lambda s: None,
+    )
     assert result["step"] == 6
     read = read_events(run)
     train, val = log_rows(run, "train"), log_rows(run, "val")
@@ -137,14 +141,18 @@ def test_a_training_run_writes_log_csvs_rows_as_events_with_the_pictures(dataset
 def test_a_resumed_run_logs_each_step_once_in_the_same_folder_and_hides_the_stale_ones(dataset, tmp_path, monkeypatch):
     monkeypatch.setitem(METHODS, "toy", TOY)
     run = tmp_path / "run"
-    stopped = train_run(str(dataset), None, run, SETTINGS, progress=False, stop_after_steps=4, log=lambda s: None,
-                        method="toy")  # fmt: skip
+    stopped = train_run(
+        TrainJob(str(dataset), run, settings=SETTINGS, method="toy"),
+        progress=False,
+        stop_after_steps=4,
+        log=lambda s: None,
+    )
     assert stopped == {"step": 4, "stopped": True}
     assert sorted(scalars(read_events(run), "train/loss")) == [1, 2, 3, 4]  # flushed on the stop
     with RunEvents(run) as killed:  # a session killed after logging past its last checkpoint (step 4)
         killed.train_row(5, {"loss": 1e6})
         killed.train_row(6, {"loss": 1e6})
-    train_run(str(dataset), None, run, SETTINGS, progress=False, log=lambda s: None, method="toy")
+    train_run(TrainJob(str(dataset), run, settings=SETTINGS, method="toy"), progress=False, log=lambda s: None)
     read = read_events(run)
     logged = scalars(read, "train/loss")
     assert [e.step for e in read.Scalars("train/loss")] == [1, 2, 3, 4, 5, 6]
@@ -163,6 +171,6 @@ def test_an_interrupted_run_has_its_events_so_far_on_disk(dataset, tmp_path, mon
     monkeypatch.setitem(METHODS, "toy", replace(TOY, build=Interrupted))
     run = tmp_path / "run"
     with pytest.raises(KeyboardInterrupt):
-        train_run(str(dataset), None, run, SETTINGS, progress=False, log=lambda s: None, method="toy")
+        train_run(TrainJob(str(dataset), run, settings=SETTINGS, method="toy"), progress=False, log=lambda s: None)
     assert (run / "checkpoints" / "last.pt").exists()
     assert sorted(scalars(read_events(run), "train/loss")) == [1, 2, 3, 4]

@@ -24,6 +24,7 @@ from synthgen.dataset.manifest import dataset_shards
 from synthgen.dataset.pipeline import run_render
 from synthgen.scene.config import load_scene_config
 from train.__main__ import main
+from train.run.jobs import TrainJob
 from train.run.loop import budget_plan, train_run
 from train.run.run_folder import RunError, TrainSettings
 from train.run.workflow import train_and_evaluate
@@ -57,7 +58,9 @@ def log_rows(run: Path, kind: str = "train") -> list[dict[str, str]]:
 def test_tiny_ppn_loss_falls_and_the_run_is_evaluated(dataset, tmp_path):
     run = tmp_path / "run"
     result = train_and_evaluate(
-        str(dataset), str(dataset), run, replace(FAST, epochs=12), progress=False, log=lambda s: None
+        TrainJob(str(dataset), run, val=str(dataset), settings=replace(FAST, epochs=12)),
+        progress=False,
+        log=lambda s: None,
     )
     rows = log_rows(run)
     first, last = float(rows[0]["loss"]), float(rows[-1]["loss"])
@@ -76,12 +79,16 @@ def test_tiny_ppn_loss_falls_and_the_run_is_evaluated(dataset, tmp_path):
 
 def test_a_stopped_run_resumes_to_exactly_the_weights_of_an_uninterrupted_one(dataset, tmp_path):
     settings = replace(FAST, epochs=3, shuffle_buffer=4, augment=True)  # 9 steps, augmentation and shuffling on
-    train_run(str(dataset), None, tmp_path / "straight", settings, progress=False, log=lambda s: None)
-    stopped = train_run(str(dataset), None, tmp_path / "resumed", settings, progress=False, stop_after_steps=4,
-                        log=lambda s: None)  # fmt: skip
+    train_run(TrainJob(str(dataset), tmp_path / "straight", settings=settings), progress=False, log=lambda s: None)
+    stopped = train_run(
+        TrainJob(str(dataset), tmp_path / "resumed", settings=settings),
+        progress=False,
+        stop_after_steps=4,
+        log=lambda s: None,
+    )
     assert stopped == {"step": 4, "stopped": True}
     messages: list[str] = []
-    train_run(str(dataset), None, tmp_path / "resumed", settings, progress=False, log=messages.append)
+    train_run(TrainJob(str(dataset), tmp_path / "resumed", settings=settings), progress=False, log=messages.append)
     assert any("resuming" in m and "step 4" in m for m in messages)
     a = torch.load(tmp_path / "straight" / "checkpoints" / "last.pt", weights_only=True)
     b = torch.load(tmp_path / "resumed" / "checkpoints" / "last.pt", weights_only=True)
@@ -92,9 +99,11 @@ def test_a_stopped_run_resumes_to_exactly_the_weights_of_an_uninterrupted_one(da
 
 
 def test_resuming_with_other_settings_is_an_error_naming_the_setting(dataset, tmp_path):
-    train_run(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1), progress=False, log=lambda s: None)
+    train_run(
+        TrainJob(str(dataset), tmp_path / "run", settings=replace(FAST, epochs=1)), progress=False, log=lambda s: None
+    )
     with pytest.raises(RunError, match=r"lr: 0.001 -> 0.01.*new --out"):
-        train_run(str(dataset), None, tmp_path / "run", replace(FAST, epochs=1, lr=0.01), progress=False)
+        train_run(TrainJob(str(dataset), tmp_path / "run", settings=replace(FAST, epochs=1, lr=0.01)), progress=False)
 
 
 def test_resuming_from_a_last_checkpoint_of_another_architecture_names_it_and_lists_the_shapes(dataset, tmp_path):
@@ -102,12 +111,12 @@ def test_resuming_from_a_last_checkpoint_of_another_architecture_names_it_and_li
     from train.run.run_folder import checkpoint_path, save_checkpoint
 
     run = tmp_path / "run"
-    train_run(str(dataset), None, run, replace(FAST, epochs=1), progress=False, log=lambda s: None)
+    train_run(TrainJob(str(dataset), run, settings=replace(FAST, epochs=1)), progress=False, log=lambda s: None)
     last = checkpoint_path(run, "last")
     ckpt = torch.load(last, weights_only=True)
     save_checkpoint(last, {**ckpt, "model": PPN(ppn_config("tiny", 5)).state_dict()})  # 5 classes, not 1
     with pytest.raises(ValueError, match=rf"{re.escape(str(last))}: the weights do not match PPN tiny.*shapes \("):
-        train_run(str(dataset), None, run, replace(FAST, epochs=2), progress=False, log=lambda s: None)
+        train_run(TrainJob(str(dataset), run, settings=replace(FAST, epochs=2)), progress=False, log=lambda s: None)
 
 
 def test_cli_trains_and_evaluates_writing_the_json_report(dataset, tmp_path, capsys):
@@ -180,7 +189,9 @@ def test_a_signalled_training_run_saves_a_checkpoint_and_the_same_command_resume
     size = default_size("ppn", "cpu")  # what the command chose, as on this CPU-only test machine
     settings = replace(TrainSettings(), config=size, epochs=50, batch_size=4, num_workers=0, checkpoint_every=100000,
                        **size_schedule(size))  # fmt: skip
-    again = train_run(str(dataset), None, run, settings, progress=False, stop_after_steps=step + 1, log=messages.append)
+    again = train_run(
+        TrainJob(str(dataset), run, settings=settings), progress=False, stop_after_steps=step + 1, log=messages.append
+    )
     assert again == {"step": step + 1, "stopped": True}
     assert any(f"resuming {run} at step {step}" in m for m in messages)
 
@@ -191,20 +202,21 @@ def test_a_perfect_predictor_scores_100_on_every_metric_through_the_whole_evalua
 
     from torch.utils.data import DataLoader
 
-    from train.data.streams import ShardStream, collate_samples
+    from train.data.batch import collate_samples
+    from train.data.streams import ShardStream, StreamOptions
     from train.data.transforms import resize_to_input
     from train.evaluation.evaluate import evaluate_model
     from train.evaluation.metrics import build_report
     from train.ppn.network import ppn_config
 
     cfg = ppn_config("tiny", 1)
-    stream = ShardStream(str(dataset), split="val", shuffle_shards=False,
-                         transform=lambda d, rng: resize_to_input(d, cfg.input_size))  # fmt: skip
+    options = StreamOptions(transform=lambda d, rng: resize_to_input(d, cfg.input_size))
+    stream = ShardStream(str(dataset), split="val", shuffle_shards=False, options=options)
     batches = list(DataLoader(stream, batch_size=2, collate_fn=collate_samples))
     method, objects, stats = oracle_ppn(batches, dataset / "models", n_points=2000)
     records, _ = evaluate_model(method, batches, objects, stats, progress=False, baseline=False)
     row = build_report(records)["overall"]["pooled"]
-    assert row["n"] == sum(int(b["valid"].sum()) for b in batches) > 0
+    assert row["n"] == sum(int(b.valid.sum()) for b in batches) > 0
     for key in ("add_s_10pct", "add_s_2cm", "proj2d_5px", "detected_pct", "detected_any_class_pct"):
         assert row[key] == 100.0, (key, row)
     assert row["add_s_auc"] > 99.5
@@ -249,7 +261,7 @@ def test_a_run_on_shard_urls_only_reaches_its_final_evaluation_and_eval_finds_th
 
 def test_a_run_json_of_the_older_layout_still_loads_evaluates_and_resumes(dataset, tmp_path, capsys):
     run = tmp_path / "old_run"
-    train_run(str(dataset), None, run, replace(FAST, epochs=1), progress=False, log=lambda s: None)
+    train_run(TrainJob(str(dataset), run, settings=replace(FAST, epochs=1)), progress=False, log=lambda s: None)
     meta = json.loads((run / "run.json").read_text())
     meta["ppn_config"] = meta.pop("method_config")
     del meta["method"], meta["models"]
@@ -260,7 +272,9 @@ def test_a_run_json_of_the_older_layout_still_loads_evaluates_and_resumes(datase
     assert main(["eval", "--run", str(run), "--data", val_urls, "--no-progress", "--max-images", "2"]) == 0
     assert "PPN tiny on" in capsys.readouterr().out
     messages: list[str] = []
-    result = train_run(str(dataset), None, run, replace(FAST, epochs=2), progress=False, log=messages.append)
+    result = train_run(
+        TrainJob(str(dataset), run, settings=replace(FAST, epochs=2)), progress=False, log=messages.append
+    )
     assert result == {"step": 6, "stopped": False}
     assert any("resuming" in m and "step 3" in m for m in messages)
     rewritten = json.loads((run / "run.json").read_text())
@@ -290,7 +304,7 @@ def test_a_budgeted_run_plans_its_steps_twice_and_records_the_second_plan(datase
     run = tmp_path / "run"
     messages: list[str] = []
     settings = replace(FAST, epochs=10_000, max_minutes=2.0)
-    train_run(str(dataset), None, run, settings, progress=False, log=messages.append)
+    train_run(TrainJob(str(dataset), run, settings=settings), progress=False, log=messages.append)
     plans = [m for m in messages if "s/step ->" in m]
     assert len(plans) == 2, messages
     planned = int(plans[-1].rsplit("->", 1)[1].split()[0])

@@ -21,6 +21,7 @@ from train.ppn.method import PPNMethod
 from train.ppn.network import PPN, ppn_config
 from train.registry import METHODS, get_method
 from train.run.evaluate_run import evaluate_run
+from train.run.jobs import EvalJob, TrainJob
 from train.run.loop import train_run
 from train.run.run_folder import (
     RunError,
@@ -123,7 +124,7 @@ def test_load_run_reads_a_hand_made_ppn_run_of_the_older_layout(dataset, tmp_pat
     settings = TrainSettings(eval_points=100)
     stats = PoseStatistics({2: [0.0, 0.0, 0.5]}, {2: np.eye(3).tolist()}, {2: 1}, depth_ref=0.5, focal_ref=400.0)
     meta = {
-        "settings": asdict(settings),
+        "settings": settings.to_json(),
         "ppn_config": asdict(cfg),
         "obj_ids": [2],
         "pose_statistics": stats.to_json(),
@@ -174,11 +175,11 @@ class ToyMethod:
         return None
 
     def targets(self, batch):
-        return batch["valid"].float().sum(dim=1)
+        return batch.valid.float().sum(dim=1)
 
     def loss_terms(self, batch, targets, step):
         self.steps_seen.append(step)
-        err = ((self.model(batch["image"].to(self.device)).mean(dim=(1, 2, 3)) - targets.to(self.device)) ** 2).mean()
+        err = ((self.model(batch.image.to(self.device)).mean(dim=(1, 2, 3)) - targets.to(self.device)) ** 2).mean()
         return {"total": err, "err": err}
 
     def log_values(self, terms):
@@ -215,7 +216,11 @@ def test_a_new_method_trains_validates_and_evaluates_through_the_generic_loop(da
     settings = TrainSettings(batch_size=4, num_workers=0, epochs=2, log_every=1, checkpoint_every=1000,
                              max_val_images=None, eval_points=200, augment=False, shuffle_buffer=0)  # fmt: skip
     run = tmp_path / "run"
-    result = train_run(str(dataset), str(dataset), run, settings, progress=False, log=lambda s: None, method="toy")
+    result = train_run(
+        TrainJob(str(dataset), run, val=str(dataset), settings=settings, method="toy"),
+        progress=False,
+        log=lambda s: None,
+    )
     assert result == {"step": 6, "stopped": False}
     meta = json.loads((run / "run.json").read_text())
     assert (meta["method"], meta["method_config"]) == ("toy", {"input_size": 32, "num_classes": 4})
@@ -229,11 +234,11 @@ def test_a_new_method_trains_validates_and_evaluates_through_the_generic_loop(da
     assert checkpoint_path(run, "best").exists() and (run / "learning_curve.png").exists()
     loaded = load_run(run)
     assert isinstance(loaded.method, ToyMethod) and loaded.method.input_size == 32
-    report = evaluate_run(run, str(dataset), progress=False, log=lambda s: None)["report"]
+    report = evaluate_run(run, EvalJob(str(dataset)), progress=False, log=lambda s: None)["report"]
     assert report["overall"]["pooled"]["n"] == 24 and report["overall"]["pooled"]["add_s_10pct"] == 0.0
     assert (run / "eval" / "records.csv").exists()
     with pytest.raises(RunError, match=r"trains method 'toy', not 'ppn'"):
-        train_run(str(dataset), None, run, settings, progress=False, log=lambda s: None)
+        train_run(TrainJob(str(dataset), run, settings=settings), progress=False, log=lambda s: None)
 
 
 def test_the_loop_hands_the_method_the_schedule_and_the_late_phase(dataset, tmp_path, monkeypatch):
@@ -241,6 +246,8 @@ def test_the_loop_hands_the_method_the_schedule_and_the_late_phase(dataset, tmp_
     monkeypatch.setitem(METHODS, "toy", replace(TOY, build=lambda c, ctx: built.append(ToyMethod(c, ctx)) or built[-1]))
     settings = TrainSettings(batch_size=4, num_workers=0, epochs=2, log_every=100, late_conf_fraction=0.5,
                              eval_points=200, augment=False)  # fmt: skip
-    train_run(str(dataset), None, tmp_path / "run", settings, progress=False, log=lambda s: None, method="toy")
+    train_run(
+        TrainJob(str(dataset), tmp_path / "run", settings=settings, method="toy"), progress=False, log=lambda s: None
+    )
     steps = built[0].steps_seen
     assert [(s.step, s.planned_steps, s.late) for s in steps] == [(i, 6, i >= 3) for i in range(6)]

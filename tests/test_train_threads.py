@@ -5,6 +5,7 @@ Thread counts and environment only; no timing decides a test here.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -17,16 +18,18 @@ import torch
 from test_train_data import write_dataset
 
 from train.__main__ import _parser
-from train.data.streams import make_loader
+from train.data.batch import TensorSample
+from train.data.streams import StreamOptions, make_loader
 from train.run.loop import StepTimes
 from train.run.threads import WAIT_POLICY_ENV, apply_threads, available_cores, default_threads
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def record_threads(sample: dict, rng) -> dict:
-    """A sample hook: the worker's cv2 and torch thread counts, as a field of the sample."""
-    return {**sample, "threads": torch.tensor([cv2.getNumThreads(), torch.get_num_threads()])}
+def record_threads(sample: TensorSample, rng) -> TensorSample:
+    """A sample hook: the worker's cv2 and torch thread counts, as an extra field of the sample."""
+    threads = torch.tensor([cv2.getNumThreads(), torch.get_num_threads()])
+    return dataclasses.replace(sample, extras={**sample.extras, "threads": threads})
 
 
 def test_a_loader_worker_runs_cv2_and_torch_on_one_thread(tmp_path):
@@ -35,8 +38,9 @@ def test_a_loader_worker_runs_cv2_and_torch_on_one_thread(tmp_path):
     for _ in range(5):  # cv2's thread pool running in the parent: a forked worker must not hang on it
         cv2.resize(image, (1000, 750))
     before = cv2.getNumThreads(), torch.get_num_threads()
-    loader = make_loader(str(tmp_path / "data"), batch_size=2, num_workers=1, sample_hook=record_threads)
-    threads = next(iter(loader))["threads"]
+    loader = make_loader(str(tmp_path / "data"), batch_size=2, num_workers=1,
+                         options=StreamOptions(sample_hook=record_threads))  # fmt: skip
+    threads = next(iter(loader)).extras["threads"]
     assert threads.tolist() == [[1, 1], [1, 1]]
     assert torch.get_num_threads() == before[1]  # the trainer's torch threads are left alone
 

@@ -13,7 +13,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from batch_factory import instance_batch
 
+from train.data.batch import Batch
 from train.data.objects import ObjectClass, ObjectSet
 from train.data.pose_stats import PoseStatistics
 from train.method import MethodContext, StepInfo
@@ -156,7 +158,7 @@ def _two_classes() -> ObjectSet:
     return ObjectSet(tuple(ObjectClass(i + 1, f"box{i}", d, False, points, corners, none) for i in range(2)))
 
 
-def _square_batch(seed: int, images: int = 8) -> dict:
+def _square_batch(seed: int, images: int = 8) -> Batch:
     """Images with one red (class 1) or blue (class 2) square each, at a random place and depth."""
     rng = np.random.default_rng(seed)
     img = torch.from_numpy(rng.uniform(0.3, 0.5, (images, 3, N, N)).astype(np.float32))
@@ -170,16 +172,8 @@ def _square_batch(seed: int, images: int = 8) -> dict:
         half = int(100 * 0.06 / z / 2)
         colour = torch.tensor([1.0, 0, 0] if b % 2 == 0 else [0, 0, 1.0])
         img[b, :, int(v) - half : int(v) + half, int(u) - half : int(u) + half] = colour[:, None, None]
-    return {
-        "image": img,
-        "K": K.expand(images, 3, 3).clone(),
-        "obj_ids": ids,
-        "R": torch.eye(3).expand(images, 2, 3, 3).clone(),
-        "t": t,
-        "valid": valid,
-        "visib_fract": valid.float(),
-        "key": [str(b) for b in range(images)],
-    }
+    R = torch.eye(3).expand(images, 2, 3, 3).clone()
+    return instance_batch(K.expand(images, 3, 3).clone(), ids, R, t, valid, image=img, visib_fract=valid.float())
 
 
 def _method(**options) -> TwoStageMethod:
@@ -209,13 +203,12 @@ def test_both_stages_learn_a_tiny_overfit_set(roll):
     for key in ("objectness", "offset", "size", "class", "residual"):
         assert last[key] < 0.5 * first[key], (key, first[key], last[key])
     method.model.eval()
-    prediction = method.predict(batch["image"], batch["K"])
+    prediction = method.predict(batch.image, batch.K)
     found = sum(
-        any(d.class_index == int(batch["obj_ids"][b, 0]) - 1 for d in dets)
-        for b, dets in enumerate(prediction.detections)
+        any(d.class_index == int(batch.obj_ids[b, 0]) - 1 for d in dets) for b, dets in enumerate(prediction.detections)
     )
     assert found >= 7  # of 8
-    classes = [method.predicted_classes(prediction, b, batch["K"][b], [batch["t"][b, 0].numpy()])[0] for b in range(8)]
+    classes = [method.predicted_classes(prediction, b, batch.K[b], [batch.t[b, 0].numpy()])[0] for b in range(8)]
     assert classes == [b % 2 for b in range(8)]
 
 

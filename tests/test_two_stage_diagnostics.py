@@ -19,6 +19,7 @@ from PIL import Image
 
 from tests.test_train_run_folder import TOY, ToyMethod, dataset  # noqa: F401 (dataset: the fixture)
 from tests.test_two_stage import K, N, _method, _square_batch
+from train.data.batch import Batch
 from train.geometry.symmetry import geodesic_deg
 from train.ppn.crop_rotation import ray_rotation
 from train.ppn.crop_spec import CropSpec
@@ -26,16 +27,17 @@ from train.ppn.objectness import decode_grid
 from train.ppn.two_stage_diagnostics import crop_diagnostics, plot_depth, summary_lines
 from train.registry import METHODS
 from train.run.evaluate_run import evaluate_run, write_diagnostics
+from train.run.jobs import EvalJob, TrainJob
 from train.run.loop import train_run
 from train.run.run_folder import TrainSettings
 
 F = 100.0  # K's focal length, pixels
 
 
-def _batches() -> list[dict]:
+def _batches() -> list[Batch]:
     first = _square_batch(3, images=4)
-    first["visib_fract"][0, 0] = 0.1  # below min_crop_visib (0.3): left out
-    first["visib_fract"][1, 0] = float("nan")  # unknown: counts as visible
+    first.visib_fract[0, 0] = 0.1  # below min_crop_visib (0.3): left out
+    first.visib_fract[1, 0] = float("nan")  # unknown: counts as visible
     return [first, _square_batch(4, images=2)]
 
 
@@ -64,7 +66,7 @@ def test_which_instances_count_and_the_dicts_shape():
         assert 0 <= pooled[crop]["class_accuracy_pct"] <= 100
     for key in ("stage1", "residual"):
         assert set(pooled["depth"][key]) == {"median_abs_mm", "median_rel_pct"}
-    true_mm = [1000 * float(batches[0]["t"][b, 0, 2]) for b in (1, 2, 3)] + [1000 * float(batches[1]["t"][0, 0, 2])]
+    true_mm = [1000 * float(batches[0].t[b, 0, 2]) for b in (1, 2, 3)] + [1000 * float(batches[1].t[0, 0, 2])]
     assert [t for t, _ in diag["depth_pairs_mm"]] == pytest.approx(true_mm, abs=1e-3)
     json.dumps(diag, allow_nan=False)  # JSON as written: no NaN
     everything = crop_diagnostics(method, batches)
@@ -84,20 +86,20 @@ def test_an_oracle_crop_net_gives_exact_gt_crop_rotations_and_depths(monkeypatch
     expected_rot, expected_s1_z, true_z = [], [], []
     i = 0
     for batch in batches:
-        rows = [b for b in range(len(batch["key"])) if not batch["visib_fract"][b, 0] < 0.3]
-        t = batch["t"][rows, 0]
+        rows = [b for b in range(len(batch.key)) if not batch.visib_fract[b, 0] < 0.3]
+        t = batch.t[rows, 0]
         uv = _uv(t)
         n = len(rows)
         k = torch.tensor([(7 * (i + j) + 3) % len(anchors) for j in range(n)])
         i += n
         # each true rotation IS an anchor as seen along its centre's ray (R_ego = R_ray R_allo)
         R = ray_rotation(K.double().expand(n, 3, 3), uv.double()).float() @ anchors[k]
-        batch["R"][rows, 0] = R
-        classes = batch["obj_ids"][rows, 0] - 1
+        batch.R[rows, 0] = R
+        classes = batch.obj_ids[rows, 0] - 1
         size = F * method._diameters[classes] / t[:, 2]
         # stage 1, untrained, at each instance's centre cell
         with torch.no_grad():
-            grid = decode_grid(method.model(method._layout(batch["image"]))["grid"].float(), N)
+            grid = decode_grid(method.model(method._layout(batch.image))["grid"].float(), N)
         g = ((uv + 0.5) / (N / grid.score.shape[-1])).floor().long()
         rows_t = torch.tensor(rows)
         at = (rows_t, g[:, 1], g[:, 0])
@@ -180,18 +182,18 @@ def test_evaluate_run_writes_the_diagnostics_of_a_method_that_has_them(dataset, 
     settings = TrainSettings(batch_size=4, num_workers=0, epochs=1, log_every=1, checkpoint_every=1000,
                              max_val_images=None, eval_points=200, augment=False, shuffle_buffer=0)  # fmt: skip
     run = tmp_path / "run"
-    train_run(str(dataset), None, run, settings, progress=False, log=lambda s: None, method="toy")
-    result = evaluate_run(run, str(dataset), progress=False, log=lambda s: None, max_images=5)
+    train_run(TrainJob(str(dataset), run, settings=settings, method="toy"), progress=False, log=lambda s: None)
+    result = evaluate_run(run, EvalJob(str(dataset), max_images=5), progress=False, log=lambda s: None)
     assert "diagnostics" not in result and not (run / "eval" / "diagnostics.json").exists()  # none: unaffected
     asked = []
 
     def diagnostics(self, loader, max_images):
-        asked.append((sum(len(b["key"]) for b in loader), max_images))  # a fresh pass over the same data
+        asked.append((sum(len(b.key) for b in loader), max_images))  # a fresh pass over the same data
         return {"images": min(asked[-1]), "n": 0}
 
     monkeypatch.setattr(ToyMethod, "diagnostics", diagnostics, raising=False)
     logged: list[str] = []
-    result = evaluate_run(run, str(dataset), progress=False, log=logged.append, max_images=5)
+    result = evaluate_run(run, EvalJob(str(dataset), max_images=5), progress=False, log=logged.append)
     assert asked and asked[0][0] >= 5 and asked[0][1] == 5
     assert result["diagnostics"] == {"images": 5, "n": 0}
     assert json.loads((run / "eval" / "diagnostics.json").read_text()) == {"images": 5, "n": 0}

@@ -1,16 +1,17 @@
-"""The PyTorch trainer that streams synthgen shards: PPN today; further methods register in train/registry.py.
+"""The PyTorch trainer that streams synthgen shards: PPN, MARN and both end to end; further methods register
+in train/registry.py.
 
-Importing it needs no bpy. Module map (imports run one way, top to bottom; docs/architecture.md,
-"Trainer"):
+Importing it needs no bpy. Package map (imports run one way, top to bottom; docs/architecture.md,
+"Trainer"; tests/test_import_layers.py TRAIN_LAYERS):
 
-    demo         `python -m train.demo`: the end-to-end job on built-in defaults (`make demo`)
-    __main__     `python -m train`: the CLI
-    workflow     train_and_evaluate: a run trained, then evaluated and drawn (what `ppn` does)
-    loop         the generic training loop (schedule, time budget, checkpoints, exact resume, log)
-    visualize    the prediction contact sheet (RUN/predictions.png)
-    evaluate     matching, per-instance records, the mean-pose baseline, evaluate_run (RUN/eval/)
-    run_folder   settings, run.json, checkpoints, models-folder resolution, load_run
-    methods      the method interface (base), the registry (METHODS, get_method), PPN (ppn)
-    models, targets, losses, decode   PPN's network, grid targets, loss and decoding / NMS
-    data, transforms, objects, pose_stats, metrics, geometry, plot   shared building blocks
+    demo, __main__   `python -m train.demo` (the end-to-end job, `make demo`) and `python -m train` (the CLI)
+    run          a training run: jobs (TrainJob, EvalJob), the loop and its start, the run folder, the
+                 workflow (train_and_evaluate), the eval / show / predict commands
+    registry     the methods by name (METHODS, get_method)
+    e2e          PPN and MARN trained together
+    evaluation   matching, per-instance records, metrics and reports, plots
+    marn, ppn    the two networks, each behind the method interface
+    method       the method interface (Method, MethodSpec, MethodContext, Prediction)
+    data         streams and loaders, the decoded sample and the batch, transforms, classes, pose statistics
+    backbones, geometry   the hand-written networks and weights; projection, rotations, symmetries
 """

@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -228,15 +227,45 @@ def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def _with_method_options(settings: Any, options: dict[str, Any]) -> Any:
-    """A copy of the settings carrying the method's options as the attribute `method_options`.
+def _method_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The method options of a training command's flags (TrainSettings.method_options; train.ppn.method and
+    train.marn.method OPTION_KEYS, e2e's given --from-ppn, --from-marn and --refine-iterations)."""
+    if args.command == "ppn":
+        return _ppn_options(args)
+    if args.command == "marn":
+        return _marn_options(args)
+    options = {"from_ppn": args.from_ppn, "from_marn": args.from_marn, "refine_iterations": args.refine_iterations}
+    return {k: v for k, v in options.items() if v is not None}
 
-    Not a dataclass field, so run.json's "settings" and the resume check ignore it; the method's
-    new_config reads it (train.ppn.method, module docstring) and stores the options in method_config.
+
+def _train_settings(args: argparse.Namespace) -> Any:
+    """The TrainSettings of a training command's flags: its network size's schedule, its method options, --on-error.
+
+    Raises:
+        RunError: RUN/run.json exists with other method options (_check_resume_options).
     """
-    settings = dataclasses.replace(settings)
-    object.__setattr__(settings, "method_options", options)
-    return settings
+    from train.run.run_folder import TrainSettings
+
+    defaults = TrainSettings()
+    settings = dataclasses.replace(
+        defaults,
+        config=default_size(args.command, args.device) if args.config is None else args.config,
+        epochs=args.epochs,
+        max_minutes=args.max_minutes,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        num_workers=args.workers,
+        weights=args.weights,
+        augment=not args.no_augment,
+        pose_loss=defaults.pose_loss if args.pose_loss is None else args.pose_loss,
+        checkpoint_every=args.checkpoint_every,
+        val_every=defaults.val_every if args.val_every is None else args.val_every,
+        on_error=defaults.on_error if args.on_error is None else args.on_error,
+    )
+    options = _method_options(args)
+    _check_resume_options(args.out, options, args.command)  # a resumed run keeps its own: refuse others
+    return dataclasses.replace(settings, **size_schedule(settings.config), method_options=options)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -446,11 +475,9 @@ def _training_data(args: argparse.Namespace) -> Any:
     Raises:
         RunError: an --online-* option or --cache without --online, or a negative count.
     """
-    from train.data.streams import ON_ERROR_ENV, OnlineSource
+    from train.data.streams import OnlineSource
     from train.run.run_folder import RunError
 
-    if args.on_error is not None:  # the environment reaches every ShardStream the run builds, workers included
-        os.environ[ON_ERROR_ENV] = args.on_error
     online_only = {"--online-renderer": args.online_renderer != "mitsuba", "--online-reuse": args.online_reuse != 0,
                    "--online-images": args.online_images is not None, "--cache": args.cache is not None}  # fmt: skip
     if args.online is None:
@@ -469,6 +496,41 @@ def _training_data(args: argparse.Namespace) -> Any:
         reuse=args.online_reuse,
         cache=args.cache,
     )
+
+
+def _train(args: argparse.Namespace) -> None:
+    """`python -m train ppn|marn|e2e ...`: the threads, the settings and the job, then train_and_evaluate."""
+    from train.run.jobs import TrainJob
+    from train.run.threads import apply_threads, default_threads
+    from train.run.workflow import train_and_evaluate
+
+    apply_threads(default_threads(args.workers, args.online is not None) if args.threads is None else args.threads)
+    settings = _train_settings(args)
+    job = TrainJob(_training_data(args), args.out, args.val, settings, args.command, args.device, args.models)
+    train_and_evaluate(job, progress=not args.no_progress)
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    """`python -m train eval ...`: a run scored, or (--refine K) a MARN run's refinement, of its own or PPN's poses."""
+    from train.run.jobs import EvalJob
+
+    job = EvalJob(
+        args.data, split=args.split, device=args.device, checkpoint=args.checkpoint, models=args.models,
+        max_images=args.max_images, json_path=args.json, bop_results=args.bop_results,
+    )  # fmt: skip
+    progress = not args.no_progress
+    if args.marn is not None:
+        from train.run.refine_eval import evaluate_detections_refined
+
+        evaluate_detections_refined(args.run, args.marn, args.refine, job, progress=progress)
+    elif args.refine is not None:
+        from train.run.refine_eval import evaluate_refinement_run
+
+        evaluate_refinement_run(args.run, args.refine, job, progress=progress)
+    else:
+        from train.run.evaluate_run import evaluate_run
+
+        evaluate_run(args.run, job, progress=progress)
 
 
 def _cuda() -> bool:
@@ -491,86 +553,26 @@ def main(argv: list[str] | None = None) -> int:
     parsers = parser.command_parsers  # type: ignore[attr-defined]
     args = parser.parse_args(argv)
     from train.registry import METHODS
-    from train.run.run_folder import RunError, TrainSettings
-    from train.run.workflow import train_and_evaluate
+    from train.run.run_folder import RunError
 
-    defaults = TrainSettings()
     conflict = _flag_conflicts(args)
     if conflict is not None:
         parsers[args.command].error(conflict)  # argparse's usage line and exit status 2
     try:
         if args.command in METHODS:
-            from train.run.threads import apply_threads, default_threads
-
-            apply_threads(
-                default_threads(args.workers, args.online is not None) if args.threads is None else args.threads
-            )
-            settings = dataclasses.replace(
-                defaults,
-                config=default_size(args.command, args.device) if args.config is None else args.config,
-                epochs=args.epochs,
-                max_minutes=args.max_minutes,
-                batch_size=args.batch_size,
-                lr=args.lr,
-                seed=args.seed,
-                num_workers=args.workers,
-                weights=args.weights,
-                augment=not args.no_augment,
-                pose_loss=defaults.pose_loss if args.pose_loss is None else args.pose_loss,
-                checkpoint_every=args.checkpoint_every,
-                val_every=defaults.val_every if args.val_every is None else args.val_every,
-            )
-            settings = dataclasses.replace(settings, **size_schedule(settings.config))
-            if args.command == "ppn":
-                options = _ppn_options(args)
-                _check_resume_options(args.out, options)
-                settings = _with_method_options(settings, options)
-            if args.command == "marn":
-                options = _marn_options(args)
-                _check_resume_options(args.out, options, "marn")
-                settings = _with_method_options(settings, options)
-            if args.command == "e2e":
-                options = {"from_ppn": args.from_ppn, "from_marn": args.from_marn,
-                           "refine_iterations": args.refine_iterations}  # fmt: skip
-                options = {k: v for k, v in options.items() if v is not None}
-                _check_resume_options(args.out, options, "e2e")  # a resumed run keeps its own: refuse others
-                settings = _with_method_options(settings, options)
-            train_and_evaluate(
-                    _training_data(args), args.val, args.out, settings, args.device, args.models, not args.no_progress,
-                    method=args.command,
-                )  # fmt: skip
+            _train(args)
         elif args.command == "predict":
             from train.run.predict import predict
 
             predict(args.run, args.input, args.camera, args.out, args.marn, args.refine, args.device, args.models)
         elif args.command == "show":
+            from train.run.jobs import EvalJob
             from train.run.visualize import draw_predictions
 
-            print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device, models=args.models))
-        elif args.marn is not None:
-            from train.run.refine_eval import evaluate_detections_refined
-
-            evaluate_detections_refined(
-                args.run, args.marn, args.data, args.refine, args.split, device=args.device,
-                checkpoint=args.checkpoint, max_images=args.max_images, progress=not args.no_progress,
-                models=args.models, json_path=args.json, bop_results=args.bop_results,
-            )  # fmt: skip
-        elif args.refine is not None:
-            from train.run.refine_eval import evaluate_refinement_run
-
-            evaluate_refinement_run(
-                args.run, args.data, args.refine, args.split, device=args.device, checkpoint=args.checkpoint,
-                max_images=args.max_images, progress=not args.no_progress, models=args.models, json_path=args.json,
-                bop_results=args.bop_results,
-            )  # fmt: skip
+            job = EvalJob(args.data, split=args.split, device=args.device, models=args.models)
+            print(draw_predictions(args.run, job, args.out, args.n))
         else:
-            from train.run.evaluate_run import evaluate_run
-
-            evaluate_run(
-                args.run, args.data, args.split, json_path=args.json, device=args.device, checkpoint=args.checkpoint,
-                max_images=args.max_images, progress=not args.no_progress, models=args.models,
-                bop_results=args.bop_results,
-            )  # fmt: skip
+            _evaluate(args)
     except KeyboardInterrupt:
         return 130
     except (RunError, FileNotFoundError, ValueError, KeyError) as exc:

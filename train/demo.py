@@ -39,6 +39,7 @@ def _train_and_evaluate(data: Path, run: Path, train_minutes: float) -> None:
     import torch
 
     from train.__main__ import default_size, size_schedule
+    from train.run.jobs import TrainJob
     from train.run.run_folder import TrainSettings
     from train.run.threads import apply_threads, default_threads
     from train.run.workflow import train_and_evaluate
@@ -54,7 +55,7 @@ def _train_and_evaluate(data: Path, run: Path, train_minutes: float) -> None:
     )
     settings = dataclasses.replace(settings, **size_schedule(settings.config))
     apply_threads(default_threads(settings.num_workers, renders=False))
-    train_and_evaluate(str(data), str(data), run, settings, device)
+    train_and_evaluate(TrainJob(str(data), run, str(data), settings, device=device))
 
 
 def _train_and_refine(data: Path, ppn_run: Path, run: Path, marn_minutes: float) -> None:
@@ -65,19 +66,19 @@ def _train_and_refine(data: Path, ppn_run: Path, run: Path, marn_minutes: float)
 
     import torch
 
-    from train.__main__ import _with_method_options
+    from train.run.jobs import EvalJob, TrainJob
     from train.run.refine_eval import evaluate_detections_refined
     from train.run.run_folder import TrainSettings
     from train.run.workflow import FINAL_REFINE_ITERATIONS, train_and_evaluate
 
     settings = dataclasses.replace(
-        TrainSettings(), config="tiny", epochs=400, max_minutes=marn_minutes, batch_size=4, val_every=0
-    )
-    # FlowNetS from scratch here (no weights to load): nothing to keep frozen in a run this short
-    settings = _with_method_options(settings, {"flow_freeze_epochs": 0})
+        TrainSettings(), config="tiny", epochs=400, max_minutes=marn_minutes, batch_size=4, val_every=0,
+        # FlowNetS from scratch here (no weights to load): nothing to keep frozen in a run this short
+        method_options={"flow_freeze_epochs": 0},
+    )  # fmt: skip
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    train_and_evaluate(str(data), str(data), run, settings, device, method="marn")
-    evaluate_detections_refined(ppn_run, run, str(data), FINAL_REFINE_ITERATIONS, device=device)
+    train_and_evaluate(TrainJob(str(data), run, str(data), settings, "marn", device))
+    evaluate_detections_refined(ppn_run, run, FINAL_REFINE_ITERATIONS, EvalJob(str(data), device=device))
 
 
 def run_demo(out: Path, train_minutes: float = 3.0, marn_minutes: float = 1.5) -> None:

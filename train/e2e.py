@@ -35,8 +35,9 @@ import numpy as np
 import torch
 
 from train.backbones.weights import WeightFileError, load_checked_state, read_torch_file
+from train.data.batch import Batch
 from train.data.transforms import resize_batch_to_input
-from train.evaluation.matching import batch_instances, match_detections
+from train.evaluation.matching import match_detections
 from train.marn.method import SPEC as MARN_SPEC
 from train.marn.refine_samples import process_renderer
 from train.method import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo
@@ -123,13 +124,13 @@ class E2EMethod:
         groups = [dataclasses.replace(g, name=f"ppn.{g.name}") for g in self.ppn.parameter_groups()]
         return groups + [ParameterGroup("marn", tuple(self.marn.model.parameters()))]
 
-    def targets(self, batch: Mapping[str, Any]) -> None:
+    def targets(self, batch: Batch) -> None:
         return None  # PPN's come from the resized batch inside loss_terms
 
     def _small(self, images: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return resize_batch_to_input(images, K, self.ppn.input_size)
 
-    def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
+    def loss_terms(self, batch: Batch, targets: None, step: StepInfo) -> dict[str, torch.Tensor]:
         """alpha L_pose + beta L_conf (+ alpha L_crop) + gamma L_ref + kappa L_orth (module docstring).
 
         Raises:
@@ -140,8 +141,8 @@ class E2EMethod:
             if torch.distributed.get_world_size() > 1:
                 raise ValueError("e2e trains in one process only; run it without torchrun (or with one rank)")
         alpha, beta, gamma, kappa = self.loss_weights
-        small, K_small = self._small(batch["image"], batch["K"])
-        b_small = {**batch, "image": small, "K": K_small}
+        small, K_small = self._small(batch.image, batch.K)
+        b_small = dataclasses.replace(batch, image=small, K=K_small)
         terms = self.ppn.loss_terms(b_small, self.ppn.targets(b_small), step)
         total = alpha * terms["pose"] + beta * terms["conf"]
         if "crop_rot" in terms:
@@ -152,15 +153,15 @@ class E2EMethod:
         ref = orth = zero
         if rows is not None:
             index, cls, R0, t0, R_gt, t_gt = rows
-            K = batch["K"][index].float()
+            K = batch.K[index].float()
             render_many = process_renderer(None, self.marn.options.spp).render_many
-            crops = self.marn.crops(batch["image"], index, K, cls, R0, t0, render_many)
+            crops = self.marn.crops(batch.image, index, K, cls, R0, t0, render_many)
             ref, orth = self.marn.update_loss(crops, K, cls, R0, t0, R_gt, t_gt)
             total = total + gamma * ref + kappa * orth
         n = zero + (0 if rows is None else len(rows[0]))
         return {**terms, "total": total, "ref": ref, "orth": orth, "refined": n}
 
-    def _matched(self, batch: Mapping[str, Any], small: torch.Tensor, K_small: torch.Tensor) -> Any:
+    def _matched(self, batch: Batch, small: torch.Tensor, K_small: torch.Tensor) -> Any:
         """(image index, class, detected R, t, true R, t) of PPN's detections matched to the truth, or None."""
         training = self.ppn.model.training
         self.ppn.model.eval()
@@ -169,7 +170,7 @@ class E2EMethod:
         finally:
             self.ppn.model.train(training)
         picked = []
-        for b, ids, gt in batch_instances(batch):
+        for b, ids, gt in batch.instances():
             if not ids:
                 continue
             classes = [self.objects.index_of(i) for i in ids]
@@ -237,7 +238,7 @@ def _source_meta(run: str, part: str) -> dict[str, Any]:
 
 def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
     """Both parts' configs: from --from-ppn / --from-marn runs, else fresh ones of settings.config."""
-    options = dict(getattr(settings, "method_options", None) or {})
+    options = dict(settings.method_options)
     init = {"ppn": options.pop("from_ppn", None), "marn": options.pop("from_marn", None)}
     refine = options.pop("refine_iterations", None)
     if options:
@@ -254,7 +255,7 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
                 )
             parts[part] = meta["method_config"]
         else:
-            parts[part] = spec.new_config(dataclasses.replace(settings), num_classes)
+            parts[part] = spec.new_config(dataclasses.replace(settings, method_options={}), num_classes)
     return {
         **parts, "loss_weights": list(LOSS_WEIGHTS),
         "refine_iterations": REFINE_ITERATIONS if refine is None else int(refine), "init": init,

@@ -8,7 +8,8 @@ and the `Method` it builds:
                 RUN/run.json as {"method": spec.name, "method_config": {...}};
                 spec.input_size(method_config) -> the square network input side (pixels)
     build       spec.build(method_config, MethodContext) -> Method (a fresh network)
-    targets     Method.targets(batch) -> whatever its loss reads
+    targets     Method.targets(batch) -> its targets type (PPN: train.ppn.targets.PPNTargets; the
+                two-stage PPN: train.ppn.objectness.GridTargets; MARN and e2e: None)
     loss        Method.loss_terms(batch, targets, StepInfo) -> {"total": ..., other terms}
     optimise    Method.parameter_groups() -> ParameterGroup per part of the model: which
                 parameters follow the run's learning-rate schedule and which keep the base rate
@@ -17,11 +18,11 @@ and the `Method` it builds:
     classify    Method.predicted_classes(prediction, b, K, translations) -> a class per instance, or None
     checkpoint  Method.state_dict() / load_state_dict(state); Method.load_weights(path)
 
-A batch is a collated dict of train.data.streams at the method's input size (train.data.streams.make_loader with
-input_size): "image" (B, 3, N, N) float in [0, 1], "K" (B, 3, 3) of the input, "K_source" of the
-stored image, and the instances "obj_ids", "R", "t" (metres), "valid" (docs/architecture.md,
-"Trainer"). PPN is the first method (train.ppn.method); further methods register in
-train/registry.py.
+A batch is a train.data.batch.Batch at the method's input size (train.data.streams.make_loader with
+input_size): image (B, 3, N, N) float in [0, 1], K (B, 3, 3) of the input, K_source of the
+stored image, and the instances obj_ids, R, t (metres, camera frame), valid (docs/architecture.md,
+"Trainer"); its attributes give the shapes. PPN is the first method (train.ppn.method); further
+methods register in train/registry.py.
 """
 
 from __future__ import annotations
@@ -29,11 +30,12 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import torch
 
+from train.data.batch import Batch, TensorSample
 from train.data.objects import ObjectSet
 from train.data.pose_stats import PoseStatistics
 
@@ -49,6 +51,7 @@ __all__ = [
 ]
 
 LR_SCHEDULES = ("cosine", "constant")
+TargetsT = TypeVar("TargetsT")  # what a method's targets are (Method.targets -> Method.loss_terms)
 
 
 @dataclass(frozen=True)
@@ -136,8 +139,8 @@ class Prediction:
     raw: Any = None
 
 
-class Method(Protocol):
-    """A network and everything training and evaluation need from it (module docstring).
+class Method(Protocol[TargetsT]):
+    """A network and everything training and evaluation need from it (module docstring); generic in its targets.
 
     Attributes:
         name: the registry name ("ppn"), stored in run.json.
@@ -162,15 +165,15 @@ class Method(Protocol):
         """Anything a new run starts from besides --weights (e2e: its source runs); a log line or None."""
         ...
 
-    def sample_hook(self, train: bool) -> Any:
-        """A train.data.streams.ShardStream sample hook for its loaders (None: the samples as they are)."""
+    def sample_hook(self, train: bool) -> Callable[[TensorSample, np.random.Generator], TensorSample] | None:
+        """Its loaders' sample hook (train.data.streams.StreamOptions.sample_hook; None: the samples as they are)."""
         ...
 
-    def targets(self, batch: Mapping[str, Any]) -> Any:
+    def targets(self, batch: Batch) -> TargetsT:
         """Training targets of a collated batch (on the CPU is fine; the loss moves them)."""
         ...
 
-    def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
+    def loss_terms(self, batch: Batch, targets: TargetsT, step: StepInfo) -> dict[str, torch.Tensor]:
         """Forward pass and loss of a batch: scalar tensors, "total" (what is minimised) and named terms."""
         ...
 

@@ -1,4 +1,4 @@
-"""Stream bop-webdataset shards into PyTorch: fixed-size per-sample tensors and a DataLoader.
+"""Stream bop-webdataset shards into PyTorch: per-sample tensors and a DataLoader of batches.
 
 `ShardStream` is an IterableDataset over the shards of a dataset (a local folder written
 by `synthgen render`, a list of shard files, or WebDataset URLs and brace patterns). Each
@@ -16,21 +16,10 @@ rendered and encoded on the shard writer's own path (synthgen.dataset.online), s
 what ShardStream would yield for the same key of a rendered dataset. Both share the per-sample
 path below (transform, `sample_to_tensors`, sample_hook), the epoch and the rank/worker dealing.
 
-A sample becomes a dict of tensors with the instances padded to `max_objects`
-(docs/architecture.md, "Dataset on disk"; units converted by synthgen.dataset.bop_io on decode):
-
-    image        (3, H, W) float32 in [0, 1], sRGB as stored
-    K            (3, 3) float32 pixels
-    obj_ids      (M,) int64, 0 for padding (BOP object ids start at 1)
-    R            (M, 3, 3) float32, model -> camera; identity for padding
-    t            (M, 3) float32 metres, model -> camera; 0 for padding
-    visib_fract  (M,) float32 (BOP gt_info); 0 for padding, NaN when a sample has no gt_info
-    bbox_visib   (M, 4) float32 (x, y, w, h) pixels (BOP gt_info); -1 for padding, NaN when no gt_info
-    valid        (M,) bool, True for the sample's real instances
-    masks        (M, H, W) bool full silhouettes, only with decode_masks (False for padding)
-    masks_visib  (M, H, W) bool visible pixels, only with decode_masks
-    key          str, the sample key
-    K_source     (3, 3) float32, only after a train.data.transforms resize: K of the image as stored
+A sample becomes fixed-size tensors (train.data.batch.TensorSample: the instances padded to `max_objects`),
+and the loader's batches are train.data.batch.Batch (collate_samples). What the two streams share
+(the seed, epoch, instance slots, masks, the rank and world size, the transform and sample hook)
+is one `StreamOptions`.
 
 `make_loader` is the trainer's one DataLoader builder: training, validation, evaluation, the
 benchmarks and the tests all read through it (a run's settings give its arguments:
@@ -70,87 +59,18 @@ from synthgen.dataset.online import (
 )
 from synthgen.dataset.pipeline import exit_with_parent
 from synthgen.dataset.shards import ON_ERROR, SampleError, SkippedSamples, decode_sample, iter_shard
+from train.data.batch import TensorSample, collate_samples, sample_to_tensors
+from train.data.decoded import ArraySample, array_sample
 from train.data.transforms import InputResize, OnlineAugment
 
 __all__ = [
     "OnlineSource",
     "OnlineStream",
     "ShardStream",
-    "collate_samples",
+    "StreamOptions",
     "make_loader",
-    "sample_to_tensors",
     "single_threaded_worker",
 ]
-
-
-def sample_to_tensors(
-    decoded: dict[str, Any], max_objects: int = 8, decode_masks: bool = False, source: str | None = None
-) -> dict[str, Any]:
-    """One `synthgen.dataset.shards.decode_sample` result as fixed-size tensors (module docstring lists them).
-
-    Args:
-        decoded: the dict `decode_sample` returns.
-        max_objects: M, the number of instance slots; the sample's instances come first.
-        decode_masks: also return "masks" and "masks_visib", (M, H, W) bool.
-        source: how errors name the sample (default: its key).
-
-    Raises:
-        ValueError: the sample has more instances than max_objects, or has no masks
-            while decode_masks is set; the message names the sample.
-        SampleError: a gt_info record without a number visib_fract or 4-number bbox_visib.
-    """
-    source = source or str(decoded["key"])
-    n = len(decoded["obj_ids"])
-    if n > max_objects:
-        raise ValueError(f"{source}: {n} objects but max_objects={max_objects}; raise max_objects to at least {n}")
-    image = np.ascontiguousarray(decoded["image"].transpose(2, 0, 1))
-    height, width = image.shape[1:]
-    obj_ids = np.zeros(max_objects, np.int64)
-    R = np.tile(np.eye(3, dtype=np.float32), (max_objects, 1, 1))
-    t = np.zeros((max_objects, 3), np.float32)
-    visib_fract = np.zeros(max_objects, np.float32)
-    bbox_visib = np.full((max_objects, 4), -1.0, np.float32)
-    valid = np.zeros(max_objects, bool)
-    obj_ids[:n] = decoded["obj_ids"]
-    valid[:n] = True
-    for i, (R_i, t_i) in enumerate(decoded["poses"]):
-        R[i], t[i] = R_i, t_i
-    gt_info = decoded["gt_info"]
-    if gt_info is None:  # e.g. an imported BOP split without gt_info: unknown, not "invisible"
-        visib_fract[:n], bbox_visib[:n] = np.nan, np.nan
-    else:
-        for i, info in enumerate(gt_info):
-            for name, target in (("visib_fract", visib_fract), ("bbox_visib", bbox_visib)):
-                try:
-                    target[i] = info[name]
-                except (KeyError, TypeError, ValueError) as exc:
-                    why = f"no {name!r}" if isinstance(exc, KeyError) else f"{name} {info[name]!r} ({exc})"
-                    raise SampleError(f"{source}: gt_info.json: instance {i}: {why}", key=str(decoded["key"]),
-                                      member="gt_info.json", instance=i) from exc  # fmt: skip
-    out = {
-        "image": torch.from_numpy(image).float().div_(255.0),
-        "K": torch.from_numpy(np.asarray(decoded["K"], np.float32)),
-        "obj_ids": torch.from_numpy(obj_ids),
-        "R": torch.from_numpy(R),
-        "t": torch.from_numpy(t),
-        "visib_fract": torch.from_numpy(visib_fract),
-        "bbox_visib": torch.from_numpy(bbox_visib),
-        "valid": torch.from_numpy(valid),
-        "key": str(decoded["key"]),
-    }
-    if "K_source" in decoded:  # the intrinsics of the image as stored, before train.data.transforms resized it
-        out["K_source"] = torch.from_numpy(np.asarray(decoded["K_source"], np.float32))
-    if decode_masks:
-        for name in ("masks", "masks_visib"):
-            if decoded[name] is None:
-                raise ValueError(
-                    f"{source}: no {name.replace('masks', 'mask')}.json member; this dataset has no masks, "
-                    "so leave decode_masks off"
-                )
-            masks = np.zeros((max_objects, height, width), bool)
-            masks[:n] = decoded[name]
-            out[name] = torch.from_numpy(masks)
-    return out
 
 
 def _is_local(shard: str) -> bool:
@@ -177,44 +97,69 @@ def _resolve_shards(source: str | Path | Sequence[str | Path], split: str | None
     return shards
 
 
-ON_ERROR_ENV = "SYNTHGEN_ON_ERROR"  # ShardStream's on_error when none is given ("raise" or "skip")
 _log = logging.getLogger("train.data.streams")
 
-Transform = Callable[[dict[str, Any], np.random.Generator], dict[str, Any]]
-SampleHook = Callable[[dict[str, Any], np.random.Generator], dict[str, Any]]
+Transform = Callable[[ArraySample, np.random.Generator], ArraySample]
+SampleHook = Callable[[TensorSample, np.random.Generator], TensorSample]
+
+
+@dataclass(frozen=True)
+class StreamOptions:
+    """What ShardStream and OnlineStream share: how a sample becomes tensors, and where this process reads.
+
+    Attributes:
+        seed: the seed of the shard order, the shuffles and the augmentation.
+        epoch: the first epoch; change it with the stream's `set_epoch`, also with persistent workers.
+        decode_masks: also yield masks and masks_visib, (max_objects, H, W) bool.
+        max_objects: M, the instance slots per sample.
+        rank, world_size: this process's place among distributed ranks; default: from
+            torch.distributed when it is initialised, else 0 and 1.
+        transform: optional ``f(sample, rng) -> sample`` applied to each decoded sample
+            (train.data.decoded.ArraySample) before it becomes tensors (e.g.
+            train.data.transforms.OnlineAugment or a resize); rng is a numpy Generator seeded by
+            (seed, epoch, global worker) for ShardStream, so a given epoch and worker layout always
+            augment the same way (exact resume); OnlineStream's seeding is its own.
+        sample_hook: optional ``f(sample, rng) -> sample`` applied to each sample's tensors
+            (train.data.batch.TensorSample, after `sample_to_tensors`), with a generator seeded like the
+            transform's: where a method adds fields made from the sample (TensorSample.extras), in the worker
+            (train.marn.refine_samples.RefineSamples renders MARN's crops there).
+
+    Raises:
+        ValueError: max_objects < 1, or a bad rank and world size.
+    """
+
+    seed: int = 0
+    epoch: int = 0
+    decode_masks: bool = False
+    max_objects: int = 8
+    rank: int | None = None
+    world_size: int | None = None
+    transform: Transform | None = None
+    sample_hook: SampleHook | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_objects < 1:
+            raise ValueError(f"max_objects must be >= 1, got {self.max_objects}")
+        rank, world_size = self.rank, self.world_size
+        if (rank is None) != (world_size is None):
+            raise ValueError(f"give both rank and world_size or neither, got rank={rank}, world_size={world_size}")
+        if world_size is not None and not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
 
 
 class _SampleStream(IterableDataset):
     """What ShardStream and OnlineStream share: one sample's path from members to tensors, the epoch
     (shared memory, so `set_epoch` in the main process reaches persistent workers), and this
-    worker's place among all ranks' DataLoader workers. Arguments as ShardStream's."""
+    worker's place among all ranks' DataLoader workers (StreamOptions)."""
 
-    def __init__(
-        self,
-        seed: int,
-        epoch: int,
-        decode_masks: bool,
-        max_objects: int,
-        rank: int | None,
-        world_size: int | None,
-        transform: Transform | None,
-        sample_hook: SampleHook | None,
-    ):
+    def __init__(self, options: StreamOptions):
         super().__init__()
-        if max_objects < 1:
-            raise ValueError(f"max_objects must be >= 1, got {max_objects}")
-        if (rank is None) != (world_size is None):
-            raise ValueError(f"give both rank and world_size or neither, got rank={rank}, world_size={world_size}")
-        if world_size is not None and not 0 <= rank < world_size:
-            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
-        self.seed = int(seed)
-        self.decode_masks = decode_masks
-        self.max_objects = int(max_objects)
-        self.transform = transform
-        self.sample_hook = sample_hook
+        self.options = options
+        self.seed = int(options.seed)
+        rank, world_size = options.rank, options.world_size
         self._explicit_rank = None if rank is None else (int(rank), int(world_size))
         self._rank_world = self._explicit_rank or _distributed_rank_world() or (0, 1)
-        self._epoch = multiprocessing.RawValue("q", int(epoch))
+        self._epoch = multiprocessing.RawValue("q", int(options.epoch))
 
     @property
     def epoch(self) -> int:
@@ -236,17 +181,15 @@ class _SampleStream(IterableDataset):
     def _needed(self, fields: dict[str, Any]) -> dict[str, Any]:
         """The members this stream uses: depth is never returned, masks only with decode_masks (decoding
         them is most of the cost of a sample otherwise)."""
-        unused = ("depth.png",) if self.decode_masks else ("depth.png", "mask.json", "mask_visib.json")
+        unused = ("depth.png",) if self.options.decode_masks else ("depth.png", "mask.json", "mask_visib.json")
         return {k: v for k, v in fields.items() if k not in unused}
 
-    def _tensors(self, decoded: dict[str, Any], source: str, rng: np.random.Generator) -> dict[str, Any]:
-        if self.transform is not None:
-            decoded = self.transform(decoded, rng)
-        sample = sample_to_tensors(decoded, **self._convert(source))
-        return sample if self.sample_hook is None else self.sample_hook(sample, rng)
-
-    def _convert(self, source: str) -> dict[str, Any]:
-        return {"max_objects": self.max_objects, "decode_masks": self.decode_masks, "source": source}
+    def _tensors(self, sample: ArraySample, source: str, rng: np.random.Generator) -> TensorSample:
+        options = self.options
+        if options.transform is not None:
+            sample = options.transform(sample, rng)
+        tensors = sample_to_tensors(sample, options.max_objects, options.decode_masks, source)
+        return tensors if options.sample_hook is None else options.sample_hook(tensors, rng)
 
 
 class ShardStream(_SampleStream):
@@ -261,27 +204,14 @@ class ShardStream(_SampleStream):
         shuffle_shards: put the shards in an order drawn from (seed, epoch) each epoch.
         shuffle_buffer: shuffle samples through an in-memory buffer of this many samples
             per worker (seeded by seed, epoch and the worker); 0: file order.
-        seed: the seed of both shuffles.
-        epoch: the first epoch; change it with `set_epoch`, also with persistent workers.
-        decode_masks: also yield "masks" and "masks_visib", (max_objects, H, W) bool.
-        max_objects: M, the instance slots per sample.
-        rank, world_size: this process's place among distributed ranks; default: from
-            torch.distributed when it is initialised, else 0 and 1.
-        transform: optional ``f(decoded, rng) -> decoded`` applied to each decode_sample dict
-            before it becomes tensors (e.g. train.data.transforms.OnlineAugment or a resize); rng is
-            a numpy Generator seeded by (seed, epoch, global worker), so a given epoch and
-            worker layout always augment the same way (exact resume).
-        sample_hook: optional ``f(sample, rng) -> sample`` applied to each sample's tensors (after
-            `sample_to_tensors`), with a generator seeded like the transform's: where a method adds
-            fields made from the sample, in the worker (train.marn.refine_samples.RefineSamples renders
-            MARN's crops there).
         on_error: a bad sample or shard (synthgen.dataset.shards.ShardError: links, unsafe
-            names, oversize members, bad JSON, NaN poses, ...): "raise" stops the epoch with an
-            error naming the shard, key and member; "skip" leaves the sample out (or the rest
-            of a corrupt shard) and counts it: `skipped` is the total over all workers, and
+            names, oversize members, bad JSON, NaN poses, ...): "raise" (default) stops the epoch
+            with an error naming the shard, key and member; "skip" leaves the sample out (or the
+            rest of a corrupt shard) and counts it: `skipped` is the total over all workers, and
             each worker logs its count (logger "train.data.streams", a warning) at the end of its
-            epoch. None: $SYNTHGEN_ON_ERROR (how `python -m train --on-error` reaches the
-            stream), else "raise".
+            epoch (`python -m train --on-error`; the workers get it with the stream).
+        options: the seed, first epoch, instance slots, masks, rank, transform and sample hook
+            (StreamOptions).
 
     Raises:
         ValueError: no shards, a split with a non-folder source, or a bad argument.
@@ -293,23 +223,14 @@ class ShardStream(_SampleStream):
         split: str | None = None,
         shuffle_shards: bool = True,
         shuffle_buffer: int = 0,
-        seed: int = 0,
-        epoch: int = 0,
-        decode_masks: bool = False,
-        max_objects: int = 8,
-        rank: int | None = None,
-        world_size: int | None = None,
-        transform: Transform | None = None,
-        sample_hook: SampleHook | None = None,
-        on_error: str | None = None,
+        on_error: str = "raise",
+        options: StreamOptions = StreamOptions(),
     ):
-        super().__init__(seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook)
+        super().__init__(options)
         if shuffle_buffer < 0:
             raise ValueError(f"shuffle_buffer must be >= 0, got {shuffle_buffer}")
-        if on_error is None:
-            on_error = os.environ.get(ON_ERROR_ENV) or "raise"
         if on_error not in ON_ERROR:
-            raise ValueError(f"on_error: {on_error!r} (expected one of {', '.join(ON_ERROR)}; ${ON_ERROR_ENV})")
+            raise ValueError(f"on_error: {on_error!r} (expected one of {', '.join(ON_ERROR)})")
         self.on_error = on_error
         self.shards = _resolve_shards(source, split)
         self.shuffle_shards = shuffle_shards
@@ -342,9 +263,7 @@ class ShardStream(_SampleStream):
         global_worker, total, _, _ = self._worker_place()
         return self.shard_order(epoch)[global_worker::total], global_worker
 
-    def _decoded(
-        self, shards: list[str], rng: np.random.Generator, skipped: SkippedSamples
-    ) -> Iterator[dict[str, Any]]:
+    def _decoded(self, shards: list[str], rng: np.random.Generator, skipped: SkippedSamples) -> Iterator[TensorSample]:
         for shard in shards:
             if _is_local(shard):
                 samples = ((key, fields, f"{shard}:{key}") for key, fields in iter_shard(shard, skipped.handle))
@@ -356,7 +275,8 @@ class ShardStream(_SampleStream):
                 samples = ((None, fields, f"{shard}:{fields['__key__']}") for fields in stream)
             for key, fields, source in samples:
                 try:
-                    sample = self._tensors(decode_sample(self._needed(fields), source=source, key=key), source, rng)
+                    decoded = decode_sample(self._needed(fields), source=source, key=key)
+                    sample = self._tensors(array_sample(decoded), source, rng)
                 except SampleError as exc:
                     skipped.handle(exc)
                     continue
@@ -370,7 +290,7 @@ class ShardStream(_SampleStream):
             self._skipped.value += skipped.samples + skipped.shards
         _log.warning("epoch %d, worker %d: %s", epoch, global_worker, skipped.summary())
 
-    def __iter__(self) -> Iterator[dict[str, Any]]:
+    def __iter__(self) -> Iterator[TensorSample]:
         epoch = self.epoch
         shards, global_worker = self._worker_shards(epoch)
         skipped = SkippedSamples(self.on_error)
@@ -381,13 +301,13 @@ class ShardStream(_SampleStream):
 
     def _shuffled(
         self, shards: list[str], epoch: int, global_worker: int, skipped: SkippedSamples
-    ) -> Iterator[dict[str, Any]]:
+    ) -> Iterator[TensorSample]:
         samples = self._decoded(shards, np.random.default_rng([self.seed, epoch, global_worker, 2]), skipped)
         if self.shuffle_buffer <= 1:
             yield from samples
             return
         rng = np.random.default_rng([self.seed, epoch, global_worker, 1])
-        buffer: list[dict[str, Any]] = []
+        buffer: list[TensorSample] = []
         for sample in samples:
             if len(buffer) < self.shuffle_buffer:
                 buffer.append(sample)
@@ -403,21 +323,27 @@ class ShardStream(_SampleStream):
 class OnlineSource:
     """Training data made while training (`--online SCENE.yaml`): what OnlineStream is built from.
 
-    Attributes (OnlineStream's arguments): scene (the scene file), epoch_images (None: the
-    scene's output.images), first_shard, renderer ("mitsuba" or "blender"), reuse (R),
-    cache (a folder, or None).
+    Attributes:
+        scene: a scene YAML path (a SceneConfig, synthgen.dataset.online.load_online_config, for an
+            OnlineStream alone: a run records the scene file).
+        epoch_images: fresh images per epoch (default: the scene's output.images).
+        first_shard: the first virtual shard (default ONLINE_FIRST_SHARD = 1,000,000, beyond the
+            shards of any dataset rendered from the same scene and seed; 0 gives a render's keys).
+        renderer: "mitsuba" (default) or "blender", replacing the scene's render.renderer.
+        reuse: R; after each fresh sample, R samples drawn at random (seeded by seed, epoch and
+            worker) from a per-worker buffer of recent fresh ones (OnlineStream's reuse_buffer), each
+            with a fresh augmentation: an epoch yields epoch_images * (R + 1) samples. The buffer
+            starts empty on every iteration, so after a resume too.
+        cache: also write what is rendered to this folder as complete shards
+            (synthgen.dataset.online.OnlineCache; `synthgen check` passes on it), or None.
     """
 
-    scene: str
+    scene: str | Path | SceneConfig
     epoch_images: int | None = None
     first_shard: int = ONLINE_FIRST_SHARD
     renderer: str = "mitsuba"
     reuse: int = 0
     cache: str | None = None
-
-    def stream_kwargs(self) -> dict[str, Any]:
-        """OnlineStream's arguments for this source."""
-        return dataclasses.asdict(self)
 
     def __str__(self) -> str:
         return f"--online {self.scene}"
@@ -439,45 +365,19 @@ class OnlineStream(_SampleStream):
     (seed, v, j), so it does not depend on the worker layout or on a resume.
 
     Args:
-        scene: a scene YAML path or a SceneConfig (synthgen.dataset.online.load_online_config).
-        epoch_images: fresh images per epoch (default: the scene's output.images).
-        first_shard: the first virtual shard (default ONLINE_FIRST_SHARD = 1,000,000, beyond the
-            shards of any dataset rendered from the same scene and seed; 0 gives a render's keys).
-        renderer: "mitsuba" (default) or "blender", replacing the scene's render.renderer.
-        reuse: R; after each fresh sample, R samples drawn at random (seeded by seed, epoch and
-            worker) from a per-worker buffer of the last `reuse_buffer` fresh ones, each with a
-            fresh augmentation: an epoch yields epoch_images * (R + 1) samples. The buffer starts
-            empty on every iteration, so after a resume too.
-        cache: also write what is rendered to this folder as complete shards
-            (synthgen.dataset.online.OnlineCache; `synthgen check` passes on it).
-        seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook: as
-            ShardStream's.
+        source: the scene and how it is rendered (OnlineSource).
+        options: as ShardStream's (StreamOptions).
+        reuse_buffer: the fresh samples a worker keeps for reuse (source.reuse).
 
     Raises:
         ValueError: a bad argument, a scene file that does not load, or a cache folder that
             holds another dataset (the message names it).
     """
 
-    def __init__(
-        self,
-        scene: str | Path | SceneConfig,
-        epoch_images: int | None = None,
-        first_shard: int = ONLINE_FIRST_SHARD,
-        renderer: str = "mitsuba",
-        reuse: int = 0,
-        cache: str | Path | None = None,
-        reuse_buffer: int = 64,
-        seed: int = 0,
-        epoch: int = 0,
-        decode_masks: bool = False,
-        max_objects: int = 8,
-        rank: int | None = None,
-        world_size: int | None = None,
-        transform: Transform | None = None,
-        sample_hook: SampleHook | None = None,
-    ):
-        super().__init__(seed, epoch, decode_masks, max_objects, rank, world_size, transform, sample_hook)
-        self.config = load_online_config(scene, renderer)
+    def __init__(self, source: OnlineSource, options: StreamOptions = StreamOptions(), reuse_buffer: int = 64):
+        super().__init__(options)
+        self.config = load_online_config(source.scene, source.renderer)
+        epoch_images, first_shard, reuse = source.epoch_images, source.first_shard, source.reuse
         self.epoch_images = self.config.output.images if epoch_images is None else int(epoch_images)
         if self.epoch_images < 1:
             raise ValueError(f"epoch_images must be >= 1, got {epoch_images}")
@@ -488,7 +388,7 @@ class OnlineStream(_SampleStream):
         self.first_shard = int(first_shard)
         self.reuse = int(reuse)
         self.reuse_buffer = int(reuse_buffer)
-        self.cache = None if cache is None else Path(cache)
+        self.cache = None if source.cache is None else Path(source.cache)
         if self.cache is not None:
             prepare_cache(self.cache, self.config, self.first_shard)
         # (epoch, batches, batch_size, num_workers) of a resume inside an epoch (skip_batches), shared
@@ -549,14 +449,14 @@ class OnlineStream(_SampleStream):
         state["_maker"], state["_cache_writer"], state["_owner"] = None, None, -1
         return state
 
-    def __iter__(self) -> Iterator[dict[str, Any]]:
+    def __iter__(self) -> Iterator[TensorSample]:
         epoch = self.epoch
         global_worker, total, worker_id, num_workers = self._worker_place()
         maker = self._worker_maker()
         size = self.config.output.shard_size
         start = global_worker + self._fresh_skipped(epoch, worker_id, num_workers) * total
         reuse_rng = np.random.default_rng([self.seed, epoch, global_worker, 3])
-        buffer: list[dict[str, Any]] = []
+        buffer: list[ArraySample] = []
         for n in range(start, self.epoch_images, total):
             shard, index = online_seed_path(self.first_shard, epoch, n, self.epoch_images, size)
             key, members = maker.members(shard, index)
@@ -564,8 +464,8 @@ class OnlineStream(_SampleStream):
                 self._cache_writer.add(key, members)
             fields = {name[len(key) + 1 :]: data for name, data in members.items()}
             source = f"online:{key}"
-            decoded = decode_sample(self._needed(fields), source=source, key=key)
-            yield self._tensors(dict(decoded), source, np.random.default_rng([self.seed, shard, index]))
+            decoded = array_sample(decode_sample(self._needed(fields), source=source, key=key))
+            yield self._tensors(decoded, source, np.random.default_rng([self.seed, shard, index]))
             if not self.reuse:
                 continue
             if len(buffer) < self.reuse_buffer:
@@ -574,7 +474,7 @@ class OnlineStream(_SampleStream):
                 buffer[int(reuse_rng.integers(len(buffer)))] = decoded
             for _ in range(self.reuse):
                 again = buffer[int(reuse_rng.integers(len(buffer)))]
-                yield self._tensors(dict(again), f"online:{again['key']} (reused)", reuse_rng)
+                yield self._tensors(again, f"online:{again.key} (reused)", reuse_rng)
 
 
 def _close_online(maker: OnlineRenderer, cache: OnlineCache | None) -> None:
@@ -589,42 +489,23 @@ def _distributed_rank_world() -> tuple[int, int] | None:
     return None
 
 
-def collate_samples(batch: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stack the tensors of `sample_to_tensors` dicts along a new dim 0; "key" becomes a list.
-
-    Raises:
-        ValueError: samples with different fields or shapes (e.g. two image sizes); names the keys.
-    """
-    if not batch:
-        raise ValueError("cannot collate an empty batch")
-    keys = [sample["key"] for sample in batch]
-    fields = set(batch[0])
-    out: dict[str, Any] = {"key": keys}
-    for sample in batch:
-        if set(sample) != fields:
-            raise ValueError(f"samples {keys[0]} and {sample['key']} have different fields: {fields ^ set(sample)}")
-    for name in sorted(fields - {"key"}):
-        shapes = {tuple(sample[name].shape) for sample in batch}
-        if len(shapes) > 1:
-            by_key = {sample["key"]: tuple(sample[name].shape) for sample in batch}
-            raise ValueError(f"cannot batch {name!r} of different shapes: {by_key}")
-        out[name] = torch.stack([sample[name] for sample in batch])
-    return out
-
-
 def make_loader(
     source: str | Path | Sequence[str | Path] | OnlineSource,
     batch_size: int,
     num_workers: int,
     *,
-    pin_memory: bool | None = None,
-    prefetch_factor: int = 4,
-    drop_last: bool = False,
+    split: str | None = None,
+    shuffle_shards: bool = True,
+    shuffle_buffer: int = 0,
+    on_error: str = "raise",
+    options: StreamOptions = StreamOptions(),
     input_size: int | None = None,
     augment: bool = False,
-    **kw: Any,
+    drop_last: bool = False,
+    pin_memory: bool | None = None,
+    prefetch_factor: int = 4,
 ) -> DataLoader:
-    """A DataLoader over `ShardStream(source, **kw)` (an OnlineSource: `OnlineStream`) batched with `collate_samples`.
+    """A DataLoader of train.data.batch.Batch over a ShardStream of `source` (an OnlineSource: an OnlineStream).
 
     With workers, this process's cv2 runs on one thread from here on, and so does each worker's
     cv2 and torch (single_threaded_worker): the training step's threads have the cores.
@@ -634,33 +515,33 @@ def make_loader(
     (synthgen.dataset.pipeline.exit_with_parent). pin_memory defaults to whether CUDA is available.
 
     Args:
-        source, kw: as ShardStream (split, shuffle_shards, shuffle_buffer, seed, max_objects, ...); an
-            OnlineSource gives an OnlineStream (split and the shuffles do not apply and are dropped).
+        source, split, shuffle_shards, shuffle_buffer, on_error, options: as ShardStream's; an
+            OnlineSource gives an OnlineStream (split, the shuffles and on_error do not apply: its
+            samples are drawn fresh and rendered, not read).
         batch_size, num_workers, drop_last: as torch's DataLoader.
         input_size: resize every image to input_size x input_size with K updated
-            (train.data.transforms.InputResize), so each sample also has "K_source"; None: as stored.
+            (train.data.transforms.InputResize), so each sample also has K_source; None: as stored.
         augment: with input_size, train.data.transforms.OnlineAugment (crop-zoom and colour jitter,
             then the resize) instead of the plain resize.
 
     Raises:
-        ValueError: augment without input_size, or input_size together with a transform.
+        ValueError: augment without input_size, or input_size together with options.transform.
     """
     if input_size is not None:
-        if kw.get("transform") is not None:
+        if options.transform is not None:
             raise ValueError("make_loader: give input_size or transform, not both")
-        kw["transform"] = OnlineAugment(input_size) if augment else InputResize(input_size)
+        transform = OnlineAugment(input_size) if augment else InputResize(input_size)
+        options = dataclasses.replace(options, transform=transform)
     elif augment:
         raise ValueError("make_loader: augment=True needs input_size (the network input the crop is resized to)")
     if isinstance(source, OnlineSource):  # drawn fresh: nothing to split or shuffle
-        for unused in ("split", "shuffle_shards", "shuffle_buffer"):
-            kw.pop(unused, None)
         if num_workers > 0:
             from synthgen.dataset.online import settle_renderer_probes
 
             settle_renderer_probes(source.renderer)  # the spawned workers inherit the verdicts
-        dataset: ShardStream | OnlineStream = OnlineStream(**source.stream_kwargs(), **kw)
+        dataset: ShardStream | OnlineStream = OnlineStream(source, options)
     else:
-        dataset = ShardStream(source, **kw)
+        dataset = ShardStream(source, split, shuffle_shards, shuffle_buffer, on_error, options)
     workers = num_workers > 0
     if workers:
         import cv2

@@ -1,6 +1,6 @@
 """Per-sample image transforms for training: the network-input resize and online augmentation.
 
-Both act on a `synthgen.dataset.shards.decode_sample` dict (uint8 image, K, poses) before it becomes
+Both act on a decoded sample (train.data.decoded.ArraySample: uint8 image, K, poses) before it becomes
 tensors, and both are pose-exact: they change only the image and the intrinsics K, never a
 pose, so every annotation stays true.
 
@@ -17,6 +17,8 @@ pose, so every annotation stays true.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,6 +26,7 @@ import cv2
 import numpy as np
 
 from synthgen.core.geometry import project_points
+from train.data.decoded import ArraySample
 
 __all__ = [
     "AugmentParams",
@@ -33,33 +36,48 @@ __all__ = [
     "object_centres_px",
     "resize_batch_to_input",
     "resize_to_input",
+    "window_intrinsics",
 ]
 
 
-def object_centres_px(K: np.ndarray, poses: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+def object_centres_px(K: np.ndarray, poses: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     """(N, 2) float64 projections (u, v) of the model origins (the PPN's object centres, Eq. 3.1)."""
     if not poses:
         return np.zeros((0, 2))
     return project_points(np.stack([np.asarray(p[1], np.float64) for p in poses]), K)
 
 
+def window_intrinsics(K: np.ndarray, window: tuple[float, float, float, float], size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) float64: the intrinsics after `window` = (x0, y0, w, h) pixels is cut out and resized to
+    `size` = (out_w, out_h): ``u' = (u + 0.5 - x0) * sx - 0.5`` with ``sx = out_w / w`` (and likewise in v)."""
+    x0, y0, w, h = (float(v) for v in window)
+    sx, sy = int(size[0]) / w, int(size[1]) / h
+    K = np.asarray(K, np.float64)
+    return np.array(
+        [
+            [K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5 - x0) * sx - 0.5],
+            [0.0, K[1, 1] * sy, (K[1, 2] + 0.5 - y0) * sy - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+
+
 def crop_and_resize(
-    decoded: dict[str, Any], window: tuple[float, float, float, float], size: tuple[int, int]
-) -> dict[str, Any]:
+    sample: ArraySample, window: tuple[float, float, float, float], size: tuple[int, int]
+) -> ArraySample:
     """Crop `window` = (x0, y0, w, h) pixels (may be fractional) out of the image and resize to `size`.
 
     Pixel centres are integers (docs/architecture.md, "Conventions"), so the continuous image spans [-0.5, W - 0.5); the
-    window's left edge is at x0 - 0.5. The new intrinsics are exact:
-    ``u' = (u + 0.5 - x0) * sx - 0.5`` with ``sx = out_w / w`` (and likewise in v).
+    window's left edge is at x0 - 0.5. The new intrinsics are exact (`window_intrinsics`).
 
     Args:
-        decoded: a decode_sample dict (image (H, W, 3) uint8, K (3, 3)); other fields are kept,
-            masks and depth are dropped (they would need the same warp; the trainer does not use them).
+        sample: the decoded sample (image (H, W, 3) uint8, K (3, 3)); its instances are kept,
+            its masks dropped (they would need the same warp; the trainer does not use them).
         window: (x0, y0, w, h) in pixels of the source image.
         size: (out_w, out_h).
 
     Returns:
-        A new dict with the warped image and the updated K.
+        A new sample with the warped image, the updated K and K_source (the stored image's K).
     """
     x0, y0, w, h = (float(v) for v in window)
     out_w, out_h = int(size[0]), int(size[1])
@@ -68,7 +86,7 @@ def crop_and_resize(
     sx, sy = out_w / w, out_h / h
     # Affine map source pixel centre -> output pixel centre; cv2.warpAffine uses the same convention.
     A = np.array([[sx, 0.0, (0.5 - x0) * sx - 0.5], [0.0, sy, (0.5 - y0) * sy - 0.5]])
-    image = decoded["image"]
+    image = sample.image
     if w == image.shape[1] and h == image.shape[0] and x0 == 0 and y0 == 0:
         interp = cv2.INTER_AREA if sx < 1 or sy < 1 else cv2.INTER_LINEAR
         warped = cv2.resize(image, (out_w, out_h), interpolation=interp)
@@ -83,24 +101,21 @@ def crop_and_resize(
             )
         else:
             warped = cv2.warpAffine(image, A, (out_w, out_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    K = np.asarray(decoded["K"], np.float64)
-    K_new = np.array(
-        [
-            [K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5 - x0) * sx - 0.5],
-            [0.0, K[1, 1] * sy, (K[1, 2] + 0.5 - y0) * sy - 0.5],
-            [0.0, 0.0, 1.0],
-        ]
+    K = np.asarray(sample.K, np.float64)
+    return dataclasses.replace(
+        sample,
+        image=np.ascontiguousarray(warped),
+        K=window_intrinsics(K, window, size),
+        masks=None,
+        masks_visib=None,
+        K_source=K if sample.K_source is None else sample.K_source,  # metrics in the stored image's pixels use this
     )
-    out = {k: v for k, v in decoded.items() if k not in ("image", "K", "masks", "masks_visib", "depth")}
-    out.update(image=np.ascontiguousarray(warped), K=K_new, masks=None, masks_visib=None, depth=None)
-    out["K_source"] = decoded.get("K_source", K)  # metrics in the stored image's pixels use this
-    return out
 
 
-def resize_to_input(decoded: dict[str, Any], size: int) -> dict[str, Any]:
+def resize_to_input(sample: ArraySample, size: int) -> ArraySample:
     """The whole image resized to size x size (aspect ratio not kept, as in the method), K updated."""
-    h, w = decoded["image"].shape[:2]
-    return crop_and_resize(decoded, (0.0, 0.0, float(w), float(h)), (size, size))
+    h, w = sample.image.shape[:2]
+    return crop_and_resize(sample, (0.0, 0.0, float(w), float(h)), (size, size))
 
 
 def resize_batch_to_input(images: Any, K: Any, size: int) -> tuple[Any, Any]:
@@ -121,7 +136,7 @@ def resize_batch_to_input(images: Any, K: Any, size: int) -> tuple[Any, Any]:
 
 
 class InputResize:
-    """`resize_to_input` as a ShardStream transform ``f(decoded, rng)`` (picklable, for DataLoader workers).
+    """`resize_to_input` as a ShardStream transform ``f(sample, rng)`` (picklable, for DataLoader workers).
 
     Args:
         size: the network input side in pixels (square).
@@ -130,8 +145,8 @@ class InputResize:
     def __init__(self, size: int):
         self.size = int(size)
 
-    def __call__(self, decoded: dict[str, Any], rng: np.random.Generator | None = None) -> dict[str, Any]:
-        return resize_to_input(decoded, self.size)
+    def __call__(self, sample: ArraySample, rng: np.random.Generator | None = None) -> ArraySample:
+        return resize_to_input(sample, self.size)
 
 
 @dataclass(frozen=True)
@@ -174,10 +189,10 @@ class OnlineAugment:
         self.brightness, self.contrast, self.saturation, self.hue = brightness, contrast, saturation, float(hue)
         self.tries = int(tries)
 
-    def draw(self, decoded: dict[str, Any], rng: np.random.Generator) -> AugmentParams:
+    def draw(self, sample: ArraySample, rng: np.random.Generator) -> AugmentParams:
         """Random parameters for this sample; the window keeps every object centre inside it."""
-        h, w = decoded["image"].shape[:2]
-        centres = object_centres_px(decoded["K"], decoded["poses"])
+        h, w = sample.image.shape[:2]
+        centres = object_centres_px(sample.K, sample.poses)
         window = (0.0, 0.0, float(w), float(h))
         for _ in range(self.tries):
             s = rng.uniform(*self.zoom)
@@ -202,10 +217,10 @@ class OnlineAugment:
             hue_shift=float(rng.uniform(-self.hue, self.hue)),
         )
 
-    def apply(self, decoded: dict[str, Any], params: AugmentParams) -> dict[str, Any]:
+    def apply(self, sample: ArraySample, params: AugmentParams) -> ArraySample:
         """Apply drawn parameters: crop + resize (K updated), then colour; deterministic."""
-        out = crop_and_resize(decoded, params.window, (self.size, self.size))
-        img = out["image"].astype(np.float32)
+        out = crop_and_resize(sample, params.window, (self.size, self.size))
+        img = out.image.astype(np.float32)
         mean = img.mean()
         img = (img - mean) * params.contrast + mean * params.brightness
         img = np.clip(img, 0, 255).astype(np.uint8)
@@ -214,8 +229,7 @@ class OnlineAugment:
             hsv[..., 0] = (hsv[..., 0] + params.hue_shift * 256.0) % 256.0
             hsv[..., 1] = np.clip(hsv[..., 1] * params.saturation, 0, 255)
             img = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB_FULL)
-        out["image"] = img
-        return out
+        return dataclasses.replace(out, image=img)
 
-    def __call__(self, decoded: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
-        return self.apply(decoded, self.draw(decoded, rng))
+    def __call__(self, sample: ArraySample, rng: np.random.Generator) -> ArraySample:
+        return self.apply(sample, self.draw(sample, rng))

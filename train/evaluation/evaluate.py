@@ -60,10 +60,11 @@ import torch
 
 from synthgen.core.files import atomic_open
 from synthgen.dataset.bop_io import pose_to_bop
+from train.data.batch import Batch
 from train.data.objects import ObjectSet
 from train.data.pose_stats import PoseStatistics
 from train.evaluation import metrics
-from train.evaluation.matching import batch_instances, detected_flags, matched_estimates
+from train.evaluation.matching import detected_flags, matched_estimates
 from train.geometry.symmetry import (
     CUBE_GROUP_ORDER,
     face_toward_camera,
@@ -255,7 +256,7 @@ def write_bop_results(rows: Iterable[dict[str, Any]], path: str | Path) -> None:
 @torch.no_grad()
 def evaluate_model(
     method: Method,
-    loader: Iterable[dict[str, Any]],
+    loader: Iterable[Batch],
     objects: ObjectSet,
     stats: PoseStatistics,
     max_images: int | None = None,
@@ -270,8 +271,8 @@ def evaluate_model(
     Args:
         method: a train.method.Method with its model in eval mode (its predict and
             predicted_classes are used; its detection threshold is its own).
-        loader: batches from train.data.streams.make_loader with input_size = method.input_size (so each
-            has "K" of the input and "K_source" of the stored image).
+        loader: batches (train.data.batch.Batch) from train.data.streams.make_loader with input_size =
+            method.input_size (so each has K of the input and K_source of the stored image).
         objects: the run's classes. stats: its pose statistics (the baseline's mean poses).
         max_images: stop after this many images. baseline: also score the mean-pose baseline.
         bop_results: when a list, every image's detections are appended to it as BOP results
@@ -290,28 +291,28 @@ def evaluate_model(
     bar = tqdm(desc="evaluate", unit="img", disable=not progress, total=max_images)
     for batch in loader:
         start = time.perf_counter()
-        prediction = method.predict(batch["image"], batch["K"])  # its detections are on the CPU: synchronised
-        seconds_per_image = (time.perf_counter() - start) / max(len(batch["key"]), 1)
-        K_source = batch.get("K_source", batch["K"])
-        for b, ids, gt in batch_instances(batch):
+        prediction = method.predict(batch.image, batch.K)  # its detections are on the CPU: synchronised
+        seconds_per_image = (time.perf_counter() - start) / max(len(batch.key), 1)
+        K_source = batch.K_stored
+        for b, ids, gt in batch.instances():
             if max_images is not None and seen >= max_images:
                 break
             seen += 1
             bar.update(1)
             if bop_results is not None:
-                bop_results += bop_result_rows(batch["key"][b], prediction.detections[b], objects, seconds_per_image)
+                bop_results += bop_result_rows(batch.key[b], prediction.detections[b], objects, seconds_per_image)
             if not ids:
                 continue
             classes = [objects.index_of(i) for i in ids]
             translations = [t for _, t in gt]
-            K_input = batch["K"][b]
+            K_input = batch.K[b]
             K_np = K_input.double().numpy()
             estimates = matched_estimates(classes, translations, prediction.detections[b], K_np)
             diameters = [objects.classes[k].diameter for k in classes]
             flags = detected_flags(classes, translations, diameters, prediction.detections[b], K_np)
             predicted = method.predicted_classes(prediction, b, K_input, translations)
             Ks = K_source[b].double().numpy()
-            key = batch["key"][b]
+            key = batch.key[b]
             records += instance_records(objects, Ks, ids, gt, estimates, predicted, key, flags)
             if baseline:
                 base_records += instance_records(objects, Ks, ids, gt, [base.estimate(i) for i in ids], None, key)

@@ -18,8 +18,7 @@ the other.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -28,7 +27,6 @@ from train.method import Detection
 
 __all__ = [
     "apparent_radius_px",
-    "batch_instances",
     "detected_flags",
     "match_detections",
     "matched_estimates",
@@ -135,13 +133,3 @@ def matched_estimates(
     """Each instance's matched pose (R, t) as float64 numpy (`match_detections`), None when undetected."""
     match = match_detections(gt_classes, gt_t, detections, K)
     return [None if j is None else (detections[j].R.double().numpy(), detections[j].t.double().numpy()) for j in match]
-
-
-def batch_instances(batch: dict[str, Any]) -> Iterator[tuple[int, list[int], list[tuple[np.ndarray, np.ndarray]]]]:
-    """(row, obj_ids, poses) of each image of a collated batch, real instances only."""
-    valid = batch["valid"].numpy()
-    for b in range(valid.shape[0]):
-        m = np.flatnonzero(valid[b])
-        ids = [int(i) for i in batch["obj_ids"][b, m]]
-        poses = [(batch["R"][b, i].double().numpy(), batch["t"][b, i].double().numpy()) for i in m]
-        yield b, ids, poses

@@ -36,10 +36,18 @@ import numpy as np
 import torch
 
 from train.backbones.weights import load_state_dict_file
+from train.data.batch import Batch
 from train.marn.crop_window import WINDOWS
 from train.marn.network import MARN, MARN_CONFIGS, MARNConfig, marn_config, orthogonality_loss
 from train.marn.pose_update import POSE_UPDATE_MODES, apply_pose_delta
-from train.marn.refine_samples import MIN_VISIB, ROTATION_RANGE_DEG, SHIFT_RANGE_DIAMETERS, RefineSamples
+from train.marn.refine_samples import (
+    MIN_VISIB,
+    ROTATION_RANGE_DEG,
+    SHIFT_RANGE_DIAMETERS,
+    RefineRows,
+    RefineSamples,
+    refine_rows,
+)
 from train.marn.refiner import RefineCrops, refine, refinement_crops, render_crops
 from train.method import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo, changed_options
 from train.ppn.losses import class_loss_points, model_point_distance
@@ -207,38 +215,26 @@ class MARNMethod:
         """(C, n, 3) model points and (C,) symmetric flags, as PPN's L_pose reads them."""
         return class_loss_points(self.objects, self.settings.loss_points, self.settings.seed, self.device)
 
-    def targets(self, batch: Mapping[str, Any]) -> None:
-        return None
+    def targets(self, batch: Batch) -> None:
+        return None  # the sample hook's crops (Batch.extras, `rows`) are the targets
 
-    def rows(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """The batch's real crop rows, flattened over images: the ref_* fields, "K" and "image_index"."""
-        valid = batch["ref_valid"].reshape(-1)
-        P = batch["ref_valid"].shape[1]
-        out = {k: v.reshape(-1, *v.shape[2:])[valid].to(self.device) for k, v in batch.items() if k.startswith("ref_")}
-        out["image_index"] = torch.arange(len(batch["ref_valid"])).repeat_interleave(P)[valid].to(self.device)
-        out["K"] = batch["K"].to(self.device)[out["image_index"]]
-        return out
+    def rows(self, batch: Batch) -> RefineRows:
+        """The batch's real crop rows, flattened over images, on the method's device (refine_samples.refine_rows)."""
+        return refine_rows(batch, self.device)
 
-    def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
+    def loss_terms(self, batch: Batch, targets: None, step: StepInfo) -> dict[str, torch.Tensor]:
         """gamma L_ref + kappa L_orth of one update from the batch's perturbed poses (module docstring)."""
         self._bare_model.set_flow_trainable(step.epoch >= self.options.flow_freeze_epochs)
         rows = self.rows(batch)
-        if len(rows["ref_valid"]) == 0:  # no visible instance in the batch: a zero loss that still backpropagates
+        if len(rows) == 0:  # no visible instance in the batch: a zero loss that still backpropagates
             zero = sum(p.sum() for p in self.model.parameters() if p.requires_grad) * 0.0
             return {"total": zero, "ref": zero.detach(), "start": zero.detach(), "orth": zero.detach()}
-        cls = rows["ref_class"]
-        crops = RefineCrops(rows["ref_image"], rows["ref_render"], rows["ref_side"])
-        ref, orth = self.update_loss(
-            crops, rows["K"], cls, rows["ref_R0"], rows["ref_t0"], rows["ref_R"], rows["ref_t"]
-        )
+        cls = rows.classes
+        ref, orth = self.update_loss(rows.crops, rows.K, cls, rows.R0, rows.t0, rows.R, rows.t)
         points, symmetric = self._loss_points
         with torch.no_grad():
-            start = (
-                MM_PER_M
-                * model_point_distance(
-                    rows["ref_R0"], rows["ref_t0"], rows["ref_R"], rows["ref_t"], points[cls], symmetric[cls]
-                ).mean()
-            )
+            distance = model_point_distance(rows.R0, rows.t0, rows.R, rows.t, points[cls], symmetric[cls])
+            start = MM_PER_M * distance.mean()
         total = self.options.gamma * ref + self.options.kappa * orth
         return {"total": total, "ref": ref, "start": start, "orth": orth}
 
@@ -368,12 +364,12 @@ class MARNMethod:
 
 
 def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
-    """The named size (settings.config) with the settings' `method_options` applied.
+    """The named size (settings.config) with the settings' method_options (train.run.run_folder.TrainSettings) applied.
 
     Raises:
         ValueError: an option key not in OPTION_KEYS, or a bad value.
     """
-    options = dict(getattr(settings, "method_options", None) or {})
+    options = dict(settings.method_options)
     unknown = sorted(set(options) - set(OPTION_KEYS))
     if unknown:
         raise ValueError(f"MARN options: unknown {unknown}; known: {list(OPTION_KEYS)}")

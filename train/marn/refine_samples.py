@@ -8,12 +8,13 @@ frame (R_0 = dR R), and a shift of the translation by a length uniform in SHIFT_
 times the diameter along a uniformly random direction. Both, every time (ours: "and/or" read as
 "both"; a small draw of either is the "or").
 
-`RefineSamples` is a train.data.streams.ShardStream sample hook: it runs where the sample is decoded, in
+`RefineSamples` is a train.data.streams sample hook (StreamOptions.sample_hook): it runs where the sample is decoded, in
 a DataLoader worker when the loader has workers, so the renders overlap the training step. For up
 to `crops_per_image` instances of a sample (valid, at least MIN_VISIB visible, picked at random)
 it perturbs the pose, cuts the masked image crop around the perturbed pose and renders the object
 there (train.marn.refiner.refinement_crops, train.marn.crop_render.CropRenderer: one renderer per process,
-made on first use). It adds to the sample, padded to `crops_per_image` rows:
+made on first use). It adds to the sample's extras (train.data.batch.TensorSample.extras), padded to
+`crops_per_image` rows:
 
     ref_image   (P, 3, S, S) float32 image crops (masked)
     ref_render  (P, 3, S, S) float32 renders at the perturbed poses
@@ -24,28 +25,34 @@ made on first use). It adds to the sample, padded to `crops_per_image` rows:
     ref_valid   (P,)         bool, True for real rows
 
 The draws come from the stream's generator (seeded by seed, epoch and worker), so a run's samples
-are reproducible for the same number of workers.
+are reproducible for the same number of workers. `refine_rows` reads a collated batch's ref_* extras
+back as `RefineRows`, the real rows flattened over the batch's images: this module alone names them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from train.data.batch import Batch, TensorSample
 from train.marn.crop_render import CropRenderer
-from train.marn.refiner import refinement_crops, render_crops
+from train.marn.refiner import RefineCrops, refinement_crops, render_crops
 
 __all__ = [
     "MIN_VISIB",
     "ROTATION_RANGE_DEG",
     "SHIFT_RANGE_DIAMETERS",
+    "RefineRows",
     "RefineSamples",
     "perturb_pose",
     "process_renderer",
+    "refine_rows",
 ]
 
 ROTATION_RANGE_DEG = (5.0, 45.0)
@@ -153,11 +160,11 @@ class RefineSamples:
         self.min_visib = float(min_visib)
         self._index = {obj_id: k for k, obj_id in enumerate(self.obj_ids)}
 
-    def chosen(self, sample: dict[str, Any], rng: np.random.Generator) -> list[int]:
+    def chosen(self, sample: TensorSample, rng: np.random.Generator) -> list[int]:
         """Indices of the sample's instances that get a crop: valid, of a run class, visible enough."""
-        valid = sample["valid"].numpy()
-        visib = sample["visib_fract"].numpy()
-        ids = sample["obj_ids"].numpy()
+        valid = sample.valid.numpy()
+        visib = sample.visib_fract.numpy()
+        ids = sample.obj_ids.numpy()
         usable = [
             i
             for i in range(len(valid))
@@ -166,25 +173,33 @@ class RefineSamples:
         order = rng.permutation(len(usable))
         return [usable[j] for j in order[: self.crops_per_image]]
 
-    def __call__(self, sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+    def __call__(self, sample: TensorSample, rng: np.random.Generator) -> TensorSample:
         P, S = self.crops_per_image, self.crop_size
         picked = self.chosen(sample, rng)
-        out = dict(sample)
-        out["ref_image"] = torch.zeros(P, 3, S, S)
-        out["ref_render"] = torch.zeros(P, 3, S, S)
-        out["ref_R0"] = torch.eye(3).repeat(P, 1, 1)
-        out["ref_t0"] = torch.zeros(P, 3)
-        out["ref_R"] = torch.eye(3).repeat(P, 1, 1)
-        out["ref_t"] = torch.zeros(P, 3)
-        out["ref_side"] = torch.ones(P)
-        out["ref_class"] = torch.zeros(P, dtype=torch.int64)
-        out["ref_valid"] = torch.zeros(P, dtype=torch.bool)
-        if not picked:
-            return out
+        out = {
+            "ref_image": torch.zeros(P, 3, S, S),
+            "ref_render": torch.zeros(P, 3, S, S),
+            "ref_R0": torch.eye(3).repeat(P, 1, 1),
+            "ref_t0": torch.zeros(P, 3),
+            "ref_R": torch.eye(3).repeat(P, 1, 1),
+            "ref_t": torch.zeros(P, 3),
+            "ref_side": torch.ones(P),
+            "ref_class": torch.zeros(P, dtype=torch.int64),
+            "ref_valid": torch.zeros(P, dtype=torch.bool),
+        }
+        if picked:
+            self._fill(out, sample, picked, rng)
+        return dataclasses.replace(sample, extras={**sample.extras, **out})
+
+    def _fill(
+        self, out: dict[str, torch.Tensor], sample: TensorSample, picked: list[int], rng: np.random.Generator
+    ) -> None:
+        """Perturb, crop and render the picked instances into the first rows of `out`."""
+        S = self.crop_size
         n = len(picked)
-        classes = [self._index[int(sample["obj_ids"][i])] for i in picked]
-        R_gt = sample["R"][picked].double()
-        t_gt = sample["t"][picked].double()
+        classes = [self._index[int(sample.obj_ids[i])] for i in picked]
+        R_gt = sample.R[picked].double()
+        t_gt = sample.t[picked].double()
         perturbed = [
             perturb_pose(
                 R_gt[j].numpy(), t_gt[j].numpy(), self.diameters[classes[j]], rng, self.rotation_deg, self.shift
@@ -193,7 +208,7 @@ class RefineSamples:
         ]
         R0 = torch.from_numpy(np.stack([p[0] for p in perturbed]))
         t0 = torch.from_numpy(np.stack([p[1] for p in perturbed]))
-        K = sample["K"].double().expand(n, 3, 3)
+        K = sample.K.double().expand(n, 3, 3)
         renderer = process_renderer(self.variant, self.spp)
         seed = int(rng.integers(0, 2**31 - n))
         ids = [self.obj_ids[c] for c in classes]
@@ -202,7 +217,7 @@ class RefineSamples:
             return render_crops(renderer.render_many, self.models_dir, ids, R0, t0, windows, seed)
 
         crops = refinement_crops(
-            sample["image"][None].float(), torch.zeros(n, dtype=torch.int64), K, R0, t0,
+            sample.image[None].float(), torch.zeros(n, dtype=torch.int64), K, R0, t0,
             torch.from_numpy(self.box_corners[classes]), S, self.window, render,
         )  # fmt: skip
         out["ref_image"][:n] = crops.image
@@ -214,4 +229,53 @@ class RefineSamples:
         out["ref_side"][:n] = crops.side
         out["ref_class"][:n] = torch.tensor(classes)
         out["ref_valid"][:n] = True
-        return out
+
+
+@dataclass(frozen=True)
+class RefineRows:
+    """A batch's real refinement rows (`refine_rows`), N over all its images, on one device.
+
+    Attributes:
+        image, render: (N, 3, S, S) float32 the masked image crops and the renders at the perturbed poses.
+        R0, t0: (N, 3, 3), (N, 3) the perturbed poses, metres, camera frame.
+        R, t: (N, 3, 3), (N, 3) the true poses.
+        side: (N,) the crop windows' sides, image pixels. classes: (N,) int64 class indices.
+        image_index: (N,) int64 the row's image in the batch. K: (N, 3, 3) that image's intrinsics.
+    """
+
+    image: torch.Tensor
+    render: torch.Tensor
+    R0: torch.Tensor
+    t0: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+    side: torch.Tensor
+    classes: torch.Tensor
+    image_index: torch.Tensor
+    K: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.classes)
+
+    @property
+    def crops(self) -> RefineCrops:
+        """The rows' crops, as train.marn.refiner reads them (iteration 1's input)."""
+        return RefineCrops(self.image, self.render, self.side)
+
+
+def refine_rows(batch: Batch, device: torch.device | str = "cpu") -> RefineRows:
+    """The batch's real crop rows (its RefineSamples extras), flattened over its images, on `device`."""
+    extras = batch.extras
+    valid = extras["ref_valid"].reshape(-1)
+    P = extras["ref_valid"].shape[1]
+
+    def rows(name: str) -> torch.Tensor:
+        v = extras[name]
+        return v.reshape(-1, *v.shape[2:])[valid].to(device)
+
+    image_index = torch.arange(len(extras["ref_valid"])).repeat_interleave(P)[valid].to(device)
+    return RefineRows(
+        image=rows("ref_image"), render=rows("ref_render"), R0=rows("ref_R0"), t0=rows("ref_t0"),
+        R=rows("ref_R"), t=rows("ref_t"), side=rows("ref_side"), classes=rows("ref_class"),
+        image_index=image_index, K=batch.K.to(device)[image_index],
+    )  # fmt: skip

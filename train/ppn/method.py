@@ -24,9 +24,9 @@ Wiring only; the pieces are the existing ones:
     classify the class with the highest confidence at each instance's centre cell
 
 A new run's options come from the CLI (`python -m train ppn --rotation 6d ...`): train.__main__
-hangs them on the settings object as the attribute `method_options` (a dict of the keys above;
-not a TrainSettings field, so run.json's "settings" is unchanged) and `new_config` reads them. A
-resumed run uses its stored method_config.
+puts them in the settings' method_options (train.run.run_folder.TrainSettings: a dict of the keys
+above, left out of run.json's "settings") and `new_config` reads them. A resumed run uses its
+stored method_config.
 """
 
 from __future__ import annotations
@@ -40,13 +40,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.data.batch import Batch
 from train.data.objects import ObjectSet, rotations_with_identity
 from train.method import MethodContext, MethodSpec, ParameterGroup, Prediction, StepInfo, changed_options
 from train.ppn.crop_rotation import crop_instances, egocentric_to_allocentric
 from train.ppn.decode import PPNPoses, decode_poses, detect
 from train.ppn.losses import PPNLossOptions, PPNLossWeights, class_loss_points, ppn_loss
 from train.ppn.network import PPN, PPN_CONFIGS, PPNConfig, ppn_config
-from train.ppn.targets import build_ppn_targets, centre_cells
+from train.ppn.targets import PPNTargets, build_ppn_targets, centre_cells
 from train.ppn.two_stage import TwoStageMethod, read_config
 from train.ppn.two_stage import new_config as two_stage_config
 
@@ -282,18 +283,18 @@ class PPNMethod:
     def initialise_new_run(self) -> None:
         return None
 
-    def targets(self, batch: Mapping[str, Any]) -> Any:
+    def targets(self, batch: Batch) -> PPNTargets:
         cfg = self.ppn_config
         return build_ppn_targets(batch, self._table, len(self.objects), cfg.input_size, cfg.grid)
 
-    def loss_terms(self, batch: Mapping[str, Any], targets: Any, step: StepInfo) -> dict[str, torch.Tensor]:
+    def loss_terms(self, batch: Batch, targets: PPNTargets, step: StepInfo) -> dict[str, torch.Tensor]:
         """ppn_loss of the batch: {"total", "pose" (mm), "conf"}; "rot" if rot_loss_weight > 0; "crop_rot" (crop head).
 
         The crop head runs inside the model's forward (PPN.forward's crops), so under
         DistributedDataParallel its gradients are reduced with the rest.
         """
-        images = self._layout(batch["image"].to(self.device, non_blocking=True))
-        K = batch["K"].to(self.device)
+        images = self._layout(batch.image.to(self.device, non_blocking=True))
+        K = batch.K.to(self.device)
         if self.crop:
             crops, classes, R_allo, weight = self._training_crops(images, K, batch)
             outputs = self.model(images, crops=crops, crop_classes=classes, **self._rotation_kwargs(True))
@@ -339,7 +340,7 @@ class PPNMethod:
         return self._bare_model.crop_rotation
 
     def _training_crops(
-        self, images: torch.Tensor, K: torch.Tensor, batch: Mapping[str, Any]
+        self, images: torch.Tensor, K: torch.Tensor, batch: Batch
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
         """Crops of the batch's visible instances at their true translations, jittered (module docstring).
 
@@ -347,11 +348,10 @@ class PPNMethod:
         or 0 for a batch without a visible instance, which gets one blank crop so that every
         parameter still takes part in the step (DistributedDataParallel needs that).
         """
-        valid = batch["valid"].to(self.device)
-        t = batch["t"].to(self.device)
+        valid = batch.valid.to(self.device)
+        t = batch.t.to(self.device)
         keep = valid & (t[..., 2] > 0)
-        if "visib_fract" in batch:  # NaN (no gt_info) counts as visible
-            keep &= ~(batch["visib_fract"].to(self.device) < MIN_CROP_VISIB)
+        keep &= ~(batch.visib_fract.to(self.device) < MIN_CROP_VISIB)  # NaN (no gt_info) counts as visible
         b, m = keep.nonzero(as_tuple=True)
         size = self.ppn_config.crop_size
         if len(b) == 0:
@@ -362,10 +362,10 @@ class PPNMethod:
                 torch.eye(3, device=self.device)[None],
                 0.0,
             )
-        classes = self._table.to(self.device)[batch["obj_ids"].to(self.device)[b, m]]
+        classes = self._table.to(self.device)[batch.obj_ids.to(self.device)[b, m]]
         diameters = self._diameters.to(self.device)[classes]
         crops, R_ray = crop_instances(images, b, K[b], t[b, m], diameters, size, jitter=CROP_JITTER)
-        R_allo = egocentric_to_allocentric(batch["R"].to(self.device)[b, m], R_ray)
+        R_allo = egocentric_to_allocentric(batch.R.to(self.device)[b, m], R_ray)
         return crops, classes, R_allo, 1.0
 
     def _crop_rotations(self, images: torch.Tensor, K: torch.Tensor, detections: list[list[Any]]) -> list[list[Any]]:
@@ -429,7 +429,7 @@ class PPNMethod:
 
 
 def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
-    """The named size's config with the settings' `method_options` (module docstring) applied.
+    """The named size's config with the settings' method_options (module docstring) applied.
 
     The size "cpu" is the two-stage PPN (train.ppn.two_stage), which takes only --input-size.
 
@@ -437,7 +437,7 @@ def _new_config(settings: Any, num_classes: int) -> dict[str, Any]:
         ValueError: an option key not in OPTION_KEYS, or a bad value; an option of the grid PPN with
             the size "cpu".
     """
-    options = dict(getattr(settings, "method_options", None) or {})
+    options = dict(settings.method_options)
     unknown = sorted(set(options) - set(OPTION_KEYS))
     if unknown:
         raise ValueError(f"PPN options: unknown {unknown}; known: {list(OPTION_KEYS)}")

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from train.data.batch import Batch
 from train.geometry.camera import project
 
 __all__ = ["PPNTargets", "build_ppn_targets", "centre_cells"]
@@ -65,19 +66,19 @@ def centre_cells(K: torch.Tensor, t: torch.Tensor, input_size: int, grid: int) -
 
 
 def build_ppn_targets(
-    batch: dict[str, torch.Tensor], class_table: torch.Tensor, num_classes: int, input_size: int, grid: int
+    batch: Batch, class_table: torch.Tensor, num_classes: int, input_size: int, grid: int
 ) -> PPNTargets:
-    """Targets for a collated batch from train.data.streams (image at the network input size, K updated).
+    """Targets for a collated batch (image at the network input size, K updated).
 
     Args:
-        batch: "K" (B, 3, 3), "obj_ids" (B, M), "R" (B, M, 3, 3), "t" (B, M, 3), "valid" (B, M).
+        batch: its K (B, 3, 3), obj_ids (B, M), R (B, M, 3, 3), t (B, M, 3) and valid (B, M) are read.
         class_table: (max_id + 1,) int64 obj_id -> class index (train.data.objects.ObjectSet.lookup_table).
         num_classes: C. input_size: the input side (px). grid: S.
 
     Raises:
         ValueError: an instance of an obj_id the run has no class for, naming the id.
     """
-    K, obj_ids, R, t, valid = batch["K"], batch["obj_ids"], batch["R"], batch["t"], batch["valid"]
+    K, obj_ids, R, t, valid = batch.K, batch.obj_ids, batch.R, batch.t, batch.valid
     B, M = obj_ids.shape
     conf = torch.zeros(B, num_classes, grid, grid)
     R_out = torch.eye(3).expand(B, num_classes, grid, grid, 3, 3).clone()

@@ -43,6 +43,7 @@ import torch
 import torch.nn.functional as F
 
 from train.backbones.weights import load_state_dict_file
+from train.data.batch import Batch
 from train.data.objects import rotations_with_identity
 from train.method import Detection, MethodContext, ParameterGroup, Prediction, StepInfo
 from train.ppn.crop_pool import CropPool
@@ -211,10 +212,10 @@ class TwoStageMethod:
     def initialise_new_run(self) -> None:
         return None
 
-    def _classes(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    def _classes(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, M) class indices (0 for padding) and their diameters, metres."""
-        valid = batch["valid"]
-        ids = torch.where(valid, batch["obj_ids"], torch.zeros_like(batch["obj_ids"]))
+        valid = batch.valid
+        ids = torch.where(valid, batch.obj_ids, torch.zeros_like(batch.obj_ids))
         if bool(valid.any()):
             unknown = set(ids[valid].tolist()) - set(self.objects.obj_ids)
             if unknown:
@@ -222,10 +223,10 @@ class TwoStageMethod:
         classes = torch.where(valid, self._table[ids], torch.zeros_like(ids))
         return classes, self._diameters[classes]
 
-    def targets(self, batch: Mapping[str, Any]) -> GridTargets:
+    def targets(self, batch: Batch) -> GridTargets:
         _, diameters = self._classes(batch)
         return objectness_targets(
-            batch["K"], batch["t"], diameters, batch["valid"], batch["visib_fract"], self.input_size, self.cfg.grid
+            batch.K, batch.t, diameters, batch.valid, batch.visib_fract, self.input_size, self.cfg.grid
         )
 
     def _layout(self, images: torch.Tensor) -> torch.Tensor:
@@ -258,8 +259,8 @@ class TwoStageMethod:
         crops, _ = spec.cut(sample.images, self.cfg.crop_size)
         return crops.to(self.device), sample, spec
 
-    def loss_terms(self, batch: Mapping[str, Any], targets: GridTargets, step: StepInfo) -> dict[str, torch.Tensor]:
-        images = self._layout(batch["image"].to(self.device, non_blocking=True))
+    def loss_terms(self, batch: Batch, targets: GridTargets, step: StepInfo) -> dict[str, torch.Tensor]:
+        images = self._layout(batch.image.to(self.device, non_blocking=True))
         drawn = self._training_crops(step)
         crops = None if drawn is None else self._layout(drawn[0])
         outputs = self.model(images, crops=crops)
@@ -296,7 +297,7 @@ class TwoStageMethod:
     def _crop_net(self) -> Any:
         return self._bare_model.crop_net
 
-    def _after_step(self, batch: Mapping[str, Any], grid_out: torch.Tensor, targets: GridTargets) -> None:
+    def _after_step(self, batch: Batch, grid_out: torch.Tensor, targets: GridTargets) -> None:
         """Measure stage 1 at the instances' centre cells, then put the batch into the pool."""
         poses = decode_grid(grid_out.float().cpu(), self.input_size)
         B, S, _ = poses.score.shape
@@ -306,7 +307,7 @@ class TwoStageMethod:
         eligible = targets.centre_cell >= 0
         # The noise widths are for the crops stage 2 trains on, so they are measured on those instances
         # only: a mostly hidden one's errors (its centre cell sees little of it) are no crop's.
-        visib = batch["visib_fract"]
+        visib = batch.visib_fract
         measured = eligible & (torch.isnan(visib) | (visib >= self.cfg.min_crop_visib))
         if bool(measured.any()):
             centre_err = ((pred_uv - targets.uv).norm(dim=-1) / targets.size)[measured].mean().item() / math.sqrt(2)
@@ -315,13 +316,13 @@ class TwoStageMethod:
             self.errors = (m * self.errors[0] + (1 - m) * centre_err, m * self.errors[1] + (1 - m) * size_err)
         classes, _ = self._classes(batch)
         self.pool.add(
-            batch["image"],
-            batch["K"],
+            batch.image,
+            batch.K,
             classes,
-            batch["R"],
-            batch["t"],
+            batch.R,
+            batch.t,
             eligible,
-            batch["visib_fract"],
+            batch.visib_fract,
             targets.uv,
             targets.size,
             pred_uv,

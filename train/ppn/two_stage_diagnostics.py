@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from train.data.batch import Batch
 from train.geometry.symmetry import geodesic_deg, object_rotation_group, rotation_error_modulo
 from train.ppn.crop_rotation import ray_rotation
 from train.ppn.crop_spec import CropSpec, translation_from_centre
@@ -58,13 +59,12 @@ def _rotations(method: Any, spec: CropSpec, out: dict[str, torch.Tensor], classe
 
 
 @torch.no_grad()
-def crop_diagnostics(method: Any, loader: Iterable[dict[str, Any]], max_images: int | None = None) -> dict[str, Any]:
+def crop_diagnostics(method: Any, loader: Iterable[Batch], max_images: int | None = None) -> dict[str, Any]:
     """The crop diagnostics of a two-stage PPN over a loader's images (module docstring).
 
     Args:
         method: a train.ppn.two_stage.TwoStageMethod, its model in eval mode.
-        loader: batches with "image", "K" (of the input), "t", "R", "obj_ids", "valid", "visib_fract";
-            any iterable of such dicts.
+        loader: batches (train.data.batch.Batch at the method's input size: K of the input); any iterable of them.
         max_images: stop after this many images (counted as train.evaluation.evaluate.evaluate_model counts them).
 
     Returns:
@@ -87,14 +87,14 @@ def crop_diagnostics(method: Any, loader: Iterable[dict[str, Any]], max_images: 
     for batch in loader:
         if max_images is not None and seen >= max_images:
             break
-        valid = batch["valid"]
+        valid = batch.valid
         B = valid.shape[0]
         take = B if max_images is None else min(B, max_images - seen)
         seen += take
         counted = valid.clone()
         counted[take:] = False
         targets = method.targets(batch)  # the true centres, apparent sizes and centre cells
-        visible = ~(batch["visib_fract"] < min_visib)  # NaN: visible
+        visible = ~(batch.visib_fract < min_visib)  # NaN: visible
         has_cell = targets.centre_cell >= 0
         excluded["below_min_visib"] += int((counted & ~visible).sum())
         excluded["no_centre_cell"] += int((counted & visible & ~has_cell).sum())
@@ -103,8 +103,8 @@ def crop_diagnostics(method: Any, loader: Iterable[dict[str, Any]], max_images: 
             continue
         classes, diameters = method._classes(batch)
         cls, diam = classes[b, m], diameters[b, m]
-        images = batch["image"]
-        K = batch["K"].float()
+        images = batch.image
+        K = batch.K.float()
         grid_out = method.model(method._layout(images.to(method.device)))["grid"]
         grid = decode_grid(grid_out.float().cpu(), method.input_size)
         S = grid.score.shape[-1]
@@ -114,7 +114,7 @@ def crop_diagnostics(method: Any, loader: Iterable[dict[str, Any]], max_images: 
             "gt_crop": CropSpec(b, K[b], targets.uv[b, m], targets.size[b, m]),
             "stage1_crop": CropSpec(b, K[b], s1_uv, s1_size),
         }
-        R_true = batch["R"][b, m].double().numpy()
+        R_true = batch.R[b, m].double().numpy()
         outputs = {}
         for crop, spec in specs.items():
             out = outputs[crop] = _crop_outputs(method, images, spec)
@@ -128,7 +128,7 @@ def crop_diagnostics(method: Any, loader: Iterable[dict[str, Any]], max_images: 
         uv, size = spec.apply_residual(outputs["stage1_crop"]["residual"])
         rows["z_residual"] += translation_from_centre(spec.K, uv, size, diam)[:, 2].tolist()
         rows["z_stage1"] += translation_from_centre(spec.K, spec.uv, spec.size, diam)[:, 2].tolist()
-        rows["z_true"] += batch["t"][b, m, 2].double().tolist()
+        rows["z_true"] += batch.t[b, m, 2].double().tolist()
         rows["class"] += cls.tolist()
     arrays = {k: np.asarray(v, np.float64) for k, v in rows.items()}
     classes_all = arrays["class"].astype(np.int64)

@@ -8,16 +8,16 @@ and the method's own diagnostics into RUN/eval.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from synthgen.core.files import write_text_atomic
+from train.data.batch import Batch
 from train.data.streams import make_loader
 from train.evaluation.evaluate import evaluate_model, write_bop_results, write_records
 from train.method import Method
+from train.run.jobs import EvalJob
 from train.run.run_folder import RunError, load_run, resolve_split
 
 __all__ = ["evaluate_run", "require_detector", "write_diagnostics"]
@@ -34,37 +34,23 @@ def require_detector(method: Method, run_dir: str | Path) -> None:
 
 
 def evaluate_run(
-    run_dir: str | Path,
-    data: str,
-    split: str | None = None,
-    out_dir: str | Path | None = None,
-    json_path: str | Path | None = None,
-    device: str | torch.device = "cpu",
-    checkpoint: str = "best",
-    max_images: int | None = None,
-    progress: bool = True,
-    log: Any = print,
-    models: str | Path | None = None,
-    bop_results: str | Path | None = None,
+    run_dir: str | Path, job: EvalJob, *, progress: bool = True, log: Callable[[str], None] = print
 ) -> dict[str, Any]:
     """Evaluate a run's model (and the mean-pose baseline) on a dataset; print and write the tables.
 
     Args:
         run_dir: a folder written by `python -m train ppn` (train.run.loop.train_run).
-        data: a dataset folder or shard URLs.
-        split: the dataset split (default: "val" when the folder has one, else all shards).
-        out_dir: where report.{json,csv}, baseline.{json,csv}, the per-instance records
-            (records.csv, baseline_records.csv), the method's tables (method_tables.txt) and, with
-            several classes, the confusion matrix (confusion.png) go (default RUN/eval); for a method
-            with `diagnostics` (a callable (loader, max_images) -> dict, read in a second pass over the
-            same images; the two-stage PPN's train.ppn.two_stage_diagnostics), also diagnostics.json and
-            depth.png (`write_diagnostics`).
-        json_path: also write the model's report JSON here (and CSV beside it).
-        checkpoint: "best" (falls back to "last") or "last".
-        models: the BOP models folder (default: DATA/models for a dataset folder, else the one
-            recorded in the run's run.json; train.run.run_folder.models_folder).
-        bop_results: also write every detection here as a BOP challenge results CSV
-            (`write_bop_results`; module docstring for scene_id, im_id, units and time).
+        job: the dataset, split, device, checkpoint ("best" falls back to "last"), models folder and
+            image cap (train.run.jobs.EvalJob). job.out_dir (default RUN/eval) gets report.{json,csv},
+            baseline.{json,csv}, the per-instance records (records.csv, baseline_records.csv), the
+            method's tables (method_tables.txt) and, with several classes, the confusion matrix
+            (confusion.png); for a method with `diagnostics` (a callable (loader, max_images) -> dict,
+            read in a second pass over the same images; the two-stage PPN's
+            train.ppn.two_stage_diagnostics), also diagnostics.json and depth.png (`write_diagnostics`).
+            job.json_path: also the model's report JSON (and CSV beside it). job.bop_results: also every
+            detection as a BOP challenge results CSV (`write_bop_results`; module docstring for scene_id,
+            im_id, units and time).
+        progress: show a progress bar. log: where the tables and lines go.
 
     Returns:
         {"report": model report, "baseline": baseline report} (train.evaluation.metrics.build_report dicts), and
@@ -73,47 +59,35 @@ def evaluate_run(
     Raises:
         train.run.run_folder.RunError: no run, checkpoint or models folder, naming what is missing.
     """
-    from train.evaluation.metrics import build_report, format_method_tables, format_report, write_report
-    from train.evaluation.plot import plot_confusion
+    from train.evaluation.metrics import build_report, format_report, write_report
 
-    run = load_run(run_dir, device, checkpoint, models=models, data=data)
+    run = load_run(run_dir, job.device, job.checkpoint, models=job.models, data=job.data)
     method = run.method
     require_detector(method, run_dir)
-    split = split if split is not None else resolve_split(data, "val")
+    split = job.split if job.split is not None else resolve_split(job.data, "val")
 
-    def loader() -> Iterable[dict[str, Any]]:
-        return make_loader(
-            data, split=split, input_size=method.input_size, max_objects=int(run.meta["max_objects"]),
-            **run.settings.loader_kwargs(train=False),
-        )  # fmt: skip
+    def loader() -> Iterable[Batch]:
+        kwargs = run.settings.loader_kwargs(False, int(run.meta["max_objects"]))
+        return make_loader(job.data, split=split, input_size=method.input_size, **{**kwargs, "on_error": job.on_error})
 
-    bop_rows: list[dict[str, Any]] | None = [] if bop_results is not None else None
+    bop_rows: list[dict[str, Any]] | None = [] if job.bop_results is not None else None
     records, base_records = evaluate_model(
-        method, loader(), run.objects, run.stats, max_images, progress, bop_results=bop_rows
+        method, loader(), run.objects, run.stats, job.max_images, progress, bop_results=bop_rows
     )
     report, baseline = build_report(records), build_report(base_records)
-    out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
+    out = Path(job.out_dir) if job.out_dir is not None else Path(run_dir) / "eval"
     out.mkdir(parents=True, exist_ok=True)
     write_report(report, out / "report.json", out / "report.csv")
     write_report(baseline, out / "baseline.json", out / "baseline.csv")
     write_records(records, out / "records.csv")
     write_records(base_records, out / "baseline_records.csv")
     diagnose = getattr(method, "diagnostics", None)  # a method's own diagnostics (the two-stage PPN's)
-    diagnostics = diagnose(loader(), max_images) if callable(diagnose) else None
+    diagnostics = diagnose(loader(), job.max_images) if callable(diagnose) else None
     diagnostic_lines = [] if diagnostics is None else write_diagnostics(diagnostics, out)
-    if json_path is not None:
-        write_report(report, json_path, Path(json_path).with_suffix(".csv"))
-    dataset = Path(str(data).rstrip("/")).name or str(data)
-    tables = format_method_tables(report, dataset)
-    base_tables = format_method_tables(baseline, f"{dataset}, mean-pose baseline")
-    write_text_atomic(out / "method_tables.txt", f"{method.label}\n\n{tables}\n\nBaseline\n\n{base_tables}\n")
-    if report["confusion"] is not None:
-        plot_confusion(report["confusion"], out / "confusion.png", f"{method.label} on {dataset}")
-        log(f"confusion matrix -> {out / 'confusion.png'}")
-    if bop_results is not None:
-        write_bop_results(bop_rows or [], bop_results)
-        log(f"BOP results: {len(bop_rows or [])} detections -> {bop_results}")
-    log(f"{method.label} on {data}{f' [{split}]' if split else ''}, {len(records)} instances:")
+    if job.json_path is not None:
+        write_report(report, job.json_path, Path(job.json_path).with_suffix(".csv"))
+    tables = _write_tables(method, (report, baseline), job, out, bop_rows, log)
+    log(f"{method.label} on {job.data}{f' [{split}]' if split else ''}, {len(records)} instances:")
     log(tables)
     log(format_report(report))
     log("Constant mean-pose baseline (each class's mean training pose):")
@@ -124,6 +98,38 @@ def evaluate_run(
     if diagnostics is not None:
         result["diagnostics"] = diagnostics
     return result
+
+
+def _dataset_name(data: str) -> str:
+    """How tables name a dataset: its folder's name (or the URLs as given)."""
+    return Path(str(data).rstrip("/")).name or str(data)
+
+
+def _write_tables(
+    method: Method,
+    reports: tuple[dict[str, Any], dict[str, Any]],
+    job: EvalJob,
+    out: Path,
+    bop_rows: list[dict[str, Any]] | None,
+    log: Callable[[str], None],
+) -> str:
+    """OUT/method_tables.txt (the model's and the baseline's), OUT/confusion.png and the BOP results CSV;
+    returns the model's tables."""
+    from train.evaluation.metrics import format_method_tables
+    from train.evaluation.plot import plot_confusion
+
+    report, baseline = reports
+    dataset = _dataset_name(job.data)
+    tables = format_method_tables(report, dataset)
+    base_tables = format_method_tables(baseline, f"{dataset}, mean-pose baseline")
+    write_text_atomic(out / "method_tables.txt", f"{method.label}\n\n{tables}\n\nBaseline\n\n{base_tables}\n")
+    if report["confusion"] is not None:
+        plot_confusion(report["confusion"], out / "confusion.png", f"{method.label} on {dataset}")
+        log(f"confusion matrix -> {out / 'confusion.png'}")
+    if job.bop_results is not None:
+        write_bop_results(bop_rows or [], job.bop_results)
+        log(f"BOP results: {len(bop_rows or [])} detections -> {job.bop_results}")
+    return tables
 
 
 def write_diagnostics(diagnostics: dict[str, Any], out: Path) -> list[str]:

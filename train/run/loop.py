@@ -6,6 +6,12 @@ state, and knows nothing else about it. The run folder (settings, run.json, chec
 models folder) is train.run.run_folder's; the final evaluation of a finished run (RUN/eval/,
 RUN/predictions.png) is the caller's (train.run.workflow.train_and_evaluate), not the loop's.
 
+`train_run` takes a train.run.jobs.TrainJob and runs one session in named steps: the start
+(train.run.run_start: a new run's scan of its data, or a resumed run's checks against its
+run.json), the restore of the last checkpoint (or a new run's weights), then epochs of steps, each
+step followed by its log row, the --max-minutes plan and the checkpoint; validation after epochs;
+and the finish (last checkpoint, final validation, pictures).
+
 Resume is exact: everything the next step depends on is a function of (seed, epoch, batch
 position) or is in the checkpoint, so a run stopped and resumed reaches the same weights as one
 that never stopped (tested). `--max-minutes` fixes the planned number of steps from the measured
@@ -38,7 +44,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable
@@ -52,31 +57,27 @@ from tqdm import tqdm
 
 from synthgen.core.files import atomic_open
 from synthgen.dataset.pipeline import sigterm_as_interrupt  # the one SIGTERM rule of render and train
-from train.data.objects import load_object_set
-from train.data.pose_stats import PoseStatistics, pose_statistics
-from train.data.streams import OnlineSource, ShardStream, make_loader
-from train.data.transforms import InputResize
+from train.data.batch import Batch
+from train.data.streams import ShardStream, StreamOptions, make_loader
 from train.evaluation.evaluate import evaluate_model
 from train.evaluation.metrics import build_report
 from train.evaluation.plot import plot_heads, plot_learning_curve
 from train.method import Method, MethodContext, StepInfo
 from train.registry import get_method
 from train.run.distributed import Session, Trace, batches_on_every_rank, session, swapped_model
+from train.run.jobs import TrainJob
 from train.run.run_folder import (
-    RUN_JSON,
     RunError,
     TrainSettings,
     checkpoint_path,
     load_checkpoint,
     load_method_state,
-    models_folder,
-    read_run_json,
     resolve_device,
-    resolve_split,
     restore_rng_state,
     save_checkpoint,
     write_run_json,
 )
+from train.run.run_start import RunStart, start_run
 from train.run.tensorboard_log import RunEvents
 
 __all__ = [
@@ -101,107 +102,16 @@ def log_fields(method: Method) -> tuple[str, ...]:
     return (*TRAIN_HEAD, *method.log_fields, *SCHEDULE_FIELDS, *VAL_FIELDS)
 
 
-def _scan_instances(source: str, split: str | None) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], int, int]:
-    """(obj_id, R, t) of every training instance, the sample count and the most instances in one sample.
-
-    Local shards are read without decoding images (gt.json only).
-    """
-    from synthgen.dataset import bop_io
-    from synthgen.dataset.shards import iter_shard
-
-    instances: list[tuple[int, np.ndarray, np.ndarray]] = []
-    samples = most = 0
-    stream = ShardStream(source, split=split, shuffle_shards=False, rank=0, world_size=1)
-    for shard in stream.shards:
-        if Path(shard).is_file():
-            for key, fields in iter_shard(shard):
-                if "gt.json" not in fields:
-                    raise RunError(f"{shard}:{key}: no gt.json member; not a bop-webdataset training shard")
-                gts = json.loads(fields["gt.json"])
-                for gt in gts:
-                    R, t = bop_io.pose_from_bop(gt["cam_R_m2c"], gt["cam_t_m2c"])
-                    instances.append((int(gt["obj_id"]), R, t))
-                samples, most = samples + 1, max(most, len(gts))
-        else:
-            one = ShardStream([shard], shuffle_shards=False, max_objects=64, rank=0, world_size=1)
-            for sample in one:
-                real = np.flatnonzero(sample["valid"].numpy())
-                for i in real:
-                    R, t = sample["R"][i].double().numpy(), sample["t"][i].double().numpy()
-                    instances.append((int(sample["obj_ids"][i]), R, t))
-                samples, most = samples + 1, max(most, len(real))
-    return instances, samples, most
-
-
-def _input_focal(source: str, split: str | None, size: int | None) -> float:
-    """sqrt(f_x f_y) of the first training sample's K after the resize to the network input (None: as stored)."""
-    resize = None if size is None else InputResize(size)
-    stream = ShardStream(source, split=split, shuffle_shards=False, transform=resize, rank=0, world_size=1)
-    K = next(iter(stream))["K"]
-    return float((K[0, 0] * K[1, 1]).sqrt())
-
-
-ONLINE_POSE_SAMPLES = 256  # specs drawn (not rendered) for an online run's pose statistics
-
-
-def _online_start(
-    config: Any, first_shard: int, images: int, size: int | None
-) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], float]:
-    """An online run's training instances and input focal, from the first epoch's SceneSpecs (no render).
-
-    The first min(ONLINE_POSE_SAMPLES, `images`) samples of epoch 0 of the scene `config`, with their
-    augmentation applied to K and the poses (synthgen.dataset.online.spec_instances), stand in for a
-    scan of the training shards; the focal is sqrt(f_x f_y) of the first one's K after the resize to
-    the input.
-    """
-    from synthgen.dataset.online import online_seed_path, spec_instances
-
-    size_k = config.output.shard_size
-    paths = [online_seed_path(first_shard, 0, n, images, size_k) for n in range(min(ONLINE_POSE_SAMPLES, images))]
-    instances, cameras = spec_instances(config, paths)
-    K = cameras[0]
-    if size is not None:
-        blank = np.zeros((config.camera.height, config.camera.width, 3), np.uint8)
-        K = InputResize(size)({"image": blank, "K": K, "depth": None, "masks": None, "masks_visib": None})["K"]
-    return instances, float(np.sqrt(K[0, 0] * K[1, 1]))
-
-
-def online_record(online: OnlineSource, config: Any) -> dict[str, Any]:
-    """run.json's "online": what decides an online run's training samples (a resume must match it).
-
-    `config` is the source's scene config (synthgen.dataset.online.load_online_config).
-    """
-    from synthgen.dataset.pipeline import config_hash
-
-    return {
-        "scene": str(Path(online.scene).resolve()),
-        "config_hash": config_hash(config),
-        "renderer": online.renderer,
-        "reuse": online.reuse,
-        "cache": None if online.cache is None else str(Path(online.cache).resolve()),
-        "first_shard": online.first_shard,
-        "epoch_images": config.output.images if online.epoch_images is None else online.epoch_images,
-    }
-
-
-def _online_changes(old: dict[str, Any] | None, new: dict[str, Any] | None) -> list[str]:
-    """One "field: old -> new" per online setting that differs (a run on shards has none: None)."""
-    if old == new:
-        return []
-    if old is None or new is None:
-        return [f"online: {'--data' if old is None else '--online'} -> {'--data' if new is None else '--online'}"]
-    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
-
-
-def method_loader_kwargs(net: Method, settings: TrainSettings, train: bool) -> dict[str, Any]:
+def method_loader_kwargs(net: Method, settings: TrainSettings, train: bool, max_objects: int) -> dict[str, Any]:
     """make_loader's arguments for a method's training (train=True) or evaluation loader.
 
-    The run's loader_kwargs with the method's input size and sample hook; a method that reads
-    images as stored (input_size None) gets no augmentation (OnlineAugment resizes to a square).
+    The run's loader_kwargs (max_objects: its run.json "max_objects") with the method's input size and
+    sample hook; a method that reads images as stored (input_size None) gets no augmentation
+    (OnlineAugment resizes to a square).
     """
-    kwargs = settings.loader_kwargs(train)
+    kwargs = settings.loader_kwargs(train, max_objects, net.sample_hook(train))
     kwargs["augment"] = kwargs["augment"] and net.input_size is not None
-    return {**kwargs, "input_size": net.input_size, "sample_hook": net.sample_hook(train)}
+    return {**kwargs, "input_size": net.input_size}
 
 
 def budget_plan(step: int, per_step_s: float, elapsed_s: float, budget_s: float, first: bool) -> int:
@@ -310,32 +220,19 @@ class _State:
 
 
 def train_run(
-    data: str | OnlineSource,
-    val: str | None,
-    out: str | Path,
-    settings: TrainSettings | None = None,
-    device: str | torch.device = "cpu",
-    models: str | Path | None = None,
+    job: TrainJob,
+    *,
     progress: bool = True,
     stop_after_steps: int | None = None,
     log: Callable[[str], None] = print,
-    method: str = "ppn",
 ) -> dict[str, Any]:
-    """Train (or resume) a run of `method` in `out` (module docstring); no final evaluation.
+    """Train (or resume) the run of `job` (module docstring; train.run.jobs.TrainJob); no final evaluation.
 
     Args:
-        data: training shards: a dataset folder (its "train" split when it has one) or URLs; or an
-            train.data.streams.OnlineSource: samples rendered while training (train.data.streams.OnlineStream), no
-            shards read; pose statistics from the scene's specs, the models folder written to
-            RUN/models (or the cache's DIR/models), run.json "online" records the settings.
-        val: validation shards: a dataset folder (its "val" split when it has one) or URLs; None: no validation.
-        out: the run folder; an existing run with the same method and settings resumes.
-        settings: TrainSettings (default: TrainSettings()). device: "cpu" or "cuda[:i]".
-        models: BOP models folder (default: DATA/models for a dataset folder; on resume, the
-            run's recorded one; train.run.run_folder.models_folder).
+        job: the data, the run folder, the settings, the method, the device and the models folder.
+        progress: show a progress bar.
         stop_after_steps: stop (with a checkpoint) after this many steps in total, as if interrupted.
         log: where progress lines go.
-        method: a train.registry name ("ppn").
 
     Returns:
         {"step": steps done, "stopped": True when stop_after_steps ended it before the plan}.
@@ -349,372 +246,343 @@ def train_run(
         ValueError: an unknown method, listing the known ones.
         KeyboardInterrupt: SIGINT or SIGTERM, after the checkpoint is saved.
     """
-    with session(device) as run, RunEvents(out, enabled=run.is_main) as events:  # closed on every exit
-        return _train_run(
-            data, val, out, settings, device, models, progress, stop_after_steps, log, method, run, events
+    with session(job.device) as run, RunEvents(job.out, enabled=run.is_main) as events:  # closed on every exit
+        spec = get_method(job.method)
+        device = resolve_device(run.device(job.device))
+        if not run.is_main:  # one voice: rank 0 logs and shows progress
+            log, progress = _quiet, False
+        torch.manual_seed(job.settings.seed)
+        start = start_run(job, spec, run.world_size)
+        if run.distributed and start.data.online is None:  # online images are dealt one by one: any number of ranks
+            _check_shards_per_rank(job, start, run.world_size)
+        net = spec.build(start.method_config, MethodContext(job.settings, start.objects, start.stats, device,
+                                                            str(start.models_dir)))  # fmt: skip
+        training = _Training(job, start, net, run, events, log)
+        training.begin(device)
+        return training.train(progress, stop_after_steps)
+
+
+def _check_shards_per_rank(job: TrainJob, start: RunStart, world_size: int) -> None:
+    """RunError when a distributed run has fewer training shards than ranks (each rank reads whole shards)."""
+    stream = ShardStream(job.data, split=start.data.train_split, shuffle_shards=False,
+                         options=StreamOptions(rank=0, world_size=1))  # fmt: skip
+    if len(stream.shards) < world_size:
+        raise RunError(
+            f"--data {job.data}: {len(stream.shards)} training shard(s) for {world_size} ranks; every rank reads "
+            "whole shards, so render with a smaller shard_size or use fewer processes"
         )
 
 
-def _train_run(
-    data: str | OnlineSource,
-    val: str | None,
-    out: str | Path,
-    settings: TrainSettings | None,
-    device: str | torch.device,
-    models: str | Path | None,
-    progress: bool,
-    stop_after_steps: int | None,
-    log: Callable[[str], None],
-    method: str,
-    run: Session,
-    events: RunEvents,
-) -> dict[str, Any]:
-    spec = get_method(method)
-    settings = TrainSettings() if settings is None else settings
-    out = Path(out)
-    dev = resolve_device(run.device(device))
-    if not run.is_main:  # one voice: rank 0 logs and shows progress
-        log, progress = _quiet, False
-    torch.manual_seed(settings.seed)
-    online = data if isinstance(data, OnlineSource) else None
-    online_config, online_meta = None, None
-    if online is not None:
-        from synthgen.dataset.online import load_online_config
+class _Stop(Exception):
+    """The run stops before its plan (stop_after_steps, or the --max-minutes budget spent)."""
 
-        online_config = load_online_config(online.scene, online.renderer)
-        online_meta = online_record(online, online_config)
-    where = str(online) if online is not None else f"--data {data}"  # how errors name the training data
-    train_split = None if online is not None else resolve_split(data, "train")
-    val_split = resolve_split(val, "val") if val else None
-    meta_path = out / RUN_JSON
-    last_path = checkpoint_path(out, "last")
-    if meta_path.exists():
-        meta = read_run_json(out)
-        if meta["method"] != spec.name:
-            raise RunError(
-                f"{meta_path}: this run trains method {meta['method']!r}, not {spec.name!r}; "
-                f"resume it with `python -m train {meta['method']}` or give a new --out"
-            )
-        diff = settings.changes_from(meta["settings"])
-        online_diff = _online_changes(meta.get("online"), online_meta)
-        if online_diff:
-            raise RunError(
-                f"{meta_path}: this run was started with other online settings ({'; '.join(online_diff)}); "
-                "resume with the same --online, --online-renderer, --online-reuse, --online-images and --cache "
-                "(or --data), or give a new --out"
-            )
-        if diff:
-            raise RunError(
-                f"{meta_path}: this run was started with other settings ({'; '.join(diff)}); "
-                "resume with the same settings or give a new --out"
-            )
-        if int(meta.get("world_size", 1)) != run.world_size:
-            raise RunError(
-                f"{meta_path}: this run was trained on {meta.get('world_size', 1)} process(es), not "
-                f"{run.world_size}; resume it with `torchrun --nproc_per_node {meta.get('world_size', 1)}` "
-                "(or without torchrun for 1) or give a new --out"
-            )
-        models_dir = models_folder(models, None if online is not None else data, meta)
-        objects = load_object_set(models_dir, meta["obj_ids"], settings.eval_points, settings.seed)
-        stats = PoseStatistics.from_json(meta["pose_statistics"])
-        config = meta["method_config"]
-        n_train = int(meta["train_samples"])
-        stored_workers = int(meta["settings"].get("num_workers", settings.num_workers))
-        meta["settings"] = dataclasses.asdict(settings)
-        meta["models"] = str(models_dir)
-    else:
-        size = spec.input_size(spec.new_config(settings, 1))
-        if online is not None:
-            from synthgen.dataset.online import write_models
 
-            if models is None:
-                write_models(online.cache or out, online_config)  # the cache's DIR/models, else RUN/models
-            models_dir = models_folder(models, online.cache or out)
-            images = int(online_meta["epoch_images"])
-            instances, focal = _online_start(online_config, online.first_shard, images, size)
-            n_train = images * (online.reuse + 1)
-            most = online_config.objects.count[1]
+class _Training:
+    """One session of a run's training (train_run): the method, its optimiser, loaders and state, and
+    the named steps: begin (restore or start, run.json, loaders), train (epochs of steps, validation,
+    checkpoints) and finish."""
+
+    def __init__(self, job: TrainJob, start: RunStart, net: Method, run: Session, events: RunEvents, log: Any):
+        self.job, self.start, self.net, self.run, self.events, self.log = job, start, net, run, events, log
+        self.settings = job.settings
+        self.out = Path(job.out)
+        self.meta = start.meta
+        self.model = net.model
+        self.optimiser = _optimiser(net, self.model, self.settings)
+        self.state = _State()
+        self.steps_per_epoch = start.train_samples // (self.settings.batch_size * run.world_size)
+        self.fields = log_fields(net)
+        self.log_path = self.out / "log.csv"
+        self.last_path = checkpoint_path(self.out, "last")
+        self.window: list[dict[str, float]] = []
+        self.times = StepTimes()
+        budget = self.settings.max_minutes
+        self.budget_s = None if budget is None else 60.0 * budget
+        self.planned_fixed = "planned_fixed_by_time" in self.meta
+        self.timing_from: tuple[int, float] | None = None
+        self.replans = 1  # the plan after REPLAN_AT of the budget
+
+    # ------------------------------------------------------------------ begin
+
+    def begin(self, device: torch.device) -> None:
+        """Restore the checkpoint (or start a new run), write run.json, build the DDP wrapper and the loaders."""
+        if self.last_path.exists():
+            self._restore(device)
         else:
-            models_dir = models_folder(models, data)
-            instances, n_train, most = _scan_instances(data, train_split)
-            focal = _input_focal(data, train_split, size)
-        if n_train < settings.batch_size * run.world_size:
-            raise RunError(
-                f"{where}: {n_train} training samples, fewer than one batch of {settings.batch_size} "
-                f"on each of {run.world_size} rank(s)"
-            )
-        stats = pose_statistics(instances, focal)
-        objects = load_object_set(models_dir, sorted(stats.counts), settings.eval_points, settings.seed)
-        config = spec.new_config(settings, len(objects))
-        meta = {
-            "settings": dataclasses.asdict(settings),
-            "method": spec.name,
-            "method_config": config,
-            "obj_ids": objects.obj_ids,
-            "class_names": objects.names,
-            "pose_statistics": stats.to_json(),
-            "train_samples": n_train,
-            "max_objects": max(8, most),
-            "data": None if online is not None else str(data),
-            "online": online_meta,
-            "val": None if val is None else str(val),
-            "models": str(models_dir),
-            "torch": torch.__version__,
-            "world_size": run.world_size,
-        }
-        out.mkdir(parents=True, exist_ok=True)
-    if run.distributed and online is None:  # online images are dealt one by one: any number of ranks
-        shards = len(ShardStream(data, split=train_split, shuffle_shards=False, rank=0, world_size=1).shards)
-        if shards < run.world_size:
-            raise RunError(
-                f"--data {data}: {shards} training shard(s) for {run.world_size} ranks; every rank reads whole "
-                "shards, so render with a smaller shard_size or use fewer processes"
-            )
-    max_objects = int(meta["max_objects"])
-    net = spec.build(config, MethodContext(settings, objects, stats, dev, str(models_dir)))
-    model = net.model
-    optimiser = _optimiser(net, model, settings)
-    state = _State()
-    steps_per_epoch = n_train // (settings.batch_size * run.world_size)
-    ckpt: dict[str, Any] = {}
-    if last_path.exists():
-        ckpt = load_checkpoint(last_path, dev)
-        load_method_state(net, ckpt["model"], last_path)  # a mismatch lists the keys and shapes
+            self._start_new()
+        run = self.run
+        run.barrier()  # every rank has read the run folder before rank 0 writes to it
+        self.events.resume(self.state.step)  # TensorBoard drops an earlier session's events after the checkpoint
+        self.meta["threads"] = torch.get_num_threads()
+        self.meta.pop("step_timing", None)  # a resumed run's is this session's
+        if run.is_main:
+            write_run_json(self.out, self.meta)
+            _truncate_log(self.log_path, self.state.step, self.fields)
+        self.ddp = run.wrap(self.model, device)  # None alone; the training step runs through it
+        self.trace = Trace(run)
+        self._make_loaders()
+        self.clock = time.monotonic() - self.state.elapsed_s
+        # samples_per_s: validation time left out
+        self.window_clock = {"since": time.monotonic(), "step": self.state.step}
+
+    def _restore(self, device: torch.device) -> None:
+        """Resume from RUN/checkpoints/last.pt: model, RNGs, optimiser, state and log window."""
+        net, path, state = self.net, self.last_path, None
+        ckpt = load_checkpoint(path, device)
+        load_method_state(net, ckpt["model"], path)  # a mismatch lists the keys and shapes
         if "rng" in ckpt:  # the global RNGs where the stopped run left them (crop jitter draws from torch's)
             restore_rng_state(ckpt["rng"])
-        _load_optimiser(optimiser, ckpt["optimiser"], last_path)
-        state = _State(**ckpt["state"])
-        if "planned_fixed_by_time" not in meta:  # --epochs may change on resume
-            state.planned_steps = settings.epochs * steps_per_epoch
-        if online is not None and state.batch_in_epoch and stored_workers != settings.num_workers:
+        _load_optimiser(self.optimiser, ckpt["optimiser"], path)
+        state = self.state = _State(**ckpt["state"])
+        if "planned_fixed_by_time" not in self.meta:  # --epochs may change on resume
+            state.planned_steps = self.settings.epochs * self.steps_per_epoch
+        workers = self.start.stored_workers
+        if self.start.data.online is not None and state.batch_in_epoch and workers != self.settings.num_workers:
             # The online stream skips by index arithmetic over the workers that made the batches.
             raise RunError(
-                f"{meta_path}: this online run stopped in the middle of epoch {state.epoch} with --workers "
-                f"{stored_workers}; resume it with --workers {stored_workers} (the batches already trained on "
+                f"{self.out / 'run.json'}: this online run stopped in the middle of epoch {state.epoch} with "
+                f"--workers {workers}; resume it with --workers {workers} (the batches already trained on "
                 "are skipped by worker), or give a new --out"
             )
-        log(f"resuming {out} at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
-    else:
-        if settings.weights:
-            log(net.load_weights(settings.weights))
-        started = net.initialise_new_run()
-        if started:
-            log(started)
-        state.planned_steps = settings.epochs * steps_per_epoch
-    run.barrier()  # every rank has read the run folder before rank 0 writes to it
-    events.resume(state.step)  # TensorBoard drops an earlier session's events after the checkpoint
-    meta["threads"] = torch.get_num_threads()
-    meta.pop("step_timing", None)  # a resumed run's is this session's
-    fields = log_fields(net)
-    log_path = out / "log.csv"
-    if run.is_main:
-        write_run_json(out, meta)
-        _truncate_log(log_path, state.step, fields)
-    ddp = run.wrap(model, dev)  # None alone; the training step runs through it
-    trace = Trace(run)
-    loader = make_loader(data, split=train_split, max_objects=max_objects, **method_loader_kwargs(net, settings, True))
-    val_loader = None
-    if val and net.detects:  # a refiner (MARN) has no detections to validate: it is evaluated at the end
-        val_loader = make_loader(
-            val, split=val_split, max_objects=max_objects, **method_loader_kwargs(net, settings, False)
-        )
-    budget_s = None if settings.max_minutes is None else 60.0 * settings.max_minutes
-    planned_fixed = "planned_fixed_by_time" in meta
-    start = time.monotonic() - state.elapsed_s
-    window: list[dict[str, float]] = list(ckpt.get("log_window", []))
-    interrupted = False
-    times = StepTimes()
-    window_clock = {"since": time.monotonic(), "step": state.step}  # samples_per_s: validation time left out
+        self.window = list(ckpt.get("log_window", []))
+        self.log(f"resuming {self.out} at step {state.step} (epoch {state.epoch}, batch {state.batch_in_epoch})")
 
-    def save(path: Path = last_path) -> None:
-        state.elapsed_s = time.monotonic() - start
-        if not run.is_main:
+    def _start_new(self) -> None:
+        """A new run: --weights, the method's own start (e2e's source runs), the planned steps."""
+        if self.settings.weights:
+            self.log(self.net.load_weights(self.settings.weights))
+        started = self.net.initialise_new_run()
+        if started:
+            self.log(started)
+        self.state.planned_steps = self.settings.epochs * self.steps_per_epoch
+
+    def _make_loaders(self) -> None:
+        job, net, data = self.job, self.net, self.start.data
+        max_objects = int(self.meta["max_objects"])
+        kwargs = method_loader_kwargs(net, self.settings, True, max_objects)
+        self.loader = make_loader(job.data, split=data.train_split, **kwargs)
+        self.val_loader = None
+        if job.val and net.detects:  # a refiner (MARN) has no detections to validate: it is evaluated at the end
+            kwargs = method_loader_kwargs(net, self.settings, False, max_objects)
+            self.val_loader = make_loader(job.val, split=data.val_split, **kwargs)
+
+    # ------------------------------------------------------------------ train
+
+    def train(self, progress: bool, stop_after_steps: int | None) -> dict[str, Any]:
+        """Train to the planned step (or until stopped), then finish; train_run's result."""
+        self.stop_after_steps = stop_after_steps
+        self.model.train()
+        self.bar = tqdm(total=self.state.planned_steps, initial=self.state.step, desc=f"train {self.net.label}",
+                        unit="step", disable=not progress, dynamic_ncols=True)  # fmt: skip
+        interrupted = False
+        try:
+            with sigterm_as_interrupt():
+                while self.state.step < self.state.planned_steps and self._train_epoch():
+                    pass
+        except _Stop:
+            interrupted = True
+        except KeyboardInterrupt:
+            self.save()
+            self.log(f"interrupted at step {self.state.step}; checkpoint saved, run the same command to resume")
+            raise
+        except torch.distributed.DistError:  # another rank stopped (killed or failed): keep what rank 0 has
+            self.save()
+            self.log(f"a rank stopped at step {self.state.step}; checkpoint saved, run the same command to resume")
+            raise
+        finally:
+            self.bar.close()
+        return self._finish(interrupted)
+
+    def _train_epoch(self) -> bool:
+        """The current epoch's batches (after a resume, the rest of them); False when the plan ended inside it."""
+        state, settings, loader = self.state, self.settings, self.loader
+        loader.dataset.set_epoch(state.epoch)
+        # ShardStream: read and discard the batches already trained on; OnlineStream skips
+        # them by index arithmetic, without rendering them (seen counts them either way).
+        skip = loader.dataset.skip_batches(state.batch_in_epoch, settings.batch_size, loader.num_workers)
+        seen = state.batch_in_epoch - skip
+        self.times.resume()
+        for batch in batches_on_every_rank(loader, self.run):
+            arrived = time.perf_counter()
+            seen += 1
+            if skip:
+                skip -= 1
+                self.times.resume()
+                continue
+            if state.step >= state.planned_steps:
+                return False
+            self._step(batch, arrived)
+            self.times.resume()
+        if not seen:
+            raise RunError(
+                f"{self.start.data.where}: epoch {state.epoch} gave a rank or DataLoader worker no full batch of "
+                f"{settings.batch_size}; use a smaller --batch-size, fewer --workers or fewer processes"
+            )
+        state.epoch += 1
+        state.batch_in_epoch = 0
+        if settings.val_every and state.epoch % settings.val_every == 0 and state.step < state.planned_steps:
+            self.validate()
+        return True
+
+    def _step(self, batch: Batch, arrived: float) -> None:
+        """One optimiser step on a batch, then its log row, the --max-minutes plan, checkpoint and stops.
+
+        Raises:
+            _Stop: stop_after_steps reached, or the --max-minutes budget spent.
+        """
+        state, settings, net, optimiser = self.state, self.settings, self.net, self.optimiser
+        lr = _lr_at(state.step, state.planned_steps, settings)
+        for group in optimiser.param_groups:
+            group["lr"] = settings.lr if group["schedule"] == "constant" else lr
+        late = state.step >= settings.late_conf_fraction * state.planned_steps
+        self.trace.batch(state.step, state.epoch, batch.key)
+        targets = net.targets(batch)
+        with swapped_model(net, self.ddp):
+            terms = net.loss_terms(batch, targets, StepInfo(state.step, state.planned_steps, late, state.epoch))
+        optimiser.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        optimiser.step()
+        self.times.step_done(arrived)
+        state.step += 1
+        state.batch_in_epoch += 1
+        self.bar.update(1)
+        self.window.append({k: float(v.detach()) for k, v in terms.items()})
+        if state.step % settings.log_every == 0:
+            self._log_window(lr, late)
+        if self.budget_s is not None and not self.planned_fixed:
+            self._plan_steps()
+        if state.step % settings.checkpoint_every == 0:
+            self.save()
+        if self.stop_after_steps is not None and state.step >= self.stop_after_steps:
+            raise _Stop
+        if self.budget_s is not None and self.run.any_rank(time.monotonic() - self.clock > self.budget_s):
+            self.log(f"--max-minutes {settings.max_minutes} reached at step {state.step}")
+            raise _Stop
+
+    def _log_window(self, lr: float, late: bool) -> None:
+        """The log window's mean terms as a RUN/log.csv row, a TensorBoard row and the bar's postfix."""
+        state, run, window = self.state, self.run, self.window
+        mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+        window.clear()
+        values = self.net.log_values(mean)
+        if run.is_main:  # rank 0's losses (its own batches; DDP averages the gradients only)
+            images_per_step = self.settings.batch_size * run.world_size
+            _append_log(self.log_path, self.fields, {
+                "kind": "train", "step": state.step, "epoch": state.epoch,
+                "elapsed_s": round(time.monotonic() - self.clock, 1), "images": state.step * images_per_step,
+                "loss": mean["total"], **values, "lr": lr, "late": int(late),
+            })  # fmt: skip
+            now = time.monotonic()
+            images = (state.step - self.window_clock["step"]) * images_per_step
+            per_s = images / max(now - self.window_clock["since"], 1e-9)
+            self.events.train_row(state.step, {"loss": mean["total"], **values}, lr, per_s)
+            self.window_clock.update(since=now, step=state.step)
+        self.bar.set_postfix(loss=f"{mean['total']:.3f}", **{k: f"{v:.4g}" for k, v in values.items()})
+
+    def _plan_steps(self) -> None:
+        """--max-minutes: plan the steps from the measured step time (twice), and record the plan in run.json.
+
+        Plan the steps from the step time measured after a warm-up (steps 5 to 25, keeping 15% of the
+        budget for the validations), then once more when a fifth of the budget is spent and 20 steps
+        after the first plan, from the mean step time since step 5 with the validations in it: the
+        first steps run slower than the steady state, and a plan from them alone left a quarter of a
+        15-minute budget unused.
+        """
+        state, settings, budget_s = self.state, self.settings, self.budget_s
+        elapsed = time.monotonic() - self.clock
+        if state.step == 5:
+            self.timing_from = (state.step, time.monotonic())
             return
-        timing = times.summary()
+        timing_from = self.timing_from
+        if timing_from is None or not (
+            state.step == timing_from[0] + 20
+            or (self.replans and elapsed > REPLAN_AT * budget_s and state.step >= timing_from[0] + 40)
+        ):
+            return
+        first = state.step == timing_from[0] + 20
+        per_step = (time.monotonic() - timing_from[1]) / (state.step - timing_from[0])
+        planned = budget_plan(state.step, per_step, elapsed, budget_s, first)
+        # Rank 0's plan on every rank: the schedule must agree.
+        state.planned_steps = self.run.broadcast_int(min(settings.epochs * self.steps_per_epoch, planned))
+        self.meta["planned_fixed_by_time"] = state.planned_steps
+        if self.run.is_main:
+            write_run_json(self.out, self.meta)
+        self.replans -= 0 if first else 1
+        self.planned_fixed = self.replans == 0
+        self.bar.total = state.planned_steps
+        self.log(f"--max-minutes {settings.max_minutes}: {per_step:.2f} s/step -> {state.planned_steps} steps")
+
+    # ------------------------------------------------------------------ checkpoints, validation, the end
+
+    def save(self, path: Path | None = None) -> None:
+        """The checkpoint (default RUN/checkpoints/last.pt) and run.json's step timing; rank 0 writes."""
+        path = self.last_path if path is None else path
+        self.state.elapsed_s = time.monotonic() - self.clock
+        if not self.run.is_main:
+            return
+        timing = self.times.summary()
         if timing is not None:
-            meta["step_timing"] = timing
-            write_run_json(out, meta)
-        trace.saved(state.step, path)
+            self.meta["step_timing"] = timing
+            write_run_json(self.out, self.meta)
+        self.trace.saved(self.state.step, path)
         save_checkpoint(
             path,
             {
-                "model": net.state_dict(),
-                "optimiser": optimiser.state_dict(),
-                "state": dataclasses.asdict(state),
-                "log_window": list(window),
+                "model": self.net.state_dict(),
+                "optimiser": self.optimiser.state_dict(),
+                "state": dataclasses.asdict(self.state),
+                "log_window": list(self.window),
             },  # the log window too, so a resumed run logs exactly what an uninterrupted one does
         )
 
-    def validate() -> None:
-        if val_loader is None:
+    def validate(self) -> None:
+        """Rank 0 scores the model on the validation loader: a log row, TensorBoard, best.pt on a new best AUC."""
+        if self.val_loader is None:
             return
+        run, state = self.run, self.state
         if not run.is_main:
             run.barrier()  # rank 0 validates
             return
         validation_from = time.monotonic()
-        model.eval()
-        records, _ = evaluate_model(
-            net, val_loader, objects, stats, max_images=settings.max_val_images, progress=False, baseline=False
-        )
-        model.train()
+        self.model.eval()
+        max_images = self.settings.max_val_images
+        records, _ = evaluate_model(self.net, self.val_loader, self.start.objects, self.start.stats,
+                                    max_images=max_images, progress=False, baseline=False)  # fmt: skip
+        self.model.train()
         row = build_report(records)["overall"]["class_mean"]
-        _append_log(log_path, fields, {
-            "kind": "val", "step": state.step, "epoch": state.epoch, "elapsed_s": round(time.monotonic() - start, 1),
-            "images": "", **{k: row.get(k) for k in VAL_FIELDS},
+        _append_log(self.log_path, self.fields, {
+            "kind": "val", "step": state.step, "epoch": state.epoch,
+            "elapsed_s": round(time.monotonic() - self.clock, 1), "images": "", **{k: row.get(k) for k in VAL_FIELDS},
         })  # fmt: skip
-        events.validation(state.step, {k: row.get(k) for k in VAL_FIELDS})
-        log(
+        self.events.validation(state.step, {k: row.get(k) for k in VAL_FIELDS})
+        self.log(
             f"val step {state.step}: ADD(-S) {row['add_s_10pct']:.1f}  AUC {row['add_s_auc']:.1f}  "
             f"2D-Proj {row['proj2d_5px']:.1f}"
         )
         if row["add_s_auc"] > state.best_auc:
             state.best_auc = row["add_s_auc"]
-            save(checkpoint_path(out, "best"))
-        window_clock["since"] += time.monotonic() - validation_from
+            self.save(checkpoint_path(self.out, "best"))
+        self.window_clock["since"] += time.monotonic() - validation_from
         run.barrier()
 
-    model.train()
-    bar = tqdm(total=state.planned_steps, initial=state.step, desc=f"train {net.label}", unit="step",
-               disable=not progress, dynamic_ncols=True)  # fmt: skip
-    timing_from: tuple[int, float] | None = None
-    replans = 1  # the plan after REPLAN_AT of the budget
-    try:
-        with sigterm_as_interrupt():
-            while state.step < state.planned_steps:
-                loader.dataset.set_epoch(state.epoch)
-                # ShardStream: read and discard the batches already trained on; OnlineStream skips
-                # them by index arithmetic, without rendering them (seen counts them either way).
-                skip = loader.dataset.skip_batches(state.batch_in_epoch, settings.batch_size, loader.num_workers)
-                seen = state.batch_in_epoch - skip
-                times.resume()
-                for batch in batches_on_every_rank(loader, run):
-                    arrived = time.perf_counter()
-                    seen += 1
-                    if skip:
-                        skip -= 1
-                        times.resume()
-                        continue
-                    if state.step >= state.planned_steps:
-                        break
-                    lr = _lr_at(state.step, state.planned_steps, settings)
-                    for group in optimiser.param_groups:
-                        group["lr"] = settings.lr if group["schedule"] == "constant" else lr
-                    late = state.step >= settings.late_conf_fraction * state.planned_steps
-                    trace.batch(state.step, state.epoch, batch["key"])
-                    targets = net.targets(batch)
-                    with swapped_model(net, ddp):
-                        terms = net.loss_terms(
-                            batch, targets, StepInfo(state.step, state.planned_steps, late, state.epoch)
-                        )
-                    optimiser.zero_grad(set_to_none=True)
-                    terms["total"].backward()
-                    optimiser.step()
-                    times.step_done(arrived)
-                    state.step += 1
-                    state.batch_in_epoch += 1
-                    bar.update(1)
-                    window.append({k: float(v.detach()) for k, v in terms.items()})
-                    if state.step % settings.log_every == 0:
-                        mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
-                        window.clear()
-                        values = net.log_values(mean)
-                        if run.is_main:  # rank 0's losses (its own batches; DDP averages the gradients only)
-                            _append_log(log_path, fields, {
-                                "kind": "train", "step": state.step, "epoch": state.epoch,
-                                "elapsed_s": round(time.monotonic() - start, 1),
-                                "images": state.step * settings.batch_size * run.world_size,
-                                "loss": mean["total"], **values, "lr": lr, "late": int(late),
-                            })  # fmt: skip
-                            now = time.monotonic()
-                            images = (state.step - window_clock["step"]) * settings.batch_size * run.world_size
-                            per_s = images / max(now - window_clock["since"], 1e-9)
-                            events.train_row(state.step, {"loss": mean["total"], **values}, lr, per_s)
-                            window_clock.update(since=now, step=state.step)
-                        bar.set_postfix(loss=f"{mean['total']:.3f}", **{k: f"{v:.4g}" for k, v in values.items()})
-                    if budget_s is not None and not planned_fixed:
-                        # Plan the steps from the step time measured after a warm-up (steps 5 to 25,
-                        # keeping 15% of the budget for the validations), then once more when a fifth
-                        # of the budget is spent and 20 steps after the first plan, from the mean step
-                        # time since step 5 with the validations in it: the first steps run slower than
-                        # the steady state, and a plan from them alone left a quarter of a 15-minute
-                        # budget unused.
-                        elapsed = time.monotonic() - start
-                        if state.step == 5:
-                            timing_from = (state.step, time.monotonic())
-                        elif timing_from is not None and (
-                            state.step == timing_from[0] + 20
-                            or (replans and elapsed > REPLAN_AT * budget_s and state.step >= timing_from[0] + 40)
-                        ):
-                            first = state.step == timing_from[0] + 20
-                            per_step = (time.monotonic() - timing_from[1]) / (state.step - timing_from[0])
-                            planned = budget_plan(state.step, per_step, elapsed, budget_s, first)
-                            # Rank 0's plan on every rank: the schedule must agree.
-                            state.planned_steps = run.broadcast_int(min(settings.epochs * steps_per_epoch, planned))
-                            meta["planned_fixed_by_time"] = state.planned_steps
-                            if run.is_main:
-                                write_run_json(out, meta)
-                            replans -= 0 if first else 1
-                            planned_fixed = replans == 0
-                            bar.total = state.planned_steps
-                            log(
-                                f"--max-minutes {settings.max_minutes}: {per_step:.2f} s/step "
-                                f"-> {state.planned_steps} steps"
-                            )
-                    if state.step % settings.checkpoint_every == 0:
-                        save()
-                    if stop_after_steps is not None and state.step >= stop_after_steps:
-                        raise _Stop
-                    if budget_s is not None and run.any_rank(time.monotonic() - start > budget_s):
-                        log(f"--max-minutes {settings.max_minutes} reached at step {state.step}")
-                        raise _Stop
-                    times.resume()
-                else:
-                    if not seen:
-                        raise RunError(
-                            f"{where}: epoch {state.epoch} gave a rank or DataLoader worker no full batch of "
-                            f"{settings.batch_size}; use a smaller --batch-size, fewer --workers or fewer processes"
-                        )
-                    state.epoch += 1
-                    state.batch_in_epoch = 0
-                    if (
-                        settings.val_every
-                        and state.epoch % settings.val_every == 0
-                        and state.step < state.planned_steps
-                    ):
-                        validate()
-                    continue
-                break
-    except _Stop:
-        interrupted = True
-    except KeyboardInterrupt:
-        save()
-        log(f"interrupted at step {state.step}; checkpoint saved, run the same command to resume")
-        raise
-    except torch.distributed.DistError:  # another rank stopped (killed or failed): keep what rank 0 has
-        save()
-        log(f"a rank stopped at step {state.step}; checkpoint saved, run the same command to resume")
-        raise
-    finally:
-        bar.close()
-    run.sync_buffers(model)  # every rank ends with rank 0's model, BatchNorm statistics included
-    trace.final(state.step, model)
-    save()
-    if interrupted and (stop_after_steps is not None and state.step < state.planned_steps):
-        run.barrier()  # the checkpoint is written before any rank returns (a caller may resume at once)
-        return {"step": state.step, "stopped": True}
-    validate()
-    save()
-    run.barrier()
-    if run.is_main and log_path.exists():  # no row yet when log_every exceeds the steps and no validation
-        chance = getattr(net, "chance_levels", None)
-        plot_learning_curve(log_path, out / "learning_curve.png", chance=chance)
-        plot_heads(log_path, out / "heads.png", chance=chance)
-        events.image("learning_curve", out / "learning_curve.png", state.step)
-    return {"step": state.step, "stopped": False}
-
-
-class _Stop(Exception):
-    pass
+    def _finish(self, interrupted: bool) -> dict[str, Any]:
+        """The last checkpoint, the final validation and the pictures (none when stop_after_steps stopped it)."""
+        run, state = self.run, self.state
+        run.sync_buffers(self.model)  # every rank ends with rank 0's model, BatchNorm statistics included
+        self.trace.final(state.step, self.model)
+        self.save()
+        if interrupted and (self.stop_after_steps is not None and state.step < state.planned_steps):
+            run.barrier()  # the checkpoint is written before any rank returns (a caller may resume at once)
+            return {"step": state.step, "stopped": True}
+        self.validate()
+        self.save()
+        run.barrier()
+        if run.is_main and self.log_path.exists():  # no row yet when log_every exceeds the steps and no validation
+            chance = getattr(self.net, "chance_levels", None)
+            plot_learning_curve(self.log_path, self.out / "learning_curve.png", chance=chance)
+            plot_heads(self.log_path, self.out / "heads.png", chance=chance)
+            self.events.image("learning_curve", self.out / "learning_curve.png", state.step)
+        return {"step": state.step, "stopped": False}
 
 
 def _quiet(line: str) -> None:

@@ -36,6 +36,7 @@ from synthgen.core.files import write_image_atomic, write_text_atomic
 from synthgen.core.fonts import load_font
 from synthgen.core.geometry import BOX_EDGES, project_segments, transform_points
 from synthgen.dataset.bop_io import MM_PER_M
+from train.data.decoded import ArraySample
 from train.data.transforms import resize_to_input
 from train.evaluation.evaluate import write_bop_results
 from train.run.run_folder import RunError, load_run
@@ -179,10 +180,10 @@ def predict(
                 f"{width}x{height}; give the camera file of these images"
             )
         frame_start = times["ppn_s"] + times["refine_s"]
-        resized = resize_to_input({"image": image, "K": K}, ppn.input_size)
-        x = torch.from_numpy(resized["image"]).permute(2, 0, 1)[None].float().div_(255.0)
+        resized = resize_to_input(ArraySample(str(name), image, K), ppn.input_size)
+        x = torch.from_numpy(resized.image).permute(2, 0, 1)[None].float().div_(255.0)
         start = time.perf_counter()
-        (found,) = ppn.predict(x, torch.from_numpy(np.asarray(resized["K"], np.float32))[None]).detections
+        (found,) = ppn.predict(x, torch.from_numpy(np.asarray(resized.K, np.float32))[None]).detections
         times["ppn_s"] += time.perf_counter() - start
         if marn is not None and found:
             start = time.perf_counter()

@@ -41,16 +41,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from synthgen.core.files import write_text_atomic
+from train.data.batch import Batch
 from train.data.streams import make_loader
 from train.evaluation.evaluate import bop_result_rows, instance_records, write_bop_results
-from train.evaluation.matching import batch_instances, match_detections
+from train.evaluation.matching import match_detections
 from train.evaluation.metrics import build_report, write_iteration_reports
 from train.marn.refine_samples import process_renderer
-from train.marn.refiner import RefineCrops
 from train.method import Detection
+from train.run.jobs import EvalJob
 from train.run.loop import method_loader_kwargs
 from train.run.run_folder import RunError, load_run, resolve_split
 
@@ -89,7 +89,7 @@ def refine_records(
 
     Args:
         method: a train.marn.method.MARNMethod, its model in eval mode.
-        loader: batches with its sample hook's ref_* rows (perturbed poses).
+        loader: batches (train.data.batch.Batch) with its sample hook's crops (perturbed poses, Batch.extras).
         iterations: K. render_many: a crop renderer's render_many. max_images: stop after this many.
         bop_results: when a list, each refined instance's pose after iteration K is appended to it as
             a BOP result (train.evaluation.evaluate.bop_result_rows; score 1, time = the batch's refinement
@@ -101,34 +101,33 @@ def refine_records(
     seconds, seen = 0.0, 0
     bar = tqdm(desc=f"refine x{iterations}", unit="img", disable=not progress, total=max_images)
     for batch in loader:
-        n_images = len(batch["key"])
+        n_images = len(batch.key)
         if max_images is not None:
             keep = min(n_images, max_images - seen)
-            batch = {k: v[:keep] for k, v in batch.items()}
+            batch = batch.head(keep)
             n_images = keep
         rows = method.rows(batch)
         start = time.perf_counter()
         # the sample hook already cut and rendered the crops at the perturbed poses: iteration 1's input
-        first = RefineCrops(rows["ref_image"], rows["ref_render"], rows["ref_side"])
         poses = method.refine(
-            batch["image"], rows["image_index"].cpu(), rows["K"].cpu(), rows["ref_class"].cpu(),
-            rows["ref_R0"].cpu(), rows["ref_t0"].cpu(), iterations, render_many, first=first,
+            batch.image, rows.image_index.cpu(), rows.K.cpu(), rows.classes.cpu(),
+            rows.R0.cpu(), rows.t0.cpu(), iterations, render_many, first=rows.crops,
         )  # fmt: skip
         batch_seconds = time.perf_counter() - start
         seconds += batch_seconds
-        for j in range(len(rows["ref_class"])):
-            b = int(rows["image_index"][j])
-            obj_id = method.objects.obj_ids[int(rows["ref_class"][j])]
-            gt = [(rows["ref_R"][j].double().cpu().numpy(), rows["ref_t"][j].double().cpu().numpy())]
-            K = batch["K"][b].double().numpy()
+        for j in range(len(rows)):
+            b = int(rows.image_index[j])
+            obj_id = method.objects.obj_ids[int(rows.classes[j])]
+            gt = [(rows.R[j].double().cpu().numpy(), rows.t[j].double().cpu().numpy())]
+            K = batch.K[b].double().numpy()
             for k, (R_k, t_k) in enumerate(poses):
                 estimate = (R_k[j].double().numpy(), t_k[j].double().numpy())
-                per_iteration[k] += instance_records(method.objects, K, [obj_id], gt, [estimate], None, batch["key"][b])
+                per_iteration[k] += instance_records(method.objects, K, [obj_id], gt, [estimate], None, batch.key[b])
             if bop_results is not None:
                 R_K, t_K = poses[-1]
-                final = Detection(int(rows["ref_class"][j]), 1.0, R_K[j], t_K[j], (0, 0))
+                final = Detection(int(rows.classes[j]), 1.0, R_K[j], t_K[j], (0, 0))
                 per_image_s = batch_seconds / max(n_images, 1)
-                bop_results += bop_result_rows(batch["key"][b], [final], method.objects, per_image_s)
+                bop_results += bop_result_rows(batch.key[b], [final], method.objects, per_image_s)
         seen += n_images
         bar.update(n_images)
         if max_images is not None and seen >= max_images:
@@ -167,12 +166,12 @@ def _write_outputs(
     reports: Sequence[dict[str, Any]],
     extra: dict[str, Any],
     out: Path,
-    json_path: str | Path | None,
+    job: EvalJob,
     bop_rows: list[dict[str, Any]] | None,
-    bop_results: str | Path | None,
     log: Callable[[str], None],
 ) -> dict[str, Any]:
-    """refine_report.{json,csv} in `out`, the same at --json (CSV beside it), and the BOP results CSV."""
+    """refine_report.{json,csv} in `out`, the same at --json (job.json_path; CSV beside it), and the BOP results CSV."""
+    json_path, bop_results = job.json_path, job.bop_results
     document = write_iteration_reports(reports, out / "refine_report.json", out / "refine_report.csv", extra)
     if json_path is not None:
         write_iteration_reports(reports, json_path, Path(json_path).with_suffix(".csv"), extra)
@@ -185,25 +184,21 @@ def _write_outputs(
 
 def evaluate_refinement_run(
     run_dir: str | Path,
-    data: str,
     iterations: int,
-    split: str | None = None,
-    out_dir: str | Path | None = None,
-    device: str | torch.device = "cpu",
-    checkpoint: str = "best",
-    max_images: int | None = None,
+    job: EvalJob,
+    *,
     progress: bool = True,
     log: Callable[[str], None] = print,
-    models: str | Path | None = None,
-    json_path: str | Path | None = None,
-    bop_results: str | Path | None = None,
 ) -> dict[str, Any]:
     """Refine a dataset's perturbed ground truth with a MARN run K times; print and write the tables.
 
     Args:
-        json_path: also write the report by iteration here (refine_report.json's content; CSV beside it).
-        bop_results: also write the poses after iteration K here as a BOP challenge results CSV
-            (module docstring).
+        run_dir: a MARN run. iterations: K.
+        job: the dataset, split, device, checkpoint, models folder and image cap (train.run.jobs.EvalJob);
+            job.out_dir (default RUN/eval) gets the tables, job.json_path also the report by iteration
+            (refine_report.json's content; CSV beside it), job.bop_results also the poses after
+            iteration K as a BOP challenge results CSV (module docstring).
+        progress: show a progress bar. log: where the tables go.
 
     Returns:
         refine_report.json's content: {"iterations": [{"iteration": k, **build_report} per iteration
@@ -215,43 +210,45 @@ def evaluate_refinement_run(
     """
     if iterations < 0:
         raise RunError(f"--refine {iterations}: give the number of refinement iterations, K >= 0")
-    run = load_run(run_dir, device, checkpoint, models=models, data=data)
+    run = load_run(run_dir, job.device, job.checkpoint, models=job.models, data=job.data)
     method = run.method
     if method.name != "marn":
         raise RunError(
             f"{run_dir}: --refine scores a MARN run on perturbed ground truth; this run is {method.name!r} "
             "(train one with `python -m train marn`)"
         )
-    split = split if split is not None else resolve_split(data, "val")
-    loader = make_loader(
-        data, split=split, max_objects=int(run.meta["max_objects"]),
-        **method_loader_kwargs(method, run.settings, train=False),
-    )  # fmt: skip
+    split = job.split if job.split is not None else resolve_split(job.data, "val")
+    kwargs = method_loader_kwargs(method, run.settings, False, int(run.meta["max_objects"]))
+    loader = make_loader(job.data, split=split, **{**kwargs, "on_error": job.on_error})
     renderer = process_renderer(None, method.options.spp)
-    bop_rows: list[dict[str, Any]] | None = [] if bop_results is not None else None
+    bop_rows: list[dict[str, Any]] | None = [] if job.bop_results is not None else None
     per_iteration, seconds, images = refine_records(
-        method, loader, iterations, renderer.render_many, max_images, progress, bop_results=bop_rows
+        method, loader, iterations, renderer.render_many, job.max_images, progress, bop_results=bop_rows
     )
     if not per_iteration[0]:
-        raise RunError(f"{data} [{split}]: no instance at least {method.options.min_visib} visible to refine")
+        raise RunError(f"{job.data} [{split}]: no instance at least {method.options.min_visib} visible to refine")
     reports = [build_report(records) for records in per_iteration]
     fps = images / seconds if seconds > 0 else float("nan")
-    out = Path(out_dir) if out_dir is not None else Path(run_dir) / "eval"
+    out = Path(job.out_dir) if job.out_dir is not None else Path(run_dir) / "eval"
     out.mkdir(parents=True, exist_ok=True)
-    dataset = Path(str(data).rstrip("/")).name or str(data)
     errors = [statistics.median(r["add_m"] * 1000 for r in recs) for recs in per_iteration]
     table = format_iterations(
-        reports, f"{method.label} on {dataset} [{split}]: perturbed ground truth refined {iterations} times "
-        f"({images} images, {len(per_iteration[0])} instances; renderer {renderer.variant})",
+        reports, f"{method.label} on {_dataset_name(job.data)} [{split}]: perturbed ground truth refined "
+        f"{iterations} times ({images} images, {len(per_iteration[0])} instances; renderer {renderer.variant})",
     )  # fmt: skip
     medians = "median ADD (mm) by iteration: " + ", ".join(f"{e:.1f}" for e in errors)
-    speed = f"refinement: {fps:.2f} images/s, {iterations} iterations ({device}; crops, renders and MARN)"
+    speed = f"refinement: {fps:.2f} images/s, {iterations} iterations ({job.device}; crops, renders and MARN)"
     text = f"{table}\n\n{medians}\n{speed}\n\nPer class after iteration {iterations}:\n\n{_per_class(reports[-1])}\n"
     write_text_atomic(out / "refine_tables.md", text)
     extra = {"refine_iterations": iterations, "fps": _finite(fps), "images": images, "median_add_mm": errors}
-    result = _write_outputs(reports, extra, out, json_path, bop_rows, bop_results, log)
+    result = _write_outputs(reports, extra, out, job, bop_rows, log)
     log(text)
     return result
+
+
+def _dataset_name(data: str) -> str:
+    """How tables name a dataset: its folder's name (or the URLs as given)."""
+    return Path(str(data).rstrip("/")).name or str(data)
 
 
 def detection_records(
@@ -289,31 +286,29 @@ def detection_records(
     seen = 0
     bar = tqdm(desc=f"PPN + MARN x{iterations}", unit="img", disable=not progress, total=max_images)
     for small, full in zip(*loaders, strict=False):
-        if small["key"] != full["key"]:
-            raise RunError(f"the two loaders disagree on the samples: {small['key'][:2]} vs {full['key'][:2]}")
+        if small.key != full.key:
+            raise RunError(f"the two loaders disagree on the samples: {small.key[:2]} vs {full.key[:2]}")
         start = time.perf_counter()
-        prediction = ppn.predict(small["image"], small["K"])
+        prediction = ppn.predict(small.image, small.K)
         ppn_s = time.perf_counter() - start
         start = time.perf_counter()
-        refined = marn.refine_detections(full["image"], full["K"], prediction.detections, iterations, render_many)
+        refined = marn.refine_detections(full.image, full.K, prediction.detections, iterations, render_many)
         refine_s = time.perf_counter() - start
         seconds["ppn_s"] += ppn_s
         seconds["refine_s"] += refine_s
-        seconds_per_image = (ppn_s + refine_s) / max(len(small["key"]), 1)
-        for b, ids, gt in batch_instances(small):
+        seconds_per_image = (ppn_s + refine_s) / max(len(small.key), 1)
+        for b, ids, gt in small.instances():
             if max_images is not None and seen >= max_images:
                 break
             seen += 1
             bar.update(1)
             if bop_results is not None:
-                bop_results += bop_result_rows(small["key"][b], refined[-1][b], ppn.objects, seconds_per_image)
+                bop_results += bop_result_rows(small.key[b], refined[-1][b], ppn.objects, seconds_per_image)
             if not ids:
                 continue
             classes = [ppn.objects.index_of(i) for i in ids]
-            match = match_detections(
-                classes, [t for _, t in gt], prediction.detections[b], small["K"][b].double().numpy()
-            )
-            K = full["K"][b].double().numpy()
+            match = match_detections(classes, [t for _, t in gt], prediction.detections[b], small.K[b].double().numpy())
+            K = full.K[b].double().numpy()
             if sheet is not None and len(sheet) < sheet_images:
                 sheet.append(_sheet_item(full, b, ids, gt, match, [dets[b] for dets in refined]))
             for k in range(iterations + 1):
@@ -321,21 +316,28 @@ def detection_records(
                     None if m is None else (refined[k][b][m].R.double().numpy(), refined[k][b][m].t.double().numpy())
                     for m in match
                 ]
-                per_iteration[k] += instance_records(ppn.objects, K, ids, gt, estimates, None, small["key"][b])
+                per_iteration[k] += instance_records(ppn.objects, K, ids, gt, estimates, None, small.key[b])
         if max_images is not None and seen >= max_images:
             break
     bar.close()
     return per_iteration, seconds, seen
 
 
-def _sheet_item(full, b, ids, gt, match, per_iteration) -> dict[str, Any]:
+def _sheet_item(
+    full: Batch,
+    b: int,
+    ids: list[int],
+    gt: list[tuple[np.ndarray, np.ndarray]],
+    match: list[int | None],
+    per_iteration: list[list[Detection]],
+) -> dict[str, Any]:
     """Image b of the stored batch with its truth and, per iteration, its matched detections' poses."""
-    image = (full["image"][b].permute(1, 2, 0).numpy() * 255).round().clip(0, 255).astype(np.uint8)
+    image = (full.image[b].permute(1, 2, 0).numpy() * 255).round().clip(0, 255).astype(np.uint8)
     estimates = [
         [(ids[i], dets[m].R.double().numpy(), dets[m].t.double().numpy()) for i, m in enumerate(match) if m is not None]
         for dets in per_iteration
     ]
-    return {"key": full["key"][b], "image": image, "K": full["K"][b].double().numpy(),
+    return {"key": full.key[b], "image": image, "K": full.K[b].double().numpy(),
             "gt": [(ids[i], R, t) for i, (R, t) in enumerate(gt)], "estimates": estimates}  # fmt: skip
 
 
@@ -388,24 +390,19 @@ def draw_refinement_sheet(items: Sequence[dict[str, Any]], objects: Any, out_png
 def evaluate_detections_refined(
     ppn_run: str | Path,
     marn_run: str | Path,
-    data: str,
     iterations: int,
-    split: str | None = None,
-    out_dir: str | Path | None = None,
-    device: str | torch.device = "cpu",
-    checkpoint: str = "best",
-    max_images: int | None = None,
+    job: EvalJob,
+    *,
     progress: bool = True,
     log: Callable[[str], None] = print,
-    models: str | Path | None = None,
-    json_path: str | Path | None = None,
-    bop_results: str | Path | None = None,
 ) -> dict[str, Any]:
     """PPN's detections refined K times by a MARN run (module docstring); print and write the tables.
 
     Args:
-        json_path: also write the report by iteration here (refine_report.json's content; CSV beside it).
-        bop_results: also write every detection after iteration K here as a BOP challenge results CSV.
+        ppn_run: a detecting run (ppn). marn_run: a MARN run of the same classes. iterations: K.
+        job: as evaluate_refinement_run's (both runs read job.checkpoint); job.out_dir defaults to
+            PPN_RUN/eval/refined, job.bop_results gets every detection after iteration K.
+        progress: show a progress bar. log: where the tables go.
 
     Returns:
         refine_report.json's content: {"iterations": [{"iteration": k, **build_report} per iteration
@@ -416,9 +413,57 @@ def evaluate_detections_refined(
     """
     if iterations < 0:
         raise RunError(f"--refine {iterations}: give the number of refinement iterations, K >= 0")
-    ppn_loaded = load_run(ppn_run, device, checkpoint, models=models, data=data)
-    marn_loaded = load_run(marn_run, device, checkpoint, models=models, data=data)
+    ppn_loaded, marn_loaded = (
+        load_run(run, job.device, job.checkpoint, models=job.models, data=job.data) for run in (ppn_run, marn_run)
+    )
     ppn, marn = ppn_loaded.method, marn_loaded.method
+    _check_ppn_and_marn(ppn, marn, ppn_run, marn_run)
+    split = job.split if job.split is not None else resolve_split(job.data, "val")
+    kwargs = ppn_loaded.settings.loader_kwargs(False, int(ppn_loaded.meta["max_objects"]))
+    kwargs = {**kwargs, "num_workers": 0, "on_error": job.on_error}
+    loaders = (
+        make_loader(job.data, split=split, input_size=ppn.input_size, **kwargs),
+        make_loader(job.data, split=split, input_size=None, **kwargs),
+    )
+    renderer = process_renderer(None, marn.options.spp)
+    items: list[dict[str, Any]] = []
+    bop_rows: list[dict[str, Any]] | None = [] if job.bop_results is not None else None
+    per_iteration, seconds, images = detection_records(
+        ppn, marn, loaders, iterations, renderer.render_many, job.max_images, progress, sheet=items,
+        bop_results=bop_rows,
+    )  # fmt: skip
+    if not per_iteration[0]:
+        raise RunError(f"{job.data} [{split}]: no ground-truth instance to score")
+    reports = [build_report(records) for records in per_iteration]
+    fps_ppn = images / seconds["ppn_s"] if seconds["ppn_s"] > 0 else float("nan")
+    total = seconds["ppn_s"] + seconds["refine_s"]
+    fps_both = images / total if total > 0 else float("nan")
+    out = Path(job.out_dir) if job.out_dir is not None else Path(ppn_run) / "eval" / "refined"
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_iterations(
+        reports, f"{ppn.label} + {marn.label} on {_dataset_name(job.data)} [{split}]: PPN's detections refined "
+        f"{iterations} times ({images} images, {len(per_iteration[0])} instances; iteration 0 = PPN alone)",
+    )  # fmt: skip
+    speed = (
+        f"frames per second ({job.device}): PPN alone {fps_ppn:.2f}, PPN + {iterations} MARN iterations "
+        f"{fps_both:.2f} (renderer {renderer.variant})"
+    )
+    text = (
+        f"{table}\n\n{_basin(per_iteration[0], marn)}\n{speed}\n\nPer class after iteration {iterations}:\n\n"
+        f"{_per_class(reports[-1])}\n"
+    )
+    write_text_atomic(out / "refine_tables.md", text)
+    sheet = draw_refinement_sheet(items, ppn.objects, out / "refined_predictions.png", f"{ppn.label} + {marn.label}")
+    log(f"each iteration's boxes drawn in {sheet}")
+    extra = {"refine_iterations": iterations, "fps_ppn": _finite(fps_ppn), "fps_ppn_marn": _finite(fps_both),
+             "images": images}  # fmt: skip
+    result = _write_outputs(reports, extra, out, job, bop_rows, log)
+    log(text)
+    return result
+
+
+def _check_ppn_and_marn(ppn: Any, marn: Any, ppn_run: str | Path, marn_run: str | Path) -> None:
+    """RunError unless `ppn` detects and `marn` is a MARN of the same classes."""
     if not ppn.detects or marn.name != "marn":
         raise RunError(
             f"--run {ppn_run} ({ppn.name}) --marn {marn_run} ({marn.name}): give a detecting run (ppn) and a MARN run"
@@ -428,52 +473,16 @@ def evaluate_detections_refined(
             f"--marn {marn_run}: trained on obj_ids {marn.objects.obj_ids}, the PPN run on {ppn.objects.obj_ids}; "
             "train MARN on the same classes"
         )
-    split = split if split is not None else resolve_split(data, "val")
-    kwargs = {**ppn_loaded.settings.loader_kwargs(train=False), "num_workers": 0}
-    max_objects = int(ppn_loaded.meta["max_objects"])
-    loaders = (
-        make_loader(data, split=split, input_size=ppn.input_size, max_objects=max_objects, **kwargs),
-        make_loader(data, split=split, input_size=None, max_objects=max_objects, **kwargs),
-    )
-    renderer = process_renderer(None, marn.options.spp)
-    items: list[dict[str, Any]] = []
-    bop_rows: list[dict[str, Any]] | None = [] if bop_results is not None else None
-    per_iteration, seconds, images = detection_records(
-        ppn, marn, loaders, iterations, renderer.render_many, max_images, progress, sheet=items, bop_results=bop_rows
-    )
-    if not per_iteration[0]:
-        raise RunError(f"{data} [{split}]: no ground-truth instance to score")
-    reports = [build_report(records) for records in per_iteration]
-    fps_ppn = images / seconds["ppn_s"] if seconds["ppn_s"] > 0 else float("nan")
-    total = seconds["ppn_s"] + seconds["refine_s"]
-    fps_both = images / total if total > 0 else float("nan")
-    out = Path(out_dir) if out_dir is not None else Path(ppn_run) / "eval" / "refined"
-    out.mkdir(parents=True, exist_ok=True)
-    dataset = Path(str(data).rstrip("/")).name or str(data)
-    table = format_iterations(
-        reports, f"{ppn.label} + {marn.label} on {dataset} [{split}]: PPN's detections refined {iterations} "
-        f"times ({images} images, {len(per_iteration[0])} instances; iteration 0 = PPN alone)",
-    )  # fmt: skip
-    detected = [r for r in per_iteration[0] if r["add_m"] is not None]
-    rot = [r["rotation_error_deg"] for r in detected]
+
+
+def _basin(records: Sequence[dict[str, Any]], marn: Any) -> str:
+    """The line on PPN's rotation errors and how many fall within MARN's training range (iteration 0's records)."""
+    rot = [r["rotation_error_deg"] for r in records if r["add_m"] is not None]
     reach = marn.options.rotation_deg[1]
     inside = 100 * sum(e <= reach for e in rot) / max(len(rot), 1)
-    basin = (
+    if not rot:
+        return "PPN detected nothing"
+    return (
         f"PPN's rotation errors: median {statistics.median(rot):.1f} deg, {inside:.1f}% within MARN's "
         f"{reach:g}-degree training range"
-        if rot
-        else "PPN detected nothing"
     )
-    speed = (
-        f"frames per second ({device}): PPN alone {fps_ppn:.2f}, PPN + {iterations} MARN iterations {fps_both:.2f} "
-        f"(renderer {renderer.variant})"
-    )
-    text = f"{table}\n\n{basin}\n{speed}\n\nPer class after iteration {iterations}:\n\n{_per_class(reports[-1])}\n"
-    write_text_atomic(out / "refine_tables.md", text)
-    sheet = draw_refinement_sheet(items, ppn.objects, out / "refined_predictions.png", f"{ppn.label} + {marn.label}")
-    log(f"each iteration's boxes drawn in {sheet}")
-    extra = {"refine_iterations": iterations, "fps_ppn": _finite(fps_ppn), "fps_ppn_marn": _finite(fps_both),
-             "images": images}  # fmt: skip
-    result = _write_outputs(reports, extra, out, json_path, bop_rows, bop_results, log)
-    log(text)
-    return result

@@ -32,7 +32,7 @@ import dataclasses
 import json
 import random
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +43,7 @@ from synthgen.core.files import atomic_open, write_json_atomic
 from train.backbones.weights import WeightFileError, load_checked_state, read_torch_file
 from train.data.objects import ObjectSet, load_object_set
 from train.data.pose_stats import PoseStatistics
+from train.data.streams import SampleHook, StreamOptions
 from train.method import Method, MethodContext
 from train.registry import get_method
 
@@ -97,6 +98,15 @@ class TrainSettings:
         augment: online augmentation (train.data.transforms.OnlineAugment) on training images.
         pose_loss: PPN's L_pose, "disentangled" (default) or "coupled" (the method's Eq. 3.8), train.ppn.losses.
         weights: optional local weight file (PPN: .weights Darknet encoder, .pt a PPN state dict).
+        method_options: a new run's method options (`python -m train ppn --rotation 6d ...`: the keys of
+            train.ppn.method.OPTION_KEYS, train.marn.method.OPTION_KEYS or e2e's), which the method's
+            new_config turns into run.json's "method_config"; a resumed run uses its stored
+            method_config (train.__main__ refuses other options).
+        on_error: how the run's shard streams treat a bad sample or shard, "raise" or "skip"
+            (train.data.streams.ShardStream; `--on-error`).
+
+    method_options and on_error are not stored in run.json's "settings" (`to_json`) and a resume
+    may change them: the options live in "method_config", and on_error is how this session reads.
     """
 
     config: str = "tiny"
@@ -121,9 +131,13 @@ class TrainSettings:
     augment: bool = True
     pose_loss: str = "disentangled"
     weights: str | None = None
+    method_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    on_error: str = "raise"
 
     # Settings that may change between a run and its resume without changing its result so far.
     RESUMABLE_CHANGES = ("epochs", "max_minutes", "num_workers", "checkpoint_every", "val_every", "max_val_images")
+    # Fields that run.json's "settings" leaves out (class docstring).
+    NOT_STORED = ("method_options", "on_error")
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any], where: str = RUN_JSON) -> TrainSettings:
@@ -140,27 +154,33 @@ class TrainSettings:
             )
         return cls(**data)
 
+    def to_json(self) -> dict[str, Any]:
+        """run.json's "settings": every field but NOT_STORED, in field order."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in self.NOT_STORED}
+
     def changes_from(self, old: Mapping[str, Any]) -> list[str]:
         """One "field: old -> new" per setting that differs from a run's stored ones and may not change on resume."""
         return [
             f"{k}: {old.get(k)!r} -> {v!r}"
-            for k, v in dataclasses.asdict(self).items()
+            for k, v in self.to_json().items()
             if k not in self.RESUMABLE_CHANGES and old.get(k) != v
         ]
 
-    def loader_kwargs(self, train: bool) -> dict[str, Any]:
+    def loader_kwargs(self, train: bool, max_objects: int, sample_hook: SampleHook | None = None) -> dict[str, Any]:
         """train.data.streams.make_loader's arguments for a run's training (train=True) or evaluation loader.
 
         Training loaders shuffle shards and samples (seeded by seed and the epoch), augment when
         `augment` is set and drop the last incomplete batch; evaluation loaders read in file order
-        with at most one worker.
+        with at most one worker. max_objects: the run's instance slots (run.json "max_objects");
+        sample_hook: the method's (train.method.Method.sample_hook).
         """
         return {
             "batch_size": self.batch_size,
             "num_workers": self.num_workers if train else min(1, self.num_workers),
             "shuffle_shards": train,
             "shuffle_buffer": self.shuffle_buffer if train else 0,
-            "seed": self.seed,
+            "on_error": self.on_error,
+            "options": StreamOptions(seed=self.seed, max_objects=max_objects, sample_hook=sample_hook),
             "drop_last": train,
             "augment": train and self.augment,
         }
