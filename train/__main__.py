@@ -270,81 +270,106 @@ def _train_settings(args: argparse.Namespace) -> Any:
 
 def _parser() -> argparse.ArgumentParser:
     from train.registry import METHODS
-    from train.run.run_folder import TrainSettings
 
-    defaults = TrainSettings()
     p = argparse.ArgumentParser(prog="python -m train", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     for spec in METHODS.values():
-        t = sub.add_parser(spec.name, help=spec.summary)
-        source = t.add_mutually_exclusive_group(required=True)
-        source.add_argument("--data", help="training shards: a dataset folder (its train split) or URLs")
-        t.add_argument("--on-error", choices=("raise", "skip"), default=None,
-                       help="a bad sample or corrupt shard in --data/--val: stop naming shard, key and member "
-                       "(raise, the default) or leave it out and log the count each epoch (skip)")  # fmt: skip
-        source.add_argument("--online", metavar="SCENE.yaml",
-                            help="render the training samples while training from this scene file, on the "
-                            "`synthgen render` path (no dataset on disk; --val still reads shards)")  # fmt: skip
-        t.add_argument("--online-renderer", choices=("mitsuba", "blender"), default="mitsuba",
-                       help="with --online: the renderer of the DataLoader workers (default mitsuba)")  # fmt: skip
-        t.add_argument("--online-reuse", type=int, default=0, metavar="R",
-                       help="with --online: after each fresh sample, R more drawn from a buffer of recent ones, "
-                       "each augmented anew (default 0)")  # fmt: skip
-        t.add_argument("--online-images", type=int, default=None, metavar="N",
-                       help="with --online: fresh images per epoch (default: the scene's output.images)")  # fmt: skip
-        t.add_argument("--cache", metavar="DIR",
-                       help="with --online: also keep what is rendered in DIR as complete shards that "
-                       "`synthgen check` passes (partial shards are dropped when a worker stops)")  # fmt: skip
-        t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
-        t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
-        t.add_argument("--size", "--config", dest="config", choices=spec.configs, default=None,
-                       help=f"network size (default {_default_size_text(spec.name)}"
-                       + ("; not used with both --from-ppn and --from-marn, whose runs give both parts' configs)"
-                          if spec.name == "e2e" else ")"))  # fmt: skip
-        t.add_argument("--epochs", type=int, default=defaults.epochs,
-                       help=f"passes over the training data planned (default {defaults.epochs})")  # fmt: skip
-        t.add_argument("--max-minutes", type=float, default=None,
-                       help="wall-clock budget; the schedule is fitted to it")  # fmt: skip
-        t.add_argument("--device", default="cuda" if _cuda() else "cpu",
-                       help="cpu or cuda (default: cuda when present)")  # fmt: skip
-        t.add_argument("--batch-size", type=int, default=defaults.batch_size,
-                       help=f"images per step (and rank) (default {defaults.batch_size})")  # fmt: skip
-        t.add_argument("--lr", type=float, default=defaults.lr,
-                       help=f"Adam's base learning rate, decayed by a cosine (default {defaults.lr:g})")  # fmt: skip
-        t.add_argument("--seed", type=int, default=defaults.seed,
-                       help=f"initialisation, shard order, shuffling and augmentation "
-                       f"(default {defaults.seed})")  # fmt: skip
-        t.add_argument("--workers", type=int, default=defaults.num_workers,
-                       help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
-        t.add_argument("--threads", type=_threads, default=None, metavar="N",
-                       help="torch's CPU threads for the training step (default: the cores this process may "
-                       "use, less one per --online renderer worker, at least 1; train.run.threads). OpenMP waits "
-                       "passively (OMP_WAIT_POLICY=PASSIVE, set by re-running the command once) unless "
-                       "OMP_WAIT_POLICY is already set")  # fmt: skip
-        t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
-        t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
-        t.add_argument("--no-augment", action="store_true",
-                       help="no online augmentation of the training images (ppn; marn and e2e read the images "
-                       "as stored and never augment them)")  # fmt: skip
-        t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=None,
-                       help="PPN's L_pose (ppn, e2e; refused for marn, whose loss is L_ref): rotation and "
-                       f"translation parts apart ({defaults.pose_loss}, the default) or Eq. 3.8 as written "
-                       "(coupled)")  # fmt: skip
-        t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
-        t.add_argument("--val-every", type=int, default=None, metavar="E",
-                       help=f"with --val: validate every E epochs (default {defaults.val_every}; 0: only the final "
-                       "evaluation); a marn run takes only 0: a refiner is scored once, after training")  # fmt: skip
-        t.add_argument("--no-progress", action="store_true", help="no progress bar")
-        if spec.name == "ppn":
-            _add_ppn_options(t)
-        if spec.name == "marn":
-            _add_marn_options(t)
-        if spec.name == "e2e":
-            t.add_argument("--from-ppn", metavar="PPN_RUN",
-                           help="start PPN from this run (its config and last weights; so no --weights)")  # fmt: skip
-            t.add_argument("--from-marn", metavar="MARN_RUN", help="start MARN from this run")
-            t.add_argument("--refine-iterations", type=int, default=None, metavar="K",
-                           help="MARN iterations at prediction and evaluation (default 2)")  # fmt: skip
+        _add_train_command(sub, spec)
+    _add_eval_command(sub)
+    _add_predict_command(sub)
+    _add_show_command(sub)
+    p.command_parsers = dict(sub.choices)  # type: ignore[attr-defined]  # main's usage errors name the command
+    return p
+
+
+def _add_train_command(sub: Any, spec: Any) -> None:
+    """`python -m train NAME` of a registered method (train.registry): its data, run and schedule options."""
+    from train.run.run_folder import TrainSettings
+
+    defaults = TrainSettings()
+    t = sub.add_parser(spec.name, help=spec.summary)
+    _add_data_options(t)
+    t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
+    t.add_argument("--size", "--config", dest="config", choices=spec.configs, default=None,
+                   help=f"network size (default {_default_size_text(spec.name)}"
+                   + ("; not used with both --from-ppn and --from-marn, whose runs give both parts' configs)"
+                      if spec.name == "e2e" else ")"))  # fmt: skip
+    t.add_argument("--epochs", type=int, default=defaults.epochs,
+                   help=f"passes over the training data planned (default {defaults.epochs})")  # fmt: skip
+    t.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-clock budget; the schedule is fitted to it")  # fmt: skip
+    t.add_argument("--device", default="cuda" if _cuda() else "cpu",
+                   help="cpu or cuda (default: cuda when present)")  # fmt: skip
+    t.add_argument("--batch-size", type=int, default=defaults.batch_size,
+                   help=f"images per step (and rank) (default {defaults.batch_size})")  # fmt: skip
+    t.add_argument("--lr", type=float, default=defaults.lr,
+                   help=f"Adam's base learning rate, decayed by a cosine (default {defaults.lr:g})")  # fmt: skip
+    t.add_argument("--seed", type=int, default=defaults.seed,
+                   help=f"initialisation, shard order, shuffling and augmentation "
+                   f"(default {defaults.seed})")  # fmt: skip
+    t.add_argument("--workers", type=int, default=defaults.num_workers,
+                   help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
+    t.add_argument("--threads", type=_threads, default=None, metavar="N",
+                   help="torch's CPU threads for the training step (default: the cores this process may "
+                   "use, less one per --online renderer worker, at least 1; train.run.threads). OpenMP waits "
+                   "passively (OMP_WAIT_POLICY=PASSIVE, set by re-running the command once) unless "
+                   "OMP_WAIT_POLICY is already set")  # fmt: skip
+    t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
+    t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
+    t.add_argument("--no-augment", action="store_true",
+                   help="no online augmentation of the training images (ppn; marn and e2e read the images "
+                   "as stored and never augment them)")  # fmt: skip
+    t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=None,
+                   help="PPN's L_pose (ppn, e2e; refused for marn, whose loss is L_ref): rotation and "
+                   f"translation parts apart ({defaults.pose_loss}, the default) or Eq. 3.8 as written "
+                   "(coupled)")  # fmt: skip
+    t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
+    t.add_argument("--val-every", type=int, default=None, metavar="E",
+                   help=f"with --val: validate every E epochs (default {defaults.val_every}; 0: only the final "
+                   "evaluation); a marn run takes only 0: a refiner is scored once, after training")  # fmt: skip
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    if spec.name == "ppn":
+        _add_ppn_options(t)
+    if spec.name == "marn":
+        _add_marn_options(t)
+    if spec.name == "e2e":
+        _add_e2e_options(t)
+
+
+def _add_data_options(t: argparse.ArgumentParser) -> None:
+    """A training command's data: --data or --online (and its options), --on-error, --val."""
+    source = t.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", help="training shards: a dataset folder (its train split) or URLs")
+    t.add_argument("--on-error", choices=("raise", "skip"), default=None,
+                   help="a bad sample or corrupt shard in --data/--val: stop naming shard, key and member "
+                   "(raise, the default) or leave it out and log the count each epoch (skip)")  # fmt: skip
+    source.add_argument("--online", metavar="SCENE.yaml",
+                        help="render the training samples while training from this scene file, on the "
+                        "`synthgen render` path (no dataset on disk; --val still reads shards)")  # fmt: skip
+    t.add_argument("--online-renderer", choices=("mitsuba", "blender"), default="mitsuba",
+                   help="with --online: the renderer of the DataLoader workers (default mitsuba)")  # fmt: skip
+    t.add_argument("--online-reuse", type=int, default=0, metavar="R",
+                   help="with --online: after each fresh sample, R more drawn from a buffer of recent ones, "
+                   "each augmented anew (default 0)")  # fmt: skip
+    t.add_argument("--online-images", type=int, default=None, metavar="N",
+                   help="with --online: fresh images per epoch (default: the scene's output.images)")  # fmt: skip
+    t.add_argument("--cache", metavar="DIR",
+                   help="with --online: also keep what is rendered in DIR as complete shards that "
+                   "`synthgen check` passes (partial shards are dropped when a worker stops)")  # fmt: skip
+    t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
+
+
+def _add_e2e_options(t: argparse.ArgumentParser) -> None:
+    """e2e's source runs and refinement iterations (train.e2e)."""
+    t.add_argument("--from-ppn", metavar="PPN_RUN",
+                   help="start PPN from this run (its config and last weights; so no --weights)")  # fmt: skip
+    t.add_argument("--from-marn", metavar="MARN_RUN", help="start MARN from this run")
+    t.add_argument("--refine-iterations", type=int, default=None, metavar="K",
+                   help="MARN iterations at prediction and evaluation (default 2)")  # fmt: skip
+
+
+def _add_eval_command(sub: Any) -> None:
+    """`python -m train eval`: a run scored, or a MARN run's refinement (--refine K)."""
     e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
     e.add_argument("--run", required=True,
                    help="a run folder: a PPN run (or e2e), or a MARN run with --refine K")  # fmt: skip
@@ -370,6 +395,10 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--max-images", type=int, metavar="N", help="evaluate the first N images only")
     e.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_predict_command(sub: Any) -> None:
+    """`python -m train predict`: a PPN run (and a MARN run) on a user's own images."""
     r = sub.add_parser("predict", help="detect (and refine) objects in your own images, a folder or a video")
     r.add_argument("--run", required=True, help="a PPN run")
     r.add_argument("--marn", metavar="MARN_RUN", help="refine the detections with this MARN run (with --refine)")
@@ -380,6 +409,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="folder for poses/, overlays/, results.csv and summary.json")
     r.add_argument("--models", help="BOP models folder (default: the run's recorded one)")
     r.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
+
+
+def _add_show_command(sub: Any) -> None:
+    """`python -m train show`: a run's predictions drawn on dataset images."""
     s = sub.add_parser("show", help="draw a run's predictions (cyan) and the ground truth (red) on dataset images")
     s.add_argument("--run", required=True, help="a run that detects (ppn, e2e)")
     s.add_argument("--data", required=True, help="a dataset folder or URLs")
@@ -388,8 +421,6 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--n", type=int, default=8, help="the first N samples are drawn (default 8)")
     s.add_argument("--split", help="the dataset split to draw from (default: val if present, else all)")
     s.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.command_parsers = dict(sub.choices)  # type: ignore[attr-defined]  # main's usage errors name the command
-    return p
 
 
 def _flag_conflicts(args: argparse.Namespace) -> str | None:
