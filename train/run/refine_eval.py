@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -78,7 +78,7 @@ ITERATION_COLUMNS = (
 
 def refine_records(
     method: Any,
-    loader: Any,
+    loader: Iterable[Batch],
     iterations: int,
     render_many: Callable[..., Any],
     max_images: int | None = None,
@@ -254,7 +254,7 @@ def _dataset_name(data: str) -> str:
 def detection_records(
     ppn: Any,
     marn: Any,
-    loaders: tuple[Any, Any],
+    loaders: tuple[Iterable[Batch], Iterable[Batch]],
     iterations: int,
     render_many: Callable[..., Any],
     max_images: int | None = None,
