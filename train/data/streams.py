@@ -66,8 +66,10 @@ from train.data.transforms import InputResize, OnlineAugment
 __all__ = [
     "OnlineSource",
     "OnlineStream",
+    "SampleHook",
     "ShardStream",
     "StreamOptions",
+    "Transform",
     "make_loader",
     "single_threaded_worker",
 ]
@@ -99,8 +101,8 @@ def _resolve_shards(source: str | Path | Sequence[str | Path], split: str | None
 
 _log = logging.getLogger("train.data.streams")
 
-Transform = Callable[[ArraySample, np.random.Generator], ArraySample]
-SampleHook = Callable[[TensorSample, np.random.Generator], TensorSample]
+Transform = Callable[[ArraySample, np.random.Generator], ArraySample]  # StreamOptions.transform
+SampleHook = Callable[[TensorSample, np.random.Generator], TensorSample]  # StreamOptions.sample_hook
 
 
 @dataclass(frozen=True)
