@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -228,94 +227,149 @@ def _ppn_options(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def _with_method_options(settings: Any, options: dict[str, Any]) -> Any:
-    """A copy of the settings carrying the method's options as the attribute `method_options`.
+def _method_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The method options of a training command's flags (TrainSettings.method_options; train.ppn.method and
+    train.marn.method OPTION_KEYS, e2e's given --from-ppn, --from-marn and --refine-iterations)."""
+    if args.command == "ppn":
+        return _ppn_options(args)
+    if args.command == "marn":
+        return _marn_options(args)
+    options = {"from_ppn": args.from_ppn, "from_marn": args.from_marn, "refine_iterations": args.refine_iterations}
+    return {k: v for k, v in options.items() if v is not None}
 
-    Not a dataclass field, so run.json's "settings" and the resume check ignore it; the method's
-    new_config reads it (train.ppn.method, module docstring) and stores the options in method_config.
+
+def _train_settings(args: argparse.Namespace) -> Any:
+    """The TrainSettings of a training command's flags: its network size's schedule, its method options, --on-error.
+
+    Raises:
+        RunError: RUN/run.json exists with other method options (_check_resume_options).
     """
-    settings = dataclasses.replace(settings)
-    object.__setattr__(settings, "method_options", options)
-    return settings
+    from train.run.run_folder import TrainSettings
+
+    defaults = TrainSettings()
+    settings = dataclasses.replace(
+        defaults,
+        config=default_size(args.command, args.device) if args.config is None else args.config,
+        epochs=args.epochs,
+        max_minutes=args.max_minutes,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        num_workers=args.workers,
+        weights=args.weights,
+        augment=not args.no_augment,
+        pose_loss=defaults.pose_loss if args.pose_loss is None else args.pose_loss,
+        checkpoint_every=args.checkpoint_every,
+        val_every=defaults.val_every if args.val_every is None else args.val_every,
+        on_error=defaults.on_error if args.on_error is None else args.on_error,
+    )
+    options = _method_options(args)
+    _check_resume_options(args.out, options, args.command)  # a resumed run keeps its own: refuse others
+    return dataclasses.replace(settings, **size_schedule(settings.config), method_options=options)
 
 
 def _parser() -> argparse.ArgumentParser:
     from train.registry import METHODS
-    from train.run.run_folder import TrainSettings
 
-    defaults = TrainSettings()
     p = argparse.ArgumentParser(prog="python -m train", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     for spec in METHODS.values():
-        t = sub.add_parser(spec.name, help=spec.summary)
-        source = t.add_mutually_exclusive_group(required=True)
-        source.add_argument("--data", help="training shards: a dataset folder (its train split) or URLs")
-        t.add_argument("--on-error", choices=("raise", "skip"), default=None,
-                       help="a bad sample or corrupt shard in --data/--val: stop naming shard, key and member "
-                       "(raise, the default) or leave it out and log the count each epoch (skip)")  # fmt: skip
-        source.add_argument("--online", metavar="SCENE.yaml",
-                            help="render the training samples while training from this scene file, on the "
-                            "`synthgen render` path (no dataset on disk; --val still reads shards)")  # fmt: skip
-        t.add_argument("--online-renderer", choices=("mitsuba", "blender"), default="mitsuba",
-                       help="with --online: the renderer of the DataLoader workers (default mitsuba)")  # fmt: skip
-        t.add_argument("--online-reuse", type=int, default=0, metavar="R",
-                       help="with --online: after each fresh sample, R more drawn from a buffer of recent ones, "
-                       "each augmented anew (default 0)")  # fmt: skip
-        t.add_argument("--online-images", type=int, default=None, metavar="N",
-                       help="with --online: fresh images per epoch (default: the scene's output.images)")  # fmt: skip
-        t.add_argument("--cache", metavar="DIR",
-                       help="with --online: also keep what is rendered in DIR as complete shards that "
-                       "`synthgen check` passes (partial shards are dropped when a worker stops)")  # fmt: skip
-        t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
-        t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
-        t.add_argument("--size", "--config", dest="config", choices=spec.configs, default=None,
-                       help=f"network size (default {_default_size_text(spec.name)}"
-                       + ("; not used with both --from-ppn and --from-marn, whose runs give both parts' configs)"
-                          if spec.name == "e2e" else ")"))  # fmt: skip
-        t.add_argument("--epochs", type=int, default=defaults.epochs,
-                       help=f"passes over the training data planned (default {defaults.epochs})")  # fmt: skip
-        t.add_argument("--max-minutes", type=float, default=None,
-                       help="wall-clock budget; the schedule is fitted to it")  # fmt: skip
-        t.add_argument("--device", default="cuda" if _cuda() else "cpu",
-                       help="cpu or cuda (default: cuda when present)")  # fmt: skip
-        t.add_argument("--batch-size", type=int, default=defaults.batch_size,
-                       help=f"images per step (and rank) (default {defaults.batch_size})")  # fmt: skip
-        t.add_argument("--lr", type=float, default=defaults.lr,
-                       help=f"Adam's base learning rate, decayed by a cosine (default {defaults.lr:g})")  # fmt: skip
-        t.add_argument("--seed", type=int, default=defaults.seed,
-                       help=f"initialisation, shard order, shuffling and augmentation "
-                       f"(default {defaults.seed})")  # fmt: skip
-        t.add_argument("--workers", type=int, default=defaults.num_workers,
-                       help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
-        t.add_argument("--threads", type=_threads, default=None, metavar="N",
-                       help="torch's CPU threads for the training step (default: the cores this process may "
-                       "use, less one per --online renderer worker, at least 1; train.run.threads). OpenMP waits "
-                       "passively (OMP_WAIT_POLICY=PASSIVE, set by re-running the command once) unless "
-                       "OMP_WAIT_POLICY is already set")  # fmt: skip
-        t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
-        t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
-        t.add_argument("--no-augment", action="store_true",
-                       help="no online augmentation of the training images (ppn; marn and e2e read the images "
-                       "as stored and never augment them)")  # fmt: skip
-        t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=None,
-                       help="PPN's L_pose (ppn, e2e; refused for marn, whose loss is L_ref): rotation and "
-                       f"translation parts apart ({defaults.pose_loss}, the default) or Eq. 3.8 as written "
-                       "(coupled)")  # fmt: skip
-        t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
-        t.add_argument("--val-every", type=int, default=None, metavar="E",
-                       help=f"with --val: validate every E epochs (default {defaults.val_every}; 0: only the final "
-                       "evaluation); a marn run takes only 0: a refiner is scored once, after training")  # fmt: skip
-        t.add_argument("--no-progress", action="store_true", help="no progress bar")
-        if spec.name == "ppn":
-            _add_ppn_options(t)
-        if spec.name == "marn":
-            _add_marn_options(t)
-        if spec.name == "e2e":
-            t.add_argument("--from-ppn", metavar="PPN_RUN",
-                           help="start PPN from this run (its config and last weights; so no --weights)")  # fmt: skip
-            t.add_argument("--from-marn", metavar="MARN_RUN", help="start MARN from this run")
-            t.add_argument("--refine-iterations", type=int, default=None, metavar="K",
-                           help="MARN iterations at prediction and evaluation (default 2)")  # fmt: skip
+        _add_train_command(sub, spec)
+    _add_eval_command(sub)
+    _add_predict_command(sub)
+    _add_show_command(sub)
+    p.command_parsers = dict(sub.choices)  # type: ignore[attr-defined]  # main's usage errors name the command
+    return p
+
+
+def _add_train_command(sub: Any, spec: Any) -> None:
+    """`python -m train NAME` of a registered method (train.registry): its data, run and schedule options."""
+    from train.run.run_folder import TrainSettings
+
+    defaults = TrainSettings()
+    t = sub.add_parser(spec.name, help=spec.summary)
+    _add_data_options(t)
+    t.add_argument("--out", required=True, help="the run folder; an existing run resumes")
+    t.add_argument("--size", "--config", dest="config", choices=spec.configs, default=None,
+                   help=f"network size (default {_default_size_text(spec.name)}"
+                   + ("; not used with both --from-ppn and --from-marn, whose runs give both parts' configs)"
+                      if spec.name == "e2e" else ")"))  # fmt: skip
+    t.add_argument("--epochs", type=int, default=defaults.epochs,
+                   help=f"passes over the training data planned (default {defaults.epochs})")  # fmt: skip
+    t.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-clock budget; the schedule is fitted to it")  # fmt: skip
+    t.add_argument("--device", default="cuda" if _cuda() else "cpu",
+                   help="cpu or cuda (default: cuda when present)")  # fmt: skip
+    t.add_argument("--batch-size", type=int, default=defaults.batch_size,
+                   help=f"images per step (and rank) (default {defaults.batch_size})")  # fmt: skip
+    t.add_argument("--lr", type=float, default=defaults.lr,
+                   help=f"Adam's base learning rate, decayed by a cosine (default {defaults.lr:g})")  # fmt: skip
+    t.add_argument("--seed", type=int, default=defaults.seed,
+                   help=f"initialisation, shard order, shuffling and augmentation "
+                   f"(default {defaults.seed})")  # fmt: skip
+    t.add_argument("--workers", type=int, default=defaults.num_workers,
+                   help="DataLoader workers (with --online: renderer processes)")  # fmt: skip
+    t.add_argument("--threads", type=_threads, default=None, metavar="N",
+                   help="torch's CPU threads for the training step (default: the cores this process may "
+                   "use, less one per --online renderer worker, at least 1; train.run.threads). OpenMP waits "
+                   "passively (OMP_WAIT_POLICY=PASSIVE, set by re-running the command once) unless "
+                   "OMP_WAIT_POLICY is already set")  # fmt: skip
+    t.add_argument("--weights", help="local weights: Darknet .weights (encoder) or a PPN .pt state dict")
+    t.add_argument("--models", help="BOP models folder (default: DATA/models; needed once when --data is URLs)")
+    t.add_argument("--no-augment", action="store_true",
+                   help="no online augmentation of the training images (ppn; marn and e2e read the images "
+                   "as stored and never augment them)")  # fmt: skip
+    t.add_argument("--pose-loss", choices=("disentangled", "coupled"), default=None,
+                   help="PPN's L_pose (ppn, e2e; refused for marn, whose loss is L_ref): rotation and "
+                   f"translation parts apart ({defaults.pose_loss}, the default) or Eq. 3.8 as written "
+                   "(coupled)")  # fmt: skip
+    t.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="steps")
+    t.add_argument("--val-every", type=int, default=None, metavar="E",
+                   help=f"with --val: validate every E epochs (default {defaults.val_every}; 0: only the final "
+                   "evaluation); a marn run takes only 0: a refiner is scored once, after training")  # fmt: skip
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    if spec.name == "ppn":
+        _add_ppn_options(t)
+    if spec.name == "marn":
+        _add_marn_options(t)
+    if spec.name == "e2e":
+        _add_e2e_options(t)
+
+
+def _add_data_options(t: argparse.ArgumentParser) -> None:
+    """A training command's data: --data or --online (and its options), --on-error, --val."""
+    source = t.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", help="training shards: a dataset folder (its train split) or URLs")
+    t.add_argument("--on-error", choices=("raise", "skip"), default=None,
+                   help="a bad sample or corrupt shard in --data/--val: stop naming shard, key and member "
+                   "(raise, the default) or leave it out and log the count each epoch (skip)")  # fmt: skip
+    source.add_argument("--online", metavar="SCENE.yaml",
+                        help="render the training samples while training from this scene file, on the "
+                        "`synthgen render` path (no dataset on disk; --val still reads shards)")  # fmt: skip
+    t.add_argument("--online-renderer", choices=("mitsuba", "blender"), default="mitsuba",
+                   help="with --online: the renderer of the DataLoader workers (default mitsuba)")  # fmt: skip
+    t.add_argument("--online-reuse", type=int, default=0, metavar="R",
+                   help="with --online: after each fresh sample, R more drawn from a buffer of recent ones, "
+                   "each augmented anew (default 0)")  # fmt: skip
+    t.add_argument("--online-images", type=int, default=None, metavar="N",
+                   help="with --online: fresh images per epoch (default: the scene's output.images)")  # fmt: skip
+    t.add_argument("--cache", metavar="DIR",
+                   help="with --online: also keep what is rendered in DIR as complete shards that "
+                   "`synthgen check` passes (partial shards are dropped when a worker stops)")  # fmt: skip
+    t.add_argument("--val", help="validation shards: a dataset folder (its val split) or URLs")
+
+
+def _add_e2e_options(t: argparse.ArgumentParser) -> None:
+    """e2e's source runs and refinement iterations (train.e2e)."""
+    t.add_argument("--from-ppn", metavar="PPN_RUN",
+                   help="start PPN from this run (its config and last weights; so no --weights)")  # fmt: skip
+    t.add_argument("--from-marn", metavar="MARN_RUN", help="start MARN from this run")
+    t.add_argument("--refine-iterations", type=int, default=None, metavar="K",
+                   help="MARN iterations at prediction and evaluation (default 2)")  # fmt: skip
+
+
+def _add_eval_command(sub: Any) -> None:
+    """`python -m train eval`: a run scored, or a MARN run's refinement (--refine K)."""
     e = sub.add_parser("eval", help="evaluate a run (and the mean-pose baseline) on a dataset")
     e.add_argument("--run", required=True,
                    help="a run folder: a PPN run (or e2e), or a MARN run with --refine K")  # fmt: skip
@@ -341,6 +395,10 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--max-images", type=int, metavar="N", help="evaluate the first N images only")
     e.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_predict_command(sub: Any) -> None:
+    """`python -m train predict`: a PPN run (and a MARN run) on a user's own images."""
     r = sub.add_parser("predict", help="detect (and refine) objects in your own images, a folder or a video")
     r.add_argument("--run", required=True, help="a PPN run")
     r.add_argument("--marn", metavar="MARN_RUN", help="refine the detections with this MARN run (with --refine)")
@@ -351,6 +409,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="folder for poses/, overlays/, results.csv and summary.json")
     r.add_argument("--models", help="BOP models folder (default: the run's recorded one)")
     r.add_argument("--device", default="cuda" if _cuda() else "cpu", help="cpu or cuda (default: cuda when present)")
+
+
+def _add_show_command(sub: Any) -> None:
+    """`python -m train show`: a run's predictions drawn on dataset images."""
     s = sub.add_parser("show", help="draw a run's predictions (cyan) and the ground truth (red) on dataset images")
     s.add_argument("--run", required=True, help="a run that detects (ppn, e2e)")
     s.add_argument("--data", required=True, help="a dataset folder or URLs")
@@ -359,8 +421,6 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--n", type=int, default=8, help="the first N samples are drawn (default 8)")
     s.add_argument("--split", help="the dataset split to draw from (default: val if present, else all)")
     s.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.command_parsers = dict(sub.choices)  # type: ignore[attr-defined]  # main's usage errors name the command
-    return p
 
 
 def _flag_conflicts(args: argparse.Namespace) -> str | None:
@@ -446,11 +506,9 @@ def _training_data(args: argparse.Namespace) -> Any:
     Raises:
         RunError: an --online-* option or --cache without --online, or a negative count.
     """
-    from train.data.streams import ON_ERROR_ENV, OnlineSource
+    from train.data.streams import OnlineSource
     from train.run.run_folder import RunError
 
-    if args.on_error is not None:  # the environment reaches every ShardStream the run builds, workers included
-        os.environ[ON_ERROR_ENV] = args.on_error
     online_only = {"--online-renderer": args.online_renderer != "mitsuba", "--online-reuse": args.online_reuse != 0,
                    "--online-images": args.online_images is not None, "--cache": args.cache is not None}  # fmt: skip
     if args.online is None:
@@ -469,6 +527,41 @@ def _training_data(args: argparse.Namespace) -> Any:
         reuse=args.online_reuse,
         cache=args.cache,
     )
+
+
+def _train(args: argparse.Namespace) -> None:
+    """`python -m train ppn|marn|e2e ...`: the threads, the settings and the job, then train_and_evaluate."""
+    from train.run.jobs import TrainJob
+    from train.run.threads import apply_threads, default_threads
+    from train.run.workflow import train_and_evaluate
+
+    apply_threads(default_threads(args.workers, args.online is not None) if args.threads is None else args.threads)
+    settings = _train_settings(args)
+    job = TrainJob(_training_data(args), args.out, args.val, settings, args.command, args.device, args.models)
+    train_and_evaluate(job, progress=not args.no_progress)
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    """`python -m train eval ...`: a run scored, or (--refine K) a MARN run's refinement, of its own or PPN's poses."""
+    from train.run.jobs import EvalJob
+
+    job = EvalJob(
+        args.data, split=args.split, device=args.device, checkpoint=args.checkpoint, models=args.models,
+        max_images=args.max_images, json_path=args.json, bop_results=args.bop_results,
+    )  # fmt: skip
+    progress = not args.no_progress
+    if args.marn is not None:
+        from train.run.refine_eval import evaluate_detections_refined
+
+        evaluate_detections_refined(args.run, args.marn, args.refine, job, progress=progress)
+    elif args.refine is not None:
+        from train.run.refine_eval import evaluate_refinement_run
+
+        evaluate_refinement_run(args.run, args.refine, job, progress=progress)
+    else:
+        from train.run.evaluate_run import evaluate_run
+
+        evaluate_run(args.run, job, progress=progress)
 
 
 def _cuda() -> bool:
@@ -491,86 +584,26 @@ def main(argv: list[str] | None = None) -> int:
     parsers = parser.command_parsers  # type: ignore[attr-defined]
     args = parser.parse_args(argv)
     from train.registry import METHODS
-    from train.run.run_folder import RunError, TrainSettings
-    from train.run.workflow import train_and_evaluate
+    from train.run.run_folder import RunError
 
-    defaults = TrainSettings()
     conflict = _flag_conflicts(args)
     if conflict is not None:
         parsers[args.command].error(conflict)  # argparse's usage line and exit status 2
     try:
         if args.command in METHODS:
-            from train.run.threads import apply_threads, default_threads
-
-            apply_threads(
-                default_threads(args.workers, args.online is not None) if args.threads is None else args.threads
-            )
-            settings = dataclasses.replace(
-                defaults,
-                config=default_size(args.command, args.device) if args.config is None else args.config,
-                epochs=args.epochs,
-                max_minutes=args.max_minutes,
-                batch_size=args.batch_size,
-                lr=args.lr,
-                seed=args.seed,
-                num_workers=args.workers,
-                weights=args.weights,
-                augment=not args.no_augment,
-                pose_loss=defaults.pose_loss if args.pose_loss is None else args.pose_loss,
-                checkpoint_every=args.checkpoint_every,
-                val_every=defaults.val_every if args.val_every is None else args.val_every,
-            )
-            settings = dataclasses.replace(settings, **size_schedule(settings.config))
-            if args.command == "ppn":
-                options = _ppn_options(args)
-                _check_resume_options(args.out, options)
-                settings = _with_method_options(settings, options)
-            if args.command == "marn":
-                options = _marn_options(args)
-                _check_resume_options(args.out, options, "marn")
-                settings = _with_method_options(settings, options)
-            if args.command == "e2e":
-                options = {"from_ppn": args.from_ppn, "from_marn": args.from_marn,
-                           "refine_iterations": args.refine_iterations}  # fmt: skip
-                options = {k: v for k, v in options.items() if v is not None}
-                _check_resume_options(args.out, options, "e2e")  # a resumed run keeps its own: refuse others
-                settings = _with_method_options(settings, options)
-            train_and_evaluate(
-                    _training_data(args), args.val, args.out, settings, args.device, args.models, not args.no_progress,
-                    method=args.command,
-                )  # fmt: skip
+            _train(args)
         elif args.command == "predict":
             from train.run.predict import predict
 
             predict(args.run, args.input, args.camera, args.out, args.marn, args.refine, args.device, args.models)
         elif args.command == "show":
+            from train.run.jobs import EvalJob
             from train.run.visualize import draw_predictions
 
-            print(draw_predictions(args.run, args.data, args.out, args.n, args.split, args.device, models=args.models))
-        elif args.marn is not None:
-            from train.run.refine_eval import evaluate_detections_refined
-
-            evaluate_detections_refined(
-                args.run, args.marn, args.data, args.refine, args.split, device=args.device,
-                checkpoint=args.checkpoint, max_images=args.max_images, progress=not args.no_progress,
-                models=args.models, json_path=args.json, bop_results=args.bop_results,
-            )  # fmt: skip
-        elif args.refine is not None:
-            from train.run.refine_eval import evaluate_refinement_run
-
-            evaluate_refinement_run(
-                args.run, args.data, args.refine, args.split, device=args.device, checkpoint=args.checkpoint,
-                max_images=args.max_images, progress=not args.no_progress, models=args.models, json_path=args.json,
-                bop_results=args.bop_results,
-            )  # fmt: skip
+            job = EvalJob(args.data, split=args.split, device=args.device, models=args.models)
+            print(draw_predictions(args.run, job, args.out, args.n))
         else:
-            from train.run.evaluate_run import evaluate_run
-
-            evaluate_run(
-                args.run, args.data, args.split, json_path=args.json, device=args.device, checkpoint=args.checkpoint,
-                max_images=args.max_images, progress=not args.no_progress, models=args.models,
-                bop_results=args.bop_results,
-            )  # fmt: skip
+            _evaluate(args)
     except KeyboardInterrupt:
         return 130
     except (RunError, FileNotFoundError, ValueError, KeyError) as exc:
