@@ -150,20 +150,20 @@ def test_imported_samples_decode_to_the_bop_poses_cameras_depth_and_masks(bop, i
             assert fields[f"rgb.{ext}"] == (scene / "rgb" / f"{im_id:06d}.{ext}").read_bytes()
             sample = decode_sample(fields, key=key)
             gt = scene_gt[str(im_id)]
-            assert sample["obj_ids"] == [g["obj_id"] for g in gt]
-            for (R, t_m), g in zip(sample["poses"], gt, strict=True):
+            assert sample.obj_ids == [g["obj_id"] for g in gt]
+            for (R, t_m), g in zip(sample.poses, gt, strict=True):
                 np.testing.assert_allclose(R.reshape(-1), g["cam_R_m2c"], rtol=0, atol=1e-12)
                 np.testing.assert_allclose(t_m * bop_io.MM_PER_M, g["cam_t_m2c"], rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(sample["K"].reshape(-1), scene_camera[str(im_id)]["cam_K"])
-            assert sample["depth_scale"] == scene_camera[str(im_id)]["depth_scale"]
+            np.testing.assert_array_equal(sample.K.reshape(-1), scene_camera[str(im_id)]["cam_K"])
+            assert sample.depth_scale == scene_camera[str(im_id)]["depth_scale"]
             depth_png = read_png(scene / "depth" / f"{im_id:06d}.png")
-            np.testing.assert_allclose(sample["depth"], depth_png * 0.1 / 1000, rtol=1e-6)
-            for kind, masks in (("mask", sample["masks"]), ("mask_visib", sample["masks_visib"])):
+            np.testing.assert_allclose(sample.depth, depth_png * 0.1 / 1000, rtol=1e-6)
+            for kind, masks in (("mask", sample.masks), ("mask_visib", sample.masks_visib)):
                 assert len(masks) == len(gt)
                 for g, mask in enumerate(masks):
                     np.testing.assert_array_equal(mask, read_png(scene / kind / f"{im_id:06d}_{g:06d}.png") > 0)
-            assert sample["gt_info"] == load(scene / "scene_gt_info.json")[str(im_id)]
-            assert sample["synthgen"] == {"source": "bop", "scene_id": scene_id, "im_id": im_id, "omitted": []}
+            assert sample.gt_info == load(scene / "scene_gt_info.json")[str(im_id)]
+            assert sample.synthgen == {"source": "bop", "scene_id": scene_id, "im_id": im_id, "omitted": []}
 
 
 def test_import_writes_a_complete_manifest_key_to_shard_and_models(bop, imported):

@@ -164,7 +164,7 @@ def test_decoder_accepts_bop_rotations_as_published_and_states_its_tolerance_whe
     R = np.asarray(lmo_like).reshape(3, 3)
     assert np.abs(R @ R.T - np.eye(3)).max() > 1e-4  # what the 1e-4 tolerance refused
     decoded = decode_sample(_bop_sample(lmo_like), source="x:k", key="k")
-    assert np.array_equal(decoded["poses"][0][0], R)
+    assert np.array_equal(decoded.poses[0][0], R)
     for bad in ((1.02 * R).reshape(-1).tolist(), (R @ np.diag([1.0, 1.0, -1.0])).reshape(-1).tolist()):
         with pytest.raises(
             SampleError, match=rf"instance 0: cam_R_m2c .* not a rotation .* det \+1 to {ROTATION_ATOL:g}"
@@ -297,11 +297,9 @@ def test_itodd_gray_tiff_and_depth_tiff_import_decode_check_and_export(tmp_path)
     assert fields["gray.tiff"] == (scene / "gray" / "000000.tif").read_bytes()
     decoded = decode_sample(fields, source="x:k", key="k")
     gray = np.asarray(Image.open(scene / "gray" / "000000.tif"))
-    assert decoded["image"].shape == (120, 160, 3) and all(
-        np.array_equal(decoded["image"][..., c], gray) for c in range(3)
-    )
+    assert decoded.image.shape == (120, 160, 3) and all(np.array_equal(decoded.image[..., c], gray) for c in range(3))
     values = cv2.imread(str(scene / "depth" / "000000.tif"), cv2.IMREAD_UNCHANGED)
-    assert np.allclose(decoded["depth"], values / 1000.0, atol=1e-6)
+    assert np.allclose(decoded.depth, values / 1000.0, atol=1e-6)
     assert json.loads(fields["synthgen.json"])["converted"] == [
         "depth/000000.tif -> depth.png (the same uint16 values)"
     ]
@@ -325,7 +323,7 @@ def test_tless_depth_scale_of_a_tenth_decodes_to_metres_and_checks(tmp_path):
     decoded = decode_sample(samples(out)["000001_000000"], source="x:k", key="k")
     values = cv2.imread(str(scene / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
     assert values.max() > 10000  # 0.1 mm units: a table at 1.3 m is 13,000
-    assert decoded["depth_scale"] == 0.1 and np.allclose(decoded["depth"], values * 0.1 / 1000.0, atol=1e-6)
+    assert decoded.depth_scale == 0.1 and np.allclose(decoded.depth, values * 0.1 / 1000.0, atol=1e-6)
     report = check_dataset(out)
     assert report.ok, report.text()
 
@@ -372,7 +370,7 @@ def test_scenes_of_different_image_sizes_import_and_check(tmp_path):
     scenes = {1: small_scene(), 2: small_scene(size=(200, 150), K=half_k)}
     write_split(tmp_path / "bop", scenes, models_eval=False)
     out = import_bop(tmp_path / "bop" / "test", tmp_path / "bop" / "models", tmp_path / "data")
-    shapes = {k: decode_sample(f, source="x:k", key=k)["image"].shape for k, f in samples(out).items()}
+    shapes = {k: decode_sample(f, source="x:k", key=k).image.shape for k, f in samples(out).items()}
     assert shapes["000001_000000"] == (120, 160, 3) and shapes["000002_000000"] == (150, 200, 3)
     report = check_dataset(out)
     assert report.ok, report.text()

@@ -95,7 +95,7 @@ def test_ann_to_mask_bbox_and_area_match_the_stored_visible_masks(exported):
     coco = COCO(str(summary.json_path))
     decoded = {}
     for split in ("train", "val"):
-        decoded.update({s["key"]: s for s in read_shard(root / "data" / split / "shard-000000.tar")})
+        decoded.update({s.key: s for s in read_shard(root / "data" / split / "shard-000000.tar")})
     by_file = {Path(im["file_name"]).stem: im["id"] for im in coco.loadImgs(coco.getImgIds())}
     checked = 0
     for key, sample in samples.items():
@@ -103,7 +103,7 @@ def test_ann_to_mask_bbox_and_area_match_the_stored_visible_masks(exported):
         # the third instance is wholly hidden: no annotation for it
         assert [a["category_id"] for a in anns] == [1, 9]
         for ann, annotation, stored, info in zip(
-            anns, sample.annotations, decoded[key]["masks_visib"], decoded[key]["gt_info"], strict=False
+            anns, sample.annotations, decoded[key].masks_visib, decoded[key].gt_info, strict=False
         ):
             mask = coco.annToMask(ann).astype(bool)
             assert np.array_equal(mask, annotation.mask_visib) and np.array_equal(mask, stored)

@@ -44,9 +44,9 @@ def _write_images(dataset, folder):
     for entry in dataset_shards(dataset, "val"):
         for key, members in iter_shard(entry.path):
             decoded = decode_sample(members, key=key)
-            cv2.imwrite(str(folder / f"{key}.png"), cv2.cvtColor(decoded["image"], cv2.COLOR_RGB2BGR))
-            K = np.asarray(decoded["K"], np.float64)
-            h, w = decoded["image"].shape[:2]
+            cv2.imwrite(str(folder / f"{key}.png"), cv2.cvtColor(decoded.image, cv2.COLOR_RGB2BGR))
+            K = np.asarray(decoded.K, np.float64)
+            h, w = decoded.image.shape[:2]
     camera = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "width": w, "height": h, "depth_scale": 1.0}
     (folder.parent / "camera.json").write_text(json.dumps(camera))
     return folder.parent / "camera.json"

@@ -15,7 +15,7 @@ from synthgen.core.geometry import BOX_EDGES
 from synthgen.dataset.bop_io import box_corners_model
 from synthgen.dataset.manifest import dataset_shards, load_models_info
 from synthgen.dataset.pipeline import run_render
-from synthgen.dataset.shards import ShardWriter, read_shard
+from synthgen.dataset.shards import DecodedSample, ShardWriter, read_shard
 from synthgen.inspect.preview import (
     AXIS_COLOURS,
     CAPTION_HEIGHT,
@@ -55,7 +55,7 @@ def smoke_dataset(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def samples(smoke_dataset) -> list[dict]:
+def samples(smoke_dataset) -> list[DecodedSample]:
     return [s for entry in dataset_shards(smoke_dataset) for s in read_shard(entry.path)]
 
 
@@ -85,14 +85,19 @@ def test_corners_behind_the_camera_are_not_projected():
 def test_tile_of_an_object_straddling_the_camera_is_drawn_and_clipped():
     info = {1: {"min_x": -50.0, "min_y": -50.0, "min_z": -50.0, "size_x": 100.0, "size_y": 100.0, "size_z": 100.0,
                 "diameter": 173.2}}  # fmt: skip
-    sample = {
-        "image": np.zeros((60, 80, 3), dtype=np.uint8),
-        "K": np.array([[100.0, 0, 39.5], [0, 100.0, 29.5], [0, 0, 1]]),
-        "obj_ids": [1],
-        "poses": [(np.eye(3), np.array([0.03, 0.0, 0.02]))],
-        "gt_info": [{"visib_fract": 0.5}],
-        "synthgen": {"class_names": ["cube"]},
-    }
+    sample = DecodedSample(
+        key="000000_000000",
+        image=np.zeros((60, 80, 3), dtype=np.uint8),
+        depth=None,
+        K=np.array([[100.0, 0, 39.5], [0, 100.0, 29.5], [0, 0, 1]]),
+        depth_scale=1.0,
+        obj_ids=[1],
+        poses=[(np.eye(3), np.array([0.03, 0.0, 0.02]))],
+        gt_info=[{"visib_fract": 0.5}],
+        masks=None,
+        masks_visib=None,
+        synthgen={"class_names": ["cube"]},
+    )
     tile = np.asarray(draw_tile(sample, info, tile_width=160))
     assert tile.shape == (120, 160, 3)
     assert (tile == INSTANCE_COLOURS[0]).all(axis=2).sum() > 50
@@ -193,15 +198,15 @@ def test_projected_box_encloses_every_visible_mask(smoke_dataset, samples):
     models_info = load_models_info(smoke_dataset)
     checked = 0
     for sample in samples:
-        for k, (obj_id, (R, t)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
-            vs, us = np.nonzero(sample["masks_visib"][k] | sample["masks"][k])
+        for k, (obj_id, (R, t)) in enumerate(zip(sample.obj_ids, sample.poses, strict=True)):
+            vs, us = np.nonzero(sample.masks_visib[k] | sample.masks[k])
             if us.size == 0:
                 continue
-            uv = project_box(sample["K"], R, t, models_info[obj_id])
+            uv = project_box(sample.K, R, t, models_info[obj_id])
             assert np.isfinite(uv).all()
             # mask pixels are pixel centres inside the silhouette; 1 px for rasterisation
-            assert uv[:, 0].min() - 1 <= us.min() and us.max() <= uv[:, 0].max() + 1, sample["key"]
-            assert uv[:, 1].min() - 1 <= vs.min() and vs.max() <= uv[:, 1].max() + 1, sample["key"]
+            assert uv[:, 0].min() - 1 <= us.min() and us.max() <= uv[:, 0].max() + 1, sample.key
+            assert uv[:, 1].min() - 1 <= vs.min() and vs.max() <= uv[:, 1].max() + 1, sample.key
             checked += 1
     assert checked >= IMAGES
 
@@ -212,10 +217,10 @@ def test_box_edges_are_drawn_in_the_instance_colour_where_they_project(smoke_dat
     hits = total = 0
     for sample in samples:
         tile = np.asarray(draw_tile(sample, models_info, tile_width=320))
-        scale = 320 / sample["image"].shape[1]
-        for k, (obj_id, (R, t)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
+        scale = 320 / sample.image.shape[1]
+        for k, (obj_id, (R, t)) in enumerate(zip(sample.obj_ids, sample.poses, strict=True)):
             colour = INSTANCE_COLOURS[k % len(INSTANCE_COLOURS)]
-            uv = (project_box(sample["K"], R, t, models_info[obj_id]) + 0.5) * scale - 0.5
+            uv = (project_box(sample.K, R, t, models_info[obj_id]) + 0.5) * scale - 0.5
             for i, j in BOX_EDGES:
                 for f in (0.25, 0.5, 0.75):
                     u, v = np.round(uv[i] + f * (uv[j] - uv[i])).astype(int)
@@ -254,7 +259,7 @@ def test_stats_rotation_angles_are_the_angles_of_the_stored_rotations(smoke_data
     from scipy.spatial.transform import Rotation
 
     stats = dataset_stats(smoke_dataset)
-    stored = [np.degrees(Rotation.from_matrix(R).magnitude()) for s in samples for R, _ in s["poses"]]
+    stored = [np.degrees(Rotation.from_matrix(R).magnitude()) for s in samples for R, _ in s.poses]
     np.testing.assert_allclose(stats["rotation_angle_deg"], stored, rtol=0, atol=1e-5)
 
 
@@ -263,7 +268,7 @@ def test_view_direction_rotated_into_the_camera_points_from_object_to_camera(smo
     stats = dataset_stats(smoke_dataset)
     az, el = np.radians(stats["view_azimuth_deg"]), np.radians(stats["view_elevation_deg"])
     d_model = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
-    poses = [pose for s in samples for pose in s["poses"]]
+    poses = [pose for s in samples for pose in s.poses]
     for d, (R, t) in zip(d_model, poses, strict=True):
         np.testing.assert_allclose(R @ d, -t / np.linalg.norm(t), atol=1e-6)
     np.testing.assert_allclose(stats["t_z"], [t[2] for _, t in poses])
@@ -285,7 +290,7 @@ def test_stats_brightness_is_measured_in_the_stored_image_within_mask_visib(smok
     from synthgen.finish.exposure import object_brightness
 
     stats = dataset_stats(smoke_dataset)
-    expected = [object_brightness(s["image"], m) for s in samples for m in s["masks_visib"]]
+    expected = [object_brightness(s.image, m) for s in samples for m in s.masks_visib]
     np.testing.assert_array_equal(stats["brightness_median_px"], [e[0] for e in expected])
     np.testing.assert_array_equal(stats["clipped_share"], [e[1] for e in expected])
     assert 0 < stats["brightness"]["brightness_median"] < 255 and stats["brightness"]["instances_measured"] > 0

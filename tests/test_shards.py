@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -16,6 +17,7 @@ from synthgen.core.files import TEMP_GLOB
 from synthgen.dataset import bop_io
 from synthgen.dataset.shards import (
     MEMBER_ORDER,
+    DecodedSample,
     ShardError,
     ShardWriter,
     decode_sample,
@@ -126,8 +128,8 @@ def test_webdataset_reads_the_same_keys_and_fields_as_iter_shard(shards):
         assert {k: v for k, v in sample.items() if not k.startswith("__")} == fields
         assert sorted(fields) == sorted(FIELDS_JPG)
         a, b = decode_sample(fields, key=key), decode_sample(sample)
-        assert b["key"] == key and np.array_equal(a["image"], b["image"])
-        assert np.array_equal(a["masks_visib"], b["masks_visib"])
+        assert b.key == key and np.array_equal(a.image, b.image)
+        assert np.array_equal(a.masks_visib, b.masks_visib)
 
 
 def test_webdataset_decoders_read_our_image_and_json(shards):
@@ -136,7 +138,7 @@ def test_webdataset_decoders_read_our_image_and_json(shards):
     paths, _ = shards
     decoded = next(iter(wds.WebDataset([str(paths[0])], shardshuffle=False).decode("rgb8")))
     ours = next(read_shard(paths[0]))
-    assert np.array_equal(decoded["rgb.jpg"], ours["image"])
+    assert np.array_equal(decoded["rgb.jpg"], ours.image)
     assert decoded["camera.json"]["cam_K"] == K.ravel().tolist()
 
 
@@ -147,49 +149,63 @@ def test_poses_round_trip_through_millimetres_to_a_nanometre(shards):
     paths, samples = shards
     for path in paths:
         for decoded in read_shard(path):
-            sample = samples[decoded["key"]]
-            assert decoded["obj_ids"] == [o.class_id for o in sample.objects]
-            for (R, t), o in zip(decoded["poses"], sample.objects, strict=True):
+            sample = samples[decoded.key]
+            assert decoded.obj_ids == [o.class_id for o in sample.objects]
+            for (R, t), o in zip(decoded.poses, sample.objects, strict=True):
                 np.testing.assert_allclose(R, o.R, rtol=0, atol=1e-12)
                 np.testing.assert_allclose(t, o.t, rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(decoded["K"], sample.K)
+            np.testing.assert_array_equal(decoded.K, sample.K)
 
 
 def test_depth_round_trips_to_the_depth_step(shards):
     paths, samples = shards
     for decoded in read_shard(paths[0]):
-        depth = samples[decoded["key"]].depth
-        assert decoded["depth"].dtype == np.float32
-        assert np.abs(decoded["depth"] - depth).max() <= decoded["depth_scale"] / 1000.0 / 2 + 1e-6
-        assert np.array_equal(decoded["depth"] == 0, depth == 0)
+        depth = samples[decoded.key].depth
+        assert decoded.depth.dtype == np.float32
+        assert np.abs(decoded.depth - depth).max() <= decoded.depth_scale / 1000.0 / 2 + 1e-6
+        assert np.array_equal(decoded.depth == 0, depth == 0)
 
 
 def test_masks_and_gt_info_round_trip_exactly(shards):
     paths, samples = shards
     for decoded in read_shard(paths[1]):
-        sample = samples[decoded["key"]]
-        assert decoded["masks"].shape == decoded["masks_visib"].shape == (2, H, W)
+        sample = samples[decoded.key]
+        assert decoded.masks.shape == decoded.masks_visib.shape == (2, H, W)
         for i, a in enumerate(sample.annotations):
-            assert np.array_equal(decoded["masks"][i], a.mask)
-            assert np.array_equal(decoded["masks_visib"][i], a.mask_visib)
-            assert decoded["gt_info"][i]["px_count_visib"] == a.px_count_visib
-            assert decoded["gt_info"][i]["bbox_obj"] == list(a.bbox_obj)
+            assert np.array_equal(decoded.masks[i], a.mask)
+            assert np.array_equal(decoded.masks_visib[i], a.mask_visib)
+            assert decoded.gt_info[i]["px_count_visib"] == a.px_count_visib
+            assert decoded.gt_info[i]["bbox_obj"] == list(a.bbox_obj)
+
+
+def test_decoded_sample_is_a_frozen_dataclass_of_typed_fields(shards):
+    paths, samples = shards
+    decoded = next(read_shard(paths[0]))
+    assert isinstance(decoded, DecodedSample) and decoded.key == next(iter(samples))
+    assert decoded.image.dtype == np.uint8 and decoded.image.shape == (H, W, 3)
+    assert decoded.depth.dtype == np.float32 and decoded.depth.shape == (H, W)
+    assert decoded.K.dtype == np.float64 and decoded.K.shape == (3, 3)
+    assert decoded.masks.dtype == decoded.masks_visib.dtype == bool
+    assert len(decoded.obj_ids) == len(decoded.poses) == len(decoded.gt_info) == len(decoded.masks)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        decoded.key = "other"  # type: ignore[misc]
+    assert dataclasses.replace(decoded, depth=None).depth is None and decoded.depth is not None
 
 
 def test_png_images_round_trip_exactly_and_jpeg_closely(tmp_path):
     sample = make_sample(0)
     png = decode_sample({k.split(".", 1)[1]: v for k, v in sample_members("a", sample, "png").items()})
-    assert np.array_equal(png["image"], sample.image)
+    assert np.array_equal(png.image, sample.image)
     smooth = np.broadcast_to(np.linspace(0, 255, W, dtype=np.uint8)[None, :, None], (H, W, 3)).copy()
     sample.image = smooth
     jpg = decode_sample({k.split(".", 1)[1]: v for k, v in sample_members("a", sample, "jpg", 95).items()})
-    assert np.abs(jpg["image"].astype(int) - smooth).mean() < 3
+    assert np.abs(jpg.image.astype(int) - smooth).mean() < 3
 
 
 def test_depth_member_is_optional(tmp_path):
     members = sample_members("a", make_sample(0), depth=False)
     assert "a.depth.png" not in members
-    assert decode_sample({k.split(".", 1)[1]: v for k, v in members.items()})["depth"] is None
+    assert decode_sample({k.split(".", 1)[1]: v for k, v in members.items()}).depth is None
 
 
 def test_per_instance_lists_follow_the_order_of_the_objects():
@@ -306,9 +322,9 @@ def test_dict_masks_in_any_key_order_and_absent_annotations_decode(shards):
     theirs = {k: v for k, v in members.items() if k not in ("mask_visib.json", "gt_info.json")}
     theirs["mask.json"] = json.dumps(reordered).encode()
     decoded = decode_sample(theirs, key=key)
-    assert np.array_equal(decoded["masks"], ours["masks"])
-    assert not np.array_equal(decoded["masks"][0], decoded["masks"][1])
-    assert decoded["masks_visib"] is None and decoded["gt_info"] is None
+    assert np.array_equal(decoded.masks, ours.masks)
+    assert not np.array_equal(decoded.masks[0], decoded.masks[1])
+    assert decoded.masks_visib is None and decoded.gt_info is None
 
 
 # ----------------------------------------------------------------------------- bop_toolkit's own reader
@@ -386,7 +402,7 @@ def test_a_sample_without_instances_writes_empty_mask_objects(tmp_path):
     with ShardWriter(path) as writer:
         writer.add("000000_000000", members)
     (decoded,) = read_shard(path)
-    assert decoded["masks"].shape == decoded["masks_visib"].shape == (0, H, W)
+    assert decoded.masks.shape == decoded.masks_visib.shape == (0, H, W)
 
 
 def test_a_shard_with_format_version_1_list_masks_still_decodes(tmp_path):
@@ -406,8 +422,8 @@ def test_a_shard_with_format_version_1_list_masks_still_decodes(tmp_path):
                 info.size = len(data)
                 tar.addfile(info, io.BytesIO(data))
     decoded = list(read_shard(path))
-    assert [d["key"] for d in decoded] == list(samples)
+    assert [d.key for d in decoded] == list(samples)
     for d, sample in zip(decoded, samples.values(), strict=True):
-        assert d["masks"].shape == (len(sample.annotations), H, W)
-        assert np.array_equal(d["masks"], np.stack([a.mask for a in sample.annotations]))
-        assert np.array_equal(d["masks_visib"], np.stack([a.mask_visib for a in sample.annotations]))
+        assert d.masks.shape == (len(sample.annotations), H, W)
+        assert np.array_equal(d.masks, np.stack([a.mask for a in sample.annotations]))
+        assert np.array_equal(d.masks_visib, np.stack([a.mask_visib for a in sample.annotations]))

@@ -11,7 +11,7 @@ import pytest
 import torch
 from sample_factory import sample_from_masks
 
-from synthgen.dataset.shards import ShardWriter, read_shard, sample_members
+from synthgen.dataset.shards import DecodedSample, ShardWriter, read_shard, sample_members
 from synthgen.finish.produce import Sample
 from train.data.batch import TensorSample, collate_samples
 from train.data.streams import ShardStream, StreamOptions, make_loader
@@ -61,8 +61,8 @@ def dataset(tmp_path_factory) -> tuple[Path, list[Path]]:
 
 
 @pytest.fixture(scope="module")
-def decoded(dataset) -> dict[str, dict]:
-    return {d["key"]: d for path in dataset[1] for d in read_shard(path)}
+def decoded(dataset) -> dict[str, DecodedSample]:
+    return {d.key: d for path in dataset[1] for d in read_shard(path)}
 
 
 def all_keys() -> list[str]:
@@ -152,22 +152,22 @@ def test_tensors_have_the_documented_shapes_and_dtypes(dataset):
 def test_values_equal_the_decoded_sample_and_padding_is_flagged(dataset, decoded):
     for sample in ShardStream(dataset[0], options=StreamOptions(max_objects=4, decode_masks=True)):
         d = decoded[sample.key]
-        n = len(d["obj_ids"])
-        np.testing.assert_array_equal(sample.image.numpy(), d["image"].transpose(2, 0, 1) / np.float32(255))
+        n = len(d.obj_ids)
+        np.testing.assert_array_equal(sample.image.numpy(), d.image.transpose(2, 0, 1) / np.float32(255))
         assert 0.0 <= sample.image.min() and sample.image.max() <= 1.0
-        np.testing.assert_allclose(sample.K.numpy(), d["K"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(sample.K.numpy(), d.K, rtol=0, atol=1e-6)
         assert sample.valid.tolist() == [True] * n + [False] * (4 - n)
-        assert sample.obj_ids.tolist() == d["obj_ids"] + [0] * (4 - n)
-        for i, (R, t) in enumerate(d["poses"]):
+        assert sample.obj_ids.tolist() == d.obj_ids + [0] * (4 - n)
+        for i, (R, t) in enumerate(d.poses):
             np.testing.assert_allclose(sample.R[i].numpy(), R, rtol=0, atol=1e-6)
             np.testing.assert_allclose(sample.t[i].numpy(), t, rtol=0, atol=1e-6)
         assert torch.equal(sample.R[n:], torch.eye(3).expand(4 - n, 3, 3))
         assert not sample.t[n:].any()
-        np.testing.assert_allclose(sample.visib_fract[:n].numpy(), [g["visib_fract"] for g in d["gt_info"]])
-        np.testing.assert_array_equal(sample.bbox_visib[:n].numpy(), [g["bbox_visib"] for g in d["gt_info"]])
+        np.testing.assert_allclose(sample.visib_fract[:n].numpy(), [g["visib_fract"] for g in d.gt_info])
+        np.testing.assert_array_equal(sample.bbox_visib[:n].numpy(), [g["bbox_visib"] for g in d.gt_info])
         assert not sample.visib_fract[n:].any() and (sample.bbox_visib[n:] == -1).all()
-        np.testing.assert_array_equal(sample.masks_visib[:n].numpy(), d["masks_visib"])
-        np.testing.assert_array_equal(sample.masks[:n].numpy(), d["masks"])
+        np.testing.assert_array_equal(sample.masks_visib[:n].numpy(), d.masks_visib)
+        np.testing.assert_array_equal(sample.masks[:n].numpy(), d.masks)
         assert not sample.masks[n:].any()
 
 
@@ -208,8 +208,8 @@ def test_make_loader_resizes_to_the_input_size_and_keeps_the_stored_K(dataset, d
     batch = next(iter(loader))
     assert tuple(batch.image.shape) == (2, 3, 32, 32)
     d = decoded[batch.key[0]]
-    np.testing.assert_allclose(batch.K_source[0].numpy(), d["K"], rtol=0, atol=1e-6)
-    assert batch.K[0, 0, 0].item() == pytest.approx(d["K"][0][0] * 32 / W, rel=1e-6)
+    np.testing.assert_allclose(batch.K_source[0].numpy(), d.K, rtol=0, atol=1e-6)
+    assert batch.K[0, 0, 0].item() == pytest.approx(d.K[0][0] * 32 / W, rel=1e-6)
     augmented = next(iter(make_loader(dataset[1], batch_size=2, num_workers=0, input_size=32, augment=True)))
     assert tuple(augmented.image.shape) == (2, 3, 32, 32)
     with pytest.raises(ValueError, match="needs input_size"):

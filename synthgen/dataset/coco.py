@@ -131,7 +131,7 @@ def export_coco(dataset_dir: str | Path, out: str | Path, split: str | None = No
                 raise ValueError(f"{source}: sample key {key!r} also in {seen[key]}; keys must be unique to export")
             seen[key] = source
             sample = decode_sample(fields, source=source, key=key)
-            if sample["masks_visib"] is None:
+            if sample.masks_visib is None:
                 raise ShardError(
                     f"{source}: mask_visib.json: missing; COCO segmentations need the visible masks "
                     "(re-render, or import the BOP split with its mask_visib folder)"
@@ -139,7 +139,7 @@ def export_coco(dataset_dir: str | Path, out: str | Path, split: str | None = No
             rgb = next(m for m in IMAGE_MEMBERS if m in fields)  # decode_sample found one
             image_path = images_dir / f"{key}.{rgb.rpartition('.')[2]}"
             write_bytes_atomic(image_path, bytes(fields[rgb]), fsync=False)
-            height, width = sample["image"].shape[:2]
+            height, width = sample.image.shape[:2]
             image_id = len(images) + 1
             images.append(
                 {
@@ -149,8 +149,8 @@ def export_coco(dataset_dir: str | Path, out: str | Path, split: str | None = No
                     "height": int(height),
                 }
             )
-            obj_ids = sample["obj_ids"]
-            for obj_id, name in zip(obj_ids, instance_class_names(obj_ids, sample["synthgen"]), strict=True):
+            obj_ids = sample.obj_ids
+            for obj_id, name in zip(obj_ids, instance_class_names(obj_ids, sample.synthgen), strict=True):
                 known = names.get(obj_id)
                 if known is None or (_OBJ_NAME_RE.match(known[0]) and not _OBJ_NAME_RE.match(name)):
                     names[obj_id] = (name, source)
@@ -159,7 +159,7 @@ def export_coco(dataset_dir: str | Path, out: str | Path, split: str | None = No
                         f"{source}: synthgen.json: class_names: obj_id {obj_id} is {name!r} here but "
                         f"{known[0]!r} in {known[1]}; one obj_id must have one class name"
                     )
-            for index, (obj_id, mask) in enumerate(zip(obj_ids, sample["masks_visib"], strict=True)):
+            for index, (obj_id, mask) in enumerate(zip(obj_ids, sample.masks_visib, strict=True)):
                 area = int(mask.sum())
                 if area == 0:
                     continue  # fully occluded or out of view: nothing for a 2D detector to see
@@ -168,7 +168,7 @@ def export_coco(dataset_dir: str | Path, out: str | Path, split: str | None = No
                         "id": len(annotations) + 1,
                         "image_id": image_id,
                         "category_id": int(obj_id),
-                        "bbox": _bbox(sample["gt_info"], index, mask, source),
+                        "bbox": _bbox(sample.gt_info, index, mask, source),
                         "area": area,
                         "iscrowd": 0,
                         "segmentation": mask_to_coco_rle(mask),

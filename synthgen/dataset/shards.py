@@ -50,6 +50,7 @@ __all__ = [
     "MEMBER_ORDER",
     "ON_ERROR",
     "ROTATION_ATOL",
+    "DecodedSample",
     "SampleError",
     "ShardError",
     "ShardRecord",
@@ -611,7 +612,7 @@ def _decode_png_u16(data: bytes) -> np.ndarray:
     return arr
 
 
-def read_shard(path: str | Path, skipped: SkippedSamples | None = None) -> Iterator[dict[str, Any]]:
+def read_shard(path: str | Path, skipped: SkippedSamples | None = None) -> Iterator[DecodedSample]:
     """`iter_shard` + `decode_sample`: the decoded samples of a shard, errors naming file and key.
 
     skipped: where bad samples go (SkippedSamples("skip") counts and leaves them out);
@@ -654,8 +655,195 @@ def pose_problem(
     return None
 
 
-def decode_sample(members: dict[str, Any], source: str | None = None, key: str | None = None) -> dict[str, Any]:
+# ----------------------------------------------------------------------------- decoding
+
+
+@dataclass(frozen=True, slots=True)
+class DecodedSample:
+    """One sample as `decode_sample` decodes it: pixels, OpenCV camera frame, metres.
+
+    The per-instance fields are in gt.json's order (N instances). gt_info, masks and
+    masks_visib are None when the sample has no such member (e.g. imported BOP data,
+    BOP test splits without masks), synthgen None without KEY.synthgen.json.
+
+    Attributes:
+        key: the sample key (the `key` argument, else __key__; None when neither names it).
+        image: (H, W, 3) uint8 sRGB (a gray.tiff as 3 equal channels).
+        depth: (H, W) float32 metres along the camera's z axis (0: no depth), or None
+            without depth.png.
+        K: (3, 3) float64 intrinsics in pixels, of `image`.
+        depth_scale: float, mm per depth-PNG unit (BOP's definition), > 0.
+        obj_ids: [int] (N), each instance's BOP object id.
+        poses: [(R (3, 3) float64, t (3,) float64 metres)] (N), model -> camera.
+        gt_info: [dict] (N), each instance's gt_info.json record (bbox_obj, bbox_visib,
+            px_count_all, px_count_valid, px_count_visib, visib_fract), or None.
+        masks: (N, H, W) bool full silhouettes clipped to the image, or None.
+        masks_visib: (N, H, W) bool visible pixels, or None.
+        synthgen: dict, the KEY.synthgen.json record (in_view_fract, instance ids, class
+            names, the drawn SceneSpec, renderer info), or None.
+    """
+
+    key: str | None
+    image: np.ndarray
+    depth: np.ndarray | None
+    K: np.ndarray
+    depth_scale: float
+    obj_ids: list[int]
+    poses: list[tuple[np.ndarray, np.ndarray]]
+    gt_info: list[dict[str, Any]] | None
+    masks: np.ndarray | None
+    masks_visib: np.ndarray | None
+    synthgen: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class _SampleMembers:
+    """One sample's members and how its errors name it: what decode_sample's steps read."""
+
+    members: dict[str, Any]
+    source: str
+    key: str | None
+
+    def fail(self, member: str, why: str, instance: int | None = None) -> SampleError:
+        """The SampleError "SOURCE: MEMBER: [instance I: ]WHY"."""
+        where = f"instance {instance}: " if instance is not None else ""
+        shard = self.source.rpartition(":")[0] or None
+        return SampleError(f"{self.source}: {member}: {where}{why}", shard, self.key, member, instance)
+
+    def json(self, member: str, expected: type | tuple[type, ...], required: bool = True) -> Any:
+        """The JSON value of `member`, of type `expected`; None when it is absent and not `required`."""
+        if member not in self.members:
+            if required:
+                raise self.fail(member, "missing member (the shard is incomplete or not bop-webdataset)")
+            return None
+        try:
+            value = json.loads(self.members[member])
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            raise self.fail(member, f"not valid JSON ({exc})") from exc
+        if not isinstance(value, expected):
+            kinds = expected if isinstance(expected, tuple) else (expected,)
+            names = " or ".join(k.__name__ for k in kinds)
+            raise self.fail(member, f"expected a JSON {names}, got {type(value).__name__}")
+        return value
+
+
+def _name_sample(members: dict[str, Any], source: str | None, key: str | None) -> _SampleMembers:
+    """The key (default __key__, bytes decoded) and source (default __url__:__key__) of a sample."""
+    if key is None:
+        key = members.get("__key__")
+    if isinstance(key, bytes):
+        key = key.decode("utf-8", "replace")
+    if source is None:
+        url = members.get("__url__")
+        source = f"{url}:{key}" if url else str(key or "<sample>")
+    return _SampleMembers(members, source, key)
+
+
+def _decode_rgb(sample: _SampleMembers) -> np.ndarray:
+    """The image member (rgb.jpg, rgb.png or gray.tiff) as (H, W, 3) uint8."""
+    rgb = next((m for m in IMAGE_MEMBERS if m in sample.members), "rgb.jpg")
+    if rgb not in sample.members:
+        raise sample.fail("rgb.jpg", "missing member (none of rgb.jpg, rgb.png, gray.tiff)")
+    try:
+        return _decode_image(sample.members[rgb])
+    except Exception as exc:  # PIL raises many types for a corrupt image
+        raise sample.fail(rgb, f"not a decodable image ({exc})") from exc
+
+
+def _decode_camera(sample: _SampleMembers) -> tuple[np.ndarray, float]:
+    """camera.json as (K (3, 3) float64, finite; depth_scale > 0, mm per depth-PNG unit)."""
+    camera = sample.json("camera.json", dict)
+    try:
+        K, depth_scale = bop_io.camera_from_bop(camera)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise sample.fail("camera.json", str(exc)) from exc
+    if not np.all(np.isfinite(K)):
+        raise sample.fail("camera.json", f"cam_K {K.reshape(-1).tolist()} has non-finite values")
+    if not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise sample.fail(
+            "camera.json", f"depth_scale {depth_scale!r}: expected a positive number of mm per depth-PNG unit"
+        )
+    return K, depth_scale
+
+
+def _decode_depth(sample: _SampleMembers, depth_scale: float, size: tuple[int, int]) -> np.ndarray | None:
+    """depth.png as (H, W) float32 metres, `size` (H, W) the image's; None without the member."""
+    if "depth.png" not in sample.members:
+        return None
+    data = sample.members["depth.png"]
+    stated = _png_size(data)
+    if stated is not None and stated != size:  # before decoding: a tiny PNG may claim a huge size
+        raise sample.fail("depth.png", f"is {stated}, the image is {size}")
+    try:
+        depth = bop_io.depth_from_png_u16(_decode_png_u16(data), depth_scale)
+    except ValueError as exc:
+        raise sample.fail("depth.png", str(exc)) from exc
+    if depth.shape != size:
+        raise sample.fail("depth.png", f"is {depth.shape}, the image is {size}")
+    return depth
+
+
+def _decode_gt(sample: _SampleMembers) -> tuple[list[int], list[tuple[np.ndarray, np.ndarray]]]:
+    """gt.json as (obj_ids [int], poses [(R (3, 3), t (3,) metres)]), each pose a finite rotation."""
+    obj_ids, poses = [], []
+    for i, record in enumerate(sample.json("gt.json", list)):
+        if not isinstance(record, dict):
+            raise sample.fail("gt.json", f"expected a JSON object per instance, got {type(record).__name__}", i)
+        for name in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
+            if name not in record:
+                raise sample.fail("gt.json", f"no {name!r} (got keys {sorted(record)})", i)
+        try:
+            obj_ids.append(int(record["obj_id"]))
+            R, t = bop_io.pose_from_bop(record["cam_R_m2c"], record["cam_t_m2c"])
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise sample.fail("gt.json", str(exc), i) from exc
+        problem = pose_problem(R, t)
+        if problem:
+            raise sample.fail("gt.json", problem, i)
+        poses.append((R, t))
+    return obj_ids, poses
+
+
+def _decode_gt_info(sample: _SampleMembers) -> list[dict[str, Any]] | None:
+    """gt_info.json as a list of one JSON object per instance; None without the member."""
+    gt_info = sample.json("gt_info.json", list, required=False)
+    for i, info in enumerate(gt_info or []):
+        if not isinstance(info, dict):
+            raise sample.fail("gt_info.json", f"expected a JSON object per instance, got {type(info).__name__}", i)
+    return gt_info
+
+
+def _decode_masks(sample: _SampleMembers, member: str, size: tuple[int, int]) -> np.ndarray | None:
+    """mask.json or mask_visib.json as (N, H, W) bool, `size` (H, W) the image's; None without it.
+
+    The member is {"0": RLE, ...} keyed by the index in gt.json (BOP's form, ours since
+    format_version 2) or a bare list [RLE, ...] (format_version 1).
+    """
+    rles = sample.json(member, (list, dict), required=False)
+    if rles is None:
+        return None
+    try:
+        rles = bop_io.rles_from_bop(rles)
+    except ValueError as exc:
+        raise sample.fail(member, str(exc)) from exc
+    masks = []
+    for i, rle in enumerate(rles):
+        stated = rle.get("size") if isinstance(rle, dict) else None
+        if stated != list(size):  # before decoding: a hostile size would allocate H * W first
+            raise sample.fail(member, f"RLE size {stated!r}, the image is [H, W] = {list(size)}", i)
+        try:
+            masks.append(bop_io.rle_to_mask(rle))
+        except (ValueError, TypeError, OverflowError) as exc:
+            raise sample.fail(member, str(exc), i) from exc
+    return np.stack(masks) if masks else np.zeros((0, *size), dtype=bool)
+
+
+def decode_sample(members: dict[str, Any], source: str | None = None, key: str | None = None) -> DecodedSample:
     """Decode one sample's members (from `iter_shard` or a WebDataset sample dict).
+
+    The members are read in this order, and the first bad one raises: the image, camera.json,
+    depth.png, gt.json, gt_info.json, mask.json, mask_visib.json, the instance counts of
+    these, synthgen.json.
 
     Args:
         members: {"rgb.jpg": bytes, "camera.json": bytes, ...}; keys starting with "__"
@@ -665,13 +853,8 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
         key: the sample key to report (default: __key__).
 
     Returns:
-        {"key", "image": (H, W, 3) uint8, "depth": (H, W) float32 metres or None,
-         "K": (3, 3) float64, "depth_scale": float (mm per PNG unit),
-         "obj_ids": [int], "poses": [(R (3, 3), t (3,) metres)], "gt_info": [dict],
-         "masks", "masks_visib": (N, H, W) bool, "synthgen": dict or None}; gt_info, masks and
-        masks_visib are None when the sample has no such member (e.g. imported BOP data). A
-        mask member is {"0": RLE, ...} keyed by the index in gt.json (BOP's form, written
-        since format_version 2) or a bare list [RLE, ...] (format_version 1).
+        The DecodedSample (its docstring gives each field's shape, dtype, units and frame);
+        gt_info, masks and masks_visib are None when the sample has no such member.
 
     Raises:
         SampleError: naming the sample and the member that is missing or corrupt (not
@@ -679,123 +862,27 @@ def decode_sample(members: dict[str, Any], source: str | None = None, key: str |
             the image's or whose counts do not sum to H * W), or when the per-instance lists
             disagree in length or mask size. Never a KeyError, TypeError or JSONDecodeError.
     """
-    if key is None:
-        key = members.get("__key__")
-    if isinstance(key, bytes):
-        key = key.decode("utf-8", "replace")
-    if source is None:
-        url = members.get("__url__")
-        source = f"{url}:{key}" if url else str(key or "<sample>")
-
-    shard = source.rpartition(":")[0] or None
-
-    def fail(member: str, why: str, instance: int | None = None) -> SampleError:
-        where = f"instance {instance}: " if instance is not None else ""
-        return SampleError(f"{source}: {member}: {where}{why}", shard, key, member, instance)
-
-    def load_json(member: str, expected: type | tuple[type, ...], required: bool = True) -> Any:
-        if member not in members:
-            if required:
-                raise fail(member, "missing member (the shard is incomplete or not bop-webdataset)")
-            return None
-        try:
-            value = json.loads(members[member])
-        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
-            raise fail(member, f"not valid JSON ({exc})") from exc
-        if not isinstance(value, expected):
-            kinds = expected if isinstance(expected, tuple) else (expected,)
-            names = " or ".join(k.__name__ for k in kinds)
-            raise fail(member, f"expected a JSON {names}, got {type(value).__name__}")
-        return value
-
-    rgb = next((m for m in IMAGE_MEMBERS if m in members), "rgb.jpg")
-    if rgb not in members:
-        raise fail("rgb.jpg", "missing member (none of rgb.jpg, rgb.png, gray.tiff)")
-    try:
-        image = _decode_image(members[rgb])
-    except Exception as exc:  # PIL raises many types for a corrupt image
-        raise fail(rgb, f"not a decodable image ({exc})") from exc
-    height, width = image.shape[:2]
-
-    camera = load_json("camera.json", dict)
-    try:
-        K, depth_scale = bop_io.camera_from_bop(camera)
-    except (ValueError, TypeError, OverflowError) as exc:
-        raise fail("camera.json", str(exc)) from exc
-    if not np.all(np.isfinite(K)):
-        raise fail("camera.json", f"cam_K {K.reshape(-1).tolist()} has non-finite values")
-    if not (math.isfinite(depth_scale) and depth_scale > 0):
-        raise fail("camera.json", f"depth_scale {depth_scale!r}: expected a positive number of mm per depth-PNG unit")
-
-    depth = None
-    if "depth.png" in members:
-        stated = _png_size(members["depth.png"])
-        if stated is not None and stated != (height, width):  # before decoding: a tiny PNG may claim a huge size
-            raise fail("depth.png", f"is {stated}, the image is {(height, width)}")
-        try:
-            depth = bop_io.depth_from_png_u16(_decode_png_u16(members["depth.png"]), depth_scale)
-        except ValueError as exc:
-            raise fail("depth.png", str(exc)) from exc
-        if depth.shape != (height, width):
-            raise fail("depth.png", f"is {depth.shape}, the image is {(height, width)}")
-
-    gt = load_json("gt.json", list)
-    obj_ids, poses = [], []
-    for i, record in enumerate(gt):
-        if not isinstance(record, dict):
-            raise fail("gt.json", f"expected a JSON object per instance, got {type(record).__name__}", i)
-        for name in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
-            if name not in record:
-                raise fail("gt.json", f"no {name!r} (got keys {sorted(record)})", i)
-        try:
-            obj_ids.append(int(record["obj_id"]))
-            R, t = bop_io.pose_from_bop(record["cam_R_m2c"], record["cam_t_m2c"])
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise fail("gt.json", str(exc), i) from exc
-        problem = pose_problem(R, t)
-        if problem:
-            raise fail("gt.json", problem, i)
-        poses.append((R, t))
-    gt_info = load_json("gt_info.json", list, required=False)
-    for i, info in enumerate(gt_info or []):
-        if not isinstance(info, dict):
-            raise fail("gt_info.json", f"expected a JSON object per instance, got {type(info).__name__}", i)
-
-    def load_masks(member: str) -> np.ndarray | None:
-        rles = load_json(member, (list, dict), required=False)
-        if rles is None:
-            return None
-        try:
-            rles = bop_io.rles_from_bop(rles)  # {"0": RLE, ...} (BOP, ours since v2) or [RLE, ...] (v1)
-        except ValueError as exc:
-            raise fail(member, str(exc)) from exc
-        masks = []
-        for i, rle in enumerate(rles):
-            size = rle.get("size") if isinstance(rle, dict) else None
-            if size != [height, width]:  # before decoding: a hostile size would allocate H * W first
-                raise fail(member, f"RLE size {size!r}, the image is [H, W] = {[height, width]}", i)
-            try:
-                mask = bop_io.rle_to_mask(rle)
-            except (ValueError, TypeError, OverflowError) as exc:
-                raise fail(member, str(exc), i) from exc
-            masks.append(mask)
-        return np.stack(masks) if masks else np.zeros((0, height, width), dtype=bool)
-
-    # gt_info and masks are optional (BOP test splits without masks, imports that lack them): None then.
-    masks, masks_visib = load_masks("mask.json"), load_masks("mask_visib.json")
+    sample = _name_sample(members, source, key)
+    image = _decode_rgb(sample)
+    size = image.shape[:2]
+    K, depth_scale = _decode_camera(sample)
+    depth = _decode_depth(sample, depth_scale, size)
+    obj_ids, poses = _decode_gt(sample)
+    gt_info = _decode_gt_info(sample)
+    masks, masks_visib = _decode_masks(sample, "mask.json", size), _decode_masks(sample, "mask_visib.json", size)
     for member, part in (("gt_info.json", gt_info), ("mask.json", masks), ("mask_visib.json", masks_visib)):
-        if part is not None and len(part) != len(gt):
-            raise fail(member, f"has {len(part)} instances, gt.json has {len(gt)}")
-    return {
-        "key": key,
-        "image": image,
-        "depth": depth,
-        "K": K,
-        "depth_scale": depth_scale,
-        "obj_ids": obj_ids,
-        "poses": poses,
-        "gt_info": gt_info,
-        "masks": masks,
-        "masks_visib": masks_visib,
-        "synthgen": load_json("synthgen.json", dict, required=False),
-    }
+        if part is not None and len(part) != len(poses):
+            raise sample.fail(member, f"has {len(part)} instances, gt.json has {len(poses)}")
+    return DecodedSample(
+        key=sample.key,
+        image=image,
+        depth=depth,
+        K=K,
+        depth_scale=depth_scale,
+        obj_ids=obj_ids,
+        poses=poses,
+        gt_info=gt_info,
+        masks=masks,
+        masks_visib=masks_visib,
+        synthgen=sample.json("synthgen.json", dict, required=False),
+    )

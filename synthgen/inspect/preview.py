@@ -28,7 +28,7 @@ from synthgen.dataset.bop_io import MM_PER_M, box_corners_model
 from synthgen.dataset.manifest import ShardEntry, dataset_shards, instance_class_names, load_models_info
 
 if TYPE_CHECKING:
-    from synthgen.dataset.shards import SkippedSamples
+    from synthgen.dataset.shards import DecodedSample, SkippedSamples
 
 __all__ = [
     "AXIS_COLOURS",
@@ -84,7 +84,7 @@ def project_box(K: np.ndarray, R: np.ndarray, t: np.ndarray, info: dict[str, Any
 # ----------------------------------------------------------------------------- drawing
 
 
-def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], tile_width: int = 320):
+def draw_tile(sample: DecodedSample, models_info: dict[int, dict[str, Any]], tile_width: int = 320):
     """One sample's image scaled to `tile_width`, with boxes, axes and labels drawn on it.
 
     Args:
@@ -98,7 +98,7 @@ def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], ti
     """
     from PIL import Image, ImageDraw
 
-    image = sample["image"]
+    image = sample.image
     height, width = image.shape[:2]
     scale = tile_width / width
     size = (tile_width, max(1, round(height * scale)))
@@ -106,12 +106,12 @@ def draw_tile(sample: dict[str, Any], models_info: dict[int, dict[str, Any]], ti
     draw = ImageDraw.Draw(tile)
     line = max(1, round(tile_width / 200))
     font = load_font(max(9, min(13, tile_width // 28)))
-    K = np.asarray(sample["K"], dtype=np.float64)
-    names = instance_class_names(sample["obj_ids"], sample.get("synthgen"))
+    K = np.asarray(sample.K, dtype=np.float64)
+    names = instance_class_names(sample.obj_ids, sample.synthgen)
     labels = []
-    for k, (obj_id, (R, t)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
+    for k, (obj_id, (R, t)) in enumerate(zip(sample.obj_ids, sample.poses, strict=True)):
         colour = INSTANCE_COLOURS[k % len(INSTANCE_COLOURS)]
-        visib = sample["gt_info"][k].get("visib_fract") if k < len(sample["gt_info"]) else None
+        visib = sample.gt_info[k].get("visib_fract") if k < len(sample.gt_info) else None
         text = f"{names[k]} {visib:.2f}" if isinstance(visib, int | float) else names[k]
         info = models_info.get(int(obj_id))
         if info is None:  # still say which instance it is, at its projected origin
@@ -169,7 +169,7 @@ def sheet_size(n: int, image_size: tuple[int, int], tile_width: int = 320, colum
 
 def _chosen_samples(
     shards: list[ShardEntry], n: int, pick: str, skipped: SkippedSamples
-) -> Iterator[tuple[ShardEntry, dict[str, Any]]]:
+) -> Iterator[tuple[ShardEntry, DecodedSample]]:
     """Decode the n samples to show: the first n, or n spread evenly over the dataset's keys;
     bad samples go to `skipped` (raised, or left out and counted)."""
     from synthgen.dataset.shards import SampleError, decode_sample, iter_shard
@@ -242,7 +242,7 @@ def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, spl
         print(f"synthgen preview: {skipped.summary()}", file=sys.stderr)
     if not tiles:
         raise ValueError(f"{root}: no samples" + (f" in split {split!r}" if split else ""))
-    image_h, image_w = tiles[0][1]["image"].shape[:2]
+    image_h, image_w = tiles[0][1].image.shape[:2]
     width, height = sheet_size(len(tiles), (image_w, image_h), tile_width, columns)
     cols = max(1, min(columns, len(tiles)))
     tile_h = max(1, round(image_h * tile_width / image_w))
@@ -260,8 +260,8 @@ def write_preview(dataset_dir: str | Path, out_png: str | Path, n: int = 16, spl
     for i, (entry, sample, tile) in enumerate(tiles):
         x = GAP + (i % cols) * (tile_width + GAP)
         y = HEADER_HEIGHT + (i // cols) * (CAPTION_HEIGHT + tile_h + GAP)
-        caption = f"{sample['key']}" + (f" ({entry.split})" if entry.split else "")
-        caption += f"  {len(sample['obj_ids'])} obj"
+        caption = f"{sample.key}" + (f" ({entry.split})" if entry.split else "")
+        caption += f"  {len(sample.obj_ids)} obj"
         draw.text((x + 1, y + 2), caption, fill=(40, 40, 40), font=caption_font)
         if tile.size != (tile_width, tile_h):  # a sample of another size than the first: fit it in
             tile = tile.resize((tile_width, tile_h), Image.Resampling.BILINEAR)

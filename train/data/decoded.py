@@ -3,17 +3,20 @@
 
 Every per-sample step of the trainer after decoding (the transforms of train.data.transforms, the
 tensors of train.data.batch.sample_to_tensors, the prediction sheet of train.run.visualize) reads an
-ArraySample's attributes, never decode_sample's dict, so a change of what decode_sample returns
-changes `array_sample` alone.
+ArraySample's attributes, never decode_sample's DecodedSample, so a change of what decode_sample
+returns changes `array_sample` alone.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from synthgen.dataset.shards import DecodedSample
 
 __all__ = ["ArraySample", "array_sample"]
 
@@ -46,16 +49,16 @@ class ArraySample:
     K_source: np.ndarray | None = None
 
 
-def array_sample(decoded: Mapping[str, Any]) -> ArraySample:
-    """An ArraySample of a `synthgen.dataset.shards.decode_sample` result (its "key", "image", "K",
-    "obj_ids", "poses", "gt_info", "masks", "masks_visib"; depth and the synthgen record are not read)."""
+def array_sample(decoded: DecodedSample) -> ArraySample:
+    """An ArraySample of a `synthgen.dataset.shards.decode_sample` result (its key, image, K, obj_ids,
+    poses, gt_info, masks and masks_visib; depth and the synthgen record are not read)."""
     return ArraySample(
-        key=str(decoded["key"]),
-        image=decoded["image"],
-        K=decoded["K"],
-        obj_ids=decoded["obj_ids"],
-        poses=decoded["poses"],
-        gt_info=decoded["gt_info"],
-        masks=decoded["masks"],
-        masks_visib=decoded["masks_visib"],
+        key=str(decoded.key),
+        image=decoded.image,
+        K=decoded.K,
+        obj_ids=decoded.obj_ids,
+        poses=decoded.poses,
+        gt_info=decoded.gt_info,
+        masks=decoded.masks,
+        masks_visib=decoded.masks_visib,
     )

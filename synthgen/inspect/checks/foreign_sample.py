@@ -8,7 +8,7 @@ See synthgen.inspect.qa's module docstring ("Without a scene config") for what e
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from synthgen.inspect.checks.foreign_tolerance import (
 )
 from synthgen.inspect.checks.pixels import NO_BOX, iou
 from synthgen.inspect.checks.report import CheckReport
+
+if TYPE_CHECKING:
+    from synthgen.dataset.shards import DecodedSample
 
 __all__ = ["ForeignSampleChecks"]
 
@@ -55,11 +58,11 @@ class ForeignSampleChecks:
         sample = _decode(self.report, self.models, rel, key, members)
         if sample is None:
             return
-        if sample["masks"] is not None or sample["masks_visib"] is not None:
+        if sample.masks is not None or sample.masks_visib is not None:
             self.seen["mask"] += 1
-        if sample["gt_info"] is not None:
+        if sample.gt_info is not None:
             self.seen["gt_info"] += 1
-        for i, (obj_id, (R, t)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
+        for i, (obj_id, (R, t)) in enumerate(zip(sample.obj_ids, sample.poses, strict=True)):
             self._check_instance(rel, key, sample, i, obj_id, R, t)
 
     def finish(self) -> None:
@@ -71,7 +74,7 @@ class ForeignSampleChecks:
                 self.report.skip(check, f"no checked sample has {member}")
 
     def _check_instance(
-        self, rel: str, key: str, sample: dict[str, Any], i: int, obj_id: int, R: np.ndarray, t: np.ndarray
+        self, rel: str, key: str, sample: DecodedSample, i: int, obj_id: int, R: np.ndarray, t: np.ndarray
     ) -> None:
         """The pose, then masks and gt_info against each other and against the model's silhouette."""
         from synthgen.core.silhouette import silhouette
@@ -82,7 +85,7 @@ class ForeignSampleChecks:
             self.report.add("decode", problem, rel, key, i)
             return
         where = (rel, key, i)
-        masks, visibs, infos = sample["masks"], sample["masks_visib"], sample["gt_info"]
+        masks, visibs, infos = sample.masks, sample.masks_visib, sample.gt_info
         info = infos[i] if infos is not None else None
         stored = masks[i] if masks is not None else None
         visib = visibs[i] if visibs is not None else None
@@ -91,13 +94,13 @@ class ForeignSampleChecks:
             if outside:
                 self.report.add("mask", f"mask_visib.json has {outside} pixels outside mask.json", *where)
         if info is not None:
-            _check_counts(self.report, where, info, visib, stored, sample["depth"])
+            _check_counts(self.report, where, info, visib, stored, sample.depth)
         mesh = self.models.get(obj_id, rel, key, i)
         if mesh is None:
             return
-        height, width = sample["image"].shape[:2]
+        height, width = sample.image.shape[:2]
         try:
-            sil = silhouette(mesh[0], mesh[1], R, t, sample["K"], (width, height))
+            sil = silhouette(mesh[0], mesh[1], R, t, sample.K, (width, height))
         except ValueError as exc:
             self.report.add("mask", f"no silhouette under the stored pose: {exc}", *where)
             return
@@ -113,7 +116,7 @@ class ForeignSampleChecks:
 
 def _decode(
     report: CheckReport, models: ForeignModels, rel: str, key: str, members: dict[str, bytes]
-) -> dict[str, Any] | None:
+) -> DecodedSample | None:
     """`decode`: the decoded sample, its image the size its camera states, a finite cam_K and a
     camera pose (if any) that is one; None when it does not decode or cam_K is not finite."""
     from synthgen.dataset.shards import ShardError, decode_sample
@@ -123,14 +126,14 @@ def _decode(
     except ShardError as exc:
         report.add("decode", str(exc), rel, key, getattr(exc, "instance", None))
         return None
-    height, width = sample["image"].shape[:2]
+    height, width = sample.image.shape[:2]
     camera = json.loads(members["camera.json"])
     stated, where = (camera.get("width"), camera.get("height")), "camera.json"
     if not all(isinstance(v, int) for v in stated):
         stated, where = models.image_size, "DIR/camera.json"
     if stated is not None and all(isinstance(v, int) for v in stated) and tuple(stated) != (width, height):
         report.add("decode", f"image is {width}x{height}, {where} states {stated[0]}x{stated[1]}", rel, key)
-    K = sample["K"]
+    K = sample.K
     if not np.all(np.isfinite(K)):
         report.add("decode", f"camera.json cam_K {K.reshape(-1).tolist()} has non-finite values", rel, key)
         return None

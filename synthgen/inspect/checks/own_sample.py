@@ -6,7 +6,7 @@ See synthgen.inspect.qa's module docstring for what each check tests.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -14,6 +14,9 @@ from synthgen.inspect.checks.own_classes import ConfigClasses, check_translation
 from synthgen.inspect.checks.pixels import NO_BOX, iou
 from synthgen.inspect.checks.report import CheckReport
 from synthgen.scene.config import SceneConfig
+
+if TYPE_CHECKING:
+    from synthgen.dataset.shards import DecodedSample
 
 __all__ = ["MASK_MIN_IOU", "OwnSampleChecks"]
 
@@ -59,29 +62,29 @@ class OwnSampleChecks:
         """Nothing is concluded from the samples together."""
 
     def _check_instance(
-        self, rel: str, key: str, sample: dict[str, Any], i: int, name: str, K0: np.ndarray | None, aug: dict
+        self, rel: str, key: str, sample: DecodedSample, i: int, name: str, K0: np.ndarray | None, aug: dict
     ) -> None:
         """bounds, then in_view, mask and gt_info against the class's silhouette under the stored pose."""
         from synthgen.core.silhouette import silhouette
 
-        R, t = sample["poses"][i]
+        R, t = sample.poses[i]
         if K0 is not None and not aug.get("flip"):
             _check_bounds(self.report, self.classes, rel, key, i, name, t, K0, aug)
         geom = self.classes.geometry(name)
         if geom is None or not _is_rotation(R):
             return
-        height, width = sample["image"].shape[:2]
+        height, width = sample.image.shape[:2]
         try:
-            sil = silhouette(geom.vertices, geom.faces, R, t, sample["K"], (width, height), geom.closed)
+            sil = silhouette(geom.vertices, geom.faces, R, t, sample.K, (width, height), geom.closed)
         except ValueError as exc:
             self.report.add("in_view", f"no silhouette under the stored pose: {exc}", rel, key, i)
             return
         where = (rel, key, i)
         _check_in_view(self.report, where, sil, self.config.pose.min_in_view, self.min_in_view)
-        stored, visib = sample["masks"][i], sample["masks_visib"][i]
+        stored, visib = sample.masks[i], sample.masks_visib[i]
         _check_masks(self.report, where, sil, stored, visib)
-        expected = _expected_gt_info(sil, stored, visib, sample["depth"])
-        problems = _gt_info_mismatches(sample["gt_info"][i], expected)  # `gt_info`
+        expected = _expected_gt_info(sil, stored, visib, sample.depth)
+        problems = _gt_info_mismatches(sample.gt_info[i], expected)  # `gt_info`
         if problems:
             self.report.add("gt_info", "; ".join(problems), *where)
 
@@ -92,7 +95,7 @@ def _is_rotation(R: np.ndarray) -> bool:
 
 def _decode(
     report: CheckReport, config: SceneConfig, rel: str, key: str, members: dict[str, bytes]
-) -> dict[str, Any] | None:
+) -> DecodedSample | None:
     """`decode`: the decoded sample, or None when it does not decode or its image is not the
     config's camera size; also the image format and depth the config's output asks for."""
     from synthgen.dataset.shards import ShardError, decode_sample
@@ -103,25 +106,25 @@ def _decode(
         report.add("decode", str(exc), rel, key, getattr(exc, "instance", None))
         return None
     cam = config.camera
-    height, width = sample["image"].shape[:2]
+    height, width = sample.image.shape[:2]
     if (width, height) != (cam.width, cam.height):
         report.add("decode", f"image is {width}x{height}, the config's camera is {cam.width}x{cam.height}", rel, key)
         return None
     rgb = f"rgb.{config.output.image_format}"
     if rgb not in members:
         report.add("decode", f"no {rgb} (output.image_format is {config.output.image_format!r})", rel, key)
-    if config.output.depth and sample["depth"] is None:
+    if config.output.depth and sample.depth is None:
         report.add("decode", "no depth.png although output.depth is true", rel, key)
     return sample
 
 
 def _class_names(
-    report: CheckReport, classes: ConfigClasses, rel: str, key: str, sample: dict[str, Any]
+    report: CheckReport, classes: ConfigClasses, rel: str, key: str, sample: DecodedSample
 ) -> list[str | None]:
     """`decode`: every R is a rotation and every obj_id a class of the config; the class name of
     each instance (None where unknown, or where the registry did not load)."""
-    class_names: list[str | None] = [None] * len(sample["poses"])
-    for i, (obj_id, (R, _)) in enumerate(zip(sample["obj_ids"], sample["poses"], strict=True)):
+    class_names: list[str | None] = [None] * len(sample.poses)
+    for i, (obj_id, (R, _)) in enumerate(zip(sample.obj_ids, sample.poses, strict=True)):
         if not _is_rotation(R):
             report.add("decode", f"cam_R_m2c {np.round(R.reshape(-1), 6).tolist()} is not a rotation", rel, key, i)
         if classes.usable:
@@ -135,11 +138,11 @@ def _class_names(
 
 
 def _check_recorded_spec(
-    report: CheckReport, rel: str, key: str, sample: dict[str, Any], class_names: list[str | None]
+    report: CheckReport, rel: str, key: str, sample: DecodedSample, class_names: list[str | None]
 ) -> tuple[np.ndarray | None, dict]:
     """`spec` from KEY.synthgen.json; returns (pre-augmentation K (3, 3), augmentation dict),
     K None when there is no readable spec (then bounds cannot be checked)."""
-    ours = sample["synthgen"]
+    ours = sample.synthgen
     if ours is None:
         report.add("spec", "no synthgen.json: the augmentation cannot be undone, bounds not checked", rel, key)
         return None, {}
@@ -171,22 +174,20 @@ def _check_spec(report, rel, key, sample, K0, aug, spec_objects, class_names) ->
     if aug.get("flip"):
         report.add("spec", "flipped samples are not supported by synthgen check (the sampler never flips)", rel, key)
         return
-    if len(spec_objects) != len(sample["poses"]):
-        report.add(
-            "spec", f"synthgen.json spec has {len(spec_objects)} objects, gt.json {len(sample['poses'])}", rel, key
-        )
+    if len(spec_objects) != len(sample.poses):
+        report.add("spec", f"synthgen.json spec has {len(spec_objects)} objects, gt.json {len(sample.poses)}", rel, key)
         return
     drawn = [(np.asarray(o["R"], float).reshape(3, 3), np.asarray(o["t"], float).reshape(3)) for o in spec_objects]
     K_expected, poses = augmented_camera_and_poses(K0, drawn, augment)
-    if not np.allclose(K_expected, sample["K"], rtol=0, atol=_SPEC_TOL):
+    if not np.allclose(K_expected, sample.K, rtol=0, atol=_SPEC_TOL):
         report.add(
             "spec",
-            f"camera.json cam_K {np.round(sample['K'].reshape(-1), 6).tolist()} is not spec.camera.K shifted by "
+            f"camera.json cam_K {np.round(sample.K.reshape(-1), 6).tolist()} is not spec.camera.K shifted by "
             f"shift_px {list(shift)}: {np.round(K_expected.reshape(-1), 6).tolist()}",
             rel,
             key,
         )
-    for i, ((R_exp, t_exp), (R, t), o) in enumerate(zip(poses, sample["poses"], spec_objects, strict=True)):
+    for i, ((R_exp, t_exp), (R, t), o) in enumerate(zip(poses, sample.poses, spec_objects, strict=True)):
         if not (np.allclose(R, R_exp, rtol=0, atol=_SPEC_TOL) and np.allclose(t, t_exp, rtol=0, atol=_SPEC_TOL)):
             report.add(
                 "spec",
