@@ -119,7 +119,7 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
     from torch import nn
 
     from train.data.objects import load_object_set, rotations_with_identity
-    from train.geometry.conversions import rotation_6d_to_matrix
+    from train.geometry.conversions import rotation_6d_to_rotation_matrix
     from train.geometry.symmetry import geodesic_deg
     from train.ppn.crop_spec import CropSpec
     from train.ppn.two_stage_network import CropNet, TwoStageConfig
@@ -149,7 +149,7 @@ def learn(args: argparse.Namespace, side: int, crops: int, rotation: str) -> lis
         out = {"class_logits": net.class_head(features_), "residual": net.residual_head(features_)}
         rows = torch.arange(len(x))
         if rotation == "6d":
-            return out, rotation_6d_to_matrix(six_d(features_).view(len(x), len(names), 6)[rows, classes])
+            return out, rotation_6d_to_rotation_matrix(six_d(features_).view(len(x), len(names), 6)[rows, classes])
         return out, net.per_class_logits(net.net.head(features_))[rows, classes]
 
     # parent/child pairs merged: a class's "species" is its name without the suffix

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from train.data.streams import ShardStream
-from train.geometry.conversions import rotation_6d_to_matrix
+from train.geometry.conversions import rotation_6d_to_rotation_matrix
 from train.geometry.symmetry import cube_rotations, face_toward_camera, geodesic_deg, rotation_error_modulo
 from train.ppn.crop_rotation import (
     CropRotationHead,
@@ -122,7 +122,7 @@ def main() -> None:
     def rotation(out: torch.Tensor) -> torch.Tensor:
         if args.bins:
             return A[out.argmax(1)]
-        R = rotation_6d_to_matrix(out[:, :6])
+        R = rotation_6d_to_rotation_matrix(out[:, :6])
         return R @ G[out[:, 6:].argmax(1)].transpose(-1, -2) if args.group else R
 
     curve = []
@@ -167,7 +167,7 @@ def main() -> None:
         )
         target = train["R"][pick] if args.egocentric else egocentric_to_allocentric(train["R"][pick], R_ray)
         out = net(crops)
-        R_pred = rotation_6d_to_matrix(out[:, :6])
+        R_pred = rotation_6d_to_rotation_matrix(out[:, :6])
         if args.bins:
             loss = -(anchor_targets(target) * F.log_softmax(out, dim=1)).sum(dim=1).mean()
         elif args.group:

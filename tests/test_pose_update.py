@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from train.geometry.conversions import quaternion_to_matrix
+from train.geometry.conversions import quaternion_to_rotation_matrix
 from train.marn.pose_update import POSE_UPDATE_MODES, apply_pose_delta, pose_delta
 
 # Non-square pixels and an off-centre principal point, so f_x / f_y and p_x / p_y mix-ups show.
@@ -19,7 +19,7 @@ IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
 def random_poses(seed: int, n: int = N_POSES) -> tuple[torch.Tensor, torch.Tensor]:
     """Random rotations and translations with centres well off the principal point, 0.3 to 1.5 m away."""
     gen = torch.Generator().manual_seed(seed)
-    R = quaternion_to_matrix(torch.randn(n, 4, generator=gen, dtype=torch.float64))
+    R = quaternion_to_rotation_matrix(torch.randn(n, 4, generator=gen, dtype=torch.float64))
     z = 0.3 + 1.2 * torch.rand(n, generator=gen, dtype=torch.float64)
     xy = (torch.rand(n, 2, generator=gen, dtype=torch.float64) - 0.5) * z[:, None]
     return R, torch.cat([xy, z[:, None]], dim=1)
@@ -80,12 +80,12 @@ def test_deepim_units_are_crop_sides_and_log_depth_ratio():
 def test_rotation_delta_is_applied_on_the_left_in_the_camera_frame():
     half = math.sqrt(0.5)
     about_z = torch.tensor([[half, 0.0, 0.0, half]], dtype=torch.float64)  # 90 degrees about the camera's z
-    about_x = quaternion_to_matrix(torch.tensor([[half, half, 0.0, 0.0]], dtype=torch.float64))
+    about_x = quaternion_to_rotation_matrix(torch.tensor([[half, half, 0.0, 0.0]], dtype=torch.float64))
     t = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
     R_new, _ = apply_pose_delta(about_x, t, about_z, torch.zeros(1, 3, dtype=torch.float64), K, "plain")
-    expected = quaternion_to_matrix(about_z) @ about_x
+    expected = quaternion_to_rotation_matrix(about_z) @ about_x
     torch.testing.assert_close(R_new, expected)
-    assert not torch.allclose(R_new, about_x @ quaternion_to_matrix(about_z))
+    assert not torch.allclose(R_new, about_x @ quaternion_to_rotation_matrix(about_z))
 
 
 @pytest.mark.parametrize("mode", POSE_UPDATE_MODES)

@@ -11,7 +11,8 @@ from batch_factory import instance_batch
 
 from synthgen.assets.measure import sample_model_points
 from synthgen.assets.mesh import AssetMesh
-from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaternion
+from synthgen.core import geometry as np_geometry
+from synthgen.core.geometry import random_rotations
 from train.data.batch import Batch
 from train.data.decoded import ArraySample
 from train.data.objects import symmetry_transforms
@@ -20,7 +21,7 @@ from train.data.transforms import OnlineAugment, crop_and_resize, object_centres
 from train.evaluation.evaluate import MeanPoseBaseline
 from train.evaluation.matching import match_detections
 from train.method import Detection
-from train.ppn.decode import box_iou, decode_poses, detect, projected_boxes, quaternion_to_matrix
+from train.ppn.decode import box_iou, decode_poses, detect, projected_boxes, quaternion_to_rotation_matrix
 from train.ppn.losses import PPNLossWeights, model_point_distance, ppn_loss
 from train.ppn.targets import build_ppn_targets
 
@@ -50,7 +51,7 @@ def outputs_from_targets(targets, depth_ref: float) -> dict[str, torch.Tensor]:
     quat = torch.zeros(B, C, 4, S, S)
     quat[:, :, 0] = 1.0
     for b, k, y, x in targets.object_cells.nonzero().tolist():
-        q = rotation_matrix_to_quaternion(targets.R[b, k, y, x].double().numpy())
+        q = np_geometry.rotation_matrix_to_quaternion(targets.R[b, k, y, x].double().numpy())
         quat[b, k, :, y, x] = torch.as_tensor(q, dtype=torch.float32)
     off = targets.offset.clamp(1e-4, 1 - 1e-4)
     return {
@@ -103,8 +104,8 @@ def test_an_instance_of_an_unknown_class_is_an_error_naming_its_id():
 def test_quaternion_to_matrix_matches_synthgen_geometry():
     rng = np.random.default_rng(1)
     R = random_rotations(rng, 20)
-    q = np.stack([rotation_matrix_to_quaternion(r) for r in R])
-    got = quaternion_to_matrix(torch.as_tensor(q * 3.0))  # any norm
+    q = np.stack([np_geometry.rotation_matrix_to_quaternion(r) for r in R])
+    got = quaternion_to_rotation_matrix(torch.as_tensor(q * 3.0))  # any norm
     np.testing.assert_allclose(got.numpy(), R, atol=1e-6)
 
 
@@ -324,6 +325,8 @@ def test_with_a_large_translation_error_only_the_disentangled_loss_keeps_a_rotat
     grads = {}
     for mode in ("coupled", "disentangled"):
         q = torch.tensor([0.97, 0.2, 0.1, 0.05], requires_grad=True)  # about 28 degrees off
-        _loss_of(quaternion_to_matrix(q), t + torch.tensor([0.05, 0.0, 0.03]), torch.eye(3), t, mode, pts).backward()
+        _loss_of(
+            quaternion_to_rotation_matrix(q), t + torch.tensor([0.05, 0.0, 0.03]), torch.eye(3), t, mode, pts
+        ).backward()
         grads[mode] = float(q.grad.norm())
     assert grads["disentangled"] > 5 * grads["coupled"], grads

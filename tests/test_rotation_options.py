@@ -14,12 +14,17 @@ from torch import nn
 
 from synthgen.assets.measure import sample_model_points
 from synthgen.assets.mesh import AssetMesh
-from synthgen.core.geometry import random_rotations, rotation_matrix_to_quaternion
+from synthgen.core import geometry as np_geometry
+from synthgen.core.geometry import random_rotations
 from train.__main__ import _check_resume_options, _parser
 from train.data.batch import Batch
 from train.data.objects import ObjectClass, ObjectSet
 from train.data.pose_stats import PoseStatistics
-from train.geometry.conversions import matrix_to_quaternion, matrix_to_rotation_6d, rotation_6d_to_matrix
+from train.geometry.conversions import (
+    rotation_6d_to_rotation_matrix,
+    rotation_matrix_to_quaternion,
+    rotation_matrix_to_rotation_6d,
+)
 from train.method import MethodContext, StepInfo
 from train.ppn.decode import PPNPoses, decode_poses
 from train.ppn.losses import PPNLossOptions, ppn_loss, rotation_loss
@@ -77,7 +82,7 @@ def poses_and_targets(R_pred: torch.Tensor, t_pred: torch.Tensor, R_gt: torch.Te
     """A one-cell batch: PPNPoses (with the quaternion of R_pred) and its PPNTargets."""
     shape = (1, 1, 1, 1)
     conf = torch.ones(shape)
-    quat = matrix_to_quaternion(R_pred).view(*shape, 4)
+    quat = rotation_matrix_to_quaternion(R_pred).view(*shape, 4)
     poses = PPNPoses(conf, R_pred.view(*shape, 3, 3), t_pred.view(*shape, 3), torch.zeros(*shape, 2), quat)
     targets = PPNTargets(conf, R_gt.view(*shape, 3, 3), t_gt.view(*shape, 3), torch.zeros(*shape, 2), 0)
     return poses, targets
@@ -95,7 +100,7 @@ def loss_of(R_pred, t_pred, options: PPNLossOptions | None = None, **kw) -> dict
 
 def test_gram_schmidt_gives_orthonormal_matrices_with_det_plus_one():
     d6 = torch.randn(500, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 3
-    R = rotation_6d_to_matrix(d6)
+    R = rotation_6d_to_rotation_matrix(d6)
     eye = torch.eye(3, dtype=torch.float64).expand(500, 3, 3)
     torch.testing.assert_close(R.transpose(1, 2) @ R, eye, atol=1e-12, rtol=0)
     torch.testing.assert_close(torch.linalg.det(R), torch.ones(500, dtype=torch.float64), atol=1e-12, rtol=0)
@@ -110,21 +115,21 @@ def test_a_fresh_6d_ppn_outputs_the_identity_rotation_like_the_quaternion_one():
         assert set(out) == {key, "offset", "depth", "conf"} and out[key].shape == (1, 2, channels, 2, 2)
         poses = decode_poses(out, torch.eye(3)[None], 64, 0.3)
         assert (poses.R - torch.eye(3)).abs().max() < 0.05, rotation
-    assert torch.equal(rotation_6d_to_matrix(torch.tensor([1.0, 0, 0, 0, 1, 0])), torch.eye(3))
+    assert torch.equal(rotation_6d_to_rotation_matrix(torch.tensor([1.0, 0, 0, 0, 1, 0])), torch.eye(3))
 
 
 def test_the_6d_form_of_a_known_rotation_round_trips():
     R = torch.as_tensor(random_rotations(np.random.default_rng(3), 50))
-    torch.testing.assert_close(rotation_6d_to_matrix(matrix_to_rotation_6d(R)), R, atol=1e-12, rtol=0)
+    torch.testing.assert_close(rotation_6d_to_rotation_matrix(rotation_matrix_to_rotation_6d(R)), R, atol=1e-12, rtol=0)
     # the 6D output of a rotation about z by 90 degrees is its first two columns
-    assert matrix_to_rotation_6d(RZ90).tolist() == [0.0, 1.0, 0.0, -1.0, 0.0, 0.0]
+    assert rotation_matrix_to_rotation_6d(RZ90).tolist() == [0.0, 1.0, 0.0, -1.0, 0.0, 0.0]
 
 
 def test_matrix_to_quaternion_matches_synthgen_geometry_including_half_turns():
     rng = np.random.default_rng(4)
     R = np.concatenate([random_rotations(rng, 50), np.diag([1.0, -1, -1])[None], np.diag([-1.0, 1, -1])[None]])
-    got = matrix_to_quaternion(torch.as_tensor(R)).numpy()
-    want = np.stack([rotation_matrix_to_quaternion(r) for r in R])
+    got = rotation_matrix_to_quaternion(torch.as_tensor(R)).numpy()
+    want = np.stack([np_geometry.rotation_matrix_to_quaternion(r) for r in R])
     np.testing.assert_allclose(np.abs((got * want).sum(axis=1)), 1.0, atol=1e-9)  # same rotation, any sign
     assert (got[:, 0] >= 0).all()
 
@@ -134,16 +139,16 @@ def test_matrix_to_quaternion_matches_synthgen_geometry_including_half_turns():
 
 def test_the_quaternion_rotation_loss_is_zero_at_the_target_and_equal_for_q_and_minus_q():
     R = torch.as_tensor(random_rotations(np.random.default_rng(5), 20), dtype=torch.float32)
-    q = matrix_to_quaternion(R)
+    q = rotation_matrix_to_quaternion(R)
     identity = torch.eye(3).expand(20, 1, 3, 3)
     assert rotation_loss(R, R, identity, q).abs().max() < 1e-6
     other = torch.as_tensor(random_rotations(np.random.default_rng(6), 20), dtype=torch.float32)
     plus, minus = rotation_loss(R, other, identity, q), rotation_loss(R, other, identity, -q)
     assert torch.equal(plus, minus) and (plus > 0).all()
     # a quarter turn: 1 - cos(45 deg)
-    assert float(rotation_loss(RZ90[None], torch.eye(3)[None], identity[:1], matrix_to_quaternion(RZ90)[None])) == (
-        pytest.approx(1 - math.cos(math.pi / 4), abs=1e-6)
-    )
+    assert float(
+        rotation_loss(RZ90[None], torch.eye(3)[None], identity[:1], rotation_matrix_to_quaternion(RZ90)[None])
+    ) == (pytest.approx(1 - math.cos(math.pi / 4), abs=1e-6))
 
 
 def test_the_6d_rotation_loss_is_the_squared_frobenius_distance_over_8():
@@ -159,7 +164,7 @@ def test_the_rotation_loss_of_a_symmetric_class_is_the_minimum_over_its_symmetri
     quarter[:3, :3] = RZ90.numpy()
     syms = class_symmetry_rotations(cube_objects(np.stack([quarter])))
     assert syms.shape == (1, 2, 3, 3) and torch.equal(syms[0, 0], torch.eye(3))
-    for quat in (matrix_to_quaternion(RZ90)[None], None):
+    for quat in (rotation_matrix_to_quaternion(RZ90)[None], None):
         assert float(rotation_loss(RZ90[None], torch.eye(3)[None], syms, quat)) < 1e-6
         assert float(rotation_loss(RZ90[None], torch.eye(3)[None], syms[:, :1], quat)) > 0.2
 
@@ -217,7 +222,7 @@ def test_sym_early_scores_a_quarter_turned_die_near_zero_until_the_fraction_and_
     raw = {"quat": torch.tensor([1.0, 0, 0, 0]).view(1, 1, 4, 1, 1).repeat(1, 1, 1, 2, 2),
            "offset": torch.zeros(1, 1, 2, 2, 2), "depth": torch.zeros(1, 1, 2, 2),
            "conf": torch.zeros(1, 1, 2, 2)}  # fmt: skip
-    raw["quat"][0, 0, :, y, x] = matrix_to_quaternion(RZ90)
+    raw["quat"][0, 0, :, y, x] = rotation_matrix_to_quaternion(RZ90)
     raw["offset"][0, 0, :, y, x] = torch.log(off / (1 - off))
     # depth 0: t_z = depth_ref = 0.3 m, the true depth (the stats have no focal_ref: metric depth)
     method = PPNMethod(config, context(TrainSettings(loss_points=1500)), FixedOutputs(raw), options)

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from synthgen.core.geometry import nearest_rotation
+
 __all__ = ["PoseStatistics", "pose_statistics"]
 
 
@@ -53,12 +55,6 @@ class PoseStatistics:
         )
 
 
-def _nearest_rotation(M: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 def pose_statistics(
     instances: Iterable[tuple[int, np.ndarray, np.ndarray]], focal_ref: float | None = None
 ) -> PoseStatistics:
@@ -87,7 +83,7 @@ def pose_statistics(
         raise ValueError("pose_statistics: no instances in the training data")
     return PoseStatistics(
         mean_t={k: (sums_t[k] / n).tolist() for k, n in counts.items()},
-        mean_R={k: _nearest_rotation(sums_R[k] / n).tolist() for k, n in counts.items()},
+        mean_R={k: nearest_rotation(sums_R[k] / n).tolist() for k, n in counts.items()},
         counts=counts,
         depth_ref=float(math.exp(np.mean(log_z))),
         focal_ref=focal_ref,

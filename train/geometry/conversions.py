@@ -11,16 +11,16 @@ from __future__ import annotations
 import torch
 
 __all__ = [
-    "matrix_to_quaternion",
-    "matrix_to_rotation_6d",
-    "quaternion_to_matrix",
-    "rotation_6d_to_matrix",
+    "quaternion_to_rotation_matrix",
+    "rotation_6d_to_rotation_matrix",
+    "rotation_matrix_to_quaternion",
+    "rotation_matrix_to_rotation_6d",
 ]
 
 _EPS = 1e-8
 
 
-def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+def quaternion_to_rotation_matrix(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) quaternions (w, x, y, z), any norm -> (..., 3, 3) rotation matrices (normalised first)."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(_EPS)
     w, x, y, z = q.unbind(-1)
@@ -34,7 +34,7 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
 
 
-def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+def rotation_matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z) with w >= 0.
 
     Shepperd's method: of the four candidate formulas, the one dividing by the largest component is
@@ -65,7 +65,7 @@ def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
 
 
-def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+def rotation_6d_to_rotation_matrix(d6: torch.Tensor) -> torch.Tensor:
     """(..., 6) 6D rotations (two 3-vectors a1, a2, any length) -> (..., 3, 3) rotation matrices.
 
     Gram-Schmidt (Zhou et al. 2019): b1 = a1 / |a1|, b2 = the unit part of a2 orthogonal to b1,
@@ -80,6 +80,6 @@ def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
     return torch.stack([b1, b2, b3], dim=-1)
 
 
-def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
+def rotation_matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) rotation matrices -> (..., 6) their 6D form: the first column, then the second."""
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)

@@ -2,7 +2,7 @@
 
 MARN (train.marn.network) outputs a relative rotation quaternion delta_q (w, x, y, z) and a
 relative translation (delta c_x, delta c_y, delta t_z) (method 3.2.4). The rotation update is
-R_new = delta_R R in the camera frame in both modes, with delta_R = quaternion_to_matrix(delta_q)
+R_new = delta_R R in the camera frame in both modes, with delta_R = quaternion_to_rotation_matrix(delta_q)
 (normalised first). The translation update has two modes:
 
 - "deepim" (default): DeepIM's disentangled translation (Li et al., "DeepIM: Deep Iterative
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import torch
 
-from train.geometry.conversions import matrix_to_quaternion, quaternion_to_matrix
+from train.geometry.conversions import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion
 
 __all__ = ["POSE_UPDATE_MODES", "apply_pose_delta", "pose_delta"]
 
@@ -102,7 +102,7 @@ def apply_pose_delta(
             "expected delta_quat (..., 4) and delta_t (..., 3), "
             f"got {tuple(delta_quat.shape)} and {tuple(delta_t.shape)}"
         )
-    R_new = quaternion_to_matrix(delta_quat) @ R
+    R_new = quaternion_to_rotation_matrix(delta_quat) @ R
     c_x, c_y = _centre(t, K)
     if mode == "deepim":
         side = _side(crop_side, t)
@@ -153,7 +153,7 @@ def pose_delta(
             "pose_delta needs both poses in front of the camera (t_z > 0), got min t_z "
             f"{t[..., 2].min().item():g} and min target t_z {t_target[..., 2].min().item():g}"
         )
-    delta_quat = matrix_to_quaternion(R_target @ R.transpose(-1, -2))
+    delta_quat = rotation_matrix_to_quaternion(R_target @ R.transpose(-1, -2))
     c_x, c_y = _centre(t, K)
     g_x, g_y = _centre(t_target, K)
     if mode == "deepim":

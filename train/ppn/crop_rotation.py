@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from train.geometry.conversions import matrix_to_quaternion, quaternion_to_matrix
+from train.geometry.conversions import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion
 
 __all__ = [
     "CROP_MARGIN",
@@ -341,11 +341,11 @@ class CropRotationHead(nn.Module):
         near = dots.abs() >= float(np.cos(np.radians(REFINE_DEG) / 2))
         signed = self.anchor_quats[None] * dots.sign()[..., None]  # each anchor on best's hemisphere
         q = ((p * near)[..., None] * signed).sum(dim=1)
-        return quaternion_to_matrix(q / q.norm(dim=1, keepdim=True).clamp_min(1e-12))
+        return quaternion_to_rotation_matrix(q / q.norm(dim=1, keepdim=True).clamp_min(1e-12))
 
 
 def _anchor_quaternions(n: int) -> torch.Tensor:
-    return matrix_to_quaternion(rotation_anchors(n).double()).float()
+    return rotation_matrix_to_quaternion(rotation_anchors(n).double()).float()
 
 
 def rotation_anchors(n: int) -> torch.Tensor:
@@ -360,4 +360,4 @@ def rotation_anchors(n: int) -> torch.Tensor:
     r, R = (s / n).sqrt(), (1 - s / n).sqrt()
     alpha, beta = 2 * torch.pi * s / phi, 2 * torch.pi * s / psi
     q = torch.stack([r * alpha.sin(), r * alpha.cos(), R * beta.sin(), R * beta.cos()], dim=1)
-    return quaternion_to_matrix(q).float()
+    return quaternion_to_rotation_matrix(q).float()

@@ -7,7 +7,7 @@ value and a confidence logit. They become a pose as in section 3.1:
     c_x = (sigmoid(o_x) + g_x) * cell - 0.5,   c_y likewise         (pixels, pixel-centre convention)
     t_z = depth_ref * exp(d) * f / focal_ref                        (metres; d clamped to +-4)
     t_x = (c_x - p_x) t_z / f_x,  t_y = (c_y - p_y) t_z / f_y       (Eq. 3.1, general K with skew 0)
-    R   = R(q / |q|), or Gram-Schmidt of the 6D output (train.geometry.conversions.rotation_6d_to_matrix)
+    R   = R(q / |q|), or Gram-Schmidt of the 6D output (train.geometry.conversions.rotation_6d_to_rotation_matrix)
 
 with f = sqrt(f_x f_y) of the input's K. This is the one place a rotation output becomes a
 matrix: every consumer (loss, detections, evaluation, pictures) reads PPNPoses.R.
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import torch
 
 from train.geometry.camera import project
-from train.geometry.conversions import quaternion_to_matrix, rotation_6d_to_matrix
+from train.geometry.conversions import quaternion_to_rotation_matrix, rotation_6d_to_rotation_matrix
 from train.method import Detection
 
 __all__ = [
@@ -45,7 +45,7 @@ __all__ = [
     "decode_poses",
     "detect",
     "projected_boxes",
-    "quaternion_to_matrix",
+    "quaternion_to_rotation_matrix",
 ]
 
 NMS_IOU = 0.3
@@ -104,10 +104,10 @@ def decode_poses(
     quat = None
     if "quat" in outputs:
         raw = outputs["quat"].permute(0, 1, 3, 4, 2)
-        R = quaternion_to_matrix(raw)
+        R = quaternion_to_rotation_matrix(raw)
         quat = raw / raw.norm(dim=-1, keepdim=True).clamp_min(1e-8)
     elif "rot6d" in outputs:
-        R = rotation_6d_to_matrix(outputs["rot6d"].permute(0, 1, 3, 4, 2))
+        R = rotation_6d_to_rotation_matrix(outputs["rot6d"].permute(0, 1, 3, 4, 2))
     else:
         raise ValueError(f"PPN outputs hold no rotation ('quat' or 'rot6d'); got keys {sorted(outputs)}")
     return PPNPoses(conf=outputs["conf"].sigmoid(), R=R, t=t, centre=centre, quat=quat)

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from train.data.objects import ObjectSet
-from train.geometry.conversions import matrix_to_quaternion
+from train.geometry.conversions import rotation_matrix_to_quaternion
 from train.ppn.decode import PPNPoses
 from train.ppn.targets import PPNTargets
 
@@ -125,7 +125,7 @@ def rotation_loss(
     """
     R_sym = R_gt.unsqueeze(1) @ symmetries  # (N, S, 3, 3): every equivalent ground truth
     if quat_pred is not None:
-        q_sym = matrix_to_quaternion(R_sym.detach())
+        q_sym = rotation_matrix_to_quaternion(R_sym.detach())
         err = 1.0 - (quat_pred.unsqueeze(1) * q_sym).sum(dim=-1).abs()
     else:
         err = ((R_pred.unsqueeze(1) - R_sym) ** 2).sum(dim=(-1, -2)) / 8.0

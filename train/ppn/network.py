@@ -9,7 +9,7 @@ and a confidence (block C). The network returns raw outputs; turning them into p
 
 The rotation output is the method's quaternion (`rotation="quat"`, 4 channels per class) or,
 ours, the continuous 6D representation of Zhou et al. 2019 (`rotation="6d"`, 6 channels per class:
-the first two columns of R; train.geometry.conversions.rotation_6d_to_matrix). Either way the final bias
+the first two columns of R; train.geometry.conversions.rotation_6d_to_rotation_matrix). Either way the final bias
 starts at the identity rotation.
 
 `rotation_head="crop"` (ours) adds a second rotation path, `crop_rotation`
