@@ -341,6 +341,20 @@ def test_resuming_with_other_ppn_options_is_an_error_naming_them(tmp_path):
         _check_resume_options(str(tmp_path), {**same, "input_size": 416})
 
 
+def test_resuming_a_two_stage_run_compares_its_input_size_only(tmp_path):
+    from train.ppn.two_stage import new_config
+    from train.run.run_folder import TrainSettings
+
+    config = new_config(TrainSettings(config="cpu"), num_classes=2)
+    (tmp_path / "run.json").write_text(json.dumps({"method": "ppn", "method_config": config}))
+    same = {"input_size": None, "rotation": "quat", "rot_loss_weight": 0.0, "pose_weights": [1.0, 1.0],
+            "sym_early": 0.0}  # fmt: skip
+    _check_resume_options(str(tmp_path), same)  # the grid PPN's keys are not looked for in it
+    _check_resume_options(str(tmp_path), {**same, "input_size": config["input_size"]})
+    with pytest.raises(RunError, match=f"input_size: {config['input_size']} -> 416"):
+        _check_resume_options(str(tmp_path), {**same, "input_size": 416})
+
+
 def test_the_crop_head_gets_its_own_parameter_group_only_with_the_constant_schedule():
     def groups(options):
         method = SPEC.build(SPEC.new_config(TrainSettings(method_options=options), 1), context())

@@ -177,8 +177,13 @@ def config_changes(stored: Mapping[str, Any], options: Mapping[str, Any]) -> lis
     """One "key: stored -> asked" per option in `options` that differs from a run's stored method_config.
 
     `stored` is read with defaults for missing keys (split_config); `options` as for a new run
-    (OPTION_KEYS; None means the stored value).
+    (OPTION_KEYS; None means the stored value). A two-stage run (`is_two_stage`) takes only
+    --input-size of them (the others are refused for it before a run starts), so only that is compared.
     """
+    if is_two_stage(stored):
+        return changed_options(
+            {"input_size": read_config(stored).input_size}, {"input_size": options.get("input_size")}
+        )
     asked = dict(options)
     if asked.get("pose_weights") is not None:
         asked["pose_weights"] = [float(w) for w in asked["pose_weights"]]
