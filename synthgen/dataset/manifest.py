@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from synthgen.core.files import write_json_atomic
+from synthgen.scene.config import SceneConfig, config_hash, recorded_config, software_versions
 
 if TYPE_CHECKING:
     from synthgen.dataset.shards import ShardRecord
@@ -48,6 +49,7 @@ __all__ = [
     "new_manifest",
     "read_key_to_shard",
     "read_manifest",
+    "scene_manifest",
     "shard_index",
     "shard_name",
     "shard_record",
@@ -116,6 +118,29 @@ def manifest_path(dataset_dir: str | Path) -> Path:
 def new_manifest(fields: Mapping[str, Any]) -> dict[str, Any]:
     """A manifest of this format and FORMAT_VERSION holding `fields` (config, shards, state, ...)."""
     return {"format": FORMAT, "format_version": FORMAT_VERSION, **fields}
+
+
+def scene_manifest(config: SceneConfig, shards: Mapping[str, Any], state: str, **extra: Any) -> dict[str, Any]:
+    """The manifest of a dataset rendered from `config`: `synthgen render`'s and the online cache's.
+
+    Args:
+        config: the resolved scene config; recorded with its config_hash, seed, software versions,
+            classes and image count (synthgen.scene.config.recorded_config).
+        shards: shard name -> record (shard_record). state: "running" or "complete".
+        extra: further fields, after those (the online cache's "online").
+    """
+    fields = {
+        "config": recorded_config(config),
+        "config_hash": config_hash(config),
+        "seed": config.seed,
+        "versions": software_versions(config.render.renderer),
+        "classes": list(config.objects.classes),
+        "images": config.output.images,
+        "shards": dict(shards),
+        "state": state,
+        **extra,
+    }
+    return new_manifest(fields)
 
 
 def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:

@@ -46,15 +46,15 @@ from synthgen.core.folder_lock import FolderLock
 from synthgen.core.processes import pid_alive
 from synthgen.dataset.manifest import (
     manifest_path,
-    new_manifest,
     read_manifest,
+    scene_manifest,
     shard_name,
     shard_record,
     write_key_to_shard,
     write_manifest,
 )
 from synthgen.render.mitsuba_variants import VariantVerdicts
-from synthgen.scene.config import SceneConfig, config_hash, recorded_config, software_versions
+from synthgen.scene.config import SceneConfig, config_hash
 
 # SceneConfig, VariantVerdicts and config_hash are here for the trainer, which imports synthgen.dataset only.
 __all__ = [
@@ -273,24 +273,13 @@ class OnlineCache:
             fsync_dir(self.folder)
             shards[final.name] = shard_record(dataclasses.replace(record, name=final.name), n, "", keys)
             config = _cache_config(self.config, n + 1)
-            manifest = new_manifest(
-                {
-                    "config": recorded_config(config),
-                    "config_hash": config_hash(config),
-                    "seed": config.seed,
-                    "versions": software_versions(config.render.renderer),
-                    "classes": list(config.objects.classes),
-                    "images": config.output.images,
-                    "shards": shards,
-                    "state": "complete",
-                    "online": {
-                        "first_shard": self.first_shard,
-                        "seed": config.seed,
-                        "scene": config.source,
-                        "renderer": config.render.renderer,
-                    },
-                }
-            )
+            online = {
+                "first_shard": self.first_shard,
+                "seed": config.seed,
+                "scene": config.source,
+                "renderer": config.render.renderer,
+            }
+            manifest = scene_manifest(config, shards, "complete", online=online)
             write_key_to_shard(self.folder, "", shards)
             write_manifest(self.folder, manifest)
 

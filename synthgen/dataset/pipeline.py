@@ -55,8 +55,8 @@ from synthgen.dataset.disk_full import DiskFullError, disk_full_as_error, write_
 from synthgen.dataset.manifest import (
     key_to_shard_path,
     manifest_path,
-    new_manifest,
     read_manifest,
+    scene_manifest,
     shard_name,
     shard_record,
     shard_relpath,
@@ -72,7 +72,7 @@ from synthgen.dataset.shard_task import (
     ShardResult,
     ShardTask,
 )
-from synthgen.scene.config import SceneConfig, config_hash, recorded_config, software_versions
+from synthgen.scene.config import SceneConfig, config_hash
 
 __all__ = ["RenderSummary", "plan_shards", "run_render"]
 
@@ -272,18 +272,7 @@ def _resumed_manifest(out: Path, config: SceneConfig) -> dict[str, Any]:
 
 def _new_manifest(config: SceneConfig) -> dict[str, Any]:
     """The manifest of a new dataset of `config`, booking no shard yet."""
-    return new_manifest(
-        {
-            "config": recorded_config(config),
-            "config_hash": config_hash(config),
-            "seed": config.seed,
-            "versions": software_versions(config.render.renderer),
-            "classes": list(config.objects.classes),
-            "images": config.output.images,
-            "shards": {},
-            "state": "running",
-        }
-    )
+    return scene_manifest(config, {}, "running")
 
 
 def _verified_shard(out: Path, task: ShardTask) -> dict[str, Any] | None:
