@@ -7,5 +7,5 @@
     objects      a BOP models folder -> model points, diameters, symmetries (ObjectSet)
     pose_stats   training-set pose statistics of a run (mean pose per class, reference depth)
 
-Imports train.geometry only.
+Imports nothing else of train (the layer test would let it import train.geometry).
 """
